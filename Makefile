@@ -1,0 +1,31 @@
+# The few commands people type. Each target sets up .venv on first use.
+PYTHON ?= python3
+VENV   := .venv
+BIN    := $(VENV)/bin
+STAMP  := $(VENV)/.installed-stamp
+OUT    ?= out/demo
+
+.PHONY: demo test lint bench clean
+
+$(STAMP): pyproject.toml
+	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 is required, found " + sys.version.split()[0]'
+	$(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[all,test,dev]'
+	@touch $(STAMP)
+
+demo: $(STAMP)
+	$(BIN)/cds demo --out $(OUT)
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+lint: $(STAMP)
+	$(BIN)/ruff check cds_service tests
+
+bench: $(STAMP)
+	$(BIN)/cds bench lasa --jobs 2 --json out/bench/lasa.json
+	$(BIN)/cds bench gmr
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

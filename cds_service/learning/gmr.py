@@ -1,0 +1,198 @@
+"""Gaussian mixture regression (GMR): E[y | x] and Cov[y | x] under a joint GMM.
+
+For each component k, with input block I and output block O,
+
+    mu_k(x)    = mu_O + Sigma_OI Sigma_I^-1 (x - mu_I) = A_k x + b_k
+    Sigma_k|x  = Sigma_O - Sigma_OI Sigma_I^-1 Sigma_IO
+    h_k(x)     = pi_k N(x; mu_I, Sigma_I) / sum_j pi_j N(x; mu_I^j, Sigma_I^j)
+
+and the regression is E[y | x] = sum_k h_k(x) mu_k(x). Responsibilities are
+computed with log-sum-exp, so queries far from the data stay finite (the nearest
+component in Mahalanobis distance takes over; they never become NaN).
+
+Everything that does not depend on the query is precomputed once, so a single
+query costs a handful of small numpy operations.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from ..errors import ShapeError
+from ._checks import as_points
+from .gmm import GaussianMixture
+
+__all__ = ["GMR"]
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+_MAHA_CAP = 1e300
+
+
+class GMR:
+    """A conditioned mixture of linear-Gaussian experts, ready to query.
+
+    Args:
+        gmm: The joint mixture.
+        input_dims: Indices of the conditioning dimensions.
+        output_dims: Indices of the predicted dimensions (default: all others).
+
+    Attributes:
+        A: Per-component gains Sigma_OI Sigma_I^-1, shape (K, d_out, d_in).
+        b: Per-component offsets mu_O - A mu_I, shape (K, d_out).
+    """
+
+    def __init__(self, gmm: GaussianMixture, input_dims, output_dims=None):
+        d = gmm.n_dims
+        inp = np.atleast_1d(np.asarray(input_dims, dtype=int))
+        out = (
+            np.setdiff1d(np.arange(d), inp)
+            if output_dims is None
+            else np.atleast_1d(np.asarray(output_dims, dtype=int))
+        )
+        if inp.size == 0 or out.size == 0:
+            raise ShapeError("input_dims and output_dims must both be non-empty")
+        if np.any(inp < 0) or np.any(inp >= d) or np.any(out < 0) or np.any(out >= d):
+            raise ShapeError(f"dimension indices must lie in [0, {d}); got input {inp.tolist()}, output {out.tolist()}")
+        if np.intersect1d(inp, out).size:
+            raise ShapeError(f"input_dims {inp.tolist()} and output_dims {out.tolist()} overlap")
+        k = gmm.n_components
+        kk = np.arange(k)
+        s_ii = gmm.covariances[np.ix_(kk, inp, inp)]
+        s_oi = gmm.covariances[np.ix_(kk, out, inp)]
+        s_oo = gmm.covariances[np.ix_(kk, out, out)]
+        s_ii_inv = np.linalg.inv(s_ii)
+        A = s_oi @ s_ii_inv
+        b = gmm.means[:, out] - np.einsum("koi,ki->ko", A, gmm.means[:, inp])
+        cond = s_oo - A @ np.swapaxes(s_oi, 1, 2)
+        self.input_dims = inp
+        self.output_dims = out
+        self._setup(gmm.priors, gmm.means[:, inp], s_ii, A, b, 0.5 * (cond + np.swapaxes(cond, 1, 2)))
+
+    @classmethod
+    def from_experts(cls, priors, means_in, covariances_in, A, b, conditional_covariances=None) -> GMR:
+        """Build from the gating mixture over x and the linear experts y = A_k x + b_k."""
+        self = cls.__new__(cls)
+        means_in = np.asarray(means_in, float)
+        k, d_in = means_in.shape
+        A = np.asarray(A, float)
+        d_out = A.shape[1]
+        self.input_dims = np.arange(d_in)
+        self.output_dims = np.arange(d_in, d_in + d_out)
+        if conditional_covariances is None:
+            conditional_covariances = np.zeros((k, d_out, d_out))
+        self._setup(
+            np.asarray(priors, float),
+            means_in,
+            np.asarray(covariances_in, float),
+            A,
+            np.asarray(b, float),
+            np.asarray(conditional_covariances, float),
+        )
+        return self
+
+    def _setup(self, priors, means_in, covs_in, A, b, cond_covs):
+        chol = np.linalg.cholesky(covs_in)
+        self.priors = priors
+        self.means_in = np.ascontiguousarray(means_in)
+        self.A = np.ascontiguousarray(A)
+        self.b = np.ascontiguousarray(b)
+        self.conditional_covariances = cond_covs
+        self._linv = np.ascontiguousarray(np.linalg.inv(chol))  # (K, d_in, d_in), lower triangular
+        d_in = means_in.shape[1]
+        log_det = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
+        self._log_norm = np.log(priors) - 0.5 * (d_in * _LOG_2PI + log_det)
+        # Single-query fast path. With x_a = [x, 1] and features f = vec(x_a x_a^T),
+        # everything a query needs is linear in f:
+        #   log pi_k N(x) = log_norm_k - 0.5 (x^T P_k x - 2 mu_k^T P_k x + mu_k^T P_k mu_k)
+        #   [A_k x + b_k, 1]   (the 1 gives the normaliser sum_k h_k in the same product)
+        # so one matrix product gives all K gates and all expert outputs.
+        k, d_out = self.A.shape[0], self.A.shape[1]
+        da = d_in + 1
+        prec = np.swapaxes(self._linv, 1, 2) @ self._linv
+        pmu = np.einsum("kij,kj->ki", prec, self.means_in)
+        gates = np.zeros((k, da, da))
+        gates[:, :d_in, :d_in] = -0.5 * prec
+        gates[:, :d_in, d_in] = pmu
+        gates[:, d_in, d_in] = self._log_norm - 0.5 * np.einsum("ki,ki->k", pmu, self.means_in)
+        experts = np.zeros((k, d_out + 1, da, da))
+        experts[:, :d_out, d_in, :d_in] = self.A
+        experts[:, :d_out, d_in, d_in] = self.b
+        experts[:, d_out, d_in, d_in] = 1.0
+        self._fast_w = np.ascontiguousarray(np.vstack([gates.reshape(k, -1), experts.reshape(k * (d_out + 1), -1)]))
+        self._k = k
+        self._d_in = d_in
+        self._shape_y = (k, d_out + 1)
+
+    @property
+    def n_inputs(self) -> int:
+        """Dimension of x."""
+        return self.means_in.shape[1]
+
+    @property
+    def n_outputs(self) -> int:
+        """Dimension of y."""
+        return self.A.shape[1]
+
+    @property
+    def n_components(self) -> int:
+        """Number of components K."""
+        return self.A.shape[0]
+
+    def _log_gates(self, X: np.ndarray) -> np.ndarray:
+        z = np.einsum("kij,nj->nki", self._linv, X) - np.einsum("kij,kj->ki", self._linv, self.means_in)[None]
+        maha = np.minimum(np.einsum("nki,nki->nk", z, z), _MAHA_CAP)
+        return self._log_norm[None, :] - 0.5 * maha
+
+    def responsibilities(self, X) -> np.ndarray:
+        """h_k(x_n), shape (N, K); each row sums to 1."""
+        X = as_points(X, "x", self.n_inputs)
+        logp = self._log_gates(X)
+        logp -= logp.max(axis=1, keepdims=True)
+        h = np.exp(logp)
+        return h / h.sum(axis=1, keepdims=True)
+
+    def predict(self, X, return_covariance: bool = False):
+        """E[y | x] for a batch of inputs.
+
+        Args:
+            X: Inputs, shape (N, d_in) (a 1-D array is read as N one-dimensional inputs
+                when d_in = 1, else as a single point).
+            return_covariance: Also return Cov[y | x] (law of total covariance).
+
+        Returns:
+            Means of shape (N, d_out), and with ``return_covariance`` covariances of
+            shape (N, d_out, d_out).
+        """
+        X = np.asarray(X, dtype=float)
+        if X.ndim == 1 and self.n_inputs > 1:
+            X = X[None, :]
+        X = as_points(X, "x", self.n_inputs)
+        h = self.responsibilities(X)
+        mu_k = np.einsum("koi,ni->nko", self.A, X) + self.b[None]
+        mean = np.einsum("nk,nko->no", h, mu_k)
+        if not return_covariance:
+            return mean
+        second = np.einsum("nk,koq->noq", h, self.conditional_covariances) + np.einsum("nk,nko,nkq->noq", h, mu_k, mu_k)
+        cov = second - np.einsum("no,nq->noq", mean, mean)
+        return mean, 0.5 * (cov + np.swapaxes(cov, 1, 2))
+
+    def predict_one(self, x: np.ndarray) -> np.ndarray:
+        """E[y | x] for one finite input of shape (d_in,); the control-loop fast path.
+
+        No validation is done here: callers in the loop validate their state once.
+        Inputs so far away that the expanded quadratic form overflows fall back to
+        the batched (log-sum-exp) path, so the result is never NaN.
+        """
+        xa = np.ones(self._d_in + 1)
+        xa[: self._d_in] = x
+        r = np.dot(self._fast_w, np.multiply(xa[:, None], xa).ravel())
+        h = r[: self._k]
+        top = max(h.tolist())
+        if not math.isfinite(top):
+            return self.predict(x[None, :])[0]
+        h -= top
+        np.exp(h, out=h)
+        out = np.dot(h, r[self._k :].reshape(self._shape_y))
+        return out[:-1] / out[-1]

@@ -1,0 +1,487 @@
+"""SEDS: Stable Estimator of Dynamical Systems (Khansari-Zadeh & Billard, 2011).
+
+Learns xi_dot = f(xi) as the GMR of a joint GMM P(xi, xi_dot) whose every
+component satisfies the SEDS conditions for global asymptotic stability at the
+attractor xi*:
+
+    f(xi) = sum_k h_k(xi) (A_k xi + b_k),    b_k = -A_k xi*,
+    A_k + A_k^T negative definite for every k.
+
+Parameterisation (stable by construction, checked again at the end):
+
+    A_k = -(M_k M_k^T + eps I) + (S_k - S_k^T)
+
+with M_k lower triangular, S_k strictly lower triangular and eps the stability
+margin, so (A_k + A_k^T) / 2 = -(M_k M_k^T + eps I) has every eigenvalue <= -eps.
+The gating mixture (priors through a softmax, means, covariances through
+Cholesky factors with log diagonals) is free, as in the original SEDS. The joint
+GMM is recovered as mu_dot_k = A_k (mu_k - xi*), Sigma_dot,xi_k = A_k Sigma_k and
+Sigma_dot_k = A_k Sigma_k A_k^T + Q_k.
+
+Objectives: ``"mse"`` (mean squared velocity error, the SEDS authors' LASA
+setting) and ``"likelihood"`` (negative log-likelihood of the joint data).
+Both are minimised with L-BFGS-B on analytic gradients, starting from an EM fit
+of the joint data projected onto the stable set.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.special import logsumexp
+
+from ..errors import ObjectiveError, ParameterError, ShapeError, StabilityError
+from ._checks import as_points, check_enough_points, check_n_components
+from .gmm import GaussianMixture, fit_gmm, select_gmm_bic
+from .gmr import GMR
+
+__all__ = ["StableDS", "StabilityReport", "fit_seds", "OBJECTIVES"]
+
+OBJECTIVES = ("mse", "likelihood")
+_LOG_2PI = float(np.log(2.0 * np.pi))
+
+
+@dataclass(frozen=True)
+class StabilityReport:
+    """The SEDS stability check of a model.
+
+    Attributes:
+        max_eigenvalues: Largest eigenvalue of (A_k + A_k^T) / 2 for each k, shape (K,).
+        attractor_residual: max_k |b_k + A_k xi*| (0 when b_k = -A_k xi* holds).
+        stable: Every max eigenvalue < 0 and the residual within round-off.
+    """
+
+    max_eigenvalues: np.ndarray
+    attractor_residual: float
+    stable: bool
+
+    def as_dict(self) -> dict:
+        """JSON-ready form."""
+        return {
+            "max_eigenvalues": [float(v) for v in self.max_eigenvalues],
+            "attractor_residual": float(self.attractor_residual),
+            "stable": bool(self.stable),
+        }
+
+
+@dataclass(frozen=True)
+class StableDS:
+    """A first-order DS xi_dot = sum_k h_k(xi) A_k (xi - xi*), in SEDS form.
+
+    Attributes:
+        priors: Shape (K,).
+        means: Gating means over xi, shape (K, d).
+        covariances: Gating covariances over xi, shape (K, d, d).
+        A: Linear gains, shape (K, d, d).
+        attractor: xi*, shape (d,).
+        noise: Velocity covariance Q_k given xi, shape (K, d, d).
+        fit_info: How the model was learned (objective, iterations, seconds, ...).
+    """
+
+    priors: np.ndarray
+    means: np.ndarray
+    covariances: np.ndarray
+    A: np.ndarray
+    attractor: np.ndarray
+    noise: np.ndarray
+    fit_info: dict = field(default_factory=dict, compare=False)
+    _gmr: GMR = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        means = np.asarray(self.means, float)
+        if means.ndim != 2:
+            raise ShapeError(f"means must have shape (K, d), got {means.shape}")
+        k, d = means.shape
+        A = np.asarray(self.A, float)
+        att = np.asarray(self.attractor, float).reshape(-1)
+        if A.shape != (k, d, d):
+            raise ShapeError(f"A must have shape ({k}, {d}, {d}), got {A.shape}")
+        if att.shape != (d,):
+            raise ShapeError(f"attractor must have shape ({d},), got {att.shape}")
+        b = -np.einsum("kij,j->ki", A, att)
+        gmr = GMR.from_experts(self.priors, means, self.covariances, A, b, self.noise)
+        object.__setattr__(self, "_gmr", gmr)
+        for name, value in (("A", A), ("attractor", att), ("means", means)):
+            object.__setattr__(self, name, value)
+
+    @property
+    def n_components(self) -> int:
+        """Number of components K."""
+        return self.A.shape[0]
+
+    @property
+    def n_dims(self) -> int:
+        """State dimension d."""
+        return self.A.shape[1]
+
+    @property
+    def b(self) -> np.ndarray:
+        """Offsets b_k = -A_k xi*, shape (K, d)."""
+        return self._gmr.b
+
+    def velocity(self, X) -> np.ndarray:
+        """xi_dot for a batch of states, shape (N, d) -> (N, d)."""
+        return self._gmr.predict(np.atleast_2d(np.asarray(X, float)))
+
+    def velocity_one(self, x: np.ndarray) -> np.ndarray:
+        """xi_dot for one finite state of shape (d,) (unvalidated fast path)."""
+        return self._gmr.predict_one(x)
+
+    def stability(self) -> StabilityReport:
+        """Check A_k + A_k^T < 0 and b_k = -A_k xi* on the model as it is used."""
+        sym = 0.5 * (self.A + np.swapaxes(self.A, 1, 2))
+        max_eig = np.linalg.eigvalsh(sym).max(axis=1)
+        resid = float(np.abs(self.b + np.einsum("kij,j->ki", self.A, self.attractor)).max())
+        scale = 1.0 + float(np.abs(self.A).max()) * (1.0 + float(np.abs(self.attractor).max()))
+        return StabilityReport(max_eig, resid, bool(np.all(max_eig < 0) and resid <= 1e-12 * scale))
+
+    def to_gmm(self) -> GaussianMixture:
+        """The joint mixture P(xi, xi_dot) that this DS is the regression of."""
+        k, d = self.means.shape
+        mu_dot = np.einsum("kij,kj->ki", self.A, self.means - self.attractor)
+        cov = np.empty((k, 2 * d, 2 * d))
+        cross = self.A @ self.covariances
+        cov[:, :d, :d] = self.covariances
+        cov[:, d:, :d] = cross
+        cov[:, :d, d:] = np.swapaxes(cross, 1, 2)
+        vv = cross @ np.swapaxes(self.A, 1, 2) + self.noise
+        cov[:, d:, d:] = 0.5 * (vv + np.swapaxes(vv, 1, 2))
+        return GaussianMixture(self.priors, np.hstack([self.means, mu_dot]), cov)
+
+    def integrate(self, x0, dt: float, n_steps: int, tol: float = 0.0) -> np.ndarray:
+        """Explicit Euler roll-out from x0; stops early once within ``tol`` of xi*.
+
+        Returns:
+            States visited, shape (n, d) with n <= n_steps + 1, starting at x0.
+        """
+        x = as_points(np.atleast_2d(x0), "x0", self.n_dims)[0].copy()
+        if dt <= 0:
+            raise ParameterError(f"dt must be > 0, got {dt}")
+        out = [x.copy()]
+        for _ in range(int(n_steps)):
+            x = x + dt * self._gmr.predict_one(x)
+            out.append(x.copy())
+            if tol > 0 and np.linalg.norm(x - self.attractor) < tol:
+                break
+        return np.array(out)
+
+
+# ---------------------------------------------------------------------------
+# Parameter packing
+
+
+class _Layout:
+    """Where each block of parameters sits in the flat optimisation vector."""
+
+    def __init__(self, k: int, d: int, with_noise: bool):
+        self.k, self.d = k, d
+        self.tril = np.tril_indices(d)
+        self.stril = np.tril_indices(d, -1)
+        self.diag_in_tril = np.flatnonzero(self.tril[0] == self.tril[1])
+        nt, ns = len(self.tril[0]), len(self.stril[0])
+        sizes = [("a", k), ("mu", k * d), ("lsig", k * nt), ("m", k * nt), ("s", k * ns)]
+        if with_noise:
+            sizes.append(("lq", k * nt))
+        self.slices = {}
+        start = 0
+        for name, n in sizes:
+            self.slices[name] = slice(start, start + n)
+            start += n
+        self.size = start
+        self.nt, self.ns = nt, ns
+
+    def tri(self, flat: np.ndarray, log_diag: bool) -> np.ndarray:
+        vals = flat.reshape(self.k, self.nt)
+        if log_diag:
+            vals = vals.copy()
+            vals[:, self.diag_in_tril] = np.exp(vals[:, self.diag_in_tril])
+        L = np.zeros((self.k, self.d, self.d))
+        L[:, self.tril[0], self.tril[1]] = vals
+        return L
+
+    def tri_params(self, L: np.ndarray, log_diag: bool) -> np.ndarray:
+        vals = L[:, self.tril[0], self.tril[1]].copy()
+        if log_diag:
+            vals[:, self.diag_in_tril] = np.log(vals[:, self.diag_in_tril])
+        return vals.reshape(-1)
+
+    def tri_grad(self, G: np.ndarray, L: np.ndarray, log_diag: bool) -> np.ndarray:
+        g = G[:, self.tril[0], self.tril[1]]
+        if log_diag:
+            g = g.copy()
+            g[:, self.diag_in_tril] *= L[:, self.tril[0], self.tril[1]][:, self.diag_in_tril]
+        return g.reshape(-1)
+
+
+def _gain(M: np.ndarray, S: np.ndarray, eps: float) -> np.ndarray:
+    d = M.shape[1]
+    return -(M @ np.swapaxes(M, 1, 2) + eps * np.eye(d)) + (S - np.swapaxes(S, 1, 2))
+
+
+class _Problem:
+    """Objective and analytic gradient of SEDS in the packed parameterisation."""
+
+    def __init__(self, X, V, layout: _Layout, objective: str, eps: float):
+        self.X, self.V, self.lay, self.objective, self.eps = X, V, layout, objective, eps
+
+    def unpack(self, theta):
+        lay, k, d = self.lay, self.lay.k, self.lay.d
+        a = theta[lay.slices["a"]]
+        mu = theta[lay.slices["mu"]].reshape(k, d)
+        Lsig = lay.tri(theta[lay.slices["lsig"]], log_diag=True)
+        M = lay.tri(theta[lay.slices["m"]], log_diag=False)
+        S = np.zeros((k, d, d))
+        S[:, lay.stril[0], lay.stril[1]] = theta[lay.slices["s"]].reshape(k, lay.ns)
+        Lq = lay.tri(theta[lay.slices["lq"]], log_diag=True) if "lq" in lay.slices else None
+        return a, mu, Lsig, M, S, Lq
+
+    def __call__(self, theta):
+        X, V, lay = self.X, self.V, self.lay
+        n, d = X.shape
+        a, mu, Lsig, M, S, Lq = self.unpack(theta)
+        A = _gain(M, S, self.eps)
+        Linv = np.linalg.inv(Lsig)
+        diff = X[None] - mu[:, None, :]  # (K, N, d)
+        z = diff @ np.swapaxes(Linv, 1, 2)
+        log_det = 2.0 * np.log(np.diagonal(Lsig, axis1=1, axis2=2)).sum(axis=1)
+        log_pi = a - logsumexp(a)
+        logp = log_pi[:, None] - 0.5 * (d * _LOG_2PI + log_det[:, None] + (z * z).sum(axis=2))  # (K, N)
+        g = X[None] @ np.swapaxes(A, 1, 2)  # A_k x_n, attractor at 0, (K, N, d)
+
+        if self.objective == "mse":
+            h = np.exp(logp - logsumexp(logp, axis=0, keepdims=True))
+            f = (h[:, :, None] * g).sum(axis=0)
+            r = f - V
+            value = 0.5 * float((r * r).sum()) / n
+            e = (g * r[None]).sum(axis=2) / n
+            c = h * (e - (h * e).sum(axis=0, keepdims=True))
+            gA = np.swapaxes(h[:, :, None] * r[None], 1, 2) @ X / n
+            gLq = None
+        else:
+            Lqinv = np.linalg.inv(Lq)
+            res = V[None] - g  # (K, N, d)
+            w = res @ np.swapaxes(Lqinv, 1, 2)
+            log_det_q = 2.0 * np.log(np.diagonal(Lq, axis1=1, axis2=2)).sum(axis=1)
+            logq = logp - 0.5 * (d * _LOG_2PI + log_det_q[:, None] + (w * w).sum(axis=2))
+            norm = logsumexp(logq, axis=0, keepdims=True)
+            value = -float(norm.sum()) / n
+            c = -np.exp(logq - norm) / n
+            Qinv = np.swapaxes(Lqinv, 1, 2) @ Lqinv
+            qe = res @ Qinv  # rows are (Q^-1 e)^T; Q symmetric
+            cqe = c[:, :, None] * qe
+            gA = np.swapaxes(cqe, 1, 2) @ X
+            gQ = 0.5 * (np.swapaxes(cqe, 1, 2) @ qe - c.sum(axis=1)[:, None, None] * Qinv)
+            gLq = lay.tri_grad(2.0 * gQ @ Lq, Lq, log_diag=True)
+
+        # Gradient through the gating log-densities logp (coefficients c, shape (K, N)).
+        P = np.swapaxes(Linv, 1, 2) @ Linv
+        cd = c[:, :, None] * diff
+        ck = c.sum(axis=1)
+        g_a = ck - np.exp(log_pi) * ck.sum()
+        g_mu = (P @ cd.sum(axis=1)[:, :, None])[:, :, 0]
+        wdd = np.swapaxes(cd, 1, 2) @ diff
+        g_sig = 0.5 * (P @ wdd @ P) - 0.5 * ck[:, None, None] * P
+        g_lsig = lay.tri_grad(2.0 * g_sig @ Lsig, Lsig, log_diag=True)
+        g_m = lay.tri_grad(-(gA + np.swapaxes(gA, 1, 2)) @ M, M, log_diag=False)
+        g_s = (gA - np.swapaxes(gA, 1, 2))[:, lay.stril[0], lay.stril[1]].reshape(-1)
+        parts = [g_a, g_mu.reshape(-1), g_lsig, g_m, g_s]
+        if gLq is not None:
+            parts.append(gLq)
+        return value, np.concatenate(parts)
+
+
+def _initial_theta(joint: GaussianMixture, layout: _Layout, eps: float) -> np.ndarray:
+    d = layout.d
+    kk = np.arange(joint.n_components)
+    ix, iv = np.arange(d), np.arange(d, 2 * d)
+    sxx = joint.covariances[np.ix_(kk, ix, ix)]
+    svx = joint.covariances[np.ix_(kk, iv, ix)]
+    svv = joint.covariances[np.ix_(kk, iv, iv)]
+    A0 = svx @ np.linalg.inv(sxx)
+    sym = 0.5 * (A0 + np.swapaxes(A0, 1, 2))
+    w, U = np.linalg.eigh(sym)
+    w = np.minimum(w, -2.0 * eps)
+    neg = -(U * w[:, None, :]) @ np.swapaxes(U, 1, 2) - eps * np.eye(d)
+    M = np.linalg.cholesky(0.5 * (neg + np.swapaxes(neg, 1, 2)))
+    skew = 0.5 * (A0 - np.swapaxes(A0, 1, 2))
+    parts = [
+        np.log(joint.priors),
+        joint.means[:, :d].reshape(-1),
+        layout.tri_params(np.linalg.cholesky(sxx), log_diag=True),
+        layout.tri_params(M, log_diag=False),
+        skew[:, layout.stril[0], layout.stril[1]].reshape(-1),
+    ]
+    if "lq" in layout.slices:
+        q = svv - A0 @ np.swapaxes(svx, 1, 2)
+        q = 0.5 * (q + np.swapaxes(q, 1, 2)) + 1e-6 * np.eye(d)
+        parts.append(layout.tri_params(np.linalg.cholesky(q), log_diag=True))
+    return np.concatenate(parts)
+
+
+def fit_seds(
+    X,
+    Xdot,
+    n_components: int | None = None,
+    *,
+    objective: str = "mse",
+    attractor=None,
+    k_range=range(1, 16),
+    max_iter: int = 500,
+    stability_margin: float = 0.01,
+    random_state=0,
+    reg_covar: float = 1e-6,
+    bic_stride: int = 1,
+) -> StableDS:
+    """Learn a globally asymptotically stable DS from states and velocities.
+
+    Args:
+        X: States xi, shape (N, d).
+        Xdot: Velocities xi_dot at those states, shape (N, d).
+        n_components: K; chosen by BIC over ``k_range`` on the joint data when None.
+        objective: ``"mse"`` or ``"likelihood"``.
+        attractor: xi*, shape (d,); the origin when None.
+        k_range: Candidate K values for BIC selection.
+        max_iter: L-BFGS-B iteration limit.
+        stability_margin: Relative margin m > 0. Every eigenvalue of (A_k + A_k^T)/2 is
+            <= -eps with eps = m * rms|xi_dot| / rms|xi - xi*|, the data's own rate
+            [1/s]. An absolute margin near 0 gives systems that are stable on paper
+            but spiral for minutes far from the data, and whose explicit-Euler
+            steps at control rates need not contract; ``fit_info["stability_margin"]``
+            holds eps.
+        random_state: Seed for the EM initialisation.
+        reg_covar: Relative covariance regularisation for EM.
+        bic_stride: Use every ``bic_stride``-th point for BIC model selection. BIC
+            assumes independent samples; successive samples of a trajectory are
+            strongly correlated, and on densely sampled demonstrations plain BIC
+            keeps adding components up to the largest K offered. Thinning the data
+            for selection only (the fit uses all points) restores its trade-off.
+
+    Returns:
+        A :class:`StableDS` whose ``fit_info`` records the objective, K, BIC
+        table, iterations, seconds and its stability report.
+
+    Raises:
+        DataError, ShapeError, ParameterError, ObjectiveError: bad input.
+        StabilityError: the optimised model fails its stability check (never
+            returned unstable).
+    """
+    t0 = time.perf_counter()
+    if objective not in OBJECTIVES:
+        raise ObjectiveError(f"unknown objective {objective!r}; choose one of {list(OBJECTIVES)}")
+    X = as_points(X, "X")
+    d = X.shape[1]
+    V = as_points(Xdot, "Xdot", d)
+    if V.shape[0] != X.shape[0]:
+        raise ShapeError(f"X and Xdot must have the same number of rows, got {X.shape[0]} and {V.shape[0]}")
+    if not stability_margin > 0:
+        raise ParameterError(f"stability_margin must be > 0, got {stability_margin}")
+    att = np.zeros(d) if attractor is None else as_points(np.atleast_2d(attractor), "attractor", d)[0]
+    if n_components is not None:
+        n_components = check_n_components(n_components)
+
+    # Shift to the attractor and scale positions and velocities by one factor:
+    # the gains A_k are unchanged by a common scale.
+    Y = X - att
+    scale = float(np.abs(Y).max()) or 1.0
+    Y, W = Y / scale, V / scale
+    rate = float(np.sqrt((W * W).sum(axis=1).mean() / max((Y * Y).sum(axis=1).mean(), 1e-300)))
+    eps = stability_margin * (rate if rate > 0 else 1.0)
+    joint_data = np.hstack([Y, W])
+    if n_components is None:
+        if bic_stride < 1:
+            raise ParameterError(f"bic_stride must be >= 1, got {bic_stride}")
+        best, bics = select_gmm_bic(joint_data[::bic_stride], k_range, random_state=random_state, reg_covar=reg_covar)
+        joint = fit_gmm(joint_data, best.n_components, random_state=random_state, reg_covar=reg_covar).gmm
+    else:
+        check_enough_points(
+            len(Y), _n_seds_params(n_components, d, objective), f"a {n_components}-component SEDS model"
+        )
+        joint, bics = fit_gmm(joint_data, n_components, random_state=random_state, reg_covar=reg_covar).gmm, {}
+    k = joint.n_components
+    layout = _Layout(k, d, with_noise=objective == "likelihood")
+    problem = _Problem(Y, W, layout, objective, eps)
+    theta0 = _initial_theta(joint, layout, eps)
+    j0 = problem(theta0)[0]
+    # Stage 1: with the gating fixed at the EM fit, the best stable gains are a
+    # convex problem (a quadratic in A_k over A_k + A_k^T <= -2 eps I); solving it
+    # first gives stage 2 (all parameters, the SEDS problem) a start far from the
+    # poor local minima that a projected EM guess falls into.
+    dyn = np.zeros(layout.size, dtype=bool)
+    for name in ("m", "s", "lq"):
+        if name in layout.slices:
+            dyn[layout.slices[name]] = True
+    theta1, _, it1 = _minimize_subset(problem, theta0, dyn, max_iter)
+    theta, cost, it2 = _minimize_subset(problem, theta1, np.ones(layout.size, dtype=bool), max_iter)
+    if not (np.all(np.isfinite(theta)) and cost <= j0):
+        theta, cost = theta0, j0
+    a, mu, Lsig, M, S, Lq = problem.unpack(theta)
+    A = _gain(M, S, eps)
+    priors = np.exp(a - logsumexp(a))
+    covs = Lsig @ np.swapaxes(Lsig, 1, 2)
+    if Lq is not None:
+        noise = Lq @ np.swapaxes(Lq, 1, 2)
+    else:
+        noise = _residual_covariances(Y, W, priors, mu, Lsig, A)
+    model = StableDS(
+        priors=priors,
+        means=mu * scale + att,
+        covariances=covs * scale**2,
+        A=A,
+        attractor=att,
+        noise=noise * scale**2,
+    )
+    report = model.stability()
+    if not report.stable:
+        raise StabilityError(
+            f"SEDS produced a model that fails the stability check: max eigenvalues "
+            f"{report.max_eigenvalues.tolist()}, attractor residual {report.attractor_residual}",
+            report.max_eigenvalues,
+        )
+    model.fit_info.update(
+        objective=objective,
+        n_components=k,
+        bic=bics,
+        initial_cost=float(j0),
+        final_cost=float(cost),
+        n_iter=int(it1 + it2),
+        seconds=time.perf_counter() - t0,
+        stability=report.as_dict(),
+        stability_margin=eps,
+    )
+    return model
+
+
+def _minimize_subset(problem, theta, free, max_iter):
+    """L-BFGS-B over the entries of theta where ``free`` is True; returns (theta, cost, iterations)."""
+    base = theta.copy()
+
+    def fun(sub):
+        full = base.copy()
+        full[free] = sub
+        value, grad = problem(full)
+        return value, grad[free]
+
+    res = minimize(fun, theta[free], jac=True, method="L-BFGS-B", options={"maxiter": max_iter})
+    out = base.copy()
+    out[free] = res.x
+    return out, float(res.fun), int(res.nit)
+
+
+def _n_seds_params(k: int, d: int, objective: str) -> int:
+    nt = d * (d + 1) // 2
+    per = 1 + d + nt + nt + d * (d - 1) // 2 + (nt if objective == "likelihood" else 0)
+    return k * per - 1
+
+
+def _residual_covariances(Y, W, priors, mu, Lsig, A) -> np.ndarray:
+    """Responsibility-weighted covariance of velocity residuals per component."""
+    gmm = GaussianMixture(priors, mu, Lsig @ np.swapaxes(Lsig, 1, 2))
+    h = gmm.responsibilities(Y)
+    res = W[:, None, :] - np.einsum("kij,nj->nki", A, Y)
+    nk = h.sum(axis=0) + 1e-12
+    q = np.einsum("nk,nki,nkj->kij", h, res, res) / nk[:, None, None]
+    scale = float(np.mean(np.var(W, axis=0))) or 1.0
+    return 0.5 * (q + np.swapaxes(q, 1, 2)) + 1e-6 * scale * np.eye(Y.shape[1])

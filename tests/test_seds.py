@@ -1,0 +1,124 @@
+import numpy as np
+import pytest
+
+from cds_service.datasets import load_lasa_shape
+from cds_service.errors import DataError, ObjectiveError, ParameterError, ShapeError, StabilityError
+from cds_service.learning import seds as seds_module
+from cds_service.learning.seds import fit_seds
+
+
+def lasa_train(name, step=8):
+    """Demos 1-4 of a shape, every `step`-th sample (subsampled for speed)."""
+    shape = load_lasa_shape(name)
+    X = np.vstack([p[::step] for p in shape.positions[:4]])
+    V = np.vstack([v[::step] for v in shape.velocities[:4]])
+    return X, V
+
+
+def roll_out_batch(model, X0, dt=0.01, steps=30000):
+    X = X0.copy()
+    for _ in range(steps):
+        X = X + dt * model.velocity(X)
+    return X
+
+
+@pytest.fixture(scope="module", params=["Angle", "Sine", "CShape"])
+def lasa_model(request):
+    X, V = lasa_train(request.param)
+    return request.param, X, V, fit_seds(X, V, 4, max_iter=150, random_state=0)
+
+
+def test_learned_lasa_models_pass_the_eigenvalue_check(lasa_model):
+    _, _, _, model = lasa_model
+    report = model.stability()
+    assert report.stable
+    assert np.all(report.max_eigenvalues < 0)
+    assert report.attractor_residual == 0.0
+    sym = 0.5 * (model.A + np.swapaxes(model.A, 1, 2))
+    assert np.all(np.linalg.eigvalsh(sym) <= -model.fit_info["stability_margin"] * (1 - 1e-9))
+    assert model.fit_info["stability"]["stable"] is True
+
+
+def test_learned_lasa_models_fit_the_data_better_than_their_start(lasa_model):
+    _, _, _, model = lasa_model
+    assert model.fit_info["final_cost"] < model.fit_info["initial_cost"]
+
+
+def test_reproductions_from_random_starts_converge(lasa_model, rng):
+    name, X, _, model = lasa_model
+    centre = 0.5 * (X.max(axis=0) + X.min(axis=0))
+    extent = X.max(axis=0) - X.min(axis=0)
+    starts = centre + (rng.uniform(size=(200, 2)) - 0.5) * 3.0 * extent
+    end = roll_out_batch(model, starts)
+    dist = np.linalg.norm(end - model.attractor, axis=1)
+    assert np.all(np.isfinite(end))
+    assert dist.max() < 1e-2 * extent.max(), f"{name}: worst distance {dist.max():.3g}"
+
+
+def test_zero_velocity_at_the_attractor(lasa_model):
+    _, _, _, model = lasa_model
+    np.testing.assert_allclose(model.velocity(model.attractor[None]), 0.0, atol=1e-12)
+
+
+def test_likelihood_objective_with_a_shifted_attractor(rng):
+    X, V = lasa_train("Sine", step=10)
+    att = np.array([5.0, -2.0])
+    model = fit_seds(X + att, V, 3, objective="likelihood", attractor=att, max_iter=100)
+    assert model.stability().stable
+    np.testing.assert_allclose(model.velocity(att[None]), 0.0, atol=1e-12)
+    np.testing.assert_allclose(model.b, -np.einsum("kij,j->ki", model.A, att), atol=0)
+    assert model.fit_info["objective"] == "likelihood"
+    assert model.fit_info["final_cost"] < model.fit_info["initial_cost"]
+    starts = att + rng.uniform(-60, 60, size=(200, 2))
+    end = roll_out_batch(model, starts)
+    assert np.linalg.norm(end - att, axis=1).max() < 0.5
+
+
+def test_bic_selects_k_when_not_given():
+    X, V = lasa_train("Line", step=10)
+    model = fit_seds(X, V, None, k_range=range(1, 4), max_iter=50)
+    assert model.n_components in (1, 2, 3)
+    assert set(model.fit_info["bic"]) == {1, 2, 3}
+
+
+def test_an_unstable_result_is_refused(monkeypatch):
+    X, V = lasa_train("Line", step=20)
+
+    def unstable_gain(M, S, eps):
+        return np.abs(M @ np.swapaxes(M, 1, 2)) + np.eye(M.shape[1])
+
+    monkeypatch.setattr(seds_module, "_gain", unstable_gain)
+    with pytest.raises(StabilityError, match="fails the stability check") as info:
+        fit_seds(X, V, 2, max_iter=5)
+    assert np.all(info.value.max_eigenvalues > 0)
+
+
+def test_unknown_objective():
+    with pytest.raises(ObjectiveError, match=r"unknown objective 'l2'; choose one of \['mse', 'likelihood'\]"):
+        fit_seds(np.zeros((10, 2)), np.zeros((10, 2)), 1, objective="l2")
+
+
+def test_mismatched_shapes(rng):
+    with pytest.raises(ShapeError, match="same number of rows, got 10 and 9"):
+        fit_seds(rng.normal(size=(10, 2)), rng.normal(size=(9, 2)), 1)
+    with pytest.raises(ShapeError, match="Xdot must have 2 columns"):
+        fit_seds(rng.normal(size=(10, 2)), rng.normal(size=(10, 3)), 1)
+
+
+def test_nan_in_velocities(rng):
+    V = rng.normal(size=(50, 2))
+    V[3, 0] = np.nan
+    with pytest.raises(DataError, match="Xdot holds 1 non-finite"):
+        fit_seds(rng.normal(size=(50, 2)), V, 1)
+
+
+def test_k_below_one_and_too_few_points(rng):
+    with pytest.raises(ParameterError, match="K"):
+        fit_seds(rng.normal(size=(50, 2)), rng.normal(size=(50, 2)), 0)
+    with pytest.raises(DataError, match="free parameters but only 12 data points"):
+        fit_seds(rng.normal(size=(12, 2)), rng.normal(size=(12, 2)), 3)
+
+
+def test_bad_stability_margin(rng):
+    with pytest.raises(ParameterError, match="stability_margin must be > 0"):
+        fit_seds(rng.normal(size=(50, 2)), rng.normal(size=(50, 2)), 1, stability_margin=0.0)
