@@ -2,8 +2,12 @@
 
 Sub-commands:
     cds demo [--out DIR]                       the main job (see README)
+    cds generate-demos -o DIR [--seed N]       synthetic reach-and-grasp demonstrations
+    cds learn DEMOS_DIR -o MODEL.json          learn the grasp set (one CDS per grasp) and alpha/beta
+    cds figures --out DIR                      the paper's 2D example, Figs. 3-7
     cds bench lasa [--shapes A,B] [--json F] [--models-out DIR] [--jobs N]
     cds bench gmr                              GMR query cost beside a naive GMR
+    cds bench cds                              one CDS step beside a naive step
 """
 
 from __future__ import annotations
@@ -50,6 +54,84 @@ def _cmd_bench_gmr(args) -> int:
     return 0
 
 
+def _cmd_bench_cds(args) -> int:
+    from .bench.cds_step import run
+
+    run()
+    return 0
+
+
+def _cmd_generate(args) -> int:
+    from .demos.generator import generate_demonstrations
+
+    grasps = [g.strip() for g in args.grasps.split(",") if g.strip()]
+    paths = generate_demonstrations(args.out, grasps, args.unperturbed, args.perturbed, args.rate, args.seed)
+    print(f"wrote {len(paths)} SYNTHETIC trial file(s) ({', '.join(grasps)}) and session.json to {args.out}")
+    return 0
+
+
+def _cmd_learn(args) -> int:
+    import time
+
+    from .cds.grasp_set import learn_grasp_set
+    from .demos import load_demonstrations
+
+    t0 = time.perf_counter()
+    trials = load_demonstrations(args.demos)
+    n_p = sum(t.perturbed for t in trials)
+    print(
+        f"loaded {len(trials)} trial(s) from {args.demos}: {len(trials) - n_p} unperturbed, {n_p} perturbed", flush=True
+    )
+
+    def progress(msg):
+        print(f"  [{time.perf_counter() - t0:6.1f} s] {msg}", flush=True)
+
+    gs = learn_grasp_set(
+        trials,
+        k_inference=args.k_inference,
+        random_state=args.seed,
+        fit_alpha_beta=not args.no_alpha_beta,
+        progress=progress,
+    )
+    gs.save(args.out)
+    print(f"\nwrote {args.out} ({len(gs.names)} grasp(s), {time.perf_counter() - t0:.1f} s)\n")
+    print(f"{'grasp':<17}{'mixture':<24}{'K':>3}{'fit RMSE':>10}{'stable':>8}{'max eig':>10}")
+    for name, rep in gs.report["grasps"].items():
+        m = rep["master"]
+        print(
+            f"{name:<17}{'master DS':<24}{m['K']:>3}{m['velocity_rmse']:10.4f}{str(m['stability']['stable']):>8}"
+            f"{max(m['stability']['max_eigenvalues']):10.3f}"
+        )
+        for slave in ("fingers", "orientation"):
+            r = rep[slave]
+            print(
+                f"{'':<17}{slave + ' inference':<24}{r['K_inference']:>3}{r['inference_rmse']:10.4f}"
+                f"{'':>8}{'E[xi|0]=' + format(r['inference_at_zero'], '.1e'):>10}"
+            )
+            print(
+                f"{'':<17}{slave + ' DS':<24}{r['K']:>3}{r['velocity_rmse']:10.4f}{str(r['stability']['stable']):>8}"
+                f"{max(r['stability']['max_eigenvalues']):10.3f}"
+            )
+    ab = gs.alpha_beta
+    print("\nfit RMSE: velocity [m/s or rad/s] for DS, state [rad] for inference; max eig: of (A_k + A_k^T)/2")
+    print(f"alpha/beta from {ab.beta_vs_speed.n} perturbed trial(s):")
+    print(
+        f"  beta  = {ab.beta_vs_speed.intercept:.3f} + ({ab.beta_vs_speed.slope:.3f}) * mean speed [m/s]   R^2 = {ab.beta_vs_speed.r2:.3f}"
+    )
+    print(
+        f"  alpha = {ab.alpha_vs_beta.intercept:.3f} + ({ab.alpha_vs_beta.slope:.3f}) * beta              R^2 = {ab.alpha_vs_beta.r2:.3f}"
+    )
+    return 0
+
+
+def _cmd_figures(args) -> int:
+    from .figures import write_figures
+
+    paths = write_figures(args.out)
+    print(f"wrote {len(paths)} figure(s) to {args.out}: {', '.join(p.name for p in paths)}")
+    return 0
+
+
 def _cmd_demo(args) -> int:
     from .showcase import run_learning_showcase
 
@@ -68,6 +150,27 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--jobs", type=int, default=2, help="worker processes (default: 2)")
     demo.set_defaults(func=_cmd_demo)
 
+    gen = sub.add_parser("generate-demos", help="write SYNTHETIC human-like reach-and-grasp demonstrations")
+    gen.add_argument("-o", "--out", required=True, help="output folder")
+    gen.add_argument("--grasps", default="power_palm_down,power_palm_up,pinch")
+    gen.add_argument("--unperturbed", type=int, default=12, help="unperturbed trials per grasp (default 12)")
+    gen.add_argument("--perturbed", type=int, default=12, help="perturbed trials per grasp (default 12)")
+    gen.add_argument("--rate", type=float, default=50.0, help="sampling rate [Hz] (default 50, as the paper)")
+    gen.add_argument("--seed", type=int, default=0)
+    gen.set_defaults(func=_cmd_generate)
+
+    learn = sub.add_parser("learn", help="learn a grasp set (one CDS per grasp) from demonstrations")
+    learn.add_argument("demos", help="folder of *.npz trials (docs/demonstrations.md)")
+    learn.add_argument("-o", "--out", required=True, help="grasp-set file to write (JSON)")
+    learn.add_argument("--k-inference", type=int, default=5, help="K of each inference model (default 5)")
+    learn.add_argument("--no-alpha-beta", action="store_true", help="skip fitting alpha/beta to perturbed trials")
+    learn.add_argument("--seed", type=int, default=0)
+    learn.set_defaults(func=_cmd_learn)
+
+    figs = sub.add_parser("figures", help="the paper's 2D example as PNG figures (Figs. 3-7)")
+    figs.add_argument("--out", default="out/figures")
+    figs.set_defaults(func=_cmd_figures)
+
     bench = sub.add_parser("bench", help="benchmarks (figures beside a baseline)")
     bsub = bench.add_subparsers(dest="bench", required=True)
     lasa = bsub.add_parser("lasa", help="SEDS on the LASA handwriting dataset")
@@ -79,6 +182,8 @@ def build_parser() -> argparse.ArgumentParser:
     lasa.set_defaults(func=_cmd_bench_lasa)
     gmr = bsub.add_parser("gmr", help="cost of one GMR query and of a batch")
     gmr.set_defaults(func=_cmd_bench_gmr)
+    cds = bsub.add_parser("cds", help="one CDS step (master 3, fingers 9, orientation 3, K = 8)")
+    cds.set_defaults(func=_cmd_bench_cds)
     return p
 
 

@@ -1,13 +1,17 @@
 """A GMM for P(x, y) whose regression passes through the origin: E[y | x = 0] = 0.
 
 This is the CDS inference model P(Psi(xi_m), xi_s) of Shukla & Billard (2011),
-eq. 3. The constraint is imposed on every component: the component's regression
-line y = B_k x + c_k has c_k = mu_y - B_k mu_x = 0. Then E[y | 0] = sum_k h_k(0) 0 = 0
-exactly (up to floating-point round-off), whatever the gating.
+eq. 3. Each component is written as p(x | k) p(y | x, k) =
+N(x; mu_k, S_k) N(y; B_k x + c_k, Q_k), so the GMR is
 
-Each component is written as p(x | k) p(y | x, k) = N(x; mu_k, S_k) N(y; B_k x, Q_k),
-so EM keeps closed-form M-steps: weighted mean and covariance of x, and a
-weighted least-squares regression of y on x without intercept.
+    E[y | x] = sum_k h_k(x) (B_k x + c_k),   E[y | 0] = sum_k h_k(0) c_k.
+
+The constraint is one linear equation on the intercepts, sum_k w_k c_k = 0 with
+w_k = h_k(0). EM alternates: the gating (pi_k, mu_k, S_k) from the
+responsibilities, then the experts (B_k, c_k) by weighted least squares under
+that equation (closed form with one Lagrange multiplier per output), then Q_k.
+The last step re-solves the experts for the final gating, so the returned model
+meets E[y | 0] = 0 to round-off (tested to 1e-9).
 """
 
 from __future__ import annotations
@@ -78,29 +82,56 @@ def fit_origin_gmm(
     resp = np.zeros((n, k))
     resp[np.arange(n), labels] = 1.0
 
-    def m_step(resp):
+    Z = np.hstack([X, np.ones((n, 1))])  # design [x, 1]
+    e_c = np.zeros(dx + 1)
+    e_c[-1] = 1.0
+
+    def gating(resp):
         nk = resp.sum(axis=0) + 10 * np.finfo(float).eps
         priors = nk / nk.sum()
         mu = (resp.T @ X) / nk[:, None]
         S = np.empty((k, dx, dx))
-        B = np.empty((k, dy, dx))
+        for j in range(k):
+            dxj = X - mu[j]
+            S[j] = (resp[:, j, None] * dxj).T @ dxj / nk[j] + reg_x
+        return nk, priors, mu, 0.5 * (S + np.swapaxes(S, 1, 2))
+
+    def experts(resp, nk, priors, mu, S):
+        # h_k(0): the gate weights at x = 0 under the current gating.
+        logw = np.array([np.log(priors[j]) + _log_gauss(-mu[j][None], S[j])[0] for j in range(k)])
+        w = np.exp(logw - logsumexp(logw))
+        theta_u = np.empty((k, dx + 1, dy))
+        ginv_e = np.empty((k, dx + 1))
+        for j in range(k):
+            Zw = resp[:, j, None] * Z
+            G = Zw.T @ Z
+            G[:dx, :dx] += ridge * nk[j]
+            G[-1, -1] += 1e-12 * nk[j]
+            theta_u[j] = np.linalg.solve(G, Zw.T @ Y)
+            ginv_e[j] = np.linalg.solve(G, e_c)
+        # Minimise the summed squared errors subject to sum_k w_k c_k = 0 (per output).
+        lam = (w @ theta_u[:, -1, :]) / float((w * w) @ ginv_e[:, -1])
+        theta = theta_u - (w[:, None, None] * ginv_e[:, :, None]) * lam[None, None, :]
+        B = np.swapaxes(theta[:, :dx, :], 1, 2)
+        c = theta[:, -1, :]
         Q = np.empty((k, dy, dy))
         for j in range(k):
-            w = resp[:, j, None]
-            dxj = X - mu[j]
-            S[j] = (w * dxj).T @ dxj / nk[j] + reg_x
-            B[j] = np.linalg.solve((w * X).T @ X + ridge * nk[j], (w * X).T @ Y).T
-            e = Y - X @ B[j].T
-            Q[j] = (w * e).T @ e / nk[j] + reg_y
-        return priors, mu, 0.5 * (S + np.swapaxes(S, 1, 2)), B, 0.5 * (Q + np.swapaxes(Q, 1, 2))
+            res = Y - X @ B[j].T - c[j]
+            Q[j] = (resp[:, j, None] * res).T @ res / nk[j] + reg_y
+        return B, c, 0.5 * (Q + np.swapaxes(Q, 1, 2))
+
+    def m_step(resp):
+        nk, priors, mu, S = gating(resp)
+        B, c, Q = experts(resp, nk, priors, mu, S)
+        return priors, mu, S, B, c, Q
 
     params = m_step(resp)
     prev = -np.inf
     for _ in range(max_iter):
-        priors, mu, S, B, Q = params
+        priors, mu, S, B, c, Q = params
         logp = np.empty((n, k))
         for j in range(k):
-            logp[:, j] = np.log(priors[j]) + _log_gauss(X - mu[j], S[j]) + _log_gauss(Y - X @ B[j].T, Q[j])
+            logp[:, j] = np.log(priors[j]) + _log_gauss(X - mu[j], S[j]) + _log_gauss(Y - X @ B[j].T - c[j], Q[j])
         norm = logsumexp(logp, axis=1, keepdims=True)
         ll = float(norm.mean())
         resp = np.exp(logp - norm)
@@ -108,8 +139,8 @@ def fit_origin_gmm(
         if abs(ll - prev) < tol * max(1.0, abs(ll)):
             break
         prev = ll
-    priors, mu, S, B, Q = params
-    means = np.hstack([mu, np.einsum("kij,kj->ki", B, mu)])
+    priors, mu, S, B, c, Q = params
+    means = np.hstack([mu, np.einsum("kij,kj->ki", B, mu) + c])
     cov = np.empty((k, dx + dy, dx + dy))
     cross = B @ S
     cov[:, :dx, :dx] = S
@@ -122,5 +153,5 @@ def fit_origin_gmm(
         gmm,
         range(dx),
         range(dx, dx + dy),
-        meta={"origin_constrained": True, "log_likelihood": float(norm.sum())},
+        meta={"origin_constrained": True, "log_likelihood": float(ll * n)},
     )

@@ -224,8 +224,9 @@ def _gain(M: np.ndarray, S: np.ndarray, eps: float) -> np.ndarray:
 class _Problem:
     """Objective and analytic gradient of SEDS in the packed parameterisation."""
 
-    def __init__(self, X, V, layout: _Layout, objective: str, eps: float):
+    def __init__(self, X, V, layout: _Layout, objective: str, eps: float, gain_penalty: float = 0.0):
         self.X, self.V, self.lay, self.objective, self.eps = X, V, layout, objective, eps
+        self.gain_penalty = gain_penalty
 
     def unpack(self, theta):
         lay, k, d = self.lay, self.lay.k, self.lay.d
@@ -275,6 +276,11 @@ class _Problem:
             gA = np.swapaxes(cqe, 1, 2) @ X
             gQ = 0.5 * (np.swapaxes(cqe, 1, 2) @ qe - c.sum(axis=1)[:, None, None] * Qinv)
             gLq = lay.tri_grad(2.0 * gQ @ Lq, Lq, log_diag=True)
+
+        if self.gain_penalty > 0:
+            # Ridge on the gains: keeps directions without data from growing stiff.
+            value += self.gain_penalty * float((A * A).sum())
+            gA = gA + 2.0 * self.gain_penalty * A
 
         # Gradient through the gating log-densities logp (coefficients c, shape (K, N)).
         P = np.swapaxes(Linv, 1, 2) @ Linv
@@ -334,6 +340,7 @@ def fit_seds(
     random_state=0,
     reg_covar: float = 1e-6,
     bic_stride: int = 1,
+    gain_penalty: float = 1e-4,
 ) -> StableDS:
     """Learn a globally asymptotically stable DS from states and velocities.
 
@@ -358,6 +365,11 @@ def fit_seds(
             strongly correlated, and on densely sampled demonstrations plain BIC
             keeps adding components up to the largest K offered. Thinning the data
             for selection only (the fit uses all points) restores its trade-off.
+        gain_penalty: Relative ridge on the gains, adds lambda * sum_k ||A_k||_F^2 to the
+            objective with lambda = gain_penalty * mean|xi_dot|^2 / rate^2. Without it,
+            directions the data never explores (common in 9-D finger spaces) can take
+            gains of hundreds of 1/s, which no explicit-Euler control loop integrates
+            stably; ``fit_info["max_gain"]`` reports max_k ||A_k||_2.
 
     Returns:
         A :class:`StableDS` whose ``fit_info`` records the objective, K, BIC
@@ -402,7 +414,10 @@ def fit_seds(
         joint, bics = fit_gmm(joint_data, n_components, random_state=random_state, reg_covar=reg_covar).gmm, {}
     k = joint.n_components
     layout = _Layout(k, d, with_noise=objective == "likelihood")
-    problem = _Problem(Y, W, layout, objective, eps)
+    lam = gain_penalty * float((W * W).sum(axis=1).mean()) / max(rate, 1e-12) ** 2
+    if objective == "likelihood":
+        lam /= max(float((W * W).sum(axis=1).mean()), 1e-12)  # the likelihood is not in velocity^2 units
+    problem = _Problem(Y, W, layout, objective, eps, lam)
     theta0 = _initial_theta(joint, layout, eps)
     j0 = problem(theta0)[0]
     # Stage 1: with the gating fixed at the EM fit, the best stable gains are a
@@ -450,6 +465,7 @@ def fit_seds(
         seconds=time.perf_counter() - t0,
         stability=report.as_dict(),
         stability_margin=eps,
+        max_gain=float(np.linalg.norm(A, ord=2, axis=(1, 2)).max()),
     )
     return model
 

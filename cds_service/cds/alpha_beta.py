@@ -1,0 +1,176 @@
+"""alpha and beta from perturbed demonstrations (paper Sec. IV-B, Fig. 9).
+
+For each perturbed trial, the (alpha, beta) with which the CDS best reproduces
+the fingers after the onset are found by search; the master is closed on the
+recorded hand, so only the coupling parameters explain the fingers. Then the
+paper's two linear relations are fitted:
+
+    beta  = b0 + b1 * v     (v: mean hand speed before the onset [m/s]; b1 < 0 in humans)
+    alpha = a0 + a1 * beta  (a1 > 0: faster re-opening comes with larger re-opening)
+
+and at run time alpha and beta are predicted from the hand speed observed before
+a perturbation, clipped to [ALPHA_BETA_MIN, ALPHA_BETA_MAX].
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.optimize import minimize
+
+from ..errors import ModelFormatError, ParameterError
+
+__all__ = ["AlphaBetaModel", "LinearFit", "fit_trial_alpha_beta", "fit_alpha_beta_from_trials", "mean_speed_before"]
+
+ALPHA_BETA_MIN = 0.1
+ALPHA_BETA_MAX = 10.0
+
+
+@dataclass(frozen=True)
+class LinearFit:
+    """y = intercept + slope * x, with its coefficient of determination."""
+
+    slope: float
+    intercept: float
+    r2: float
+    n: int
+
+    @classmethod
+    def fit(cls, x, y) -> LinearFit:
+        """Least squares on paired samples (at least 2)."""
+        x, y = np.asarray(x, float), np.asarray(y, float)
+        if len(x) < 2 or len(x) != len(y):
+            raise ParameterError(f"a linear fit needs at least 2 paired samples, got {len(x)} and {len(y)}")
+        slope, intercept = np.polyfit(x, y, 1)
+        resid = y - (intercept + slope * x)
+        ss_tot = float(((y - y.mean()) ** 2).sum())
+        r2 = 1.0 - float((resid**2).sum()) / ss_tot if ss_tot > 0 else 0.0
+        return cls(float(slope), float(intercept), r2, len(x))
+
+    def __call__(self, x: float) -> float:
+        """The fitted line at x."""
+        return self.intercept + self.slope * x
+
+
+@dataclass(frozen=True)
+class AlphaBetaModel:
+    """Predicts (alpha, beta) from the mean hand speed before a perturbation."""
+
+    beta_vs_speed: LinearFit
+    alpha_vs_beta: LinearFit
+    trials: list = field(default_factory=list, compare=False)
+
+    @classmethod
+    def default(cls) -> AlphaBetaModel:
+        """alpha = beta = 1 whatever the speed (no perturbed demonstrations)."""
+        return cls(LinearFit(0.0, 1.0, 0.0, 0), LinearFit(0.0, 1.0, 0.0, 0))
+
+    def predict(self, mean_speed: float) -> tuple[float, float]:
+        """(alpha, beta) for a mean hand speed [m/s] observed before the perturbation."""
+        if not math.isfinite(mean_speed) or mean_speed < 0:
+            raise ParameterError(f"mean hand speed must be finite and >= 0, got {mean_speed}")
+        beta = float(np.clip(self.beta_vs_speed(mean_speed), ALPHA_BETA_MIN, ALPHA_BETA_MAX))
+        alpha = float(np.clip(self.alpha_vs_beta(beta), ALPHA_BETA_MIN, ALPHA_BETA_MAX))
+        return alpha, beta
+
+    def to_dict(self) -> dict:
+        """JSON-ready form."""
+        return {
+            "beta_vs_speed": vars(self.beta_vs_speed),
+            "alpha_vs_beta": vars(self.alpha_vs_beta),
+            "trials": list(self.trials),
+        }
+
+    @classmethod
+    def from_dict(cls, data) -> AlphaBetaModel:
+        """Inverse of :meth:`to_dict` (None gives the default)."""
+        if data is None:
+            return cls.default()
+        try:
+            return cls(
+                LinearFit(**data["beta_vs_speed"]), LinearFit(**data["alpha_vs_beta"]), list(data.get("trials", []))
+            )
+        except (KeyError, TypeError) as exc:
+            raise ModelFormatError(f"alpha_beta: malformed ({exc})") from None
+
+
+def mean_speed_before(trial) -> float:
+    """Mean hand speed from the start to the perturbation onset [m/s]."""
+    i = trial.onset_index
+    path = np.linalg.norm(np.diff(trial.hand_pos[: i + 1], axis=0), axis=1).sum()
+    return float(path / max(trial.t[i] - trial.t[0], 1e-9))
+
+
+def _inferred_fingers(cds, xi_m, dt) -> np.ndarray:
+    """xi_f~ at every tick with the master closed on the recording (independent of alpha, beta)."""
+    fingers = cds.slave("fingers")
+    out = []
+    for xm in xi_m[:-1]:
+        xm_next = xm + cds.master.velocity_one(xm) * dt
+        out.append(fingers.inference.predict_one(cds.coupling(xm_next)))
+    return np.array(out)
+
+
+def _finger_error(slave, tildes, xi_f, dt, alpha, beta) -> float:
+    """Mean squared finger error of the coupled reproduction over the recorded ticks."""
+    x = xi_f[0].copy()
+    err = 0.0
+    for i, tilde in enumerate(tildes, start=1):
+        x, _ = slave.increment(x, tilde, alpha, beta, dt)
+        d = x - xi_f[i]
+        err += float(d @ d)
+    return err / max(len(tildes), 1)
+
+
+def fit_trial_alpha_beta(grasp_model, trial) -> dict:
+    """(alpha, beta) that best reproduce one perturbed trial's fingers after the onset.
+
+    Search: a 5 x 5 grid over log alpha, log beta in [0.1, 10], refined by
+    Nelder-Mead. Returns the trial name, mean speed before the onset, alpha,
+    beta and the RMS finger error [rad] of the best fit.
+    """
+    from .grasp_set import _goal_frame_trial
+
+    if not trial.perturbed:
+        raise ParameterError(f"trial {trial.name} is not perturbed")
+    t, xi_m, xi_f, _ = _goal_frame_trial(trial, grasp_model.final_fingers, grasp_model.palm_rotation)
+    i0 = trial.onset_index
+    dt = float(np.mean(np.diff(t)))
+    cds = grasp_model.cds
+    slave = cds.slave("fingers")
+    tildes = _inferred_fingers(cds, xi_m[i0:], dt)
+    xf = xi_f[i0:]
+    lo, hi = math.log(ALPHA_BETA_MIN), math.log(ALPHA_BETA_MAX)
+
+    def cost(p):
+        a, b = np.clip(p, lo, hi)
+        return _finger_error(slave, tildes, xf, dt, math.exp(a), math.exp(b))
+
+    grid = np.linspace(lo, hi, 5)
+    best_cost, best_a, best_b = min((cost((a, b)), a, b) for a in grid for b in grid)
+    res = minimize(cost, [best_a, best_b], method="Nelder-Mead", options={"xatol": 0.05, "fatol": 1e-6, "maxiter": 30})
+    if res.fun < best_cost:
+        best_cost, (best_a, best_b) = float(res.fun), np.clip(res.x, lo, hi)
+    return {
+        "trial": trial.name,
+        "grasp": trial.grasp,
+        "mean_speed": mean_speed_before(trial),
+        "alpha": math.exp(best_a),
+        "beta": math.exp(best_b),
+        "rms_error": math.sqrt(best_cost),
+    }
+
+
+def fit_alpha_beta_from_trials(grasp_set, trials, progress=None) -> AlphaBetaModel:
+    """Fit every perturbed trial, then the two linear relations of Fig. 9."""
+    rows = []
+    for i, tr in enumerate(trials):
+        rows.append(fit_trial_alpha_beta(grasp_set[tr.grasp], tr))
+        if progress and (i + 1) % 6 == 0:
+            progress(f"alpha/beta: {i + 1}/{len(trials)} trials")
+    speeds = [r["mean_speed"] for r in rows]
+    betas = [r["beta"] for r in rows]
+    alphas = [r["alpha"] for r in rows]
+    return AlphaBetaModel(LinearFit.fit(speeds, betas), LinearFit.fit(betas, alphas), rows)

@@ -1,0 +1,374 @@
+"""The grasp set G: named CDS models with their goal frames, learning, files, and a controller.
+
+Goal frames of grasp g for a target at (p_T, R_T):
+
+    xi_m = p_hand - p_T                                   [m]
+    xi_f = q_fingers - q_final(g)                         [rad] (9 iCub hand motors)
+    xi_o = log(R_goal^T R_hand),  R_goal = R_T R_rel(g)    [rad] (axis-angle)
+
+so all three converge to 0 at the grasp. Switching grasp keeps the physical
+hand and fingers where they are and re-expresses them in the new grasp's frames
+(grasp-type perturbation); moving the target re-expresses xi_m and xi_o in the
+new target's frame (spatial perturbation). Nothing is re-planned.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import ModelFormatError, ParameterError, ShapeError
+from ..learning.serialization import model_from_dict, model_to_dict
+from .alpha_beta import AlphaBetaModel
+from .coupling import as_coupling
+from .learn import learn_cds
+from .model import CDSModel, CDSState, CouplingParams, Slave, step
+from .rotations import exp_so3, log_so3, project_to_so3, quat_to_matrix
+
+__all__ = ["GraspModel", "GraspSet", "CDSController", "Command", "learn_grasp_set", "FORMAT", "VERSION"]
+
+FORMAT = "cds-grasp-set"
+VERSION = 1
+
+
+@dataclass(frozen=True)
+class GraspModel:
+    """The CDS of one grasp type and its goal posture.
+
+    Attributes:
+        name: Grasp label.
+        cds: Master plus slaves ``fingers`` (9) and ``orientation`` (3).
+        final_fingers: q_final(g) [rad], shape (9,).
+        palm_rotation: R_rel(g), the hand orientation in the target frame at the grasp.
+        object_size: Typical object width [m] (from the demonstrations).
+    """
+
+    name: str
+    cds: CDSModel
+    final_fingers: np.ndarray
+    palm_rotation: np.ndarray
+    object_size: float = 0.0
+
+    def __post_init__(self):
+        if self.cds.slave_names != ("fingers", "orientation"):
+            raise ShapeError(
+                f"grasp {self.name!r}: slaves must be ('fingers', 'orientation'), got {self.cds.slave_names}"
+            )
+        if np.shape(self.final_fingers) != (self.cds.slave("fingers").n_dims,):
+            raise ShapeError(
+                f"grasp {self.name!r}: final_fingers must have shape ({self.cds.slave('fingers').n_dims},)"
+            )
+
+    def to_goal(self, hand_pos, hand_R, fingers, target_pos, target_R):
+        """Physical state -> (xi_m, (xi_f, xi_o))."""
+        R_goal = np.asarray(target_R) @ self.palm_rotation
+        return (
+            np.asarray(hand_pos, float) - np.asarray(target_pos, float),
+            (np.asarray(fingers, float) - self.final_fingers, log_so3(R_goal.T @ np.asarray(hand_R, float))),
+        )
+
+    def from_goal(self, xi_m, xi_s, target_pos, target_R):
+        """(xi_m, (xi_f, xi_o)) -> physical (hand_pos, hand_R, fingers)."""
+        R_goal = np.asarray(target_R) @ self.palm_rotation
+        return np.asarray(target_pos) + xi_m, R_goal @ exp_so3(xi_s[1]), self.final_fingers + xi_s[0]
+
+
+class GraspSet:
+    """Named grasp models plus the alpha/beta predictor (paper Fig. 9).
+
+    Raises:
+        ParameterError: an empty set, or an unknown grasp on lookup (the message lists the names).
+    """
+
+    def __init__(self, grasps: dict[str, GraspModel], alpha_beta: AlphaBetaModel | None = None, report=None):
+        if not grasps:
+            raise ParameterError("a grasp set needs at least one grasp")
+        self.grasps = dict(grasps)
+        self.alpha_beta = alpha_beta or AlphaBetaModel.default()
+        self.report = dict(report or {})
+
+    @property
+    def names(self) -> list[str]:
+        """Grasp names."""
+        return list(self.grasps)
+
+    def __getitem__(self, name: str) -> GraspModel:
+        if name not in self.grasps:
+            raise ParameterError(f"unknown grasp {name!r}; this grasp set has {self.names}")
+        return self.grasps[name]
+
+    def __contains__(self, name) -> bool:
+        return name in self.grasps
+
+    # -- files -------------------------------------------------------------------
+    def to_dict(self) -> dict:
+        """JSON-ready dict (format ``cds-grasp-set`` v1, docs/model-format.md)."""
+        grasps = {}
+        for name, g in self.grasps.items():
+            if g.cds.coupling.name not in ("norm", "identity"):
+                raise ModelFormatError(f"grasp {name!r}: a custom coupling {g.cds.coupling.name!r} cannot be saved")
+            grasps[name] = {
+                "coupling": g.cds.coupling.name,
+                "master": model_to_dict(g.cds.master),
+                "slaves": {
+                    s.name: {"inference": model_to_dict(s.inference_gmm), "dynamics": model_to_dict(s.dynamics)}
+                    for s in g.cds.slaves
+                },
+                "final_fingers": g.final_fingers.tolist(),
+                "palm_rotation": np.asarray(g.palm_rotation).tolist(),
+                "object_size": float(g.object_size),
+            }
+        return {
+            "format": FORMAT,
+            "version": VERSION,
+            "grasps": grasps,
+            "alpha_beta": self.alpha_beta.to_dict(),
+            "report": self.report,
+        }
+
+    @classmethod
+    def from_dict(cls, data: dict, where: str = "grasp set") -> GraspSet:
+        """Rebuild from :meth:`to_dict` output; raises ModelFormatError naming the bad part."""
+        if not isinstance(data, dict) or data.get("format") != FORMAT:
+            raise ModelFormatError(
+                f"{where}: format must be {FORMAT!r}, got {data.get('format') if isinstance(data, dict) else data!r}"
+            )
+        if data.get("version") != VERSION:
+            raise ModelFormatError(f"{where}: unsupported version {data.get('version')!r}; this build reads {VERSION}")
+        grasps = {}
+        for name, g in (data.get("grasps") or {}).items():
+            w = f"{where}: grasp {name!r}"
+            try:
+                slaves = tuple(
+                    Slave(
+                        sn,
+                        model_from_dict(sd["inference"], f"{w}.{sn}.inference"),
+                        model_from_dict(sd["dynamics"], f"{w}.{sn}.dynamics"),
+                    )
+                    for sn, sd in g["slaves"].items()
+                )
+                cds = CDSModel(model_from_dict(g["master"], f"{w}.master"), slaves, as_coupling(g["coupling"]))
+                grasps[name] = GraspModel(
+                    name,
+                    cds,
+                    np.asarray(g["final_fingers"], float),
+                    np.asarray(g["palm_rotation"], float),
+                    float(g.get("object_size", 0.0)),
+                )
+            except KeyError as exc:
+                raise ModelFormatError(f"{w}: missing field {exc}") from None
+            except (ParameterError, ShapeError) as exc:
+                raise ModelFormatError(f"{w}: {exc}") from None
+        if not grasps:
+            raise ModelFormatError(f"{where}: no grasps")
+        return cls(grasps, AlphaBetaModel.from_dict(data.get("alpha_beta")), data.get("report"))
+
+    def save(self, path) -> Path:
+        """Write the grasp set as JSON."""
+        path = Path(path)
+        path.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
+        return path
+
+    @classmethod
+    def load(cls, path) -> GraspSet:
+        """Read a file written by :meth:`save`."""
+        path = Path(path)
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as exc:
+            raise ModelFormatError(f"{path}: cannot be read as JSON: {exc}") from None
+        return cls.from_dict(data, str(path))
+
+
+# ---------------------------------------------------------------------------------
+# Learning
+
+
+def _goal_frame_trial(trial, final_fingers, palm_rotation, upto=None):
+    sl = slice(None, upto)
+    Rt = quat_to_matrix(trial.target_quat[sl])
+    Rh = quat_to_matrix(trial.hand_quat[sl])
+    xi_m = trial.hand_pos[sl] - trial.target_pos[sl]
+    xi_f = trial.fingers[sl] - final_fingers
+    xi_o = np.array([log_so3((rt @ palm_rotation).T @ rh) for rt, rh in zip(Rt, Rh, strict=True)])
+    return trial.t[sl], xi_m, xi_f, xi_o
+
+
+def learn_grasp_set(
+    trials,
+    *,
+    k_inference: int = 5,
+    k_master=None,
+    k_slave=3,
+    random_state=0,
+    fit_alpha_beta: bool = True,
+    progress=None,
+) -> GraspSet:
+    """Learn one CDS per grasp from the unperturbed trials, and alpha/beta from the perturbed ones."""
+    say = progress or (lambda _m: None)
+    by_grasp: dict[str, list] = {}
+    for tr in trials:
+        if not tr.perturbed:
+            by_grasp.setdefault(tr.grasp, []).append(tr)
+    if not by_grasp:
+        raise ParameterError("no unperturbed trials to learn from")
+    grasps, report = {}, {}
+    for name, trs in by_grasp.items():
+        t0 = time.perf_counter()
+        final = np.mean([tr.fingers[-5:].mean(axis=0) for tr in trs], axis=0)
+        rel = project_to_so3(sum(quat_to_matrix(tr.target_quat[-1]).T @ quat_to_matrix(tr.hand_quat[-1]) for tr in trs))
+        data = [_goal_frame_trial(tr, final, rel) for tr in trs]
+        model, rep = learn_cds(
+            [d[0] for d in data],
+            [d[1] for d in data],
+            {"fingers": [d[2] for d in data], "orientation": [d[3] for d in data]},
+            coupling="norm",
+            k_master=k_master,
+            k_inference=k_inference,
+            k_slave=k_slave,
+            random_state=random_state,
+            progress=lambda m, name=name: say(f"{name}: {m}"),
+        )
+        rep["seconds"] = time.perf_counter() - t0
+        report[name] = rep
+        grasps[name] = GraspModel(name, model, final, rel, float(np.mean([tr.object_size for tr in trs])))
+    gs = GraspSet(grasps, report={"grasps": report})
+    if fit_alpha_beta:
+        from .alpha_beta import fit_alpha_beta_from_trials
+
+        perturbed = [tr for tr in trials if tr.perturbed and tr.grasp in grasps]
+        if perturbed:
+            say(f"alpha/beta from {len(perturbed)} perturbed trial(s)")
+            gs.alpha_beta = fit_alpha_beta_from_trials(gs, perturbed, progress=say)
+            gs.report["alpha_beta"] = gs.alpha_beta.to_dict()
+    return gs
+
+
+# ---------------------------------------------------------------------------------
+# Run time
+
+
+@dataclass
+class Command:
+    """What the controller asks of the robot for the next tick."""
+
+    hand_pos: np.ndarray
+    hand_rotation: np.ndarray
+    fingers: np.ndarray
+    state: CDSState
+    grasp: str
+    alpha: float
+    beta: float
+    converged: bool
+
+
+@dataclass
+class CDSController:
+    """Runs the CDS of the active grasp tick by tick and takes perturbations.
+
+    The physical state (hand pose, fingers) is what persists; goal-frame states
+    are re-derived on every target move or grasp switch, and alpha and beta are
+    then predicted from the mean hand speed since the start of the reach.
+
+    Args:
+        grasp_set: The grasp set G.
+        grasp: The active grasp.
+        dt: Tick [s].
+        epsilon: Convergence threshold.
+        coupled: False runs the uncoupled baseline from the same models.
+        alpha, beta: Before any perturbation.
+    """
+
+    grasp_set: GraspSet
+    grasp: str
+    dt: float = 0.01
+    epsilon: float = 1e-3
+    coupled: bool = True
+    alpha: float = 1.0
+    beta: float = 1.0
+    _state: CDSState | None = field(default=None, init=False, repr=False)
+    _target: tuple | None = field(default=None, init=False, repr=False)
+    _path_length: float = field(default=0.0, init=False, repr=False)
+    _elapsed: float = field(default=0.0, init=False, repr=False)
+    _last_hand: np.ndarray | None = field(default=None, init=False, repr=False)
+    n_perturbations: int = field(default=0, init=False)
+
+    def __post_init__(self):
+        self.grasp_set[self.grasp]  # raises on an unknown grasp
+        self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon)
+
+    @property
+    def model(self) -> GraspModel:
+        """The active grasp's model."""
+        return self.grasp_set[self.grasp]
+
+    @property
+    def state(self) -> CDSState:
+        """The current CDS state (goal frames of the active grasp)."""
+        if self._state is None:
+            raise ParameterError("call reset() before using the controller")
+        return self._state
+
+    @property
+    def mean_hand_speed(self) -> float:
+        """Mean hand speed since the start of the reach [m/s]."""
+        return self._path_length / self._elapsed if self._elapsed > 0 else 0.0
+
+    def reset(self, hand_pos, hand_rotation, fingers, target_pos, target_rotation=None) -> None:
+        """Start a reach from a physical state towards a target."""
+        target_rotation = np.eye(3) if target_rotation is None else np.asarray(target_rotation, float)
+        self._target = (np.asarray(target_pos, float).copy(), target_rotation)
+        xi_m, xi_s = self.model.to_goal(hand_pos, hand_rotation, fingers, *self._target)
+        self._state = CDSState.initial(xi_m, xi_s)
+        self._path_length, self._elapsed = 0.0, 0.0
+        self._last_hand = np.asarray(hand_pos, float).copy()
+        self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon)
+
+    def physical(self):
+        """The current (hand_pos, hand_rotation, fingers) in the world frame."""
+        s = self.state
+        return self.model.from_goal(s.xi_m, s.xi_s, *self._target)
+
+    def _perturbed(self, new_grasp: str, new_target) -> None:
+        hand_pos, hand_R, fingers = self.physical()
+        self.grasp = new_grasp
+        self._target = new_target
+        xi_m, xi_s = self.model.to_goal(hand_pos, hand_R, fingers, *new_target)
+        s = self.state
+        self._state = CDSState(xi_m, xi_s, s.xi_m_dot, s.xi_s_dot, None, s.t, False)
+        alpha, beta = self.grasp_set.alpha_beta.predict(self.mean_hand_speed)
+        self.params = CouplingParams(alpha, beta, self.dt, self.epsilon)
+        self.n_perturbations += 1
+
+    def set_target(self, target_pos, target_rotation=None) -> None:
+        """Spatial perturbation: the target moved (applies on the next tick)."""
+        target_rotation = np.eye(3) if target_rotation is None else np.asarray(target_rotation, float)
+        self._perturbed(self.grasp, (np.asarray(target_pos, float).copy(), target_rotation))
+
+    def set_grasp(self, name: str) -> None:
+        """Grasp-type perturbation: switch to another grasp of the set, keeping the physical state."""
+        self.grasp_set[name]
+        self._perturbed(name, self._target)
+
+    def tick(self, measured_hand_pos=None) -> Command:
+        """One CDS step; with ``measured_hand_pos`` the master is closed on the measured hand."""
+        measured = None if measured_hand_pos is None else np.asarray(measured_hand_pos, float) - self._target[0]
+        self._state = step(self.model.cds, self.state, self.params, coupled=self.coupled, xi_m_measured=measured)
+        hand_pos, hand_R, fingers = self.physical()
+        self._path_length += float(np.linalg.norm(hand_pos - self._last_hand))
+        self._elapsed += self.dt
+        self._last_hand = hand_pos
+        return Command(
+            hand_pos,
+            hand_R,
+            fingers,
+            self._state,
+            self.grasp,
+            self.params.alpha,
+            self.params.beta,
+            self._state.converged,
+        )

@@ -1,0 +1,145 @@
+"""Learning the three mixtures of a CDS from goal-frame demonstrations."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+
+import numpy as np
+
+from ..errors import DataError, ShapeError
+from ..learning._checks import as_points
+from ..learning.constrained import fit_origin_gmm
+from ..learning.gmr import GMR
+from ..learning.metrics import velocity_rmse
+from ..learning.seds import fit_seds
+from .coupling import as_coupling
+from .model import CDSModel, Slave
+
+__all__ = ["finite_difference_velocities", "learn_cds", "fit_stable_ds"]
+
+
+def finite_difference_velocities(t: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Velocities of a sampled trajectory by central finite differences, shape like ``x``."""
+    t = np.asarray(t, float).reshape(-1)
+    x = as_points(x, "x")
+    if len(t) != len(x):
+        raise ShapeError(f"t has {len(t)} samples but x has {len(x)}")
+    if len(t) < 2:
+        raise DataError("a trajectory needs at least 2 samples to take velocities")
+    if np.any(np.diff(t) <= 0):
+        raise DataError("time stamps must be strictly increasing")
+    return np.gradient(x, t, axis=0)
+
+
+def fit_stable_ds(
+    trajectories: Sequence[tuple[np.ndarray, np.ndarray]],
+    n_components=None,
+    k_max: int = 8,
+    random_state=0,
+    max_iter: int = 300,
+    stability_margin: float = 0.3,
+):
+    """SEDS over goal-frame trajectories [(t, x)]: velocities by finite differences, attractor 0.
+
+    K by BIC over 1..k_max on about 25 points per trajectory (see ``fit_seds``). The
+    stability margin is 30 % of the data's own rate (``fit_seds`` uses 1 % for the
+    LASA benchmark): far from the demonstrations a robot must still come back in
+    seconds, not minutes, and that is what the margin bounds. Slaves in many
+    dimensions (9 finger motors) are only constrained along the demonstrated
+    manifold; without a firm floor their other directions settle in tens of seconds.
+    """
+    xs, vs = [], []
+    for t, x in trajectories:
+        xs.append(as_points(x, "x"))
+        vs.append(finite_difference_velocities(t, x))
+    X, V = np.vstack(xs), np.vstack(vs)
+    stride = max(1, int(np.median([len(x) for x in xs]) // 25))
+    return fit_seds(
+        X,
+        V,
+        n_components,
+        objective="mse",
+        k_range=range(1, k_max + 1),
+        max_iter=max_iter,
+        random_state=random_state,
+        bic_stride=stride,
+        stability_margin=stability_margin,
+    )
+
+
+def learn_cds(
+    times: Sequence[np.ndarray],
+    master: Sequence[np.ndarray],
+    slaves: dict[str, Sequence[np.ndarray]],
+    *,
+    coupling="norm",
+    k_master: int | None = None,
+    k_inference: int = 4,
+    k_slave: int | None = None,
+    k_max: int = 8,
+    random_state=0,
+    max_iter: int = 300,
+    progress=None,
+) -> tuple[CDSModel, dict]:
+    """Learn a CDS from N goal-frame demonstrations.
+
+    Args:
+        times: Per trial, time stamps of shape (T_n,) [s].
+        master: Per trial, xi_m of shape (T_n, d_m).
+        slaves: Slave name -> per trial xi_s of shape (T_n, d_s).
+        coupling: ``"norm"``, ``"identity"``, a Coupling or a callable with Psi(0) = 0.
+        k_master: K of the master SEDS model (BIC over 1..k_max when None).
+        k_inference: K of each inference model.
+        k_slave: K of each slave SEDS model (BIC over 1..k_max when None).
+        k_max: Largest K tried by BIC.
+        random_state: Seed of every EM initialisation.
+        max_iter: L-BFGS-B iterations per SEDS stage.
+        progress: Optional ``progress(message)`` for the long steps.
+
+    Returns:
+        The model and a report: K, fit seconds, velocity RMSE of each DS,
+        inference RMSE, and the stability check of each DS.
+    """
+    coupling = as_coupling(coupling)
+    n = len(times)
+    if n == 0 or len(master) != n or any(len(v) != n for v in slaves.values()):
+        raise ShapeError("times, master and every slave must hold the same (non-zero) number of trials")
+    say = progress or (lambda _msg: None)
+    report: dict = {"trials": n}
+
+    t0 = time.perf_counter()
+    say("master DS (SEDS)")
+    m_model = fit_stable_ds(list(zip(times, master, strict=True)), k_master, k_max, random_state, max_iter)
+    xm = np.vstack(master)
+    vm = np.vstack([finite_difference_velocities(t, x) for t, x in zip(times, master, strict=True)])
+    report["master"] = {
+        "K": m_model.n_components,
+        "velocity_rmse": velocity_rmse(m_model.velocity(xm), vm),
+        "stability": m_model.stability().as_dict(),
+        "seconds": time.perf_counter() - t0,
+    }
+    psi = np.array([coupling(x) for x in xm])
+    built = []
+    for name, trials in slaves.items():
+        t0 = time.perf_counter()
+        xs = np.vstack(trials)
+        if len(xs) != len(xm):
+            raise ShapeError(f"slave {name!r} has {len(xs)} samples in all, the master {len(xm)}")
+        say(f"{name}: inference model (origin-constrained GMM)")
+        inf = fit_origin_gmm(psi, xs, k_inference, random_state=random_state)
+        gmr = GMR(inf.gmm, inf.input_dims, inf.output_dims)
+        say(f"{name}: slave DS (SEDS)")
+        s_model = fit_stable_ds(list(zip(times, trials, strict=True)), k_slave, k_max, random_state, max_iter)
+        vs = np.vstack([finite_difference_velocities(t, x) for t, x in zip(times, trials, strict=True)])
+        report[name] = {
+            "K_inference": k_inference,
+            "inference_rmse": float(np.sqrt(np.mean((gmr.predict(psi) - xs) ** 2))),
+            "inference_at_zero": float(np.abs(gmr.predict(np.zeros((1, psi.shape[1])))).max()),
+            "K": s_model.n_components,
+            "velocity_rmse": velocity_rmse(s_model.velocity(xs), vs),
+            "stability": s_model.stability().as_dict(),
+            "seconds": time.perf_counter() - t0,
+        }
+        built.append(Slave(name, inf, s_model))
+    return CDSModel(m_model, tuple(built), coupling), report

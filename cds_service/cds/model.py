@@ -1,0 +1,330 @@
+"""The CDS model of one grasp and its reproduction step (Algorithm 1)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from ..errors import DataError, ParameterError, ShapeError
+from ..learning.gmr import GMR
+from ..learning.seds import StableDS
+from ..learning.serialization import LabeledGMM
+from .coupling import Coupling, as_coupling
+
+__all__ = ["Slave", "CDSModel", "CDSState", "CouplingParams", "step", "rollout", "Trajectory"]
+
+
+@dataclass(frozen=True)
+class Slave:
+    """One slave sub-system: its inference model and its dynamics.
+
+    Attributes:
+        name: For example ``"fingers"`` or ``"orientation"``.
+        inference_gmm: The mixture P(Psi(xi_m), xi_s) with E[xi_s | 0] = 0.
+        dynamics: SEDS model of P(xi_s, xi_s_dot), attractor at 0.
+        inference: Its regression Psi -> xi_s~ (built from ``inference_gmm``).
+    """
+
+    name: str
+    inference_gmm: LabeledGMM
+    dynamics: StableDS
+    inference: GMR = field(init=False, repr=False, compare=False)
+
+    lipschitz: float = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        g = self.inference_gmm
+        object.__setattr__(self, "inference", GMR(g.gmm, g.input_dims, g.output_dims))
+        # max_k ||A_k||_2 bounds how fast the slave DS can move: used to keep the
+        # explicit Euler increment stable for large alpha * beta * dt.
+        object.__setattr__(self, "lipschitz", float(np.linalg.norm(self.dynamics.A, ord=2, axis=(1, 2)).max()))
+
+    def increment(self, x: np.ndarray, tilde: np.ndarray, alpha: float, beta: float, dt: float):
+        """Coupled slave increment: returns (x_next, xi_s_dot).
+
+        x_next = x + alpha xi_s_dot dt with xi_s_dot = f_s(beta (x - tilde)), exactly
+        Algorithm 1 while alpha * beta * dt * L <= 0.5 (L = max_k ||A_k||). Beyond
+        that one explicit Euler step could overshoot and diverge, so the same
+        increment is taken in n equal sub-steps with xi_s~ held for the tick, and
+        xi_s_dot is the mean velocity over the tick.
+        """
+        n = max(1, math.ceil(alpha * beta * dt * self.lipschitz / 0.5))
+        if n == 1:
+            v = self.dynamics.velocity_one(beta * (x - tilde))
+            return x + alpha * v * dt, v
+        h = dt / n
+        x0 = x
+        for _ in range(n):
+            x = x + alpha * h * self.dynamics.velocity_one(beta * (x - tilde))
+        return x, (x - x0) / (alpha * dt)
+
+    @property
+    def n_dims(self) -> int:
+        """Dimension of xi_s."""
+        return self.dynamics.n_dims
+
+
+@dataclass(frozen=True)
+class CDSModel:
+    """Master DS, coupling and slaves of one grasp.
+
+    Raises:
+        ParameterError: Psi(0) != 0, or a DS whose attractor is not the origin.
+        ShapeError: dimensions of the parts disagree.
+    """
+
+    master: StableDS
+    slaves: tuple[Slave, ...]
+    coupling: Coupling = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self):
+        coupling = as_coupling("norm" if self.coupling is None else self.coupling)
+        object.__setattr__(self, "coupling", coupling)
+        object.__setattr__(self, "slaves", tuple(self.slaves))
+        d_c = coupling.check(self.master.n_dims)
+        if np.abs(self.master.attractor).max() > 0:
+            raise ParameterError("the master DS must have its attractor at the origin (goal frame)")
+        if not self.slaves:
+            raise ShapeError("a CDS model needs at least one slave")
+        names = [s.name for s in self.slaves]
+        if len(set(names)) != len(names):
+            raise ParameterError(f"slave names must be unique, got {names}")
+        for s in self.slaves:
+            if s.inference.n_inputs != d_c:
+                raise ShapeError(
+                    f"slave {s.name!r}: inference model takes {s.inference.n_inputs} input(s) but "
+                    f"Psi ({coupling.name}) gives {d_c}"
+                )
+            if s.inference.n_outputs != s.dynamics.n_dims:
+                raise ShapeError(
+                    f"slave {s.name!r}: inference gives {s.inference.n_outputs} dims, dynamics has {s.dynamics.n_dims}"
+                )
+            if np.abs(s.dynamics.attractor).max() > 0:
+                raise ParameterError(f"slave {s.name!r}: the DS must have its attractor at the origin (goal frame)")
+
+    @property
+    def slave_names(self) -> tuple[str, ...]:
+        """Names of the slaves, in order."""
+        return tuple(s.name for s in self.slaves)
+
+    def slave(self, name: str) -> Slave:
+        """The slave called ``name``."""
+        for s in self.slaves:
+            if s.name == name:
+                return s
+        raise ParameterError(f"unknown slave {name!r}; this model has {list(self.slave_names)}")
+
+    def infer(self, xi_m: np.ndarray) -> tuple[np.ndarray, ...]:
+        """xi_s~ = E[xi_s | Psi(xi_m)] for every slave."""
+        psi = self.coupling(np.asarray(xi_m, float))
+        return tuple(s.inference.predict_one(psi) for s in self.slaves)
+
+
+@dataclass(frozen=True)
+class CouplingParams:
+    """Parameters of a reproduction.
+
+    Attributes:
+        alpha: Speed of the slave's reaction (> 0).
+        beta: Amplitude of the slave's reaction (> 0).
+        dt: Time step [s] (> 0).
+        epsilon: Convergence threshold on ||xi_dot|| (> 0).
+    """
+
+    alpha: float = 1.0
+    beta: float = 1.0
+    dt: float = 0.01
+    epsilon: float = 1e-3
+
+    def __post_init__(self):
+        for name in ("alpha", "beta", "dt", "epsilon"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+                raise ParameterError(f"{name} must be a number > 0, got {value!r}")
+            if not (math.isfinite(value) and value > 0):
+                raise ParameterError(f"{name} must be a finite number > 0, got {value}")
+            object.__setattr__(self, name, float(value))
+
+
+@dataclass(frozen=True)
+class CDSState:
+    """The state of a CDS in the goal frames of its grasp.
+
+    Attributes:
+        xi_m: Master state, shape (d_m,).
+        xi_s: Slave states, one array per slave.
+        xi_m_dot: Master velocity of the last step.
+        xi_s_dot: Slave velocities of the last step (before the alpha boost).
+        xi_s_tilde: The inferred slave states of the last step.
+        t: Time since the start [s].
+        converged: Both velocities below epsilon at the last step.
+    """
+
+    xi_m: np.ndarray
+    xi_s: tuple[np.ndarray, ...]
+    xi_m_dot: np.ndarray | None = None
+    xi_s_dot: tuple[np.ndarray, ...] | None = None
+    xi_s_tilde: tuple[np.ndarray, ...] | None = None
+    t: float = 0.0
+    converged: bool = False
+
+    @classmethod
+    def initial(cls, xi_m, xi_s) -> CDSState:
+        """A state at rest: the given positions, zero velocities."""
+        xi_m = np.array(xi_m, dtype=float).reshape(-1)
+        xi_s = tuple(np.array(s, dtype=float).reshape(-1) for s in xi_s)
+        return cls(xi_m, xi_s, np.zeros_like(xi_m), tuple(np.zeros_like(s) for s in xi_s), None, 0.0, False)
+
+
+def check_state(model: CDSModel, state: CDSState) -> None:
+    """Raise if ``state`` does not fit ``model`` or holds NaN/inf."""
+    if state.xi_m.shape != (model.master.n_dims,):
+        raise ShapeError(f"xi_m must have shape ({model.master.n_dims},), got {state.xi_m.shape}")
+    if len(state.xi_s) != len(model.slaves):
+        raise ShapeError(
+            f"the model has {len(model.slaves)} slave(s) {list(model.slave_names)}, the state has {len(state.xi_s)}"
+        )
+    for s, x in zip(model.slaves, state.xi_s, strict=True):
+        if x.shape != (s.n_dims,):
+            raise ShapeError(f"slave {s.name!r} state must have shape ({s.n_dims},), got {x.shape}")
+    if not (np.all(np.isfinite(state.xi_m)) and all(np.all(np.isfinite(x)) for x in state.xi_s)):
+        raise DataError("the CDS state holds NaN or inf")
+
+
+def step(
+    model: CDSModel,
+    state: CDSState,
+    params: CouplingParams,
+    *,
+    coupled: bool = True,
+    xi_m_measured: np.ndarray | None = None,
+) -> CDSState:
+    """One tick of Algorithm 1 (coupled) or of the uncoupled baseline.
+
+    Args:
+        model: The grasp's CDS.
+        state: The current state.
+        params: alpha, beta, dt, epsilon.
+        coupled: False runs every sub-system on its own DS with no inference (the
+            paper's baseline), from the same models.
+        xi_m_measured: When given, the master state is measured (closed loop on the
+            real hand) instead of taken from ``state``; the step still commands
+            xi_m + xi_m_dot dt.
+
+    Returns:
+        The next state.
+
+    Raises:
+        ShapeError, DataError: a state or measurement that does not fit the model.
+    """
+    check_state(model, state)
+    xi_m = state.xi_m
+    if xi_m_measured is not None:
+        xi_m = np.asarray(xi_m_measured, dtype=float).reshape(-1)
+        if xi_m.shape != state.xi_m.shape or not np.all(np.isfinite(xi_m)):
+            raise DataError(f"measured xi_m must be finite with shape {state.xi_m.shape}, got {xi_m}")
+    dt = params.dt
+    # Increment master.
+    xi_m_dot = model.master.velocity_one(xi_m)
+    xi_m_next = xi_m + xi_m_dot * dt
+    eps = params.epsilon
+    converged = math.sqrt(xi_m_dot @ xi_m_dot) < eps
+    new_s, new_v, tildes = [], [], []
+    if coupled:
+        psi = model.coupling(xi_m_next)
+    for s, x in zip(model.slaves, state.xi_s, strict=True):
+        if coupled:
+            # Infer slave, then increment slave with alpha and beta.
+            tilde = s.inference.predict_one(psi)
+            x_next, v = s.increment(x, tilde, params.alpha, params.beta, dt)
+            new_s.append(x_next)
+            tildes.append(tilde)
+        else:
+            v = s.dynamics.velocity_one(x)
+            new_s.append(x + v * dt)
+        new_v.append(v)
+        converged = converged and math.sqrt(v @ v) < eps
+    return CDSState(
+        xi_m_next, tuple(new_s), xi_m_dot, tuple(new_v), tuple(tildes) if coupled else None, state.t + dt, converged
+    )
+
+
+@dataclass
+class Trajectory:
+    """A recorded reproduction: arrays over ticks."""
+
+    t: np.ndarray
+    xi_m: np.ndarray
+    xi_s: list[np.ndarray]
+    xi_m_dot: np.ndarray
+    xi_s_dot: list[np.ndarray]
+    xi_s_tilde: list[np.ndarray] | None
+    converged_at: int | None
+
+
+def rollout(
+    model: CDSModel,
+    state: CDSState,
+    params: CouplingParams,
+    n_steps: int,
+    *,
+    coupled: bool = True,
+    stop_at_convergence: bool = True,
+    perturb=None,
+) -> Trajectory:
+    """Run :func:`step` up to ``n_steps`` times and record every state.
+
+    Args:
+        model: The CDS.
+        state: The initial state.
+        params: alpha, beta, dt, epsilon.
+        n_steps: Maximum number of ticks.
+        coupled: False runs the uncoupled baseline.
+        stop_at_convergence: Stop at the first converged tick.
+        perturb: Optional ``perturb(i, state) -> state`` called before each step
+            (the "if perturbation" branch of Algorithm 1: move xi_m, change params...).
+            It may return ``(state, params)`` to change alpha and beta too.
+    """
+    states = [state]
+    converged_at = None
+    for i in range(int(n_steps)):
+        if perturb is not None:
+            out = perturb(i, state)
+            if isinstance(out, tuple):
+                state, params = out
+            else:
+                state = out
+            states[-1] = state
+        state = step(model, state, params, coupled=coupled)
+        states.append(state)
+        if state.converged and converged_at is None:
+            converged_at = i + 1
+            if stop_at_convergence:
+                break
+    n_slaves = len(model.slaves)
+    zeros = [np.zeros(s.n_dims) for s in model.slaves]
+    return Trajectory(
+        t=np.array([s.t for s in states]),
+        xi_m=np.array([s.xi_m for s in states]),
+        xi_s=[np.array([s.xi_s[j] for s in states]) for j in range(n_slaves)],
+        xi_m_dot=np.array([s.xi_m_dot if s.xi_m_dot is not None else np.zeros_like(s.xi_m) for s in states]),
+        xi_s_dot=[
+            np.array([s.xi_s_dot[j] if s.xi_s_dot is not None else zeros[j] for s in states]) for j in range(n_slaves)
+        ],
+        xi_s_tilde=(
+            [
+                np.array([s.xi_s_tilde[j] if s.xi_s_tilde else np.full(model.slaves[j].n_dims, np.nan) for s in states])
+                for j in range(n_slaves)
+            ]
+            if coupled
+            else None
+        ),
+        converged_at=converged_at,
+    )
+
+
+def with_params(params: CouplingParams, **changes) -> CouplingParams:
+    """A copy of ``params`` with some fields changed (validated)."""
+    return replace(params, **changes)

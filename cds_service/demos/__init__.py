@@ -1,0 +1,23 @@
+"""Reach-and-grasp demonstrations: the on-disk format, its loader, and a synthetic generator."""
+
+from .format import (
+    DEFAULT_GRASPS,
+    FINGER_MOTORS,
+    FINGER_RANGES_RAD,
+    DemonstrationError,
+    Trial,
+    load_demonstrations,
+    load_trial,
+    save_trial,
+)
+
+__all__ = [
+    "DEFAULT_GRASPS",
+    "FINGER_MOTORS",
+    "FINGER_RANGES_RAD",
+    "DemonstrationError",
+    "Trial",
+    "load_demonstrations",
+    "load_trial",
+    "save_trial",
+]

@@ -1,0 +1,216 @@
+"""A seeded generator of SYNTHETIC, human-like reach-and-grasp demonstrations.
+
+We have no motion-capture recordings, so this module makes data that follows
+the human motor-control models the CDS paper builds on. Nothing it writes is a
+human recording; every file says ``synthetic = True``.
+
+Models followed:
+
+- Hand transport: the minimum-jerk model (Flash & Hogan, J. Neurosci. 1985):
+  straight path, bell-shaped speed profile, s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5.
+- Grip aperture: opens to a peak at 60-75 % of movement time, the peak scaled with
+  object size, then closes on the object (Jeannerod, J. Mot. Behav. 1984;
+  Marteniuk et al., Can. J. Psychol. 1990; Smeets & Brenner, Motor Control 1999).
+  The fingers finish slightly after the hand, as in the paper's Fig. 3(a).
+- Palm orientation: converges to the grasp's with a minimum-jerk profile over the
+  reach (Desmurget & Prablanc, J. Neurophysiol. 1997: orientation is planned with
+  the transport).
+- Target jumps: the correction is a second minimum-jerk displacement superimposed
+  on the first after a ~100 ms reaction delay (Flash & Henis, J. Cogn. Neurosci.
+  1991; Paulignan et al., Exp. Brain Res. 1991, who saw the grip re-open after a
+  jump). The re-opening amplitude falls linearly with the mean hand speed before
+  the jump, and lasts a fixed time, so a larger re-opening is also a faster one:
+  the two correlations of the CDS paper's Fig. 9.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..cds.example2d import minimum_jerk
+from ..cds.rotations import exp_so3, log_so3, matrix_to_quat
+from ..errors import ParameterError
+from .format import DEFAULT_GRASPS, FINGER_RANGES_RAD, Trial, save_trial
+
+__all__ = ["GraspSpec", "GRASP_SPECS", "generate_trial", "generate_demonstrations", "REOPEN_INTERCEPT", "REOPEN_SLOPE"]
+
+
+@dataclass(frozen=True)
+class GraspSpec:
+    """What a grasp type looks like at the end of the reach.
+
+    Attributes:
+        open_fingers: Finger motors with the hand fully open [rad], shape (9,).
+        final_fingers: Finger motors closed on the object [rad], shape (9,).
+        palm_rotation: Hand orientation relative to the target frame at the grasp.
+        object_size: Typical object width [m].
+    """
+
+    open_fingers: np.ndarray
+    final_fingers: np.ndarray
+    palm_rotation: np.ndarray
+    object_size: float
+
+
+def _rot_x(a):
+    c, s = math.cos(a), math.sin(a)
+    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=float)
+
+
+_OPEN = np.array([0.9, 1.45, 0.10, 0.10, 0.05, 0.10, 0.05, 0.10, 0.20])
+GRASP_SPECS = {
+    # Palm down: the hand's palm normal (its -z axis) points to the floor.
+    "power_palm_down": GraspSpec(
+        _OPEN, np.array([0.35, 1.45, 0.85, 1.20, 1.15, 1.75, 1.20, 1.80, 2.80]), np.eye(3), 0.06
+    ),
+    "power_palm_up": GraspSpec(
+        _OPEN, np.array([0.35, 1.45, 0.85, 1.20, 1.15, 1.75, 1.20, 1.80, 2.80]), _rot_x(math.pi), 0.06
+    ),
+    "pinch": GraspSpec(
+        _OPEN, np.array([0.55, 1.30, 0.60, 0.55, 0.90, 0.70, 1.35, 2.10, 3.60]), _rot_x(math.pi / 2), 0.02
+    ),
+}
+
+#: Re-opening after a jump: delta_aperture = REOPEN_INTERCEPT - REOPEN_SLOPE * mean speed [m/s].
+REOPEN_INTERCEPT = 0.75
+REOPEN_SLOPE = 1.6
+_REOPEN_SECONDS = 0.22
+_REACTION_S = 0.10
+
+
+def _aperture_profile(t, t_peak, t_close, a0, a_peak):
+    """Aperture in [0, 1] (1 = fully open): opens to a_peak at t_peak, closes to 0 at t_close."""
+    up = a0 + (a_peak - a0) * minimum_jerk(t / t_peak)
+    down = a_peak * (1.0 - minimum_jerk((t - t_peak) / (t_close - t_peak)))
+    return np.where(t < t_peak, up, down)
+
+
+def generate_trial(
+    grasp: str, *, perturbed: bool = False, rate_hz: float = 50.0, random_state=None, name: str = ""
+) -> Trial:
+    """One synthetic trial of ``grasp`` (see the module docstring for the models)."""
+    if grasp not in GRASP_SPECS:
+        raise ParameterError(f"unknown grasp {grasp!r}; choose one of {list(GRASP_SPECS)}")
+    rng = np.random.default_rng(random_state)
+    spec = GRASP_SPECS[grasp]
+    size = spec.object_size * rng.uniform(0.85, 1.15)
+    start = np.array([0.05, -0.20, 0.05]) + rng.uniform(-0.03, 0.03, 3)
+    target = np.array([0.30, -0.10, 0.00]) + rng.uniform([-0.04, -0.06, -0.02], [0.04, 0.06, 0.02])
+    mt = rng.uniform(0.9, 1.2)  # movement time [s]
+    t_peak = mt * rng.uniform(0.60, 0.75)
+    t_close = mt * rng.uniform(1.05, 1.15)
+    a0 = rng.uniform(0.45, 0.6)
+    a_peak = float(np.clip(0.55 + 6.0 * size + rng.normal(0, 0.02), a0 + 0.1, 1.0))
+
+    onset = math.nan
+    new_target = target
+    t_end = t_close + 0.3
+    if perturbed:
+        onset = mt * rng.uniform(0.35, 0.6)
+        jump = np.array([0.0, rng.choice([-1.0, 1.0]) * rng.uniform(0.08, 0.14), 0.0])
+        new_target = target + jump
+        mt2 = rng.uniform(0.75, 0.95)
+        t_end = onset + _REACTION_S + mt2 * 1.15 + 0.3
+    t = np.arange(0.0, t_end, 1.0 / rate_hz)
+
+    s = minimum_jerk(t / mt)[:, None]
+    hand = start + (target - start) * s
+    target_track = np.repeat(target[None], len(t), axis=0)
+    aperture = _aperture_profile(t, t_peak, t_close, a0, a_peak)
+    if perturbed:
+        t2 = onset + _REACTION_S
+        s2 = minimum_jerk((t - t2) / mt2)[:, None]
+        hand = hand + (new_target - target) * s2
+        target_track[t >= onset] = new_target
+        idx = int(np.searchsorted(t, onset))
+        mean_speed = float(np.linalg.norm(np.diff(hand[: idx + 1], axis=0), axis=1).sum() / max(t[idx], 1e-9))
+        reopen = float(np.clip(REOPEN_INTERCEPT - REOPEN_SLOPE * mean_speed + rng.normal(0, 0.02), 0.05, 0.9))
+        a_on = float(np.interp(t2, t, aperture))
+        a_top = min(a_on + reopen, 1.0)
+        t_top = t2 + _REOPEN_SECONDS
+        t_close2 = t2 + mt2 * 1.1
+        after = np.where(
+            t < t_top,
+            a_on + (a_top - a_on) * minimum_jerk((t - t2) / _REOPEN_SECONDS),
+            a_top * (1.0 - minimum_jerk((t - t_top) / (t_close2 - t_top))),
+        )
+        aperture = np.where(t < t2, aperture, after)
+
+    # Each motor follows the aperture with its own small timing and gain differences.
+    fingers = np.empty((len(t), 9))
+    for j in range(9):
+        lag = rng.uniform(-0.03, 0.03)
+        a_j = np.interp(t - lag, t, aperture) * rng.uniform(0.95, 1.05)
+        fingers[:, j] = spec.final_fingers[j] + a_j * (spec.open_fingers[j] - spec.final_fingers[j])
+    fingers += rng.normal(0.0, 0.004, fingers.shape)
+    fingers = np.clip(fingers, FINGER_RANGES_RAD[:, 0], FINGER_RANGES_RAD[:, 1])
+
+    # Palm orientation: from a random start to the grasp's, minimum jerk over the reach.
+    R_goal = spec.palm_rotation
+    axis = rng.normal(size=3)
+    axis /= np.linalg.norm(axis)
+    R_start = R_goal @ exp_so3(axis * rng.uniform(0.4, 0.8))
+    w0 = log_so3(R_goal.T @ R_start)
+    so = minimum_jerk(t / (mt * rng.uniform(0.9, 1.0)))
+    hand_R = np.array([R_goal @ exp_so3(w0 * (1.0 - si)) for si in so])
+    hand += rng.normal(0.0, 0.0005, hand.shape)
+
+    return Trial(
+        name=name or f"{grasp}_{'perturbed' if perturbed else 'unperturbed'}",
+        t=t,
+        hand_pos=hand,
+        hand_quat=matrix_to_quat(hand_R),
+        fingers=fingers,
+        target_pos=target_track,
+        target_quat=np.tile([0.0, 0.0, 0.0, 1.0], (len(t), 1)),
+        grasp=grasp,
+        object_size=size,
+        perturbed=perturbed,
+        onset_time=onset,
+        new_grasp="",
+        synthetic=True,
+    )
+
+
+def generate_demonstrations(
+    out_dir,
+    grasps=DEFAULT_GRASPS,
+    n_unperturbed: int = 12,
+    n_perturbed: int = 12,
+    rate_hz: float = 50.0,
+    random_state: int = 0,
+) -> list[Path]:
+    """Write synthetic trials for each grasp to ``out_dir`` plus a ``session.json``; returns the trial paths."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(random_state)
+    paths = []
+    for g in grasps:
+        for kind, n in (("unperturbed", n_unperturbed), ("perturbed", n_perturbed)):
+            for i in range(n):
+                name = f"{g}_{kind}_{i:03d}"
+                trial = generate_trial(
+                    g, perturbed=kind == "perturbed", rate_hz=rate_hz, random_state=rng.integers(2**63), name=name
+                )
+                paths.append(save_trial(out / f"{name}.npz", trial))
+    (out / "session.json").write_text(
+        json.dumps(
+            {
+                "synthetic": True,
+                "generator": "cds_service.demos.generator (minimum-jerk transport, size-scaled grip aperture, "
+                "superimposed corrections after target jumps)",
+                "seed": random_state,
+                "rate_hz": rate_hz,
+                "grasps": list(grasps),
+                "trials_per_grasp": {"unperturbed": n_unperturbed, "perturbed": n_perturbed},
+            },
+            indent=1,
+        )
+        + "\n"
+    )
+    return paths

@@ -1,0 +1,121 @@
+"""The paper's claims on the 2D example (Sec. III-B), measured."""
+
+import numpy as np
+import pytest
+
+from cds_service.cds import CDSModel, CDSState, CouplingParams, rollout, step
+from cds_service.cds.example2d import learn_example
+from cds_service.errors import DataError, ParameterError, ShapeError
+from cds_service.figures import PUSH_AT, perturbed_run
+
+
+@pytest.fixture(scope="module")
+def model():
+    return learn_example(0)[0]
+
+
+def slave_velocity_after_push(model, coupled):
+    tr = perturbed_run(model, coupled=coupled, n=60)
+    k = int(round(PUSH_AT / 0.02))
+    return tr.xi_s_dot[0][k - 1, 0], tr.xi_s_dot[0][k + 1 : k + 10, 0]
+
+
+def test_push_away_from_goal_reopens_the_slave_only_when_coupled(model):
+    before, after = slave_velocity_after_push(model, coupled=True)
+    assert before > 0  # closing before the push
+    assert after.min() < 0  # re-opening after it
+    before_u, after_u = slave_velocity_after_push(model, coupled=False)
+    assert before_u > 0 and after_u.min() > 0  # the uncoupled slave keeps closing
+
+
+def reopening(model, alpha=1.0, beta=1.0):
+    tr = perturbed_run(model, alpha=alpha, beta=beta, n=120)
+    k = int(round(PUSH_AT / 0.02))
+    f = tr.xi_s[0][:, 0]
+    speed = -tr.xi_s_dot[0][k + 1 :, 0].min() * alpha  # fastest re-opening rate [1/s]
+    amplitude = f[k] - f[k:].min()
+    return speed, amplitude
+
+
+def test_reopening_speed_grows_with_alpha(model):
+    speeds = [reopening(model, alpha=a)[0] for a in (0.5, 1.0, 2.0, 4.0)]
+    assert all(b > a for a, b in zip(speeds, speeds[1:], strict=False)), speeds
+
+
+def test_reopening_amplitude_grows_with_beta(model):
+    amps = [reopening(model, beta=b)[1] for b in (0.5, 1.0, 2.0, 4.0)]
+    assert amps[0] > 0
+    assert all(b > a for a, b in zip(amps, amps[1:], strict=False)), amps
+
+
+def test_in_coupled_runs_the_master_converges_before_the_slave(model):
+    tr = rollout(model, CDSState.initial([0.3], [[-0.9]]), CouplingParams(dt=0.02), 400, stop_at_convergence=False)
+    t_master = tr.t[np.argmax(np.abs(tr.xi_m[:, 0]) < 0.01 * 0.3)]
+    t_slave = tr.t[np.argmax(np.abs(tr.xi_s[0][:, 0]) < 0.01 * 0.9)]
+    assert t_master < t_slave
+
+
+def test_global_convergence_from_random_states_and_parameters(model, rng):
+    n_ok = 0
+    for _ in range(200):
+        state = CDSState.initial(rng.uniform(-1.0, 1.0, 1), [rng.uniform(-2.0, 2.0, 1)])
+        # alpha, beta log-uniform over [0.1, 10] (scale parameters; the bounds included).
+        alpha, beta = np.exp(rng.uniform(np.log(0.1), np.log(10.0), 2))
+        params = CouplingParams(alpha=alpha, beta=beta, dt=0.05, epsilon=1e-3)
+        tr = rollout(model, state, params, 1000, stop_at_convergence=False)  # 50 s
+        assert np.all(np.isfinite(tr.xi_m)) and np.all(np.isfinite(tr.xi_s[0]))
+        assert abs(tr.xi_m[-1, 0]) < 1e-2, (state, params)
+        # Once the master has arrived the slave contracts monotonically, at a rate that
+        # scales with alpha * beta and, outside the demonstrated range, with the SEDS
+        # stability margin: every run is closing in, most have fully converged in 50 s.
+        dist = np.abs(tr.xi_s[0][:, 0])
+        assert np.all(np.diff(dist[-400:]) <= 1e-12), (state, params)
+        assert dist[-1] < 0.5 * max(dist[0], 0.05), (state, params)
+        n_ok += dist[-1] < 2e-2
+    assert n_ok >= 160, n_ok
+
+
+def test_measured_master_replaces_the_integrated_one(model):
+    s = CDSState.initial([0.3], [[-0.9]])
+    nxt = step(model, s, CouplingParams(dt=0.02), xi_m_measured=[0.2])
+    expected = 0.2 + model.master.velocity_one(np.array([0.2]))[0] * 0.02
+    assert nxt.xi_m[0] == pytest.approx(expected)
+
+
+def test_convergence_flag_needs_both_velocities_below_epsilon(model):
+    s = CDSState.initial([0.0], [[-0.5]])
+    nxt = step(model, s, CouplingParams(dt=0.02, epsilon=1e-3))
+    assert np.linalg.norm(nxt.xi_m_dot) < 1e-3 and not nxt.converged
+    assert step(model, CDSState.initial([0.0], [[0.0]]), CouplingParams(dt=0.02)).converged
+
+
+@pytest.mark.parametrize("alpha", [0.0, -1.0, float("nan"), float("inf"), "1"])
+def test_alpha_must_be_positive(alpha):
+    with pytest.raises(ParameterError, match="alpha must be"):
+        CouplingParams(alpha=alpha)
+
+
+def test_beta_must_be_positive():
+    with pytest.raises(ParameterError, match="beta must be a finite number > 0, got -0.5"):
+        CouplingParams(beta=-0.5)
+
+
+def test_coupling_must_vanish_at_zero(model):
+    with pytest.raises(ParameterError, match=r"Psi\(0\) = 0"):
+        CDSModel(model.master, model.slaves, lambda x: x + 1.0)
+    with pytest.raises(ParameterError, match="unknown coupling 'cosine'"):
+        CDSModel(model.master, model.slaves, "cosine")
+
+
+def test_dimension_mismatch_and_nan_state(model):
+    params = CouplingParams(dt=0.02)
+    with pytest.raises(ShapeError, match=r"xi_m must have shape \(1,\)"):
+        step(model, CDSState.initial([0.1, 0.2], [[0.0]]), params)
+    with pytest.raises(ShapeError, match="slave 'xi_f' state must have shape"):
+        step(model, CDSState.initial([0.1], [[0.0, 1.0]]), params)
+    with pytest.raises(DataError, match="NaN or inf"):
+        step(model, CDSState.initial([np.nan], [[0.0]]), params)
+    with pytest.raises(DataError, match="measured xi_m"):
+        step(model, CDSState.initial([0.1], [[0.0]]), params, xi_m_measured=[np.inf])
+    with pytest.raises(ShapeError, match="inference model takes 1 input"):
+        CDSModel(model.master, model.slaves, lambda x: np.array([x[0], x[0]]))

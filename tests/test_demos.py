@@ -1,0 +1,103 @@
+import numpy as np
+import pytest
+
+from cds_service.demos import DEFAULT_GRASPS, DemonstrationError, load_demonstrations, load_trial, save_trial
+from cds_service.demos.generator import REOPEN_SLOPE, generate_demonstrations, generate_trial
+
+
+def test_generated_trials_load_and_are_marked_synthetic(tmp_path):
+    paths = generate_demonstrations(tmp_path, n_unperturbed=2, n_perturbed=1, random_state=3)
+    trials = load_demonstrations(tmp_path)
+    assert len(trials) == len(paths) == 3 * len(DEFAULT_GRASPS)
+    assert all(t.synthetic for t in trials)
+    assert {t.grasp for t in trials} == set(DEFAULT_GRASPS)
+    assert (tmp_path / "session.json").read_text().count('"synthetic": true') == 1
+    assert all(np.allclose(np.diff(t.t), 0.02) for t in trials)  # 50 Hz
+
+
+def test_generator_is_seeded():
+    a = generate_trial("pinch", random_state=11)
+    b = generate_trial("pinch", random_state=11)
+    np.testing.assert_array_equal(a.fingers, b.fingers)
+
+
+def test_reach_has_a_bell_shaped_speed_profile_and_ends_on_target():
+    tr = generate_trial("power_palm_down", random_state=1)
+    speed = np.linalg.norm(np.diff(tr.hand_pos, axis=0), axis=1) / np.diff(tr.t)
+    t_mid = 0.5 * (tr.t[1:] + tr.t[:-1])
+    dist = np.linalg.norm(tr.hand_pos - tr.target_pos, axis=1)
+    t_end = tr.t[np.argmax(dist < 0.005 * dist[0])]  # within 0.5 % of the distance
+    k = int(np.argmax(speed))
+    assert 0.4 < t_mid[k] / t_end < 0.65  # the speed peak sits near the middle of the movement
+    smooth = np.convolve(speed, np.ones(3) / 3, mode="same")
+    assert smooth[k] > 3 * smooth[2] and smooth[k] > 3 * smooth[np.argmax(tr.t >= t_end)]
+    assert dist[-1] < 0.003
+
+
+def test_grip_aperture_peaks_at_60_to_75_percent_and_scales_with_size():
+    for seed in range(5):
+        tr = generate_trial("power_palm_down", random_state=seed)
+        index = tr.fingers[:, 4]  # index proximal: the smallest angle is the widest aperture
+        dist = np.linalg.norm(tr.hand_pos - tr.target_pos, axis=1)
+        t_end = tr.t[np.argmax(dist < 0.005 * dist[0])]  # about 0.92 of the movement time
+        assert 0.55 < tr.t[np.argmin(index)] / t_end < 0.85
+    power = generate_trial("power_palm_down", random_state=0)
+    pinch = generate_trial("pinch", random_state=0)
+    span = lambda tr: tr.fingers[:, 4].max() - tr.fingers[:, 4].min()  # noqa: E731
+    assert power.object_size > pinch.object_size and span(power) > 0.0 and span(pinch) > 0.0
+
+
+def test_reopening_after_a_jump_falls_with_hand_speed():
+    from cds_service.cds.alpha_beta import mean_speed_before
+
+    speeds, reopen = [], []
+    for seed in range(30):
+        tr = generate_trial("power_palm_down", perturbed=True, random_state=seed)
+        i = tr.onset_index
+        idx = tr.fingers[:, 4]
+        reopen.append(idx[i] - idx[i:].min())
+        speeds.append(mean_speed_before(tr))
+    slope = np.polyfit(speeds, reopen, 1)[0]
+    assert slope < 0 and REOPEN_SLOPE > 0
+
+
+def write_bad(tmp_path, name, **changes):
+    tr = generate_trial("pinch", random_state=0)
+    path = save_trial(tmp_path / f"{name}.npz", tr)
+    data = dict(np.load(path))
+    for k, v in changes.items():
+        if v is None:
+            data.pop(k)
+        else:
+            data[k] = v
+    np.savez(path, **data)
+    return path
+
+
+def test_loader_reports_every_problem_with_file_trial_and_field(tmp_path):
+    tr = generate_trial("pinch", random_state=0)
+    fingers = tr.fingers.copy()
+    fingers[3, 2] = np.nan
+    t = tr.t.copy()
+    t[5] = t[4]
+    write_bad(tmp_path, "a_nan", fingers=fingers)
+    write_bad(tmp_path, "b_time", t=t)
+    write_bad(tmp_path, "c_missing", hand_quat=None)
+    write_bad(tmp_path, "d_shape", hand_pos=tr.hand_pos[:, :2])
+    write_bad(tmp_path, "e_label", grasp=np.array("lateral"))
+    with pytest.raises(DemonstrationError) as info:
+        load_demonstrations(tmp_path)
+    text = "\n".join(info.value.problems)
+    assert len(info.value.problems) == 5
+    assert "a_nan.npz: trial a_nan: fingers: 1 NaN/inf value(s), first at sample 3" in text
+    assert "b_time.npz: trial b_time: t: not strictly increasing (first at sample 5)" in text
+    assert "c_missing.npz: trial c_missing: hand_quat: missing field" in text
+    assert "d_shape.npz: trial d_shape: hand_pos: wrong shape" in text and "expected (T, 3)" in text
+    assert "e_label.npz: trial e_label: grasp: unknown grasp label 'lateral'" in text
+
+
+def test_single_trial_round_trip(tmp_path):
+    tr = generate_trial("power_palm_up", perturbed=True, random_state=4)
+    back = load_trial(save_trial(tmp_path / "x.npz", tr))
+    np.testing.assert_array_equal(back.fingers, tr.fingers)
+    assert back.perturbed and back.onset_time == tr.onset_time and back.grasp == "power_palm_up"

@@ -1,0 +1,148 @@
+import numpy as np
+import pytest
+
+from cds_service.cds.alpha_beta import AlphaBetaModel, LinearFit, fit_trial_alpha_beta
+from cds_service.cds.grasp_set import CDSController, GraspSet, learn_grasp_set
+from cds_service.cds.rotations import quat_to_matrix
+from cds_service.demos.generator import generate_trial
+from cds_service.errors import ModelFormatError, ParameterError
+
+
+@pytest.fixture(scope="module")
+def trials():
+    out = []
+    for g in ("power_palm_down", "pinch"):
+        out += [generate_trial(g, random_state=100 + i, name=f"{g}_u{i}") for i in range(8)]
+        out += [generate_trial(g, perturbed=True, random_state=200 + i, name=f"{g}_p{i}") for i in range(3)]
+    return out
+
+
+@pytest.fixture(scope="module")
+def grasp_set(trials):
+    return learn_grasp_set(trials, random_state=0)
+
+
+def start_of(tr):
+    return tr.hand_pos[0], quat_to_matrix(tr.hand_quat[0]), tr.fingers[0], tr.target_pos[0]
+
+
+def run(ctrl, n):
+    cmd = None
+    for _ in range(n):
+        cmd = ctrl.tick()
+    return cmd
+
+
+def test_every_mixture_of_every_grasp_is_stable(grasp_set):
+    assert sorted(grasp_set.names) == ["pinch", "power_palm_down"]
+    for g in grasp_set.grasps.values():
+        assert g.cds.master.stability().stable
+        for s in g.cds.slaves:
+            assert s.dynamics.stability().stable
+            assert np.abs(s.inference.predict(np.zeros((1, 1)))).max() < 1e-9
+
+
+def test_reproduction_reaches_the_target_with_the_grasp_posture(grasp_set, trials):
+    tr = trials[0]
+    ctrl = CDSController(grasp_set, "power_palm_down", dt=0.01)
+    ctrl.reset(*start_of(tr))
+    cmd = run(ctrl, 600)
+    g = grasp_set["power_palm_down"]
+    assert np.linalg.norm(cmd.hand_pos - tr.target_pos[0]) < 2e-3
+    assert np.abs(cmd.fingers - g.final_fingers).max() < 0.02
+    assert np.linalg.norm(cmd.hand_rotation - g.palm_rotation) < 0.05
+
+
+def test_a_grasp_switch_mid_run_converges_to_the_new_grasps_posture(grasp_set, trials):
+    tr = trials[0]
+    ctrl = CDSController(grasp_set, "power_palm_down", dt=0.01)
+    ctrl.reset(*start_of(tr))
+    before = run(ctrl, 40)
+    ctrl.set_grasp("pinch")
+    assert ctrl.grasp == "pinch"
+    # The physical state is kept: the hand and fingers do not jump at the switch.
+    hand, _, fingers = ctrl.physical()
+    np.testing.assert_allclose(hand, before.hand_pos, atol=1e-12)
+    np.testing.assert_allclose(fingers, before.fingers, atol=1e-12)
+    cmd = run(ctrl, 800)
+    pinch = grasp_set["pinch"]
+    assert np.abs(cmd.fingers - pinch.final_fingers).max() < 0.02
+    assert np.linalg.norm(cmd.hand_rotation - pinch.palm_rotation) < 0.05
+    assert cmd.alpha > 0 and cmd.beta > 0 and ctrl.n_perturbations == 1
+
+
+def test_a_target_jump_reopens_the_fingers_coupled_but_not_uncoupled(grasp_set, trials):
+    tr = trials[0]
+    reopen = {}
+    for coupled in (True, False):
+        ctrl = CDSController(grasp_set, "power_palm_down", dt=0.01, coupled=coupled)
+        ctrl.reset(*start_of(tr))
+        run(ctrl, 70)
+        before = ctrl.physical()[2][4]  # index proximal
+        ctrl.set_target(tr.target_pos[0] + [0.0, 0.12, 0.0])
+        index = [run(ctrl, 1).fingers[4] for _ in range(40)]
+        reopen[coupled] = before - min(index)
+        final = run(ctrl, 800)
+        assert np.linalg.norm(final.hand_pos - (tr.target_pos[0] + [0.0, 0.12, 0.0])) < 3e-3
+    assert reopen[True] > 0.05 and reopen[False] <= 1e-9
+
+
+def test_grasp_set_file_round_trip(tmp_path, grasp_set):
+    path = grasp_set.save(tmp_path / "gs.json")
+    loaded = GraspSet.load(path)
+    assert loaded.names == grasp_set.names
+    x = np.array([0.05, -0.02, 0.03])
+    for name in grasp_set.names:
+        a, b = grasp_set[name].cds, loaded[name].cds
+        np.testing.assert_array_equal(a.master.velocity_one(x), b.master.velocity_one(x))
+        np.testing.assert_array_equal(a.infer(x)[0], b.infer(x)[0])
+    assert loaded.alpha_beta.predict(0.2) == grasp_set.alpha_beta.predict(0.2)
+
+
+def test_unknown_grasp_and_bad_files(tmp_path, grasp_set):
+    with pytest.raises(
+        ParameterError, match=r"unknown grasp 'lateral'; this grasp set has \['power_palm_down', 'pinch'\]"
+    ):
+        CDSController(grasp_set, "lateral")
+    ctrl = CDSController(grasp_set, "pinch")
+    with pytest.raises(ParameterError, match="call reset"):
+        ctrl.tick()
+    data = grasp_set.to_dict()
+    data["version"] = 7
+    with pytest.raises(ModelFormatError, match="unsupported version 7"):
+        GraspSet.from_dict(data)
+
+
+def test_alpha_beta_of_a_trial_made_by_the_cds_itself_are_recovered(grasp_set, trials):
+    """Generate a perturbed 'demonstration' with the CDS at known alpha, beta; the fit finds them."""
+    import dataclasses
+
+    g = grasp_set["power_palm_down"]
+    tr = next(t for t in trials if t.perturbed and t.grasp == "power_palm_down")
+    dt = float(np.mean(np.diff(tr.t)))
+    ctrl = CDSController(grasp_set, "power_palm_down", dt=dt, alpha=1.0, beta=1.0)
+    ctrl.reset(*start_of(tr))
+    i0 = tr.onset_index
+    hands, fingers = [], []
+    for i in range(len(tr.t)):
+        if i == i0:
+            ctrl.set_target(tr.target_pos[i0])
+            ctrl.params = dataclasses.replace(ctrl.params, alpha=2.0, beta=0.5)
+        hand, R, q = ctrl.physical()
+        hands.append(hand)
+        fingers.append(q)
+        ctrl.tick()
+    synthetic = dataclasses.replace(tr, hand_pos=np.array(hands), fingers=np.array(fingers))
+    fit = fit_trial_alpha_beta(g, synthetic)
+    assert fit["rms_error"] < 0.02
+    assert fit["alpha"] * fit["beta"] == pytest.approx(1.0, rel=0.3)
+
+
+def test_linear_fits_and_prediction():
+    fit = LinearFit.fit([0.1, 0.2, 0.3], [3.0, 2.0, 1.0])
+    assert fit.slope == pytest.approx(-10.0) and fit.r2 == pytest.approx(1.0)
+    model = AlphaBetaModel(fit, LinearFit(2.0, 0.0, 1.0, 3))
+    assert model.predict(0.2) == pytest.approx((4.0, 2.0))
+    assert model.predict(5.0) == (0.2, 0.1)  # clipped to the valid range
+    with pytest.raises(ParameterError, match="mean hand speed"):
+        model.predict(float("nan"))
