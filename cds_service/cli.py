@@ -133,9 +133,10 @@ def _cmd_figures(args) -> int:
 
 
 def _cmd_demo(args) -> int:
-    from .showcase import run_learning_showcase
+    from .showcase import run_cds_showcase, run_learning_showcase
 
     run_learning_showcase(args.out, shapes=args.shapes.split(","), jobs=args.jobs)
+    run_cds_showcase(args.out, n_unperturbed=args.cds_trials, n_perturbed=args.cds_perturbed)
     return 0
 
 
@@ -148,6 +149,8 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
     demo.add_argument("--shapes", default="Angle,CShape,Sine,GShape", help="LASA shapes to learn")
     demo.add_argument("--jobs", type=int, default=2, help="worker processes (default: 2)")
+    demo.add_argument("--cds-trials", type=int, default=12, help="synthetic unperturbed trials per grasp (default 12)")
+    demo.add_argument("--cds-perturbed", type=int, default=12, help="synthetic perturbed trials per grasp (default 12)")
     demo.set_defaults(func=_cmd_demo)
 
     gen = sub.add_parser("generate-demos", help="write SYNTHETIC human-like reach-and-grasp demonstrations")

@@ -96,3 +96,108 @@ def run_learning_showcase(out_dir, shapes=("Angle", "CShape", "Sine", "GShape"),
     written.append(path)
     print(f"\nwrote {len(written)} plot(s), {len(results)} model file(s) and lasa_metrics.json to {out}")
     return written
+
+
+def plot_target_jump(
+    grasp_set, out_path, grasp="power_palm_down", jump=(0.0, 0.12, 0.0), onset_s=0.45, dt=0.01, random_state=7
+):
+    """Reproduce a reach whose target jumps sideways at ``onset_s``, coupled and uncoupled; plot and return metrics."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .cds.grasp_set import CDSController
+    from .cds.rotations import quat_to_matrix
+    from .demos.generator import generate_trial
+
+    tr = generate_trial(grasp, random_state=random_state)
+    start = (tr.hand_pos[0], quat_to_matrix(tr.hand_quat[0]), tr.fingers[0], tr.target_pos[0])
+    new_target = tr.target_pos[0] + np.asarray(jump)
+    runs = {}
+    for coupled in (True, False):
+        ctrl = CDSController(grasp_set, grasp, dt=dt, coupled=coupled)
+        ctrl.reset(*start)
+        t, index, dist, target = [], [], [], start[3]
+        for i in range(int(4.0 / dt)):
+            if i == int(round(onset_s / dt)):
+                ctrl.set_target(new_target)
+                target = new_target
+            cmd = ctrl.tick()
+            t.append((i + 1) * dt)
+            index.append(cmd.fingers[4])
+            dist.append(np.linalg.norm(cmd.hand_pos - target))
+        runs[coupled] = (np.array(t), np.array(index), np.array(dist), ctrl.params)
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    for coupled, style in ((True, "-"), (False, "--")):
+        t, index, dist, params = runs[coupled]
+        label = (
+            "coupled" + (f" (alpha={params.alpha:.2f}, beta={params.beta:.2f})" if coupled else "")
+            if coupled
+            else "uncoupled"
+        )
+        ax[0].plot(t, np.degrees(index), style, label=label)
+        ax[1].plot(t, 100 * dist, style, label=label)
+    for a in ax:
+        a.axvline(onset_s, color="r", lw=1)
+        a.set_xlabel("t [s]")
+        a.legend(fontsize=8)
+    ax[0].set(ylabel="index proximal [deg]", title="finger joint: re-opening after the jump (coupled)")
+    ax[1].set(
+        ylabel="hand to target [cm]", title=f"target jumps {100 * np.linalg.norm(jump):.0f} cm sideways at {onset_s} s"
+    )
+    fig.tight_layout()
+    fig.savefig(out_path, dpi=110)
+    plt.close(fig)
+    k = int(round(onset_s / dt))
+    return {
+        coupled_name: {
+            "reopening_deg": float(np.degrees(runs[c][1][k] - runs[c][1][k:].min())),
+            "final_distance_m": float(runs[c][2][-1]),
+        }
+        for c, coupled_name in ((True, "coupled"), (False, "uncoupled"))
+    }
+
+
+def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12) -> dict:
+    """Generate synthetic demonstrations, learn the grasp set, plot a target jump and the 2D figures."""
+    import json
+    import time
+
+    from .cds.grasp_set import learn_grasp_set
+    from .demos import load_demonstrations
+    from .demos.generator import generate_demonstrations
+    from .figures import write_figures
+
+    out = Path(out_dir)
+    demos = out / "demos"
+    t0 = time.perf_counter()
+    print(f"\ncds demo: the Coupled Dynamical System on SYNTHETIC reach-and-grasp demonstrations -> {out}", flush=True)
+    generate_demonstrations(demos, n_unperturbed=n_unperturbed, n_perturbed=n_perturbed, random_state=0)
+    trials = load_demonstrations(demos)
+    gs = learn_grasp_set(trials, progress=lambda m: print(f"  [{time.perf_counter() - t0:5.1f} s] {m}", flush=True))
+    gs.save(out / "grasp_set.json")
+    jump = plot_target_jump(gs, out / "target_jump.png")
+    figs = write_figures(out / "figures")
+    ab = gs.alpha_beta
+    summary = {
+        "grasps": gs.names,
+        "target_jump": jump,
+        "alpha_beta": {"beta_vs_speed": vars(ab.beta_vs_speed), "alpha_vs_beta": vars(ab.alpha_vs_beta)},
+    }
+    (out / "cds_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
+    print(f"\n  grasp set ({', '.join(gs.names)}) -> {out / 'grasp_set.json'}")
+    for name, r in jump.items():
+        print(
+            f"  target jump, {name:<9}: fingers re-open {r['reopening_deg']:5.1f} deg, "
+            f"final hand-target distance {1000 * r['final_distance_m']:.1f} mm"
+        )
+    print(
+        f"  alpha/beta vs speed: beta slope {ab.beta_vs_speed.slope:.2f} (R^2 {ab.beta_vs_speed.r2:.2f}), "
+        f"alpha vs beta slope {ab.alpha_vs_beta.slope:.2f} (R^2 {ab.alpha_vs_beta.r2:.2f}) over {ab.beta_vs_speed.n} trials"
+    )
+    print(
+        f"  wrote target_jump.png, {len(figs)} figure(s) of the 2D example, cds_summary.json "
+        f"({time.perf_counter() - t0:.0f} s)"
+    )
+    return summary

@@ -39,6 +39,8 @@ def test_every_mixture_of_every_grasp_is_stable(grasp_set):
         assert g.cds.master.stability().stable
         for s in g.cds.slaves:
             assert s.dynamics.stability().stable
+            # The gain ridge keeps even the 9-D finger slave integrable at control rates.
+            assert s.lipschitz < 60.0, (g.name, s.name, s.lipschitz)
             assert np.abs(s.inference.predict(np.zeros((1, 1)))).max() < 1e-9
 
 
@@ -146,3 +148,5 @@ def test_linear_fits_and_prediction():
     assert model.predict(5.0) == (0.2, 0.1)  # clipped to the valid range
     with pytest.raises(ParameterError, match="mean hand speed"):
         model.predict(float("nan"))
+    flat = LinearFit.fit([0.2, 0.2, 0.2], [1.0, 2.0, 3.0])
+    assert (flat.slope, flat.intercept, flat.r2) == (0.0, 2.0, 0.0)

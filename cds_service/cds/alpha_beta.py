@@ -43,7 +43,10 @@ class LinearFit:
         x, y = np.asarray(x, float), np.asarray(y, float)
         if len(x) < 2 or len(x) != len(y):
             raise ParameterError(f"a linear fit needs at least 2 paired samples, got {len(x)} and {len(y)}")
-        slope, intercept = np.polyfit(x, y, 1)
+        if np.ptp(x) == 0:  # no spread in x: the best line is flat
+            slope, intercept = 0.0, float(y.mean())
+        else:
+            slope, intercept = np.polyfit(x, y, 1)
         resid = y - (intercept + slope * x)
         ss_tot = float(((y - y.mean()) ** 2).sum())
         r2 = 1.0 - float((resid**2).sum()) / ss_tot if ss_tot > 0 else 0.0

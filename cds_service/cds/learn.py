@@ -8,7 +8,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from ..errors import DataError, ShapeError
-from ..learning._checks import as_points
+from ..learning._checks import as_points, gmm_n_parameters
 from ..learning.constrained import fit_origin_gmm
 from ..learning.gmr import GMR
 from ..learning.metrics import velocity_rmse
@@ -39,6 +39,7 @@ def fit_stable_ds(
     random_state=0,
     max_iter: int = 300,
     stability_margin: float = 0.3,
+    gain_penalty: float = 1e-4,
 ):
     """SEDS over goal-frame trajectories [(t, x)]: velocities by finite differences, attractor 0.
 
@@ -47,15 +48,25 @@ def fit_stable_ds(
     LASA benchmark): far from the demonstrations a robot must still come back in
     seconds, not minutes, and that is what the margin bounds. Slaves in many
     dimensions (9 finger motors) are only constrained along the demonstrated
-    manifold; without a firm floor their other directions settle in tens of seconds.
+    manifold; without a firm floor their other directions settle in tens of seconds,
+    and without the small ridge on the gains (``gain_penalty``) they grow stiff
+    (hundreds of 1/s, seen on the 9-D finger slaves) beyond what a 200 Hz loop integrates.
     """
     xs, vs = [], []
     for t, x in trajectories:
         xs.append(as_points(x, "x"))
         vs.append(finite_difference_velocities(t, x))
     X, V = np.vstack(xs), np.vstack(vs)
+    if n_components is not None:
+        # With few demonstrations in many dimensions, fall back to the largest K the
+        # joint EM initialisation can be fitted with (recorded in fit_info).
+        d = X.shape[1]
+        fits = [k for k in range(1, int(n_components) + 1) if gmm_n_parameters(k, 2 * d) <= len(X)]
+        if not fits:
+            raise DataError(f"{len(X)} samples are too few for even one component in {2 * d} dimensions")
+        requested, n_components = n_components, fits[-1]
     stride = max(1, int(np.median([len(x) for x in xs]) // 25))
-    return fit_seds(
+    model = fit_seds(
         X,
         V,
         n_components,
@@ -65,7 +76,11 @@ def fit_stable_ds(
         random_state=random_state,
         bic_stride=stride,
         stability_margin=stability_margin,
+        gain_penalty=gain_penalty,
     )
+    if n_components is not None and n_components != requested:
+        model.fit_info["K_requested"] = int(requested)
+    return model
 
 
 def learn_cds(

@@ -340,7 +340,7 @@ def fit_seds(
     random_state=0,
     reg_covar: float = 1e-6,
     bic_stride: int = 1,
-    gain_penalty: float = 1e-4,
+    gain_penalty: float = 0.0,
 ) -> StableDS:
     """Learn a globally asymptotically stable DS from states and velocities.
 
@@ -365,8 +365,8 @@ def fit_seds(
             strongly correlated, and on densely sampled demonstrations plain BIC
             keeps adding components up to the largest K offered. Thinning the data
             for selection only (the fit uses all points) restores its trade-off.
-        gain_penalty: Relative ridge on the gains, adds lambda * sum_k ||A_k||_F^2 to the
-            objective with lambda = gain_penalty * mean|xi_dot|^2 / rate^2. Without it,
+        gain_penalty: Relative ridge on the gains (0: plain SEDS), adds lambda * sum_k
+            ||A_k||_F^2 to the objective, lambda = gain_penalty * mean|xi_dot|^2 / rate^2. Without it,
             directions the data never explores (common in 9-D finger spaces) can take
             gains of hundreds of 1/s, which no explicit-Euler control loop integrates
             stably; ``fit_info["max_gain"]`` reports max_k ||A_k||_2.
@@ -419,7 +419,6 @@ def fit_seds(
         lam /= max(float((W * W).sum(axis=1).mean()), 1e-12)  # the likelihood is not in velocity^2 units
     problem = _Problem(Y, W, layout, objective, eps, lam)
     theta0 = _initial_theta(joint, layout, eps)
-    j0 = problem(theta0)[0]
     # Stage 1: with the gating fixed at the EM fit, the best stable gains are a
     # convex problem (a quadratic in A_k over A_k + A_k^T <= -2 eps I); solving it
     # first gives stage 2 (all parameters, the SEDS problem) a start far from the
@@ -428,8 +427,13 @@ def fit_seds(
     for name in ("m", "s", "lq"):
         if name in layout.slices:
             dyn[layout.slices[name]] = True
-    theta1, _, it1 = _minimize_subset(problem, theta0, dyn, max_iter)
-    theta, cost, it2 = _minimize_subset(problem, theta1, np.ones(layout.size, dtype=bool), max_iter)
+    bounds = _log_diag_bounds(layout)
+    theta0 = np.clip(
+        theta0, [-np.inf if b[0] is None else b[0] for b in bounds], [np.inf if b[1] is None else b[1] for b in bounds]
+    )
+    j0 = problem(theta0)[0]
+    theta1, _, it1 = _minimize_subset(problem, theta0, dyn, max_iter, bounds)
+    theta, cost, it2 = _minimize_subset(problem, theta1, np.ones(layout.size, dtype=bool), max_iter, bounds)
     if not (np.all(np.isfinite(theta)) and cost <= j0):
         theta, cost = theta0, j0
     a, mu, Lsig, M, S, Lq = problem.unpack(theta)
@@ -470,7 +474,7 @@ def fit_seds(
     return model
 
 
-def _minimize_subset(problem, theta, free, max_iter):
+def _minimize_subset(problem, theta, free, max_iter, bounds=None):
     """L-BFGS-B over the entries of theta where ``free`` is True; returns (theta, cost, iterations)."""
     base = theta.copy()
 
@@ -480,10 +484,34 @@ def _minimize_subset(problem, theta, free, max_iter):
         value, grad = problem(full)
         return value, grad[free]
 
-    res = minimize(fun, theta[free], jac=True, method="L-BFGS-B", options={"maxiter": max_iter})
+    sub_bounds = None if bounds is None else [b for b, f in zip(bounds, free, strict=True) if f]
+    start = (
+        theta[free]
+        if sub_bounds is None
+        else np.clip(
+            theta[free],
+            *np.array([(-np.inf if lo is None else lo, np.inf if hi is None else hi) for lo, hi in sub_bounds]).T,
+        )
+    )
+    res = minimize(fun, start, jac=True, method="L-BFGS-B", bounds=sub_bounds, options={"maxiter": max_iter})
     out = base.copy()
     out[free] = res.x
     return out, float(res.fun), int(res.nit)
+
+
+def _log_diag_bounds(layout: _Layout) -> list:
+    """Bounds keeping every Cholesky diagonal in [e^-9, e^3] (data scaled to unit size).
+
+    Gating and noise covariances can then neither collapse nor explode during the search.
+    """
+    bounds = [(None, None)] * layout.size
+    for name in ("lsig", "lq"):
+        if name in layout.slices:
+            start = layout.slices[name].start
+            for k in range(layout.k):
+                for j in layout.diag_in_tril:
+                    bounds[start + k * layout.nt + j] = (-9.0, 3.0)
+    return bounds
 
 
 def _n_seds_params(k: int, d: int, objective: str) -> int:
