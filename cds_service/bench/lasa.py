@@ -145,26 +145,31 @@ def run_shape(name: str, random_state: int = 0, models_out: str | None = None) -
     base = GMR(joint, [0, 1], [2, 3])
     base_seconds = time.perf_counter() - t0
 
+    ours = _scores(model.velocity, model.velocity_one, (X, V, Xt, Vt), train, test)
+    baseline = _scores(base.predict, base.predict_one, (X, V, Xt, Vt), train, test)
     return ShapeResult(
         shape=name,
         K=k,
-        rmse_train=velocity_rmse(model.velocity(X), V),
-        rmse_test=velocity_rmse(model.velocity(Xt), Vt),
-        edot_train=direction_error(model.velocity(X), V),
-        edot_test=direction_error(model.velocity(Xt), Vt),
-        dtw_train=_mean_dtw(model.velocity_one, train),
-        dtw_test=_mean_dtw(model.velocity_one, test),
+        **ours,
         fit_seconds=fit_seconds,
         stable=model.stability().stable,
-        baseline_rmse_train=velocity_rmse(base.predict(X), V),
-        baseline_rmse_test=velocity_rmse(base.predict(Xt), Vt),
-        baseline_edot_train=direction_error(base.predict(X), V),
-        baseline_edot_test=direction_error(base.predict(Xt), Vt),
-        baseline_dtw_train=_mean_dtw(base.predict_one, train),
-        baseline_dtw_test=_mean_dtw(base.predict_one, test),
+        **{f"baseline_{key}": value for key, value in baseline.items()},
         baseline_fit_seconds=base_seconds,
         baseline_stable=_gmr_is_stable(base),
     )
+
+
+def _scores(predict, predict_one, data, train, test) -> dict:
+    """RMSE, e_dot and DTW of one model on the train and test sets."""
+    X, V, Xt, Vt = data
+    return {
+        "rmse_train": velocity_rmse(predict(X), V),
+        "rmse_test": velocity_rmse(predict(Xt), Vt),
+        "edot_train": direction_error(predict(X), V),
+        "edot_test": direction_error(predict(Xt), Vt),
+        "dtw_train": _mean_dtw(predict_one, train),
+        "dtw_test": _mean_dtw(predict_one, test),
+    }
 
 
 def run_lasa(shapes=LASA_SHAPES, *, jobs: int = 1, random_state: int = 0, models_out=None, progress=None):

@@ -130,8 +130,8 @@ def _finger_error(slave, tildes, xi_f, dt, alpha, beta) -> float:
 def fit_trial_alpha_beta(grasp_model, trial) -> dict:
     """(alpha, beta) that best reproduce one perturbed trial's fingers after the onset.
 
-    Search: a 5 x 5 grid over log alpha, log beta in [0.1, 10], refined by
-    Nelder-Mead. Returns the trial name, mean speed before the onset, alpha,
+    Search: 63 starts over log(alpha beta) and log(alpha / beta), alpha and beta in
+    [0.1, 10], the best three refined by Nelder-Mead. Returns the trial name, mean speed before the onset, alpha,
     beta and the RMS finger error [rad] of the best fit.
     """
     from .grasp_set import _goal_frame_trial
@@ -147,15 +147,26 @@ def fit_trial_alpha_beta(grasp_model, trial) -> dict:
     xf = xi_f[i0:]
     lo, hi = math.log(ALPHA_BETA_MIN), math.log(ALPHA_BETA_MAX)
 
+    # Search in u = log(alpha * beta), w = log(alpha / beta): where the slave DS is
+    # nearly linear the fingers depend on the product alone, a valley along w that
+    # defeats a search in (log alpha, log beta).
+    def ab(p):
+        a, b = np.clip([(p[0] + p[1]) / 2, (p[0] - p[1]) / 2], lo, hi)
+        return float(a), float(b)
+
     def cost(p):
-        a, b = np.clip(p, lo, hi)
+        a, b = ab(p)
         return _finger_error(slave, tildes, xf, dt, math.exp(a), math.exp(b))
 
-    grid = np.linspace(lo, hi, 5)
-    best_cost, best_a, best_b = min((cost((a, b)), a, b) for a in grid for b in grid)
-    res = minimize(cost, [best_a, best_b], method="Nelder-Mead", options={"xatol": 0.05, "fatol": 1e-6, "maxiter": 30})
-    if res.fun < best_cost:
-        best_cost, (best_a, best_b) = float(res.fun), np.clip(res.x, lo, hi)
+    starts = sorted(
+        (cost(p), p) for p in ((u, w) for u in np.linspace(2 * lo, 2 * hi, 9) for w in np.linspace(lo - hi, hi - lo, 7))
+    )
+    best_cost, best_p = starts[0]
+    for _, p in starts[:3]:  # the landscape has several valleys: refine the best three
+        res = minimize(cost, p, method="Nelder-Mead", options={"xatol": 0.01, "fatol": 1e-12, "maxiter": 80})
+        if res.fun < best_cost:
+            best_cost, best_p = float(res.fun), res.x
+    best_a, best_b = ab(best_p)
     return {
         "trial": trial.name,
         "grasp": trial.grasp,

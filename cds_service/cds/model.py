@@ -44,21 +44,25 @@ class Slave:
     def increment(self, x: np.ndarray, tilde: np.ndarray, alpha: float, beta: float, dt: float):
         """Coupled slave increment: returns (x_next, xi_s_dot).
 
-        x_next = x + alpha xi_s_dot dt with xi_s_dot = f_s(beta (x - tilde)), exactly
-        Algorithm 1 while alpha * beta * dt * L <= 0.5 (L = max_k ||A_k||). Beyond
-        that one explicit Euler step could overshoot and diverge, so the same
-        increment is taken in n equal sub-steps with xi_s~ held for the tick, and
-        xi_s_dot is the mean velocity over the tick.
+        While alpha * beta * dt * L <= 0.5 (L = max_k ||A_k||_2) this is Algorithm 1 to
+        the letter: xi_s_dot = f_s(beta (x - tilde)), x_next = x + alpha xi_s_dot dt.
+        Beyond that an explicit step could overshoot and diverge, so the step is
+        linearly implicit: with the DS's local gain A = sum_k h_k A_k at
+        beta (x - tilde), solve (I - c A) x_next = x - c A tilde, c = alpha beta dt.
+        Because A + A^T < 0, (I - c A)^-1 contracts in the 2-norm for every c > 0:
+        the step is stable for any alpha, beta and dt. xi_s_dot is then the mean
+        velocity over the tick, (x_next - x) / (alpha dt).
         """
-        n = max(1, math.ceil(alpha * beta * dt * self.lipschitz / 0.5))
-        if n == 1:
-            v = self.dynamics.velocity_one(beta * (x - tilde))
-            return x + alpha * v * dt, v
-        h = dt / n
-        x0 = x
-        for _ in range(n):
-            x = x + alpha * h * self.dynamics.velocity_one(beta * (x - tilde))
-        return x, (x - x0) / (alpha * dt)
+        z = beta * (x - tilde)
+        if alpha * beta * dt * self.lipschitz <= 0.5:
+            v = self.dynamics.velocity_one(z)
+            return x + (alpha * dt) * v, v
+        A, _ = self.dynamics.local_gain_one(z)
+        c = alpha * beta * dt
+        M = -c * A
+        M[np.diag_indices_from(M)] += 1.0
+        x_next = np.linalg.solve(M, x - c * (A @ tilde))
+        return x_next, (x_next - x) / (alpha * dt)
 
     @property
     def n_dims(self) -> int:
@@ -103,6 +107,7 @@ class CDSModel:
                 )
             if np.abs(s.dynamics.attractor).max() > 0:
                 raise ParameterError(f"slave {s.name!r}: the DS must have its attractor at the origin (goal frame)")
+        object.__setattr__(self, "_shapes", ((self.master.n_dims,), *((s.n_dims,) for s in self.slaves)))
 
     @property
     def slave_names(self) -> tuple[str, ...]:
@@ -180,6 +185,21 @@ class CDSState:
 
 def check_state(model: CDSModel, state: CDSState) -> None:
     """Raise if ``state`` does not fit ``model`` or holds NaN/inf."""
+    xi_s = state.xi_s
+    if (
+        state.xi_m.shape != model._shapes[0]
+        or len(xi_s) != len(model.slaves)
+        or any(x.shape != shape for x, shape in zip(xi_s, model._shapes[1:], strict=False))
+    ):
+        _explain_shapes(model, state)
+    # One cheap test for every part: a sum of finite entries is finite unless it
+    # overflows, so only a non-finite sum needs the entry-wise check.
+    total = float(state.xi_m.sum()) + sum(float(x.sum()) for x in xi_s)
+    if not math.isfinite(total) and not (np.all(np.isfinite(state.xi_m)) and all(np.all(np.isfinite(x)) for x in xi_s)):
+        raise DataError("the CDS state holds NaN or inf")
+
+
+def _explain_shapes(model: CDSModel, state: CDSState) -> None:
     if state.xi_m.shape != (model.master.n_dims,):
         raise ShapeError(f"xi_m must have shape ({model.master.n_dims},), got {state.xi_m.shape}")
     if len(state.xi_s) != len(model.slaves):
@@ -189,8 +209,6 @@ def check_state(model: CDSModel, state: CDSState) -> None:
     for s, x in zip(model.slaves, state.xi_s, strict=True):
         if x.shape != (s.n_dims,):
             raise ShapeError(f"slave {s.name!r} state must have shape ({s.n_dims},), got {x.shape}")
-    if not (np.all(np.isfinite(state.xi_m)) and all(np.all(np.isfinite(x)) for x in state.xi_s)):
-        raise DataError("the CDS state holds NaN or inf")
 
 
 def step(
@@ -228,7 +246,7 @@ def step(
     dt = params.dt
     # Increment master.
     xi_m_dot = model.master.velocity_one(xi_m)
-    xi_m_next = xi_m + xi_m_dot * dt
+    xi_m_next = xi_m + dt * xi_m_dot
     eps = params.epsilon
     converged = math.sqrt(xi_m_dot @ xi_m_dot) < eps
     new_s, new_v, tildes = [], [], []

@@ -15,7 +15,8 @@ Models followed:
 - Palm orientation: converges to the grasp's with a minimum-jerk profile over the
   reach (Desmurget & Prablanc, J. Neurophysiol. 1997: orientation is planned with
   the transport).
-- Target jumps: the correction is a second minimum-jerk displacement superimposed
+- Target jumps: the target moves 8-14 cm sideways, away from the hand; the
+  correction is a second minimum-jerk displacement superimposed
   on the first after a ~100 ms reaction delay (Flash & Henis, J. Cogn. Neurosci.
   1991; Paulignan et al., Exp. Brain Res. 1991, who saw the grip re-open after a
   jump). The re-opening amplitude falls linearly with the mean hand speed before
@@ -112,8 +113,14 @@ def generate_trial(
     t_end = t_close + 0.3
     if perturbed:
         onset = mt * rng.uniform(0.35, 0.6)
-        jump = np.array([0.0, rng.choice([-1.0, 1.0]) * rng.uniform(0.08, 0.14), 0.0])
-        new_target = target + jump
+        # The target jumps sideways, perpendicular to the hand-target line in the
+        # horizontal plane (as the targets of Paulignan et al. 1991 do for a hand on
+        # its way): it always ends farther from the hand than before.
+        hand_at_onset = start + (target - start) * minimum_jerk(onset / mt)
+        to_target = target - hand_at_onset
+        side = np.array([-to_target[1], to_target[0], 0.0])
+        side /= np.linalg.norm(side)
+        new_target = target + rng.choice([-1.0, 1.0]) * rng.uniform(0.08, 0.14) * side
         mt2 = rng.uniform(0.75, 0.95)
         t_end = onset + _REACTION_S + mt2 * 1.15 + 0.3
     t = np.arange(0.0, t_end, 1.0 / rate_hz)

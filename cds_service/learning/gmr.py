@@ -196,3 +196,19 @@ class GMR:
         np.exp(h, out=h)
         out = np.dot(h, r[self._k :].reshape(self._shape_y))
         return out[:-1] / out[-1]
+
+    def local_linear_one(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The mixture's local affine map at x: (sum_k h_k(x) A_k, sum_k h_k(x) b_k).
+
+        E[y | x] = A_eff x + b_eff at this x; used for linearly-implicit integration.
+        """
+        xa = np.ones(self._d_in + 1)
+        xa[: self._d_in] = x
+        logp = np.dot(self._fast_w[: self._k], np.multiply(xa[:, None], xa).ravel())
+        top = max(logp.tolist())
+        if not math.isfinite(top):
+            h = self.responsibilities(x[None, :])[0]
+        else:
+            h = np.exp(logp - top)
+            h /= h.sum()
+        return np.tensordot(h, self.A, axes=1), h @ self.b

@@ -130,6 +130,10 @@ class StableDS:
         """xi_dot for one finite state of shape (d,) (unvalidated fast path)."""
         return self._gmr.predict_one(x)
 
+    def local_gain_one(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(sum_k h_k(x) A_k, sum_k h_k(x) b_k): the DS's local affine map at one state."""
+        return self._gmr.local_linear_one(x)
+
     def stability(self) -> StabilityReport:
         """Check A_k + A_k^T < 0 and b_k = -A_k xi* on the model as it is used."""
         sym = 0.5 * (self.A + np.swapaxes(self.A, 1, 2))
