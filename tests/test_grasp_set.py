@@ -5,7 +5,7 @@ from cds_service.cds.alpha_beta import AlphaBetaModel, LinearFit, fit_trial_alph
 from cds_service.cds.grasp_set import CDSController, GraspSet, learn_grasp_set
 from cds_service.cds.rotations import quat_to_matrix
 from cds_service.demos.generator import generate_trial
-from cds_service.errors import ModelFormatError, ParameterError
+from cds_service.errors import ModelFormatError, ParameterError, ShapeError
 
 
 @pytest.fixture(scope="module")
@@ -150,3 +150,23 @@ def test_linear_fits_and_prediction():
         model.predict(float("nan"))
     flat = LinearFit.fit([0.2, 0.2, 0.2], [1.0, 2.0, 3.0])
     assert (flat.slope, flat.intercept, flat.r2) == (0.0, 2.0, 0.0)
+
+
+def test_bad_targets_and_measurements_leave_the_controller_untouched(grasp_set, trials):
+    ctrl = CDSController(grasp_set, "power_palm_down", dt=0.01)
+    ctrl.reset(*start_of(trials[0]))
+    run(ctrl, 20)
+    before = ctrl.state
+    with pytest.raises(ParameterError, match=r"target_pos holds NaN or inf"):
+        ctrl.set_target([0.3, float("nan"), 0.0])
+    with pytest.raises(ShapeError, match="target_pos must have 3 entries"):
+        ctrl.set_target([0.3, 0.1])
+    with pytest.raises(ParameterError, match="not a rotation"):
+        ctrl.set_target([0.3, 0.1, 0.0], 2.0 * np.eye(3))
+    with pytest.raises(ParameterError, match="measured_hand_pos holds NaN"):
+        ctrl.tick([float("inf"), 0.0, 0.0])
+    with pytest.raises(ParameterError, match="unknown grasp"):
+        ctrl.set_grasp("lateral")
+    assert ctrl.state is before and ctrl.grasp == "power_palm_down" and ctrl.n_perturbations == 0
+    cmd = ctrl.tick()
+    assert np.all(np.isfinite(cmd.hand_pos)) and np.all(np.isfinite(cmd.fingers))

@@ -252,6 +252,26 @@ def learn_grasp_set(
 # Run time
 
 
+def _vector(value, n: int, name: str) -> np.ndarray:
+    arr = np.asarray(value, dtype=float).reshape(-1) if np.ndim(value) else None
+    if arr is None or arr.shape != (n,):
+        raise ShapeError(f"{name} must have {n} entries, got {np.shape(value)}")
+    if not np.all(np.isfinite(arr)):
+        raise ParameterError(f"{name} holds NaN or inf: {arr.tolist()}")
+    return arr.copy()
+
+
+def _rotation(value, name: str) -> np.ndarray:
+    if value is None:
+        return np.eye(3)
+    R = np.asarray(value, dtype=float)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        raise ShapeError(f"{name} must be a finite 3x3 rotation matrix, got shape {R.shape}")
+    if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+        raise ParameterError(f"{name} is not a rotation (R R^T != I or det < 0)")
+    return R.copy()
+
+
 @dataclass
 class Command:
     """What the controller asks of the robot for the next tick."""
@@ -319,9 +339,17 @@ class CDSController:
         return self._path_length / self._elapsed if self._elapsed > 0 else 0.0
 
     def reset(self, hand_pos, hand_rotation, fingers, target_pos, target_rotation=None) -> None:
-        """Start a reach from a physical state towards a target."""
-        target_rotation = np.eye(3) if target_rotation is None else np.asarray(target_rotation, float)
-        self._target = (np.asarray(target_pos, float).copy(), target_rotation)
+        """Start a reach from a physical state towards a target.
+
+        Raises:
+            ShapeError, ParameterError: a wrong shape, NaN/inf or a non-rotation;
+                the controller is left as it was.
+        """
+        hand_pos = _vector(hand_pos, 3, "hand_pos")
+        hand_rotation = _rotation(hand_rotation, "hand_rotation")
+        fingers = _vector(fingers, len(self.model.final_fingers), "fingers")
+        target = (_vector(target_pos, 3, "target_pos"), _rotation(target_rotation, "target_rotation"))
+        self._target = target
         xi_m, xi_s = self.model.to_goal(hand_pos, hand_rotation, fingers, *self._target)
         self._state = CDSState.initial(xi_m, xi_s)
         self._path_length, self._elapsed = 0.0, 0.0
@@ -345,18 +373,26 @@ class CDSController:
         self.n_perturbations += 1
 
     def set_target(self, target_pos, target_rotation=None) -> None:
-        """Spatial perturbation: the target moved (applies on the next tick)."""
-        target_rotation = np.eye(3) if target_rotation is None else np.asarray(target_rotation, float)
-        self._perturbed(self.grasp, (np.asarray(target_pos, float).copy(), target_rotation))
+        """Spatial perturbation: the target moved (applies on the next tick).
+
+        Raises:
+            ShapeError, ParameterError: a bad target; the controller is left as it was.
+        """
+        target = (_vector(target_pos, 3, "target_pos"), _rotation(target_rotation, "target_rotation"))
+        self.state  # noqa: B018 - raises before reset()
+        self._perturbed(self.grasp, target)
 
     def set_grasp(self, name: str) -> None:
         """Grasp-type perturbation: switch to another grasp of the set, keeping the physical state."""
         self.grasp_set[name]
+        self.state  # noqa: B018 - raises before reset()
         self._perturbed(name, self._target)
 
     def tick(self, measured_hand_pos=None) -> Command:
         """One CDS step; with ``measured_hand_pos`` the master is closed on the measured hand."""
-        measured = None if measured_hand_pos is None else np.asarray(measured_hand_pos, float) - self._target[0]
+        if self._state is None:
+            raise ParameterError("call reset() before using the controller")
+        measured = None if measured_hand_pos is None else _vector(measured_hand_pos, 3, "measured_hand_pos") - self._target[0]
         self._state = step(self.model.cds, self.state, self.params, coupled=self.coupled, xi_m_measured=measured)
         hand_pos, hand_R, fingers = self.physical()
         self._path_length += float(np.linalg.norm(hand_pos - self._last_hand))
