@@ -15,7 +15,6 @@ __all__ = [
     "ObjectiveError",
     "StabilityError",
     "ModelFormatError",
-    "NotFittedError",
 ]
 
 
@@ -54,7 +53,3 @@ class StabilityError(CDSError):
 
 class ModelFormatError(CDSError, ValueError):
     """A model file that is not valid for its declared format and version."""
-
-
-class NotFittedError(CDSError):
-    """A model used before it was fitted."""

@@ -27,15 +27,27 @@ Reproduction (Algorithm 1), one tick of length dt:
 and the run has converged when ||xi_m_dot|| < epsilon and ||xi_s_dot|| < epsilon.
 """
 
+from .alpha_beta import AlphaBetaModel, LinearFit, fit_trial_alpha_beta
 from .coupling import Coupling, identity_coupling, norm_coupling
+from .grasp_set import CDSController, Command, GraspModel, GraspSet, learn_grasp_set
+from .learn import learn_cds
 from .model import CDSModel, CDSState, CouplingParams, Slave, rollout, step
 
 __all__ = [
+    "AlphaBetaModel",
+    "CDSController",
     "CDSModel",
     "CDSState",
+    "Command",
     "Coupling",
     "CouplingParams",
+    "GraspModel",
+    "GraspSet",
+    "LinearFit",
     "Slave",
+    "fit_trial_alpha_beta",
+    "learn_cds",
+    "learn_grasp_set",
     "identity_coupling",
     "norm_coupling",
     "rollout",

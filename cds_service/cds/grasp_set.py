@@ -392,7 +392,9 @@ class CDSController:
         """One CDS step; with ``measured_hand_pos`` the master is closed on the measured hand."""
         if self._state is None:
             raise ParameterError("call reset() before using the controller")
-        measured = None if measured_hand_pos is None else _vector(measured_hand_pos, 3, "measured_hand_pos") - self._target[0]
+        measured = (
+            None if measured_hand_pos is None else _vector(measured_hand_pos, 3, "measured_hand_pos") - self._target[0]
+        )
         self._state = step(self.model.cds, self.state, self.params, coupled=self.coupled, xi_m_measured=measured)
         hand_pos, hand_R, fingers = self.physical()
         self._path_length += float(np.linalg.norm(hand_pos - self._last_hand))

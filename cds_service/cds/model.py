@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -341,8 +341,3 @@ def rollout(
         ),
         converged_at=converged_at,
     )
-
-
-def with_params(params: CouplingParams, **changes) -> CouplingParams:
-    """A copy of ``params`` with some fields changed (validated)."""
-    return replace(params, **changes)
