@@ -131,11 +131,7 @@ def plot_target_jump(
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
     for coupled, style in ((True, "-"), (False, "--")):
         t, index, dist, params = runs[coupled]
-        label = (
-            "coupled" + (f" (alpha={params.alpha:.2f}, beta={params.beta:.2f})" if coupled else "")
-            if coupled
-            else "uncoupled"
-        )
+        label = f"coupled (alpha={params.alpha:.2f}, beta={params.beta:.2f})" if coupled else "uncoupled"
         ax[0].plot(t, np.degrees(index), style, label=label)
         ax[1].plot(t, 100 * dist, style, label=label)
     for a in ax:
