@@ -108,12 +108,8 @@ def mean_speed_before(trial) -> float:
 
 def _inferred_fingers(cds, xi_m, dt) -> np.ndarray:
     """xi_f~ at every tick with the master closed on the recording (independent of alpha, beta)."""
-    fingers = cds.slave("fingers")
-    out = []
-    for xm in xi_m[:-1]:
-        xm_next = xm + cds.master.velocity_one(xm) * dt
-        out.append(fingers.inference.predict_one(cds.coupling(xm_next)))
-    return np.array(out)
+    j = cds.slave_names.index("fingers")
+    return np.array([cds.infer(xm + dt * cds.master.velocity_one(xm))[j] for xm in xi_m[:-1]])
 
 
 def _finger_error(slave, tildes, xi_f, dt, alpha, beta) -> float:

@@ -23,7 +23,7 @@ import numpy as np
 
 from ..errors import ModelFormatError, ParameterError, ShapeError
 from ..learning.serialization import model_from_dict, model_to_dict
-from .alpha_beta import AlphaBetaModel
+from .alpha_beta import AlphaBetaModel, fit_alpha_beta_from_trials
 from .coupling import as_coupling
 from .learn import learn_cds
 from .model import CDSModel, CDSState, CouplingParams, Slave, step
@@ -238,8 +238,6 @@ def learn_grasp_set(
         grasps[name] = GraspModel(name, model, final, rel, float(np.mean([tr.object_size for tr in trs])))
     gs = GraspSet(grasps, report={"grasps": report})
     if fit_alpha_beta:
-        from .alpha_beta import fit_alpha_beta_from_trials
-
         perturbed = [tr for tr in trials if tr.perturbed and tr.grasp in grasps]
         if perturbed:
             say(f"alpha/beta from {len(perturbed)} perturbed trial(s)")
@@ -353,7 +351,7 @@ class CDSController:
         xi_m, xi_s = self.model.to_goal(hand_pos, hand_rotation, fingers, *self._target)
         self._state = CDSState.initial(xi_m, xi_s)
         self._path_length, self._elapsed = 0.0, 0.0
-        self._last_hand = np.asarray(hand_pos, float).copy()
+        self._last_hand = hand_pos
         self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon)
 
     def physical(self):
@@ -390,12 +388,11 @@ class CDSController:
 
     def tick(self, measured_hand_pos=None) -> Command:
         """One CDS step; with ``measured_hand_pos`` the master is closed on the measured hand."""
-        if self._state is None:
-            raise ParameterError("call reset() before using the controller")
+        state = self.state  # raises before reset()
         measured = (
             None if measured_hand_pos is None else _vector(measured_hand_pos, 3, "measured_hand_pos") - self._target[0]
         )
-        self._state = step(self.model.cds, self.state, self.params, coupled=self.coupled, xi_m_measured=measured)
+        self._state = step(self.model.cds, state, self.params, coupled=self.coupled, xi_m_measured=measured)
         hand_pos, hand_R, fingers = self.physical()
         self._path_length += float(np.linalg.norm(hand_pos - self._last_hand))
         self._elapsed += self.dt
