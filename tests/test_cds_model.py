@@ -119,3 +119,59 @@ def test_dimension_mismatch_and_nan_state(model):
         step(model, CDSState.initial([0.1], [[0.0]]), params, xi_m_measured=[np.inf])
     with pytest.raises(ShapeError, match="inference model takes 1 input"):
         CDSModel(model.master, model.slaves, lambda x: np.array([x[0], x[0]]))
+
+
+def _algorithm_1(model, state, params, coupled=True):
+    """Algorithm 1 written out from the model's parts, one slave and one query at a time."""
+    xi_m_dot = model.master._gmr.predict(state.xi_m[None])[0]
+    xi_m = state.xi_m + params.dt * xi_m_dot
+    psi = model.coupling(xi_m)
+    out = []
+    for s, x in zip(model.slaves, state.xi_s, strict=True):
+        if coupled:
+            tilde = s.inference.predict(psi[None])[0]
+            v = s.dynamics._gmr.predict((params.beta * (x - tilde))[None])[0]
+            out.append(x + params.alpha * params.dt * v)
+        else:
+            out.append(x + params.dt * s.dynamics._gmr.predict(x[None])[0])
+    return xi_m, out
+
+
+def test_the_stacked_step_is_algorithm_1(rng):
+    from cds_service.bench.cds_step import random_cds
+
+    model = random_cds(3)  # the product's size: fingers d=9, orientation d=3, K=8 everywhere
+    for coupled in (True, False):
+        for _ in range(30):
+            state = CDSState.initial(rng.normal(size=3) * 0.2, [rng.normal(size=9) * 0.3, rng.normal(size=3) * 0.3])
+            params = CouplingParams(alpha=rng.uniform(0.1, 3.0), beta=rng.uniform(0.1, 3.0), dt=0.005)
+            for _ in range(3):  # the later steps start from a state the step returned (not re-validated)
+                xi_m, xi_s = _algorithm_1(model, state, params, coupled)
+                state = step(model, state, params, coupled=coupled)
+                np.testing.assert_allclose(state.xi_m, xi_m, rtol=1e-10, atol=1e-13)
+                for a, b in zip(state.xi_s, xi_s, strict=True):
+                    np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-13)
+
+
+def test_large_gains_take_the_stable_implicit_increment(rng):
+    from cds_service.bench.cds_step import random_cds
+
+    model = random_cds(4)
+    state = CDSState.initial([0.1, -0.1, 0.05], [rng.normal(size=9), rng.normal(size=3)])
+    params = CouplingParams(alpha=50.0, beta=50.0, dt=0.01)
+    nxt = step(model, state, params)
+    tildes = model.infer(nxt.xi_m)
+    for s, x, t, got in zip(model.slaves, state.xi_s, tildes, nxt.xi_s, strict=True):
+        expected, _ = s.increment(x, t, params.alpha, params.beta, params.dt)
+        np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-13)
+
+
+def test_a_state_from_another_model_is_checked_again(model):
+    from cds_service.bench.cds_step import random_cds
+
+    params = CouplingParams(dt=0.02)
+    state = step(model, CDSState.initial([0.1], [[0.0]]), params)  # trusted by `model` only
+    with pytest.raises(ShapeError, match=r"xi_m must have shape \(3,\)"):
+        step(random_cds(), state, params)
+    with pytest.raises(DataError, match="NaN or inf"):  # a hand-made state is always checked
+        step(model, CDSState(np.array([np.nan]), (np.zeros(1),)), params)

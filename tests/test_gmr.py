@@ -86,3 +86,37 @@ def test_bad_splits_are_rejected(rng):
         GMR(gmm, [0], [5])
     with pytest.raises(ShapeError, match="must have 2 columns"):
         GMR(gmm, [0, 1]).predict(np.zeros((4, 3)))
+
+
+def test_stacked_query_equals_each_mixture_alone(rng):
+    from cds_service.learning.gmr import StackedGMR
+
+    a = GMR(mixture(rng, k=8, d=6), [0, 1, 2], [3, 4, 5])
+    b = GMR(mixture(rng, k=3, d=4), [0, 1], [2, 3])
+    c = GMR(mixture(rng, k=5, d=3), [0], [1, 2])
+    stacked = StackedGMR([a, b, c], [[0, 1, 2], [3, 4], [1]], 5)
+    assert stacked.n_outputs == 7
+    for scale in (0.1, 1.0, 10.0, 1e3, 1e160):  # the last overflows the squared distances
+        for x in rng.normal(size=(20, 5)) * scale:
+            expected = np.concatenate(
+                [a.predict(x[None, :3])[0], b.predict(x[None, 3:])[0], c.predict(x[None, 1:2])[0]]
+            )
+            with np.errstate(over="ignore", invalid="ignore"):
+                got = stacked.predict_one(x)
+            np.testing.assert_allclose(got, expected, rtol=1e-9, atol=1e-12 * max(1.0, scale))
+
+
+def test_stacked_scalar_query_for_one_shared_input(rng):
+    from cds_service.learning.gmr import StackedGMR
+
+    a = GMR(mixture(rng, k=8, d=10), [0], list(range(1, 10)))
+    b = GMR(mixture(rng, k=4, d=4), [0], [1, 2, 3])
+    stacked = StackedGMR([a, b], [[0], [0]], 1)
+    for p in (0.0, 1e-3, 0.2, 3.0, 1e4):
+        expected = np.concatenate([a.predict(np.array([[p]]))[0], b.predict(np.array([[p]]))[0]])
+        np.testing.assert_allclose(stacked.predict_scalar(p), expected, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(stacked.predict_one(np.array([p])), expected, rtol=1e-9, atol=1e-12)
+    with pytest.raises(ShapeError, match="one-input stack"):
+        StackedGMR([a, GMR(mixture(rng, k=2, d=4), [0, 1], [2, 3])], [[0], [0, 1]], 2).predict_scalar(0.1)
+    with pytest.raises(ShapeError, match="input indices"):
+        StackedGMR([a], [[0, 1]], 2)

@@ -3,6 +3,8 @@
 The model is the product's size at its largest: master d = 3, finger slave d = 9,
 orientation slave d = 3, Psi = norm, K = 8 in every mixture. The baseline runs
 the same step with the textbook GMR (scipy densities, a fresh solve per query).
+The step is timed as the control loop runs it: each step takes the state the
+previous one returned.
 """
 
 from __future__ import annotations
@@ -92,18 +94,32 @@ def run(print_fn=print) -> dict:
             samples.append(time.perf_counter() - t0)
         return np.array(samples) * 1e6
 
-    fast = timed(lambda: step(model, state, params), 5000)
-    unc = timed(lambda: step(model, state, params, coupled=False), 3000)
+    # As in the control loop, each step takes the state the previous one returned (so the
+    # state is validated once, when it enters); restarted every 250 steps, off the clock.
+    fast = []
+    for _ in range(20):
+        s = state
+        for _ in range(250):
+            t0 = time.perf_counter()
+            s = step(model, s, params)
+            fast.append(time.perf_counter() - t0)
+    fast = np.array(fast) * 1e6
+    fresh = timed(lambda: step(model, state, params), 3000)
+    unc = timed(lambda: step(model, nxt, params, coupled=False), 3000)
     naive = timed(lambda: _naive_step(model, state.xi_m, state.xi_s, params), 200)
     res = {
         "step_median_us": float(np.median(fast)),
         "step_p99_us": float(np.percentile(fast, 99)),
+        "fresh_state_median_us": float(np.median(fresh)),
         "uncoupled_median_us": float(np.median(unc)),
         "baseline_median_us": float(np.median(naive)),
     }
     print_fn("One CDS step: master d=3, fingers d=9, orientation d=3, K=8 in all five mixtures")
     print_fn(
         f"  coupled step (Algorithm 1)   median {res['step_median_us']:8.1f} us   p99 {res['step_p99_us']:8.1f} us   (target: median <= 100 us)"
+    )
+    print_fn(
+        f"  the same from a new state     median {res['fresh_state_median_us']:8.1f} us   (validates the state first)"
     )
     print_fn(f"  uncoupled step (baseline DS) median {res['uncoupled_median_us']:8.1f} us")
     print_fn(

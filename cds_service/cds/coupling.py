@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -23,6 +24,8 @@ class Coupling:
 
     name: str
     fn: Callable[[np.ndarray], np.ndarray]
+    #: Optional fast form of a one-dimensional Psi: xi_m -> float (same value as ``fn``).
+    scalar: Callable[[np.ndarray], float] | None = None
 
     def __call__(self, xi_m: np.ndarray) -> np.ndarray:
         """Psi(xi_m)."""
@@ -45,15 +48,19 @@ class Coupling:
         return out.size
 
 
+def _norm_scalar(xi_m: np.ndarray) -> float:
+    return math.sqrt(float(xi_m @ xi_m))
+
+
 def _norm(xi_m: np.ndarray) -> np.ndarray:
-    return np.array([np.sqrt(xi_m @ xi_m)])
+    return np.array([_norm_scalar(xi_m)])
 
 
 def _identity(xi_m: np.ndarray) -> np.ndarray:
     return xi_m
 
 
-norm_coupling = Coupling("norm", _norm)
+norm_coupling = Coupling("norm", _norm, _norm_scalar)
 
 
 def norm_with_tolerance(tolerance: float) -> Coupling:
@@ -66,10 +73,13 @@ def norm_with_tolerance(tolerance: float) -> Coupling:
     if not (np.isfinite(tolerance) and tolerance >= 0):
         raise ParameterError(f"tolerance must be a finite number >= 0, got {tolerance!r}")
 
-    def fn(xi_m: np.ndarray) -> np.ndarray:
-        return np.array([max(0.0, float(np.sqrt(xi_m @ xi_m)) - tolerance)])
+    def scalar(xi_m: np.ndarray) -> float:
+        return max(0.0, math.sqrt(float(xi_m @ xi_m)) - tolerance)
 
-    return Coupling(f"norm-{tolerance:g}", fn)
+    def fn(xi_m: np.ndarray) -> np.ndarray:
+        return np.array([scalar(xi_m)])
+
+    return Coupling(f"norm-{tolerance:g}", fn, scalar)
 
 
 identity_coupling = Coupling("identity", _identity)

@@ -9,7 +9,7 @@ import numpy as np
 
 from .._numeric import all_finite
 from ..errors import DataError, ParameterError, ShapeError
-from ..learning.gmr import GMR
+from ..learning.gmr import GMR, StackedGMR
 from ..learning.seds import StableDS
 from ..learning.serialization import LabeledGMM
 from .coupling import Coupling, as_coupling
@@ -109,14 +109,26 @@ class CDSModel:
             if np.abs(s.dynamics.attractor).max() > 0:
                 raise ParameterError(f"slave {s.name!r}: the DS must have its attractor at the origin (goal frame)")
         object.__setattr__(self, "_shapes", ((self.master.n_dims,), *((s.n_dims,) for s in self.slaves)))
-        # The slaves' inference models share their input Psi: one stacked product evaluates them all.
-        rows = [s.inference._fast_w for s in self.slaves]
-        bounds = np.cumsum([0, *(r.shape[0] for r in rows)])
-        object.__setattr__(self, "_inference_rows", np.ascontiguousarray(np.vstack(rows)))
+        # The control-loop fast path: every slave's inference (they share Psi) in one stacked
+        # query, and every slave's DS (on the concatenated slave state) in another.
+        bounds = np.cumsum([0, *(s.n_dims for s in self.slaves)])
+        spans = [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        object.__setattr__(self, "_spans", spans)
+        sums = np.zeros((len(spans), bounds[-1]))
+        for i, sp in enumerate(spans):
+            sums[i, sp] = 1.0
+        object.__setattr__(self, "_slave_sums", sums)
         object.__setattr__(
-            self, "_inference_slices", [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+            self, "_stacked_inference", StackedGMR([s.inference for s in self.slaves], [range(d_c)] * len(spans), d_c)
         )
-        object.__setattr__(self, "_one", np.ones(1))
+        object.__setattr__(
+            self,
+            "_stacked_dynamics",
+            StackedGMR([s.dynamics._gmr for s in self.slaves], [range(sp.start, sp.stop) for sp in spans], bounds[-1]),
+        )
+        object.__setattr__(self, "_lipschitz", max(s.lipschitz for s in self.slaves))
+        d_m = self.master.n_dims
+        object.__setattr__(self, "_stacked_master", StackedGMR([self.master._gmr], [range(d_m)], d_m))
 
     @property
     def slave_names(self) -> tuple[str, ...]:
@@ -183,6 +195,8 @@ class CDSState:
     xi_s_tilde: tuple[np.ndarray, ...] | None = None
     t: float = 0.0
     converged: bool = False
+    # Set by step() on the states it returns (finite, shapes of their model): the next step skips re-checking them.
+    _trusted: object = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def initial(cls, xi_m, xi_s) -> CDSState:
@@ -246,39 +260,91 @@ def step(
     Raises:
         ShapeError, DataError: a state or measurement that does not fit the model.
     """
-    check_state(model, state)
+    if state._trusted is not model:
+        check_state(model, state)
     xi_m = state.xi_m
     if xi_m_measured is not None:
         xi_m = np.asarray(xi_m_measured, dtype=float).reshape(-1)
         if xi_m.shape != state.xi_m.shape or not all_finite(xi_m):
             raise DataError(f"measured xi_m must be finite with shape {state.xi_m.shape}, got {xi_m}")
     dt = params.dt
+    alpha, beta = params.alpha, params.beta
     # Increment master.
-    xi_m_dot = model.master.velocity_one(xi_m)
+    xi_m_dot = model._stacked_master.predict_one(xi_m)
+    mm = float(xi_m_dot @ xi_m_dot)
+    if not math.isfinite(mm):  # overflowed: the guarded query
+        xi_m_dot = model.master.velocity_one(xi_m)
+        mm = float(xi_m_dot @ xi_m_dot)
     xi_m_next = xi_m + dt * xi_m_dot
+    spans = model._spans
+    x = np.concatenate(state.xi_s) if len(spans) > 1 else state.xi_s[0]
+    tilde = None
+    if coupled:
+        # Infer slave (all slaves at once), then increment slave with alpha and beta.
+        scalar = model.coupling.scalar
+        tilde = (
+            model._stacked_inference.predict_scalar(scalar(xi_m_next))
+            if scalar is not None
+            else model._stacked_inference.predict_one(model.coupling(xi_m_next))
+        )
+        if alpha * beta * dt * model._lipschitz > 0.5:  # large gains: each slave's stable implicit step
+            return _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde)
+        z = x - tilde
+        z *= beta
+        v = model._stacked_dynamics.predict_one(z)
+        x_next = x + (alpha * dt) * v
+    else:
+        v = model._stacked_dynamics.predict_one(x)
+        x_next = x + dt * v
+    eps2 = params.epsilon**2
+    speeds = model._slave_sums.dot(v * v).tolist()  # ||xi_s_dot||^2 per slave
+    if not math.isfinite(sum(speeds)):  # a velocity that overflowed: the guarded per-mixture path
+        return _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde)
+    converged = mm < eps2 and max(speeds) < eps2
+    out = CDSState(
+        xi_m_next,
+        tuple(map(x_next.__getitem__, spans)),
+        xi_m_dot,
+        tuple(map(v.__getitem__, spans)),
+        None if tilde is None else tuple(map(tilde.__getitem__, spans)),
+        state.t + dt,
+        converged,
+    )
+    if math.isfinite(mm + x_next.dot(x_next) + xi_m_next.dot(xi_m_next)):
+        object.__setattr__(out, "_trusted", model)
+    return out
+
+
+def _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde) -> CDSState:
+    """The slaves of one step one by one, each with the guarded GMR and its stable increment.
+
+    Used when the gains call for the linearly implicit increment and when the stacked
+    query overflowed; ``tilde`` is the stacked inference (None when uncoupled).
+    """
     eps = params.epsilon
     converged = math.sqrt(xi_m_dot @ xi_m_dot) < eps
     new_s, new_v, tildes = [], [], []
-    if coupled:
-        psi = model.coupling(xi_m_next)
-        pa = np.concatenate((psi, model._one))
-        rows = model._inference_rows.dot((pa[:, None] * pa).ravel())
-    for i, (s, x) in enumerate(zip(model.slaves, state.xi_s, strict=True)):
-        if coupled:
-            # Infer slave (all slaves from one product), then increment slave with alpha and beta.
-            tilde = s.inference._from_rows(rows[model._inference_slices[i]])
-            if tilde is None:
-                tilde = s.inference.predict_one(psi)
-            x_next, v = s.increment(x, tilde, params.alpha, params.beta, dt)
-            new_s.append(x_next)
-            tildes.append(tilde)
+    for s, x, sp in zip(model.slaves, state.xi_s, model._spans, strict=True):
+        if tilde is not None:
+            t = tilde[sp]
+            if not all_finite(t):
+                t = s.inference.predict(model.coupling(xi_m_next)[None, :])[0]
+            x_next, v = s.increment(x, t, params.alpha, params.beta, params.dt)
+            tildes.append(t)
         else:
             v = s.dynamics.velocity_one(x)
-            new_s.append(x + v * dt)
+            x_next = x + v * params.dt
+        new_s.append(x_next)
         new_v.append(v)
         converged = converged and math.sqrt(v @ v) < eps
     return CDSState(
-        xi_m_next, tuple(new_s), xi_m_dot, tuple(new_v), tuple(tildes) if coupled else None, state.t + dt, converged
+        xi_m_next,
+        tuple(new_s),
+        xi_m_dot,
+        tuple(new_v),
+        tuple(tildes) if tildes else None,
+        state.t + params.dt,
+        converged,
     )
 
 

@@ -24,7 +24,7 @@ from ..errors import ShapeError
 from ._checks import as_points
 from .gmm import GaussianMixture
 
-__all__ = ["GMR"]
+__all__ = ["GMR", "StackedGMR"]
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _MAHA_CAP = 1e300
@@ -191,11 +191,7 @@ class GMR:
         return self.predict(x[None, :])[0] if out is None else out
 
     def _from_rows(self, r: np.ndarray) -> np.ndarray | None:
-        """E[y | x] from the fast-path rows W vec(xa xa^T) of one input (modified in place); None on overflow.
-
-        Lets the CDS evaluate the inference models of all its slaves, which share their
-        input Psi, with one matrix product.
-        """
+        """E[y | x] from the fast-path rows W vec(xa xa^T) of one input (modified in place); None on overflow."""
         h = r[: self._k]
         top = max(h.tolist())
         if not math.isfinite(top):
@@ -220,3 +216,129 @@ class GMR:
             h = np.exp(logp - top)
             h /= h.sum()
         return np.tensordot(h, self.A, axes=1), h @ self.b
+
+
+class StackedGMR:
+    """Several :class:`GMR` queried as one: y_i = E[y_i | x[inputs_i]] for every i, in a few products.
+
+    The control loop asks every slave of a CDS the same kind of question each tick
+    (all inference models at Psi, all slave DS at their own states). Queried one by
+    one, each GMR costs a dozen numpy calls; stacked, all of them together cost
+    about as much as one. With z_k = L_k^-1 (x - mu_k) (whitened input) and the
+    expert outputs A_k x + b_k, everything is one product M x + c; per-mixture
+    gates, normalisers and weighted sums follow from fixed 0/1 summation matrices.
+
+    Args:
+        gmrs: The mixtures.
+        inputs: Per mixture, the indices of ``x`` it conditions on (mixtures may share them).
+        n_inputs: Length of ``x``.
+
+    The output is the concatenation of every mixture's y, in order. Distances are
+    capped (as in :meth:`GMR.responsibilities`) and gates are normalised per mixture
+    from its largest log-gate, so a finite query never gives NaN; outputs that
+    overflow are the caller's to check.
+    """
+
+    def __init__(self, gmrs, inputs, n_inputs: int):
+        gmrs = list(gmrs)
+        inputs = [np.atleast_1d(np.asarray(i, dtype=int)) for i in inputs]
+        if not gmrs or len(gmrs) != len(inputs):
+            raise ShapeError(f"need one input index set per mixture; got {len(gmrs)} mixtures, {len(inputs)} sets")
+        for g, idx in zip(gmrs, inputs, strict=True):
+            if idx.size != g.n_inputs or np.any(idx < 0) or np.any(idx >= n_inputs):
+                raise ShapeError(f"a mixture with {g.n_inputs} inputs got input indices {idx.tolist()} of {n_inputs}")
+        ks = [g.n_components for g in gmrs]
+        k_tot = sum(ks)
+        n_gate = sum(k * g.n_inputs for k, g in zip(ks, gmrs, strict=True))
+        n_exp = sum(k * g.n_outputs for k, g in zip(ks, gmrs, strict=True))
+        n_out = sum(g.n_outputs for g in gmrs)
+        M = np.zeros((n_gate + n_exp, n_inputs))
+        c = np.zeros(n_gate + n_exp)
+        gate_sum = np.zeros((k_tot, n_gate))
+        log_norm = np.zeros(k_tot)
+        expert_of = np.zeros(n_exp, dtype=int)
+        collect = np.zeros((n_out, n_exp))
+        normaliser = np.zeros((n_out, k_tot))
+        row_g, row_e, comp, out = 0, n_gate, 0, 0
+        self._groups = []
+        for g, idx in zip(gmrs, inputs, strict=True):
+            k, di, do = g.n_components, g.n_inputs, g.n_outputs
+            self._groups.append((comp, comp + k))
+            for j in range(k):
+                M[np.ix_(range(row_g, row_g + di), idx)] = g._linv[j]
+                c[row_g : row_g + di] = -g._linv[j] @ g.means_in[j]
+                gate_sum[comp + j, row_g : row_g + di] = -0.5
+                row_g += di
+                M[np.ix_(range(row_e, row_e + do), idx)] = g.A[j]
+                c[row_e : row_e + do] = g.b[j]
+                expert_of[row_e - n_gate : row_e - n_gate + do] = comp + j
+                collect[range(out, out + do), range(row_e - n_gate, row_e - n_gate + do)] = 1.0
+                row_e += do
+            log_norm[comp : comp + k] = g._log_norm
+            normaliser[out : out + do, comp : comp + k] = 1.0
+            comp += k
+            out += do
+        self._M, self._c = np.ascontiguousarray(M), c
+        self._n_gate = n_gate
+        self._gate_sum = gate_sum
+        self._log_norm = log_norm
+        self._floor = log_norm - 0.5 * _MAHA_CAP
+        self._expert_of = expert_of
+        self._collect = collect
+        self._normaliser = normaliser
+        self.n_inputs = n_inputs
+        self.n_outputs = n_out
+        self._quadratic = None
+        if n_inputs == 1:
+            # log-gate_k(x) = log_norm_k - 0.5 sum_i (m_i x + c_i)^2 and expert rows m x + c.
+            m, cc = M[:, 0], c
+            g2 = gate_sum.dot(m[:n_gate] ** 2)
+            g1 = gate_sum.dot(2.0 * m[:n_gate] * cc[:n_gate])
+            g0 = gate_sum.dot(cc[:n_gate] ** 2) + log_norm
+            gates = np.stack([g2, g1, g0], axis=1)
+            experts = np.stack([np.zeros(n_exp), m[n_gate:], cc[n_gate:]], axis=1)
+            self._quadratic = np.ascontiguousarray(np.vstack([gates, experts]))
+
+    def predict_one(self, x: np.ndarray) -> np.ndarray:
+        """All outputs, concatenated, for one finite input of shape (n_inputs,) (no validation)."""
+        r = self._M.dot(x)
+        r += self._c
+        z = r[: self._n_gate]
+        z *= z
+        logp = self._gate_sum.dot(z)
+        logp += self._log_norm
+        return self._combine(logp, r[self._n_gate :])
+
+    def predict_scalar(self, x: float) -> np.ndarray:
+        """:meth:`predict_one` for a one-dimensional input given as a float.
+
+        With one input the log-gates are quadratics in x and the experts lines, so a
+        single product with [x^2, x, 1] gives them all.
+        """
+        if self._quadratic is None:
+            raise ShapeError(f"predict_scalar needs a one-input stack; this one has {self.n_inputs} inputs")
+        r = self._quadratic.dot(np.array((x * x, x, 1.0)))
+        k = self._log_norm.size
+        return self._combine(r[:k], r[k:])
+
+    def _combine(self, logp: np.ndarray, experts: np.ndarray) -> np.ndarray:
+        """Normalised gates per mixture, then the gate-weighted expert outputs."""
+        vals = logp.tolist()
+        for a, b in self._groups:
+            top = max(vals[a:b])
+            if not math.isfinite(top):  # every gate of a mixture underflowed: capped, log-sum-exp path
+                return self._combine_capped(logp, experts)
+            logp[a:b] -= top
+        h = np.exp(logp, out=logp)
+        weighted = h[self._expert_of]
+        weighted *= experts
+        return self._collect.dot(weighted) / self._normaliser.dot(h)
+
+    def _combine_capped(self, logp: np.ndarray, experts: np.ndarray) -> np.ndarray:
+        with np.errstate(invalid="ignore"):
+            logp = np.where(np.isnan(logp), -np.inf, logp)
+        np.maximum(logp, self._floor, out=logp)
+        for a, b in self._groups:
+            logp[a:b] -= logp[a:b].max()
+        h = np.exp(logp)
+        return self._collect.dot(h[self._expert_of] * experts) / self._normaliser.dot(h)
