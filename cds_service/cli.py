@@ -12,7 +12,7 @@ Sub-commands:
     cds bench ik                               one IK tick beside damped least squares
     cds bench loop                             the service's tick and reaction latency over Zenoh
     cds serve --model M.json [--config F] [--lockstep]   the control service (Zenoh)
-    cds send target X Y Z [--quat X Y Z W] [--hold]      move the target (world frame)
+    cds send target X Y Z [--quat X Y Z W] [--hold] [--object X Y Z]   move the target (world frame)
     cds send grasp NAME                                  switch the grasp
     cds monitor [--count N]                              live status of the service
     cds health                                           ask the service's health queryable
@@ -105,7 +105,7 @@ def _cmd_send(args) -> int:
 
     config = _config_from(args)
     if args.what == "target":
-        return send_target(config, args.xyz, args.quat, args.hold, timeout_s=args.timeout)
+        return send_target(config, args.xyz, args.quat, args.hold, timeout_s=args.timeout, object_position=args.object)
     return send_grasp(config, args.name, timeout_s=args.timeout)
 
 
@@ -182,6 +182,7 @@ def _cmd_learn(args) -> int:
         random_state=args.seed,
         fit_alpha_beta=not args.no_alpha_beta,
         progress=progress,
+        jobs=args.jobs,
     )
     gs.save(args.out)
     print(f"\nwrote {args.out} ({len(gs.names)} grasp(s), {time.perf_counter() - t0:.1f} s)\n")
@@ -336,6 +337,7 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("-o", "--out", required=True, help="grasp-set file to write (JSON)")
     learn.add_argument("--k-inference", type=int, default=5, help="K of each inference model (default 5)")
     learn.add_argument("--no-alpha-beta", action="store_true", help="skip fitting alpha/beta to perturbed trials")
+    learn.add_argument("--jobs", type=int, default=2, help="processes fitting alpha/beta (default: 2)")
     learn.add_argument("--seed", type=int, default=0)
     learn.set_defaults(func=_cmd_learn)
 
@@ -380,6 +382,14 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("xyz", type=float, nargs=3, metavar=("X", "Y", "Z"), help="position [m]")
     st.add_argument("--quat", type=float, nargs=4, metavar=("X", "Y", "Z", "W"), default=None, help="orientation")
     st.add_argument("--hold", action="store_true", help="move with the grasp held (for example to lift)")
+    st.add_argument(
+        "--object",
+        type=float,
+        nargs=3,
+        metavar=("X", "Y", "Z"),
+        default=None,
+        help="where the object is, when not yet at the target (the fingers follow the hand's distance from it)",
+    )
     sg = ssub.add_parser("grasp", help="switch the grasp type")
     sg.add_argument("name")
     for sp in (st, sg):

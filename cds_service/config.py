@@ -92,7 +92,13 @@ class SimSection:
 
     gui: bool = _opt(False, "PyBullet GUI instead of DIRECT (headless)")
     clock: str = _opt("lockstep", "lockstep with the service, or realtime", choices=("lockstep", "realtime"))
-    substeps: int = _opt(10, "physics steps per control tick (grasps hold from about 8 at 100 Hz)", range=(1, 100))
+    substeps: int = _opt(10, "physics steps per control tick near objects (grasps need 10 at 100 Hz)", range=(1, 100))
+    free_substeps: int = _opt(
+        3, "physics steps per tick while no object is within contact_margin_m of the robot", range=(1, 100)
+    )
+    contact_margin_m: float = _opt(
+        0.03, "robot-object distance below which a tick takes the full substeps [m]", range=(0.0, 1.0)
+    )
     solver_iterations: int = _opt(50, "PyBullet constraint-solver iterations per physics step", range=(1, 1000))
     arm_force_nm: float = _opt(40.0, "max motor torque of arm, torso and neck joints [N m]", range=(0.1, 1000.0))
     finger_force_nm: float = _opt(3.0, "max motor torque of finger joints [N m]", range=(0.01, 100.0))

@@ -171,7 +171,9 @@ def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12) ->
     print(f"\ncds demo: the Coupled Dynamical System on SYNTHETIC reach-and-grasp demonstrations -> {out}", flush=True)
     generate_demonstrations(demos, n_unperturbed=n_unperturbed, n_perturbed=n_perturbed, random_state=0)
     trials = load_demonstrations(demos)
-    gs = learn_grasp_set(trials, progress=lambda m: print(f"  [{time.perf_counter() - t0:5.1f} s] {m}", flush=True))
+    gs = learn_grasp_set(
+        trials, progress=lambda m: print(f"  [{time.perf_counter() - t0:5.1f} s] {m}", flush=True), jobs=2
+    )
     gs.save(out / "grasp_set.json")
     jump = plot_target_jump(gs, out / "target_jump.png")
     figs = write_figures(out / "figures")

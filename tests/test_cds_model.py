@@ -175,3 +175,21 @@ def test_a_state_from_another_model_is_checked_again(model):
         step(random_cds(), state, params)
     with pytest.raises(DataError, match="NaN or inf"):  # a hand-made state is always checked
         step(model, CDSState(np.array([np.nan]), (np.zeros(1),)), params)
+
+
+def test_an_object_away_from_the_target_drives_the_slaves(rng):
+    from cds_service.bench.cds_step import random_cds
+
+    model = random_cds(5)
+    state = CDSState.initial([0.05, 0.0, 0.02], [rng.normal(size=9) * 0.3, rng.normal(size=3) * 0.3])
+    params = CouplingParams(alpha=1.0, beta=1.0, dt=0.005)
+    plain = step(model, state, params)
+    same = step(model, state, params, object_offset=np.zeros(3))
+    np.testing.assert_allclose(same.xi_s[0], plain.xi_s[0], rtol=0, atol=0)
+    offset = np.array([0.0, 0.0, 0.2])  # the object 20 cm above the target
+    away = step(model, state, params, object_offset=offset)
+    np.testing.assert_allclose(away.xi_m, plain.xi_m, rtol=0, atol=0)  # the hand still goes to the target
+    for got, expected in zip(away.xi_s_tilde, model.infer(plain.xi_m - offset), strict=True):
+        np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-13)
+    with pytest.raises(DataError, match="object_offset must be finite with shape"):
+        step(model, state, params, object_offset=[0.0, np.nan, 0.0])

@@ -170,3 +170,21 @@ def test_bad_targets_and_measurements_leave_the_controller_untouched(grasp_set, 
     assert ctrl.state is before and ctrl.grasp == "power_palm_down" and ctrl.n_perturbations == 0
     cmd = ctrl.tick()
     assert np.all(np.isfinite(cmd.hand_pos)) and np.all(np.isfinite(cmd.fingers))
+
+
+def test_fingers_wait_for_an_object_that_is_not_at_the_target_yet(grasp_set, trials):
+    tr = trials[0]
+    ctrl = CDSController(grasp_set, "power_palm_down", dt=0.01)
+    ctrl.reset(*start_of(tr))
+    target = tr.target_pos[0]
+    above = target + [0.0, 0.0, 0.25]
+    ctrl.set_target(target, object_pos=above)  # the same target: only the object is new
+    assert ctrl.n_perturbations == 0
+    cmd = run(ctrl, 600)
+    assert np.linalg.norm(cmd.hand_pos - target) < 3e-3  # the hand waits at the interception point
+    final = grasp_set["power_palm_down"].final_fingers
+    waiting = np.abs(cmd.fingers - final).max()
+    assert waiting > 0.3  # far from the grasp posture: the object is 25 cm away
+    ctrl.set_target(target, object_pos=target)  # the object arrives
+    cmd = run(ctrl, 600)
+    assert np.abs(cmd.fingers - final).max() < 0.02 and ctrl.n_perturbations == 0

@@ -56,7 +56,9 @@ def test_wrong_version_is_refused():
 def test_target_and_grasp_messages():
     t = decode_target(encode_json({"position": [0.1, 0.2, 0.3], "quat": [0, 0, 0, 1], "seq": 4}))
     np.testing.assert_allclose(t.position, [0.1, 0.2, 0.3])
-    assert t.seq == 4 and t.hold is False and t.stamp is None
+    assert t.seq == 4 and t.hold is False and t.stamp is None and t.object is None
+    t = decode_target(encode_json({"position": [0.1, 0.2, 0.3], "object": [0.1, 0.2, 0.5]}))
+    np.testing.assert_allclose(t.object, [0.1, 0.2, 0.5])
     assert decode_grasp(encode_json({"grasp": "pinch"})).grasp == "pinch"
 
 
@@ -69,6 +71,7 @@ def test_target_and_grasp_messages():
         ({"position": [0, 0, 0], "hold": "yes"}, "'hold' must be true or false"),
         ({"position": [0, 0, 0], "seq": -1}, "'seq' must be an integer >= 0"),
         ({"position": [0, 0, 0], "speed": 1}, r"unknown field\(s\) \['speed'\]"),
+        ({"position": [0, 0, 0], "object": [0, 0]}, "'object' must be a list of 3 numbers"),
     ],
 )
 def test_bad_targets_name_the_field(message, reason):

@@ -173,13 +173,31 @@ def fit_trial_alpha_beta(grasp_model, trial) -> dict:
     }
 
 
-def fit_alpha_beta_from_trials(grasp_set, trials, progress=None) -> AlphaBetaModel:
-    """Fit every perturbed trial, then the two linear relations of Fig. 9."""
+def _fit_one(job):
+    grasp_model, trial = job
+    return fit_trial_alpha_beta(grasp_model, trial)
+
+
+def fit_alpha_beta_from_trials(grasp_set, trials, progress=None, jobs: int = 1) -> AlphaBetaModel:
+    """Fit every perturbed trial (in ``jobs`` processes), then the two linear relations of Fig. 9."""
+    work = [(grasp_set[tr.grasp], tr) for tr in trials]
     rows = []
-    for i, tr in enumerate(trials):
-        rows.append(fit_trial_alpha_beta(grasp_set[tr.grasp], tr))
-        if progress and (i + 1) % 6 == 0:
-            progress(f"alpha/beta: {i + 1}/{len(trials)} trials")
+
+    def done(row):
+        rows.append(row)
+        if progress and len(rows) % 6 == 0:
+            progress(f"alpha/beta: {len(rows)}/{len(work)} trials")
+
+    if jobs <= 1 or len(work) < 2:
+        for job in work:
+            done(_fit_one(job))
+    else:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
+            for row in pool.map(_fit_one, work, chunksize=max(1, len(work) // (4 * jobs))):
+                done(row)
     speeds = [r["mean_speed"] for r in rows]
     betas = [r["beta"] for r in rows]
     alphas = [r["alpha"] for r in rows]

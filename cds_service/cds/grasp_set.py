@@ -209,8 +209,11 @@ def learn_grasp_set(
     fit_alpha_beta: bool = True,
     stability_margin: float = 1.0,
     progress=None,
+    jobs: int = 1,
 ) -> GraspSet:
     """Learn one CDS per grasp from the unperturbed trials, and alpha/beta from the perturbed ones.
+
+    ``jobs`` processes fit the perturbed trials' alpha and beta (the slow step).
 
     ``stability_margin`` floors every DS's contraction rate at that fraction of the
     data's own rate (see :func:`~cds_service.cds.learn.fit_stable_ds`). The default,
@@ -252,7 +255,7 @@ def learn_grasp_set(
         perturbed = [tr for tr in trials if tr.perturbed and tr.grasp in grasps]
         if perturbed:
             say(f"alpha/beta from {len(perturbed)} perturbed trial(s)")
-            gs.alpha_beta = fit_alpha_beta_from_trials(gs, perturbed, progress=say)
+            gs.alpha_beta = fit_alpha_beta_from_trials(gs, perturbed, progress=say, jobs=jobs)
             gs.report["alpha_beta"] = gs.alpha_beta.to_dict()
     return gs
 
@@ -324,6 +327,7 @@ class CDSController:
     _path_length: float = field(default=0.0, init=False, repr=False)
     _elapsed: float = field(default=0.0, init=False, repr=False)
     _last_hand: np.ndarray | None = field(default=None, init=False, repr=False)
+    _object_offset: np.ndarray | None = field(default=None, init=False, repr=False)
     n_perturbations: int = field(default=0, init=False)
 
     def __post_init__(self):
@@ -364,6 +368,7 @@ class CDSController:
         fingers = _vector(fingers, len(self.model.final_fingers), "fingers")
         target = (_vector(target_pos, 3, "target_pos"), _rotation(target_rotation, "target_rotation"))
         self._target = target
+        self._object_offset = None
         xi_m, xi_s = self.model.to_goal(hand_pos, hand_rotation, fingers, *self._target)
         self._state = CDSState.initial(xi_m, xi_s)
         self._path_length, self._elapsed = 0.0, 0.0
@@ -386,15 +391,25 @@ class CDSController:
         self.params = CouplingParams(alpha, beta, self.dt, self.epsilon)
         self.n_perturbations += 1
 
-    def set_target(self, target_pos, target_rotation=None) -> None:
+    def set_target(self, target_pos, target_rotation=None, object_pos=None) -> None:
         """Spatial perturbation: the target moved (applies on the next tick).
+
+        ``object_pos`` says where the object is when it is not at the target yet: the
+        hand goes to the target (where it will intercept the object) and the slaves
+        follow the hand's distance from the object (see :func:`~cds_service.cds.model.step`).
+        Re-sending the same target with a new ``object_pos`` (an object tracked as it
+        moves towards the target) is not a perturbation: only the object is updated.
 
         Raises:
             ShapeError, ParameterError: a bad target; the controller is left as it was.
         """
         target = (_vector(target_pos, 3, "target_pos"), _rotation(target_rotation, "target_rotation"))
+        offset = None if object_pos is None else _vector(object_pos, 3, "object_pos") - target[0]
         self.state  # noqa: B018 - raises before reset()
-        self._perturbed(self.grasp, target)
+        same = np.array_equal(target[0], self._target[0]) and np.array_equal(target[1], self._target[1])
+        self._object_offset = offset
+        if not same:
+            self._perturbed(self.grasp, target)
 
     def set_grasp(self, name: str) -> None:
         """Grasp-type perturbation: switch to another grasp of the set, keeping the physical state."""
@@ -408,7 +423,14 @@ class CDSController:
         measured = (
             None if measured_hand_pos is None else _vector(measured_hand_pos, 3, "measured_hand_pos") - self._target[0]
         )
-        self._state = step(self.model.cds, state, self.params, coupled=self.coupled, xi_m_measured=measured)
+        self._state = step(
+            self.model.cds,
+            state,
+            self.params,
+            coupled=self.coupled,
+            xi_m_measured=measured,
+            object_offset=self._object_offset,
+        )
         hand_pos, hand_R, fingers = self.physical()
         self._path_length += float(np.linalg.norm(hand_pos - self._last_hand))
         self._elapsed += self.dt

@@ -241,6 +241,7 @@ def step(
     *,
     coupled: bool = True,
     xi_m_measured: np.ndarray | None = None,
+    object_offset: np.ndarray | None = None,
 ) -> CDSState:
     """One tick of Algorithm 1 (coupled) or of the uncoupled baseline.
 
@@ -253,12 +254,18 @@ def step(
         xi_m_measured: When given, the master state is measured (closed loop on the
             real hand) instead of taken from ``state``; the step still commands
             xi_m + xi_m_dot dt.
+        object_offset: Where the object is relative to the target, in the master's
+            frame, when they differ: the hand goes to the target (say, the point
+            where it intercepts a falling object) while the slaves are inferred from
+            Psi(xi_m - object_offset), the hand's offset from the object itself (the
+            paper's ball catch, Sec. V). None (the default) is Algorithm 1 as it
+            stands: the object is at the target.
 
     Returns:
         The next state.
 
     Raises:
-        ShapeError, DataError: a state or measurement that does not fit the model.
+        ShapeError, DataError: a state, measurement or offset that does not fit the model.
     """
     if state._trusted is not model:
         check_state(model, state)
@@ -278,17 +285,23 @@ def step(
     xi_m_next = xi_m + dt * xi_m_dot
     spans = model._spans
     x = np.concatenate(state.xi_s) if len(spans) > 1 else state.xi_s[0]
-    tilde = None
+    tilde = seen = None
     if coupled:
+        seen = xi_m_next
+        if object_offset is not None:
+            offset = np.asarray(object_offset, dtype=float).reshape(-1)
+            if offset.shape != xi_m.shape or not all_finite(offset):
+                raise DataError(f"object_offset must be finite with shape {xi_m.shape}, got {offset}")
+            seen = xi_m_next - offset
         # Infer slave (all slaves at once), then increment slave with alpha and beta.
         scalar = model.coupling.scalar
         tilde = (
-            model._stacked_inference.predict_scalar(scalar(xi_m_next))
+            model._stacked_inference.predict_scalar(scalar(seen))
             if scalar is not None
-            else model._stacked_inference.predict_one(model.coupling(xi_m_next))
+            else model._stacked_inference.predict_one(model.coupling(seen))
         )
         if alpha * beta * dt * model._lipschitz > 0.5:  # large gains: each slave's stable implicit step
-            return _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde)
+            return _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde, seen)
         z = x - tilde
         z *= beta
         v = model._stacked_dynamics.predict_one(z)
@@ -299,7 +312,7 @@ def step(
     eps2 = params.epsilon**2
     speeds = model._slave_sums.dot(v * v).tolist()  # ||xi_s_dot||^2 per slave
     if not math.isfinite(sum(speeds)):  # a velocity that overflowed: the guarded per-mixture path
-        return _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde)
+        return _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde, seen)
     converged = mm < eps2 and max(speeds) < eps2
     out = CDSState(
         xi_m_next,
@@ -315,11 +328,12 @@ def step(
     return out
 
 
-def _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde) -> CDSState:
+def _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde, seen) -> CDSState:
     """The slaves of one step one by one, each with the guarded GMR and its stable increment.
 
     Used when the gains call for the linearly implicit increment and when the stacked
-    query overflowed; ``tilde`` is the stacked inference (None when uncoupled).
+    query overflowed; ``tilde`` is the stacked inference at Psi(``seen``) (both None when
+    uncoupled).
     """
     eps = params.epsilon
     converged = math.sqrt(xi_m_dot @ xi_m_dot) < eps
@@ -328,7 +342,7 @@ def _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde) -> CDSStat
         if tilde is not None:
             t = tilde[sp]
             if not all_finite(t):
-                t = s.inference.predict(model.coupling(xi_m_next)[None, :])[0]
+                t = s.inference.predict(model.coupling(seen)[None, :])[0]
             x_next, v = s.increment(x, t, params.alpha, params.beta, params.dt)
             tildes.append(t)
         else:

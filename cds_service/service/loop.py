@@ -71,7 +71,7 @@ class TickOutput:
 
 @dataclass
 class _Pending:
-    target: tuple | None = None  # (position world, R world, hold)
+    target: tuple | None = None  # (position world, R world, hold, object position world or None)
     grasp: str | None = None
 
 
@@ -216,7 +216,7 @@ class ControlLoop:
         except ProtocolError as exc:
             return self._reject(key, str(exc), now)
         R = np.eye(3) if msg.quat is None else quat_to_matrix(msg.quat)
-        self._pending.target = (p, R, msg.hold)
+        self._pending.target = (p, R, msg.hold, msg.object)
         self.last_accepted = {"key": key, "seq": msg.seq, "time": self.state_time}
         return None
 
@@ -292,7 +292,7 @@ class ControlLoop:
                 ctrl.grasp = pending.grasp
         if pending.target is None:
             return
-        p_world, R_world, hold = pending.target
+        p_world, R_world, hold, obj_world = pending.target
         self._target_world = p_world
         if hold:
             self.phase = "carrying"
@@ -307,12 +307,12 @@ class ControlLoop:
             return
         # The object's orientation relative to its canonical pose (identity in the world), in the task frame.
         target = (self.R_task.T @ p_world, self.R_task.T @ R_world @ self.R_task)
-        if self.phase == "reaching":
-            ctrl.set_target(*target)
-        else:
+        obj = None if obj_world is None else self.R_task.T @ obj_world
+        if self.phase != "reaching":
             hand_p, hand_R = self._hand_task(self._frame_kind(ctrl.grasp))
             ctrl.reset(hand_p, hand_R, self._fingers_motors(q_start), *target)
             self.phase = "reaching"
+        ctrl.set_target(*target, object_pos=obj)  # after a reset: the same target, only the object
 
     def _safe(self, q: np.ndarray) -> np.ndarray:
         """Finite, inside the position limits, within v_max dt of the previous command."""

@@ -309,6 +309,9 @@ class TargetMsg:
         hold: True moves the hand with the grasp held (for example to lift), False starts or perturbs a reach.
         seq: Optional sender sequence number (must increase).
         stamp: Optional send time [s] (simulation time in lockstep, else Unix time).
+        object: Optional position [m] of the object when it is not at the target yet
+            (a falling object the hand intercepts at ``position``): the fingers then
+            follow the hand's distance from the object. None: the object is at the target.
     """
 
     position: np.ndarray
@@ -316,13 +319,15 @@ class TargetMsg:
     hold: bool
     seq: int | None
     stamp: float | None
+    object: np.ndarray | None = None
 
 
 def decode_target(payload, key: str = "") -> TargetMsg:
-    """Parse ``{"v": 1, "position": [x, y, z], "quat": [x, y, z, w]?, "hold": false?, "seq": n?, "stamp": t?}``."""
+    """Parse ``{"v": 1, "position": [x, y, z], "quat": [x, y, z, w]?, "hold": false?, "object": [x, y, z]?, "seq": n?, "stamp": t?}``."""
     data = decode_json(payload, key)
-    _unknown_fields(data, {"position", "quat", "hold", "seq", "stamp"}, key)
+    _unknown_fields(data, {"position", "quat", "hold", "object", "seq", "stamp"}, key)
     position = _number_list(data, "position", 3, key)
+    obj = _number_list(data, "object", 3, key) if data.get("object") is not None else None
     quat = None
     if data.get("quat") is not None:
         quat = _number_list(data, "quat", 4, key)
@@ -333,7 +338,7 @@ def decode_target(payload, key: str = "") -> TargetMsg:
     hold = data.get("hold", False)
     if not isinstance(hold, bool):
         raise ProtocolError(f"field 'hold' must be true or false, got {hold!r}"[:200], key)
-    return TargetMsg(position, quat, hold, _optional_int(data, "seq", key), _optional_float(data, "stamp", key))
+    return TargetMsg(position, quat, hold, _optional_int(data, "seq", key), _optional_float(data, "stamp", key), obj)
 
 
 @dataclass(frozen=True)

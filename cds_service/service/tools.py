@@ -79,11 +79,15 @@ def _publish_once(config: Config, key_of, message: dict, timeout_s: float) -> in
         session.close()
 
 
-def send_target(config: Config, position, quat=None, hold: bool = False, timeout_s: float = 5.0) -> int:
+def send_target(
+    config: Config, position, quat=None, hold: bool = False, timeout_s: float = 5.0, object_position=None
+) -> int:
     """Publish one target and report whether the service accepted it."""
     msg = {"position": [float(x) for x in position], "hold": hold}
     if quat is not None:
         msg["quat"] = [float(x) for x in quat]
+    if object_position is not None:
+        msg["object"] = [float(x) for x in object_position]
     return _publish_once(config, lambda k: k.target, msg, timeout_s)
 
 

@@ -1,17 +1,18 @@
 """The end-to-end demo: the service and the PyBullet client in lockstep over Zenoh, both modes.
 
-Two worker processes run at once, one per mode (coupled, uncoupled), each with
-its own service (a :class:`~cds_service.service.node.ServiceNode` on a thread, an
-embedded Zenoh peer on a loopback port) and its own simulation client connected
-to it: every joint state and command crosses a real Zenoh session. Each worker
-runs ``trials`` randomised trials of every scenario (seeds are shared, so both
-modes see the same placements, onsets and jump sizes).
+Two worker processes share the work: blocks of a few trials of one scenario in
+one mode, pulled from a queue. A worker runs each block on its own service (a
+:class:`~cds_service.service.node.ServiceNode` on a thread, an embedded Zenoh peer
+on a loopback port, in the block's mode) and its own simulation client
+connected to it: every joint state and command crosses a real Zenoh session.
+Seeds are shared, so both modes see the same placements, onsets and jump sizes.
 """
 
 from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import queue
 import threading
 import time
 from pathlib import Path
@@ -22,50 +23,73 @@ from ..service.transport import free_loopback_port
 
 __all__ = ["run_demo", "summarise", "format_table"]
 
+_WORKERS = 2  # this machine's cores: each worker's physics keeps one busy
+_BLOCK = 5  # trials per block of work
 
-def _worker(model: str, coupled: bool, scenarios, trials: int, out_dir: str, results) -> None:
-    from ..cds.grasp_set import GraspSet
-    from ..config import load_config
-    from ..service.loop import ControlLoop
-    from ..service.node import ServiceNode
-    from .client import SimClient
-    from .scenarios import ScenarioRunner
 
-    mode = "coupled" if coupled else "uncoupled"
-    config = load_config(
-        overrides={
-            "service.clock": "lockstep",
-            "service.rate_hz": 100.0,
-            "service.coupled": coupled,
-            "zenoh.listen": [f"tcp/127.0.0.1:{free_loopback_port()}"],
-        },
-        environ={},
-    )
-    loop = ControlLoop(GraspSet.load(model), config)
-    node = ServiceNode(loop, config)
-    thread = threading.Thread(target=node.run, daemon=True)
-    thread.start()
-    client = SimClient(config)
-    client.wait_for_service()
-    runner = ScenarioRunner(client, coupled)
+class _Rig:
+    """A service (ServiceNode on a thread, its own loopback port) and a sim client connected to it."""
+
+    def __init__(self, model: str, coupled: bool):
+        from ..cds.grasp_set import GraspSet
+        from ..config import load_config
+        from ..service.loop import ControlLoop
+        from ..service.node import ServiceNode
+        from .client import SimClient
+        from .scenarios import ScenarioRunner
+
+        self.coupled = coupled
+        config = load_config(
+            overrides={
+                "service.clock": "lockstep",
+                "service.rate_hz": 100.0,
+                "service.coupled": coupled,
+                "zenoh.listen": [f"tcp/127.0.0.1:{free_loopback_port()}"],
+            },
+            environ={},
+        )
+        self.node = ServiceNode(ControlLoop(GraspSet.load(model), config), config)
+        self.thread = threading.Thread(target=self.node.run, daemon=True)
+        self.thread.start()
+        self.client = SimClient(config)
+        self.client.wait_for_service()
+        self.runner = ScenarioRunner(self.client, coupled)
+
+    def close(self) -> None:
+        self.node.stop()
+        self.thread.join(5)
+        self.node.close()
+        self.client.close()
+
+
+def _worker(model: str, tasks, out_dir: str, results) -> None:
+    """Run blocks of trials from ``tasks`` until it is empty (a new rig whenever the mode changes)."""
+    rig = None
     try:
-        for scenario in scenarios:
-            for k in range(trials):
+        while True:
+            try:
+                coupled, scenario, seeds = tasks.get(timeout=1.0)
+            except queue.Empty:
+                break
+            if rig is None or rig.coupled != coupled:
+                if rig is not None:
+                    rig.close()
+                rig = _Rig(model, coupled)
+            mode = "coupled" if coupled else "uncoupled"
+            for k in seeds:
                 t0 = time.perf_counter()
                 snap = Path(out_dir) / f"snapshot_{scenario}_{mode}.png" if k == 0 else None
-                res = runner.run(scenario, seed=1000 + k, record=k == 0, snapshot=snap)
+                res = rig.runner.run(scenario, seed=1000 + k, record=k == 0, snapshot=snap)
                 summary = res.summary()
                 summary["wall_s"] = time.perf_counter() - t0
                 log = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in res.log.items()}
                 results.put(("trial", mode, summary, log))
     except Exception as exc:  # reported to the parent, which fails the demo with the reason
-        results.put(("error", mode, f"{type(exc).__name__}: {exc}", None))
+        results.put(("error", "worker", f"{type(exc).__name__}: {exc}", None))
     finally:
-        node.stop()
-        thread.join(5)
-        node.close()
-        client.close()
-        results.put(("done", mode, None, None))
+        if rig is not None:
+            rig.close()
+        results.put(("done", None, None, None))
 
 
 def summarise(trials: list[dict]) -> dict:
@@ -160,11 +184,15 @@ def run_demo(model: str | Path, out_dir: str | Path, trials: int = 20, scenarios
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ctx = mp.get_context("spawn")
-    results = ctx.Queue()
-    workers = [
-        ctx.Process(target=_worker, args=(str(model), coupled, scenarios, trials, str(out), results))
-        for coupled in (True, False)
-    ]
+    results, tasks = ctx.Queue(), ctx.Queue()
+    # Blocks of a few trials, coupled ones first: both workers pull the next block when
+    # they finish one, so neither waits for the other (coupled trials run longer: they
+    # lift and hold), and each builds a new service and sim only when the mode changes.
+    for coupled in (True, False):
+        for scenario in scenarios:
+            for first in range(0, trials, _BLOCK):
+                tasks.put((coupled, scenario, list(range(first, min(trials, first + _BLOCK)))))
+    workers = [ctx.Process(target=_worker, args=(str(model), tasks, str(out), results)) for _ in range(_WORKERS)]
     for w in workers:
         w.start()
     done, errors, all_trials, logs = 0, [], [], {}

@@ -7,24 +7,30 @@ the CDS converges; then lift the object 10 cm with the grasp held and hold it.
 
 Scenarios (Shukla & Billard 2011, Sec. V):
 
-- ``target_jump`` (Figs. 10-11): just before the hand arrives (hand within 5-8
+- ``target_jump`` (Figs. 10-11): just before the hand arrives (hand within 8-12
   cm), the object moves 4-7 cm sideways; the new target is sent.
 - ``falling_object`` (Fig. 12): just before the hand arrives, the object (a ball)
   reappears 4-7 cm aside and 25 cm up and falls; the grasp switches to
-  ``power_palm_up`` and the target to the catch point. A real fall (0.23 s for
+  ``power_palm_up``. As in the paper, the arm goes to where it will intercept
+  the ball (the target: under the ball, at the catch height) while the fingers
+  follow the hand's distance from the ball: a tracker sends the ball's position
+  every tick in the target message's ``object`` field. A real fall (0.23 s for
   25 cm) is faster than this arm can turn its palm, so gravity on the ball is
   scaled down by ``FALL_SLOWDOWN`` (a documented factor; the ball then takes
   about 1.1 s).
 - ``pinch_to_power`` (Fig. 13): the reach starts as a pinch on the cylinder; when
-  the hand is within 5-8 cm the grasp switches to ``power_palm_down``.
-- ``held_hand``: a temporal perturbation. When the hand is within 5-8 cm, the
+  the hand is within 8-12 cm the grasp switches to ``power_palm_down``.
+- ``held_hand``: a temporal perturbation. When the hand is within 8-12 cm, the
   hand is held in place for 0.6-1.0 s (a fixed constraint), then released; the
   fingers have to wait for it.
 
 Success: the object ends up raised >= 5 cm above where it rested and stays so
 for 1 s, touching neither table nor stand. Premature closure: the thumb-index
 aperture drops below the object's size while the hand is still more than 2 cm
-from it. Time to grasp: from the start of the reach to the CDS's convergence.
+from it. Time to grasp: from the start of the reach to the CDS's convergence. A
+trial ends early, as a failure, when the object falls off its stand (or, for the
+ball, past the hand onto the table) without touching the hand: where the hand is
+going there is then nothing to grasp.
 """
 
 from __future__ import annotations
@@ -51,9 +57,10 @@ SCENARIOS = ("target_jump", "falling_object", "pinch_to_power", "held_hand")
 FALL_SLOWDOWN = 25.0
 _PALM_DOWN = np.diag([-1.0, -1.0, 1.0])  # palm frame in the world: fingers forward (-x), palm facing down
 _REACH_TIMEOUT_S = 5.0
-_LIFT_S = 1.5
+_LIFT_S = 0.9  # then the hold: the hand goes on rising towards the 10 cm goal
 _HOLD_S = 1.0
 _ARRIVED_M = 0.02
+_FELL_M = 0.02  # an object this far below where it rested has fallen off its stand
 
 
 @dataclass
@@ -168,6 +175,7 @@ class ScenarioRunner:
         t0 = c.t
         onset = None
         constraint = None
+        tracking = False
         target = rest.copy()
         steps = int(_REACH_TIMEOUT_S / c.dt)
         for _ in range(steps):
@@ -203,9 +211,10 @@ class ScenarioRunner:
                     drop = rest + np.array([rng.uniform(-0.02, 0.02), jump, 0.25])
                     w.place(name, drop)
                     w.lift_assist[name] = FALL_SLOWDOWN
-                    target = np.array([drop[0], drop[1], rest[2] + 0.03])
+                    target = np.array([drop[0], drop[1], rest[2] + 0.03])  # where the hand intercepts it
                     c.send_grasp("power_palm_up")
-                    c.send_target(target.tolist())
+                    c.send_target(target.tolist(), object=drop.tolist())
+                    tracking = True
                 elif scenario == "pinch_to_power":
                     c.send_grasp("power_palm_down")
                 elif scenario == "held_hand":
@@ -225,29 +234,38 @@ class ScenarioRunner:
                         physicsClientId=w.client,
                     )
                     pb.changeConstraint(constraint, maxForce=500.0, physicsClientId=w.client)
+            if tracking and t > onset:
+                # The tracker's estimate of the falling ball: the hand still goes to the
+                # interception point; the fingers follow its distance from the ball.
+                c.send_target(target.tolist(), object=obj_now.tolist())
             if snapshot is not None and onset is not None and abs(t - onset - 0.35) < c.dt / 2:
                 w.snapshot(snapshot, target=tuple(obj_now))
             if constraint is not None and onset is not None and t - onset >= hold_s:
                 pb.removeConstraint(constraint, physicsClientId=w.client)
                 constraint = None
-            goal = w.object_position(name) if scenario != "falling_object" or onset is None else target
-            if (onset is not None or scenario == "falling_object") and float(
-                np.linalg.norm(hand - goal)
-            ) > _ARRIVED_M + spec.size / 2:
+            if (onset is not None or scenario == "falling_object") and dist > _ARRIVED_M + spec.size / 2:
                 if aperture < spec.size and (onset is None or t - onset > 0.05):
                     res.premature_closure = True
+            if obj_now[2] < rest[2] - _FELL_M and not w.in_contact(w.objects[name], w.robot):
+                # Off its stand and out of the hand: where the hand is going, there is nothing left to grasp.
+                res.note = "the object fell off its stand"
+                break
             if status.get("phase") == "converged" and (onset is not None) and constraint is None:
                 res.converged = True
                 res.time_to_grasp_s = t
                 break
         if constraint is not None:
             pb.removeConstraint(constraint, physicsClientId=w.client)
-        if onset is None:
+        if onset is None and not res.note:
             res.note = "the hand never came close enough for the perturbation"
         # Lift with the grasp held, then hold (unless the object is already out of the hand's reach).
         w.lift_assist.pop(name, None)
         obj_now = w.object_position(name)
-        if float(np.linalg.norm(obj_now - w.link_position(self._frame(self._status.get("grasp", grasp))))) > 0.05:
+        fell = res.note == "the object fell off its stand"
+        if (
+            fell
+            or float(np.linalg.norm(obj_now - w.link_position(self._frame(self._status.get("grasp", grasp))))) > 0.05
+        ):
             res.note = res.note or "the object was not in the hand when the lift began"
             if record:
                 res.log = {k: np.array(v) if k != "phase" else v for k, v in log.items()}

@@ -1,7 +1,10 @@
 """The PyBullet world: the robot of ``robots/``, a table and graspable objects (no transport here).
 
 Joint commands are applied with position control (per-joint force limits and
-gains from ``[sim]``). The 20 finger joints of each hand are driven through the
+gains from ``[sim]``). A control tick takes ``substeps`` physics steps when an
+object is within ``contact_margin_m`` of the robot (grasp contacts need them)
+and ``free_substeps`` otherwise (free motion: nothing to touch). The 20 finger
+joints of each hand are driven through the
 iCub coupling: a command is projected onto the motor space and back, so the
 simulated hand can only take postures its 9 motors can make. Bad commands
 (wrong length, NaN/inf, outside the position limits) are refused with a reason
@@ -61,7 +64,7 @@ class SimWorld:
 
     Args:
         settings: The ``[sim]`` section (GUI, substeps, forces, gains).
-        dt: Control period [s]; physics runs at dt / substeps.
+        dt: Control period [s]; physics runs at dt / substeps (dt / free_substeps away from objects).
         urdf: Robot URDF (default: ``robots/icub_cds.urdf``).
     """
 
@@ -72,6 +75,7 @@ class SimWorld:
         c = self.client
         pb.setGravity(0, 0, -9.81, physicsClientId=c)
         pb.setTimeStep(dt / self.settings.substeps, physicsClientId=c)
+        self._substeps_now = self.settings.substeps
         pb.setPhysicsEngineParameter(numSolverIterations=self.settings.solver_iterations, physicsClientId=c)
         self.description: RobotDescription = load_description(urdf)
         self.robot = pb.loadURDF(str(resolved_urdf_file(urdf)), useFixedBase=True, physicsClientId=c)
@@ -244,7 +248,7 @@ class SimWorld:
         self.command = q
 
     def step(self) -> None:
-        """One control period: position control towards the command, ``substeps`` physics steps."""
+        """One control period: position control towards the command, ``substeps`` (or ``free_substeps``) physics steps."""
         s, c = self.settings, self.client
         pb.setJointMotorControlArray(
             self.robot,
@@ -258,7 +262,11 @@ class SimWorld:
             physicsClientId=c,
         )
         self.command_velocity = np.zeros_like(self.command)  # consumed: hold still unless commanded again
-        for _ in range(s.substeps):
+        n = s.substeps if s.free_substeps >= s.substeps or self._near_contact() else s.free_substeps
+        if n != self._substeps_now:
+            pb.setTimeStep(self.dt / n, physicsClientId=c)
+            self._substeps_now = n
+        for _ in range(n):
             for name, factor in self.lift_assist.items():  # slowed fall: part of gravity cancelled
                 body = self.objects[name]
                 mass = pb.getDynamicsInfo(body, -1, physicsClientId=c)[0]
@@ -267,6 +275,13 @@ class SimWorld:
                     body, -1, (0, 0, mass * 9.81 * (1.0 - 1.0 / factor)), pos, pb.WORLD_FRAME, physicsClientId=c
                 )
             pb.stepSimulation(physicsClientId=c)
+
+    def _near_contact(self) -> bool:
+        """True when an object is within ``contact_margin_m`` of the robot (or touching it)."""
+        margin = self.settings.contact_margin_m
+        return any(
+            pb.getClosestPoints(self.robot, body, margin, physicsClientId=self.client) for body in self.objects.values()
+        )
 
     def snapshot(
         self, path: str | Path, size=(480, 360), target=(-0.36, 0.12, -0.05), distance=0.38, yaw=125.0, pitch=-30.0
