@@ -363,7 +363,7 @@ def build_parser() -> argparse.ArgumentParser:
     ik.add_argument("--ticks", type=int, default=600, help="ticks per target (default: 600, 3 s at 200 Hz)")
     ik.set_defaults(func=_cmd_bench_ik)
     bloop = bsub.add_parser("loop", help="service tick time at 200 Hz and 1 kHz, reaction latency over Zenoh")
-    bloop.add_argument("--seconds", type=float, default=3.0, help="duration of each rate (default: 3 s)")
+    bloop.add_argument("--seconds", type=float, default=6.0, help="duration of each rate (default: 6 s)")
     bloop.set_defaults(func=_cmd_bench_loop)
 
     serve = sub.add_parser("serve", help="run the CDS control service on Zenoh")

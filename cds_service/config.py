@@ -97,7 +97,7 @@ class SimSection:
         3, "physics steps per tick while no object is within contact_margin_m of the robot", range=(1, 100)
     )
     contact_margin_m: float = _opt(
-        0.03, "robot-object distance below which a tick takes the full substeps [m]", range=(0.0, 1.0)
+        0.10, "robot-object distance below which a tick takes the full substeps [m]", range=(0.0, 1.0)
     )
     solver_iterations: int = _opt(50, "PyBullet constraint-solver iterations per physics step", range=(1, 1000))
     arm_force_nm: float = _opt(40.0, "max motor torque of arm, torso and neck joints [N m]", range=(0.1, 1000.0))

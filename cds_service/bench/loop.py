@@ -127,7 +127,7 @@ def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, secon
                     except queue.Empty:
                         pass
                     break
-            next_target = time.monotonic() + rng.uniform(0.15, 0.3)
+            next_target = time.monotonic() + rng.uniform(0.03, 0.06)  # about 20 targets a second
         time.sleep(max(0.0, min(next_send, next_target) - time.monotonic()))
     robot.close()
     results.put(latencies)
@@ -191,7 +191,7 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float) -> dict:
     }
 
 
-def run(seconds: float = 3.0, model: str | None = None, print_fn=print) -> dict:
+def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
     """Measure both rates and the Zenoh round trip; print and return the figures."""
     gs = _grasp_set(model)
     rtt = zenoh_round_trip()

@@ -27,10 +27,10 @@ Scenarios (Shukla & Billard 2011, Sec. V):
 Success: the object ends up raised >= 5 cm above where it rested and stays so
 for 1 s, touching neither table nor stand. Premature closure: the thumb-index
 aperture drops below the object's size while the hand is still more than 2 cm
-from it. Time to grasp: from the start of the reach to the CDS's convergence. A
-trial ends early, as a failure, when the object falls off its stand (or, for the
-ball, past the hand onto the table) without touching the hand: where the hand is
-going there is then nothing to grasp.
+from it, before it first reaches it. Time to grasp: from the start of the reach
+to the CDS's convergence. A trial ends early, as a failure, when the object
+falls off its stand (or, for the ball, past the hand onto the table) without
+touching the hand: where the hand is going there is then nothing to grasp.
 """
 
 from __future__ import annotations
@@ -176,6 +176,7 @@ class ScenarioRunner:
         onset = None
         constraint = None
         tracking = False
+        arrived = False  # the hand has reached the object since the onset: closing later is not premature
         target = rest.copy()
         steps = int(_REACH_TIMEOUT_S / c.dt)
         for _ in range(steps):
@@ -243,7 +244,9 @@ class ScenarioRunner:
             if constraint is not None and onset is not None and t - onset >= hold_s:
                 pb.removeConstraint(constraint, physicsClientId=w.client)
                 constraint = None
-            if (onset is not None or scenario == "falling_object") and dist > _ARRIVED_M + spec.size / 2:
+            if dist <= _ARRIVED_M + spec.size / 2:
+                arrived = arrived or onset is not None
+            elif (onset is not None or scenario == "falling_object") and not arrived:
                 if aperture < spec.size and (onset is None or t - onset > 0.05):
                     res.premature_closure = True
             if obj_now[2] < rest[2] - _FELL_M and not w.in_contact(w.objects[name], w.robot):
