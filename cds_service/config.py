@@ -103,6 +103,9 @@ class SimSection:
     arm_force_nm: float = _opt(40.0, "max motor torque of arm, torso and neck joints [N m]", range=(0.1, 1000.0))
     finger_force_nm: float = _opt(3.0, "max motor torque of finger joints [N m]", range=(0.01, 100.0))
     position_gain: float = _opt(1.0, "PyBullet position gain", range=(0.001, 10.0))
+    finger_armature_kgm2: float = _opt(
+        1e-5, "minimum rotational inertia of each finger link (stands in for motor armature) [kg m^2]", range=(0.0, 1.0)
+    )
     velocity_gain: float = _opt(1.0, "PyBullet velocity gain", range=(0.0, 10.0))
     command_timeout_s: float = _opt(
         2.0, "lockstep: give up waiting for a command after this [s] (wall clock)", range=(0.01, 600.0)

@@ -64,6 +64,33 @@ def test_position_control_tracks_a_command(world):
     assert abs(measured[i] - q[i]) < 0.01
 
 
+def test_finger_links_get_the_armature_floor_and_do_not_chatter(world):
+    import pybullet as pb
+
+    floor = world.settings.finger_armature_kgm2
+    for name, j in world.links.items():
+        if "_index_" in name or "_thumb_" in name:
+            inertia = pb.getDynamicsInfo(world.robot, j, physicsClientId=world.client)[2]
+            assert min(inertia) >= floor * (1 - 1e-9), (name, inertia)
+    # Swing the torso and the right arm; the fingers are commanded to stay where they are.
+    # Without the floor the light phalanges chatter at the 100 rad/s velocity cap (measured);
+    # with it they stay below 20 rad/s.
+    d = world.description
+    world.reset_robot(world.command)
+    q0 = world.command.copy()
+    moving = d.index(["torso_yaw", "torso_pitch", "r_shoulder_pitch", "r_elbow"])
+    fingers = np.concatenate([world._finger_idx["l"], world._finger_idx["r"]])
+    worst = 0.0
+    for k in range(100):
+        q = q0.copy()
+        q[moving] += 0.15 * np.sin(0.2 * k)
+        world.apply_command(d.clip(q))
+        world.step()
+        worst = max(worst, float(np.abs(world.joint_state()[1][fingers]).max()))
+    world.reset_robot(q0)
+    assert worst < 50.0, f"finger joints chattered at {worst:.1f} rad/s"
+
+
 class SimRig:
     def __init__(self, grasp_set, coupled=True):
         self.config = load_config(

@@ -92,7 +92,18 @@ class SimWorld:
         self.forces = np.where(finger, self.settings.finger_force_nm, self.settings.arm_force_nm)
         for j in range(-1, pb.getNumJoints(self.robot, physicsClientId=c)):
             pb.changeVisualShape(self.robot, j, rgbaColor=(0.78, 0.78, 0.8, 1.0), physicsClientId=c)
+        armature = self.settings.finger_armature_kgm2
         for name, j in self.links.items():
+            if armature > 0 and any(f in name for f in ("thumb", "index", "middle", "ring", "little")):
+                # PyBullet has no joint armature. A phalanx of a few grams has ~1e-7 kg m^2 of
+                # inertia, and at full motor torque it chatters (measured up to 100 rad/s on idle
+                # fingers) and throws held objects out; the geared, tendon-driven iCub finger
+                # has far more inertia at the joint than its link. A floor on the link inertia
+                # stands in for it.
+                inertia = pb.getDynamicsInfo(self.robot, j, physicsClientId=c)[2]
+                pb.changeDynamics(
+                    self.robot, j, localInertiaDiagonal=[max(v, armature) for v in inertia], physicsClientId=c
+                )
             if any(f in name for f in ("thumb", "index", "middle", "ring", "little")) or name.endswith("_hand"):
                 pb.changeDynamics(self.robot, j, lateralFriction=2.0, spinningFriction=0.005, physicsClientId=c)
                 pb.changeVisualShape(self.robot, j, rgbaColor=(0.93, 0.8, 0.65, 1.0), physicsClientId=c)
