@@ -3,7 +3,6 @@
 import json
 import re
 import subprocess
-import threading
 import time
 from pathlib import Path
 
@@ -111,8 +110,7 @@ def test_only_the_operator_may_move_the_target_through_the_router(tmp_path, smal
     config.zenoh = _client_config(port, "service")
     loop = ControlLoop(small_grasp_set, config)
     node = ServiceNode(loop, config)
-    thread = threading.Thread(target=node.run, daemon=True)
-    thread.start()
+    thread = node.start()
     keys = Keys("icub")
     target = encode_json({"position": [-0.3, 0.1, 0.0], "seq": 1})
     try:
@@ -145,7 +143,5 @@ def test_only_the_operator_may_move_the_target_through_the_router(tmp_path, smal
         sim.close()
         operator.close()
     finally:
-        node.stop()
-        thread.join(5)
-        node.close()
+        node.shutdown()
         router.close()

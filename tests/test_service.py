@@ -1,7 +1,6 @@
 """The service and a scripted kinematic robot in one process over loopback Zenoh."""
 
 import json
-import threading
 import time
 
 import numpy as np
@@ -38,8 +37,7 @@ class Rig:
         )
         self.loop = ControlLoop(grasp_set, self.config)
         self.node = ServiceNode(self.loop, self.config)
-        self.thread = threading.Thread(target=self.node.run, daemon=True)
-        self.thread.start()
+        self.thread = self.node.start()
         self.robot = KinematicRobot(
             peer_of(self.config.zenoh), self.config.service.robot_id, self.loop.ik.nominal, self.loop.dt
         )
@@ -71,12 +69,9 @@ class Rig:
         return out
 
     def close(self):
-        self.node.stop()
-        self.thread.join(5)
-        alive = self.thread.is_alive()
-        self.node.close()
+        ended = self.node.shutdown()
         self.robot.close()
-        return alive
+        return not ended
 
 
 @pytest.fixture

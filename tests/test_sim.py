@@ -1,21 +1,15 @@
 """The PyBullet client: its command checks, and short lockstep runs of every scenario over Zenoh."""
 
-import threading
-
 import numpy as np
 import pytest
 
 pytest.importorskip("pybullet")
 pytest.importorskip("zenoh")
 
-from conftest import free_port  # noqa: E402
 
-from cds_service.config import load_config  # noqa: E402
 from cds_service.errors import ProtocolError  # noqa: E402
-from cds_service.service.loop import ControlLoop  # noqa: E402
-from cds_service.service.node import ServiceNode  # noqa: E402
 from cds_service.service.protocol import decode_json, encode_joint_command  # noqa: E402
-from cds_service.sim.client import SimClient  # noqa: E402
+from cds_service.sim.rig import SimRig  # noqa: E402
 from cds_service.sim.scenarios import SCENARIOS, ScenarioRunner  # noqa: E402
 from cds_service.sim.world import SimWorld  # noqa: E402
 
@@ -89,31 +83,6 @@ def test_finger_links_get_the_armature_floor_and_do_not_chatter(world):
         worst = max(worst, float(np.abs(world.joint_state()[1][fingers]).max()))
     world.reset_robot(q0)
     assert worst < 50.0, f"finger joints chattered at {worst:.1f} rad/s"
-
-
-class SimRig:
-    def __init__(self, grasp_set, coupled=True):
-        self.config = load_config(
-            overrides={
-                "service.clock": "lockstep",
-                "service.rate_hz": 100.0,
-                "service.coupled": coupled,
-                "zenoh.listen": [f"tcp/127.0.0.1:{free_port()}"],
-            },
-            environ={},
-        )
-        self.loop = ControlLoop(grasp_set, self.config)
-        self.node = ServiceNode(self.loop, self.config)
-        self.thread = threading.Thread(target=self.node.run, daemon=True)
-        self.thread.start()
-        self.client = SimClient(self.config)
-        self.client.wait_for_service()
-
-    def close(self):
-        self.node.stop()
-        self.thread.join(5)
-        self.node.close()
-        self.client.close()
 
 
 @pytest.fixture(scope="module")

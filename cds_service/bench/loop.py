@@ -164,13 +164,10 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float) -> dict:
         ),
     )
     proc.start()
-    thread = threading.Thread(target=node.run, kwargs={"duration_s": seconds + 4.0}, daemon=True)
-    thread.start()
+    node.start(duration_s=seconds + 4.0)
     latencies = results.get(timeout=seconds + 60.0)
     proc.join(10)
-    node.stop()
-    thread.join(5)
-    node.close()
+    node.shutdown()
     timing = np.array(node.timing)
     busy = timing[timing[:, 1] > 0]
     starts, compute = busy[:, 0], busy[:, 1]

@@ -127,8 +127,6 @@ class CDSModel:
             StackedGMR([s.dynamics._gmr for s in self.slaves], [range(sp.start, sp.stop) for sp in spans], bounds[-1]),
         )
         object.__setattr__(self, "_lipschitz", max(s.lipschitz for s in self.slaves))
-        d_m = self.master.n_dims
-        object.__setattr__(self, "_stacked_master", StackedGMR([self.master._gmr], [range(d_m)], d_m))
 
     @property
     def slave_names(self) -> tuple[str, ...]:
@@ -277,11 +275,8 @@ def step(
     dt = params.dt
     alpha, beta = params.alpha, params.beta
     # Increment master.
-    xi_m_dot = model._stacked_master.predict_one(xi_m)
+    xi_m_dot = model.master.velocity_one(xi_m)
     mm = float(xi_m_dot @ xi_m_dot)
-    if not math.isfinite(mm):  # overflowed: the guarded query
-        xi_m_dot = model.master.velocity_one(xi_m)
-        mm = float(xi_m_dot @ xi_m_dot)
     xi_m_next = xi_m + dt * xi_m_dot
     spans = model._spans
     x = np.concatenate(state.xi_s) if len(spans) > 1 else state.xi_s[0]

@@ -103,12 +103,10 @@ class GMR:
         d_in = means_in.shape[1]
         log_det = 2.0 * np.log(np.diagonal(chol, axis1=1, axis2=2)).sum(axis=1)
         self._log_norm = np.log(priors) - 0.5 * (d_in * _LOG_2PI + log_det)
-        # Single-query fast path. With x_a = [x, 1] and features f = vec(x_a x_a^T),
-        # everything a query needs is linear in f:
+        # Gates for one query (local_linear_one): with x_a = [x, 1],
         #   log pi_k N(x) = log_norm_k - 0.5 (x^T P_k x - 2 mu_k^T P_k x + mu_k^T P_k mu_k)
-        #   [A_k x + b_k, 1]   (the 1 gives the normaliser sum_k h_k in the same product)
-        # so one matrix product gives all K gates and all expert outputs.
-        k, d_out = self.A.shape[0], self.A.shape[1]
+        # is linear in vec(x_a x_a^T), so one product gives all K of them.
+        k = self.A.shape[0]
         da = d_in + 1
         prec = np.swapaxes(self._linv, 1, 2) @ self._linv
         pmu = np.einsum("kij,kj->ki", prec, self.means_in)
@@ -116,15 +114,10 @@ class GMR:
         gates[:, :d_in, :d_in] = -0.5 * prec
         gates[:, :d_in, d_in] = pmu
         gates[:, d_in, d_in] = self._log_norm - 0.5 * np.einsum("ki,ki->k", pmu, self.means_in)
-        experts = np.zeros((k, d_out + 1, da, da))
-        experts[:, :d_out, d_in, :d_in] = self.A
-        experts[:, :d_out, d_in, d_in] = self.b
-        experts[:, d_out, d_in, d_in] = 1.0
-        self._fast_w = np.ascontiguousarray(np.vstack([gates.reshape(k, -1), experts.reshape(k * (d_out + 1), -1)]))
-        self._one = np.ones(1)
-        self._k = k
+        self._gate_w = np.ascontiguousarray(gates.reshape(k, -1))
         self._d_in = d_in
-        self._shape_y = (k, d_out + 1)
+        # The single-query fast path is a stack of one (see StackedGMR).
+        self._single = StackedGMR([self], [np.arange(d_in)], d_in)
 
     @property
     def n_inputs(self) -> int:
@@ -183,23 +176,9 @@ class GMR:
         """E[y | x] for one finite input of shape (d_in,); the control-loop fast path.
 
         No validation is done here: callers in the loop validate their state once.
-        Inputs so far away that the expanded quadratic form overflows fall back to
-        the batched (log-sum-exp) path, so the result is never NaN.
+        Distances are capped as in :meth:`responsibilities`, so the result is never NaN.
         """
-        xa = np.concatenate((x, self._one))
-        out = self._from_rows(self._fast_w.dot((xa[:, None] * xa).ravel()))
-        return self.predict(x[None, :])[0] if out is None else out
-
-    def _from_rows(self, r: np.ndarray) -> np.ndarray | None:
-        """E[y | x] from the fast-path rows W vec(xa xa^T) of one input (modified in place); None on overflow."""
-        h = r[: self._k]
-        top = max(h.tolist())
-        if not math.isfinite(top):
-            return None
-        h -= top
-        np.exp(h, out=h)
-        out = np.dot(h, r[self._k :].reshape(self._shape_y))
-        return out[:-1] / out[-1]
+        return self._single.predict_one(x)
 
     def local_linear_one(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The mixture's local affine map at x: (sum_k h_k(x) A_k, sum_k h_k(x) b_k).
@@ -208,7 +187,7 @@ class GMR:
         """
         xa = np.ones(self._d_in + 1)
         xa[: self._d_in] = x
-        logp = np.dot(self._fast_w[: self._k], np.multiply(xa[:, None], xa).ravel())
+        logp = np.dot(self._gate_w, np.multiply(xa[:, None], xa).ravel())
         top = max(logp.tolist())
         if not math.isfinite(top):
             h = self.responsibilities(x[None, :])[0]
@@ -326,19 +305,12 @@ class StackedGMR:
         vals = logp.tolist()
         for a, b in self._groups:
             top = max(vals[a:b])
-            if not math.isfinite(top):  # every gate of a mixture underflowed: capped, log-sum-exp path
-                return self._combine_capped(logp, experts)
+            if not math.isfinite(top):  # a mixture's gates all underflowed: cap the distances, again
+                with np.errstate(invalid="ignore"):
+                    capped = np.maximum(np.where(np.isnan(logp), -np.inf, logp), self._floor)
+                return self._combine(capped, experts)
             logp[a:b] -= top
         h = np.exp(logp, out=logp)
         weighted = h[self._expert_of]
         weighted *= experts
         return self._collect.dot(weighted) / self._normaliser.dot(h)
-
-    def _combine_capped(self, logp: np.ndarray, experts: np.ndarray) -> np.ndarray:
-        with np.errstate(invalid="ignore"):
-            logp = np.where(np.isnan(logp), -np.inf, logp)
-        np.maximum(logp, self._floor, out=logp)
-        for a, b in self._groups:
-            logp[a:b] -= logp[a:b].max()
-        h = np.exp(logp)
-        return self._collect.dot(h[self._expert_of] * experts) / self._normaliser.dot(h)

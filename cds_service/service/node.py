@@ -58,6 +58,7 @@ class ServiceNode:
         self.session = open_session(self.config.zenoh) if session is None else session
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
         self._command_seq = 0
         self.ticks = 0
         self.overruns = 0
@@ -94,6 +95,22 @@ class ServiceNode:
         """Ask the loop to finish (thread-safe; also what SIGINT and SIGTERM do)."""
         self._stop.set()
         self._queue.put(("wake", None, None))
+
+    def start(self, **run_kwargs) -> threading.Thread:
+        """Run :meth:`run` on a daemon thread (as tests, benchmarks and the demo do); returns it."""
+        self._thread = threading.Thread(target=self.run, kwargs=run_kwargs, daemon=True, name="cds-service")
+        self._thread.start()
+        return self._thread
+
+    def shutdown(self, timeout_s: float = 5.0) -> bool:
+        """Stop the loop started by :meth:`start`, wait for it, then :meth:`close`; True when it ended."""
+        self.stop()
+        ended = True
+        if self._thread is not None:
+            self._thread.join(timeout_s)
+            ended = not self._thread.is_alive()
+        self.close()
+        return ended
 
     def close(self) -> None:
         """Undeclare everything and close the session if we opened it."""

@@ -13,13 +13,10 @@ from __future__ import annotations
 import json
 import multiprocessing as mp
 import queue
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
-
-from ..service.transport import free_loopback_port
 
 __all__ = ["run_demo", "summarise", "format_table"]
 
@@ -27,44 +24,13 @@ _WORKERS = 2  # this machine's cores: each worker's physics keeps one busy
 _BLOCK = 5  # trials per block of work
 
 
-class _Rig:
-    """A service (ServiceNode on a thread, its own loopback port) and a sim client connected to it."""
-
-    def __init__(self, model: str, coupled: bool):
-        from ..cds.grasp_set import GraspSet
-        from ..config import load_config
-        from ..service.loop import ControlLoop
-        from ..service.node import ServiceNode
-        from .client import SimClient
-        from .scenarios import ScenarioRunner
-
-        self.coupled = coupled
-        config = load_config(
-            overrides={
-                "service.clock": "lockstep",
-                "service.rate_hz": 100.0,
-                "service.coupled": coupled,
-                "zenoh.listen": [f"tcp/127.0.0.1:{free_loopback_port()}"],
-            },
-            environ={},
-        )
-        self.node = ServiceNode(ControlLoop(GraspSet.load(model), config), config)
-        self.thread = threading.Thread(target=self.node.run, daemon=True)
-        self.thread.start()
-        self.client = SimClient(config)
-        self.client.wait_for_service()
-        self.runner = ScenarioRunner(self.client, coupled)
-
-    def close(self) -> None:
-        self.node.stop()
-        self.thread.join(5)
-        self.node.close()
-        self.client.close()
-
-
 def _worker(model: str, tasks, out_dir: str, results) -> None:
     """Run blocks of trials from ``tasks`` until it is empty (a new rig whenever the mode changes)."""
-    rig = None
+    from ..cds.grasp_set import GraspSet
+    from .rig import SimRig
+    from .scenarios import ScenarioRunner
+
+    rig = runner = None
     try:
         while True:
             try:
@@ -74,12 +40,13 @@ def _worker(model: str, tasks, out_dir: str, results) -> None:
             if rig is None or rig.coupled != coupled:
                 if rig is not None:
                     rig.close()
-                rig = _Rig(model, coupled)
+                rig = SimRig(GraspSet.load(model), coupled)
+                runner = ScenarioRunner(rig.client, coupled)
             mode = "coupled" if coupled else "uncoupled"
             for k in seeds:
                 t0 = time.perf_counter()
                 snap = Path(out_dir) / f"snapshot_{scenario}_{mode}.png" if k == 0 else None
-                res = rig.runner.run(scenario, seed=1000 + k, record=k == 0, snapshot=snap)
+                res = runner.run(scenario, seed=1000 + k, record=k == 0, snapshot=snap)
                 summary = res.summary()
                 summary["wall_s"] = time.perf_counter() - t0
                 log = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in res.log.items()}

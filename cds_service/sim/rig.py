@@ -1,0 +1,46 @@
+"""A service and a PyBullet client connected to it, in one process: what the demo and the tests run."""
+
+from __future__ import annotations
+
+from ..config import load_config
+from ..service.loop import ControlLoop
+from ..service.node import ServiceNode
+from ..service.transport import free_loopback_port
+from .client import SimClient
+
+__all__ = ["SimRig"]
+
+
+class SimRig:
+    """A service node on a thread (lockstep, its own loopback port) and a sim client on Zenoh.
+
+    The :class:`~cds_service.service.node.ServiceNode` and the :class:`SimClient` talk over
+    a real Zenoh session, as in a deployment.
+
+    Args:
+        grasp_set: The service's grasp set.
+        coupled: The service's mode.
+        rate_hz: Control rate (the sim steps ``1 / rate_hz`` per exchange).
+    """
+
+    def __init__(self, grasp_set, coupled: bool = True, rate_hz: float = 100.0):
+        self.coupled = coupled
+        self.config = load_config(
+            overrides={
+                "service.clock": "lockstep",
+                "service.rate_hz": rate_hz,
+                "service.coupled": coupled,
+                "zenoh.listen": [f"tcp/127.0.0.1:{free_loopback_port()}"],
+            },
+            environ={},
+        )
+        self.loop = ControlLoop(grasp_set, self.config)
+        self.node = ServiceNode(self.loop, self.config)
+        self.node.start()
+        self.client = SimClient(self.config)
+        self.client.wait_for_service()
+
+    def close(self) -> None:
+        """Stop the service, then close the client and its physics."""
+        self.node.shutdown()
+        self.client.close()
