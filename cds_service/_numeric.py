@@ -10,5 +10,13 @@ __all__ = ["all_finite"]
 
 
 def all_finite(a: np.ndarray) -> bool:
-    """True when every entry of ``a`` is finite (one reduction; entry-wise only if the sum is not finite)."""
-    return math.isfinite(float(a.sum())) or bool(np.isfinite(a).all())
+    """True when every entry of ``a`` is finite (one sum; entry-wise only if the sum is not finite).
+
+    Small arrays (the controller's 3- to 60-vectors) are summed as Python floats,
+    which is several times cheaper than a numpy reduction at that size.
+    """
+    total = sum(a.ravel().tolist()) if a.size <= _SMALL else float(a.sum())
+    return math.isfinite(total) or bool(np.isfinite(a).all())
+
+
+_SMALL = 128

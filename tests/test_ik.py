@@ -144,3 +144,20 @@ def test_the_other_frames_can_be_controlled(ik):
             _, status = ik.tick(target, frame=kind)
         assert status.frame == ik.frame_name(kind)
         assert status.position_error < 1e-3
+
+
+def test_a_status_read_late_still_measures_its_own_command():
+    """The errors are measured on first access; a status read after the next reset must not see the new state."""
+    ik, twin = WholeBodyIK(IKSettings(dt=0.005)), WholeBodyIK(IKSettings(dt=0.005))
+    p, R = ik.frame_pose(ik.frame_name("power"))
+    target = p + np.array([0.03, -0.02, 0.01])
+    late = None
+    for _ in range(6):
+        _, late = ik.tick(target, R, None, "power")
+        _, now = twin.tick(target, R, None, "power")
+        expected = (now.position_error, now.orientation_error)  # read at once
+    ik.reset(ik.nominal)  # what the loop does at the next tick's start
+    assert (late.position_error, late.orientation_error) == pytest.approx(expected, abs=1e-12)
+    assert expected[0] > 1e-4  # a step short of the target: the check compares something
+    # and the late read left the robot where the reset put it
+    np.testing.assert_allclose(ik.frame_pose(ik.frame_name("power"))[0], p, atol=1e-12)

@@ -8,10 +8,11 @@ first if none is given). For each rate:
 - tick compute time (CDS step + IK + checks + publishing) p50 and p99, and the
   jitter of the tick start times against the nominal period;
 - reaction latency: a target is sent at a random moment; latency is the time
-  from the send to the arrival of the first joint command computed after the
-  service took the target (its status carries the new target). The target is
-  one tick (the wait for the next tick, uniform in [0, period]) plus compute and
-  transport, so it is reported beside "one tick + 0.5 ms".
+  from the send to the arrival of the joint command computed on the tick that
+  applied the target (the status of that tick carries the new target and the
+  command's ``command_seq``). The target is one tick (the wait for the next tick,
+  uniform in [0, period]) plus compute and transport, so it is reported beside
+  "one tick + 0.5 ms".
 
 The baseline printed beside them is the Zenoh round trip measured in the same
 run: a ping from one session, answered by another (outside the callback).
@@ -90,7 +91,7 @@ def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, secon
     robot = KinematicRobot(ZenohSection(**zenoh_fields), robot_id, q0, 1.0 / rate)
     robot.wait_for_service()
     period = 1.0 / rate
-    latencies = []
+    latencies, missed = [], 0
     t_end = time.monotonic() + seconds
     next_send = time.monotonic()
     next_target = time.monotonic() + 0.2
@@ -121,16 +122,36 @@ def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, secon
                 except queue.Empty:
                     continue
                 if s.get("target") is not None and np.allclose(s["target"], target):
-                    try:
-                        arrival, _ = robot.commands.get(timeout=0.5)
+                    arrival = _arrival_of(robot.commands, s.get("command_seq"))
+                    if arrival is not None:
                         latencies.append(arrival - t_send)
-                    except queue.Empty:
-                        pass
+                    else:
+                        missed += 1
                     break
+            else:
+                missed += 1
             next_target = time.monotonic() + rng.uniform(0.03, 0.06)  # about 20 targets a second
         time.sleep(max(0.0, min(next_send, next_target) - time.monotonic()))
     robot.close()
-    results.put(latencies)
+    results.put((latencies, missed))
+
+
+def _arrival_of(commands: queue.SimpleQueue, seq: int | None, timeout_s: float = 0.5) -> float | None:
+    """Arrival time of the command numbered ``seq`` (earlier ones are dropped; None: not seen)."""
+    if seq is None:
+        return None
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            arrival, payload = commands.get(timeout=0.05)
+        except queue.Empty:
+            continue
+        got = decode_joint_command(payload).seq
+        if got == seq:
+            return arrival
+        if got > seq:
+            return None
+    return None
 
 
 def _one_rate(gs: GraspSet, rate: float, seconds: float) -> dict:
@@ -165,7 +186,7 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float) -> dict:
     )
     proc.start()
     node.start(duration_s=seconds + 4.0)
-    latencies = results.get(timeout=seconds + 60.0)
+    latencies, missed = results.get(timeout=seconds + 60.0)
     proc.join(10)
     node.shutdown()
     timing = np.array(node.timing)
@@ -182,6 +203,7 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float) -> dict:
         "jitter_p99_ms": float(np.percentile(jitter, 99) * 1e3),
         "overruns": node.overruns,
         "targets": len(latencies),
+        "targets_unanswered": missed,
         "latency_p50_ms": float(np.median(latencies) * 1e3) if latencies else float("nan"),
         "latency_p99_ms": float(np.percentile(latencies, 99) * 1e3) if latencies else float("nan"),
         "latency_bound_ms": (period + 0.0005) * 1e3,
@@ -204,7 +226,7 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
             f" | overruns {r['overruns']}/{r['ticks']}"
         )
         print_fn(
-            f"          reaction to a target ({r['targets']} sent): p50 {r['latency_p50_ms']:.2f} ms"
+            f"          reaction to a target ({r['targets']} answered, {r['targets_unanswered']} not): p50 {r['latency_p50_ms']:.2f} ms"
             f"  p99 {r['latency_p99_ms']:.2f} ms  (target: one tick + 0.5 ms = {r['latency_bound_ms']:.2f} ms)"
         )
     return {

@@ -74,8 +74,8 @@ class AlphaBetaModel:
         """(alpha, beta) for a mean hand speed [m/s] observed before the perturbation."""
         if not math.isfinite(mean_speed) or mean_speed < 0:
             raise ParameterError(f"mean hand speed must be finite and >= 0, got {mean_speed}")
-        beta = float(np.clip(self.beta_vs_speed(mean_speed), ALPHA_BETA_MIN, ALPHA_BETA_MAX))
-        alpha = float(np.clip(self.alpha_vs_beta(beta), ALPHA_BETA_MIN, ALPHA_BETA_MAX))
+        beta = min(ALPHA_BETA_MAX, max(ALPHA_BETA_MIN, float(self.beta_vs_speed(mean_speed))))
+        alpha = min(ALPHA_BETA_MAX, max(ALPHA_BETA_MIN, float(self.alpha_vs_beta(beta))))
         return alpha, beta
 
     def to_dict(self) -> dict:

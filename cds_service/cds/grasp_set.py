@@ -15,6 +15,7 @@ new target's frame (spatial perturbation). Nothing is re-planned.
 from __future__ import annotations
 
 import json
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -72,9 +73,17 @@ class GraspModel:
             (np.asarray(fingers, float) - self.final_fingers, log_so3(R_goal.T @ np.asarray(hand_R, float))),
         )
 
-    def from_goal(self, xi_m, xi_s, target_pos, target_R):
-        """(xi_m, (xi_f, xi_o)) -> physical (hand_pos, hand_R, fingers)."""
-        R_goal = np.asarray(target_R) @ self.palm_rotation
+    def goal_rotation(self, target_R) -> np.ndarray:
+        """R_goal = R_T R_rel(g): the hand orientation at the grasp of a target with orientation ``target_R``."""
+        return np.asarray(target_R) @ self.palm_rotation
+
+    def from_goal(self, xi_m, xi_s, target_pos, target_R, R_goal=None):
+        """(xi_m, (xi_f, xi_o)) -> physical (hand_pos, hand_R, fingers).
+
+        ``R_goal`` may be given when already known (:meth:`goal_rotation` of ``target_R``).
+        """
+        if R_goal is None:
+            R_goal = self.goal_rotation(target_R)
         return np.asarray(target_pos) + xi_m, R_goal @ exp_so3(xi_s[1]), self.final_fingers + xi_s[0]
 
 
@@ -265,6 +274,9 @@ def learn_grasp_set(
 
 
 def _vector(value, n: int, name: str) -> np.ndarray:
+    if type(value) is np.ndarray and value.shape == (n,) and value.dtype == np.float64:  # the per-tick case
+        if all_finite(value):
+            return value.copy()
     arr = np.asarray(value, dtype=float).reshape(-1) if np.ndim(value) else None
     if arr is None or arr.shape != (n,):
         raise ShapeError(f"{name} must have {n} entries, got {np.shape(value)}")
@@ -279,9 +291,17 @@ def _rotation(value, name: str) -> np.ndarray:
     R = np.asarray(value, dtype=float)
     if R.shape != (3, 3) or not all_finite(R):
         raise ShapeError(f"{name} must be a finite 3x3 rotation matrix, got shape {R.shape}")
-    if np.abs(R @ R.T - np.eye(3)).max() > 1e-6 or np.linalg.det(R) < 0:
+    if np.abs(R @ R.T - _EYE).max() > 1e-6 or _det3(R.tolist()) < 0:
         raise ParameterError(f"{name} is not a rotation (R R^T != I or det < 0)")
     return R.copy()
+
+
+_EYE = np.eye(3)
+
+
+def _det3(m) -> float:
+    (a, b, c), (d, e, f), (g, h, i) = m
+    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
 @dataclass
@@ -328,6 +348,7 @@ class CDSController:
     _elapsed: float = field(default=0.0, init=False, repr=False)
     _last_hand: np.ndarray | None = field(default=None, init=False, repr=False)
     _object_offset: np.ndarray | None = field(default=None, init=False, repr=False)
+    _R_goal: tuple | None = field(default=None, init=False, repr=False)  # (grasp, target, R_goal)
     n_perturbations: int = field(default=0, init=False)
 
     def __post_init__(self):
@@ -378,7 +399,10 @@ class CDSController:
     def physical(self):
         """The current (hand_pos, hand_rotation, fingers) in the world frame."""
         s = self.state
-        return self.model.from_goal(s.xi_m, s.xi_s, *self._target)
+        cached = self._R_goal  # R_goal changes only with the grasp or the target: not every tick
+        if cached is None or cached[0] != self.grasp or cached[1] is not self._target:
+            cached = self._R_goal = (self.grasp, self._target, self.model.goal_rotation(self._target[1]))
+        return self.model.from_goal(s.xi_m, s.xi_s, *self._target, R_goal=cached[2])
 
     def _perturbed(self, new_grasp: str, new_target) -> None:
         hand_pos, hand_R, fingers = self.physical()
@@ -391,7 +415,7 @@ class CDSController:
         self.params = CouplingParams(alpha, beta, self.dt, self.epsilon)
         self.n_perturbations += 1
 
-    def set_target(self, target_pos, target_rotation=None, object_pos=None) -> None:
+    def set_target(self, target_pos, target_rotation=None, object_pos=None) -> bool:
         """Spatial perturbation: the target moved (applies on the next tick).
 
         ``object_pos`` says where the object is when it is not at the target yet: the
@@ -399,6 +423,9 @@ class CDSController:
         follow the hand's distance from the object (see :func:`~cds_service.cds.model.step`).
         Re-sending the same target with a new ``object_pos`` (an object tracked as it
         moves towards the target) is not a perturbation: only the object is updated.
+
+        Returns:
+            True when the target moved (a perturbation), False when only the object was updated.
 
         Raises:
             ShapeError, ParameterError: a bad target; the controller is left as it was.
@@ -410,6 +437,7 @@ class CDSController:
         self._object_offset = offset
         if not same:
             self._perturbed(self.grasp, target)
+        return not same
 
     def set_grasp(self, name: str) -> None:
         """Grasp-type perturbation: switch to another grasp of the set, keeping the physical state."""
@@ -432,7 +460,8 @@ class CDSController:
             object_offset=self._object_offset,
         )
         hand_pos, hand_R, fingers = self.physical()
-        self._path_length += float(np.linalg.norm(hand_pos - self._last_hand))
+        d = hand_pos - self._last_hand
+        self._path_length += math.sqrt(d.dot(d))
         self._elapsed += self.dt
         self._last_hand = hand_pos
         return Command(

@@ -165,6 +165,8 @@ class CouplingParams:
     def __post_init__(self):
         for name in ("alpha", "beta", "dt", "epsilon"):
             value = getattr(self, name)
+            if type(value) is float and 0.0 < value < math.inf:  # the common case, checked cheaply
+                continue
             if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
                 raise ParameterError(f"{name} must be a number > 0, got {value!r}")
             if not (math.isfinite(value) and value > 0):

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 __all__ = ["quat_to_matrix", "matrix_to_quat", "exp_so3", "log_so3", "project_to_so3"]
@@ -46,24 +48,39 @@ def matrix_to_quat(R) -> np.ndarray:
 
 
 def exp_so3(v) -> np.ndarray:
-    """Rotation matrix of an axis-angle vector (Rodrigues); shape (3,) -> (3, 3)."""
-    v = np.asarray(v, float)
-    theta = float(np.sqrt(v @ v))
-    K = np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-    if theta < 1e-8:
-        return np.eye(3) + K + 0.5 * K @ K
-    return np.eye(3) + (np.sin(theta) / theta) * K + ((1.0 - np.cos(theta)) / theta**2) * (K @ K)
+    """Rotation matrix of an axis-angle vector (Rodrigues); shape (3,) -> (3, 3).
+
+    Written on Python floats: it runs every control tick, where numpy's per-call
+    overhead on 3x3 arrays costs several times the arithmetic.
+    """
+    x, y, z = np.asarray(v, float).reshape(3).tolist()
+    t2 = x * x + y * y + z * z
+    if t2 < 1e-16:  # second-order series: sin(t)/t -> 1, (1 - cos t)/t^2 -> 1/2
+        a, b = 1.0, 0.5
+    else:
+        theta = math.sqrt(t2)
+        a, b = math.sin(theta) / theta, (1.0 - math.cos(theta)) / t2
+    # I + a K + b K^2 with K = [v]x and K^2 = v v^T - |v|^2 I
+    return np.array(
+        [
+            [1.0 - b * (y * y + z * z), b * x * y - a * z, b * x * z + a * y],
+            [b * x * y + a * z, 1.0 - b * (x * x + z * z), b * y * z - a * x],
+            [b * x * z - a * y, b * y * z + a * x, 1.0 - b * (x * x + y * y)],
+        ]
+    )
 
 
 def log_so3(R) -> np.ndarray:
     """Axis-angle vector of a rotation matrix, angle in [0, pi]; (3, 3) -> (3,)."""
     R = np.asarray(R, float)
-    cos = np.clip(0.5 * (np.trace(R) - 1.0), -1.0, 1.0)
-    theta = float(np.arccos(cos))
-    w = np.array([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = R.tolist()  # floats: see exp_so3
+    cos = min(1.0, max(-1.0, 0.5 * (r00 + r11 + r22 - 1.0)))
+    theta = math.acos(cos)
+    wx, wy, wz = r21 - r12, r02 - r20, r10 - r01
     if theta < 1e-6:
-        return 0.5 * w
+        return np.array([0.5 * wx, 0.5 * wy, 0.5 * wz])
     if np.pi - theta < 1e-4:
+        w = np.array([wx, wy, wz])
         # Near pi: axis from the symmetric part.
         B = 0.5 * (R + np.eye(3))
         axis = np.sqrt(np.clip(np.diag(B), 0.0, None))
@@ -73,7 +90,8 @@ def log_so3(R) -> np.ndarray:
         if axis @ w < 0:
             axis = -axis
         return theta * axis
-    return (theta / (2.0 * np.sin(theta))) * w
+    k = theta / (2.0 * math.sin(theta))
+    return np.array([k * wx, k * wy, k * wz])
 
 
 def project_to_so3(M) -> np.ndarray:

@@ -31,8 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
+from .._numeric import all_finite
 from ..errors import ParameterError, ShapeError
-from .hand_coupling import motors_to_joints
+from .hand_coupling import COUPLING_MATRIX, COUPLING_OFFSET
 from .icub import SHOULDER_A, SHOULDER_B_RAD, arm_joints, hand_frames
 from .robot_model import RobotDescription, load_description, resolved_urdf_file
 
@@ -97,23 +98,51 @@ class IKSettings:
             raise ParameterError(f"side must be 'r' or 'l', got {self.side!r}")
 
 
-@dataclass(frozen=True)
 class IKStatus:
     """Outcome of one IK tick.
 
     Attributes:
         ok: The QP solved (False: the previous command was held).
-        position_error: Distance [m] from the controlled frame to its target after the step.
-        orientation_error: Angle [rad] between the frame's orientation and its target (0 if none).
         frame: The controlled frame.
         message: Empty, or why the command was held or adjusted.
+        position_error: Distance [m] from the controlled frame to its target after the step.
+        orientation_error: Angle [rad] between the frame's orientation and its target (0 if none).
+
+    The two errors need the forward kinematics of the command, which the next tick
+    does not; they are measured on first access (telemetry reads them every few ticks).
     """
 
-    ok: bool
-    position_error: float
-    orientation_error: float
-    frame: str
-    message: str = ""
+    __slots__ = ("ok", "frame", "message", "_measure", "_errors")
+
+    def __init__(self, ok: bool, frame: str, message: str = "", errors=None, measure=None):
+        self.ok = ok
+        self.frame = frame
+        self.message = message
+        self._errors = errors if measure is None else None
+        self._measure = measure
+
+    def _get(self) -> tuple[float, float]:
+        if self._errors is None:
+            self._errors = self._measure() if self._measure is not None else (0.0, 0.0)
+            self._measure = None
+        return self._errors
+
+    @property
+    def position_error(self) -> float:
+        """Distance [m] from the controlled frame to its target after the step."""
+        return self._get()[0]
+
+    @property
+    def orientation_error(self) -> float:
+        """Angle [rad] between the frame's orientation and its target (0 if none)."""
+        return self._get()[1]
+
+    def __repr__(self) -> str:
+        p, o = self._get()
+        return (
+            f"IKStatus(ok={self.ok}, position_error={p:.3g}, orientation_error={o:.3g},"
+            f" frame={self.frame!r}, message={self.message!r})"
+        )
 
 
 @dataclass
@@ -151,6 +180,8 @@ class WholeBodyIK:
         self._tasks: _Tasks | None = None
         self._free_target = self.nominal.copy()
         self._orientation_on = True
+        self._stale = False  # robot state written, kinematics not updated yet
+        self._writes = 0  # counts state writes (an IKStatus measures its own command's kinematics)
         self.reset(self.nominal if q0 is None else q0)
 
     # -- setup -------------------------------------------------------------------------------------
@@ -189,6 +220,7 @@ class WholeBodyIK:
         if self._tasks is not None:
             self._solver.remove_task(self._tasks.position)
             self._solver.remove_task(self._tasks.orientation)
+        self._fresh()
         T = self._robot.get_T_world_frame(frame)
         position = self._solver.add_position_task(frame, T[:3, 3].copy())
         position.configure(f"{frame}_position", "soft", self.settings.position_weight)
@@ -219,19 +251,30 @@ class WholeBodyIK:
         q = np.asarray(q, dtype=float)
         if q.shape != (self.description.n_joints,):
             raise ShapeError(f"q must have shape ({self.description.n_joints},), got {q.shape}")
-        if not np.all(np.isfinite(q)):
+        if not all_finite(q):
             raise ParameterError("q holds NaN or inf")
         self._q = self.description.clip(q)
         self._write(self._q)
 
-    def _write(self, q: np.ndarray) -> None:
+    def _write(self, q: np.ndarray, update: bool = True) -> None:
+        """Set the robot's joints; ``update=False`` defers the forward kinematics to :meth:`_fresh`."""
         state = self._robot.state.q
         state[self._offsets] = q
         self._robot.state.q = state
-        self._robot.update_kinematics()
+        self._writes += 1
+        self._stale = not update
+        if update:
+            self._robot.update_kinematics()
+
+    def _fresh(self) -> None:
+        """Bring the forward kinematics up to date with the robot's joints (deferred after a solve)."""
+        if self._stale:
+            self._robot.update_kinematics()
+            self._stale = False
 
     def frame_pose(self, frame: str) -> tuple[np.ndarray, np.ndarray]:
         """Position [m] and rotation matrix of ``frame`` in the world at the current command."""
+        self._fresh()
         T = self._robot.get_T_world_frame(frame)
         return T[:3, 3].copy(), T[:3, :3].copy()
 
@@ -263,14 +306,16 @@ class WholeBodyIK:
             p = np.asarray(position, dtype=float).reshape(3)
             R = None if rotation is None else np.asarray(rotation, dtype=float).reshape(3, 3)
             m = None if fingers is None else np.asarray(fingers, dtype=float).reshape(9)
-            bad = [k for k, v in (("position", p), ("rotation", R), ("fingers", m)) if v is not None and not _finite(v)]
+            bad = [
+                k for k, v in (("position", p), ("rotation", R), ("fingers", m)) if v is not None and not all_finite(v)
+            ]
             if bad:
                 raise ValueError(f"{', '.join(bad)} hold NaN or inf")
             tasks = self._ensure_tasks(name)
         except (ValueError, TypeError, RuntimeError) as exc:
             return self.q, self._status(False, name, f"target rejected: {exc}")
         if m is not None:
-            self._free_target[self._fingers_idx] = motors_to_joints(m)
+            self._free_target[self._fingers_idx] = m @ COUPLING_MATRIX.T + COUPLING_OFFSET  # motors_to_joints(m)
         self._last_target = (p, R)
         tasks.position.target_world = p
         if R is not None:
@@ -283,10 +328,11 @@ class WholeBodyIK:
         message = ""
         g = self._shoulder_G @ q_prev[self._shoulder_idx]
         self._shoulder.b = np.maximum(SHOULDER_B_RAD, g - self._shoulder_recovery)
+        self._fresh()  # the QP linearises at the robot's current kinematics
         try:
             self._solver.solve(True)
             q_new = self._robot.state.q[self._offsets]
-            ok = _finite(q_new)
+            ok = all_finite(q_new)
             if not ok:
                 message = "QP returned NaN: holding"
         except RuntimeError as exc:
@@ -296,7 +342,7 @@ class WholeBodyIK:
         q_new[self._free_idx] = self._free_target[self._free_idx]
         q_cmd = self._guard(q_prev, q_new)
         self._q = q_cmd
-        self._write(q_cmd)
+        self._write(q_cmd, update=False)  # the next tick usually starts from a measured state anyway
         return q_cmd.copy(), self._status(ok, name, message)
 
     def _guard(self, q_prev: np.ndarray, q_new: np.ndarray) -> np.ndarray:
@@ -305,18 +351,33 @@ class WholeBodyIK:
         return np.minimum(np.maximum(q, self.description.lower), self.description.upper)
 
     def _status(self, ok: bool, frame: str, message: str) -> IKStatus:
-        """Errors against the last accepted target (0 before the first one)."""
+        """Errors against the last accepted target (0 before the first one), measured when read."""
         if self._last_target is None:
-            return IKStatus(ok, 0.0, 0.0, frame, message)
+            return IKStatus(ok, frame, message, errors=(0.0, 0.0))
         p, R = self._last_target
+        q, writes = self._q, self._writes
+
+        def measure() -> tuple[float, float]:
+            if self._writes == writes:  # the robot still holds this command
+                self._fresh()
+                return self._errors(frame, p, R)
+            held, held_stale = self._robot.state.q.copy(), self._stale
+            self._write(q)
+            try:
+                return self._errors(frame, p, R)
+            finally:
+                self._robot.state.q = held
+                self._stale = True
+                if not held_stale:
+                    self._fresh()
+
+        return IKStatus(ok, frame, message, measure=measure)
+
+    def _errors(self, frame: str, p: np.ndarray, R: np.ndarray | None) -> tuple[float, float]:
         T = self._robot.get_T_world_frame(frame)
         d = T[:3, 3] - p
         ori_err = 0.0
         if R is not None:
             cos = (float((T[:3, :3] * R).sum()) - 1.0) / 2.0
             ori_err = math.acos(max(-1.0, min(1.0, cos)))
-        return IKStatus(ok, math.sqrt(float(d @ d)), ori_err, frame, message)
-
-
-def _finite(v: np.ndarray) -> bool:
-    return math.isfinite(float(v.sum()))
+        return math.sqrt(float(d @ d)), ori_err

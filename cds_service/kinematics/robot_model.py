@@ -109,7 +109,7 @@ class RobotDescription:
         q = np.asarray(q, dtype=float)
         if q.shape != (self.n_joints,):
             raise ShapeError(f"joint vector must have shape ({self.n_joints},), got {q.shape}")
-        return np.clip(q, self.lower, self.upper)
+        return np.minimum(np.maximum(q, self.lower), self.upper)
 
     def neutral(self) -> np.ndarray:
         """A posture inside all limits: 0 where allowed, else the nearest limit."""

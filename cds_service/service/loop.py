@@ -53,12 +53,14 @@ class TickOutput:
     """One tick's outputs: the command to publish (None: publish nothing) and the status record.
 
     The status is built on first access (telemetry is decimated, so most ticks never
-    build it); read it before the next tick.
+    build it); read it before the next tick. ``applied`` is True on a tick that applied
+    a target or grasp message (its status is worth publishing at once).
     """
 
     command: np.ndarray | None
     state_seq: int
     _make_status: Callable[[], dict] = field(repr=False)
+    applied: bool = False
     _status: dict | None = field(default=None, init=False, repr=False)
 
     @property
@@ -130,6 +132,7 @@ class ControlLoop:
         self.R_task = _rot_z(svc.task_frame_yaw_deg)
         self.ws_min = np.array(svc.workspace_min)
         self.ws_max = np.array(svc.workspace_max)
+        self._ws_lo, self._ws_hi = self.ws_min.tolist(), self.ws_max.tolist()
         self.phase = "waiting"
         self._resume_phase = "idle"  # the phase the watchdog interrupted
         self.tick_count = 0
@@ -140,6 +143,7 @@ class ControlLoop:
         self._state_arrival = -math.inf
         self._last_command: np.ndarray | None = None
         self._pending = _Pending()
+        self._applied_early = False  # a message applied since the last tick (see _apply_early)
         self._seqs = _Seqs()
         self._carry_goal: np.ndarray | None = None
         self._carry_hold: tuple | None = None
@@ -206,7 +210,7 @@ class ControlLoop:
         try:
             msg = decode_target(payload, key)
             p = msg.position
-            if np.any(p < self.ws_min) or np.any(p > self.ws_max):
+            if not all(lo <= v <= hi for lo, v, hi in zip(self._ws_lo, p.tolist(), self._ws_hi, strict=True)):
                 raise ProtocolError(
                     f"target {p.round(4).tolist()} is outside the workspace {self.ws_min.tolist()}..{self.ws_max.tolist()}",
                     key,
@@ -218,7 +222,7 @@ class ControlLoop:
         R = np.eye(3) if msg.quat is None else quat_to_matrix(msg.quat)
         self._pending.target = (p, R, msg.hold, msg.object)
         self.last_accepted = {"key": key, "seq": msg.seq, "time": self.state_time}
-        return None
+        return self._apply_early()
 
     def on_grasp(self, payload, now: float) -> dict | None:
         """Take a grasp selection; applied on the next tick. Returns an error record or None."""
@@ -233,7 +237,7 @@ class ControlLoop:
             return self._reject(key, str(exc), now)
         self._pending.grasp = msg.grasp
         self.last_accepted = {"key": key, "seq": msg.seq, "time": self.state_time}
-        return None
+        return self._apply_early()
 
     def on_reset(self, payload, now: float) -> dict | None:
         """Start over (a new episode): forget the reach, the last command and the watchdog state.
@@ -252,6 +256,7 @@ class ControlLoop:
             return self._reject(key, str(exc), now)
         self._last_command = None
         self._pending = _Pending()
+        self._applied_early = False
         self._carry_goal = None
         self._target_world = None
         self._state = None
@@ -282,8 +287,38 @@ class ControlLoop:
         m = joints_to_motors(q[self._fingers_idx])
         return np.clip(m, MOTOR_RANGES_RAD[:, 0], MOTOR_RANGES_RAD[:, 1])
 
-    def _apply_pending(self, q_start: np.ndarray) -> None:
+    def _apply_early(self) -> dict | None:
+        """Mid-reach, apply a new target or grasp as it arrives instead of at the next tick's start.
+
+        Between two ticks the CDS state, the hand speed and the phase do not change, so
+        the perturbation computed now is the one the next tick would compute; doing it
+        now takes its cost off the reaction time. A target with ``hold``, or one that
+        starts a reach, needs the measured state of the next tick and waits for it.
+        """
+        pending = self._pending
+        if self.phase != "reaching" or (pending.target is not None and pending.target[2]):
+            return None
+        self._pending = _Pending()
+        try:
+            self._applied_early |= self._apply(pending, None)
+        except CDSError as exc:  # a perturbation the controller refused (should not happen after validation)
+            key = self.keys.target if pending.target is not None else self.keys.grasp
+            return self._reject(key, f"could not apply: {exc}", 0.0)
+        return None
+
+    def _apply_pending(self, q_start: np.ndarray) -> bool:
+        """Apply the target and grasp received since the last tick; True when there was one."""
         pending, self._pending = self._pending, _Pending()
+        applied, self._applied_early = self._applied_early, False
+        if pending.grasp is None and pending.target is None:
+            return applied
+        return self._apply(pending, q_start) or applied
+
+    def _apply(self, pending: _Pending, q_start: np.ndarray | None) -> bool:
+        """Apply a grasp and/or target (``q_start``: the measured start, needed unless reaching).
+
+        Returns True when something changed (False: the same target again, with only the object moved).
+        """
         ctrl = self.controller
         if pending.grasp is not None:
             if self.phase == "reaching":
@@ -291,7 +326,7 @@ class ControlLoop:
             else:
                 ctrl.grasp = pending.grasp
         if pending.target is None:
-            return
+            return True
         p_world, R_world, hold, obj_world = pending.target
         self._target_world = p_world
         if hold:
@@ -304,15 +339,17 @@ class ControlLoop:
                 if self._last_command is not None
                 else q_start[self._fingers_idx],
             )
-            return
+            return True
         # The object's orientation relative to its canonical pose (identity in the world), in the task frame.
         target = (self.R_task.T @ p_world, self.R_task.T @ R_world @ self.R_task)
         obj = None if obj_world is None else self.R_task.T @ obj_world
-        if self.phase != "reaching":
+        started = self.phase != "reaching"
+        if started:
             hand_p, hand_R = self._hand_task(self._frame_kind(ctrl.grasp))
             ctrl.reset(hand_p, hand_R, self._fingers_motors(q_start), *target)
             self.phase = "reaching"
-        ctrl.set_target(*target, object_pos=obj)  # after a reset: the same target, only the object
+        moved = ctrl.set_target(*target, object_pos=obj)  # after a reset: the same target, only the object
+        return started or moved or pending.grasp is not None
 
     def _safe(self, q: np.ndarray) -> np.ndarray:
         """Finite, inside the position limits, within v_max dt of the previous command."""
@@ -348,8 +385,9 @@ class ControlLoop:
             self.phase = "idle"
         q_start = self._measured_start()
         self.ik.reset(q_start)
+        applied = True
         try:
-            self._apply_pending(q_start)
+            applied = self._apply_pending(q_start)
         except CDSError as exc:  # a perturbation the controller refused (should not happen after validation)
             self._reject(self.keys.target, f"could not apply: {exc}", now)
         ctrl = self.controller
@@ -376,7 +414,7 @@ class ControlLoop:
             q = self._last_command if self._last_command is not None else self.desc.clip(self._state.positions)
         q = self._safe(q)
         self._last_command = q
-        return TickOutput(q.copy(), self._state.seq, self._status_later(now))
+        return TickOutput(q.copy(), self._state.seq, self._status_later(now), applied)
 
     def _status_later(self, now: float) -> Callable[[], dict]:
         # The status reports the previous tick's compute time, as documented.

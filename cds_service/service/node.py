@@ -24,6 +24,7 @@ Clocks:
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
 import queue
@@ -66,6 +67,7 @@ class ServiceNode:
         self.timing: list | None = None
         svc = self.config.service
         self._status_every = max(1, round(svc.rate_hz / svc.status_rate_hz))
+        self._lockstep = svc.clock == "lockstep"
         self._declare()
 
     # -- declarations --------------------------------------------------------------------------------
@@ -180,25 +182,48 @@ class ServiceNode:
         return False
 
     def _emit(self, out: TickOutput) -> None:
-        # Status first: whoever has the command of a tick can then also have its status.
+        """Publish a tick's command and, every few ticks or when it applied a message, its status.
+
+        In lockstep the status goes first, so a driver holding a tick's command also
+        holds its status (the simulation decides on it, deterministically). In real time
+        the command goes first: the telemetry's encoding does not delay it.
+        """
         self.ticks += 1
-        if self.loop.tick_count % self._status_every == 0 or out.command is None:
-            self._pub_status.put(encode_json(out.status))
+        command = None
         if out.command is not None:
             self._command_seq += 1
-            t = self.loop.state_time
-            self._pub_command.put(encode_joint_command(self._command_seq, max(out.state_seq, 0), t, out.command))
+            command = encode_joint_command(self._command_seq, max(out.state_seq, 0), self.loop.state_time, out.command)
+        status = self.loop.tick_count % self._status_every == 0 or out.command is None or out.applied
+        if self._lockstep:
+            if status:
+                self._publish_status(out, command)
+            if command is not None:
+                self._pub_command.put(command)
+        else:
+            if command is not None:
+                self._pub_command.put(command)
+            if status:
+                self._publish_status(out, command)
+
+    def _publish_status(self, out: TickOutput, command: bytes | None) -> None:
+        seq = self._command_seq if command is not None else None
+        self._pub_status.put(encode_json(out.status | {"command_seq": seq}))
 
     # -- main loops ----------------------------------------------------------------------------------
     def run(self, max_ticks: int | None = None, duration_s: float | None = None) -> None:
         """Run until :meth:`stop`, SIGINT/SIGTERM, ``max_ticks`` ticks or ``duration_s`` seconds."""
         restore = self._install_signals()
+        # Everything built so far (models, IK, session) lives as long as the service: move it out of
+        # the cyclic collector's sight, so that a full collection (about 15 ms here) never lands in a tick.
+        gc.collect()
+        gc.freeze()
         try:
             if self.config.service.clock == "lockstep":
                 self._run_lockstep(max_ticks, duration_s)
             else:
                 self._run_realtime(max_ticks, duration_s)
         finally:
+            gc.unfreeze()
             for sig, handler in restore:
                 signal.signal(sig, handler)
 
