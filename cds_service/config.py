@@ -92,7 +92,7 @@ class SimSection:
 
     gui: bool = _opt(False, "PyBullet GUI instead of DIRECT (headless)")
     clock: str = _opt("lockstep", "lockstep with the service, or realtime", choices=("lockstep", "realtime"))
-    substeps: int = _opt(10, "physics steps per control tick near objects (grasps need 10 at 100 Hz)", range=(1, 100))
+    substeps: int = _opt(6, "physics steps per control tick near objects (grasps need 6 at 100 Hz)", range=(1, 100))
     free_substeps: int = _opt(
         3, "physics steps per tick while no object is within contact_margin_m of the robot", range=(1, 100)
     )

@@ -16,8 +16,10 @@ Scenarios (Shukla & Billard 2011, Sec. V):
   follow the hand's distance from the ball: a tracker sends the ball's position
   every tick in the target message's ``object`` field. A real fall (0.23 s for
   25 cm) is faster than this arm can turn its palm, so gravity on the ball is
-  scaled down by ``FALL_SLOWDOWN`` (a documented factor; the ball then takes
-  about 1.1 s).
+  scaled down by ``FALL_SLOWDOWN`` while it falls (a documented factor; the ball
+  then takes about 1.1 s). The catch is not slowed: from the ball's first touch of
+  the hand on, it has its full weight (a nearly weightless ball is pushed out of
+  the palm by the closing fingers).
 - ``pinch_to_power`` (Fig. 13): the reach starts as a pinch on the cylinder; when
   the hand is within 8-12 cm the grasp switches to ``power_palm_down``.
 - ``held_hand``: a temporal perturbation. When the hand is within 8-12 cm, the
@@ -235,6 +237,8 @@ class ScenarioRunner:
                         physicsClientId=w.client,
                     )
                     pb.changeConstraint(constraint, maxForce=500.0, physicsClientId=w.client)
+            if tracking and name in w.lift_assist and w.in_contact(w.objects[name], w.robot):
+                w.lift_assist.pop(name)  # the fall is slowed, not the catch: the ball weighs in the hand
             if tracking and t > onset:
                 # The tracker's estimate of the falling ball: the hand still goes to the
                 # interception point; the fingers follow its distance from the ball.
