@@ -178,7 +178,7 @@ def test_queries_answer_health_config_and_models(rig):
     config = [decode_json(r.ok.payload.to_bytes()) for r in session.get("cds/icub/query/config", timeout=5.0)]
     assert config[0]["service"]["rate_hz"] == 100.0
     models = [decode_json(r.ok.payload.to_bytes()) for r in session.get("cds/icub/query/models", timeout=5.0)]
-    assert set(models[0]["grasps"]) == {"power_palm_down", "pinch"} and len(models[0]["joints"]) == 60
+    assert set(models[0]["grasps"]) == {"power_palm_down", "pinch", "power_palm_up"} and len(models[0]["joints"]) == 60
 
 
 def test_liveliness_token_and_clean_shutdown(small_grasp_set):

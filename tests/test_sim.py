@@ -114,7 +114,7 @@ def test_the_sim_reports_a_command_it_refuses(rig):
         sub.undeclare()
 
 
-@pytest.mark.parametrize("scenario", [s for s in SCENARIOS if s != "falling_object"])
+@pytest.mark.parametrize("scenario", SCENARIOS)
 def test_short_lockstep_run_of_each_scenario(rig, scenario):
     runner = ScenarioRunner(rig.client, coupled=True)
     res = runner.run(scenario, seed=1, record=True)
@@ -122,9 +122,18 @@ def test_short_lockstep_run_of_each_scenario(rig, scenario):
     assert res.onset_s is not None, res.note
     assert len(log["t"]) > 10 and np.all(np.diff(log["t"]) > 0)
     assert np.all(np.isfinite(log["aperture"]))
-    assert res.success == (res.lifted_m >= 0.05) or not res.success
+    assert not res.premature_closure
+    if res.success:
+        assert res.lifted_m >= 0.05
     if res.converged:
         assert res.time_to_grasp_s is not None and res.time_to_grasp_s > res.onset_s
+    if scenario != "falling_object":
+        # Coupled, these grasp and lift (20/20 each in the last make demo). The catch does not
+        # always hold (12/20 there: the closing fingers can squeeze the ball out of the palm).
+        assert res.success and res.converged, res.note
+    else:  # the hand went to the interception point and the ball came down into it
+        d_ball = np.linalg.norm(np.array(log["hand"]) - np.array(log["object"]), axis=1)
+        assert d_ball.min() < 0.02
     # The reach went on after the perturbation (which fires 8-12 cm out): the grasp frame got closer.
     d = np.linalg.norm(np.array(log["hand"]) - np.array(log["object"]), axis=1)
     assert d.min() < 0.07

@@ -14,7 +14,12 @@ Scenarios (Shukla & Billard 2011, Sec. V):
   ``power_palm_up``. As in the paper, the arm goes to where it will intercept
   the ball (the target: under the ball, at the catch height) while the fingers
   follow the hand's distance from the ball: a tracker sends the ball's position
-  every tick in the target message's ``object`` field. A real fall (0.23 s for
+  every tick in the target message's ``object`` field. The interception point
+  puts the grasp axis ``CATCH_BEHIND_AXIS_M`` (1.5 cm) beyond the ball's line of
+  fall, so the ball lands in the cup of the palm: aimed at the grasp axis itself
+  (the finger roots), 8 of 20 balls were swept out over the heel of the palm by
+  the closing fingers in a full demo run; 1.5 cm back, those 8 seeds were caught
+  8/8 and the other 12 12/12 (0.55 cm, the palm's centre: 5/8). A real fall (0.23 s for
   25 cm) is faster than this arm can turn its palm, so gravity on the ball is
   scaled down by ``FALL_SLOWDOWN`` while it falls (a documented factor; the ball
   then takes about 1.1 s). The catch is not slowed: from the ball's first touch of
@@ -52,7 +57,7 @@ try:
 except ImportError as exc:  # pragma: no cover
     raise ImportError("the simulation needs pybullet: pip install 'cds_service[robot]'") from exc
 
-__all__ = ["SCENARIOS", "FALL_SLOWDOWN", "TrialResult", "ScenarioRunner"]
+__all__ = ["SCENARIOS", "FALL_SLOWDOWN", "CATCH_BEHIND_AXIS_M", "TrialResult", "ScenarioRunner"]
 
 SCENARIOS = ("target_jump", "falling_object", "pinch_to_power", "held_hand")
 #: Gravity on the falling ball is divided by this (see the module docstring).
@@ -63,6 +68,9 @@ _LIFT_S = 0.9  # then the hold: the hand goes on rising towards the 10 cm goal
 _HOLD_S = 1.0
 _ARRIVED_M = 0.02
 _FELL_M = 0.02  # an object this far below where it rested has fallen off its stand
+#: The catch receives the ball this far behind the power-grasp axis, towards the wrist [m].
+CATCH_BEHIND_AXIS_M = 0.015
+_FINGERS_AXIS = np.array([-1.0, 0.0, 0.0])  # the palm frame's x axis (along the fingers), palm down or up
 
 
 @dataclass
@@ -214,7 +222,9 @@ class ScenarioRunner:
                     drop = rest + np.array([rng.uniform(-0.02, 0.02), jump, 0.25])
                     w.place(name, drop)
                     w.lift_assist[name] = FALL_SLOWDOWN
-                    target = np.array([drop[0], drop[1], rest[2] + 0.03])  # where the hand intercepts it
+                    # Where the hand intercepts it: the grasp axis 1.5 cm beyond the ball's line of fall,
+                    # so the ball drops into the cup of the palm (see CATCH_BEHIND_AXIS_M).
+                    target = np.array([drop[0], drop[1], rest[2] + 0.03]) + CATCH_BEHIND_AXIS_M * _FINGERS_AXIS
                     c.send_grasp("power_palm_up")
                     c.send_target(target.tolist(), object=drop.tolist())
                     tracking = True
