@@ -6,8 +6,10 @@ and, in tests, directly. Per tick:
 1. the latest measured joint state gives the hand frame by forward kinematics
    (the master state is closed on the real hand);
 2. the CDS of the active grasp takes one step (Algorithm 1); a target move or
-   grasp change received since the last tick is applied first, as a perturbation
-   (alpha and beta predicted from the hand speed so far), with no re-planning;
+   grasp change received since the last tick has been applied before it, as a
+   perturbation (alpha and beta predicted from the hand speed so far), with no
+   re-planning (mid-reach as the message arrives, since the CDS state does not
+   change between ticks; otherwise at the tick's start);
 3. the whole-body IK turns the desired hand position, orientation and finger
    motors into joint positions;
 4. a last filter makes every command finite, inside the position limits and
@@ -205,7 +207,10 @@ class ControlLoop:
         return None
 
     def on_target(self, payload, now: float) -> dict | None:
-        """Take a target message; applied on the next tick. Returns an error record or None."""
+        """Take a target message; returns an error record or None.
+
+        Mid-reach it is applied at once (see :meth:`_apply_early`), otherwise on the next tick.
+        """
         key = self.keys.target
         try:
             msg = decode_target(payload, key)
@@ -225,7 +230,10 @@ class ControlLoop:
         return self._apply_early()
 
     def on_grasp(self, payload, now: float) -> dict | None:
-        """Take a grasp selection; applied on the next tick. Returns an error record or None."""
+        """Take a grasp selection; returns an error record or None.
+
+        Mid-reach it is applied at once (see :meth:`_apply_early`), otherwise on the next tick.
+        """
         key = self.keys.grasp
         try:
             msg = decode_grasp(payload, key)
