@@ -8,6 +8,8 @@ import numpy as np
 
 __all__ = ["all_finite"]
 
+_SMALL = 128  # arrays up to this size are summed as Python floats
+
 
 def all_finite(a: np.ndarray) -> bool:
     """True when every entry of ``a`` is finite (one sum; entry-wise only if the sum is not finite).
@@ -17,6 +19,3 @@ def all_finite(a: np.ndarray) -> bool:
     """
     total = sum(a.ravel().tolist()) if a.size <= _SMALL else float(a.sum())
     return math.isfinite(total) or bool(np.isfinite(a).all())
-
-
-_SMALL = 128

@@ -33,7 +33,7 @@ import numpy as np
 
 from .._numeric import all_finite
 from ..errors import ParameterError, ShapeError
-from .hand_coupling import COUPLING_MATRIX, COUPLING_OFFSET
+from .hand_coupling import motors_to_joints
 from .icub import SHOULDER_A, SHOULDER_B_RAD, arm_joints, hand_frames
 from .robot_model import RobotDescription, load_description, resolved_urdf_file
 
@@ -181,7 +181,6 @@ class WholeBodyIK:
         self._free_target = self.nominal.copy()
         self._orientation_on = True
         self._stale = False  # robot state written, kinematics not updated yet
-        self._writes = 0  # counts state writes (an IKStatus measures its own command's kinematics)
         self.reset(self.nominal if q0 is None else q0)
 
     # -- setup -------------------------------------------------------------------------------------
@@ -261,7 +260,6 @@ class WholeBodyIK:
         state = self._robot.state.q
         state[self._offsets] = q
         self._robot.state.q = state
-        self._writes += 1
         self._stale = not update
         if update:
             self._robot.update_kinematics()
@@ -315,7 +313,7 @@ class WholeBodyIK:
         except (ValueError, TypeError, RuntimeError) as exc:
             return self.q, self._status(False, name, f"target rejected: {exc}")
         if m is not None:
-            self._free_target[self._fingers_idx] = m @ COUPLING_MATRIX.T + COUPLING_OFFSET  # motors_to_joints(m)
+            self._free_target[self._fingers_idx] = motors_to_joints(m)
         self._last_target = (p, R)
         tasks.position.target_world = p
         if R is not None:
@@ -355,21 +353,19 @@ class WholeBodyIK:
         if self._last_target is None:
             return IKStatus(ok, frame, message, errors=(0.0, 0.0))
         p, R = self._last_target
-        q, writes = self._q, self._writes
+        q = self._q  # every reset and tick sets a new array: identity says whether the robot still holds it
 
         def measure() -> tuple[float, float]:
-            if self._writes == writes:  # the robot still holds this command
+            if self._q is q:  # the robot still holds this command
                 self._fresh()
                 return self._errors(frame, p, R)
-            held, held_stale = self._robot.state.q.copy(), self._stale
+            held = self._robot.state.q.copy()  # a later state: measure at this command, then put it back
             self._write(q)
             try:
                 return self._errors(frame, p, R)
             finally:
                 self._robot.state.q = held
                 self._stale = True
-                if not held_stale:
-                    self._fresh()
 
         return IKStatus(ok, frame, message, measure=measure)
 

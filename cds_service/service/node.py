@@ -194,16 +194,12 @@ class ServiceNode:
             self._command_seq += 1
             command = encode_joint_command(self._command_seq, max(out.state_seq, 0), self.loop.state_time, out.command)
         status = self.loop.tick_count % self._status_every == 0 or out.command is None or out.applied
-        if self._lockstep:
-            if status:
-                self._publish_status(out, command)
-            if command is not None:
-                self._pub_command.put(command)
-        else:
-            if command is not None:
-                self._pub_command.put(command)
-            if status:
-                self._publish_status(out, command)
+        if status and self._lockstep:
+            self._publish_status(out, command)
+        if command is not None:
+            self._pub_command.put(command)
+        if status and not self._lockstep:
+            self._publish_status(out, command)
 
     def _publish_status(self, out: TickOutput, command: bytes | None) -> None:
         seq = self._command_seq if command is not None else None
