@@ -343,3 +343,69 @@ def test_a_perturbation_applied_on_arrival_gives_the_commands_of_one_applied_at_
     assert seen_early == [1, 2] and seen_plain == [0, 1]  # applied on arrival vs. waiting for the tick
     np.testing.assert_allclose(early, plain, rtol=0, atol=1e-12)
     assert np.abs(np.diff(early[24:28], axis=0)).max() > 0  # the reach was moving when the target jumped
+
+
+class _Publisher:
+    """A stand-in zenoh publisher: records what is put, and from which thread; can be held."""
+
+    def __init__(self):
+        import threading
+
+        self.puts, self.threads = [], []
+        self.entered, self.release = threading.Event(), threading.Event()
+        self.release.set()
+
+    def put(self, payload):
+        import threading
+
+        self.entered.set()
+        self.release.wait(5.0)
+        self.puts.append(decode_json(payload))
+        self.threads.append(threading.current_thread().name)
+
+
+def test_telemetry_publishes_in_order_off_the_calling_thread_and_drops_when_behind():
+    from cds_service.service.node import Telemetry
+
+    pub = _Publisher()
+    t = Telemetry(pub)
+    for k in range(10):
+        t.put({"tick": k, "xi_m": [0.1 * k, 0.0, 0.0]})
+    t.close()
+    assert [p["tick"] for p in pub.puts] == list(range(10)) and t.dropped == 0
+    assert set(pub.threads) == {"cds-telemetry"}
+
+    pub = _Publisher()
+    pub.release.clear()  # the publisher is stuck: records pile up
+    t = Telemetry(pub, max_backlog=4)
+    t.put({"tick": 0})
+    assert pub.entered.wait(5.0)  # record 0 is being published; 1-4 wait, 5-7 are dropped
+    for k in range(1, 8):
+        t.put({"tick": k})
+    assert t.dropped == 3
+    pub.release.set()
+    t.close()
+    assert [p["tick"] for p in pub.puts] == [0, 1, 2, 3, 4]
+
+
+def test_real_time_statuses_arrive_in_tick_order_after_their_commands(small_grasp_set):
+    r = Rig(small_grasp_set, clock="realtime")
+    try:
+        r.robot.send_target(r.target_near_hand().tolist())
+        for _ in range(30):
+            r.robot.send_state()
+            time.sleep(0.01)
+        time.sleep(0.05)
+        statuses = r.robot.drain(r.robot.statuses)
+        commands = r.robot.drain(r.robot.commands, decode=False)
+        from cds_service.service.protocol import decode_joint_command
+
+        assert r.node._telemetry is not None and r.node._telemetry.dropped == 0
+        ticks = [s["tick"] for s in statuses]
+        assert len(ticks) >= 20 and ticks == sorted(set(ticks))  # every status once, in order
+        seen = {decode_joint_command(p).seq for _, p in commands}
+        named = [s["command_seq"] for s in statuses if s["command_seq"] is not None]
+        assert named and set(named) <= seen  # each status names a command that was published
+        assert any(s["phase"] == "reaching" for s in statuses)
+    finally:
+        r.close()

@@ -5,7 +5,8 @@ process, a kinematic robot (joint state = last command) in a second process
 streaming joint states at the control rate, and a learned grasp set (a small one is learned
 first if none is given). For each rate:
 
-- tick compute time (CDS step + IK + checks + publishing) p50 and p99, and the
+- tick compute time (CDS step + IK + checks + publishing the command; on status
+  ticks, building the record for the telemetry thread, which encodes and publishes it) p50 and p99, and the
   jitter of the tick start times against the nominal period;
 - reaction latency: a target is sent at a random moment; latency is the time
   from the send to the arrival of the joint command computed on the tick that

@@ -9,7 +9,11 @@ acknowledgement before it sends the next joint state.
 Threading: zenoh calls our callbacks on its own threads; they only put the raw
 payload on a queue (nothing is published from a callback). The main thread takes
 messages off the queue in arrival order, ticks the :class:`ControlLoop` and
-publishes. Query replies are sent from the main thread as well.
+publishes the commands, errors, acknowledgements and query replies. In real time,
+status records are built on the main thread (they describe the tick) and encoded
+and published by a telemetry thread (:class:`Telemetry`), as real-time robot stacks
+do with their state publishers: the JSON encoding of the telemetry, a third of a
+status tick's cost, stays out of the control tick.
 
 Clocks:
 
@@ -34,12 +38,52 @@ import time
 
 from ..config import Config
 from .loop import ControlLoop, TickOutput
-from .protocol import Keys, encode_joint_command, encode_json
+from .protocol import Keys, encode_joint_command, encode_json, plain
 from .transport import open_session
 
-__all__ = ["ServiceNode"]
+__all__ = ["ServiceNode", "Telemetry"]
 
 log = logging.getLogger("cds_service.service")
+
+
+class Telemetry:
+    """Encodes and publishes status records on its own thread, in the order they are given.
+
+    The control thread hands over a record of plain values (:meth:`put`, which never
+    blocks); if ``max_backlog`` records are already waiting, the new one is dropped
+    and counted (telemetry must never hold up control).
+
+    Args:
+        publisher: The zenoh publisher of the status key.
+        max_backlog: Records that may wait before new ones are dropped.
+    """
+
+    def __init__(self, publisher, max_backlog: int = 64):
+        self._publisher = publisher
+        self._queue: queue.SimpleQueue = queue.SimpleQueue()
+        self._max_backlog = max_backlog
+        self.dropped = 0
+        self._thread = threading.Thread(target=self._run, daemon=True, name="cds-telemetry")
+        self._thread.start()
+
+    def put(self, record: dict) -> None:
+        """Queue a status record for publication (dropped, and counted, when the backlog is full)."""
+        if self._queue.qsize() >= self._max_backlog:
+            self.dropped += 1
+            return
+        self._queue.put(record)
+
+    def close(self, timeout_s: float = 2.0) -> None:
+        """Publish what is queued, then end the thread."""
+        self._queue.put(None)
+        self._thread.join(timeout_s)
+
+    def _run(self) -> None:
+        while (record := self._queue.get()) is not None:
+            try:
+                self._publisher.put(encode_json(record))
+            except Exception:  # noqa: BLE001 - a failed publication loses one record, never the thread
+                log.exception("status publication failed")
 
 
 class ServiceNode:
@@ -68,6 +112,7 @@ class ServiceNode:
         svc = self.config.service
         self._status_every = max(1, round(svc.rate_hz / svc.status_rate_hz))
         self._lockstep = svc.clock == "lockstep"
+        self._telemetry: Telemetry | None = None  # real time: statuses go through it
         self._declare()
 
     # -- declarations --------------------------------------------------------------------------------
@@ -150,6 +195,7 @@ class ServiceNode:
                 "clock": self.config.service.clock,
                 "rate_hz": self.config.service.rate_hz,
                 "overruns": self.overruns,
+                "telemetry_dropped": self._telemetry.dropped if self._telemetry is not None else 0,
             }
         elif name == "config":
             body = self.config.to_dict()
@@ -202,8 +248,11 @@ class ServiceNode:
             self._publish_status(out, command)
 
     def _publish_status(self, out: TickOutput, command: bytes | None) -> None:
-        seq = self._command_seq if command is not None else None
-        self._pub_status.put(encode_json(out.status | {"command_seq": seq}))
+        record = out.status | {"command_seq": self._command_seq if command is not None else None}
+        if self._telemetry is None:
+            self._pub_status.put(encode_json(record))
+        else:  # plain values only cross the thread: the arrays belong to the loop
+            self._telemetry.put(plain(record))
 
     # -- main loops ----------------------------------------------------------------------------------
     def run(self, max_ticks: int | None = None, duration_s: float | None = None) -> None:
@@ -217,7 +266,11 @@ class ServiceNode:
             if self.config.service.clock == "lockstep":
                 self._run_lockstep(max_ticks, duration_s)
             else:
-                self._run_realtime(max_ticks, duration_s)
+                self._telemetry = Telemetry(self._pub_status)
+                try:
+                    self._run_realtime(max_ticks, duration_s)
+                finally:
+                    self._telemetry.close()
         finally:
             gc.unfreeze()
             for sig, handler in restore:

@@ -40,6 +40,7 @@ __all__ = [
     "decode_grasp",
     "encode_json",
     "decode_json",
+    "plain",
 ]
 
 PROTOCOL_VERSION = 1
@@ -232,11 +233,12 @@ def _clean(value):
     return value
 
 
-def _shallow(value):
+def plain(value):
+    """Arrays to lists, through nested dicts: a copy that shares no array with ``value``."""
     if isinstance(value, np.ndarray):
         return value.tolist()
     if isinstance(value, dict):
-        return {k: _shallow(v) for k, v in value.items()}
+        return {k: plain(v) for k, v in value.items()}
     return value
 
 
@@ -244,7 +246,7 @@ def encode_json(message: dict) -> bytes:
     """A JSON message with the protocol version (``"v"``) first; NaN/inf become null."""
     body = {"v": PROTOCOL_VERSION, **message}
     try:  # fast path: arrays to lists, the encoder refuses anything non-finite
-        return json.dumps(_shallow(body), allow_nan=False, separators=(",", ":")).encode()
+        return json.dumps(plain(body), allow_nan=False, separators=(",", ":")).encode()
     except (ValueError, TypeError):
         return json.dumps(_clean(body), allow_nan=False, separators=(",", ":")).encode()
 
