@@ -13,7 +13,7 @@ first if none is given). For each rate:
   applied the target (the status of that tick carries the new target and the
   command's ``command_seq``). The target is one tick (the wait for the next tick,
   uniform in [0, period]) plus compute and transport, so it is reported beside
-  "one tick + 0.5 ms".
+  "one tick + 0.5 ms", with the share of the targets answered within that.
 
 The baseline printed beside them is the Zenoh round trip measured in the same
 run: a ping from one session, answered by another (outside the callback).
@@ -208,6 +208,7 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float) -> dict:
         "latency_p50_ms": float(np.median(latencies) * 1e3) if latencies else float("nan"),
         "latency_p99_ms": float(np.percentile(latencies, 99) * 1e3) if latencies else float("nan"),
         "latency_bound_ms": (period + 0.0005) * 1e3,
+        "within_bound": float(np.mean(np.array(latencies) <= period + 0.0005)) if latencies else float("nan"),
     }
 
 
@@ -228,7 +229,8 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
         )
         print_fn(
             f"          reaction to a target ({r['targets']} answered, {r['targets_unanswered']} not): p50 {r['latency_p50_ms']:.2f} ms"
-            f"  p99 {r['latency_p99_ms']:.2f} ms  (target: one tick + 0.5 ms = {r['latency_bound_ms']:.2f} ms)"
+            f"  p99 {r['latency_p99_ms']:.2f} ms  (target: one tick + 0.5 ms = {r['latency_bound_ms']:.2f} ms;"
+            f" {r['within_bound']:.0%} of the targets within it)"
         )
     return {
         "zenoh_rtt_p50_ms": float(np.median(rtt) * 1e3),
