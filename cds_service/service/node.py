@@ -12,8 +12,8 @@ messages off the queue in arrival order, ticks the :class:`ControlLoop` and
 publishes the commands, errors, acknowledgements and query replies. In real time,
 status records are built on the main thread (they describe the tick) and encoded
 and published by a telemetry thread (:class:`Telemetry`), as real-time robot stacks
-do with their state publishers: the JSON encoding of the telemetry, a third of a
-status tick's cost, stays out of the control tick.
+do with their state publishers: the JSON encoding and publication of the telemetry
+stay out of the control tick.
 
 Clocks:
 
