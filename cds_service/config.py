@@ -72,6 +72,11 @@ class ServiceSection:
     status_rate_hz: float = _opt(
         100.0, "telemetry rate [Hz]: status every max(1, rate_hz / status_rate_hz) ticks", range=(0.1, 2000.0)
     )
+    recompute_on_message: bool = _opt(
+        True,
+        "realtime: a target or grasp accepted between ticks recomputes the last tick at once"
+        " (at most once a tick, when it ends before the next tick) instead of waiting for the next one",
+    )
 
 
 @dataclass

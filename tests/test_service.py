@@ -313,7 +313,7 @@ def _loop_stream(grasp_set, early: bool):
     config = load_config(overrides={"service.rate_hz": 100.0}, environ={})
     loop = ControlLoop(grasp_set, config)
     if not early:  # the plain path: everything waits for the next tick's start
-        loop._apply_early = lambda: None
+        loop.apply_early = lambda: None
     q = loop.ik.nominal.copy()
     p, _ = loop.ik.frame_pose(loop.ik.frame_name("power"))
     target = p + np.array([-0.15, -0.08, -0.05])
@@ -401,7 +401,7 @@ def test_real_time_statuses_arrive_in_tick_order_after_their_commands(small_gras
         from cds_service.service.protocol import decode_joint_command
 
         assert r.node._telemetry is not None and r.node._telemetry.dropped == 0
-        ticks = [s["tick"] for s in statuses]
+        ticks = [(s["tick"], s["recomputed"]) for s in statuses]  # a recomputed tick follows its first computation
         assert len(ticks) >= 20 and ticks == sorted(set(ticks))  # every status once, in order
         seen = {decode_joint_command(p).seq for _, p in commands}
         named = [s["command_seq"] for s in statuses if s["command_seq"] is not None]

@@ -8,12 +8,15 @@ first if none is given). For each rate:
 - tick compute time (CDS step + IK + checks + publishing the command; on status
   ticks, building the record for the telemetry thread, which encodes and publishes it) p50 and p99, and the
   jitter of the tick start times against the nominal period;
+- how many ticks were recomputed for a target that arrived between ticks, and
+  how long a recomputation took (off the tick grid: not in the figures above);
 - reaction latency: a target is sent at a random moment; latency is the time
   from the send to the arrival of the joint command computed on the tick that
   applied the target (the status of that tick carries the new target and the
-  command's ``command_seq``). The target is one tick (the wait for the next tick,
-  uniform in [0, period]) plus compute and transport, so it is reported beside
-  "one tick + 0.5 ms", with the share of the targets answered within that.
+  command's ``command_seq``; a recomputed tick publishes it again). The target
+  is one tick (the wait for the next tick, uniform in [0, period], when nothing
+  is recomputed) plus compute and transport, so it is reported beside "one tick
+  + 0.5 ms", with the share of the targets answered within that.
 
 The baseline printed beside them is the Zenoh round trip measured in the same
 run: a ping from one session, answered by another (outside the callback).
@@ -191,7 +194,8 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float) -> dict:
     proc.join(10)
     node.shutdown()
     timing = np.array(node.timing)
-    busy = timing[timing[:, 1] > 0]
+    again = timing[timing[:, 2] > 0]  # recomputations: not on the tick grid
+    busy = timing[(timing[:, 1] > 0) & (timing[:, 2] == 0)]
     starts, compute = busy[:, 0], busy[:, 1]
     period = 1.0 / rate
     jitter = np.abs(np.diff(starts) - period)
@@ -203,6 +207,9 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float) -> dict:
         "jitter_p50_ms": float(np.median(jitter) * 1e3),
         "jitter_p99_ms": float(np.percentile(jitter, 99) * 1e3),
         "overruns": node.overruns,
+        "recomputes": int(len(again)),
+        "recompute_p50_ms": float(np.median(again[:, 1]) * 1e3) if len(again) else float("nan"),
+        "recompute_p99_ms": float(np.percentile(again[:, 1], 99) * 1e3) if len(again) else float("nan"),
         "targets": len(latencies),
         "targets_unanswered": missed,
         "latency_p50_ms": float(np.median(latencies) * 1e3) if latencies else float("nan"),
@@ -226,6 +233,10 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
             f"  {r['rate_hz']:6.0f} Hz: tick compute p50 {r['compute_p50_ms']:.3f} ms  p99 {r['compute_p99_ms']:.3f} ms"
             f" (target p99 <= 1 ms) | jitter p50 {r['jitter_p50_ms']:.3f} ms  p99 {r['jitter_p99_ms']:.3f} ms"
             f" | overruns {r['overruns']}/{r['ticks']}"
+        )
+        print_fn(
+            f"          recomputed ticks (a target between ticks): {r['recomputes']}, compute p50"
+            f" {r['recompute_p50_ms']:.3f} ms  p99 {r['recompute_p99_ms']:.3f} ms"
         )
         print_fn(
             f"          reaction to a target ({r['targets']} answered, {r['targets_unanswered']} not): p50 {r['latency_p50_ms']:.2f} ms"

@@ -15,6 +15,14 @@ and, in tests, directly. Per tick:
 4. a last filter makes every command finite, inside the position limits and
    within velocity limit x dt of the previous command.
 
+In real time a target or grasp accepted between two ticks need not wait for the
+next one: :meth:`ControlLoop.recompute` puts back what the last tick changed,
+applies the message as if it had come before that tick, and computes the tick
+again from the latest measured state. The new command replaces the last one for
+the rest of the period; it stays within velocity limit x dt of the command before
+the replaced one, and within velocity limit x (time since) of the replaced one,
+so the published stream never asks for more than the velocity limits.
+
 The grasp models live in a *task frame* (the frame the demonstrations were
 recorded in), rotated by ``task_frame_yaw_deg`` about the world's z axis; targets
 and commands are in the world frame and converted here.
@@ -25,6 +33,7 @@ errors key) and changes nothing; the loop never raises on input.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 import time
@@ -56,13 +65,15 @@ class TickOutput:
 
     The status is built on first access (telemetry is decimated, so most ticks never
     build it); read it before the next tick. ``applied`` is True on a tick that applied
-    a target or grasp message (its status is worth publishing at once).
+    a target or grasp message (its status is worth publishing at once); ``recomputed``
+    on a tick computed again by :meth:`ControlLoop.recompute` (its command replaces the last one).
     """
 
     command: np.ndarray | None
     state_seq: int
     _make_status: Callable[[], dict] = field(repr=False)
     applied: bool = False
+    recomputed: bool = False
     _status: dict | None = field(default=None, init=False, repr=False)
 
     @property
@@ -82,6 +93,25 @@ class _Pending:
 @dataclass
 class _Seqs:
     last: dict = field(default_factory=dict)
+
+
+@dataclass
+class _Rewind:
+    """What a tick changes, as it was before the tick (see :meth:`ControlLoop.recompute`)."""
+
+    now: float
+    tick_count: int
+    phase: str
+    resume_phase: str
+    pending: _Pending
+    applied_early: bool
+    controller: CDSController
+    last_command: np.ndarray | None
+    carry_goal: np.ndarray | None
+    carry_hold: tuple | None
+    target_world: np.ndarray | None
+    last_ik: object
+    alpha_beta: tuple
 
 
 def _rot_z(deg: float) -> np.ndarray:
@@ -145,7 +175,7 @@ class ControlLoop:
         self._state_arrival = -math.inf
         self._last_command: np.ndarray | None = None
         self._pending = _Pending()
-        self._applied_early = False  # a message applied since the last tick (see _apply_early)
+        self._applied_early = False  # a message applied since the last tick (see apply_early)
         self._seqs = _Seqs()
         self._carry_goal: np.ndarray | None = None
         self._carry_hold: tuple | None = None
@@ -153,6 +183,9 @@ class ControlLoop:
         self._last_ik = None
         self._compute_ms = 0.0
         self._alpha_beta = (self.controller.alpha, self.controller.beta)
+        self._rewind: _Rewind | None = None  # the state before the last tick, while it can be recomputed
+        self._since_tick: list[tuple[str, object]] = []  # targets and grasps accepted since the last tick
+        self._stream_ref: tuple[np.ndarray, float] | None = None  # (command, time) a short step is measured from
 
     def _new_controller(self, grasp: str) -> CDSController:
         svc = self.config.service
@@ -162,6 +195,11 @@ class ControlLoop:
     def state_time(self) -> float:
         """Time [s] of the latest accepted joint state (0 before the first)."""
         return self._state.time if self._state is not None else 0.0
+
+    @property
+    def last_compute_s(self) -> float:
+        """Compute time [s] of the last tick (or recomputation)."""
+        return self._compute_ms * 1e-3
 
     @property
     def last_command(self) -> np.ndarray | None:
@@ -206,10 +244,12 @@ class ControlLoop:
         self._state_arrival = now
         return None
 
-    def on_target(self, payload, now: float) -> dict | None:
+    def on_target(self, payload, now: float, early: bool = True) -> dict | None:
         """Take a target message; returns an error record or None.
 
-        Mid-reach it is applied at once (see :meth:`_apply_early`), otherwise on the next tick.
+        Mid-reach it is applied at once (see :meth:`apply_early`), otherwise on the next
+        tick. ``early=False`` leaves it pending for the caller's :meth:`recompute` or
+        :meth:`apply_early` (the next tick applies it if neither comes).
         """
         key = self.keys.target
         try:
@@ -226,13 +266,15 @@ class ControlLoop:
             return self._reject(key, str(exc), now)
         R = np.eye(3) if msg.quat is None else quat_to_matrix(msg.quat)
         self._pending.target = (p, R, msg.hold, msg.object)
+        self._since_tick.append(("target", self._pending.target))
         self.last_accepted = {"key": key, "seq": msg.seq, "time": self.state_time}
-        return self._apply_early()
+        return self.apply_early() if early else None
 
-    def on_grasp(self, payload, now: float) -> dict | None:
+    def on_grasp(self, payload, now: float, early: bool = True) -> dict | None:
         """Take a grasp selection; returns an error record or None.
 
-        Mid-reach it is applied at once (see :meth:`_apply_early`), otherwise on the next tick.
+        Mid-reach it is applied at once (see :meth:`apply_early`), otherwise on the next
+        tick; ``early`` as in :meth:`on_target`.
         """
         key = self.keys.grasp
         try:
@@ -244,8 +286,9 @@ class ControlLoop:
         except ProtocolError as exc:
             return self._reject(key, str(exc), now)
         self._pending.grasp = msg.grasp
+        self._since_tick.append(("grasp", msg.grasp))
         self.last_accepted = {"key": key, "seq": msg.seq, "time": self.state_time}
-        return self._apply_early()
+        return self.apply_early() if early else None
 
     def on_reset(self, payload, now: float) -> dict | None:
         """Start over (a new episode): forget the reach, the last command and the watchdog state.
@@ -265,6 +308,7 @@ class ControlLoop:
         self._last_command = None
         self._pending = _Pending()
         self._applied_early = False
+        self._rewind, self._since_tick, self._stream_ref = None, [], None
         self._carry_goal = None
         self._target_world = None
         self._state = None
@@ -295,7 +339,7 @@ class ControlLoop:
         m = joints_to_motors(q[self._fingers_idx])
         return np.clip(m, MOTOR_RANGES_RAD[:, 0], MOTOR_RANGES_RAD[:, 1])
 
-    def _apply_early(self) -> dict | None:
+    def apply_early(self) -> dict | None:
         """Mid-reach, apply a new target or grasp as it arrives instead of at the next tick's start.
 
         Between two ticks the CDS state, the hand speed and the phase do not change, so
@@ -303,16 +347,20 @@ class ControlLoop:
         now takes its cost off the reaction time. A target with ``hold``, or one that
         starts a reach, needs the measured state of the next tick and waits for it.
         """
-        pending = self._pending
-        if self.phase != "reaching" or (pending.target is not None and pending.target[2]):
-            return None
-        self._pending = _Pending()
+        key = self.keys.target if self._pending.target is not None else self.keys.grasp
         try:
-            self._applied_early |= self._apply(pending, None)
+            self._apply_now()
         except CDSError as exc:  # a perturbation the controller refused (should not happen after validation)
-            key = self.keys.target if pending.target is not None else self.keys.grasp
             return self._reject(key, f"could not apply: {exc}", 0.0)
         return None
+
+    def _apply_now(self) -> None:
+        """Mid-reach, apply the pending message to the controller (raises CDSError); otherwise leave it pending."""
+        pending = self._pending
+        if self.phase != "reaching" or (pending.target is not None and pending.target[2]):
+            return
+        self._pending = _Pending()
+        self._applied_early |= self._apply(pending, None)
 
     def _apply_pending(self, q_start: np.ndarray) -> bool:
         """Apply the target and grasp received since the last tick; True when there was one."""
@@ -359,13 +407,88 @@ class ControlLoop:
         moved = ctrl.set_target(*target, object_pos=obj)  # after a reset: the same target, only the object
         return started or moved or pending.grasp is not None
 
-    def _safe(self, q: np.ndarray) -> np.ndarray:
-        """Finite, inside the position limits, within v_max dt of the previous command."""
+    def _safe(self, q: np.ndarray, now: float) -> np.ndarray:
+        """Finite, inside the position limits, within v_max dt of the previous command.
+
+        Next to a recomputed tick (see :meth:`recompute`) also within v_max x the time since
+        the command published before it, so that two commands close in time stay close in space.
+        """
         ref = self._last_command if self._last_command is not None else self.desc.clip(self._state.positions)
         if not np.all(np.isfinite(q)):
             q = ref.copy()
         q = np.minimum(np.maximum(q, ref - self._step), ref + self._step)
+        if self._stream_ref is not None:
+            prev, t_prev = self._stream_ref
+            step = self.desc.velocity * min(self.dt, max(0.0, now - t_prev))
+            q = np.minimum(np.maximum(q, prev - step), prev + step)
         return np.minimum(np.maximum(q, self.desc.lower), self.desc.upper)
+
+    # -- recomputing a tick --------------------------------------------------------------------------
+    def _capture(self, now: float) -> _Rewind:
+        return _Rewind(
+            now,
+            self.tick_count,
+            self.phase,
+            self._resume_phase,
+            _Pending(self._pending.target, self._pending.grasp),
+            self._applied_early,
+            copy.copy(self.controller),  # its steps and perturbations rebind its fields, never write into them
+            self._last_command,
+            self._carry_goal,
+            self._carry_hold,
+            self._target_world,
+            self._last_ik,
+            self._alpha_beta,
+        )
+
+    def _restore(self, r: _Rewind) -> None:
+        self.tick_count, self.phase, self._resume_phase = r.tick_count, r.phase, r.resume_phase
+        self._pending, self._applied_early = _Pending(r.pending.target, r.pending.grasp), r.applied_early
+        self.controller = copy.copy(r.controller)
+        self._last_command, self._carry_goal, self._carry_hold = r.last_command, r.carry_goal, r.carry_hold
+        self._target_world, self._last_ik, self._alpha_beta = r.target_world, r.last_ik, r.alpha_beta
+
+    @property
+    def can_recompute(self) -> bool:
+        """True when a target or grasp was accepted since a tick that :meth:`recompute` can redo."""
+        return self._rewind is not None and bool(self._since_tick)
+
+    def _fresh_state(self, now: float) -> bool:
+        return self._state is not None and now - self._state_arrival <= self.config.service.watchdog_timeout_s
+
+    def recompute(self, now: float) -> TickOutput | None:
+        """Redo the last tick at time ``now`` with the targets and grasps accepted since it (real time).
+
+        What the last tick changed is put back, the messages are applied as if they had
+        arrived before it, and the tick runs again on the latest measured state, as
+        tick number ``tick_count`` again. The returned command replaces the last one:
+        within v_max dt of the command before it (as any tick), and within v_max x
+        (``now`` - that tick's time) of the replaced command. None (and nothing
+        changed) when there is nothing to recompute, or the joint state has gone stale
+        (the next tick holds the posture).
+        """
+        if not (self.can_recompute and self._fresh_state(now)):
+            return None
+        t0 = time.perf_counter()
+        rewind, replay = self._rewind, self._since_tick
+        replaced = (self._last_command, rewind.now)
+        after = self._capture(now)
+        self._restore(rewind)
+        try:
+            for kind, value in replay:
+                if kind == "target":
+                    self._pending.target = value
+                else:
+                    self._pending.grasp = value
+                self._apply_now()
+        except CDSError:  # refused now though accepted before (should not happen): keep the last tick
+            self._restore(after)
+            return None
+        self._stream_ref = replaced
+        out = self._tick(now, recomputed=True)
+        self._stream_ref = (out.command, now) if out.command is not None else None
+        self._compute_ms = (time.perf_counter() - t0) * 1e3
+        return out
 
     # -- the tick ------------------------------------------------------------------------------------
     def tick(self, now: float) -> TickOutput:
@@ -375,18 +498,22 @@ class ControlLoop:
         self._compute_ms = (time.perf_counter() - t0) * 1e3
         return out
 
-    def _tick(self, now: float) -> TickOutput:
-        self.tick_count += 1
+    def _tick(self, now: float, recomputed: bool = False) -> TickOutput:
+        self._rewind, self._since_tick = None, []
         if self._state is None:
+            self.tick_count += 1
             self.phase = "waiting"
             return TickOutput(None, -1, self._status_later(now))
-        if now - self._state_arrival > self.config.service.watchdog_timeout_s:
+        if not self._fresh_state(now):
+            self.tick_count += 1
             if self.phase != "holding":
                 self._resume_phase = self.phase
             self.phase = "holding"
             hold = self._last_command if self._last_command is not None else self.desc.clip(self._state.positions)
-            self._last_command = hold
+            self._last_command, self._stream_ref = hold, None
             return TickOutput(hold.copy(), self._state.seq, self._status_later(now))
+        self._rewind = self._capture(now)
+        self.tick_count += 1
         if self.phase == "holding":
             self.phase = self._resume_phase
         if self.phase == "waiting":
@@ -420,16 +547,16 @@ class ControlLoop:
             q[self._fingers_idx] = fingers_q
         else:  # idle: hold the posture
             q = self._last_command if self._last_command is not None else self.desc.clip(self._state.positions)
-        q = self._safe(q)
-        self._last_command = q
-        return TickOutput(q.copy(), self._state.seq, self._status_later(now), applied)
+        q = self._safe(q, now)
+        self._last_command, self._stream_ref = q, None
+        return TickOutput(q.copy(), self._state.seq, self._status_later(now, recomputed), applied, recomputed)
 
-    def _status_later(self, now: float) -> Callable[[], dict]:
+    def _status_later(self, now: float, recomputed: bool = False) -> Callable[[], dict]:
         # The status reports the previous tick's compute time, as documented.
         compute_ms = self._compute_ms
-        return lambda: self._status(now, compute_ms)
+        return lambda: self._status(now, compute_ms, recomputed)
 
-    def _status(self, now: float, compute_ms: float) -> dict:
+    def _status(self, now: float, compute_ms: float, recomputed: bool) -> dict:
         ctrl = self.controller
         status = {
             "tick": self.tick_count,
@@ -443,6 +570,7 @@ class ControlLoop:
             "watchdog": self.phase == "holding",
             "rejected": self.rejected,
             "compute_ms": compute_ms,
+            "recomputed": recomputed,
             "target": self._target_world,
             "state_seq": self._state.seq if self._state else None,
         }

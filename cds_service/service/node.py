@@ -107,11 +107,14 @@ class ServiceNode:
         self._command_seq = 0
         self.ticks = 0
         self.overruns = 0
-        #: When a list, every tick appends (start [s, monotonic], compute [s]) to it (``cds bench loop``).
+        self.recomputes = 0
+        #: When a list, every tick appends (start [s, monotonic], compute [s], recomputed) to it (``cds bench loop``).
         self.timing: list | None = None
         svc = self.config.service
         self._status_every = max(1, round(svc.rate_hz / svc.status_rate_hz))
         self._lockstep = svc.clock == "lockstep"
+        self._recompute = svc.recompute_on_message and not self._lockstep
+        self._recompute_s = 0.0  # decaying maximum of the recomputations' durations, command and status included
         self._telemetry: Telemetry | None = None  # real time: statuses go through it
         self._declare()
 
@@ -195,6 +198,7 @@ class ServiceNode:
                 "clock": self.config.service.clock,
                 "rate_hz": self.config.service.rate_hz,
                 "overruns": self.overruns,
+                "recomputes": self.recomputes,
                 "telemetry_dropped": self._telemetry.dropped if self._telemetry is not None else 0,
             }
         elif name == "config":
@@ -234,7 +238,8 @@ class ServiceNode:
         holds its status (the simulation decides on it, deterministically). In real time
         the command goes first: the telemetry's encoding does not delay it.
         """
-        self.ticks += 1
+        if not out.recomputed:
+            self.ticks += 1
         command = None
         if out.command is not None:
             self._command_seq += 1
@@ -276,6 +281,43 @@ class ServiceNode:
             for sig, handler in restore:
                 signal.signal(sig, handler)
 
+    def _answer_now(self, item, next_tick: float) -> bool:
+        """Take a target or grasp and recompute the last tick with it, if that ends before the next tick.
+
+        A message accepted between two ticks is then answered within about one compute
+        time instead of at the next tick (see :meth:`ControlLoop.recompute`); otherwise it
+        is applied as usual. The acceptance is published after the command. True when
+        the tick was recomputed.
+        """
+        kind, payload, arrival = item
+        take = self.loop.on_target if kind == "target" else self.loop.on_grasp
+        error = take(payload, arrival, early=False)
+        if error is not None:
+            self._publish_error(error)
+            return False
+        accepted = self.loop.last_accepted
+        while True:  # what else has arrived by now goes into the recomputation as well
+            try:
+                self._handle(self._queue.get_nowait())
+            except queue.Empty:
+                break
+        t_start = time.monotonic()
+        out = None
+        cost = max(self._recompute_s, 2.0 * self.loop.last_compute_s)  # a tick and the message's perturbation
+        if t_start + cost < next_tick:  # otherwise the next tick comes first, and would be delayed
+            out = self.loop.recompute(t_start)
+        if out is None:
+            self._publish_error(self.loop.apply_early())
+        else:
+            self.recomputes += 1
+            self._emit(out)
+            took = time.monotonic() - t_start
+            self._recompute_s = max(0.9 * self._recompute_s, took)
+            if self.timing is not None:
+                self.timing.append((t_start, took, True))
+        self._pub_accepted.put(encode_json(accepted))
+        return out is not None
+
     def _install_signals(self):
         if threading.current_thread() is not threading.main_thread():
             return []
@@ -307,14 +349,20 @@ class ServiceNode:
         start = time.monotonic()
         deadline = start + (math.inf if duration_s is None else duration_s)
         next_tick = start
+        recomputed = False  # at most one recomputation a tick
         while not self._done(max_ticks, deadline):
             now = time.monotonic()
             if now < next_tick:
                 try:
-                    self._handle(self._queue.get(timeout=next_tick - now))
+                    item = self._queue.get(timeout=next_tick - now)
                 except queue.Empty:
-                    pass
+                    continue
+                if self._recompute and not recomputed and item[0] in ("target", "grasp"):
+                    recomputed = self._answer_now(item, next_tick)
+                else:
+                    self._handle(item)
                 continue
+            recomputed = False
             while True:  # everything that arrived before this tick applies to it
                 try:
                     self._handle(self._queue.get_nowait())
@@ -323,7 +371,7 @@ class ServiceNode:
             t_start = time.monotonic()
             self._emit(self.loop.tick(t_start))
             if self.timing is not None:
-                self.timing.append((t_start, time.monotonic() - t_start))
+                self.timing.append((t_start, time.monotonic() - t_start, False))
             next_tick += period
             if time.monotonic() > next_tick + period:  # fell behind by more than a tick: skip, do not burst
                 self.overruns += 1

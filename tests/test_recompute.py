@@ -1,0 +1,175 @@
+"""Recomputing a tick when a target or grasp arrives between ticks (real time): what it answers, and its limits."""
+
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("placo")
+
+from cds_service.config import load_config  # noqa: E402
+from cds_service.service.loop import ControlLoop  # noqa: E402
+from cds_service.service.protocol import encode_joint_state, encode_json  # noqa: E402
+
+DT = 0.01
+JUMP = np.array([0.0, 0.07, 0.0])
+
+
+def _loop(grasp_set):
+    return ControlLoop(grasp_set, load_config(overrides={"service.rate_hz": 1.0 / DT}, environ={}))
+
+
+def _target(loop):
+    p, _ = loop.ik.frame_pose(loop.ik.frame_name("power"))
+    return p + np.array([-0.15, -0.08, -0.05])
+
+
+def _message(loop, kind, now, target, **kwargs):
+    """A target jump from ``target``, or a switch to the pinch grasp."""
+    if kind == "target":
+        return loop.on_target(encode_json({"position": (target + JUMP).tolist()}), now, **kwargs)
+    return loop.on_grasp(encode_json({"grasp": "pinch"}), now, **kwargs)
+
+
+def _reach(grasp_set, kind=None, at=25, late=None, ticks=30):
+    """A reach fed to a ControlLoop; at tick ``at`` a ``kind`` message arrives before the tick, or
+    ``late`` periods after it, followed by a recomputation (``late`` None: before)."""
+    loop = _loop(grasp_set)
+    q = loop.ik.nominal.copy()
+    target = _target(loop)
+    commands, statuses = [], []
+    for k in range(ticks):
+        now = k * DT
+        loop.on_joint_state(encode_joint_state(k + 1, now, q), now)
+        if k == 2:
+            assert loop.on_target(encode_json({"position": target.tolist()}), now) is None
+        if k == at and kind is not None and late is None:
+            assert _message(loop, kind, now, target) is None
+        out = loop.tick(now)
+        if k == at and kind is not None and late is not None:
+            assert not loop.can_recompute
+            assert _message(loop, kind, now + 0.5 * late * DT, target, early=False) is None
+            assert loop.can_recompute
+            commands.append(out.command)
+            out = loop.recompute(now + late * DT)
+            assert out is not None and out.recomputed
+        statuses.append(out.status)  # a status describes the loop as its tick left it: read it now
+        commands.append(out.command)
+        q = out.command
+    return loop, commands, statuses
+
+
+@pytest.mark.parametrize("late", [0.9, 0.05])
+@pytest.mark.parametrize("kind", ["target", "grasp"])
+def test_a_recomputed_tick_is_the_tick_the_message_would_have_had_before_it(small_grasp_set, kind, late):
+    ref_loop, ref, ref_out = _reach(small_grasp_set, kind, late=None)
+    loop, got, out = _reach(small_grasp_set, kind, late=late)
+    before, replaced, recomputed, following = got[24], got[25], got[26], got[27]
+    # The CDS took the message as if it had come before the tick ...
+    s, s_ref = out[25], ref_out[25]
+    assert s["recomputed"] and not s_ref["recomputed"]
+    assert s["tick"] == s_ref["tick"] == 26  # the same tick, again
+    for field in ("grasp", "perturbations", "alpha", "beta", "phase", "xi_m", "xi_s", "target"):
+        np.testing.assert_equal(s[field], s_ref[field], err_msg=field)
+    # ... and its command is that tick's, moved from the replaced one only as far as the
+    # velocity limits allow in the time since it (the message's command differs by more here).
+    v = loop.desc.velocity
+    step = v * late * DT
+    np.testing.assert_allclose(recomputed, np.clip(ref[25], replaced - step, replaced + step), rtol=0, atol=1e-12)
+    assert np.abs(ref[25] - replaced).max() > step.max()
+    assert np.all(np.abs(recomputed - before) <= v * DT + 1e-12)
+    assert np.all(np.abs(following - recomputed) <= v * (1.0 - late) * DT + 1e-12)  # the next tick, on time
+    assert loop.tick_count == ref_loop.tick_count
+
+
+def test_two_messages_in_one_period_recompute_as_if_both_came_first(small_grasp_set):
+    ref_loop = _loop(small_grasp_set)
+    loop = _loop(small_grasp_set)
+    q = loop.ik.nominal.copy()
+    target = _target(loop)
+    for lp in (ref_loop, loop):
+        for k in range(10):
+            lp.on_joint_state(encode_joint_state(k + 1, k * DT, q), k * DT)
+            if k == 0:
+                assert lp.on_target(encode_json({"position": target.tolist()}), 0.0) is None
+            lp.tick(k * DT)
+        lp.on_joint_state(encode_joint_state(11, 10 * DT, q), 10 * DT)
+    _message(ref_loop, "target", 10 * DT, target)
+    _message(ref_loop, "grasp", 10 * DT, target)
+    ref = ref_loop.tick(10 * DT)
+    ref_status = ref.status
+    loop.tick(10 * DT)
+    _message(loop, "target", 10.2 * DT, target, early=False)
+    assert loop.recompute(10.3 * DT) is not None
+    _message(loop, "grasp", 10.5 * DT, target, early=False)
+    out = loop.recompute(10.9 * DT)
+    status = out.status
+    for field in ("tick", "grasp", "perturbations", "alpha", "beta", "xi_m", "xi_s", "target"):
+        np.testing.assert_equal(status[field], ref_status[field], err_msg=field)
+    assert status["grasp"] == "pinch" and status["perturbations"] == 2
+
+
+def test_nothing_is_recomputed_without_a_message_a_fresh_state_or_a_tick_to_redo(small_grasp_set):
+    loop = _loop(small_grasp_set)
+    q = loop.ik.nominal.copy()
+    assert loop.recompute(0.0) is None  # no tick yet
+    target = _target(loop)
+    loop.tick(0.0)  # waiting: no joint state
+    _message(loop, "grasp", 0.001, target, early=False)
+    assert not loop.can_recompute and loop.recompute(0.002) is None
+    loop.on_joint_state(encode_joint_state(1, DT, q), DT)
+    loop.tick(DT)
+    assert not loop.can_recompute and loop.recompute(1.5 * DT) is None  # nothing arrived since
+    _message(loop, "target", 1.5 * DT, target, early=False)
+    before = (loop.tick_count, loop.phase, loop.last_command)
+    timeout = loop.config.service.watchdog_timeout_s
+    assert loop.recompute(DT + 2 * timeout) is None  # the joint state went stale: the next tick holds
+    assert (loop.tick_count, loop.phase) == before[:2]
+    np.testing.assert_array_equal(loop.last_command, before[2])
+    assert loop.recompute(1.6 * DT) is not None
+    assert loop.on_reset(encode_json({}), 1.7 * DT) is None
+    _message(loop, "target", 1.8 * DT, target, early=False)
+    assert loop.recompute(1.9 * DT) is None  # a reset forgets the tick
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_the_real_time_service_answers_a_target_between_ticks_with_a_recomputed_tick(small_grasp_set, enabled):
+    from test_service import Rig
+
+    from cds_service.service.protocol import decode_joint_command, decode_json
+
+    # 20 Hz: the 50 ms between ticks leave room for a recomputation whenever a target comes.
+    r = Rig(
+        small_grasp_set,
+        clock="realtime",
+        **{"service.rate_hz": 20.0, "service.status_rate_hz": 20.0, "service.recompute_on_message": enabled},
+    )
+    try:
+        first = r.target_near_hand()
+        targets = [first + k * np.array([0.0, 0.02, 0.0]) for k in range(4)]
+        for target in targets:
+            for _ in range(6):
+                r.robot.send_state()
+                time.sleep(0.011)
+            r.robot.send_target(target.tolist(), wait=False)
+        for _ in range(6):
+            r.robot.send_state()
+            time.sleep(0.011)
+        time.sleep(0.1)
+        statuses = r.robot.drain(r.robot.statuses)
+        seqs = {decode_joint_command(p).seq for _, p in r.robot.drain(r.robot.commands, decode=False)}
+        recomputed = [s for s in statuses if s["recomputed"]]
+        replies = r.robot.session.get(f"cds/{r.config.service.robot_id}/query/health", timeout=5.0)
+        health = [decode_json(reply.ok.payload.to_bytes()) for reply in replies][0]
+    finally:
+        r.close()
+    assert health["recomputes"] == len(recomputed)
+    if not enabled:
+        assert recomputed == []
+        return
+    assert len(recomputed) >= 2  # of 4 targets, each recomputed unless it came within ~1 ms of a tick
+    for s in recomputed:
+        assert any(np.allclose(s["target"], t) for t in targets)
+        assert s["command_seq"] in seqs  # its command was published
+        replaced = [o for o in statuses if o["tick"] == s["tick"] and not o["recomputed"]]
+        assert replaced and replaced[0]["command_seq"] < s["command_seq"]  # it replaces its tick's command
