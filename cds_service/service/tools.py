@@ -129,6 +129,7 @@ def monitor(config: Config, count: int | None = None, timeout_s: float | None = 
                     f"xi_m={_fmt(msg.get('xi_m'))} |xi_f|max={_fmt(max(map(abs, xi_f)) if xi_f else None, 2)} "
                     f"alpha={msg['alpha']:.2f} beta={msg['beta']:.2f} tick={msg['compute_ms']:.2f}ms"
                     + (" WATCHDOG" if msg.get("watchdog") else "")
+                    + (" (recomputed for a message)" if msg.get("recomputed") else "")
                 )
                 lines["n"] += 1
             time.sleep(0.02)
