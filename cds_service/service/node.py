@@ -114,7 +114,9 @@ class ServiceNode:
         self._status_every = max(1, round(svc.rate_hz / svc.status_rate_hz))
         self._lockstep = svc.clock == "lockstep"
         self._recompute = svc.recompute_on_message and not self._lockstep
-        self._recompute_s = 0.0  # decaying maximum of the recomputations' durations, command and status included
+        # A decaying maximum of the recomputations' durations (command and status included), halving in about 0.35 s.
+        self._recompute_s = 0.0
+        self._recompute_decay = math.exp(-1.0 / (0.5 * svc.rate_hz))
         self._telemetry: Telemetry | None = None  # real time: statuses go through it
         self._declare()
 
@@ -312,7 +314,7 @@ class ServiceNode:
             self.recomputes += 1
             self._emit(out)
             took = time.monotonic() - t_start
-            self._recompute_s = max(0.9 * self._recompute_s, took)
+            self._recompute_s = max(self._recompute_s, took)
             if self.timing is not None:
                 self.timing.append((t_start, took, True))
         self._pub_accepted.put(encode_json(accepted))
@@ -363,6 +365,7 @@ class ServiceNode:
                     self._handle(item)
                 continue
             recomputed = False
+            self._recompute_s *= self._recompute_decay
             while True:  # everything that arrived before this tick applies to it
                 try:
                     self._handle(self._queue.get_nowait())

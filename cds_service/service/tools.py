@@ -40,7 +40,13 @@ def serve(config: Config, max_ticks: int | None = None, duration_s: float | None
         node.run(max_ticks=max_ticks, duration_s=duration_s)
     finally:
         node.close()
-        log.info("stopped after %d tick(s), %d rejected message(s)", loop.tick_count, loop.rejected)
+        log.info(
+            "stopped after %d tick(s) (%d recomputed for a message, %d overrun(s)), %d rejected message(s)",
+            loop.tick_count,
+            node.recomputes,
+            node.overruns,
+            loop.rejected,
+        )
     return 0
 
 
