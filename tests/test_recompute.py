@@ -173,3 +173,54 @@ def test_the_real_time_service_answers_a_target_between_ticks_with_a_recomputed_
         assert s["command_seq"] in seqs  # its command was published
         replaced = [o for o in statuses if o["tick"] == s["tick"] and not o["recomputed"]]
         assert replaced and replaced[0]["command_seq"] < s["command_seq"]  # it replaces its tick's command
+
+
+def test_real_time_commands_stay_safe_under_a_storm_of_targets_and_grasps(small_grasp_set):
+    import threading
+
+    from test_service import Rig
+
+    from cds_service.service.protocol import decode_joint_command
+
+    r = Rig(small_grasp_set, clock="realtime")  # 100 Hz
+    rng = np.random.default_rng(7)
+    lo, hi = np.array(r.config.service.workspace_min), np.array(r.config.service.workspace_max)
+    stop = threading.Event()
+    commands = []
+
+    def robot():  # a kinematic robot: streams its state, follows the latest command
+        while not stop.is_set():
+            for _, payload in r.robot.drain(r.robot.commands, decode=False):
+                cmd = decode_joint_command(payload)
+                commands.append(cmd)
+                r.robot.q = cmd.positions
+            r.robot.send_state()
+            time.sleep(0.004)
+
+    th = threading.Thread(target=robot, daemon=True)
+    th.start()
+    try:
+        r.robot.send_target(r.target_near_hand().tolist(), wait=False)
+        for k in range(60):
+            time.sleep(rng.uniform(0.005, 0.05))
+            if k % 3 == 2:
+                r.robot.send_grasp(str(rng.choice(small_grasp_set.names)), wait=False)
+            else:
+                r.robot.send_target(rng.uniform(lo, hi).tolist(), wait=False)
+        time.sleep(0.1)
+    finally:
+        stop.set()
+        th.join(2.0)
+        recomputes = r.node.recomputes
+        r.close()
+    assert recomputes >= 10  # the storm went through the recomputation path
+    d = r.loop.desc
+    seqs = [c.seq for c in commands]
+    assert len(commands) >= 100 and seqs == sorted(seqs)
+    previous = None
+    for c in commands:
+        q = c.positions
+        assert np.all(np.isfinite(q)) and np.all(q >= d.lower - 1e-12) and np.all(q <= d.upper + 1e-12)
+        if previous is not None:  # one command to the next, recomputed or not: within one tick's travel
+            assert np.all(np.abs(q - previous) <= d.velocity * r.loop.dt + 1e-9), c.seq
+        previous = q
