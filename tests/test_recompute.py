@@ -132,6 +132,18 @@ def test_nothing_is_recomputed_without_a_message_a_fresh_state_or_a_tick_to_redo
     assert loop.recompute(1.9 * DT) is None  # a reset forgets the tick
 
 
+def test_applying_early_with_nothing_pending_changes_nothing(small_grasp_set):
+    loop = _loop(small_grasp_set)
+    q = loop.ik.nominal.copy()
+    loop.on_joint_state(encode_joint_state(1, 0.0, q), 0.0)
+    assert loop.on_target(encode_json({"position": _target(loop).tolist()}), 0.0) is None
+    assert loop.tick(0.0).applied and loop.phase == "reaching"
+    loop.on_joint_state(encode_joint_state(2, DT, q), DT)
+    assert loop.apply_early() is None  # the service does this when a recomputation does not fit
+    out = loop.tick(DT)
+    assert not out.applied and out.status["perturbations"] == 0
+
+
 @pytest.mark.parametrize("enabled", [True, False])
 def test_the_real_time_service_answers_a_target_between_ticks_with_a_recomputed_tick(small_grasp_set, enabled):
     from test_service import Rig

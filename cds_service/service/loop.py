@@ -357,6 +357,8 @@ class ControlLoop:
     def _apply_now(self) -> None:
         """Mid-reach, apply the pending message to the controller (raises CDSError); otherwise leave it pending."""
         pending = self._pending
+        if pending.target is None and pending.grasp is None:
+            return
         if self.phase != "reaching" or (pending.target is not None and pending.target[2]):
             return
         self._pending = _Pending()
