@@ -131,6 +131,12 @@ def test_nothing_is_recomputed_without_a_message_a_fresh_state_or_a_tick_to_redo
     _message(loop, "target", 1.8 * DT, target, early=False)
     assert loop.recompute(1.9 * DT) is None  # a reset forgets the tick
 
+    lockstep = ControlLoop(small_grasp_set, load_config(overrides={"service.clock": "lockstep"}, environ={}))
+    lockstep.on_joint_state(encode_joint_state(1, 0.0, q), 0.0)
+    lockstep.tick(0.0)
+    _message(lockstep, "target", 0.001, target, early=False)
+    assert not lockstep.recomputable and lockstep.recompute(0.002) is None  # lockstep: the next tick applies it
+
 
 def test_applying_early_with_nothing_pending_changes_nothing(small_grasp_set):
     loop = _loop(small_grasp_set)

@@ -183,6 +183,8 @@ class ControlLoop:
         self._last_ik = None
         self._compute_ms = 0.0
         self._alpha_beta = (self.controller.alpha, self.controller.beta)
+        #: Real time with ``recompute_on_message``: each tick keeps what it changes, for :meth:`recompute`.
+        self.recomputable = svc.clock == "realtime" and svc.recompute_on_message
         self._rewind: _Rewind | None = None  # the state before the last tick, while it can be recomputed
         self._since_tick: list[tuple[str, object]] = []  # targets and grasps accepted since the last tick
         self._stream_ref: tuple[np.ndarray, float] | None = None  # (command, time) a short step is measured from
@@ -357,9 +359,8 @@ class ControlLoop:
     def _apply_now(self) -> None:
         """Mid-reach, apply the pending message to the controller (raises CDSError); otherwise leave it pending."""
         pending = self._pending
-        if pending.target is None and pending.grasp is None:
-            return
-        if self.phase != "reaching" or (pending.target is not None and pending.target[2]):
+        empty = pending.target is None and pending.grasp is None
+        if empty or self.phase != "reaching" or (pending.target is not None and pending.target[2]):
             return
         self._pending = _Pending()
         self._applied_early |= self._apply(pending, None)
@@ -452,7 +453,10 @@ class ControlLoop:
 
     @property
     def can_recompute(self) -> bool:
-        """True when a target or grasp was accepted since a tick that :meth:`recompute` can redo."""
+        """True when a target or grasp was accepted since a tick that :meth:`recompute` can redo.
+
+        Never in lockstep or with ``recompute_on_message`` off (see :attr:`recomputable`).
+        """
         return self._rewind is not None and bool(self._since_tick)
 
     def _fresh_state(self, now: float) -> bool:
@@ -514,7 +518,8 @@ class ControlLoop:
             hold = self._last_command if self._last_command is not None else self.desc.clip(self._state.positions)
             self._last_command, self._stream_ref = hold, None
             return TickOutput(hold.copy(), self._state.seq, self._status_later(now))
-        self._rewind = self._capture(now)
+        if self.recomputable:
+            self._rewind = self._capture(now)
         self.tick_count += 1
         if self.phase == "holding":
             self.phase = self._resume_phase

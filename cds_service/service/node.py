@@ -113,7 +113,7 @@ class ServiceNode:
         svc = self.config.service
         self._status_every = max(1, round(svc.rate_hz / svc.status_rate_hz))
         self._lockstep = svc.clock == "lockstep"
-        self._recompute = svc.recompute_on_message and not self._lockstep
+        self._recompute = loop.recomputable and not self._lockstep
         # A decaying maximum of the recomputations' durations (command and status included), halving in about 0.35 s.
         self._recompute_s = 0.0
         self._recompute_decay = math.exp(-1.0 / (0.5 * svc.rate_hz))
@@ -233,6 +233,15 @@ class ServiceNode:
             self._answer(payload, extra)
         return False
 
+    def _drain(self) -> None:
+        """Handle everything already queued, without waiting."""
+        while True:
+            try:
+                item = self._queue.get_nowait()
+            except queue.Empty:
+                return
+            self._handle(item)
+
     def _emit(self, out: TickOutput) -> None:
         """Publish a tick's command and, every few ticks or when it applied a message, its status.
 
@@ -298,11 +307,7 @@ class ServiceNode:
             self._publish_error(error)
             return False
         accepted = self.loop.last_accepted
-        while True:  # what else has arrived by now goes into the recomputation as well
-            try:
-                self._handle(self._queue.get_nowait())
-            except queue.Empty:
-                break
+        self._drain()  # what else has arrived by now goes into the recomputation as well
         t_start = time.monotonic()
         out = None
         cost = max(self._recompute_s, 2.0 * self.loop.last_compute_s)  # a tick and the message's perturbation
@@ -366,11 +371,7 @@ class ServiceNode:
                 continue
             recomputed = False
             self._recompute_s *= self._recompute_decay
-            while True:  # everything that arrived before this tick applies to it
-                try:
-                    self._handle(self._queue.get_nowait())
-                except queue.Empty:
-                    break
+            self._drain()  # everything that arrived before this tick applies to it
             t_start = time.monotonic()
             self._emit(self.loop.tick(t_start))
             if self.timing is not None:
