@@ -32,8 +32,8 @@ __all__ = [
 ]
 
 
-def _opt(default, doc: str, *, range=None, choices=None, length=None):  # noqa: A002 - "range" reads best here
-    meta = {"doc": doc, "range": range, "choices": choices, "length": length}
+def _opt(default, doc: str, *, range=None, choices=None, length=None, items=str):  # noqa: A002 - "range" reads best here
+    meta = {"doc": doc, "range": range, "choices": choices, "length": length, "items": items}
     if isinstance(default, (list, dict)):
         return field(default_factory=lambda: json.loads(json.dumps(default)), metadata=meta)
     return field(default=default, metadata=meta)
@@ -74,8 +74,13 @@ class ServiceSection:
     )
     recompute_on_message: bool = _opt(
         True,
-        "realtime: a target or grasp accepted between ticks recomputes the last tick at once"
-        " (at most once a tick, when it ends before the next tick) instead of waiting for the next one",
+        "realtime: a target or grasp accepted between ticks is answered at once, by recomputing the last tick"
+        " (when that ends before the next tick) or else by running the next tick early (at most once a tick)",
+    )
+    cpu_affinity: list = _opt(
+        [],
+        "CPUs the control thread runs on (empty: any); a core of its own steadies its timing (Linux)",
+        items=int,
     )
 
 
@@ -194,6 +199,9 @@ def _validate(name: str, f: dataclasses.Field, value: Any):
             ):
                 raise ConfigError(f"{name} = {value!r}: must be a list of {meta['length']} numbers")
             value = [float(x) for x in value]
+        elif meta["items"] is int:
+            if not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in value):
+                raise ConfigError(f"{name} = {value!r}: must be a list of integers >= 0")
         elif not all(isinstance(x, str) for x in value):
             raise ConfigError(f"{name} = {value!r}: must be a list of strings")
     if meta["range"] is not None:
@@ -210,10 +218,14 @@ def _parse_env(raw: str, f: dataclasses.Field):
     if isinstance(default, str):
         return raw
     try:
-        return tomllib.loads(f"x = {raw}")["x"]
+        value = tomllib.loads(f"x = {raw}")["x"]
+        return [value] if isinstance(default, list) and not isinstance(value, list) else value
     except tomllib.TOMLDecodeError:
         if isinstance(default, list):
-            return [s.strip() for s in raw.split(",") if s.strip()]
+            parts = [s.strip() for s in raw.split(",") if s.strip()]
+            if f.metadata["items"] is int:
+                return [int(s) if s.isdigit() else s for s in parts]
+            return parts
         return raw
 
 

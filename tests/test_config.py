@@ -33,6 +33,8 @@ def test_file_then_environment_then_flags(tmp_path):
         ("[service]\nworkspace_min = [0, 0]\n", r"must be a list of 3 numbers"),
         ("[service]\nworkspace_min = [1, 1, 1]\n", r"workspace_min .* must be below workspace_max"),
         ("[sim]\ngui = 'yes'\n", r"\[sim\] gui = 'yes': must be true or false"),
+        ("[service]\ncpu_affinity = [-1]\n", r"cpu_affinity = \[-1\]: must be a list of integers >= 0"),
+        ("[service]\ncpu_affinity = ['1']\n", r"must be a list of integers >= 0"),
         ("rate_hz = 3\n", r"must be a \[section\]"),
         ("[service\n", r"not valid TOML"),
     ],
@@ -47,6 +49,13 @@ def test_invalid_files_are_refused_naming_the_key_and_range(tmp_path, text, mess
 def test_bad_environment_variable_is_named():
     with pytest.raises(ConfigError, match=r"CDS_SERVICE_RATE_HZ: \[service\] rate_hz = 'fast'"):
         load_config(environ={"CDS_SERVICE_RATE_HZ": "fast"})
+
+
+def test_cpu_lists_from_the_environment():
+    for raw, cpus in (("1", [1]), ("0,1", [0, 1]), ("[0, 1]", [0, 1])):
+        assert load_config(environ={"CDS_SERVICE_CPU_AFFINITY": raw}).service.cpu_affinity == cpus
+    with pytest.raises(ConfigError, match="CDS_SERVICE_CPU_AFFINITY: .* must be a list of integers >= 0"):
+        load_config(environ={"CDS_SERVICE_CPU_AFFINITY": "one"})
 
 
 def test_missing_file_is_named(tmp_path):

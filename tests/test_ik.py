@@ -4,7 +4,7 @@ import pytest
 pytest.importorskip("placo")
 
 from cds_service.bench.ik import reachable_targets  # noqa: E402
-from cds_service.errors import ParameterError, ShapeError  # noqa: E402
+from cds_service.errors import CDSError, ParameterError, ShapeError  # noqa: E402
 from cds_service.kinematics.hand_coupling import motors_to_joints  # noqa: E402
 from cds_service.kinematics.icub import SHOULDER_A, SHOULDER_B_RAD, arm_joints, finger_joints  # noqa: E402
 from cds_service.kinematics.ik import IKSettings, WholeBodyIK  # noqa: E402
@@ -161,3 +161,28 @@ def test_a_status_read_late_still_measures_its_own_command():
     assert expected[0] > 1e-4  # a step short of the target: the check compares something
     # and the late read left the robot where the reset put it
     np.testing.assert_allclose(ik.frame_pose(ik.frame_name("power"))[0], p, atol=1e-12)
+
+
+def test_the_ik_loads_the_one_arm_chain_whose_hand_frames_match_the_whole_robot():
+    from cds_service.kinematics.icub import TORSO_JOINTS, hand_frames
+    from cds_service.kinematics.ik import load_placo_robot
+    from cds_service.kinematics.robot_model import chain_urdf_text, load_description
+
+    d = load_description()
+    full = load_placo_robot(description=d)
+    for side in ("r", "l"):
+        frames = list(hand_frames(side).values())
+        chain = load_placo_robot(description=d, frames=frames)
+        assert set(chain.joint_names()) == set(TORSO_JOINTS) | set(arm_joints(side))  # no fingers, neck, other arm
+        rng = np.random.default_rng(1)
+        for _ in range(20):  # random postures of every joint: the frames agree to rounding
+            q = rng.uniform(d.lower, d.upper)
+            for robot in (full, chain):
+                for name, value in zip(d.joint_names, q, strict=True):
+                    if name in robot.joint_names():
+                        robot.set_joint(name, float(value))
+                robot.update_kinematics()
+            for f in frames:
+                np.testing.assert_allclose(chain.get_T_world_frame(f), full.get_T_world_frame(f), atol=1e-12)
+    with pytest.raises(CDSError, match="has no link 'r_nose'"):
+        chain_urdf_text(["r_nose"])

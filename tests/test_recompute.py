@@ -242,3 +242,103 @@ def test_real_time_commands_stay_safe_under_a_storm_of_targets_and_grasps(small_
         if previous is not None:  # one command to the next, recomputed or not: within one tick's travel
             assert np.all(np.abs(q - previous) <= d.velocity * r.loop.dt + 1e-9), c.seq
         previous = q
+
+
+def test_an_advanced_tick_applies_the_message_and_moves_only_as_far_as_the_time_since_the_last_command(
+    small_grasp_set,
+):
+    ref_loop, ref, ref_out = _reach(small_grasp_set, "target", late=None)  # the message before tick 25, on time
+    loop = _loop(small_grasp_set)
+    q = loop.ik.nominal.copy()
+    target = _target(loop)
+    commands = []
+    for k in range(25):
+        loop.on_joint_state(encode_joint_state(k + 1, k * DT, q), k * DT)
+        if k == 2:
+            assert loop.on_target(encode_json({"position": target.tolist()}), k * DT) is None
+        q = loop.tick(k * DT).command
+        commands.append(q)
+    # Tick 25 (the 26th) runs 0.3 periods after tick 24, with the message that has just come.
+    now = 24.3 * DT
+    loop.on_joint_state(encode_joint_state(26, now, q), now)
+    assert _message(loop, "target", now, target, early=False) is None
+    out = loop.tick(now, advanced=True)
+    s, s_ref = out.status, ref_out[25]
+    assert out.advanced and s["advanced"] and not s["recomputed"] and not s_ref["advanced"]
+    assert s["tick"] == s_ref["tick"] == 26
+    for field in ("perturbations", "alpha", "beta", "phase", "xi_m", "xi_s", "target"):
+        np.testing.assert_equal(s[field], s_ref[field], err_msg=field)
+    v = loop.desc.velocity
+    step = v * 0.3 * DT  # not v dt: the last command went out 0.3 periods ago
+    np.testing.assert_allclose(out.command, np.clip(ref[25], q - step, q + step), rtol=0, atol=1e-12)
+    assert np.abs(ref[25] - q).max() > step.max()  # the clamp was needed
+    # The next tick comes at its own slot (two periods after tick 24) with the usual v dt.
+    loop.on_joint_state(encode_joint_state(27, 26 * DT, out.command), 26 * DT)
+    after = loop.tick(26 * DT)
+    assert not after.advanced and not after.status["advanced"]
+    assert np.all(np.abs(after.command - out.command) <= v * DT + 1e-12)
+
+
+def test_recomputing_an_advanced_tick_keeps_both_commands_before_it_within_the_time_since(small_grasp_set):
+    loop = _loop(small_grasp_set)
+    q = loop.ik.nominal.copy()
+    target = _target(loop)
+    for k in range(20):
+        loop.on_joint_state(encode_joint_state(k + 1, k * DT, q), k * DT)
+        if k == 2:
+            assert loop.on_target(encode_json({"position": target.tolist()}), k * DT) is None
+        q = loop.tick(k * DT).command
+    first = q  # tick 19's command, at 19 DT
+    loop.on_joint_state(encode_joint_state(21, 19.2 * DT, q), 19.2 * DT)
+    assert _message(loop, "target", 19.2 * DT, target, early=False) is None
+    advanced = loop.tick(19.2 * DT, advanced=True).command
+    assert _message(loop, "grasp", 19.4 * DT, target, early=False) is None
+    out = loop.recompute(19.5 * DT)
+    assert out is not None and out.recomputed and out.status["grasp"] == "pinch"
+    v = loop.desc.velocity
+    assert np.all(np.abs(out.command - first) <= v * 0.5 * DT + 1e-12)  # 0.5 periods after tick 19's command
+    assert np.all(np.abs(out.command - advanced) <= v * 0.3 * DT + 1e-12)  # 0.3 after the one it replaces
+
+
+def test_the_real_time_service_runs_the_next_tick_early_when_a_recomputation_would_not_fit(small_grasp_set):
+    from test_service import Rig
+
+    from cds_service.service.protocol import decode_joint_command, decode_json
+
+    r = Rig(small_grasp_set, clock="realtime", **{"service.rate_hz": 20.0, "service.status_rate_hz": 20.0})
+    r.node._recompute_s, r.node._recompute_decay = 1.0, 1.0  # a recomputation never fits: advance instead
+    r.node.timing = []
+    try:
+        first = r.target_near_hand()
+        targets = [first + k * np.array([0.0, 0.02, 0.0]) for k in range(4)]
+        for target in targets:
+            for _ in range(6):
+                r.robot.send_state()
+                time.sleep(0.011)
+            r.robot.send_target(target.tolist(), wait=False)
+        for _ in range(6):
+            r.robot.send_state()
+            time.sleep(0.011)
+        time.sleep(0.1)
+        statuses = r.robot.drain(r.robot.statuses)
+        seqs = {decode_joint_command(p).seq for _, p in r.robot.drain(r.robot.commands, decode=False)}
+        replies = r.robot.session.get(f"cds/{r.config.service.robot_id}/query/health", timeout=5.0)
+        health = [decode_json(reply.ok.payload.to_bytes()) for reply in replies][0]
+    finally:
+        r.close()
+    advanced = [s for s in statuses if s["advanced"]]
+    assert health["recomputes"] == 0 and health["advances"] == len(advanced)
+    assert len(advanced) >= 2  # of 4 targets, each advanced unless it came within 5 ms of a tick
+    for s in advanced:
+        assert any(np.allclose(s["target"], t) for t in targets)
+        assert s["command_seq"] in seqs  # its command was published
+    ticks = [s["tick"] for s in statuses]
+    assert ticks == sorted(set(ticks))  # one tick per number
+    # An advanced tick takes its slot's place on the grid: the next tick on time is at the slot after.
+    timing = r.node.timing
+    slots = [entry[3] for entry in timing]
+    for i, (_, _, kind, slot) in enumerate(timing):
+        if kind == 2:
+            following = [entry for entry in timing[i + 1 :] if entry[2] == 0]
+            assert following and following[0][3] == pytest.approx(slot + 1.0 / 20.0)
+            assert slots.count(slot) == 1

@@ -1,6 +1,7 @@
 """The service and a scripted kinematic robot in one process over loopback Zenoh."""
 
 import json
+import os
 import time
 
 import numpy as np
@@ -409,3 +410,49 @@ def test_real_time_statuses_arrive_in_tick_order_after_their_commands(small_gras
         assert any(s["phase"] == "reaching" for s in statuses)
     finally:
         r.close()
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="thread affinity is Linux only")
+def test_the_control_thread_runs_on_its_configured_cpu_and_nothing_else_moves(small_grasp_set):
+    from cds_service.errors import ConfigError
+
+    before = os.sched_getaffinity(0)
+    cpu = max(before)
+    r = Rig(small_grasp_set, clock="realtime", **{"service.cpu_affinity": [cpu]})
+    try:
+        deadline = time.monotonic() + 5.0
+        while r.node._telemetry is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.05)
+        control = os.sched_getaffinity(r.thread.native_id)
+        telemetry = os.sched_getaffinity(r.node._telemetry._thread.native_id)
+    finally:
+        r.close()
+    assert control == {cpu}
+    assert telemetry == before and os.sched_getaffinity(0) == before
+    # A CPU this process may not use is refused before the service opens anything.
+    config = load_config(overrides={"service.cpu_affinity": [max(before) + 1000]}, environ={})
+    with pytest.raises(ConfigError, match=r"cpu_affinity = \[\d+\]: CPU\(s\) \[\d+\] are not available"):
+        ServiceNode(r.loop, config)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="thread affinity is Linux only")
+def test_a_service_run_on_the_callers_thread_gives_its_cpus_back(small_grasp_set):
+    before = os.sched_getaffinity(0)
+    config = load_config(
+        overrides={
+            "service.clock": "lockstep",
+            "service.cpu_affinity": [min(before)],
+            "zenoh.listen": [f"tcp/127.0.0.1:{free_port()}"],
+        },
+        environ={},
+    )
+    node = ServiceNode(ControlLoop(small_grasp_set, config), config)
+    seen = []
+    run_lockstep = node._run_lockstep
+    node._run_lockstep = lambda *args: seen.append(os.sched_getaffinity(0)) or run_lockstep(*args)
+    try:
+        node.run(duration_s=0.05)
+    finally:
+        node.close()
+    assert seen == [{min(before)}] and os.sched_getaffinity(0) == before

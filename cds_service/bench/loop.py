@@ -8,8 +8,9 @@ first if none is given). For each rate:
 - tick compute time (CDS step + IK + checks + publishing the command; on status
   ticks, building the record for the telemetry thread, which encodes and publishes it) p50 and p99, and the
   jitter of the tick start times against the nominal period;
-- how many ticks were recomputed for a target that arrived between ticks, and
-  how long a recomputation took (off the tick grid: not in the figures above);
+- how many ticks were recomputed for a target that arrived between ticks, or
+  advanced (run before their slot when a recomputation would not end before the
+  next tick), and how long they took (off the tick grid: not in the figures above);
 - reaction latency: a target is sent at a random moment; latency is the time
   from the send to the arrival of the joint command computed on the tick that
   applied the target (the status of that tick carries the new target and the
@@ -17,6 +18,11 @@ first if none is given). For each rate:
   is one tick (the wait for the next tick, uniform in [0, period], when nothing
   is recomputed) plus compute and transport, so it is reported beside "one tick
   + 0.5 ms", with the share of the targets answered within that.
+
+The 1 kHz run is made twice: as configured by default, and pinned (on a machine
+with two CPUs or more): the control thread on a CPU of its own
+(``service.cpu_affinity``) and the robot's main thread on the others, as a
+real-time deployment places them (zenoh's threads keep every CPU).
 
 The baseline printed beside them is the Zenoh round trip measured in the same
 run: a ping from one session, answered by another (outside the callback).
@@ -87,12 +93,16 @@ def _grasp_set(path: str | None) -> GraspSet:
     return learn_grasp_set(trials, fit_alpha_beta=False, stability_margin=1.0)
 
 
-def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, seconds: float, results) -> None:
+def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, seconds: float, results, cpus=None) -> None:
     """The kinematic robot, in its own process: streams states, follows commands, times target reactions."""
+    import os
+
     from ..config import ZenohSection
 
     rng = np.random.default_rng(1)
     robot = KinematicRobot(ZenohSection(**zenoh_fields), robot_id, q0, 1.0 / rate)
+    if cpus:  # this thread only: the session's threads, started already, keep every CPU (as the service's do)
+        os.sched_setaffinity(0, cpus)
     robot.wait_for_service()
     period = 1.0 / rate
     latencies, missed = [], 0
@@ -158,14 +168,29 @@ def _arrival_of(commands: queue.SimpleQueue, seq: int | None, timeout_s: float =
     return None
 
 
-def _one_rate(gs: GraspSet, rate: float, seconds: float) -> dict:
+def pinning() -> tuple[list[int], list[int]] | None:
+    """(service CPUs, robot CPUs) for the pinned run, or None (fewer than two CPUs, or no thread affinity).
+
+    The last CPU goes to the control thread, the others to the robot's main thread.
+    """
+    import os
+
+    if not hasattr(os, "sched_getaffinity"):
+        return None
+    cpus = sorted(os.sched_getaffinity(0))
+    return ([cpus[-1]], cpus[:-1]) if len(cpus) >= 2 else None
+
+
+def _one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False) -> dict:
     import dataclasses
     import multiprocessing as mp
 
+    service_cpus, robot_cpus = pinning() if pinned else ([], None)
     config = load_config(
         overrides={
             "service.rate_hz": rate,
             "service.clock": "realtime",
+            "service.cpu_affinity": service_cpus,
             "zenoh.listen": [f"tcp/127.0.0.1:{free_loopback_port()}"],
         },
         environ={},
@@ -186,6 +211,7 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float) -> dict:
             rate,
             seconds,
             results,
+            robot_cpus,
         ),
     )
     proc.start()
@@ -194,13 +220,15 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float) -> dict:
     proc.join(10)
     node.shutdown()
     timing = np.array(node.timing)
-    again = timing[timing[:, 2] > 0]  # recomputations: not on the tick grid
+    again = timing[timing[:, 2] == 1]  # recomputations: not on the tick grid
+    early = timing[timing[:, 2] == 2]  # advanced ticks: before their slot
     busy = timing[(timing[:, 1] > 0) & (timing[:, 2] == 0)]
-    starts, compute = busy[:, 0], busy[:, 1]
+    starts, compute, slots = busy[:, 0], busy[:, 1], busy[:, 3]
     period = 1.0 / rate
-    jitter = np.abs(np.diff(starts) - period)
+    jitter = np.abs(np.diff(starts) - np.diff(slots))  # against the grid (an advanced tick skips a slot)
     return {
         "rate_hz": rate,
+        "pinned": {"service": service_cpus, "robot": robot_cpus} if pinned else None,
         "ticks": int(len(busy)),
         "compute_p50_ms": float(np.median(compute) * 1e3),
         "compute_p99_ms": float(np.percentile(compute, 99) * 1e3),
@@ -210,6 +238,10 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float) -> dict:
         "recomputes": int(len(again)),
         "recompute_p50_ms": float(np.median(again[:, 1]) * 1e3) if len(again) else float("nan"),
         "recompute_p99_ms": float(np.percentile(again[:, 1], 99) * 1e3) if len(again) else float("nan"),
+        "advances": int(len(early)),
+        "advance_p50_ms": float(np.median(early[:, 1]) * 1e3) if len(early) else float("nan"),
+        "advance_p99_ms": float(np.percentile(early[:, 1], 99) * 1e3) if len(early) else float("nan"),
+        "advance_lead_p50_ms": float(np.median(early[:, 3] - early[:, 0]) * 1e3) if len(early) else float("nan"),
         "targets": len(latencies),
         "targets_unanswered": missed,
         "latency_p50_ms": float(np.median(latencies) * 1e3) if latencies else float("nan"),
@@ -224,19 +256,28 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
     gs = _grasp_set(model)
     rtt = zenoh_round_trip()
     results = [_one_rate(gs, rate, seconds) for rate in (200.0, 1000.0)]
-    print_fn(f"Service loop over Zenoh loopback (real-time clock, kinematic robot, {seconds:g} s per rate)")
+    if pinning() is not None:
+        results.append(_one_rate(gs, 1000.0, seconds, pinned=True))
+    print_fn(f"Service loop over Zenoh loopback (real-time clock, kinematic robot, {seconds:g} s per run)")
     print_fn(
         f"  baseline: Zenoh round trip  p50 {np.median(rtt) * 1e3:.3f} ms   p99 {np.percentile(rtt, 99) * 1e3:.3f} ms"
     )
     for r in results:
+        if r["pinned"]:
+            print_fn(
+                f"  pinned: control thread on CPU {r['pinned']['service']} (service.cpu_affinity),"
+                f" the robot's main thread on CPU {r['pinned']['robot']}"
+            )
         print_fn(
             f"  {r['rate_hz']:6.0f} Hz: tick compute p50 {r['compute_p50_ms']:.3f} ms  p99 {r['compute_p99_ms']:.3f} ms"
             f" (target p99 <= 1 ms) | jitter p50 {r['jitter_p50_ms']:.3f} ms  p99 {r['jitter_p99_ms']:.3f} ms"
             f" | overruns {r['overruns']}/{r['ticks']}"
         )
         print_fn(
-            f"          recomputed ticks (a target between ticks): {r['recomputes']}, compute p50"
-            f" {r['recompute_p50_ms']:.3f} ms  p99 {r['recompute_p99_ms']:.3f} ms"
+            f"          a target between ticks: {r['recomputes']} recomputed ticks, compute p50"
+            f" {r['recompute_p50_ms']:.3f} ms  p99 {r['recompute_p99_ms']:.3f} ms; {r['advances']} advanced ticks,"
+            f" compute p50 {r['advance_p50_ms']:.3f} ms  p99 {r['advance_p99_ms']:.3f} ms,"
+            f" {r['advance_lead_p50_ms']:.3f} ms early (p50)"
         )
         print_fn(
             f"          reaction to a target ({r['targets']} answered, {r['targets_unanswered']} not): p50 {r['latency_p50_ms']:.2f} ms"

@@ -349,11 +349,19 @@ class CDSController:
     _last_hand: np.ndarray | None = field(default=None, init=False, repr=False)
     _object_offset: np.ndarray | None = field(default=None, init=False, repr=False)
     _R_goal: tuple | None = field(default=None, init=False, repr=False)  # (grasp, target, R_goal)
+    _physical: tuple | None = field(default=None, init=False, repr=False)  # (state, grasp, target, physical())
     n_perturbations: int = field(default=0, init=False)
 
     def __post_init__(self):
         self.grasp_set[self.grasp]  # raises on an unknown grasp
         self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon)
+
+    def __copy__(self) -> CDSController:
+        # A shallow copy (the control loop keeps one each tick, to recompute it), without
+        # copy's generic protocol: steps and perturbations rebind fields, never write into them.
+        new = object.__new__(CDSController)
+        new.__dict__.update(self.__dict__)
+        return new
 
     @property
     def model(self) -> GraspModel:
@@ -397,12 +405,19 @@ class CDSController:
         self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon)
 
     def physical(self):
-        """The current (hand_pos, hand_rotation, fingers) in the world frame."""
+        """The current (hand_pos, hand_rotation, fingers) in the world frame (read-only arrays)."""
         s = self.state
+        last = self._physical  # a tick's, asked again by a perturbation before the next tick
+        if last is not None and last[0] is s and last[1] == self.grasp and last[2] is self._target:
+            return last[3]
         cached = self._R_goal  # R_goal changes only with the grasp or the target: not every tick
         if cached is None or cached[0] != self.grasp or cached[1] is not self._target:
             cached = self._R_goal = (self.grasp, self._target, self.model.goal_rotation(self._target[1]))
-        return self.model.from_goal(s.xi_m, s.xi_s, *self._target, R_goal=cached[2])
+        out = self.model.from_goal(s.xi_m, s.xi_s, *self._target, R_goal=cached[2])
+        for a in out:
+            a.flags.writeable = False  # shared by the calls for this state
+        self._physical = (s, self.grasp, self._target, out)
+        return out
 
     def _perturbed(self, new_grasp: str, new_target) -> None:
         hand_pos, hand_R, fingers = self.physical()

@@ -33,9 +33,9 @@ import numpy as np
 
 from .._numeric import all_finite
 from ..errors import ParameterError, ShapeError
-from .hand_coupling import motors_to_joints
+from .hand_coupling import COUPLING_MATRIX, COUPLING_OFFSET
 from .icub import SHOULDER_A, SHOULDER_B_RAD, arm_joints, hand_frames
-from .robot_model import RobotDescription, load_description, resolved_urdf_file
+from .robot_model import RobotDescription, chain_urdf_text, load_description, resolved_urdf_file, robot_urdf_path
 
 try:
     import placo
@@ -45,16 +45,23 @@ except ImportError as exc:  # pragma: no cover - depends on the installed extras
 __all__ = ["IKSettings", "IKStatus", "WholeBodyIK", "load_placo_robot", "nominal_posture"]
 
 
-def load_placo_robot(urdf: str | Path | None = None, description: RobotDescription | None = None):
+def load_placo_robot(urdf: str | Path | None = None, description: RobotDescription | None = None, frames=None):
     """The robot as a ``placo.RobotWrapper``, with the URDF's limits enforced exactly.
 
-    placo reads a joint whose lower and upper limits are equal (``middle_0``: the
-    middle finger has no spread) as unbounded; its limits are set back here.
+    With ``frames`` (link names), only the kinematic chain that carries them is loaded
+    (:func:`~cds_service.kinematics.robot_model.chain_urdf_text`): what the IK of one
+    hand needs. placo reads a joint whose lower and upper limits are equal
+    (``middle_0``: the middle finger has no spread) as unbounded; its limits are set back here.
     """
     description = load_description(urdf) if description is None else description
-    robot = placo.RobotWrapper(str(resolved_urdf_file(urdf)), placo.Flags.ignore_collisions)
+    if frames is None:
+        robot = placo.RobotWrapper(str(resolved_urdf_file(urdf)), placo.Flags.ignore_collisions)
+    else:
+        folder = (robot_urdf_path() if urdf is None else Path(urdf)).parent
+        robot = placo.RobotWrapper(str(folder), placo.Flags.ignore_collisions, chain_urdf_text(frames, urdf))
+    present = set(robot.joint_names())
     for name, lo, hi in zip(description.joint_names, description.lower, description.upper, strict=True):
-        if lo == hi:
+        if lo == hi and name in present:
             robot.set_joint_limits(name, float(lo), float(hi))
     return robot
 
@@ -165,15 +172,17 @@ class WholeBodyIK:
         self.settings = IKSettings() if settings is None else settings
         self.description = load_description(urdf)
         self.nominal = nominal_posture(self.description)
-        self._robot = load_placo_robot(urdf, self.description)
+        self._frames = hand_frames(self.settings.side)
+        # The chain root -> torso -> this arm -> hand frames: all the QP moves or looks at.
+        self._robot = load_placo_robot(urdf, self.description, frames=self._frames.values())
         self._names = self.description.joint_names
-        self._offsets = np.array([self._robot.get_joint_offset(n) for n in self._names])
         groups = self.description.groups(self.settings.side)
         self._qp_idx = np.concatenate([groups["torso"], groups["arm"]])
+        self._qp_offsets = np.array([self._robot.get_joint_offset(self._names[i]) for i in self._qp_idx])
         self._fingers_idx = groups["fingers"]
         self._free_idx = np.setdiff1d(np.arange(self.description.n_joints), self._qp_idx)
         self._step = self.description.velocity * self.settings.dt
-        self._frames = hand_frames(self.settings.side)
+        self._motors_T = np.ascontiguousarray(COUPLING_MATRIX.T)
         self._frame_names = set(self._robot.frame_names())
         self._last_target: tuple[np.ndarray, np.ndarray | None] | None = None
         self._solver = self._make_solver()
@@ -181,14 +190,13 @@ class WholeBodyIK:
         self._free_target = self.nominal.copy()
         self._orientation_on = True
         self._stale = False  # robot state written, kinematics not updated yet
+        self._unwritten = False  # the last command not written to the robot yet
         self.reset(self.nominal if q0 is None else q0)
 
     # -- setup -------------------------------------------------------------------------------------
     def _make_solver(self):
         solver = placo.KinematicsSolver(self._robot)
         solver.mask_fbase(True)
-        for i in self._free_idx:
-            solver.mask_dof(self._names[i])
         solver.enable_joint_limits(True)
         solver.enable_velocity_limits(True)
         solver.dt = self.settings.dt
@@ -258,14 +266,17 @@ class WholeBodyIK:
     def _write(self, q: np.ndarray, update: bool = True) -> None:
         """Set the robot's joints; ``update=False`` defers the forward kinematics to :meth:`_fresh`."""
         state = self._robot.state.q
-        state[self._offsets] = q
+        state[self._qp_offsets] = q[self._qp_idx]
         self._robot.state.q = state
+        self._unwritten = False
         self._stale = not update
         if update:
             self._robot.update_kinematics()
 
     def _fresh(self) -> None:
-        """Bring the forward kinematics up to date with the robot's joints (deferred after a solve)."""
+        """Bring the robot up to date with the last command (deferred after a solve) and its kinematics."""
+        if self._unwritten:
+            self._write(self._q, update=False)
         if self._stale:
             self._robot.update_kinematics()
             self._stale = False
@@ -275,6 +286,11 @@ class WholeBodyIK:
         self._fresh()
         T = self._robot.get_T_world_frame(frame)
         return T[:3, 3].copy(), T[:3, :3].copy()
+
+    def frame_position(self, frame: str) -> np.ndarray:
+        """Position [m] of ``frame`` in the world at the current command (:meth:`frame_pose` without the rotation)."""
+        self._fresh()
+        return self._robot.get_T_world_frame(frame)[:3, 3].copy()
 
     def frame_name(self, kind: str) -> str:
         """Frame of the controlled hand by kind: ``palm``, ``power`` or ``pinch``."""
@@ -304,16 +320,17 @@ class WholeBodyIK:
             p = np.asarray(position, dtype=float).reshape(3)
             R = None if rotation is None else np.asarray(rotation, dtype=float).reshape(3, 3)
             m = None if fingers is None else np.asarray(fingers, dtype=float).reshape(9)
-            bad = [
-                k for k, v in (("position", p), ("rotation", R), ("fingers", m)) if v is not None and not all_finite(v)
-            ]
-            if bad:
-                raise ValueError(f"{', '.join(bad)} hold NaN or inf")
+            parts = (("position", p), ("rotation", R), ("fingers", m))
+            total = sum(sum(v.ravel().tolist()) for _, v in parts if v is not None)  # finite unless one is not
+            if not math.isfinite(total):
+                bad = [k for k, v in parts if v is not None and not all_finite(v)]
+                if bad:
+                    raise ValueError(f"{', '.join(bad)} hold NaN or inf")
             tasks = self._ensure_tasks(name)
         except (ValueError, TypeError, RuntimeError) as exc:
             return self.q, self._status(False, name, f"target rejected: {exc}")
-        if m is not None:
-            self._free_target[self._fingers_idx] = motors_to_joints(m)
+        if m is not None:  # the coupling of the 9 motors (hand_coupling.motors_to_joints), on a checked vector
+            self._free_target[self._fingers_idx] = m.dot(self._motors_T) + COUPLING_OFFSET
         self._last_target = (p, R)
         tasks.position.target_world = p
         if R is not None:
@@ -327,20 +344,20 @@ class WholeBodyIK:
         g = self._shoulder_G @ q_prev[self._shoulder_idx]
         self._shoulder.b = np.maximum(SHOULDER_B_RAD, g - self._shoulder_recovery)
         self._fresh()  # the QP linearises at the robot's current kinematics
+        q_new = self._free_target.copy()  # the joints outside the QP go straight to their targets
         try:
             self._solver.solve(True)
-            q_new = self._robot.state.q[self._offsets]
-            ok = all_finite(q_new)
+            solved = self._robot.state.q[self._qp_offsets]
+            ok = all_finite(solved)
             if not ok:
                 message = "QP returned NaN: holding"
         except RuntimeError as exc:
             ok, message = False, f"QP failed ({exc}): holding"
-        if not ok:
-            q_new = q_prev.copy()
-        q_new[self._free_idx] = self._free_target[self._free_idx]
+        q_new[self._qp_idx] = solved if ok else q_prev[self._qp_idx]
         q_cmd = self._guard(q_prev, q_new)
         self._q = q_cmd
-        self._write(q_cmd, update=False)  # the next tick usually starts from a measured state anyway
+        # Written to the robot when something asks for it: the next tick usually starts from a measured state.
+        self._unwritten = self._stale = True
         return q_cmd.copy(), self._status(ok, name, message)
 
     def _guard(self, q_prev: np.ndarray, q_new: np.ndarray) -> np.ndarray:
@@ -359,13 +376,11 @@ class WholeBodyIK:
             if self._q is q:  # the robot still holds this command
                 self._fresh()
                 return self._errors(frame, p, R)
-            held = self._robot.state.q.copy()  # a later state: measure at this command, then put it back
-            self._write(q)
+            self._write(q)  # a later command is current: measure at this one, then write that one back
             try:
                 return self._errors(frame, p, R)
             finally:
-                self._robot.state.q = held
-                self._stale = True
+                self._unwritten = self._stale = True
 
         return IKStatus(ok, frame, message, measure=measure)
 

@@ -21,7 +21,14 @@ from ..errors import CDSError, ShapeError
 from .icub import NECK_JOINTS, SIDES, TORSO_JOINTS, arm_joints, finger_joints, hand_frames
 from .robot_files import resolve_package_uris
 
-__all__ = ["robot_urdf_path", "resolved_urdf_text", "resolved_urdf_file", "RobotDescription", "load_description"]
+__all__ = [
+    "robot_urdf_path",
+    "resolved_urdf_text",
+    "resolved_urdf_file",
+    "chain_urdf_text",
+    "RobotDescription",
+    "load_description",
+]
 
 _URDF_NAME = "icub_cds.urdf"
 
@@ -58,6 +65,51 @@ def resolved_urdf_file(path: str | Path | None = None, folder: str | Path | None
         tmp.write_text(text)
         tmp.replace(out)
     return out
+
+
+def chain_urdf_text(frames, path: str | Path | None = None) -> str:
+    """The URDF cut down to the kinematic chain that carries ``frames`` (link names).
+
+    Kept: the links from the root to each frame, the joints between them, and the
+    links fixed to the frames' parents (their sibling frames); visuals and collisions
+    are dropped. Everything else (for the hand frames of one side: the neck, the
+    other arm, the fingers) cannot move those frames, so a kinematics library that
+    loads this text computes their poses and Jacobians at a fraction of the cost.
+
+    Raises:
+        CDSError: a frame is not a link of the URDF.
+    """
+    path = robot_urdf_path() if path is None else Path(path)
+    root = ET.fromstring(path.read_text())
+    joints = root.findall("joint")
+    by_child = {j.find("child").get("link"): j for j in joints}
+    links = {link.get("name") for link in root.findall("link")}
+    keep: set[str] = set()
+    for frame in frames:
+        if frame not in links:
+            raise CDSError(f"{path} has no link {frame!r}")
+        link = frame
+        while link not in keep:
+            keep.add(link)
+            joint = by_child.get(link)
+            if joint is None:
+                break
+            link = joint.find("parent").get("link")
+    parents = {by_child[f].find("parent").get("link") for f in frames if f in by_child}
+    for j in joints:  # the frames' fixed siblings (other frames of the same hand)
+        if j.get("type") == "fixed" and j.find("parent").get("link") in parents:
+            keep.add(j.find("child").get("link"))
+    for link in root.findall("link"):
+        if link.get("name") not in keep:
+            root.remove(link)
+            continue
+        for tag in ("visual", "collision"):
+            for element in link.findall(tag):
+                link.remove(element)
+    for j in joints:
+        if j.find("child").get("link") not in keep:
+            root.remove(j)
+    return ET.tostring(root, encoding="unicode")
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,10 @@ applies the message as if it had come before that tick, and computes the tick
 again from the latest measured state. The new command replaces the last one for
 the rest of the period; it stays within velocity limit x dt of the command before
 the replaced one, and within velocity limit x (time since) of the replaced one,
-so the published stream never asks for more than the velocity limits.
+so the published stream never asks for more than the velocity limits. When there
+is no time left for that before the next tick, the service can run the next tick
+early instead (``tick(now, advanced=True)``), with its command within velocity
+limit x (time since) of the last one.
 
 The grasp models live in a *task frame* (the frame the demonstrations were
 recorded in), rotated by ``task_frame_yaw_deg`` about the world's z axis; targets
@@ -42,6 +45,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .._numeric import all_finite
 from ..cds.coupling import norm_with_tolerance
 from ..cds.grasp_set import CDSController, GraspSet
 from ..cds.rotations import quat_to_matrix
@@ -66,7 +70,8 @@ class TickOutput:
     The status is built on first access (telemetry is decimated, so most ticks never
     build it); read it before the next tick. ``applied`` is True on a tick that applied
     a target or grasp message (its status is worth publishing at once); ``recomputed``
-    on a tick computed again by :meth:`ControlLoop.recompute` (its command replaces the last one).
+    on a tick computed again by :meth:`ControlLoop.recompute` (its command replaces the last one);
+    ``advanced`` on a tick run before its time (``ControlLoop.tick(now, advanced=True)``).
     """
 
     command: np.ndarray | None
@@ -74,6 +79,7 @@ class TickOutput:
     _make_status: Callable[[], dict] = field(repr=False)
     applied: bool = False
     recomputed: bool = False
+    advanced: bool = False
     _status: dict | None = field(default=None, init=False, repr=False)
 
     @property
@@ -99,7 +105,6 @@ class _Seqs:
 class _Rewind:
     """What a tick changes, as it was before the tick (see :meth:`ControlLoop.recompute`)."""
 
-    now: float
     tick_count: int
     phase: str
     resume_phase: str
@@ -112,6 +117,8 @@ class _Rewind:
     target_world: np.ndarray | None
     last_ik: object
     alpha_beta: tuple
+    stream_ref: tuple | None
+    command_time: float
 
 
 def _rot_z(deg: float) -> np.ndarray:
@@ -162,6 +169,8 @@ class ControlLoop:
         grasp_set[grasp]  # raises on an unknown grasp
         self.controller = self._new_controller(grasp)
         self.R_task = _rot_z(svc.task_frame_yaw_deg)
+        self._R_task_T = np.ascontiguousarray(self.R_task.T)
+        self._hand_frames = {kind: self.ik.frame_name(kind) for kind in ("power", "pinch")}
         self.ws_min = np.array(svc.workspace_min)
         self.ws_max = np.array(svc.workspace_max)
         self._ws_lo, self._ws_hi = self.ws_min.tolist(), self.ws_max.tolist()
@@ -187,7 +196,11 @@ class ControlLoop:
         self.recomputable = svc.clock == "realtime" and svc.recompute_on_message
         self._rewind: _Rewind | None = None  # the state before the last tick, while it can be recomputed
         self._since_tick: list[tuple[str, object]] = []  # targets and grasps accepted since the last tick
-        self._stream_ref: tuple[np.ndarray, float] | None = None  # (command, time) a short step is measured from
+        # (command, time) the next command must stay within velocity limit x (time since) of, besides
+        # velocity limit x dt of the last command: the command published less than dt before it. One is
+        # enough: each command keeps to the one before it, so the bound chains back by the triangle inequality.
+        self._stream_ref: tuple[np.ndarray, float] | None = None
+        self._command_time = -math.inf  # the time of the last command's tick
 
     def _new_controller(self, grasp: str) -> CDSController:
         svc = self.config.service
@@ -334,8 +347,11 @@ class ControlLoop:
         return q
 
     def _hand_task(self, frame: str):
-        p, R = self.ik.frame_pose(self.ik.frame_name(frame))
-        return self.R_task.T @ p, self.R_task.T @ R
+        p, R = self.ik.frame_pose(self._hand_frames[frame])
+        return self._R_task_T.dot(p), self._R_task_T.dot(R)
+
+    def _hand_position(self, frame: str) -> np.ndarray:
+        return self._R_task_T.dot(self.ik.frame_position(self._hand_frames[frame]))
 
     def _fingers_motors(self, q: np.ndarray) -> np.ndarray:
         m = joints_to_motors(q[self._fingers_idx])
@@ -413,11 +429,12 @@ class ControlLoop:
     def _safe(self, q: np.ndarray, now: float) -> np.ndarray:
         """Finite, inside the position limits, within v_max dt of the previous command.
 
-        Next to a recomputed tick (see :meth:`recompute`) also within v_max x the time since
-        the command published before it, so that two commands close in time stay close in space.
+        Next to a recomputed or advanced tick (see :meth:`recompute`) also within v_max x the
+        time since the command published less than dt before it, so that two commands close
+        in time stay close in space.
         """
         ref = self._last_command if self._last_command is not None else self.desc.clip(self._state.positions)
-        if not np.all(np.isfinite(q)):
+        if not all_finite(q):
             q = ref.copy()
         q = np.minimum(np.maximum(q, ref - self._step), ref + self._step)
         if self._stream_ref is not None:
@@ -427,9 +444,8 @@ class ControlLoop:
         return np.minimum(np.maximum(q, self.desc.lower), self.desc.upper)
 
     # -- recomputing a tick --------------------------------------------------------------------------
-    def _capture(self, now: float) -> _Rewind:
+    def _capture(self) -> _Rewind:
         return _Rewind(
-            now,
             self.tick_count,
             self.phase,
             self._resume_phase,
@@ -442,6 +458,8 @@ class ControlLoop:
             self._target_world,
             self._last_ik,
             self._alpha_beta,
+            self._stream_ref,
+            self._command_time,
         )
 
     def _restore(self, r: _Rewind) -> None:
@@ -450,6 +468,7 @@ class ControlLoop:
         self.controller = copy.copy(r.controller)
         self._last_command, self._carry_goal, self._carry_hold = r.last_command, r.carry_goal, r.carry_hold
         self._target_world, self._last_ik, self._alpha_beta = r.target_world, r.last_ik, r.alpha_beta
+        self._stream_ref, self._command_time = r.stream_ref, r.command_time
 
     @property
     def can_recompute(self) -> bool:
@@ -477,8 +496,8 @@ class ControlLoop:
             return None
         t0 = time.perf_counter()
         rewind, replay = self._rewind, self._since_tick
-        replaced = (self._last_command, rewind.now)
-        after = self._capture(now)
+        replaced = (self._last_command, self._command_time)
+        after = self._capture()
         self._restore(rewind)
         try:
             for kind, value in replay:
@@ -490,21 +509,30 @@ class ControlLoop:
         except CDSError:  # refused now though accepted before (should not happen): keep the last tick
             self._restore(after)
             return None
-        self._stream_ref = replaced
+        if replaced[0] is not None:
+            self._stream_ref = replaced
         out = self._tick(now, recomputed=True)
-        self._stream_ref = (out.command, now) if out.command is not None else None
+        if out.command is not None:  # the next tick, on time, is less than dt after this command
+            self._stream_ref = (out.command, now)
         self._compute_ms = (time.perf_counter() - t0) * 1e3
         return out
 
     # -- the tick ------------------------------------------------------------------------------------
-    def tick(self, now: float) -> TickOutput:
-        """One control tick at time ``now`` [s] (monotonic clock); never raises on bad input."""
+    def tick(self, now: float, advanced: bool = False) -> TickOutput:
+        """One control tick at time ``now`` [s] (monotonic clock); never raises on bad input.
+
+        ``advanced``: the tick runs before its time (real time: a target or grasp came
+        and there was no time to recompute the last tick); its command stays within
+        v_max x (``now`` - the last command's time) of the last command, not v_max x dt.
+        """
         t0 = time.perf_counter()
-        out = self._tick(now)
+        if advanced and self._last_command is not None:
+            self._stream_ref = (self._last_command, self._command_time)
+        out = self._tick(now, advanced=advanced)
         self._compute_ms = (time.perf_counter() - t0) * 1e3
         return out
 
-    def _tick(self, now: float, recomputed: bool = False) -> TickOutput:
+    def _tick(self, now: float, recomputed: bool = False, advanced: bool = False) -> TickOutput:
         self._rewind, self._since_tick = None, []
         if self._state is None:
             self.tick_count += 1
@@ -516,10 +544,10 @@ class ControlLoop:
                 self._resume_phase = self.phase
             self.phase = "holding"
             hold = self._last_command if self._last_command is not None else self.desc.clip(self._state.positions)
-            self._last_command, self._stream_ref = hold, None
+            self._last_command, self._stream_ref, self._command_time = hold, None, now
             return TickOutput(hold.copy(), self._state.seq, self._status_later(now))
         if self.recomputable:
-            self._rewind = self._capture(now)
+            self._rewind = self._capture()
         self.tick_count += 1
         if self.phase == "holding":
             self.phase = self._resume_phase
@@ -535,15 +563,14 @@ class ControlLoop:
         ctrl = self.controller
         frame = self._frame_kind(ctrl.grasp)
         if self.phase in ("reaching", "converged"):
-            hand_p, _ = self._hand_task(frame)
-            cmd = ctrl.tick(hand_p)
+            cmd = ctrl.tick(self._hand_position(frame))
             self._alpha_beta = (cmd.alpha, cmd.beta)
             self.phase = "converged" if cmd.converged else "reaching"
             q, self._last_ik = self.ik.tick(
-                self.R_task @ cmd.hand_pos, self.R_task @ cmd.hand_rotation, cmd.fingers, frame
+                self.R_task.dot(cmd.hand_pos), self.R_task.dot(cmd.hand_rotation), cmd.fingers, frame
             )
         elif self.phase == "carrying":
-            hand_p, _ = self._hand_task(frame)
+            hand_p = self._hand_position(frame)
             # Carrying is not a CDS reach: a straight move at a gentle capped speed, so that
             # the grasp is not shaken loose (the learned reach peaks near 0.5 m/s).
             to_goal = self._carry_goal - hand_p
@@ -555,15 +582,16 @@ class ControlLoop:
         else:  # idle: hold the posture
             q = self._last_command if self._last_command is not None else self.desc.clip(self._state.positions)
         q = self._safe(q, now)
-        self._last_command, self._stream_ref = q, None
-        return TickOutput(q.copy(), self._state.seq, self._status_later(now, recomputed), applied, recomputed)
+        self._last_command, self._stream_ref, self._command_time = q, None, now
+        status = self._status_later(now, recomputed, advanced)
+        return TickOutput(q.copy(), self._state.seq, status, applied, recomputed, advanced)
 
-    def _status_later(self, now: float, recomputed: bool = False) -> Callable[[], dict]:
+    def _status_later(self, now: float, recomputed: bool = False, advanced: bool = False) -> Callable[[], dict]:
         # The status reports the previous tick's compute time, as documented.
         compute_ms = self._compute_ms
-        return lambda: self._status(now, compute_ms, recomputed)
+        return lambda: self._status(now, compute_ms, recomputed, advanced)
 
-    def _status(self, now: float, compute_ms: float, recomputed: bool) -> dict:
+    def _status(self, now: float, compute_ms: float, recomputed: bool, advanced: bool = False) -> dict:
         ctrl = self.controller
         status = {
             "tick": self.tick_count,
@@ -578,6 +606,7 @@ class ControlLoop:
             "rejected": self.rejected,
             "compute_ms": compute_ms,
             "recomputed": recomputed,
+            "advanced": advanced,
             "target": self._target_world,
             "state_seq": self._state.seq if self._state else None,
         }

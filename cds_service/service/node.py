@@ -18,7 +18,10 @@ stay out of the control tick.
 Clocks:
 
 - ``realtime``: the node ticks every 1 / rate_hz seconds of its own monotonic
-  clock, whatever arrives.
+  clock, whatever arrives; a target or grasp between ticks is answered at once
+  by recomputing the last tick, or, when that would not end in time, by running
+  the next tick early in place of its slot (:meth:`ServiceNode._answer_now`).
+  ``service.cpu_affinity`` pins this thread to CPUs of its own.
 - ``lockstep``: one tick per accepted joint-state message, answered by one joint
   command carrying that message's ``seq`` (simulation time drives everything,
   so runs are deterministic and can go faster than real time). While no joint
@@ -31,12 +34,14 @@ from __future__ import annotations
 import gc
 import logging
 import math
+import os
 import queue
 import signal
 import threading
 import time
 
 from ..config import Config
+from ..errors import ConfigError
 from .loop import ControlLoop, TickOutput
 from .protocol import Keys, encode_joint_command, encode_json, plain
 from .transport import open_session
@@ -86,6 +91,21 @@ class Telemetry:
                 log.exception("status publication failed")
 
 
+def _check_affinity(cpus: list) -> None:
+    """Raise ConfigError unless the control thread can be pinned to ``cpus`` (empty: nothing to check)."""
+    if not cpus:
+        return
+    if not hasattr(os, "sched_setaffinity"):
+        raise ConfigError(f"[service] cpu_affinity = {cpus}: this platform cannot pin threads (Linux only)")
+    allowed = os.sched_getaffinity(0)
+    missing = sorted(set(cpus) - allowed)
+    if missing:
+        raise ConfigError(
+            f"[service] cpu_affinity = {cpus}: CPU(s) {missing} are not available to this process"
+            f" (it may use {sorted(allowed)})"
+        )
+
+
 class ServiceNode:
     """Runs a :class:`ControlLoop` on a Zenoh session.
 
@@ -99,6 +119,7 @@ class ServiceNode:
         self.loop = loop
         self.config = loop.config if config is None else config
         self.keys = Keys(self.config.service.robot_id)
+        _check_affinity(self.config.service.cpu_affinity)
         self._own_session = session is None
         self.session = open_session(self.config.zenoh) if session is None else session
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
@@ -108,7 +129,10 @@ class ServiceNode:
         self.ticks = 0
         self.overruns = 0
         self.recomputes = 0
-        #: When a list, every tick appends (start [s, monotonic], compute [s], recomputed) to it (``cds bench loop``).
+        self.advances = 0
+        #: When a list, every tick appends (start [s, monotonic], compute [s], kind, slot [s]) to it
+        #: (``cds bench loop``): kind 0 for a tick on time, 1 recomputed, 2 advanced; slot is the
+        #: grid time the tick stands for (NaN for a recomputation).
         self.timing: list | None = None
         svc = self.config.service
         self._status_every = max(1, round(svc.rate_hz / svc.status_rate_hz))
@@ -117,6 +141,8 @@ class ServiceNode:
         # A decaying maximum of the recomputations' durations (command and status included), halving in about 0.35 s.
         self._recompute_s = 0.0
         self._recompute_decay = math.exp(-1.0 / (0.5 * svc.rate_hz))
+        # A tick is not advanced by less than this: it would gain less than applying the message costs.
+        self._advance_margin_s = 0.1 / svc.rate_hz
         self._telemetry: Telemetry | None = None  # real time: statuses go through it
         self._declare()
 
@@ -201,6 +227,7 @@ class ServiceNode:
                 "rate_hz": self.config.service.rate_hz,
                 "overruns": self.overruns,
                 "recomputes": self.recomputes,
+                "advances": self.advances,
                 "telemetry_dropped": self._telemetry.dropped if self._telemetry is not None else 0,
             }
         elif name == "config":
@@ -278,52 +305,82 @@ class ServiceNode:
         # the cyclic collector's sight, so that a full collection (about 15 ms here) never lands in a tick.
         gc.collect()
         gc.freeze()
+        unpin = None
         try:
             if self.config.service.clock == "lockstep":
+                unpin = self._pin()
                 self._run_lockstep(max_ticks, duration_s)
             else:
-                self._telemetry = Telemetry(self._pub_status)
+                self._telemetry = Telemetry(self._pub_status)  # before pinning: its thread stays unpinned
                 try:
+                    unpin = self._pin()
                     self._run_realtime(max_ticks, duration_s)
                 finally:
                     self._telemetry.close()
         finally:
+            if unpin is not None:
+                os.sched_setaffinity(0, unpin)
             gc.unfreeze()
             for sig, handler in restore:
                 signal.signal(sig, handler)
 
-    def _answer_now(self, item, next_tick: float) -> bool:
-        """Take a target or grasp and recompute the last tick with it, if that ends before the next tick.
+    def _pin(self) -> set | None:
+        """Run this (the control) thread on ``service.cpu_affinity``; returns the CPUs to restore, or None.
+
+        Only the calling thread moves (Linux applies affinity per thread): zenoh's threads
+        and the telemetry thread, started before, keep every CPU.
+        """
+        cpus = self.config.service.cpu_affinity
+        if not cpus:
+            return None
+        allowed = os.sched_getaffinity(0)
+        os.sched_setaffinity(0, cpus)
+        log.info("control thread pinned to CPU(s) %s", sorted(cpus))
+        return allowed
+
+    def _answer_now(self, item, next_tick: float) -> int:
+        """Take a target or grasp and answer it with a command at once, when that gains time.
 
         A message accepted between two ticks is then answered within about one compute
-        time instead of at the next tick (see :meth:`ControlLoop.recompute`); otherwise it
-        is applied as usual. The acceptance is published after the command. True when
-        the tick was recomputed.
+        time instead of at the next tick. The last tick is recomputed with it when that
+        ends before the next tick (see :meth:`ControlLoop.recompute`); otherwise the next
+        tick runs now, in place of its slot on the grid, unless that slot is due within a
+        tenth of a period. Failing both, it is applied as usual and the next tick answers.
+        The acceptance is published after the command.
+
+        Returns:
+            How it was answered: 1 recomputed, 2 advanced, 0 by the next tick.
         """
         kind, payload, arrival = item
         take = self.loop.on_target if kind == "target" else self.loop.on_grasp
         error = take(payload, arrival, early=False)
         if error is not None:
             self._publish_error(error)
-            return False
+            return 0
         accepted = self.loop.last_accepted
-        self._drain()  # what else has arrived by now goes into the recomputation as well
+        self._drain()  # what else has arrived by now goes into the answer as well
         t_start = time.monotonic()
-        out = None
+        out, answer = None, 0
         cost = max(self._recompute_s, 2.0 * self.loop.last_compute_s)  # a tick and the message's perturbation
-        if t_start + cost < next_tick:  # otherwise the next tick comes first, and would be delayed
-            out = self.loop.recompute(t_start)
+        if t_start + cost < next_tick:  # otherwise the next tick would be delayed
+            out, answer = self.loop.recompute(t_start), 1
+        if out is None and next_tick - t_start > self._advance_margin_s:
+            out, answer = self.loop.tick(t_start, advanced=True), 2
         if out is None:
             self._publish_error(self.loop.apply_early())
+            answer = 0
         else:
-            self.recomputes += 1
             self._emit(out)
             took = time.monotonic() - t_start
-            self._recompute_s = max(self._recompute_s, took)
+            if answer == 1:
+                self.recomputes += 1
+                self._recompute_s = max(self._recompute_s, took)
+            else:
+                self.advances += 1
             if self.timing is not None:
-                self.timing.append((t_start, took, True))
+                self.timing.append((t_start, took, answer, next_tick if answer == 2 else math.nan))
         self._pub_accepted.put(encode_json(accepted))
-        return out is not None
+        return answer
 
     def _install_signals(self):
         if threading.current_thread() is not threading.main_thread():
@@ -356,7 +413,7 @@ class ServiceNode:
         start = time.monotonic()
         deadline = start + (math.inf if duration_s is None else duration_s)
         next_tick = start
-        recomputed = False  # at most one recomputation a tick
+        answered = False  # at most one recomputed or advanced tick between two ticks on time
         while not self._done(max_ticks, deadline):
             now = time.monotonic()
             if now < next_tick:
@@ -364,18 +421,21 @@ class ServiceNode:
                     item = self._queue.get(timeout=next_tick - now)
                 except queue.Empty:
                     continue
-                if self._recompute and not recomputed and item[0] in ("target", "grasp"):
-                    recomputed = self._answer_now(item, next_tick)
+                if self._recompute and not answered and item[0] in ("target", "grasp"):
+                    answer = self._answer_now(item, next_tick)
+                    answered = answer != 0
+                    if answer == 2:  # the advanced tick took the next slot
+                        next_tick += period
                 else:
                     self._handle(item)
                 continue
-            recomputed = False
+            answered = False
             self._recompute_s *= self._recompute_decay
             self._drain()  # everything that arrived before this tick applies to it
             t_start = time.monotonic()
             self._emit(self.loop.tick(t_start))
             if self.timing is not None:
-                self.timing.append((t_start, time.monotonic() - t_start, False))
+                self.timing.append((t_start, time.monotonic() - t_start, 0, next_tick))
             next_tick += period
             if time.monotonic() > next_tick + period:  # fell behind by more than a tick: skip, do not burst
                 self.overruns += 1

@@ -41,9 +41,11 @@ def serve(config: Config, max_ticks: int | None = None, duration_s: float | None
     finally:
         node.close()
         log.info(
-            "stopped after %d tick(s) (%d recomputed for a message, %d overrun(s)), %d rejected message(s)",
+            "stopped after %d tick(s) (%d recomputed and %d advanced for a message, %d overrun(s)),"
+            " %d rejected message(s)",
             loop.tick_count,
             node.recomputes,
+            node.advances,
             node.overruns,
             loop.rejected,
         )
@@ -136,6 +138,7 @@ def monitor(config: Config, count: int | None = None, timeout_s: float | None = 
                     f"alpha={msg['alpha']:.2f} beta={msg['beta']:.2f} tick={msg['compute_ms']:.2f}ms"
                     + (" WATCHDOG" if msg.get("watchdog") else "")
                     + (" (recomputed for a message)" if msg.get("recomputed") else "")
+                    + (" (advanced for a message)" if msg.get("advanced") else "")
                 )
                 lines["n"] += 1
             time.sleep(0.02)
