@@ -14,7 +14,11 @@ and returns a joint position command for every movable joint of the robot:
   neck) are left out of the QP and driven straight to their targets (finger
   joints from the coupling of the 9 motors; the other arm and neck to the nominal
   posture), rate-limited and clipped. Inside the QP they would decouple from the
-  rest and get the same answer, at several times the cost.
+  rest and get the same answer, at several times the cost. placo loads only the
+  chain that carries the hand frames (root, torso, that arm, the hand's frames:
+  :func:`~cds_service.kinematics.robot_model.chain_urdf_text`), so its forward
+  kinematics, Jacobians and QP are those of 10 joints, not 60 (the same
+  commands, to the last bit, in about half the time of update and solve).
 - Every command passes a final guard: finite, inside the position limits, and no
   joint moves more than its velocity limit x dt from the previous command. A QP
   failure holds the previous command and says so in the status; the loop never
