@@ -251,11 +251,20 @@ def encode_json(message: dict) -> bytes:
         return json.dumps(_clean(body), allow_nan=False, separators=(",", ":")).encode()
 
 
+def _no_constant(name: str):
+    raise ValueError(f"{name} is not allowed")
+
+
+# One decoder for every message (json.loads with a hook builds a new one per call): NaN and
+# Infinity literals, which Python's json accepts, are refused.
+_DECODER = json.JSONDecoder(parse_constant=_no_constant)
+
+
 def decode_json(payload, key: str = "") -> dict:
     """Parse a JSON object message and check its version."""
     try:
         text = bytes(payload).decode("utf-8")
-        data = json.loads(text, parse_constant=lambda c: (_ for _ in ()).throw(ValueError(f"{c} is not allowed")))
+        data = _DECODER.decode(text)
     except (UnicodeDecodeError, ValueError, TypeError) as exc:
         raise ProtocolError(f"payload is not valid JSON: {exc}", key) from None
     if not isinstance(data, dict):
