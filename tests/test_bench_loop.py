@@ -22,3 +22,4 @@ def test_one_rate_times_real_ticks_and_matches_every_target_to_its_command(small
     assert not any(math.isnan(r[k]) for k in ("compute_p99_ms", "latency_p50_ms", "latency_p99_ms"))
     assert 0.0 <= r["within_bound"] <= 1.0 and not math.isnan(r["within_bound"])
     assert r["latency_bound_ms"] == pytest.approx(5.5)
+    assert sum(b["targets"] for b in r["by_answer"].values()) == r["targets"]  # every answer has its kind

@@ -105,7 +105,7 @@ def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, secon
         os.sched_setaffinity(0, cpus)
     robot.wait_for_service()
     period = 1.0 / rate
-    latencies, missed = [], 0
+    latencies, kinds, missed = [], [], 0
     t_end = time.monotonic() + seconds
     next_send = time.monotonic()
     next_target = time.monotonic() + 0.2
@@ -139,6 +139,9 @@ def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, secon
                     arrival = _arrival_of(robot.commands, s.get("command_seq"))
                     if arrival is not None:
                         latencies.append(arrival - t_send)
+                        kinds.append(
+                            "recomputed" if s.get("recomputed") else "advanced" if s.get("advanced") else "next"
+                        )
                     else:
                         missed += 1
                     break
@@ -147,7 +150,7 @@ def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, secon
             next_target = time.monotonic() + rng.uniform(0.03, 0.06)  # about 20 targets a second
         time.sleep(max(0.0, min(next_send, next_target) - time.monotonic()))
     robot.close()
-    results.put((latencies, missed))
+    results.put((latencies, kinds, missed))
 
 
 def _arrival_of(commands: queue.SimpleQueue, seq: int | None, timeout_s: float = 0.5) -> float | None:
@@ -216,7 +219,7 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False) -
     )
     proc.start()
     node.start(duration_s=seconds + 4.0)
-    latencies, missed = results.get(timeout=seconds + 60.0)
+    latencies, kinds, missed = results.get(timeout=seconds + 60.0)
     proc.join(10)
     node.shutdown()
     timing = np.array(node.timing)
@@ -248,6 +251,15 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False) -
         "latency_p99_ms": float(np.percentile(latencies, 99) * 1e3) if latencies else float("nan"),
         "latency_bound_ms": (period + 0.0005) * 1e3,
         "within_bound": float(np.mean(np.array(latencies) <= period + 0.0005)) if latencies else float("nan"),
+        "by_answer": {  # which tick answered: a recomputed one, an advanced one, or the next tick on time
+            kind: {
+                "targets": len(sel),
+                "latency_p50_ms": float(np.median(sel) * 1e3),
+                "latency_max_ms": float(np.max(sel) * 1e3),
+            }
+            for kind in ("recomputed", "advanced", "next")
+            if (sel := [lat for lat, k in zip(latencies, kinds, strict=True) if k == kind])
+        },
     }
 
 
@@ -283,6 +295,13 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
             f"          reaction to a target ({r['targets']} answered, {r['targets_unanswered']} not): p50 {r['latency_p50_ms']:.2f} ms"
             f"  p99 {r['latency_p99_ms']:.2f} ms  (target: one tick + 0.5 ms = {r['latency_bound_ms']:.2f} ms;"
             f" {r['within_bound']:.0%} of the targets within it)"
+        )
+        print_fn(
+            "          answered by: "
+            + "; ".join(
+                f"{kind} tick {b['targets']}, p50 {b['latency_p50_ms']:.2f} ms, max {b['latency_max_ms']:.2f} ms"
+                for kind, b in r["by_answer"].items()
+            )
         )
     return {
         "zenoh_rtt_p50_ms": float(np.median(rtt) * 1e3),
