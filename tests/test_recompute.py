@@ -150,18 +150,13 @@ def test_applying_early_with_nothing_pending_changes_nothing(small_grasp_set):
     assert not out.applied and out.status["perturbations"] == 0
 
 
-@pytest.mark.parametrize("enabled", [True, False])
-def test_the_real_time_service_answers_a_target_between_ticks_with_a_recomputed_tick(small_grasp_set, enabled):
-    from test_service import Rig
+def _four_targets_mid_reach(r):
+    """Over the rig's Zenoh session (real time): 4 targets 66 ms apart while joint states stream.
 
+    Returns the targets, every status, the seqs of every command, and the health reply.
+    """
     from cds_service.service.protocol import decode_joint_command, decode_json
 
-    # 20 Hz: the 50 ms between ticks leave room for a recomputation whenever a target comes.
-    r = Rig(
-        small_grasp_set,
-        clock="realtime",
-        **{"service.rate_hz": 20.0, "service.status_rate_hz": 20.0, "service.recompute_on_message": enabled},
-    )
     try:
         first = r.target_near_hand()
         targets = [first + k * np.array([0.0, 0.02, 0.0]) for k in range(4)]
@@ -176,11 +171,25 @@ def test_the_real_time_service_answers_a_target_between_ticks_with_a_recomputed_
         time.sleep(0.1)
         statuses = r.robot.drain(r.robot.statuses)
         seqs = {decode_joint_command(p).seq for _, p in r.robot.drain(r.robot.commands, decode=False)}
-        recomputed = [s for s in statuses if s["recomputed"]]
         replies = r.robot.session.get(f"cds/{r.config.service.robot_id}/query/health", timeout=5.0)
         health = [decode_json(reply.ok.payload.to_bytes()) for reply in replies][0]
     finally:
         r.close()
+    return targets, statuses, seqs, health
+
+
+@pytest.mark.parametrize("enabled", [True, False])
+def test_the_real_time_service_answers_a_target_between_ticks_with_a_recomputed_tick(small_grasp_set, enabled):
+    from test_service import Rig
+
+    # 20 Hz: the 50 ms between ticks leave room for a recomputation whenever a target comes.
+    r = Rig(
+        small_grasp_set,
+        clock="realtime",
+        **{"service.rate_hz": 20.0, "service.status_rate_hz": 20.0, "service.recompute_on_message": enabled},
+    )
+    targets, statuses, seqs, health = _four_targets_mid_reach(r)
+    recomputed = [s for s in statuses if s["recomputed"]]
     assert health["recomputes"] == len(recomputed)
     if not enabled:
         assert recomputed == []
@@ -303,29 +312,10 @@ def test_recomputing_an_advanced_tick_keeps_both_commands_before_it_within_the_t
 def test_the_real_time_service_runs_the_next_tick_early_when_a_recomputation_would_not_fit(small_grasp_set):
     from test_service import Rig
 
-    from cds_service.service.protocol import decode_joint_command, decode_json
-
     r = Rig(small_grasp_set, clock="realtime", **{"service.rate_hz": 20.0, "service.status_rate_hz": 20.0})
     r.node._recompute_s, r.node._recompute_decay = 1.0, 1.0  # a recomputation never fits: advance instead
     r.node.timing = []
-    try:
-        first = r.target_near_hand()
-        targets = [first + k * np.array([0.0, 0.02, 0.0]) for k in range(4)]
-        for target in targets:
-            for _ in range(6):
-                r.robot.send_state()
-                time.sleep(0.011)
-            r.robot.send_target(target.tolist(), wait=False)
-        for _ in range(6):
-            r.robot.send_state()
-            time.sleep(0.011)
-        time.sleep(0.1)
-        statuses = r.robot.drain(r.robot.statuses)
-        seqs = {decode_joint_command(p).seq for _, p in r.robot.drain(r.robot.commands, decode=False)}
-        replies = r.robot.session.get(f"cds/{r.config.service.robot_id}/query/health", timeout=5.0)
-        health = [decode_json(reply.ok.payload.to_bytes()) for reply in replies][0]
-    finally:
-        r.close()
+    targets, statuses, seqs, health = _four_targets_mid_reach(r)
     advanced = [s for s in statuses if s["advanced"]]
     assert health["recomputes"] == 0 and health["advances"] == len(advanced)
     assert len(advanced) >= 2  # of 4 targets, each advanced unless it came within 5 ms of a tick

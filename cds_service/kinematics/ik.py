@@ -37,7 +37,7 @@ import numpy as np
 
 from .._numeric import all_finite
 from ..errors import ParameterError, ShapeError
-from .hand_coupling import COUPLING_MATRIX, COUPLING_OFFSET
+from .hand_coupling import motors_to_joints
 from .icub import SHOULDER_A, SHOULDER_B_RAD, arm_joints, hand_frames
 from .robot_model import RobotDescription, chain_urdf_text, load_description, resolved_urdf_file, robot_urdf_path
 
@@ -186,7 +186,6 @@ class WholeBodyIK:
         self._fingers_idx = groups["fingers"]
         self._free_idx = np.setdiff1d(np.arange(self.description.n_joints), self._qp_idx)
         self._step = self.description.velocity * self.settings.dt
-        self._motors_T = np.ascontiguousarray(COUPLING_MATRIX.T)
         self._frame_names = set(self._robot.frame_names())
         self._last_target: tuple[np.ndarray, np.ndarray | None] | None = None
         self._solver = self._make_solver()
@@ -324,17 +323,16 @@ class WholeBodyIK:
             p = np.asarray(position, dtype=float).reshape(3)
             R = None if rotation is None else np.asarray(rotation, dtype=float).reshape(3, 3)
             m = None if fingers is None else np.asarray(fingers, dtype=float).reshape(9)
-            parts = (("position", p), ("rotation", R), ("fingers", m))
-            total = sum(sum(v.ravel().tolist()) for _, v in parts if v is not None)  # finite unless one is not
-            if not math.isfinite(total):
-                bad = [k for k, v in parts if v is not None and not all_finite(v)]
-                if bad:
-                    raise ValueError(f"{', '.join(bad)} hold NaN or inf")
+            bad = [
+                k for k, v in (("position", p), ("rotation", R), ("fingers", m)) if v is not None and not all_finite(v)
+            ]
+            if bad:
+                raise ValueError(f"{', '.join(bad)} hold NaN or inf")
             tasks = self._ensure_tasks(name)
         except (ValueError, TypeError, RuntimeError) as exc:
             return self.q, self._status(False, name, f"target rejected: {exc}")
-        if m is not None:  # the coupling of the 9 motors (hand_coupling.motors_to_joints), on a checked vector
-            self._free_target[self._fingers_idx] = m.dot(self._motors_T) + COUPLING_OFFSET
+        if m is not None:
+            self._free_target[self._fingers_idx] = motors_to_joints(m)
         self._last_target = (p, R)
         tasks.position.target_world = p
         if R is not None:

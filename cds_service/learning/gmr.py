@@ -303,12 +303,6 @@ class StackedGMR:
     def _combine(self, logp: np.ndarray, experts: np.ndarray) -> np.ndarray:
         """Normalised gates per mixture, then the gate-weighted expert outputs."""
         vals = logp.tolist()
-        if len(self._groups) == 1:  # one mixture (GMR.predict_one): its experts are a (K, d_out) matrix
-            top = max(vals)
-            if math.isfinite(top):
-                logp -= top
-                h = np.exp(logp, out=logp)
-                return h.dot(experts.reshape(h.size, -1)) / sum(h.tolist())
         for a, b in self._groups:
             top = max(vals[a:b])
             if not math.isfinite(top):  # a mixture's gates all underflowed: cap the distances, again
