@@ -11,6 +11,7 @@ Sub-commands:
     cds bench cds                              one CDS step beside a naive step
     cds bench ik                               one IK tick beside damped least squares
     cds bench loop                             the service's tick and reaction latency over Zenoh
+    cds bench fuzz [--messages N] [--json F]   hostile messages on every input key of a `cds serve` process
     cds serve --model M.json [--config F] [--lockstep]   the control service (Zenoh)
     cds send target X Y Z [--quat X Y Z W] [--hold] [--object X Y Z]   move the target (world frame)
     cds send grasp NAME                                  switch the grasp
@@ -105,7 +106,8 @@ def _cmd_send(args) -> int:
 
     config = _config_from(args)
     if args.what == "target":
-        return send_target(config, args.xyz, args.quat, args.hold, timeout_s=args.timeout, object_position=args.object)
+        position = (args.x, args.y, args.z)
+        return send_target(config, position, args.quat, args.hold, timeout_s=args.timeout, object_position=args.object)
     return send_grasp(config, args.name, timeout_s=args.timeout)
 
 
@@ -130,6 +132,19 @@ def _cmd_config(args) -> int:
         return 0
     print(defaults_toml())
     return 0
+
+
+def _cmd_bench_fuzz(args) -> int:
+    from .bench.fuzz import run
+
+    result = run(
+        messages=args.messages,
+        realtime_share=args.realtime_share,
+        seed=args.seed,
+        model=args.model,
+        json_path=args.json,
+    )
+    return 0 if result["ok"] else 1
 
 
 def _cmd_bench_loop(args) -> int:
@@ -163,6 +178,7 @@ def _cmd_generate(args) -> int:
 def _cmd_learn(args) -> int:
     import time
 
+    from .cds.alpha_beta import SLOPE_SIGNIFICANCE
     from .cds.grasp_set import learn_grasp_set
     from .demos import load_demonstrations
 
@@ -206,12 +222,15 @@ def _cmd_learn(args) -> int:
     ab = gs.alpha_beta
     print("\nfit RMSE: velocity [m/s or rad/s] for DS, state [rad] for inference; max eig: of (A_k + A_k^T)/2")
     print(f"alpha/beta from {ab.beta_vs_speed.n} perturbed trial(s):")
-    print(
-        f"  beta  = {ab.beta_vs_speed.intercept:.3f} + ({ab.beta_vs_speed.slope:.3f}) * mean speed [m/s]   R^2 = {ab.beta_vs_speed.r2:.3f}"
-    )
-    print(
-        f"  alpha = {ab.alpha_vs_beta.intercept:.3f} + ({ab.alpha_vs_beta.slope:.3f}) * beta              R^2 = {ab.alpha_vs_beta.r2:.3f}"
-    )
+    for name, fit, x in (("beta ", ab.beta_vs_speed, "mean speed [m/s]"), ("alpha", ab.alpha_vs_beta, "beta")):
+        used = (
+            "slope used"
+            if fit.p_value < SLOPE_SIGNIFICANCE
+            else f"slope not significant: the mean {fit.y_mean:.3f} is used"
+        )
+        print(
+            f"  {name} = {fit.intercept:.3f} + ({fit.slope:.3f}) * {x:<17} R^2 = {fit.r2:.3f}, p = {fit.p_value:.3g} ({used})"
+        )
     return 0
 
 
@@ -365,6 +384,13 @@ def build_parser() -> argparse.ArgumentParser:
     bloop = bsub.add_parser("loop", help="service tick time at 200 Hz and 1 kHz, reaction latency over Zenoh")
     bloop.add_argument("--seconds", type=float, default=6.0, help="duration of each rate (default: 6 s)")
     bloop.set_defaults(func=_cmd_bench_loop)
+    fuzz = bsub.add_parser("fuzz", help="hostile messages on every input key of a `cds serve` process")
+    fuzz.add_argument("--messages", type=int, default=12_000, help="messages in all (default: 12000)")
+    fuzz.add_argument("--realtime-share", type=float, default=0.3, help="share sent in real time (default: 0.3)")
+    fuzz.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    fuzz.add_argument("--model", default=None, help="grasp set file (default: a small one learned first)")
+    fuzz.add_argument("--json", default=None, help="write the result record to this file")
+    fuzz.set_defaults(func=_cmd_bench_fuzz)
 
     serve = sub.add_parser("serve", help="run the CDS control service on Zenoh")
     serve.add_argument("--model", default=None, help="grasp set file (cds learn output)")
@@ -379,7 +405,8 @@ def build_parser() -> argparse.ArgumentParser:
     send = sub.add_parser("send", help="send a target or a grasp to the service")
     ssub = send.add_subparsers(dest="what", required=True)
     st = ssub.add_parser("target", help="move the target (object pose, world frame)")
-    st.add_argument("xyz", type=float, nargs=3, metavar=("X", "Y", "Z"), help="position [m]")
+    for axis in "xyz":  # three positionals: argparse cannot print help for one with a tuple metavar
+        st.add_argument(axis, type=float, metavar=axis.upper(), help=f"position {axis} [m], world frame")
     st.add_argument("--quat", type=float, nargs=4, metavar=("X", "Y", "Z", "W"), default=None, help="orientation")
     st.add_argument("--hold", action="store_true", help="move with the grasp held (for example to lift)")
     st.add_argument(

@@ -50,7 +50,9 @@ class ServiceSection:
         "realtime", "realtime: own timer; lockstep: one tick per joint-state message", choices=("realtime", "lockstep")
     )
     watchdog_timeout_s: float = _opt(
-        0.1, "hold the posture when the joint state is older than this [s]", range=(0.001, 10.0)
+        0.1,
+        "hold the posture when the joint state is older than this [s]; also the silence after which a sender that names no epoch may restart",
+        range=(0.001, 10.0),
     )
     side: str = _opt("r", "the hand the CDS drives", choices=("r", "l"))
     initial_grasp: str = _opt("", "grasp at start (empty: the first of the model file)")
@@ -65,7 +67,11 @@ class ServiceSection:
     task_frame_yaw_deg: float = _opt(
         180.0, "rotation about world z of the frame the grasp models were learned in [deg]", range=(-360.0, 360.0)
     )
-    target_max_age_s: float = _opt(2.0, "a stamped target or grasp older than this is stale [s]", range=(0.0, 3600.0))
+    target_max_age_s: float = _opt(
+        2.0,
+        "a stamp older (or further ahead) than this is refused [s]: against Unix time in real time, sim time in lockstep",
+        range=(0.0, 3600.0),
+    )
     workspace_min: list = _opt([-0.65, -0.15, -0.40], "workspace box, lower corner in the world frame [m]", length=3)
     workspace_max: list = _opt([0.05, 0.55, 0.35], "workspace box, upper corner in the world frame [m]", length=3)
     pinch_grasps: list = _opt(["pinch"], "grasps controlled at the pinch frame (others: the power-grasp frame)")

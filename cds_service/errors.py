@@ -62,11 +62,13 @@ class ProtocolError(CDSError, ValueError):
 
     Attributes:
         key: The key expression the message came on ("" when not known).
+        seq: The rejected message's ``seq``, when it could be read (else None).
     """
 
-    def __init__(self, message: str, key: str = ""):
+    def __init__(self, message: str, key: str = "", seq: int | None = None):
         super().__init__(message)
         self.key = key
+        self.seq = seq
 
 
 class ConfigError(CDSError, ValueError):

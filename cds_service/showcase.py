@@ -191,8 +191,10 @@ def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12) ->
             f"final hand-target distance {1000 * r['final_distance_m']:.1f} mm"
         )
     print(
-        f"  alpha/beta vs speed: beta slope {ab.beta_vs_speed.slope:.2f} (R^2 {ab.beta_vs_speed.r2:.2f}), "
-        f"alpha vs beta slope {ab.alpha_vs_beta.slope:.2f} (R^2 {ab.alpha_vs_beta.r2:.2f}) over {ab.beta_vs_speed.n} trials"
+        f"  alpha/beta vs speed: beta slope {ab.beta_vs_speed.slope:.2f} (R^2 {ab.beta_vs_speed.r2:.2f},"
+        f" p {ab.beta_vs_speed.p_value:.2g}), alpha vs beta slope {ab.alpha_vs_beta.slope:.2f}"
+        f" (R^2 {ab.alpha_vs_beta.r2:.2f}, p {ab.alpha_vs_beta.p_value:.2g}) over {ab.beta_vs_speed.n} trials"
+        " (a slope with p >= 0.05 is not used: the mean stands in)"
     )
     print(
         f"  wrote target_jump.png, {len(figs)} figure(s) of the 2D example, cds_summary.json "

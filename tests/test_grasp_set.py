@@ -143,13 +143,30 @@ def test_alpha_beta_of_a_trial_made_by_the_cds_itself_are_recovered(grasp_set, t
 def test_linear_fits_and_prediction():
     fit = LinearFit.fit([0.1, 0.2, 0.3], [3.0, 2.0, 1.0])
     assert fit.slope == pytest.approx(-10.0) and fit.r2 == pytest.approx(1.0)
+    assert fit.p_value < 1e-6 and (fit.x_min, fit.x_max, fit.y_mean) == (0.1, 0.3, 2.0)
     model = AlphaBetaModel(fit, LinearFit(2.0, 0.0, 1.0, 3))
     assert model.predict(0.2) == pytest.approx((4.0, 2.0))
-    assert model.predict(5.0) == (0.2, 0.1)  # clipped to the valid range
+    assert model.predict(5.0) == pytest.approx((2.0, 1.0))  # no extrapolation: the fitted range's edge
+    steep = AlphaBetaModel(LinearFit.fit([0.1, 0.2, 0.3], [30.0, 20.0, 10.0]), LinearFit(2.0, 0.0, 1.0, 3))
+    assert steep.predict(0.1) == (10.0, 10.0)  # clipped to the valid range
     with pytest.raises(ParameterError, match="mean hand speed"):
         model.predict(float("nan"))
     flat = LinearFit.fit([0.2, 0.2, 0.2], [1.0, 2.0, 3.0])
     assert (flat.slope, flat.intercept, flat.r2) == (0.0, 2.0, 0.0)
+
+
+def test_a_slope_the_trials_do_not_support_is_not_used_for_prediction():
+    # Six trials over a narrow speed range with scattered gains, as the fits give: the least-squares
+    # slope is steep (and flips sign with the scatter), so its extrapolation would decide the gains.
+    speeds = [0.278, 0.296, 0.300, 0.296, 0.300, 0.278]
+    betas = [10.0, 10.0, 10.0, 3.3, 10.0, 9.5]
+    fit = LinearFit.fit(speeds, betas)
+    assert abs(fit.slope) > 20 and fit.p_value > 0.5
+    assert fit.predict(0.35) == pytest.approx(np.mean(betas))
+    assert abs(fit(0.35) - np.mean(betas)) > 1.0  # what the unsupported line would have said
+    # Older model files carry no p-value: their line keeps being used.
+    old = LinearFit(-10.0, 5.0, 0.9, 6)
+    assert old.predict(0.2) == pytest.approx(3.0)
 
 
 def test_bad_targets_and_measurements_leave_the_controller_untouched(grasp_set, trials):

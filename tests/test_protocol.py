@@ -5,14 +5,20 @@ import pytest
 
 from cds_service.errors import ProtocolError
 from cds_service.service.protocol import (
+    MAX_JSON_BYTES,
+    MAX_JSON_DEPTH,
     Keys,
     decode_grasp,
     decode_joint_command,
     decode_joint_state,
+    decode_json,
+    decode_reset,
     decode_target,
     encode_joint_command,
     encode_joint_state,
     encode_json,
+    excerpt,
+    seq_after,
 )
 
 
@@ -69,7 +75,14 @@ def test_target_and_grasp_messages():
         ({"position": [0, 0, True]}, "numbers only"),
         ({"position": [0, 0, 0], "quat": [0, 0, 0, 0.5]}, "unit quaternion"),
         ({"position": [0, 0, 0], "hold": "yes"}, "'hold' must be true or false"),
-        ({"position": [0, 0, 0], "seq": -1}, "'seq' must be an integer >= 0"),
+        ({"position": [0, 0, 0], "seq": -1}, r"'seq' must be an integer in \[0, 2\*\*53 - 1\]"),
+        ({"position": [0, 0, 0], "seq": True}, "'seq' must be an integer"),
+        ({"position": [0, 0, 0], "stamp": False}, "'stamp' must be a finite number"),
+        ({"position": [0, 0, 0], "sender": ""}, "'sender' must be 1-64 printable ASCII"),
+        ({"position": [0, 0, 0], "sender": "a b"}, "'sender' must be 1-64 printable ASCII"),
+        ({"position": [0, 0, 101.0]}, r"'position' must lie within \+-100"),
+        ({"position": [0, 0, 0], "object": [0, -1e300, 0]}, r"'object' must lie within \+-100"),
+        ({"position": [0, 0, 0], "quat": [1e300, 0, 0, 0]}, r"'quat' must lie within"),
         ({"position": [0, 0, 0], "speed": 1}, r"unknown field\(s\) \['speed'\]"),
         ({"position": [0, 0, 0], "object": [0, 0]}, "'object' must be a list of 3 numbers"),
     ],
@@ -101,3 +114,60 @@ def test_keys_and_robot_id_validation():
     assert k.joint_state == "cds/icub/joint_state" and k.query("health") == "cds/icub/query/health"
     with pytest.raises(ProtocolError, match="one non-empty key chunk"):
         Keys("a/b")
+
+
+def test_joint_states_carry_the_senders_epoch_and_seq_wraps():
+    q = np.zeros(3)
+    s = decode_joint_state(encode_joint_state(2**32 + 5, 0.5, q, epoch=0xDEADBEEF))
+    assert (s.seq, s.epoch) == (5, 0xDEADBEEF)
+    assert decode_joint_state(encode_joint_state(1, 0.5, q)).epoch == 0  # the former padding: 0 names no session
+    assert seq_after(1, 0) and seq_after(0, 2**32 - 1) and seq_after(5, 2**32 - 5)
+    assert not seq_after(2**32 - 1, 5590) and not seq_after(7, 7) and not seq_after(6, 7)
+
+
+def test_json_is_capped_in_size_and_nesting_before_it_is_parsed():
+    with pytest.raises(ProtocolError, match=f"over the {MAX_JSON_BYTES}-byte limit"):
+        decode_json(b" " * (MAX_JSON_BYTES + 1))
+    deep = b'{"v": 1, "x": ' + b"[" * 100_000 + b"]" * 100_000 + b"}"
+    with pytest.raises(ProtocolError, match="over the"):
+        decode_json(deep)
+    nested = b'{"v": 1, "x": ' + b"[" * MAX_JSON_DEPTH + b"]" * MAX_JSON_DEPTH + b"}"
+    with pytest.raises(ProtocolError, match=f"nested {MAX_JSON_DEPTH + 1} levels deep"):
+        decode_json(nested)
+    # Brackets inside strings are text, not nesting.
+    assert decode_json(b'{"v": 1, "x": "' + b"[[[[[[[[[[[[" + b'\\"[[[["}')["x"].startswith("[[[")
+
+
+@pytest.mark.parametrize(
+    ("payload", "reason"),
+    [
+        (b'{"v": 1, "seq": ' + b"9" * 400 + b"}", "400 digits"),
+        (b'{"v": 1, "seq": 9007199254740992}', "beyond"),
+        (b'{"v": 1, "x": -1e999}', "beyond the range of a float"),
+        (b'{"v": true}', "field 'v' must be 1, got True"),
+        (b'{"v": 1.0}', "field 'v' must be 1, got 1.0"),
+        (b'{"v": 1, "x": "\\ud800"}', None),  # a lone surrogate escape decodes (it is valid JSON)
+        (b"\xff\xfe", "not valid JSON"),
+    ],
+)
+def test_json_numbers_and_versions_are_bounded_and_only_rejections_escape(payload, reason):
+    if reason is None:
+        decode_json(payload)
+        return
+    with pytest.raises(ProtocolError, match=reason):
+        decode_json(payload)
+
+
+def test_errors_name_the_seq_of_the_message_they_reject():
+    with pytest.raises(ProtocolError) as info:
+        decode_target(encode_json({"position": [0, 0], "seq": 12}))
+    assert info.value.seq == 12
+    with pytest.raises(ProtocolError) as info:
+        decode_joint_state(encode_joint_state(77, 0.0, np.r_[0.0, np.nan]), key="k")
+    assert info.value.seq == 77
+    assert decode_reset(encode_json({"seq": 3, "sender": "op"})).sender == "op"
+
+
+def test_excerpts_say_what_they_leave_off():
+    assert excerpt("abc", 5) == "abc"
+    assert excerpt("x" * 1000, 10) == "x" * 10 + "... (990 more characters)"

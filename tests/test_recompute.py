@@ -76,7 +76,10 @@ def test_a_recomputed_tick_is_the_tick_the_message_would_have_had_before_it(smal
     v = loop.desc.velocity
     step = v * late * DT
     np.testing.assert_allclose(recomputed, np.clip(ref[25], replaced - step, replaced + step), rtol=0, atol=1e-12)
-    assert np.abs(ref[25] - replaced).max() > step.max()
+    changed = np.abs(ref[25] - replaced).max()
+    assert changed > 1e-6  # the message changes the tick's command
+    if late < 0.5:  # so little time since the replaced command that the velocity allowance binds
+        assert changed > step.max()
     assert np.all(np.abs(recomputed - before) <= v * DT + 1e-12)
     assert np.all(np.abs(following - recomputed) <= v * (1.0 - late) * DT + 1e-12)  # the next tick, on time
     assert loop.tick_count == ref_loop.tick_count

@@ -11,6 +11,7 @@ pytest.importorskip("zenoh")
 pytest.importorskip("placo")
 
 from conftest import free_port  # noqa: E402
+from hostile import hostile_targets  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
@@ -165,10 +166,13 @@ def test_out_of_order_messages_are_rejected(rig):
     rig.robot.step()
     rig.robot.send_target(rig.target_near_hand().tolist(), seq=4, wait=False)
     errors = rig.errors()
-    assert "out of order: seq 4 after 5" in errors[0]["reason"]
-    rig.robot.pub_state.put(encode_joint_state(1, 0.0, rig.robot.q))  # seq 1 again
+    assert f"out of order: seq 4 after 5 from sender '{rig.robot.sender}'" in errors[0]["reason"]
+    assert errors[0]["seq"] == 4  # the error names the message it rejects
+    # The same session's seq 1 again, while its stream goes on: out of order.
+    rig.robot.pub_state.put(encode_joint_state(1, 0.0, rig.robot.q, epoch=rig.robot.epoch))
     errors = rig.errors()
     assert errors[0]["key"] == "cds/icub/joint_state" and "out of order" in errors[0]["reason"]
+    assert errors[0]["seq"] == 1
 
 
 def test_queries_answer_health_config_and_models(rig):
@@ -263,12 +267,19 @@ _payloads = st.one_of(
             st.sampled_from(["position", "quat", "hold", "grasp", "seq", "stamp"]), _json_values, max_size=4
         ),
     ),
+    hostile_targets(time.time()),  # sizes, depths, magnitudes, bools for numbers, far-off stamps
 )
 
 
-@pytest.mark.parametrize("key", ["joint_state", "target", "grasp"])
+@pytest.mark.parametrize("key", ["joint_state", "target", "grasp", "reset"])
 def test_fuzz_every_input_key(rig, key):
-    publisher = {"joint_state": rig.robot.pub_state, "target": rig.robot.pub_target, "grasp": rig.robot.pub_grasp}[key]
+    robot = rig.robot
+    publisher = {
+        "joint_state": robot.pub_state,
+        "target": robot.pub_target,
+        "grasp": robot.pub_grasp,
+        "reset": robot.pub_reset,
+    }[key]
     sent = {"n": 0}
     previous = {"q": None}
 
@@ -456,3 +467,48 @@ def test_a_service_run_on_the_callers_thread_gives_its_cpus_back(small_grasp_set
     finally:
         node.close()
     assert seen == [{min(before)}] and os.sched_getaffinity(0) == before
+
+
+def test_a_message_whose_handling_fails_is_rejected_and_the_service_goes_on(rig, monkeypatch):
+    rig.robot.send_target(rig.target_near_hand().tolist())
+    for _ in range(5):
+        rig.robot.step()
+
+    def broken(payload, now, early=True):
+        raise MemoryError("no room")
+
+    monkeypatch.setattr(rig.loop, "on_grasp", broken)
+    rig.robot.send_grasp("pinch", wait=False)
+    errors = rig.errors()
+    assert errors and errors[0]["key"] == "cds/icub/grasp" and "MemoryError: no room" in errors[0]["reason"]
+    previous = rig.robot.q.copy()
+    check_command(rig, previous, rig.robot.step())
+    assert rig.thread.is_alive() and rig.loop.rejected == 1
+
+
+def test_a_failing_tick_is_published_as_a_fault_with_the_held_posture(rig, monkeypatch):
+    rig.robot.send_target(rig.target_near_hand().tolist())
+    for _ in range(5):
+        rig.robot.step()
+    monkeypatch.setattr(rig.loop.ik, "tick", lambda *a, **k: (_ for _ in ()).throw(RuntimeError("QP blew up")))
+    previous = rig.robot.q.copy()
+    cmd = rig.robot.step()
+    np.testing.assert_array_equal(cmd.positions, previous)
+    errors = rig.errors()
+    assert errors[0]["fault"] and "RuntimeError: QP blew up" in errors[0]["reason"]
+    monkeypatch.undo()
+    assert rig.robot.send_target(rig.target_near_hand().tolist())  # a new target: a new reach
+    for _ in range(3):
+        check_command(rig, rig.robot.q.copy(), rig.robot.step())
+    assert rig.status()["phase"] == "reaching" and rig.thread.is_alive()
+
+
+def test_a_restarted_robot_process_gets_its_first_command_at_once(rig):
+    rig.robot.send_target(rig.target_near_hand().tolist())
+    for _ in range(300):
+        rig.robot.step()
+    rig.robot.restart()  # a new process: a new epoch, seq and time from the start
+    cmd = rig.robot.step(timeout_s=1.0)
+    assert cmd.state_seq == 1
+    assert rig.status()["restarts"] == 1
+    assert rig.errors(timeout=0.05, n=0) == []

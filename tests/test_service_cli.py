@@ -17,27 +17,31 @@ def _cds(*args, **kw):
     )
 
 
-@pytest.fixture
-def service(small_grasp_set_path):
-    port = free_port()
-    endpoint = f"tcp/127.0.0.1:{port}"
-    proc = subprocess.Popen(
+def _serve(model, endpoint, *extra):
+    return subprocess.Popen(
         [
             sys.executable,
             "-m",
             "cds_service",
             "serve",
             "--model",
-            str(small_grasp_set_path),
+            str(model),
             "--listen",
             endpoint,
             "--duration",
             "60",
+            *extra,
         ],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
     )
+
+
+@pytest.fixture
+def service(small_grasp_set_path):
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = _serve(small_grasp_set_path, endpoint)
     yield proc, endpoint
     if proc.poll() is None:
         proc.terminate()
@@ -81,3 +85,94 @@ def test_bad_config_is_refused_at_start(tmp_path):
     bad.write_text("[service]\nwatchdog_timeout_s = -1\n")
     r = _cds("serve", "--config", str(bad))
     assert r.returncode == 2 and "[service] watchdog_timeout_s = -1.0: must be in [0.001, 10]" in r.stderr
+
+
+# Each of these ended the service process before it was fenced (a client author found them).
+_KILLERS = {
+    "target": [
+        b'{"v": 1, "position": [-0.36, 0.06, 0.0], "object": [1e300, -1e308, 0.0]}',
+        b'{"v": 1, "position": ' + b"[" * 1200 + b"]" * 1200 + b"}",
+        b'{"v": 1, "position": [' + b"7" * 400 + b", 0, 0]}",
+        b'{"v": true, "position": [-0.36, 0.06, 0.0], "stamp": 1.0}',
+    ],
+    "grasp": [
+        b'{"v": 1, "grasp": ' + b"{" * 1000 + b"}" * 1000 + b"}",
+        b'{"v": 1, "grasp": "pinch", "seq": 1' + b"0" * 300 + b"}",
+    ],
+    "reset": [b'{"v": 1, "seq": ' + b"[" * 3000 + b"]" * 3000 + b"}"],
+}
+
+
+@pytest.fixture
+def driven_service(small_grasp_set_path):
+    """A lockstep ``cds serve`` process and a kinematic robot (this process) connected to it."""
+    from cds_service.config import ZenohSection
+    from cds_service.kinematics.ik import IKSettings, WholeBodyIK
+    from cds_service.service.kinematic_robot import KinematicRobot
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    proc = _serve(small_grasp_set_path, endpoint, "--lockstep")
+    ik = WholeBodyIK(IKSettings(dt=0.01))
+    robot = KinematicRobot(ZenohSection(mode="peer", listen=[], connect=[endpoint]), "icub", ik.nominal, 0.01)
+    robot.wait_for_service(timeout_s=30)
+    p, _ = ik.frame_pose(ik.frame_name("power"))
+    robot.reach_target = p + [-0.15, -0.08, -0.05]
+    yield proc, endpoint, robot
+    robot.close()
+    if proc.poll() is None:
+        proc.terminate()
+        proc.wait(10)
+
+
+def test_no_message_ends_the_service_process(driven_service):
+    proc, endpoint, robot = driven_service
+    assert robot.send_target(robot.reach_target.tolist())
+    for _ in range(30):
+        robot.step()
+    sent = 0
+    for key, payloads in _KILLERS.items():
+        publisher = {"target": robot.pub_target, "grasp": robot.pub_grasp, "reset": robot.pub_reset}[key]
+        for payload in payloads:
+            publisher.put(payload)
+            sent += 1
+            robot.step()
+    deadline = time.monotonic() + 5
+    errors = []
+    while len(errors) < sent and time.monotonic() < deadline:
+        errors += robot.drain(robot.errors)
+        time.sleep(0.01)
+    assert len(errors) == sent and proc.poll() is None
+    assert all(len(str(e)) < 800 for e in errors)  # excerpts, not echoes
+    robot.step()  # still serving
+    r = _cds("health", "--connect", endpoint)
+    assert r.returncode == 0 and f"{sent} rejected" in r.stdout
+    proc.terminate()
+    assert proc.wait(10) == 0
+    assert "Traceback" not in proc.stderr.read()
+
+
+def test_send_names_the_first_command_that_reflects_the_message(driven_service):
+    import threading
+
+    proc, endpoint, robot = driven_service
+    stop = threading.Event()
+
+    def drive():
+        while not stop.is_set():
+            robot.step()
+
+    driver = threading.Thread(target=drive, daemon=True)
+    driver.start()
+    try:
+        x, y, z = robot.reach_target.tolist()
+        r = _cds("send", "target", str(x), str(y), str(z), "--connect", endpoint)
+    finally:
+        stop.set()
+        driver.join(10)
+    assert r.returncode == 0, r.stderr
+    assert "accepted by the service" in r.stdout and "first command reflecting it: seq " in r.stdout
+
+
+def test_send_target_help():
+    r = _cds("send", "target", "--help")
+    assert r.returncode == 0 and "X Y Z" in r.stdout and "position z [m]" in r.stdout

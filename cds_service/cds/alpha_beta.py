@@ -9,7 +9,10 @@ paper's two linear relations are fitted:
     alpha = a0 + a1 * beta  (a1 > 0: faster re-opening comes with larger re-opening)
 
 and at run time alpha and beta are predicted from the hand speed observed before
-a perturbation, clipped to [ALPHA_BETA_MIN, ALPHA_BETA_MAX].
+a perturbation, clipped to [ALPHA_BETA_MIN, ALPHA_BETA_MAX]. A relation is used only
+where the trials support its slope (p < 0.05, and inside the fitted range); otherwise
+the trials' mean stands in for it, so that a slope that is noise (one a change of
+floating-point rounding can flip) never decides the gains.
 """
 
 from __future__ import annotations
@@ -19,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.optimize import minimize
+from scipy.stats import t as student_t
 
 from ..errors import ModelFormatError, ParameterError
 
@@ -26,16 +30,32 @@ __all__ = ["AlphaBetaModel", "LinearFit", "fit_trial_alpha_beta", "fit_alpha_bet
 
 ALPHA_BETA_MIN = 0.1
 ALPHA_BETA_MAX = 10.0
+#: A fitted slope is used for prediction when its p-value is below this (else the mean).
+SLOPE_SIGNIFICANCE = 0.05
 
 
 @dataclass(frozen=True)
 class LinearFit:
-    """y = intercept + slope * x, with its coefficient of determination."""
+    """y = intercept + slope * x, with its coefficient of determination and the evidence for its slope.
+
+    Attributes:
+        slope, intercept: The least-squares line.
+        r2: Its coefficient of determination.
+        n: Paired samples it was fitted on.
+        p_value: Two-sided p-value of the slope (t-test against a zero slope; 0 for files written
+            before it was recorded, which keeps their line in use).
+        y_mean: Mean of the fitted y (None in such older files).
+        x_min, x_max: Range of the fitted x (None in such older files).
+    """
 
     slope: float
     intercept: float
     r2: float
     n: int
+    p_value: float = 0.0
+    y_mean: float | None = None
+    x_min: float | None = None
+    x_max: float | None = None
 
     @classmethod
     def fit(cls, x, y) -> LinearFit:
@@ -50,11 +70,41 @@ class LinearFit:
         resid = y - (intercept + slope * x)
         ss_tot = float(((y - y.mean()) ** 2).sum())
         r2 = 1.0 - float((resid**2).sum()) / ss_tot if ss_tot > 0 else 0.0
-        return cls(float(slope), float(intercept), r2, len(x))
+        return cls(
+            float(slope), float(intercept), r2, len(x), _slope_p_value(x, resid, slope), float(y.mean()),
+            float(x.min()), float(x.max()),
+        )  # fmt: skip
 
     def __call__(self, x: float) -> float:
         """The fitted line at x."""
         return self.intercept + self.slope * x
+
+    def predict(self, x: float, significance: float = SLOPE_SIGNIFICANCE) -> float:
+        """The line at ``x`` where the data support its slope, else the mean of the fitted y.
+
+        The slope is used when its p-value is below ``significance``, and then only inside
+        the fitted x range (``x`` is clamped to it: no extrapolation). A slope the data do not
+        support is noise that a change of rounding can flip (a fit over a narrow x range
+        extrapolates it far), so the mean stands in for it.
+        """
+        if self.p_value >= significance and self.y_mean is not None:
+            return self.y_mean
+        if self.x_min is not None and self.x_max is not None:
+            x = min(self.x_max, max(self.x_min, x))
+        return self(x)
+
+
+def _slope_p_value(x: np.ndarray, resid: np.ndarray, slope: float) -> float:
+    """Two-sided p-value of a least-squares slope (t with n - 2 degrees of freedom); 1 when undefined."""
+    n = len(x)
+    sxx = float(((x - x.mean()) ** 2).sum())
+    if n < 3 or sxx == 0.0:
+        return 1.0
+    s2 = float((resid**2).sum()) / (n - 2)
+    if s2 == 0.0:
+        return 0.0 if slope != 0.0 else 1.0
+    t = abs(slope) / math.sqrt(s2 / sxx)
+    return float(2.0 * student_t.sf(t, n - 2))
 
 
 @dataclass(frozen=True)
@@ -74,8 +124,8 @@ class AlphaBetaModel:
         """(alpha, beta) for a mean hand speed [m/s] observed before the perturbation."""
         if not math.isfinite(mean_speed) or mean_speed < 0:
             raise ParameterError(f"mean hand speed must be finite and >= 0, got {mean_speed}")
-        beta = min(ALPHA_BETA_MAX, max(ALPHA_BETA_MIN, float(self.beta_vs_speed(mean_speed))))
-        alpha = min(ALPHA_BETA_MAX, max(ALPHA_BETA_MIN, float(self.alpha_vs_beta(beta))))
+        beta = min(ALPHA_BETA_MAX, max(ALPHA_BETA_MIN, float(self.beta_vs_speed.predict(mean_speed))))
+        alpha = min(ALPHA_BETA_MAX, max(ALPHA_BETA_MIN, float(self.alpha_vs_beta.predict(beta))))
         return alpha, beta
 
     def to_dict(self) -> dict:

@@ -10,13 +10,14 @@ publishes from a zenoh callback: callbacks only fill queues.
 from __future__ import annotations
 
 import queue
+import secrets
 import time
 
 import numpy as np
 
 from ..config import ZenohSection
 from ..errors import CDSError
-from .protocol import Keys, decode_joint_command, decode_json, encode_joint_state, encode_json
+from .protocol import Keys, decode_joint_command, decode_json, encode_joint_state, encode_json, seq_after
 from .transport import open_session, wait_for_subscriber
 
 __all__ = ["KinematicRobot"]
@@ -39,6 +40,8 @@ class KinematicRobot:
         self.dt = dt
         self.t = 0.0
         self.seq = 0
+        #: This process's session in its joint states (a new one on :meth:`restart`); its events name it as sender.
+        self.epoch = secrets.randbits(32) or 1
         self.commands: queue.SimpleQueue = queue.SimpleQueue()
         self.errors: queue.SimpleQueue = queue.SimpleQueue()
         self.statuses: queue.SimpleQueue = queue.SimpleQueue()
@@ -67,8 +70,18 @@ class KinematicRobot:
     def send_state(self, velocities=None) -> int:
         """Publish the current joint state (``self.q``, ``self.t``); returns its seq."""
         self.seq += 1
-        self.pub_state.put(encode_joint_state(self.seq, self.t, self.q, velocities))
+        self.pub_state.put(encode_joint_state(self.seq, self.t, self.q, velocities, epoch=self.epoch))
         return self.seq
+
+    @property
+    def sender(self) -> str:
+        """The name this robot's targets, grasps and resets carry (their ``seq`` is ordered per sender)."""
+        return f"robot-{self.epoch:08x}"
+
+    def restart(self) -> None:
+        """Start over as a restarted robot process would: a new session (epoch), seq and time from 0."""
+        self.epoch = (self.epoch + 1 + secrets.randbits(31)) % 2**32 or 1
+        self.seq, self.t, self.event_seq = 0, 0.0, 0
 
     def wait_command(self, seq: int, timeout_s: float = 5.0):
         """The command answering state ``seq`` (older ones are dropped); None on timeout."""
@@ -82,7 +95,7 @@ class KinematicRobot:
             except queue.Empty:
                 return None
             cmd = decode_joint_command(payload, self.q.size)
-            if cmd.state_seq >= seq:
+            if cmd.state_seq == seq % 2**32 or seq_after(cmd.state_seq, seq):
                 return arrival, cmd
 
     def step(self, timeout_s: float = 5.0):
@@ -103,6 +116,7 @@ class KinematicRobot:
         """
         self.event_seq += 1
         seq = msg.setdefault("seq", self.event_seq)
+        msg.setdefault("sender", self.sender)
         publisher.put(encode_json(msg))
         if not wait:
             return True

@@ -31,7 +31,17 @@ recorded in), rotated by ``task_frame_yaw_deg`` about the world's z axis; target
 and commands are in the world frame and converted here.
 
 Every bad input is rejected with a reason (returned as an error record for the
-errors key) and changes nothing; the loop never raises on input.
+errors key) and changes nothing; the loop never raises on input. A failure inside
+a tick (a bug, or a value no check foresaw) is a *fault*: the tick commands the
+held posture, the reach is dropped, an error record says why, and the loop goes on.
+
+Joint states carry their sender's session (``epoch``) and a u32 ``seq`` compared by
+serial-number arithmetic (it may wrap). A state from a new session, or one that
+breaks the sequence after the sequence in use has been silent for
+``watchdog_timeout_s``, is a restarted robot: it is taken at once, the command
+stream starts again from its measured posture, and the reach is dropped. Targets
+and grasps are ordered per ``sender`` (a bounded number of senders is remembered);
+their ``stamp`` is judged against Unix time in real time, simulation time in lockstep.
 """
 
 from __future__ import annotations
@@ -40,6 +50,7 @@ import copy
 import dataclasses
 import math
 import time
+from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -54,9 +65,21 @@ from ..errors import CDSError, ProtocolError
 from ..kinematics.hand_coupling import MOTOR_RANGES_RAD, joints_to_motors
 from ..kinematics.icub import finger_joints
 from ..kinematics.ik import IKSettings, WholeBodyIK
-from .protocol import JointState, Keys, decode_grasp, decode_joint_state, decode_json, decode_target
+from .protocol import (
+    JointState,
+    Keys,
+    decode_grasp,
+    decode_joint_state,
+    decode_reset,
+    decode_target,
+    excerpt,
+    seq_after,
+)
 
-__all__ = ["ControlLoop", "TickOutput", "PHASES"]
+__all__ = ["ControlLoop", "TickOutput", "PHASES", "MAX_SENDERS"]
+
+#: Senders whose last ``seq`` is remembered per key (the least recently heard is forgotten first).
+MAX_SENDERS = 64
 
 #: idle (no target yet), reaching (CDS running), converged (CDS at rest on the target),
 #: carrying (moving with the grasp held), holding (watchdog: joint state too old), waiting (no joint state yet).
@@ -71,7 +94,8 @@ class TickOutput:
     build it); read it before the next tick. ``applied`` is True on a tick that applied
     a target or grasp message (its status is worth publishing at once); ``recomputed``
     on a tick computed again by :meth:`ControlLoop.recompute` (its command replaces the last one);
-    ``advanced`` on a tick run before its time (``ControlLoop.tick(now, advanced=True)``).
+    ``advanced`` on a tick run before its time (``ControlLoop.tick(now, advanced=True)``);
+    ``error`` is the error record of a tick that failed (a fault: the command holds the posture).
     """
 
     command: np.ndarray | None
@@ -80,6 +104,7 @@ class TickOutput:
     applied: bool = False
     recomputed: bool = False
     advanced: bool = False
+    error: dict | None = None
     _status: dict | None = field(default=None, init=False, repr=False)
 
     @property
@@ -92,13 +117,8 @@ class TickOutput:
 
 @dataclass
 class _Pending:
-    target: tuple | None = None  # (position world, R world, hold, object position world or None)
-    grasp: str | None = None
-
-
-@dataclass
-class _Seqs:
-    last: dict = field(default_factory=dict)
+    target: tuple | None = None  # (position world, R world, hold, object position world or None, seq)
+    grasp: tuple | None = None  # (name, seq)
 
 
 @dataclass
@@ -119,6 +139,7 @@ class _Rewind:
     alpha_beta: tuple
     stream_ref: tuple | None
     command_time: float
+    applied_seqs: tuple
 
 
 def _rot_z(deg: float) -> np.ndarray:
@@ -178,6 +199,10 @@ class ControlLoop:
         self._resume_phase = "idle"  # the phase the watchdog interrupted
         self.tick_count = 0
         self.rejected = 0
+        self.faults = 0  # ticks that failed and held the posture
+        self.restarts = 0  # joint-state senders seen to restart (a new session, or a new sequence after silence)
+        #: The clock ``stamp`` is judged against in real time: Unix time [s].
+        self.unix_clock: Callable[[], float] = time.time
         self.last_error: dict | None = None
         self.last_accepted: dict | None = None
         self._state: JointState | None = None
@@ -185,7 +210,8 @@ class ControlLoop:
         self._last_command: np.ndarray | None = None
         self._pending = _Pending()
         self._applied_early = False  # a message applied since the last tick (see apply_early)
-        self._seqs = _Seqs()
+        self._seqs: OrderedDict[tuple[str, str], int] = OrderedDict()  # (key, sender) -> last seq
+        self._applied_seqs: tuple[int | None, int | None] = (None, None)  # seq of the last applied target, grasp
         self._carry_goal: np.ndarray | None = None
         self._carry_hold: tuple | None = None
         self._target_world: np.ndarray | None = None
@@ -222,42 +248,119 @@ class ControlLoop:
         return None if self._last_command is None else self._last_command.copy()
 
     # -- inputs --------------------------------------------------------------------------------------
-    def _reject(self, key: str, reason: str, now: float) -> dict:
-        self.rejected += 1
-        self.last_error = {"key": key, "reason": reason, "time": self.state_time, "unix_time": time.time()}
+    def _record(self, key: str, reason: str, seq: int | None = None, **extra) -> dict:
+        record = {"key": key, "reason": excerpt(reason), "seq": seq, "time": self.state_time, **extra}
+        self.last_error = record | {"unix_time": self.unix_clock()}
         return self.last_error
 
-    def _check_seq(self, key: str, seq: int | None) -> None:
-        if seq is None:
-            return
-        last = self._seqs.last.get(key)
-        if last is not None and seq <= last:
-            raise ProtocolError(f"out of order: seq {seq} after {last}", key)
-        self._seqs.last[key] = seq
+    def _reject(self, key: str, reason: str, now: float, seq: int | None = None) -> dict:
+        self.rejected += 1
+        return self._record(key, reason, seq)
 
-    def _check_stamp(self, key: str, stamp: float | None, now: float) -> None:
+    def _rejection(self, exc: ProtocolError, key: str, now: float) -> dict:
+        return self._reject(exc.key or key, str(exc), now, exc.seq)
+
+    def reject_unhandled(self, key: str, exc: BaseException, now: float) -> dict:
+        """The error record for a message whose handling failed unexpectedly (counted as a rejection)."""
+        return self._reject(key, f"could not handle the message ({type(exc).__name__}: {excerpt(str(exc), 120)})", now)
+
+    def _check_seq(self, key: str, seq: int | None, sender: str | None) -> None:
+        """Order the messages of one named sender; a message without ``sender`` or ``seq`` is not ordered."""
+        if seq is None or sender is None:
+            return
+        last = self._seqs.get((key, sender))
+        if last is not None and seq <= last:
+            raise ProtocolError(f"out of order: seq {seq} after {last} from sender {sender!r}", key, seq)
+
+    def _remember_seq(self, key: str, seq: int | None, sender: str | None) -> None:
+        if seq is None or sender is None:
+            return
+        self._seqs[(key, sender)] = seq
+        self._seqs.move_to_end((key, sender))
+        while len(self._seqs) > MAX_SENDERS:
+            self._seqs.popitem(last=False)
+
+    def _check_stamp(self, key: str, stamp: float | None, seq: int | None) -> None:
+        """Refuse a stamp older (or further ahead) than ``target_max_age_s``.
+
+        The reference is Unix time in real time, the latest joint state's time in lockstep
+        (before the first joint state a lockstep stamp cannot be judged and passes).
+        """
         max_age = self.config.service.target_max_age_s
         if stamp is None or max_age <= 0:
             return
-        reference = self._state.time if self.config.service.clock == "lockstep" and self._state else now
-        if reference - stamp > max_age:
-            raise ProtocolError(f"stale: stamp {stamp:.3f} s is {reference - stamp:.3f} s old (max {max_age:g} s)", key)
+        if self.config.service.clock == "lockstep":
+            if self._state is None:
+                return
+            reference, clock = self._state.time, "the simulation time"
+        else:
+            reference, clock = self.unix_clock(), "Unix time"
+        age = reference - stamp
+        if age > max_age:
+            raise ProtocolError(
+                f"stale: stamp {stamp:.3f} s is {age:.3f} s older than {clock} {reference:.3f} s (max {max_age:g} s)",
+                key,
+                seq,
+            )
+        if age < -max_age:
+            raise ProtocolError(
+                f"stamp {stamp:.3f} s is {-age:.3f} s ahead of {clock} {reference:.3f} s (max {max_age:g} s):"
+                " are the clocks synchronised?",
+                key,
+                seq,
+            )
 
     def on_joint_state(self, payload, now: float) -> dict | None:
-        """Take a joint-state message (arrival time ``now`` [s], monotonic); returns an error record or None."""
+        """Take a joint-state message (arrival time ``now`` [s], monotonic); returns an error record or None.
+
+        A state from a new sender session (``epoch``), or one that breaks the sequence after
+        the sequence in use has been silent for ``watchdog_timeout_s``, is a restarted robot
+        (see :meth:`_restart`): it is taken at once.
+        """
         key = self.keys.joint_state
         try:
             state = decode_joint_state(payload, self.desc.n_joints, key)
-            if self._state is not None:
-                if state.seq <= self._state.seq:
-                    raise ProtocolError(f"out of order: seq {state.seq} after {self._state.seq}", key)
-                if state.time < self._state.time:
-                    raise ProtocolError(f"out of order: time {state.time:.6f} s before {self._state.time:.6f} s", key)
+            restart = self._is_restart(state, now)
         except ProtocolError as exc:
-            return self._reject(key, str(exc), now)
+            return self._rejection(exc, key, now)
+        if restart:
+            self._restart()
         self._state = state
         self._state_arrival = now
         return None
+
+    def _is_restart(self, state: JointState, now: float) -> bool:
+        """True for a restarted sender; raises ProtocolError for a state out of sequence."""
+        last, key = self._state, self.keys.joint_state
+        if last is None:
+            return False
+        if state.epoch != last.epoch:
+            return True
+        if seq_after(state.seq, last.seq) and state.time >= last.time:
+            return False
+        if now - self._state_arrival >= self.config.service.watchdog_timeout_s:
+            return True  # the sequence it breaks has gone silent: a sender that restarted without a new epoch
+        if not seq_after(state.seq, last.seq):
+            raise ProtocolError(f"out of order: seq {state.seq} after {last.seq} (epoch {state.epoch})", key, state.seq)
+        raise ProtocolError(f"out of order: time {state.time:.6f} s before {last.time:.6f} s", key, state.seq)
+
+    def _restart(self) -> None:
+        """A restarted robot: commands start again from its measured posture, the reach is dropped."""
+        self.restarts += 1
+        self._drop_reach()
+
+    def _drop_reach(self) -> None:
+        """Forget the reach and the command stream: the next tick holds the measured posture."""
+        self._last_command, self._stream_ref = None, None
+        self._pending, self._applied_early = _Pending(), False
+        self._rewind, self._since_tick = None, []
+        self._carry_goal, self._carry_hold = None, None
+        self._last_ik = None
+        if self.phase not in ("waiting", "idle"):
+            self.phase = "idle"
+        self._resume_phase = "idle"
+        self.controller = self._new_controller(self.controller.grasp)
+        self._alpha_beta = (self.controller.alpha, self.controller.beta)
 
     def on_target(self, payload, now: float, early: bool = True) -> dict | None:
         """Take a target message; returns an error record or None.
@@ -274,16 +377,22 @@ class ControlLoop:
                 raise ProtocolError(
                     f"target {p.round(4).tolist()} is outside the workspace {self.ws_min.tolist()}..{self.ws_max.tolist()}",
                     key,
+                    msg.seq,
                 )
-            self._check_stamp(key, msg.stamp, now)
-            self._check_seq(key, msg.seq)
+            self._check_stamp(key, msg.stamp, msg.seq)
+            self._check_seq(key, msg.seq, msg.sender)
         except ProtocolError as exc:
-            return self._reject(key, str(exc), now)
+            return self._rejection(exc, key, now)
+        self._remember_seq(key, msg.seq, msg.sender)
         R = np.eye(3) if msg.quat is None else quat_to_matrix(msg.quat)
-        self._pending.target = (p, R, msg.hold, msg.object)
+        self._pending.target = (p, R, msg.hold, msg.object, msg.seq)
         self._since_tick.append(("target", self._pending.target))
-        self.last_accepted = {"key": key, "seq": msg.seq, "time": self.state_time}
+        self.last_accepted = self._acknowledgement(key, msg.seq, msg.sender)
         return self.apply_early() if early else None
+
+    def _acknowledgement(self, key: str, seq: int | None, sender: str | None) -> dict:
+        ack = {"key": key, "seq": seq, "time": self.state_time}
+        return ack if sender is None else ack | {"sender": sender}
 
     def on_grasp(self, payload, now: float, early: bool = True) -> dict | None:
         """Take a grasp selection; returns an error record or None.
@@ -295,44 +404,41 @@ class ControlLoop:
         try:
             msg = decode_grasp(payload, key)
             if msg.grasp not in self.grasp_set.names:
-                raise ProtocolError(f"unknown grasp {msg.grasp!r}; the model has {list(self.grasp_set.names)}", key)
-            self._check_stamp(key, msg.stamp, now)
-            self._check_seq(key, msg.seq)
+                raise ProtocolError(
+                    f"unknown grasp {msg.grasp!r}; the model has {list(self.grasp_set.names)}", key, msg.seq
+                )
+            self._check_stamp(key, msg.stamp, msg.seq)
+            self._check_seq(key, msg.seq, msg.sender)
         except ProtocolError as exc:
-            return self._reject(key, str(exc), now)
-        self._pending.grasp = msg.grasp
-        self._since_tick.append(("grasp", msg.grasp))
-        self.last_accepted = {"key": key, "seq": msg.seq, "time": self.state_time}
+            return self._rejection(exc, key, now)
+        self._remember_seq(key, msg.seq, msg.sender)
+        self._pending.grasp = (msg.grasp, msg.seq)
+        self._since_tick.append(("grasp", self._pending.grasp))
+        self.last_accepted = self._acknowledgement(key, msg.seq, msg.sender)
         return self.apply_early() if early else None
 
     def on_reset(self, payload, now: float) -> dict | None:
         """Start over (a new episode): forget the reach, the last command and the watchdog state.
 
         The next joint state is taken as it is (the robot may have been moved by hand or
-        teleported in simulation); the next target starts a new reach.
+        teleported in simulation); the next target starts a new reach. Every sender's
+        sequence is forgotten (the reset's own sender keeps its order).
         """
         key = self.keys.reset
         try:
-            data = decode_json(payload, key)
-            extra = sorted(set(data) - {"v", "seq"})
-            if extra:
-                raise ProtocolError(f"unknown field(s) {extra}; allowed: ['seq']", key)
-            self._check_seq(key, data.get("seq") if isinstance(data.get("seq"), int) else None)
+            msg = decode_reset(payload, key)
+            self._check_seq(key, msg.seq, msg.sender)
         except ProtocolError as exc:
-            return self._reject(key, str(exc), now)
-        self._last_command = None
-        self._pending = _Pending()
-        self._applied_early = False
-        self._rewind, self._since_tick, self._stream_ref = None, [], None
-        self._carry_goal = None
+            return self._rejection(exc, key, now)
+        self._drop_reach()
         self._target_world = None
+        self._applied_seqs = (None, None)
         self._state = None
         self._state_arrival = -math.inf
-        self._seqs.last.pop(self.keys.joint_state, None)
         self.phase = "waiting"
-        self.controller = self._new_controller(self.controller.grasp)
-        self._alpha_beta = (self.controller.alpha, self.controller.beta)
-        self.last_accepted = {"key": key, "seq": data.get("seq"), "time": self.state_time}
+        self._seqs.clear()
+        self._remember_seq(key, msg.seq, msg.sender)
+        self.last_accepted = self._acknowledgement(key, msg.seq, msg.sender)
         return None
 
     # -- helpers -------------------------------------------------------------------------------------
@@ -370,6 +476,9 @@ class ControlLoop:
             self._apply_now()
         except CDSError as exc:  # a perturbation the controller refused (should not happen after validation)
             return self._reject(key, f"could not apply: {exc}", 0.0)
+        except Exception as exc:  # noqa: BLE001 - a failure no check foresaw: the reach may be half-changed
+            self._drop_reach()
+            return self.reject_unhandled(key, exc, 0.0)
         return None
 
     def _apply_now(self) -> None:
@@ -395,14 +504,18 @@ class ControlLoop:
         Returns True when something changed (False: the same target again, with only the object moved).
         """
         ctrl = self.controller
+        target_seq, grasp_seq = self._applied_seqs
         if pending.grasp is not None:
+            name, grasp_seq = pending.grasp
             if self.phase == "reaching":
-                ctrl.set_grasp(pending.grasp)
+                ctrl.set_grasp(name)
             else:
-                ctrl.grasp = pending.grasp
+                ctrl.grasp = name
+            self._applied_seqs = (target_seq, grasp_seq)
         if pending.target is None:
             return True
-        p_world, R_world, hold, obj_world = pending.target
+        p_world, R_world, hold, obj_world, target_seq = pending.target
+        self._applied_seqs = (target_seq, grasp_seq)
         self._target_world = p_world
         if hold:
             self.phase = "carrying"
@@ -460,6 +573,7 @@ class ControlLoop:
             self._alpha_beta,
             self._stream_ref,
             self._command_time,
+            self._applied_seqs,
         )
 
     def _restore(self, r: _Rewind) -> None:
@@ -468,7 +582,7 @@ class ControlLoop:
         self.controller = copy.copy(r.controller)
         self._last_command, self._carry_goal, self._carry_hold = r.last_command, r.carry_goal, r.carry_hold
         self._target_world, self._last_ik, self._alpha_beta = r.target_world, r.last_ik, r.alpha_beta
-        self._stream_ref, self._command_time = r.stream_ref, r.command_time
+        self._stream_ref, self._command_time, self._applied_seqs = r.stream_ref, r.command_time, r.applied_seqs
 
     @property
     def can_recompute(self) -> bool:
@@ -506,12 +620,15 @@ class ControlLoop:
                 else:
                     self._pending.grasp = value
                 self._apply_now()
-        except CDSError:  # refused now though accepted before (should not happen): keep the last tick
+        except Exception:  # noqa: BLE001 - refused now though accepted before (should not happen): keep the last tick
             self._restore(after)
             return None
         if replaced[0] is not None:
             self._stream_ref = replaced
-        out = self._tick(now, recomputed=True)
+        try:
+            out = self._tick(now, recomputed=True)
+        except Exception as exc:  # noqa: BLE001 - a fault: hold the posture (within the limits of the replaced command)
+            out = self._fault(now, exc)
         if out.command is not None:  # the next tick, on time, is less than dt after this command
             self._stream_ref = (out.command, now)
         self._compute_ms = (time.perf_counter() - t0) * 1e3
@@ -528,9 +645,38 @@ class ControlLoop:
         t0 = time.perf_counter()
         if advanced and self._last_command is not None:
             self._stream_ref = (self._last_command, self._command_time)
-        out = self._tick(now, advanced=advanced)
+        try:
+            out = self._tick(now, advanced=advanced)
+        except Exception as exc:  # noqa: BLE001 - whatever fails in a tick, the robot gets a safe command
+            out = self._fault(now, exc)
         self._compute_ms = (time.perf_counter() - t0) * 1e3
         return out
+
+    def _held(self) -> np.ndarray:
+        """The posture to hold: the last command, or the measured one inside the limits."""
+        if self._last_command is not None:
+            return self._last_command
+        return self.desc.clip(self._state.positions)
+
+    def _fault(self, now: float, exc: BaseException) -> TickOutput:
+        """A tick that failed: hold the posture, drop the reach, report it; the loop goes on."""
+        self.faults += 1
+        self._rewind, self._since_tick = None, []
+        hold = None
+        if self._state is not None:
+            held = self._held()
+            hold = held if all_finite(held) else self.desc.clip(self._state.positions)
+        self._drop_reach()
+        if hold is not None:  # the next tick keeps to the velocity limits from the held posture
+            self._last_command, self._command_time = hold, now
+        error = self._record(
+            self.keys.joint_command,
+            f"tick {self.tick_count} failed ({type(exc).__name__}: {excerpt(str(exc), 120)}): holding the posture;"
+            " the reach is dropped (send a target to start again)",
+            fault=True,
+        )
+        state_seq = self._state.seq if self._state is not None else -1
+        return TickOutput(None if hold is None else hold.copy(), state_seq, self._status_later(now), error=error)
 
     def _tick(self, now: float, recomputed: bool = False, advanced: bool = False) -> TickOutput:
         self._rewind, self._since_tick = None, []
@@ -543,7 +689,7 @@ class ControlLoop:
             if self.phase != "holding":
                 self._resume_phase = self.phase
             self.phase = "holding"
-            hold = self._last_command if self._last_command is not None else self.desc.clip(self._state.positions)
+            hold = self._held()
             self._last_command, self._stream_ref, self._command_time = hold, None, now
             return TickOutput(hold.copy(), self._state.seq, self._status_later(now))
         if self.recomputable:
@@ -580,7 +726,7 @@ class ControlLoop:
             q, self._last_ik = self.ik.tick(self.R_task @ (hand_p + v * self.dt), self.R_task @ R_hold, None, frame)
             q[self._fingers_idx] = fingers_q
         else:  # idle: hold the posture
-            q = self._last_command if self._last_command is not None else self.desc.clip(self._state.positions)
+            q = self._held()
         q = self._safe(q, now)
         self._last_command, self._stream_ref, self._command_time = q, None, now
         status = self._status_later(now, recomputed, advanced)
@@ -608,7 +754,12 @@ class ControlLoop:
             "recomputed": recomputed,
             "advanced": advanced,
             "target": self._target_world,
+            "target_seq": self._applied_seqs[0],
+            "grasp_seq": self._applied_seqs[1],
             "state_seq": self._state.seq if self._state else None,
+            "state_epoch": self._state.epoch if self._state else None,
+            "restarts": self.restarts,
+            "faults": self.faults,
         }
         if ctrl.started:
             s = ctrl.state

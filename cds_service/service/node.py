@@ -15,6 +15,11 @@ and published by a telemetry thread (:class:`Telemetry`), as real-time robot sta
 do with their state publishers: the JSON encoding and publication of the telemetry
 stay out of the control tick.
 
+No message stops the service: the loop rejects bad input and turns a failed tick
+into a held posture (see :mod:`cds_service.service.loop`), and the node fences
+each message and each tick besides, so that anything that still goes wrong is
+logged and reported on the errors key while the service goes on serving.
+
 Clocks:
 
 - ``realtime``: the node ticks every 1 / rate_hz seconds of its own monotonic
@@ -130,6 +135,7 @@ class ServiceNode:
         self.overruns = 0
         self.recomputes = 0
         self.advances = 0
+        self._restarts_seen = 0
         #: When a list, every tick appends (start [s, monotonic], compute [s], kind, slot [s]) to it
         #: (``cds bench loop``): kind 0 for a tick on time, 1 recomputed, 2 advanced; slot is the
         #: grid time the tick stands for (NaN for a recomputation).
@@ -211,8 +217,18 @@ class ServiceNode:
     # -- message handling (main thread) --------------------------------------------------------------
     def _publish_error(self, error: dict | None) -> None:
         if error is not None:
-            log.warning("rejected %s: %s", error["key"], error["reason"])
+            log.warning("%s %s: %s", "fault on" if error.get("fault") else "rejected", error["key"], error["reason"])
             self._pub_errors.put(encode_json(error))
+
+    def _log_restarts(self) -> None:
+        if self.loop.restarts != self._restarts_seen:
+            self._restarts_seen = self.loop.restarts
+            log.warning(
+                "the robot restarted (joint-state epoch %s, seq %s): commands start again from its posture,"
+                " the reach is dropped",
+                self.loop._state.epoch if self.loop._state else None,
+                self.loop._state.seq if self.loop._state else None,
+            )
 
     def _answer(self, name: str, query) -> None:
         loop = self.loop
@@ -228,6 +244,8 @@ class ServiceNode:
                 "overruns": self.overruns,
                 "recomputes": self.recomputes,
                 "advances": self.advances,
+                "restarts": loop.restarts,
+                "faults": loop.faults,
                 "telemetry_dropped": self._telemetry.dropped if self._telemetry is not None else 0,
             }
         elif name == "config":
@@ -237,6 +255,9 @@ class ServiceNode:
                 "grasps": loop.grasp_set.names,
                 "active": loop.controller.grasp,
                 "joints": list(loop.desc.joint_names),
+                "position_limits": {"lower": loop.desc.lower.tolist(), "upper": loop.desc.upper.tolist()},
+                "velocity_limits": loop.desc.velocity.tolist(),
+                "workspace": {"min": loop.ws_min.tolist(), "max": loop.ws_max.tolist()},
             }
         try:
             query.reply(self.keys.query(name), encode_json(body))
@@ -244,11 +265,27 @@ class ServiceNode:
             query.drop()
 
     def _handle(self, item) -> bool:
-        """Process one queued item; True when it was an accepted joint state (lockstep tick trigger)."""
+        """Process one queued item; True when it was an accepted joint state (lockstep tick trigger).
+
+        Never raises: a message whose handling fails is rejected on the errors key.
+        """
+        try:
+            return self._handle_item(item)
+        except Exception as exc:  # noqa: BLE001 - no message may stop the service
+            log.exception("handling a %s message failed", item[0])
+            key = self.keys.query(item[1]) if item[0] == "query" else f"cds/{self.keys.robot_id}/{item[0]}"
+            try:
+                self._publish_error(self.loop.reject_unhandled(key, exc, time.monotonic()))
+            except Exception:  # noqa: BLE001 - the errors key itself failed: the log has it
+                log.exception("publishing the error failed")
+            return False
+
+    def _handle_item(self, item) -> bool:
         kind, payload, extra = item
         if kind == "joint_state":
             error = self.loop.on_joint_state(payload, extra)
             self._publish_error(error)
+            self._log_restarts()
             return error is None
         if kind in ("target", "grasp", "reset"):
             handler = {"target": self.loop.on_target, "grasp": self.loop.on_grasp, "reset": self.loop.on_reset}[kind]
@@ -274,8 +311,16 @@ class ServiceNode:
 
         In lockstep the status goes first, so a driver holding a tick's command also
         holds its status (the simulation decides on it, deterministically). In real time
-        the command goes first: the telemetry's encoding does not delay it.
+        the command goes first: the telemetry's encoding does not delay it. Never raises.
         """
+        try:
+            self._emit_tick(out)
+        except Exception:  # noqa: BLE001 - a failed publication loses one tick's output, never the service
+            log.exception("publishing tick %d failed", self.loop.tick_count)
+
+    def _emit_tick(self, out: TickOutput) -> None:
+        if out.error is not None:
+            self._publish_error(out.error)
         if not out.recomputed:
             self.ticks += 1
         command = None
@@ -382,6 +427,25 @@ class ServiceNode:
         self._pub_accepted.put(encode_json(accepted))
         return answer
 
+    def _idle_tick(self) -> None:
+        """Lockstep with no joint state for a watchdog period: a tick (the watchdog) and its status."""
+        out = self.loop.tick(time.monotonic())
+        try:
+            if out.error is not None:
+                self._publish_error(out.error)
+            self._pub_status.put(encode_json(out.status | {"lockstep_waiting": True}))
+        except Exception:  # noqa: BLE001 - a failed status loses one record, never the service
+            log.exception("publishing a waiting status failed")
+
+    def _answer_now_fenced(self, item, next_tick: float) -> int:
+        """:meth:`_answer_now`, with a failure turned into a rejection of the message (returns 0)."""
+        try:
+            return self._answer_now(item, next_tick)
+        except Exception as exc:  # noqa: BLE001 - no message may stop the service
+            log.exception("answering a %s message failed", item[0])
+            self._publish_error(self.loop.reject_unhandled(f"cds/{self.keys.robot_id}/{item[0]}", exc, item[2]))
+            return 0
+
     def _install_signals(self):
         if threading.current_thread() is not threading.main_thread():
             return []
@@ -403,7 +467,7 @@ class ServiceNode:
             try:
                 item = self._queue.get(timeout=wait)
             except queue.Empty:
-                self._pub_status.put(encode_json(self.loop.tick(time.monotonic()).status | {"lockstep_waiting": True}))
+                self._idle_tick()
                 continue
             if self._handle(item):
                 self._emit(self.loop.tick(time.monotonic()))
@@ -422,7 +486,7 @@ class ServiceNode:
                 except queue.Empty:
                     continue
                 if self._recompute and not answered and item[0] in ("target", "grasp"):
-                    answer = self._answer_now(item, next_tick)
+                    answer = self._answer_now_fenced(item, next_tick)
                     answered = answer != 0
                     if answer == 2:  # the advanced tick took the next slot
                         next_tick += period

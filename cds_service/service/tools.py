@@ -53,12 +53,17 @@ def serve(config: Config, max_ticks: int | None = None, duration_s: float | None
 
 
 def _publish_once(config: Config, key_of, message: dict, timeout_s: float) -> int:
+    """Publish one message; report its acceptance (or rejection) and the first command that reflects it."""
     keys = Keys(config.service.robot_id)
     session = open_session(peer_of(config.zenoh))
+    kind = "target" if key_of(keys) == keys.target else "grasp"
     try:
-        errors, accepted = [], []
-        sub_e = session.declare_subscriber(keys.errors, lambda s: errors.append(s.payload.to_bytes()))
-        sub_a = session.declare_subscriber(keys.accepted, lambda s: accepted.append(s.payload.to_bytes()))
+        errors, accepted, statuses = [], [], []
+        subs = [
+            session.declare_subscriber(keys.errors, lambda s: errors.append(s.payload.to_bytes())),
+            session.declare_subscriber(keys.accepted, lambda s: accepted.append(s.payload.to_bytes())),
+            session.declare_subscriber(keys.status, lambda s: statuses.append(s.payload.to_bytes())),
+        ]
         pub = session.declare_publisher(key_of(keys))
         if not wait_for_subscriber(pub, timeout_s):
             raise CDSError(
@@ -68,23 +73,35 @@ def _publish_once(config: Config, key_of, message: dict, timeout_s: float) -> in
         pub.put(encode_json(message))
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            for raw in accepted:
-                ack = decode_json(raw)
-                if ack.get("seq") == message["seq"]:
-                    print(f"accepted by the service: {key_of(keys)} {message}")
-                    return 0
+            if any(decode_json(raw).get("seq") == message["seq"] for raw in accepted):
+                print(f"accepted by the service: {key_of(keys)} {message}")
+                _report_first_command(statuses, f"{kind}_seq", message["seq"], min(timeout_s, 2.0))
+                return 0
             for raw in errors:
                 err = decode_json(raw)
-                if err.get("key") == key_of(keys):
+                if err.get("key") == key_of(keys) and err.get("seq") in (None, message["seq"]):
                     print(f"rejected by the service: {err['reason']}", file=sys.stderr)
                     return 1
             time.sleep(0.01)
         print(f"sent, but no answer from the service within {timeout_s:g} s", file=sys.stderr)
         return 1
     finally:
-        for s in (sub_e, sub_a):
+        for s in subs:
             s.undeclare()
         session.close()
+
+
+def _report_first_command(statuses: list, field: str, seq: int, timeout_s: float) -> None:
+    """Print the seq of the first joint command that reflects message ``seq`` (from the status naming it)."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        for raw in list(statuses):
+            status = decode_json(raw)
+            if status.get(field) == seq and status.get("command_seq") is not None:
+                print(f"first command reflecting it: seq {status['command_seq']} (tick {status['tick']})")
+                return
+        time.sleep(0.01)
+    print(f"no command reflects it yet (within {timeout_s:g} s): is a robot sending joint states?")
 
 
 def send_target(
