@@ -92,6 +92,8 @@ def _config_from(args):
     }
     if getattr(args, "uncoupled", False):
         overrides["service.coupled"] = False
+    if getattr(args, "clocked", False):
+        overrides["service.clocked"] = True
     return load_config(args.config, overrides)
 
 
@@ -260,11 +262,15 @@ def _cmd_demo(args) -> int:
         print(f"cds demo: using the grasp set {model} (--relearn to learn it again)", flush=True)
     scenarios = [s for s in args.scenarios.split(",") if s]
     print(
-        f"\ncds demo: {args.trials} trial(s) x {len(scenarios)} scenario(s) x 2 modes in PyBullet, service and sim in"
+        f"\ncds demo: {args.trials} trial(s) x {len(scenarios)} scenario(s) x {args.modes} in PyBullet, service and sim in"
         " lockstep over Zenoh (loopback)",
         flush=True,
     )
-    summary = run_demo(model, out, trials=args.trials, scenarios=scenarios)
+    from .sim.demo import DEFAULT_SEED_BASE
+
+    seed_base = DEFAULT_SEED_BASE if args.seed_base is None else args.seed_base
+    modes = [m for m in args.modes.split(",") if m]
+    summary = run_demo(model, out, trials=args.trials, scenarios=scenarios, seed_base=seed_base, modes=modes)
     print()
     print(format_table(summary))
     print(f"\nwrote {out / 'results.json'}, plots and snapshots to {out} ({time.perf_counter() - t0:.0f} s in all)")
@@ -318,7 +324,16 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
     demo.add_argument("--trials", type=int, default=20, help="trials per scenario and mode (default: 20)")
     demo.add_argument(
-        "--scenarios", default="target_jump,falling_object,pinch_to_power,held_hand", help="comma-separated scenarios"
+        "--scenarios",
+        default="reach,target_jump,falling_object,pinch_to_power,held_hand",
+        help="comma-separated scenarios",
+    )
+    demo.add_argument("--modes", default="coupled,uncoupled,clocked", help="comma-separated modes")
+    demo.add_argument(
+        "--seed-base",
+        type=int,
+        default=None,
+        help="trial k has seed BASE + k (default 50000: held out; the tuning seeds are 1000-29999)",
     )
     demo.add_argument(
         "--relearn", action="store_true", help="learn the grasp set again even if OUT/grasp_set.json exists"
@@ -397,6 +412,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--rate", type=float, default=None, help="control rate [Hz] (default 200)")
     serve.add_argument("--lockstep", action="store_true", help="one tick per joint-state message (simulation)")
     serve.add_argument("--uncoupled", action="store_true", help="run the uncoupled baseline")
+    serve.add_argument("--clocked", action="store_true", help="run the time-indexed baseline (fingers on a clock)")
     serve.add_argument("--max-ticks", type=int, default=None, help=argparse.SUPPRESS)
     serve.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
     _zenoh_flags(serve)

@@ -57,6 +57,16 @@ class ServiceSection:
     side: str = _opt("r", "the hand the CDS drives", choices=("r", "l"))
     initial_grasp: str = _opt("", "grasp at start (empty: the first of the model file)")
     coupled: bool = _opt(True, "false runs the uncoupled baseline (each DS on its own)")
+    clocked: bool = _opt(
+        False,
+        "true runs the time-indexed baseline: the hand on the master DS, the fingers replaying the"
+        " demonstrations' mean trajectory over the nominal reach duration (overrides coupled)",
+    )
+    explicit_step: bool = _opt(
+        True,
+        "keep the gains predicted at a perturbation within Algorithm 1's explicit slave step"
+        " (alpha beta dt L <= 0.5: alpha gives way first); false lets larger gains run the implicit step",
+    )
     carry_speed_m_s: float = _opt(0.08, "speed of moves with the grasp held (hold: true) [m/s]", range=(0.001, 1.0))
     arrival_tolerance_m: float = _opt(
         0.005,
@@ -116,6 +126,11 @@ class SimSection:
         0.10, "robot-object distance below which a tick takes the full substeps [m]", range=(0.0, 1.0)
     )
     solver_iterations: int = _opt(50, "PyBullet constraint-solver iterations per physics step", range=(1, 1000))
+    weld_idle_joints: bool = _opt(
+        True,
+        "weld the joints the service never moves (the other arm and hand, the neck) at the nominal posture"
+        " in the physics: the same contacts, fewer joints to step",
+    )
     arm_force_nm: float = _opt(40.0, "max motor torque of arm, torso and neck joints [N m]", range=(0.1, 1000.0))
     finger_force_nm: float = _opt(3.0, "max motor torque of finger joints [N m]", range=(0.01, 100.0))
     position_gain: float = _opt(1.0, "PyBullet position gain", range=(0.001, 10.0))

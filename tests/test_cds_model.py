@@ -158,12 +158,17 @@ def test_large_gains_take_the_stable_implicit_increment(rng):
 
     model = random_cds(4)
     state = CDSState.initial([0.1, -0.1, 0.05], [rng.normal(size=9), rng.normal(size=3)])
-    params = CouplingParams(alpha=50.0, beta=50.0, dt=0.01)
-    nxt = step(model, state, params)
-    tildes = model.infer(nxt.xi_m)
-    for s, x, t, got in zip(model.slaves, state.xi_s, tildes, nxt.xi_s, strict=True):
-        expected, _ = s.increment(x, t, params.alpha, params.beta, params.dt)
-        np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-13)
+    tildes = model.infer(step(model, state, CouplingParams(alpha=1.0, beta=1.0, dt=0.01)).xi_m)
+    gaps = {}
+    for gain in (5.0, 50.0, 5000.0):  # alpha beta dt L from about 2 to 2e5: an explicit step would overshoot
+        nxt = step(model, state, CouplingParams(alpha=gain, beta=gain, dt=0.01))
+        for s, x, t, got in zip(model.slaves, state.xi_s, tildes, nxt.xi_s, strict=True):
+            assert np.all(np.isfinite(got))
+            gap = np.linalg.norm(got - t)
+            assert gap < np.linalg.norm(x - t)  # a contraction towards the inferred state ...
+            gaps.setdefault(s.name, []).append(gap)
+    for name, g in gaps.items():  # ... that reaches it as the gains grow
+        assert g[0] > g[1] > g[2] and g[2] < 1e-2 * g[0], (name, g)
 
 
 def test_a_state_from_another_model_is_checked_again(model):
@@ -193,3 +198,16 @@ def test_an_object_away_from_the_target_drives_the_slaves(rng):
         np.testing.assert_allclose(got, expected, rtol=1e-10, atol=1e-13)
     with pytest.raises(DataError, match="object_offset must be finite with shape"):
         step(model, state, params, object_offset=[0.0, np.nan, 0.0])
+
+
+def test_explicit_gains_keep_algorithm_1s_explicit_step():
+    from cds_service.cds.model import EXPLICIT_STEP_LIMIT, explicit_gains, is_explicit
+
+    dt, L = 0.01, 12.5  # 100 Hz, a finger slave's gain bound: alpha beta may be at most 4
+    assert explicit_gains(1.5, 2.0, dt, L, 0.1) == (1.5, 2.0)  # already explicit: unchanged
+    alpha, beta = explicit_gains(6.9, 6.2, dt, L, 0.1)
+    assert beta == 6.2 and alpha == pytest.approx(4.0 / 6.2)  # the speed gives way, the amplitude stays
+    assert alpha * beta * dt * L == pytest.approx(EXPLICIT_STEP_LIMIT) and is_explicit(alpha, beta * 0.999, dt, L)
+    alpha, beta = explicit_gains(10.0, 80.0, dt, L, 0.1)  # alpha at its floor: beta gives way too
+    assert alpha == 0.1 and beta == pytest.approx(40.0)
+    assert not is_explicit(6.9, 6.2, dt, L)

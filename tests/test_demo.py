@@ -36,19 +36,28 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path, small_grasp_set_p
     assert r.returncode == 0, r.stderr[-3000:]
     assert "success" in r.stdout and "premature" in r.stdout
     results = json.loads((out / "results.json").read_text())
+    trials = json.loads((out / "trials.json").read_text())
     assert set(results) == {"target_jump", "held_hand"}
-    for modes in results.values():
-        assert set(modes) == {"coupled", "uncoupled"}
-        for cell in modes.values():
+    assert len(trials) == 6 and {t["mode"] for t in trials} == {"coupled", "uncoupled", "clocked"}
+    assert {t["seed"] for t in trials} == {50000}  # the held-out seeds by default
+    # Every figure of results.json is what its trials say.
+    for scenario, modes in results.items():
+        assert set(modes) == {"coupled", "uncoupled", "clocked"}
+        for mode, cell in modes.items():
+            (t,) = [t for t in trials if t["scenario"] == scenario and t["mode"] == mode]
             assert cell["trials"] == 1
-            assert 0 <= cell["successes"] <= 1 and 0 <= cell["premature_closures"] <= 1
-            assert cell["mean_time_to_grasp_s"] is None or cell["mean_time_to_grasp_s"] > 0
+            assert cell["successes"] == int(t["success"]) and cell["premature_closures"] == int(t["premature_closure"])
+            assert cell["mean_time_to_grasp_s"] == t["time_to_grasp_s"]
+            assert cell["reopen_mm_mean"] == t["reopen_mm"] and cell["reopened"] == int(t["reopen_mm"] >= 5.0)
+            explicit = t["explicit_ticks"] / t["ticks_after_onset"] if mode == "coupled" else None
+            assert cell["explicit_step_share"] == explicit
+    assert json.loads((out / "run.json").read_text())["tuning_seeds"] == [1000, 29999]
     for name in (
         "fingers_vs_time.png",
         "hand_path_target_jump.png",
+        "reopening_target_jump.png",
         "snapshot_target_jump_coupled.png",
-        "snapshot_target_jump_uncoupled.png",
+        "target_jump.gif",
+        "held_hand.gif",
     ):
         assert (out / name).stat().st_size > 1000
-    trials = json.loads((out / "trials.json").read_text())
-    assert len(trials) == 4 and {t["coupled"] for t in trials} == {True, False}

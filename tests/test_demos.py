@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from cds_service.demos import DEFAULT_GRASPS, DemonstrationError, load_demonstrations, load_trial, save_trial
-from cds_service.demos.generator import REOPEN_SLOPE, generate_demonstrations, generate_trial
+from cds_service.demos.generator import generate_demonstrations, generate_trial
 
 
 def test_generated_trials_load_and_are_marked_synthetic(tmp_path):
@@ -41,10 +41,16 @@ def test_grip_aperture_peaks_at_60_to_75_percent_and_scales_with_size():
         dist = np.linalg.norm(tr.hand_pos - tr.target_pos, axis=1)
         t_end = tr.t[np.argmax(dist < 0.005 * dist[0])]  # about 0.92 of the movement time
         assert 0.55 < tr.t[np.argmin(index)] / t_end < 0.85
-    power = generate_trial("power_palm_down", random_state=0)
-    pinch = generate_trial("pinch", random_state=0)
-    span = lambda tr: tr.fingers[:, 4].max() - tr.fingers[:, 4].min()  # noqa: E731
-    assert power.object_size > pinch.object_size and span(power) > 0.0 and span(pinch) > 0.0
+    # A larger object, a wider peak aperture (Marteniuk et al. 1990): the hand's widest opening, as the
+    # mean over the motors of the fraction of the way from closed to open, grows with the object.
+    from cds_service.demos.generator import GRASP_SPECS
+
+    spec = GRASP_SPECS["power_palm_down"]
+    trs = [generate_trial("power_palm_down", random_state=seed) for seed in range(30)]
+    opening = [
+        ((spec.final_fingers - tr.fingers) / (spec.final_fingers - spec.open_fingers)).mean(axis=1).max() for tr in trs
+    ]
+    assert np.corrcoef([tr.object_size for tr in trs], opening)[0, 1] > 0.5
 
 
 def test_reopening_after_a_jump_falls_with_hand_speed():
@@ -58,7 +64,7 @@ def test_reopening_after_a_jump_falls_with_hand_speed():
         reopen.append(idx[i] - idx[i:].min())
         speeds.append(mean_speed_before(tr))
     slope = np.polyfit(speeds, reopen, 1)[0]
-    assert slope < 0 and REOPEN_SLOPE > 0
+    assert slope < 0
 
 
 def write_bad(tmp_path, name, **changes):

@@ -36,9 +36,11 @@ def run(ctrl, n):
 def test_every_mixture_of_every_grasp_is_stable(grasp_set):
     assert sorted(grasp_set.names) == ["pinch", "power_palm_down"]
     for g in grasp_set.grasps.values():
-        assert g.cds.master.stability().stable
+        for ds in (g.cds.master, *(s.dynamics for s in g.cds.slaves)):
+            # Checked here from the matrices (not from the fit's own report): A_k + A_k^T < 0 for every k.
+            sym = ds.A + np.swapaxes(ds.A, 1, 2)
+            assert np.linalg.eigvalsh(sym).max() < 0
         for s in g.cds.slaves:
-            assert s.dynamics.stability().stable
             # The gain ridge keeps even the 9-D finger slave integrable at control rates.
             assert s.lipschitz < 60.0, (g.name, s.name, s.lipschitz)
             assert np.abs(s.inference.predict(np.zeros((1, 1)))).max() < 1e-9
@@ -115,29 +117,39 @@ def test_unknown_grasp_and_bad_files(tmp_path, grasp_set):
         GraspSet.from_dict(data)
 
 
-def test_alpha_beta_of_a_trial_made_by_the_cds_itself_are_recovered(grasp_set, trials):
-    """Generate a perturbed 'demonstration' with the CDS at known alpha, beta; the fit finds them."""
+def _cds_made_trial(grasp_set, tr, alpha, beta):
+    """A perturbed 'demonstration' made by the CDS itself, at known alpha and beta after the onset."""
     import dataclasses
 
-    g = grasp_set["power_palm_down"]
-    tr = next(t for t in trials if t.perturbed and t.grasp == "power_palm_down")
     dt = float(np.mean(np.diff(tr.t)))
-    ctrl = CDSController(grasp_set, "power_palm_down", dt=dt, alpha=1.0, beta=1.0)
+    ctrl = CDSController(grasp_set, "power_palm_down", dt=dt, alpha=1.0, beta=1.0, explicit_step=False)
     ctrl.reset(*start_of(tr))
     i0 = tr.onset_index
     hands, fingers = [], []
     for i in range(len(tr.t)):
         if i == i0:
             ctrl.set_target(tr.target_pos[i0])
-            ctrl.params = dataclasses.replace(ctrl.params, alpha=2.0, beta=0.5)
+            ctrl.params = dataclasses.replace(ctrl.params, alpha=alpha, beta=beta)
         hand, R, q = ctrl.physical()
         hands.append(hand)
         fingers.append(q)
         ctrl.tick()
-    synthetic = dataclasses.replace(tr, hand_pos=np.array(hands), fingers=np.array(fingers))
-    fit = fit_trial_alpha_beta(g, synthetic)
+    return dataclasses.replace(tr, hand_pos=np.array(hands), fingers=np.array(fingers))
+
+
+def test_a_trial_made_by_the_cds_itself_identifies_its_gain_product_and_no_more(grasp_set, trials):
+    """Where the finger slave is near-linear a trial fixes alpha * beta, not alpha and beta apart."""
+    g = grasp_set["power_palm_down"]
+    tr = next(t for t in trials if t.perturbed and t.grasp == "power_palm_down")
+    made = _cds_made_trial(grasp_set, tr, 2.0, 0.5)
+    fit = fit_trial_alpha_beta(g, made)
     assert fit["rms_error"] < 0.02
-    assert fit["alpha"] * fit["beta"] == pytest.approx(1.0, rel=0.3)
+    assert fit["alpha"] * fit["beta"] == pytest.approx(1.0, rel=0.3)  # the product is recovered
+    # The same product split the other way gives nearly the same fingers: the data cannot tell them apart,
+    # while twice the product gives other fingers.
+    swapped = _cds_made_trial(grasp_set, tr, 0.5, 2.0).fingers
+    doubled = _cds_made_trial(grasp_set, tr, 2.0, 1.0).fingers
+    assert np.abs(swapped - made.fingers).max() < 0.25 * np.abs(doubled - made.fingers).max()
 
 
 def test_linear_fits_and_prediction():
@@ -223,3 +235,22 @@ def test_a_ticks_physical_state_is_read_only_and_is_what_a_perturbation_starts_f
     np.testing.assert_allclose(fingers, cmd.fingers, atol=1e-12)
     assert twin.n_perturbations == 0 and ctrl.n_perturbations == 1
     np.testing.assert_array_equal(twin.physical()[0], cmd.hand_pos)
+
+
+def test_a_perturbation_keeps_the_slave_step_explicit_unless_told_otherwise(grasp_set, trials):
+    tr = trials[0]
+    big = AlphaBetaModel(LinearFit(0.0, 6.2, 0.0, 6), LinearFit(0.0, 6.9, 0.0, 6))  # gains as fitted on the demo data
+    gs = GraspSet(grasp_set.grasps, big, grasp_set.report)
+    for explicit_step in (True, False):
+        ctrl = CDSController(gs, "power_palm_down", dt=0.01, explicit_step=explicit_step)
+        ctrl.reset(*start_of(tr))
+        run(ctrl, 50)
+        ctrl.set_target(tr.target_pos[0] + [0.0, 0.1, 0.0])
+        cmd = ctrl.tick()
+        assert ctrl.explicit is explicit_step
+        if explicit_step:
+            assert cmd.beta == 6.2 and cmd.alpha < 6.9  # the speed gave way, the amplitude stayed
+        else:
+            assert (cmd.alpha, cmd.beta) == (6.9, 6.2)
+        final = run(ctrl, 800)
+        assert np.abs(final.fingers - gs["power_palm_down"].final_fingers).max() < 0.02

@@ -31,12 +31,10 @@ def lasa_model(request):
 def test_learned_lasa_models_pass_the_eigenvalue_check(lasa_model):
     _, _, _, model = lasa_model
     report = model.stability()
-    assert report.stable
-    assert np.all(report.max_eigenvalues < 0)
-    assert report.attractor_residual == 0.0
     sym = 0.5 * (model.A + np.swapaxes(model.A, 1, 2))
+    np.testing.assert_allclose(report.max_eigenvalues, np.linalg.eigvalsh(sym).max(axis=1), rtol=1e-9, atol=1e-12)
     assert np.all(np.linalg.eigvalsh(sym) <= -model.fit_info["stability_margin"] * (1 - 1e-9))
-    assert model.fit_info["stability"]["stable"] is True
+    assert report.attractor_residual == 0.0
 
 
 def test_learned_lasa_models_fit_the_data_better_than_their_start(lasa_model):
@@ -77,8 +75,9 @@ def test_likelihood_objective_with_a_shifted_attractor(rng):
 def test_bic_selects_k_when_not_given():
     X, V = lasa_train("Line", step=10)
     model = fit_seds(X, V, None, k_range=range(1, 4), max_iter=50)
-    assert model.n_components in (1, 2, 3)
-    assert set(model.fit_info["bic"]) == {1, 2, 3}
+    bic = model.fit_info["bic"]
+    assert set(bic) == {1, 2, 3}
+    assert model.n_components == min(bic, key=bic.get)  # the K of the lowest BIC
 
 
 def test_an_unstable_result_is_refused(monkeypatch):

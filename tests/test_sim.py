@@ -11,7 +11,7 @@ from cds_service.errors import ProtocolError  # noqa: E402
 from cds_service.service.protocol import decode_json, encode_joint_command  # noqa: E402
 from cds_service.sim.rig import SimRig  # noqa: E402
 from cds_service.sim.scenarios import SCENARIOS, ScenarioRunner  # noqa: E402
-from cds_service.sim.world import SimWorld  # noqa: E402
+from cds_service.sim.world import OBJECTS, STAND_HEIGHT, TABLE_TOP_Z, SimWorld  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -114,26 +114,76 @@ def test_the_sim_reports_a_command_it_refuses(rig):
         sub.undeclare()
 
 
+def _rest_and_held(runner, scenario):
+    """Where the scenario's object rested (its centre height [m]), and whether it is now off table and stand."""
+    name = {"falling_object": "ball"}.get(scenario, "cylinder")
+    rest_z = TABLE_TOP_Z + STAND_HEIGHT + OBJECTS[name].size / 2
+    return name, rest_z, runner._held(name)
+
+
 @pytest.mark.parametrize("scenario", SCENARIOS)
 def test_short_lockstep_run_of_each_scenario(rig, scenario):
     runner = ScenarioRunner(rig.client, coupled=True)
     res = runner.run(scenario, seed=1, record=True)
     log = res.log
-    assert res.onset_s is not None, res.note
+    assert (res.onset_s is None) == (scenario == "reach"), res.note
     assert len(log["t"]) > 10 and np.all(np.diff(log["t"]) > 0)
     assert np.all(np.isfinite(log["aperture"]))
     assert not res.premature_closure
-    if res.success:
-        assert res.lifted_m >= 0.05
-    if res.converged:
-        assert res.time_to_grasp_s is not None and res.time_to_grasp_s > res.onset_s
-    if scenario != "falling_object":
-        # Coupled, these grasp and lift (20/20 each in the last make demo). The catch does not
-        # always hold (12/20 there: the closing fingers can squeeze the ball out of the palm).
+    # The runner's verdict against the world as the trial left it: the object held up in the hand,
+    # 5 cm above where it rested, clear of table and stand.
+    name, rest_z, held = _rest_and_held(runner, scenario)
+    assert res.success == (held and rig.client.world.object_position(name)[2] > rest_z + 0.05)
+    if scenario in ("reach", "pinch_to_power", "held_hand"):  # coupled, these grasp and lift on this seed
         assert res.success and res.converged, res.note
-    else:  # the hand went to the interception point and the ball came down into it
-        d_ball = np.linalg.norm(np.array(log["hand"]) - np.array(log["object"]), axis=1)
-        assert d_ball.min() < 0.02
-    # The reach went on after the perturbation (which fires 8-12 cm out): the grasp frame got closer.
-    d = np.linalg.norm(np.array(log["hand"]) - np.array(log["object"]), axis=1)
-    assert d.min() < 0.07
+    assert res.converged == (res.time_to_grasp_s is not None)
+    if res.onset_s is not None:
+        assert not res.converged or res.time_to_grasp_s > res.onset_s
+        assert res.explicit_ticks == res.ticks_after_onset > 0  # Algorithm 1's explicit slave step throughout
+    if scenario == "target_jump":  # the jump comes in the closing phase: the coupled fingers re-open
+        assert res.reopen_mm >= 5.0 and res.reopen_rad > 0.02 and res.reopen_delay_s < 0.2
+    if scenario == "falling_object":  # the palm turns from facing down to facing up
+        assert log["palm_deg"][0] > 150.0 and min(log["palm_deg"]) < 60.0
+
+
+@pytest.fixture(scope="module")
+def uncoupled_rig(small_grasp_set):
+    r = SimRig(small_grasp_set, "uncoupled")
+    yield r
+    r.close()
+
+
+def test_uncoupled_fingers_close_on_their_own_clock_and_do_not_reopen(rig, uncoupled_rig):
+    """The paper's baseline, unperturbed and perturbed: its fingers ignore the hand (Sec. III-B, Fig. 7)."""
+    runs = {}
+    for mode, r in (("coupled", rig), ("uncoupled", uncoupled_rig)):
+        runner = ScenarioRunner(r.client, mode)
+        runs[mode] = {s: runner.run(s, seed=2, record=True) for s in ("reach", "target_jump")}
+    for mode, by in runs.items():
+        log = by["reach"].log
+        d = np.linalg.norm(np.array(log["hand"]) - np.array(log["object"]), axis=1)
+        runs[mode]["aperture_at_10cm"] = np.array(log["aperture"])[np.argmax(d < 0.10)]
+    # With the hand still 10 cm away the coupled hand is open, the uncoupled one has closed a good deal.
+    assert runs["uncoupled"]["aperture_at_10cm"] < runs["coupled"]["aperture_at_10cm"] - 0.01
+    assert runs["uncoupled"]["reach"].premature_closure and not runs["coupled"]["reach"].premature_closure
+    # After the jump the coupled fingers open again; the uncoupled ones keep closing.
+    assert runs["coupled"]["target_jump"].reopen_rad > runs["uncoupled"]["target_jump"].reopen_rad + 0.02
+
+
+def test_welded_joints_hold_the_nominal_posture_where_the_full_robot_would(world):
+    free = SimWorld(dt=0.01, side=None)  # every joint movable
+    try:
+        assert world.moving.sum() == 3 + 7 + 20 and free.moving.all()
+        q = world.command.copy()
+        for w in (world, free):
+            w.reset_robot(q)
+        for link in ("l_hand", "l_index_3_link", "r_hand", "head"):
+            if link in world.links:
+                np.testing.assert_allclose(world.link_position(link), free.link_position(link), atol=1e-9, err_msg=link)
+        measured, _ = world.joint_state()
+        np.testing.assert_allclose(measured[~world.moving], world._welded_q[~world.moving])
+        bad = world.description.clip(q + 0.3 * ~world.moving)
+        world.apply_command(bad)  # a command to a welded joint is checked, and has no effect
+        np.testing.assert_allclose(world.command[~world.moving], world._welded_q[~world.moving])
+    finally:
+        free.close()

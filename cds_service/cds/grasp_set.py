@@ -25,10 +25,10 @@ import numpy as np
 from .._numeric import all_finite
 from ..errors import ModelFormatError, ParameterError, ShapeError
 from ..learning.serialization import model_from_dict, model_to_dict
-from .alpha_beta import AlphaBetaModel, fit_alpha_beta_from_trials
+from .alpha_beta import ALPHA_BETA_MIN, AlphaBetaModel, fit_alpha_beta_from_trials
 from .coupling import as_coupling
 from .learn import learn_cds
-from .model import CDSModel, CDSState, CouplingParams, Slave, step
+from .model import CDSModel, CDSState, CouplingParams, Slave, explicit_gains, is_explicit, step
 from .rotations import exp_so3, log_so3, project_to_so3, quat_to_matrix
 
 __all__ = ["GraspModel", "GraspSet", "CDSController", "Command", "learn_grasp_set", "FORMAT", "VERSION"]
@@ -47,6 +47,9 @@ class GraspModel:
         final_fingers: q_final(g) [rad], shape (9,).
         palm_rotation: R_rel(g), the hand orientation in the target frame at the grasp.
         object_size: Typical object width [m] (from the demonstrations).
+        clock: The demonstrations' mean finger trajectory against normalised time, for the
+            time-indexed baseline (``CDSController(..., clocked=True)``); None in files
+            written before it was learned.
     """
 
     name: str
@@ -54,6 +57,7 @@ class GraspModel:
     final_fingers: np.ndarray
     palm_rotation: np.ndarray
     object_size: float = 0.0
+    clock: FingerClock | None = None
 
     def __post_init__(self):
         if self.cds.slave_names != ("fingers", "orientation"):
@@ -85,6 +89,46 @@ class GraspModel:
         if R_goal is None:
             R_goal = self.goal_rotation(target_R)
         return np.asarray(target_pos) + xi_m, R_goal @ exp_so3(xi_s[1]), self.final_fingers + xi_s[0]
+
+
+@dataclass(frozen=True)
+class FingerClock:
+    """What a controller without the CDS does with the fingers: replay them on a clock.
+
+    Attributes:
+        duration_s: The nominal reach-and-grasp duration [s]: the median over the unperturbed
+            demonstrations of the time until the hand is within 5 mm of the target and every
+            finger motor within 0.05 rad of the final posture.
+        xi_f: The demonstrations' mean finger state (motors less the final posture [rad]) at
+            ``len(xi_f)`` evenly spaced instants of normalised time 0..1, shape (n, 9).
+    """
+
+    duration_s: float
+    xi_f: np.ndarray
+
+    def at(self, elapsed_s: float) -> tuple[np.ndarray, np.ndarray]:
+        """The finger state and its velocity [rad/s] ``elapsed_s`` after the start (held after the end)."""
+        n = len(self.xi_f)
+        u = min(max(elapsed_s / self.duration_s, 0.0), 1.0) * (n - 1)
+        i = min(int(u), n - 2)
+        w = u - i
+        x = (1.0 - w) * self.xi_f[i] + w * self.xi_f[i + 1]
+        v = (self.xi_f[i + 1] - self.xi_f[i]) * ((n - 1) / self.duration_s) if u < n - 1 else np.zeros_like(x)
+        return x, v
+
+    @classmethod
+    def learn(cls, data, samples: int = 51, arrived_m: float = 0.005, closed_rad: float = 0.05) -> FingerClock:
+        """From goal-frame trials ``(t, xi_m, xi_f, xi_o)``: the median duration and the mean finger state."""
+        durations, curves = [], []
+        grid = np.linspace(0.0, 1.0, samples)
+        for t, xi_m, xi_f, _ in data:
+            done = (np.linalg.norm(xi_m, axis=1) < arrived_m) & (np.abs(xi_f).max(axis=1) < closed_rad)
+            near = np.flatnonzero(done)
+            end = t[near[0]] if near.size else t[-1]
+            durations.append(end - t[0])
+            tau = (t - t[0]) / max(end - t[0], 1e-9)
+            curves.append(np.stack([np.interp(grid, tau, xi_f[:, j]) for j in range(xi_f.shape[1])], axis=1))
+        return cls(float(np.median(durations)), np.mean(curves, axis=0))
 
 
 class GraspSet:
@@ -132,6 +176,8 @@ class GraspSet:
                 "palm_rotation": np.asarray(g.palm_rotation).tolist(),
                 "object_size": float(g.object_size),
             }
+            if g.clock is not None:
+                grasps[name]["clock"] = {"duration_s": g.clock.duration_s, "xi_f": g.clock.xi_f.tolist()}
         return {
             "format": FORMAT,
             "version": VERSION,
@@ -168,6 +214,7 @@ class GraspSet:
                     np.asarray(g["final_fingers"], float),
                     np.asarray(g["palm_rotation"], float),
                     float(g.get("object_size", 0.0)),
+                    _clock_from(g.get("clock"), w),
                 )
             except KeyError as exc:
                 raise ModelFormatError(f"{w}: missing field {exc}") from None
@@ -192,6 +239,18 @@ class GraspSet:
         except (OSError, json.JSONDecodeError) as exc:
             raise ModelFormatError(f"{path}: cannot be read as JSON: {exc}") from None
         return cls.from_dict(data, str(path))
+
+
+def _clock_from(data, where: str) -> FingerClock | None:
+    if data is None:
+        return None
+    try:
+        duration, xi_f = float(data["duration_s"]), np.asarray(data["xi_f"], float)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ModelFormatError(f"{where}.clock: malformed ({exc})") from None
+    if not (math.isfinite(duration) and duration > 0) or xi_f.ndim != 2 or len(xi_f) < 2 or not all_finite(xi_f):
+        raise ModelFormatError(f"{where}.clock: needs duration_s > 0 and at least 2 finite rows of xi_f")
+    return FingerClock(duration, xi_f)
 
 
 # ---------------------------------------------------------------------------------
@@ -258,7 +317,8 @@ def learn_grasp_set(
         )
         rep["seconds"] = time.perf_counter() - t0
         report[name] = rep
-        grasps[name] = GraspModel(name, model, final, rel, float(np.mean([tr.object_size for tr in trs])))
+        size = float(np.mean([tr.object_size for tr in trs]))
+        grasps[name] = GraspModel(name, model, final, rel, size, FingerClock.learn(data))
     gs = GraspSet(grasps, report={"grasps": report})
     if fit_alpha_beta:
         perturbed = [tr for tr in trials if tr.perturbed and tr.grasp in grasps]
@@ -333,6 +393,14 @@ class CDSController:
         epsilon: Convergence threshold.
         coupled: False runs the uncoupled baseline from the same models.
         alpha, beta: Before any perturbation.
+        explicit_step: Keep the predicted gains within Algorithm 1's explicit slave step at
+            ``dt`` (:func:`~cds_service.cds.model.explicit_gains`); False lets large gains
+            run the linearly implicit step.
+        clocked: The time-indexed baseline, what is built without the CDS: the hand runs the
+            same master DS, the orientation its own DS (uncoupled), and the fingers replay
+            the demonstrations' mean trajectory on a clock (:class:`FingerClock`) started at
+            :meth:`reset`: it keeps time, but does not see the hand. Needs a grasp set
+            with clocks.
     """
 
     grasp_set: GraspSet
@@ -342,6 +410,8 @@ class CDSController:
     coupled: bool = True
     alpha: float = 1.0
     beta: float = 1.0
+    explicit_step: bool = True
+    clocked: bool = False
     _state: CDSState | None = field(default=None, init=False, repr=False)
     _target: tuple | None = field(default=None, init=False, repr=False)
     _path_length: float = field(default=0.0, init=False, repr=False)
@@ -354,6 +424,12 @@ class CDSController:
 
     def __post_init__(self):
         self.grasp_set[self.grasp]  # raises on an unknown grasp
+        if self.clocked:
+            missing = [n for n, g in self.grasp_set.grasps.items() if g.clock is None]
+            if missing:
+                raise ParameterError(
+                    f"the clocked baseline needs finger clocks; grasps {missing} have none (learn again)"
+                )
         self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon)
 
     def __copy__(self) -> CDSController:
@@ -379,6 +455,12 @@ class CDSController:
     def started(self) -> bool:
         """True once :meth:`reset` has been called."""
         return self._state is not None
+
+    @property
+    def explicit(self) -> bool:
+        """True when the next slave increment is Algorithm 1's explicit step (False: the implicit fallback)."""
+        p = self.params
+        return is_explicit(p.alpha, p.beta, p.dt, self.model.cds._lipschitz)
 
     @property
     def mean_hand_speed(self) -> float:
@@ -427,6 +509,8 @@ class CDSController:
         s = self.state
         self._state = CDSState(xi_m, xi_s, s.xi_m_dot, s.xi_s_dot, None, s.t, False)
         alpha, beta = self.grasp_set.alpha_beta.predict(self.mean_hand_speed)
+        if self.explicit_step:
+            alpha, beta = explicit_gains(alpha, beta, self.dt, self.model.cds._lipschitz, ALPHA_BETA_MIN)
         self.params = CouplingParams(alpha, beta, self.dt, self.epsilon)
         self.n_perturbations += 1
 
@@ -454,6 +538,16 @@ class CDSController:
             self._perturbed(self.grasp, target)
         return not same
 
+    def _on_the_clock(self, s: CDSState) -> CDSState:
+        """The step's state with the fingers where the clock has them one tick after the elapsed time."""
+        clock = self.model.clock
+        xi_f, v_f = clock.at(self._elapsed + self.dt)
+        eps2 = self.epsilon**2
+        # Converged: the hand and the palm at rest, and the clock run out (the replay has ended).
+        rest = [float(v @ v) < eps2 for v in (s.xi_m_dot, *s.xi_s_dot[1:])]
+        converged = all(rest) and self._elapsed + self.dt >= clock.duration_s
+        return CDSState(s.xi_m, (xi_f, *s.xi_s[1:]), s.xi_m_dot, (v_f, *s.xi_s_dot[1:]), None, s.t, converged)
+
     def set_grasp(self, name: str) -> None:
         """Grasp-type perturbation: switch to another grasp of the set, keeping the physical state."""
         self.grasp_set[name]
@@ -470,10 +564,12 @@ class CDSController:
             self.model.cds,
             state,
             self.params,
-            coupled=self.coupled,
+            coupled=self.coupled and not self.clocked,
             xi_m_measured=measured,
             object_offset=self._object_offset,
         )
+        if self.clocked:
+            self._state = self._on_the_clock(self._state)
         hand_pos, hand_R, fingers = self.physical()
         d = hand_pos - self._last_hand
         self._path_length += math.sqrt(d.dot(d))

@@ -14,7 +14,42 @@ from ..learning.seds import StableDS
 from ..learning.serialization import LabeledGMM
 from .coupling import Coupling, as_coupling
 
-__all__ = ["Slave", "CDSModel", "CDSState", "CouplingParams", "step", "rollout", "Trajectory"]
+__all__ = [
+    "Slave",
+    "CDSModel",
+    "CDSState",
+    "CouplingParams",
+    "step",
+    "rollout",
+    "Trajectory",
+    "EXPLICIT_STEP_LIMIT",
+    "is_explicit",
+    "explicit_gains",
+]
+
+#: Algorithm 1's explicit slave increment is used while alpha * beta * dt * L <= this (L = max_k ||A_k||_2).
+EXPLICIT_STEP_LIMIT = 0.5
+
+
+def is_explicit(alpha: float, beta: float, dt: float, lipschitz: float) -> bool:
+    """True when the slave increment with these gains is Algorithm 1's explicit step (see :meth:`Slave.increment`)."""
+    return alpha * beta * dt * lipschitz <= EXPLICIT_STEP_LIMIT
+
+
+def explicit_gains(alpha: float, beta: float, dt: float, lipschitz: float, alpha_min: float) -> tuple[float, float]:
+    """The gains nearest (alpha, beta) for which the step stays explicit: alpha beta dt L <= 0.5.
+
+    alpha (the reaction's speed) gives way first, down to ``alpha_min``; beta (its
+    amplitude) only below that. At the tick ``dt`` the reaction is then as fast as an
+    explicit Euler step of the slave DS can follow without overshooting (its time
+    constant no shorter than about two ticks), and alpha and beta keep the separate
+    meanings of Algorithm 1.
+    """
+    limit = EXPLICIT_STEP_LIMIT / (dt * lipschitz) if lipschitz > 0 else math.inf
+    if alpha * beta <= limit:
+        return alpha, beta
+    alpha = max(alpha_min, limit / beta)
+    return alpha, min(beta, limit / alpha)
 
 
 @dataclass(frozen=True)
@@ -55,7 +90,7 @@ class Slave:
         velocity over the tick, (x_next - x) / (alpha dt).
         """
         z = beta * (x - tilde)
-        if alpha * beta * dt * self.lipschitz <= 0.5:
+        if is_explicit(alpha, beta, dt, self.lipschitz):
             v = self.dynamics.velocity_one(z)
             return x + (alpha * dt) * v, v
         A, _ = self.dynamics.local_gain_one(z)
@@ -297,7 +332,7 @@ def step(
             if scalar is not None
             else model._stacked_inference.predict_one(model.coupling(seen))
         )
-        if alpha * beta * dt * model._lipschitz > 0.5:  # large gains: each slave's stable implicit step
+        if not is_explicit(alpha, beta, dt, model._lipschitz):  # large gains: each slave's stable implicit step
             return _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde, seen)
         z = x - tilde
         z *= beta

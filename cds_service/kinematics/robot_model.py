@@ -26,6 +26,7 @@ __all__ = [
     "resolved_urdf_text",
     "resolved_urdf_file",
     "chain_urdf_text",
+    "welded_urdf_text",
     "RobotDescription",
     "load_description",
 ]
@@ -51,12 +52,14 @@ def resolved_urdf_text(path: str | Path | None = None) -> str:
     return resolve_package_uris(path.read_text())
 
 
-def resolved_urdf_file(path: str | Path | None = None, folder: str | Path | None = None) -> Path:
-    """Write the resolved URDF to ``folder`` (default: the system temp folder) and return its path.
+def resolved_urdf_file(
+    path: str | Path | None = None, folder: str | Path | None = None, text: str | None = None
+) -> Path:
+    """Write the resolved URDF (or ``text``, a URDF made from it) to ``folder`` (default: the system temp folder).
 
-    The file name carries a hash of the content, so concurrent processes share one copy.
+    Returns its path. The file name carries a hash of the content, so concurrent processes share one copy.
     """
-    text = resolved_urdf_text(path)
+    text = resolved_urdf_text(path) if text is None else text
     digest = hashlib.sha256(text.encode()).hexdigest()[:16]
     folder = Path(tempfile.gettempdir()) if folder is None else Path(folder)
     out = folder / f"icub_cds-{digest}.urdf"
@@ -109,6 +112,40 @@ def chain_urdf_text(frames, path: str | Path | None = None) -> str:
     for j in joints:
         if j.find("child").get("link") not in keep:
             root.remove(j)
+    return ET.tostring(root, encoding="unicode")
+
+
+def welded_urdf_text(angles: dict, path: str | Path | None = None) -> str:
+    """The resolved URDF with the joints of ``angles`` (name -> [rad]) welded: fixed at those angles.
+
+    Each welded joint becomes ``fixed`` with its rotation at that angle folded into its
+    origin, so the links below it sit exactly where the movable joint would hold them.
+    A simulator steps the rest of the robot without the welded joints (for a service that
+    drives one arm: the other arm, its hand and the neck).
+
+    Raises:
+        CDSError: a name is not a revolute joint of the URDF.
+    """
+    from scipy.spatial.transform import Rotation
+
+    root = ET.fromstring(resolved_urdf_text(path))
+    by_name = {j.get("name"): j for j in root.findall("joint")}
+    for name, angle in angles.items():
+        joint = by_name.get(name)
+        if joint is None or joint.get("type") not in ("revolute", "continuous"):
+            raise CDSError(f"cannot weld {name!r}: not a revolute joint of the URDF")
+        origin = joint.find("origin")
+        if origin is None:
+            origin = ET.SubElement(joint, "origin", {"xyz": "0 0 0", "rpy": "0 0 0"})
+        axis_el = joint.find("axis")
+        axis = np.array([float(v) for v in (axis_el.get("xyz") if axis_el is not None else "1 0 0").split()])
+        rpy = [float(v) for v in origin.get("rpy", "0 0 0").split()]
+        R = Rotation.from_euler("xyz", rpy) * Rotation.from_rotvec(axis / np.linalg.norm(axis) * float(angle))
+        origin.set("rpy", " ".join(f"{v:.12g}" for v in R.as_euler("xyz")))
+        joint.set("type", "fixed")
+        for tag in ("axis", "limit", "dynamics", "mimic", "safety_controller"):
+            for element in joint.findall(tag):
+                joint.remove(element)
     return ET.tostring(root, encoding="unicode")
 
 

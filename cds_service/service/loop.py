@@ -230,7 +230,15 @@ class ControlLoop:
 
     def _new_controller(self, grasp: str) -> CDSController:
         svc = self.config.service
-        return CDSController(self.grasp_set, grasp, dt=self.dt, epsilon=svc.epsilon, coupled=svc.coupled)
+        return CDSController(
+            self.grasp_set,
+            grasp,
+            dt=self.dt,
+            epsilon=svc.epsilon,
+            coupled=svc.coupled,
+            explicit_step=svc.explicit_step,
+            clocked=svc.clocked,
+        )
 
     @property
     def state_time(self) -> float:
@@ -744,9 +752,11 @@ class ControlLoop:
             "time": self._state.time if self._state else None,
             "phase": self.phase,
             "grasp": ctrl.grasp,
-            "coupled": ctrl.coupled,
+            "coupled": ctrl.coupled and not ctrl.clocked,
+            "mode": "clocked" if ctrl.clocked else "coupled" if ctrl.coupled else "uncoupled",
             "alpha": self._alpha_beta[0],
             "beta": self._alpha_beta[1],
+            "explicit_step": ctrl.explicit if ctrl.coupled and not ctrl.clocked else None,
             "perturbations": ctrl.n_perturbations,
             "watchdog": self.phase == "holding",
             "rejected": self.rejected,

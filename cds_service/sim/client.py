@@ -31,7 +31,7 @@ class SimClient(KinematicRobot):
 
     def __init__(self, config: Config, world: SimWorld | None = None):
         dt = 1.0 / config.service.rate_hz
-        self.world = world or SimWorld(config.sim, dt=dt)
+        self.world = world or SimWorld(config.sim, dt=dt, side=config.service.side)
         q, _ = self.world.joint_state()
         super().__init__(peer_of(config.zenoh), config.service.robot_id, q, dt)
         self.config = config

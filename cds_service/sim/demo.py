@@ -6,6 +6,13 @@ one mode, pulled from a queue. A worker runs each block on its own service (a
 on a loopback port, in the block's mode) and its own simulation client
 connected to it: every joint state and command crosses a real Zenoh session.
 Seeds are shared, so both modes see the same placements, onsets and jump sizes.
+
+Seeds: every choice made so far by looking at trial outcomes (the catch offset, the
+physics substeps, the finger armature, the onset distances) was made on the
+*tuning seeds* :data:`TUNING_SEEDS` (1000-29999). The demo reports on trials from
+:data:`DEFAULT_SEED_BASE` on (50000 + k), which no tuning has seen; ``cds demo
+--seed-base N`` picks another set (a base inside the tuning seeds is reported as
+in-sample).
 """
 
 from __future__ import annotations
@@ -18,13 +25,19 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_demo", "summarise", "format_table"]
+__all__ = ["run_demo", "summarise", "format_table", "TUNING_SEEDS", "DEFAULT_SEED_BASE", "REOPENED_MM"]
 
 _WORKERS = 2  # this machine's cores: each worker's physics keeps one busy
 _BLOCK = 5  # trials per block of work
+#: The seeds every tuning decision was made on; the demo's figures come from others.
+TUNING_SEEDS = range(1000, 30000)
+#: Where the reported trials' seeds start (held out from tuning).
+DEFAULT_SEED_BASE = 50000
+#: A trial re-opened when its aperture rose by at least this much after the onset [mm].
+REOPENED_MM = 5.0
 
 
-def _worker(model: str, tasks, out_dir: str, results) -> None:
+def _worker(model: str, tasks, out_dir: str, results, seed_base: int) -> None:
     """Run blocks of trials from ``tasks`` until it is empty (a new rig whenever the mode changes)."""
     from ..cds.grasp_set import GraspSet
     from .rig import SimRig
@@ -34,19 +47,21 @@ def _worker(model: str, tasks, out_dir: str, results) -> None:
     try:
         while True:
             try:
-                coupled, scenario, seeds = tasks.get(timeout=1.0)
+                mode, scenario, seeds = tasks.get(timeout=1.0)
             except queue.Empty:
                 break
-            if rig is None or rig.coupled != coupled:
+            if rig is None or rig.mode != mode:
                 if rig is not None:
                     rig.close()
-                rig = SimRig(GraspSet.load(model), coupled)
-                runner = ScenarioRunner(rig.client, coupled)
-            mode = "coupled" if coupled else "uncoupled"
+                rig = SimRig(GraspSet.load(model), mode)
+                runner = ScenarioRunner(rig.client, mode)
             for k in seeds:
                 t0 = time.perf_counter()
                 snap = Path(out_dir) / f"snapshot_{scenario}_{mode}.png" if k == 0 else None
-                res = runner.run(scenario, seed=1000 + k, record=k == 0, snapshot=snap)
+                frames = [] if k == 0 else None
+                res = runner.run(scenario, seed=seed_base + k, record=k == 0, snapshot=snap, frames=frames)
+                if frames:
+                    np.save(Path(out_dir) / f"frames_{scenario}_{mode}.npy", np.stack(frames))
                 summary = res.summary()
                 summary["wall_s"] = time.perf_counter() - t0
                 log = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in res.log.items()}
@@ -59,39 +74,101 @@ def _worker(model: str, tasks, out_dir: str, results) -> None:
         results.put(("done", None, None, None))
 
 
+def _mean(values: list) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.mean(values)) if values else None
+
+
 def summarise(trials: list[dict]) -> dict:
-    """Per scenario and mode: trials, successes, premature_closures, mean_time_to_grasp_s."""
+    """Per scenario and mode: trials, successes, premature closures, time to grasp, re-opening, explicit steps.
+
+    ``reopen_mm_mean`` and ``reopen_rad_mean`` average the trials' re-opening after the
+    onset, ``reopened`` counts those of at least :data:`REOPENED_MM`; ``explicit_step_share``
+    is the share of the ticks after the onset whose slave step was Algorithm 1's explicit
+    one (None when the mode has no coupled step); for ``falling_object``,
+    ``palm_up_before_contact`` counts the trials whose palm came within 30 deg of facing
+    up before the ball first touched the hand.
+    """
     out: dict = {}
     for t in trials:
-        mode = "coupled" if t["coupled"] else "uncoupled"
-        cell = out.setdefault(t["scenario"], {}).setdefault(
-            mode, {"trials": 0, "successes": 0, "premature_closures": 0, "_times": []}
-        )
-        cell["trials"] += 1
-        cell["successes"] += int(t["success"])
-        cell["premature_closures"] += int(t["premature_closure"])
-        if t["time_to_grasp_s"] is not None:
-            cell["_times"].append(t["time_to_grasp_s"])
-    for modes in out.values():
-        for cell in modes.values():
-            times = cell.pop("_times")
-            cell["mean_time_to_grasp_s"] = float(np.mean(times)) if times else None
-            cell["converged"] = len(times)
+        mode = t.get("mode") or ("coupled" if t["coupled"] else "uncoupled")
+        out.setdefault(t["scenario"], {}).setdefault(mode, []).append(t)
+    for scenario, modes in out.items():
+        for mode, ts in modes.items():
+            times = [t["time_to_grasp_s"] for t in ts if t["time_to_grasp_s"] is not None]
+            ticks = sum(t.get("ticks_after_onset", 0) for t in ts)
+            cell = {
+                "trials": len(ts),
+                "successes": sum(int(t["success"]) for t in ts),
+                "premature_closures": sum(int(t["premature_closure"]) for t in ts),
+                "mean_time_to_grasp_s": _mean(times),
+                "converged": len(times),
+                "reopen_mm_mean": _mean([t.get("reopen_mm") for t in ts]),
+                "reopen_rad_mean": _mean([t.get("reopen_rad") for t in ts]),
+                "reopened": sum(int((t.get("reopen_mm") or 0.0) >= REOPENED_MM) for t in ts),
+                "reopen_delay_s_mean": _mean([t.get("reopen_delay_s") for t in ts]),
+                "explicit_step_share": sum(t.get("explicit_ticks", 0) for t in ts) / ticks if ticks else None,
+            }
+            if scenario == "falling_object":
+                cell["palm_up_before_contact"] = sum(int(bool(t.get("palm_up_before_contact"))) for t in ts)
+            modes[mode] = cell
     return out
 
 
 def format_table(summary: dict) -> str:
     """The results as a text table."""
-    lines = [f"{'scenario':<16}{'mode':<11}{'success':>10}{'premature':>11}{'time to grasp':>15}"]
+    lines = [
+        f"{'scenario':<16}{'mode':<11}{'success':>10}{'premature':>11}{'time to grasp':>15}"
+        f"{'re-opened':>11}{'re-open mm':>12}{'explicit':>10}{'palm up':>9}"
+    ]
     for scenario, modes in summary.items():
-        for mode in ("coupled", "uncoupled"):
+        for mode in ("coupled", "uncoupled", "clocked"):
             if mode not in modes:
                 continue
             c = modes[mode]
             rate = f"{c['successes']}/{c['trials']}"
             t = "-" if c["mean_time_to_grasp_s"] is None else f"{c['mean_time_to_grasp_s']:.2f} s"
-            lines.append(f"{scenario:<16}{mode:<11}{rate:>10}{c['premature_closures']:>11}{t:>15}")
+            mm = "-" if c["reopen_mm_mean"] is None else f"{c['reopen_mm_mean']:.1f}"
+            share = "-" if c["explicit_step_share"] is None else f"{100 * c['explicit_step_share']:.0f} %"
+            palm = f"{c['palm_up_before_contact']}/{c['trials']}" if "palm_up_before_contact" in c else "-"
+            reopened = f"{c['reopened']}/{c['trials']}" if scenario != "reach" else "-"
+            lines.append(
+                f"{scenario:<16}{mode:<11}{rate:>10}{c['premature_closures']:>11}{t:>15}{reopened:>11}{mm:>12}"
+                f"{share:>10}{palm:>9}"
+            )
     return "\n".join(lines)
+
+
+def _plot_reopening(out: Path, trials: list[dict], n: int = 8) -> Path | None:
+    """Fig. 11's view: the aperture around the target jump's onset, several trials per mode, aligned on it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .scenarios import APERTURE_WINDOW_S
+
+    jumps = [t for t in trials if t["scenario"] == "target_jump" and t.get("aperture_around_onset")]
+    if not jumps:
+        return None
+    fig, ax = plt.subplots(figsize=(6.5, 3.6))
+    colours = {"coupled": "tab:blue", "uncoupled": "tab:red", "clocked": "tab:green"}
+    for mode, colour in colours.items():
+        runs = [t for t in jumps if t["mode"] == mode][:n]
+        for k, t in enumerate(runs):
+            y = np.array([np.nan if v is None else v for v in t["aperture_around_onset"]], dtype=float)
+            x = np.arange(len(y)) * 0.01 - APERTURE_WINDOW_S[0]
+            ax.plot(x, y, color=colour, lw=1, alpha=0.7, label=f"{mode} ({len(runs)} trials)" if k == 0 else None)
+    ax.axvline(0.0, color="gray", lw=1)
+    ax.set_xlabel("time from the target jump [s]")
+    ax.set_ylabel("hand aperture [mm]")
+    ax.set_title("Target jump in the closing phase: the aperture around the onset (cf. paper Fig. 11)", fontsize=9)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = out / "reopening_target_jump.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def _plots(out: Path, logs: dict) -> list[Path]:
@@ -104,7 +181,7 @@ def _plots(out: Path, logs: dict) -> list[Path]:
     scenarios = sorted({s for s, _ in logs})
     fig, axes = plt.subplots(len(scenarios), 1, figsize=(7, 2.4 * len(scenarios)), squeeze=False)
     for ax, scenario in zip(axes[:, 0], scenarios, strict=True):
-        for mode, style in (("coupled", "-"), ("uncoupled", "--")):
+        for mode, style in (("coupled", "-"), ("uncoupled", "--"), ("clocked", ":")):
             entry = logs.get((scenario, mode))
             if not entry or not entry["log"].get("t"):
                 continue
@@ -143,11 +220,25 @@ def _plots(out: Path, logs: dict) -> list[Path]:
     return written
 
 
-def run_demo(model: str | Path, out_dir: str | Path, trials: int = 20, scenarios=None, progress=print) -> dict:
-    """Run every scenario in both modes, write ``results.json``, plots and snapshots; return the summary."""
+def run_demo(
+    model: str | Path,
+    out_dir: str | Path,
+    trials: int = 20,
+    scenarios=None,
+    progress=print,
+    seed_base: int = DEFAULT_SEED_BASE,
+    modes=None,
+) -> dict:
+    """Run every scenario in every mode, write ``results.json``, plots and snapshots; return the summary.
+
+    Trial k of every scenario and mode has seed ``seed_base + k``; ``modes`` defaults to
+    coupled, uncoupled and clocked (:data:`~cds_service.sim.rig.MODES`).
+    """
+    from .rig import MODES
     from .scenarios import SCENARIOS
 
     scenarios = tuple(scenarios or SCENARIOS)
+    modes = tuple(modes or MODES)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     ctx = mp.get_context("spawn")
@@ -155,15 +246,19 @@ def run_demo(model: str | Path, out_dir: str | Path, trials: int = 20, scenarios
     # Blocks of a few trials, coupled ones first: both workers pull the next block when
     # they finish one, so neither waits for the other (coupled trials run longer: they
     # lift and hold), and each builds a new service and sim only when the mode changes.
-    for coupled in (True, False):
+    for mode in modes:
         for scenario in scenarios:
             for first in range(0, trials, _BLOCK):
-                tasks.put((coupled, scenario, list(range(first, min(trials, first + _BLOCK)))))
-    workers = [ctx.Process(target=_worker, args=(str(model), tasks, str(out), results)) for _ in range(_WORKERS)]
+                tasks.put((mode, scenario, list(range(first, min(trials, first + _BLOCK)))))
+    workers = [
+        ctx.Process(target=_worker, args=(str(model), tasks, str(out), results, seed_base)) for _ in range(_WORKERS)
+    ]
+    if set(range(seed_base, seed_base + trials)) & set(TUNING_SEEDS):
+        progress(f"  note: seeds {seed_base}..{seed_base + trials - 1} overlap the tuning seeds: figures are in-sample")
     for w in workers:
         w.start()
     done, errors, all_trials, logs = 0, [], [], {}
-    total = 2 * trials * len(scenarios)
+    total = len(modes) * trials * len(scenarios)
     t0 = time.perf_counter()
     while done < len(workers):
         kind, mode, payload, log = results.get(timeout=900)
@@ -185,9 +280,42 @@ def run_demo(model: str | Path, out_dir: str | Path, trials: int = 20, scenarios
         w.join(10)
     if errors:
         raise RuntimeError("the demo failed: " + "; ".join(errors))
-    all_trials.sort(key=lambda t: (scenarios.index(t["scenario"]), not t["coupled"], t["seed"]))
+    all_trials.sort(key=lambda t: (scenarios.index(t["scenario"]), modes.index(t["mode"]), t["seed"]))
     summary = summarise(all_trials)
     (out / "results.json").write_text(json.dumps(summary, indent=1) + "\n")
     (out / "trials.json").write_text(json.dumps(all_trials, indent=1) + "\n")
+    tuning = [TUNING_SEEDS.start, TUNING_SEEDS.stop - 1]
+    run = {"seed_base": seed_base, "seeds": [seed_base, seed_base + trials - 1], "tuning_seeds": tuning}
+    (out / "run.json").write_text(json.dumps(run | {"seconds": time.perf_counter() - t0}, indent=1) + "\n")
     _plots(out, logs)
+    _plot_reopening(out, all_trials)
+    for scenario in scenarios:
+        _animation(out, scenario, modes)
     return summary
+
+
+def _animation(out: Path, scenario: str, modes) -> Path | None:
+    """An animated GIF of the first trial of ``scenario`` in every mode, side by side (from the saved frames)."""
+    from PIL import Image, ImageDraw
+
+    clips = {}
+    for mode in modes:
+        path = out / f"frames_{scenario}_{mode}.npy"
+        if path.is_file():
+            clips[mode] = np.load(path)
+            path.unlink()
+    if not clips:
+        return None
+    n = max(len(c) for c in clips.values())
+    panels = []
+    for i in range(n):
+        row = np.concatenate([c[min(i, len(c) - 1)] for c in clips.values()], axis=1)
+        image = Image.fromarray(row)
+        draw = ImageDraw.Draw(image)
+        width = row.shape[1] // len(clips)
+        for k, mode in enumerate(clips):
+            draw.text((k * width + 6, 4), f"{mode}  t = {0.1 * i:.1f} s", fill=(20, 20, 20))
+        panels.append(image.convert("P", palette=Image.ADAPTIVE, colors=128))
+    path = out / f"{scenario}.gif"
+    panels[0].save(path, save_all=True, append_images=panels[1:], duration=100, loop=0, optimize=True)
+    return path

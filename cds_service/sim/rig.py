@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 from ..config import load_config
+from ..errors import CDSError
 from ..service.loop import ControlLoop
 from ..service.node import ServiceNode
 from ..service.transport import free_loopback_port
 from .client import SimClient
 
-__all__ = ["SimRig"]
+__all__ = ["SimRig", "MODES"]
+
+#: The service's modes: the CDS, and the two baselines it is measured against.
+MODES = ("coupled", "uncoupled", "clocked")
 
 
 class SimRig:
@@ -19,18 +23,26 @@ class SimRig:
 
     Args:
         grasp_set: The service's grasp set.
-        coupled: The service's mode.
+        mode: The service's mode: "coupled", "uncoupled" or "clocked" (a bool: coupled or uncoupled).
         rate_hz: Control rate (the sim steps ``1 / rate_hz`` per exchange).
+        overrides: Further configuration (``{"sim.substeps": 4}``, say), over the rig's own.
     """
 
-    def __init__(self, grasp_set, coupled: bool = True, rate_hz: float = 100.0):
-        self.coupled = coupled
+    def __init__(self, grasp_set, mode: str | bool = "coupled", rate_hz: float = 100.0, overrides: dict | None = None):
+        if isinstance(mode, bool):
+            mode = "coupled" if mode else "uncoupled"
+        if mode not in MODES:
+            raise CDSError(f"unknown mode {mode!r}; choose one of {list(MODES)}")
+        self.mode = mode
+        self.coupled = mode == "coupled"
         self.config = load_config(
             overrides={
                 "service.clock": "lockstep",
                 "service.rate_hz": rate_hz,
-                "service.coupled": coupled,
+                "service.coupled": mode != "uncoupled",
+                "service.clocked": mode == "clocked",
                 "zenoh.listen": [f"tcp/127.0.0.1:{free_loopback_port()}"],
+                **(overrides or {}),
             },
             environ={},
         )

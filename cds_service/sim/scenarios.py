@@ -5,11 +5,19 @@ posture behind and above it (as the demonstrations start), start a new episode
 on the service, select the grasp, send the target, and step in lockstep until
 the CDS converges; then lift the object 10 cm with the grasp held and hold it.
 
-Scenarios (Shukla & Billard 2011, Sec. V):
+Scenarios (Shukla & Billard 2011, Sec. V), each with the sentence of the paper it follows:
 
-- ``target_jump`` (Figs. 10-11): just before the hand arrives (hand within 8-12
-  cm), the object moves 4-7 cm sideways; the new target is sent.
-- ``falling_object`` (Fig. 12): just before the hand arrives, the object (a ball)
+- ``reach``: the same reach with no perturbation, the control that shows what a
+  perturbation costs each mode ("The robot starts moving towards a fixed target").
+- ``target_jump`` (Figs. 10-11): "a fixed target which is suddenly shifted to the
+  right just before the completion of the task". The jump comes in the closing
+  phase, with the hand 2.5-4.5 cm from the object (after the demonstrations'
+  aperture peak, about 5 cm out), and moves the object 8-11 cm sideways, so that
+  the hand's new distance lies beyond the peak: the coupled fingers must re-open.
+- ``falling_object`` (Fig. 12): "the object is made to reappear at another
+  location, however not supported against gravity so that it starts falling.
+  This requires a fast adaptation from palm-down to palm-up grasp". Just before
+  the hand arrives (hand within 8-12 cm), the object (a ball)
   reappears 4-7 cm aside and 25 cm up and falls; the grasp switches to
   ``power_palm_up``. As in the paper, the arm goes to where it will intercept
   the ball (the target: under the ball, at the catch height) while the fingers
@@ -25,19 +33,35 @@ Scenarios (Shukla & Billard 2011, Sec. V):
   then takes about 1.1 s). The catch is not slowed: from the ball's first touch of
   the hand on, it has its full weight (a nearly weightless ball is pushed out of
   the palm by the closing fingers).
-- ``pinch_to_power`` (Fig. 13): the reach starts as a pinch on the cylinder; when
-  the hand is within 8-12 cm the grasp switches to ``power_palm_down``.
-- ``held_hand``: a temporal perturbation. When the hand is within 8-12 cm, the
-  hand is held in place for 0.6-1.0 s (a fixed constraint), then released; the
-  fingers have to wait for it.
+- ``pinch_to_power`` (Fig. 13): "change the target object while the robot goes
+  for the pinch grasp". The reach starts as a pinch on the cylinder; when the
+  hand is within 8-12 cm the grasp switches to ``power_palm_down``.
+- ``held_hand``: a temporal perturbation ("this order needs to be maintained under
+  spatial, temporal and grasp-type perturbations", Sec. III-B). When the hand is
+  within 8-12 cm, the hand is held in place for 0.6-1.0 s (a fixed constraint),
+  then released; the fingers have to wait for it.
+
+Recorded every tick: the thumb-index aperture, the index proximal joint, the
+palm's angle from facing up, and whether the service's last slave step was
+Algorithm 1's explicit one. After an onset: the re-opening (the largest rise of
+the aperture [mm] and the largest drop of the index proximal joint [rad] within
+0.5 s, and the delay to the start of the rise, the first tick 1 mm above the
+aperture at the onset), and for the ball the time the palm came within 30 deg of
+facing up, against the ball's first contact with the hand.
 
 Success: the object ends up raised >= 5 cm above where it rested and stays so
 for 1 s, touching neither table nor stand. Premature closure: the thumb-index
 aperture drops below the object's size while the hand is still more than 2 cm
-from it, before it first reaches it. Time to grasp: from the start of the reach
+from it, before it first reaches it (watched from the onset on, from the start
+in ``reach`` and ``falling_object``). Time to grasp: from the start of the reach
 to the CDS's convergence. A trial ends early, as a failure, when the object
 falls off its stand (or, for the ball, past the hand onto the table) without
-touching the hand: where the hand is going there is then nothing to grasp.
+touching the hand: where the hand is going there is then nothing to grasp; and
+when the hand stalls short of the object (it moved less than 2 mm in 0.5 s,
+outside a held-hand hold, and not for the ball, which the hand waits for: closed
+fingers pushing on the object). The lift is
+tried after either, as after a convergence, when the object is within 5 cm of
+the hand.
 """
 
 from __future__ import annotations
@@ -59,11 +83,27 @@ except ImportError as exc:  # pragma: no cover
 
 __all__ = ["SCENARIOS", "FALL_SLOWDOWN", "CATCH_BEHIND_AXIS_M", "TrialResult", "ScenarioRunner"]
 
-SCENARIOS = ("target_jump", "falling_object", "pinch_to_power", "held_hand")
+SCENARIOS = ("reach", "target_jump", "falling_object", "pinch_to_power", "held_hand")
+#: Hand-object distance at the onset [m], and the jump's size (target_jump) [m].
+_ONSET_M = {"target_jump": (0.02, 0.035)}
+_ONSET_DEFAULT_M = (0.08, 0.12)
+_JUMP_M = {"target_jump": (0.07, 0.09)}
+_JUMP_DEFAULT_M = (0.04, 0.07)
+_REOPEN_WINDOW_S = 0.5
+_REOPEN_START_M = 0.001
+_PALM_UP_DEG = 30.0
+#: Animation frames: their size [px] and the time between them [s] (``ScenarioRunner.run(frames=...)``).
+FRAME_SIZE = (240, 180)
+FRAME_EVERY_S = 0.1
+#: The aperture is kept from this long before the onset to this long after it [s] (the Fig. 11 plot).
+APERTURE_WINDOW_S = (0.3, 0.8)
 #: Gravity on the falling ball is divided by this (see the module docstring).
 FALL_SLOWDOWN = 25.0
 _PALM_DOWN = np.diag([-1.0, -1.0, 1.0])  # palm frame in the world: fingers forward (-x), palm facing down
 _REACH_TIMEOUT_S = 5.0
+#: A reach whose hand moved less than _STALL_M in _STALL_S, short of the object, has stalled (it ends there).
+_STALL_S = 0.5
+_STALL_M = 0.002
 _LIFT_S = 0.9  # then the hold: the hand goes on rising towards the 10 cm goal
 _HOLD_S = 1.0
 _ARRIVED_M = 0.02
@@ -80,6 +120,7 @@ class TrialResult:
     scenario: str
     coupled: bool
     seed: int
+    mode: str = "coupled"
     success: bool = False
     premature_closure: bool = False
     converged: bool = False
@@ -87,6 +128,16 @@ class TrialResult:
     onset_s: float | None = None
     lifted_m: float = 0.0
     note: str = ""
+    reopen_mm: float | None = None
+    reopen_rad: float | None = None
+    reopen_delay_s: float | None = None
+    ticks_after_onset: int = 0
+    explicit_ticks: int = 0
+    palm_up_s: float | None = None
+    first_contact_s: float | None = None
+    palm_up_before_contact: bool | None = None
+    #: The aperture [mm] every tick from ``APERTURE_WINDOW_S[0]`` before the onset to ``[1]`` after it.
+    aperture_around_onset: list | None = None
     log: dict = field(default_factory=dict)
 
     def summary(self) -> dict:
@@ -94,13 +145,18 @@ class TrialResult:
         return {k: v for k, v in self.__dict__.items() if k != "log"}
 
 
+def _arrays(log: dict) -> dict:
+    return {k: np.array(v) if k not in ("phase", "explicit") else v for k, v in log.items()}
+
+
 class ScenarioRunner:
     """Runs trials on a :class:`SimClient` connected to a service in lockstep."""
 
-    def __init__(self, client: SimClient, coupled: bool):
+    def __init__(self, client: SimClient, coupled: bool | str):
         self.client = client
         self.world = client.world
-        self.coupled = coupled
+        self.mode = coupled if isinstance(coupled, str) else ("coupled" if coupled else "uncoupled")
+        self.coupled = self.mode == "coupled"
         self.ik = WholeBodyIK(IKSettings(dt=0.01))
         self._status: dict = {}
 
@@ -146,17 +202,22 @@ class ScenarioRunner:
         )
 
     # -- one trial -----------------------------------------------------------------------------------
-    def run(self, scenario: str, seed: int, record: bool = False, snapshot=None) -> TrialResult:
+    def run(
+        self, scenario: str, seed: int, record: bool = False, snapshot=None, frames: list | None = None
+    ) -> TrialResult:
         """Run one trial of ``scenario`` with randomisation ``seed``.
 
         With ``record``, the result carries its time series; with ``snapshot`` (a path), an
-        offscreen image is taken 0.35 s after the perturbation onset.
+        offscreen image is taken 0.35 s after the perturbation onset; with ``frames`` (a list),
+        an offscreen image (:data:`FRAME_SIZE`) is appended every :data:`FRAME_EVERY_S`, to the
+        end of the hold, for an animation.
         """
         if scenario not in SCENARIOS:
             raise CDSError(f"unknown scenario {scenario!r}; choose one of {list(SCENARIOS)}")
         rng = np.random.default_rng(seed)
-        res = TrialResult(scenario, self.coupled, seed)
+        res = TrialResult(scenario, self.coupled, seed, self.mode)
         name = {
+            "reach": "cylinder",
             "target_jump": "cylinder",
             "falling_object": "ball",
             "pinch_to_power": "cylinder",
@@ -177,16 +238,19 @@ class ScenarioRunner:
         rest = w.object_position(name)
         if not (c.send_reset() and c.send_grasp(grasp) and c.send_target(rest.tolist())):
             raise CDSError("the service did not acknowledge the start of the trial")
-        onset_dist = rng.uniform(0.08, 0.12)
-        jump = rng.uniform(0.04, 0.07) * rng.choice([-1.0, 1.0])
+        onset_dist = rng.uniform(*_ONSET_M.get(scenario, _ONSET_DEFAULT_M))
+        jump = rng.uniform(*_JUMP_M.get(scenario, _JUMP_DEFAULT_M)) * rng.choice([-1.0, 1.0])
+        if scenario == "target_jump":  # away from the side the hand comes from (+y), as in the demonstrations
+            jump = -abs(jump)
         hold_s = rng.uniform(0.6, 1.0)
-        log = {k: [] for k in ("t", "aperture", "index_1", "hand", "object", "phase")}
+        log = {k: [] for k in ("t", "aperture", "index_1", "hand", "object", "phase", "palm_deg", "explicit")}
         idx_index1 = w.description.index(["r_index_1"])[0]
         t0 = c.t
         onset = None
         constraint = None
         tracking = False
         arrived = False  # the hand has reached the object since the onset: closing later is not premature
+        free_since = 0.0  # since when the hand has been free to move (the end of a held-hand hold)
         target = rest.copy()
         steps = int(_REACH_TIMEOUT_S / c.dt)
         for _ in range(steps):
@@ -198,18 +262,25 @@ class ScenarioRunner:
             obj_now = w.object_position(name)
             dist = float(np.linalg.norm(hand - obj_now))
             aperture = self._aperture(self._frame(active))
-            if record:
-                q, _ = w.joint_state()
-                for k, v in (
-                    ("t", t),
-                    ("aperture", aperture),
-                    ("index_1", q[idx_index1]),
-                    ("hand", hand),
-                    ("object", obj_now),
-                    ("phase", status.get("phase", "")),
-                ):
-                    log[k].append(v)
-            if onset is None and dist < onset_dist + (0.0 if scenario != "falling_object" else 0.01):
+            q, _ = w.joint_state()
+            for k, v in (
+                ("t", t),
+                ("aperture", aperture),
+                ("index_1", q[idx_index1]),
+                ("hand", hand),
+                ("object", obj_now),
+                ("phase", status.get("phase", "")),
+                ("palm_deg", self._palm_from_up_deg() if scenario == "falling_object" or record else None),
+                ("explicit", status.get("explicit_step")),
+            ):
+                log[k].append(v)
+            if res.first_contact_s is None and onset is not None and w.in_contact(w.objects[name], w.robot):
+                res.first_contact_s = t
+            if (
+                scenario != "reach"
+                and onset is None
+                and dist < onset_dist + (0.0 if scenario != "falling_object" else 0.01)
+            ):
                 onset = t
                 res.onset_s = t
                 if scenario == "target_jump":
@@ -255,26 +326,43 @@ class ScenarioRunner:
                 c.send_target(target.tolist(), object=obj_now.tolist())
             if snapshot is not None and onset is not None and abs(t - onset - 0.35) < c.dt / 2:
                 w.snapshot(snapshot, target=tuple(obj_now))
+            self._frame_if_due(frames, t, rest)
             if constraint is not None and onset is not None and t - onset >= hold_s:
                 pb.removeConstraint(constraint, physicsClientId=w.client)
                 constraint = None
+                free_since = t  # the stall rule looks at the hand's motion from here on
+            watched = onset is not None or scenario in ("falling_object", "reach")  # closing too early counts
             if dist <= _ARRIVED_M + spec.size / 2:
-                arrived = arrived or onset is not None
-            elif (onset is not None or scenario == "falling_object") and not arrived:
+                arrived = arrived or watched
+            elif watched and not arrived:
                 if aperture < spec.size and (onset is None or t - onset > 0.05):
                     res.premature_closure = True
             if obj_now[2] < rest[2] - _FELL_M and not w.in_contact(w.objects[name], w.robot):
                 # Off its stand and out of the hand: where the hand is going, there is nothing left to grasp.
                 res.note = "the object fell off its stand"
                 break
-            if status.get("phase") == "converged" and (onset is not None) and constraint is None:
+            stall = round(_STALL_S / c.dt)
+            if (
+                constraint is None
+                and scenario != "falling_object"  # there the hand waits for the ball, on purpose
+                and (onset is not None or scenario == "reach")
+                and len(log["hand"]) > stall
+                and t - free_since >= _STALL_S
+                and float(np.linalg.norm(hand - log["hand"][-stall - 1])) < _STALL_M
+                and dist > _ARRIVED_M + spec.size / 2
+                and status.get("phase") != "converged"
+            ):
+                res.note = "the hand stalled short of the object"  # pushing on it: nothing more will happen
+                break
+            if status.get("phase") == "converged" and (onset is not None or scenario == "reach") and constraint is None:
                 res.converged = True
                 res.time_to_grasp_s = t
                 break
         if constraint is not None:
             pb.removeConstraint(constraint, physicsClientId=w.client)
-        if onset is None and not res.note:
+        if onset is None and not res.note and scenario != "reach":
             res.note = "the hand never came close enough for the perturbation"
+        self._measure(res, log)
         # Lift with the grasp held, then hold (unless the object is already out of the hand's reach).
         w.lift_assist.pop(name, None)
         obj_now = w.object_position(name)
@@ -285,21 +373,64 @@ class ScenarioRunner:
         ):
             res.note = res.note or "the object was not in the hand when the lift began"
             if record:
-                res.log = {k: np.array(v) if k != "phase" else v for k, v in log.items()}
+                res.log = _arrays(log)
             res.lifted_m = float(obj_now[2] - rest[2])
             return res
         c.send_target((obj_now + np.array([0.0, 0.0, 0.10])).tolist(), hold=True)
-        for _ in range(int(_LIFT_S / c.dt)):
+        t_lift = c.t - t0
+        for k in range(int(_LIFT_S / c.dt)):
             c.exchange()
+            self._frame_if_due(frames, t_lift + (k + 1) * c.dt, rest)
         held = True
         low = np.inf
-        for _ in range(int(_HOLD_S / c.dt)):
+        for k in range(int(_HOLD_S / c.dt)):
             c.exchange()
+            self._frame_if_due(frames, t_lift + _LIFT_S + (k + 1) * c.dt, rest)
             z = w.object_position(name)[2]
             low = min(low, z - rest[2])
             held = held and self._held(name)
         res.lifted_m = float(low)
         res.success = bool(held and low >= 0.05)
         if record:
-            res.log = {k: np.array(v) if k != "phase" else v for k, v in log.items()}
+            res.log = _arrays(log)
         return res
+
+    def _frame_if_due(self, frames: list | None, t: float, around) -> None:
+        if frames is not None and round(t / self.client.dt) % round(FRAME_EVERY_S / self.client.dt) == 0:
+            frames.append(self.world.render(FRAME_SIZE, target=tuple(around), distance=0.45))
+
+    def _palm_from_up_deg(self) -> float:
+        """Angle [deg] between the direction the palm faces (the power-grasp frame's -z) and straight up."""
+        w = self.world
+        orn = pb.getLinkState(
+            w.robot, w.links["r_power_grasp"], computeForwardKinematics=True, physicsClientId=w.client
+        )[5]
+        normal = -np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)[:, 2]
+        return float(np.degrees(np.arccos(np.clip(normal[2], -1.0, 1.0))))
+
+    @staticmethod
+    def _measure(res: TrialResult, log: dict) -> None:
+        """The re-opening, the explicit-step share and the palm's turn after the onset (see the module docstring)."""
+        if res.onset_s is None:
+            return
+        t = np.array(log["t"])
+        after = t >= res.onset_s
+        i0 = int(np.argmax(after))
+        window = after & (t <= res.onset_s + _REOPEN_WINDOW_S)
+        aperture, index_1 = np.array(log["aperture"]), np.array(log["index_1"])
+        rise = aperture[window] - aperture[i0]
+        res.reopen_mm = float(1000.0 * max(0.0, rise.max()))
+        res.reopen_rad = float(max(0.0, index_1[i0] - index_1[window].min()))
+        started = np.flatnonzero(rise > _REOPEN_START_M)
+        res.reopen_delay_s = float(t[window][started[0]] - res.onset_s) if started.size else None
+        flags = [e for e, a in zip(log["explicit"], after, strict=True) if a and e is not None]
+        res.ticks_after_onset, res.explicit_ticks = len(flags), int(sum(flags))
+        dt = float(t[1] - t[0]) if len(t) > 1 else 0.01
+        before, behind = (round(s / dt) for s in APERTURE_WINDOW_S)
+        window_mm = (1000.0 * aperture[max(0, i0 - before) : i0 + behind + 1]).round(2).tolist()
+        res.aperture_around_onset = [None] * max(0, before - i0) + window_mm  # aligned: the onset at index `before`
+        if res.scenario == "falling_object":
+            up = np.flatnonzero(after & (np.array(log["palm_deg"]) <= _PALM_UP_DEG))
+            res.palm_up_s = float(t[up[0]] - res.onset_s) if up.size else None
+            contact = res.first_contact_s
+            res.palm_up_before_contact = bool(up.size and (contact is None or t[up[0]] <= contact))

@@ -23,9 +23,9 @@ from .._numeric import all_finite
 from ..config import SimSection
 from ..errors import ProtocolError
 from ..kinematics.hand_coupling import joints_to_motors, motors_to_joints
-from ..kinematics.icub import finger_joints
+from ..kinematics.icub import TORSO_JOINTS, arm_joints, finger_joints
 from ..kinematics.ik import nominal_posture
-from ..kinematics.robot_model import RobotDescription, load_description, resolved_urdf_file
+from ..kinematics.robot_model import RobotDescription, load_description, resolved_urdf_file, welded_urdf_text
 
 try:
     import pybullet as pb
@@ -66,9 +66,19 @@ class SimWorld:
         settings: The ``[sim]`` section (GUI, substeps, forces, gains).
         dt: Control period [s]; physics runs at dt / substeps (dt / free_substeps away from objects).
         urdf: Robot URDF (default: ``robots/icub_cds.urdf``).
+        side: The arm the service drives ("r" or "l"); with ``weld_idle_joints`` every joint but
+            the torso's, that arm's and its hand's is welded at the nominal posture (its state
+            reads the nominal posture, commands to it are checked and then have no effect).
+            None simulates every joint.
     """
 
-    def __init__(self, settings: SimSection | None = None, dt: float = 0.01, urdf: str | Path | None = None):
+    def __init__(
+        self,
+        settings: SimSection | None = None,
+        dt: float = 0.01,
+        urdf: str | Path | None = None,
+        side: str | None = "r",
+    ):
         self.settings = SimSection() if settings is None else settings
         self.dt = dt
         self.client = pb.connect(pb.GUI if self.settings.gui else pb.DIRECT)
@@ -78,18 +88,28 @@ class SimWorld:
         self._substeps_now = self.settings.substeps
         pb.setPhysicsEngineParameter(numSolverIterations=self.settings.solver_iterations, physicsClientId=c)
         self.description: RobotDescription = load_description(urdf)
-        self.robot = pb.loadURDF(str(resolved_urdf_file(urdf)), useFixedBase=True, physicsClientId=c)
+        names = self.description.joint_names
+        nominal = nominal_posture(self.description)
+        welded = {}
+        if self.settings.weld_idle_joints and side is not None:
+            moved = {*TORSO_JOINTS, *arm_joints(side), *finger_joints(side)}
+            welded = {n: float(nominal[i]) for i, n in enumerate(names) if n not in moved}
+        file = resolved_urdf_file(urdf, text=welded_urdf_text(welded, urdf) if welded else None)
+        self.robot = pb.loadURDF(str(file), useFixedBase=True, physicsClientId=c)
         by_name, self.links = {}, {}
         for j in range(pb.getNumJoints(self.robot, physicsClientId=c)):
             info = pb.getJointInfo(self.robot, j, physicsClientId=c)
             by_name[info[1].decode()] = j
             self.links[info[12].decode()] = j
-        self.joint_ids = [by_name[n] for n in self.description.joint_names]
+        #: Which joints of the description the physics moves (the others are welded at ``nominal``).
+        self.moving = np.array([n not in welded for n in names])
+        self._welded_q = nominal
+        self.joint_ids = [by_name[n] for n, m in zip(names, self.moving, strict=True) if m]
         self._finger_idx = {side: self.description.index(finger_joints(side)) for side in ("r", "l")}
         finger = np.zeros(self.description.n_joints, dtype=bool)
         for idx in self._finger_idx.values():
             finger[idx] = True
-        self.forces = np.where(finger, self.settings.finger_force_nm, self.settings.arm_force_nm)
+        self.forces = np.where(finger, self.settings.finger_force_nm, self.settings.arm_force_nm)[self.moving]
         for j in range(-1, pb.getNumJoints(self.robot, physicsClientId=c)):
             pb.changeVisualShape(self.robot, j, rgbaColor=(0.78, 0.78, 0.8, 1.0), physicsClientId=c)
         armature = self.settings.finger_armature_kgm2
@@ -184,7 +204,8 @@ class SimWorld:
     def reset_robot(self, q) -> None:
         """Teleport the robot to joint positions ``q`` [rad] (canonical order), at rest, commanded there."""
         q = self.description.clip(np.asarray(q, dtype=float))
-        for j, v in zip(self.joint_ids, q, strict=True):
+        q[~self.moving] = self._welded_q[~self.moving]
+        for j, v in zip(self.joint_ids, q[self.moving], strict=True):
             pb.resetJointState(self.robot, j, float(v), 0.0, physicsClientId=self.client)
         self.command = q.copy()
         self.command_velocity = np.zeros_like(q)
@@ -212,7 +233,10 @@ class SimWorld:
     def joint_state(self) -> tuple[np.ndarray, np.ndarray]:
         """Measured positions [rad] and velocities [rad/s], canonical order."""
         states = pb.getJointStates(self.robot, self.joint_ids, physicsClientId=self.client)
-        return np.array([s[0] for s in states]), np.array([s[1] for s in states])
+        q, v = self._welded_q.copy(), np.zeros(self.description.n_joints)
+        q[self.moving] = [s[0] for s in states]
+        v[self.moving] = [s[1] for s in states]
+        return q, v
 
     def link_position(self, link: str) -> np.ndarray:
         """World position [m] of a link frame."""
@@ -253,6 +277,7 @@ class SimWorld:
         for idx in self._finger_idx.values():
             q[idx] = motors_to_joints(joints_to_motors(q[idx]))
         q = self.description.clip(q)
+        q[~self.moving] = self._welded_q[~self.moving]  # welded: a command cannot move them
         # Velocity feed-forward for the next period only, bounded by the joint velocity limits.
         v = self.description.velocity
         self.command_velocity = np.clip((q - self.command) / self.dt, -v, v)
@@ -265,8 +290,8 @@ class SimWorld:
             self.robot,
             self.joint_ids,
             pb.POSITION_CONTROL,
-            targetPositions=self.command.tolist(),
-            targetVelocities=self.command_velocity.tolist(),
+            targetPositions=self.command[self.moving].tolist(),
+            targetVelocities=self.command_velocity[self.moving].tolist(),
             forces=self.forces.tolist(),
             positionGains=[s.position_gain] * len(self.joint_ids),
             velocityGains=[s.velocity_gain] * len(self.joint_ids),
@@ -294,12 +319,8 @@ class SimWorld:
             pb.getClosestPoints(self.robot, body, margin, physicsClientId=self.client) for body in self.objects.values()
         )
 
-    def snapshot(
-        self, path: str | Path, size=(480, 360), target=(-0.36, 0.12, -0.05), distance=0.38, yaw=125.0, pitch=-30.0
-    ) -> Path:
-        """Offscreen image of the scene (tiny renderer, works headless) as a PNG."""
-        import matplotlib.image
-
+    def render(self, size=(480, 360), target=(-0.36, 0.12, -0.05), distance=0.38, yaw=125.0, pitch=-30.0) -> np.ndarray:
+        """Offscreen RGB image of the scene (tiny renderer, works headless), shape (height, width, 3), uint8."""
         view = pb.computeViewMatrixFromYawPitchRoll(
             list(target), distance, yaw, pitch, 0.0, 2, physicsClientId=self.client
         )
@@ -307,7 +328,13 @@ class SimWorld:
         _, _, rgba, _, _ = pb.getCameraImage(
             size[0], size[1], view, proj, renderer=pb.ER_TINY_RENDERER, physicsClientId=self.client
         )
-        image = np.reshape(np.asarray(rgba, dtype=np.uint8), (size[1], size[0], 4))[:, :, :3]
+        return np.reshape(np.asarray(rgba, dtype=np.uint8), (size[1], size[0], 4))[:, :, :3]
+
+    def snapshot(self, path: str | Path, size=(480, 360), **view) -> Path:
+        """Offscreen image of the scene (see :meth:`render`) as a PNG."""
+        import matplotlib.image
+
+        image = self.render(size, **view)
         path = Path(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         matplotlib.image.imsave(path, image)
