@@ -107,3 +107,18 @@ def test_single_trial_round_trip(tmp_path):
     back = load_trial(save_trial(tmp_path / "x.npz", tr))
     np.testing.assert_array_equal(back.fingers, tr.fingers)
     assert back.perturbed and back.onset_time == tr.onset_time and back.grasp == "power_palm_up"
+
+
+def test_palm_up_demonstrations_start_palm_down_and_turn_over_early():
+    from cds_service.cds.rotations import log_so3, quat_to_matrix
+    from cds_service.demos.generator import GRASP_SPECS
+
+    goal = GRASP_SPECS["power_palm_up"].palm_rotation
+    for seed in range(5):
+        tr = generate_trial("power_palm_up", random_state=seed)
+        angle = [np.linalg.norm(log_so3(goal.T @ R)) for R in quat_to_matrix(tr.hand_quat)]
+        assert 2.4 < angle[0] < 3.0  # palm down, about the forearm
+        dist = np.linalg.norm(tr.hand_pos - tr.target_pos, axis=1)
+        t_end = tr.t[np.argmax(dist < 0.005 * dist[0])]
+        assert angle[int(np.searchsorted(tr.t, 0.85 * t_end))] < 0.1  # turned over well before the hand arrives
+        assert angle[-1] < 0.05

@@ -18,7 +18,10 @@ Models followed:
   the object as the hand arrives.
 - Palm orientation: converges to the grasp's with a minimum-jerk profile over the
   reach (Desmurget & Prablanc, J. Neurophysiol. 1997: orientation is planned with
-  the transport).
+  the transport), from 0.4-0.8 rad away, except for the palm-up grasp, which starts
+  palm down (2.5-2.9 rad about the forearm): a catch begins on the way to something
+  else, and the palm turns over during the reach, by 55-70 % of the movement
+  time (a catch has the palm ready before the ball arrives).
 - Target jumps: the target moves 8-14 cm sideways, away from the hand; the
   correction is a second minimum-jerk displacement superimposed
   on the first after a ~100 ms reaction delay (Flash & Henis, J. Cogn. Neurosci.
@@ -172,11 +175,20 @@ def generate_trial(
 
     # Palm orientation: from a random start to the grasp's, minimum jerk over the reach.
     R_goal = spec.palm_rotation
-    axis = rng.normal(size=3)
-    axis /= np.linalg.norm(axis)
-    R_start = R_goal @ exp_so3(axis * rng.uniform(0.4, 0.8))
+    if grasp == "power_palm_up":
+        # A catch starts from the hand's way to something else: palm down. The palm turns over
+        # about the forearm (the task frame's -x), 2.5-2.9 rad, during the reach.
+        axis = np.array([-1.0, 0.0, 0.0]) + rng.normal(0.0, 0.1, 3)
+        axis /= np.linalg.norm(axis)
+        R_start = R_goal @ exp_so3(axis * rng.uniform(2.5, 2.9))
+        turn = rng.uniform(0.55, 0.7)  # done early: a catch has the palm ready before the ball arrives
+    else:
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        R_start = R_goal @ exp_so3(axis * rng.uniform(0.4, 0.8))
+        turn = rng.uniform(0.9, 1.0)
     w0 = log_so3(R_goal.T @ R_start)
-    so = minimum_jerk(t / (mt * rng.uniform(0.9, 1.0)))
+    so = minimum_jerk(t / (mt * turn))
     hand_R = np.array([R_goal @ exp_so3(w0 * (1.0 - si)) for si in so])
     hand += rng.normal(0.0, 0.0005, hand.shape)
 
