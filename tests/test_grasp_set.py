@@ -137,19 +137,13 @@ def _cds_made_trial(grasp_set, tr, alpha, beta):
     return dataclasses.replace(tr, hand_pos=np.array(hands), fingers=np.array(fingers))
 
 
-def test_a_trial_made_by_the_cds_itself_identifies_its_gain_product_and_no_more(grasp_set, trials):
-    """Where the finger slave is near-linear a trial fixes alpha * beta, not alpha and beta apart."""
+def test_a_trial_made_by_the_cds_itself_gives_back_its_gain_product(grasp_set, trials):
+    """The fit recovers alpha * beta of a trial made at known gains (alpha and beta apart: issue 18's study)."""
     g = grasp_set["power_palm_down"]
     tr = next(t for t in trials if t.perturbed and t.grasp == "power_palm_down")
-    made = _cds_made_trial(grasp_set, tr, 2.0, 0.5)
-    fit = fit_trial_alpha_beta(g, made)
+    fit = fit_trial_alpha_beta(g, _cds_made_trial(grasp_set, tr, 2.0, 0.5))
     assert fit["rms_error"] < 0.02
-    assert fit["alpha"] * fit["beta"] == pytest.approx(1.0, rel=0.3)  # the product is recovered
-    # The same product split the other way gives nearly the same fingers: the data cannot tell them apart,
-    # while twice the product gives other fingers.
-    swapped = _cds_made_trial(grasp_set, tr, 0.5, 2.0).fingers
-    doubled = _cds_made_trial(grasp_set, tr, 2.0, 1.0).fingers
-    assert np.abs(swapped - made.fingers).max() < 0.25 * np.abs(doubled - made.fingers).max()
+    assert fit["alpha"] * fit["beta"] == pytest.approx(1.0, rel=0.3)
 
 
 def test_linear_fits_and_prediction():
