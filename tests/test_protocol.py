@@ -171,3 +171,13 @@ def test_errors_name_the_seq_of_the_message_they_reject():
 def test_excerpts_say_what_they_leave_off():
     assert excerpt("abc", 5) == "abc"
     assert excerpt("x" * 1000, 10) == "x" * 10 + "... (990 more characters)"
+
+
+def test_the_service_replies_are_read_past_the_input_cap():
+    from cds_service.service.protocol import decode_reply
+
+    big = encode_json({"joints": [f"joint_{i}" for i in range(1024)], "velocity_limits": [1.2345678] * 1024})
+    assert len(big) > MAX_JSON_BYTES
+    assert len(decode_reply(big)["joints"]) == 1024  # a query reply of a 1024-joint robot
+    with pytest.raises(ProtocolError, match="over the 4096-byte limit"):
+        decode_json(big)  # an input message of that size is refused

@@ -49,7 +49,7 @@ import numpy as np
 from ..config import ZenohSection
 from ..kinematics.ik import IKSettings, WholeBodyIK
 from ..service.kinematic_robot import KinematicRobot
-from ..service.protocol import MAX_JSON_BYTES, decode_joint_command, decode_json, encode_joint_state, encode_json
+from ..service.protocol import MAX_JSON_BYTES, decode_joint_command, decode_reply, encode_joint_state, encode_json
 from ..service.transport import free_loopback_port
 
 __all__ = ["run", "Tally"]
@@ -229,14 +229,14 @@ def _serve(model: str, endpoint: str, lockstep: bool) -> subprocess.Popen:
 def _health(robot: KinematicRobot) -> dict | None:
     for reply in robot.session.get(robot.keys.query("health"), timeout=3.0):
         if reply.ok is not None:
-            return decode_json(reply.ok.payload.to_bytes())
+            return decode_reply(reply.ok.payload.to_bytes())
     return None
 
 
 def _models(robot: KinematicRobot) -> dict:
     for reply in robot.session.get(robot.keys.query("models"), timeout=5.0):
         if reply.ok is not None:
-            return decode_json(reply.ok.payload.to_bytes())
+            return decode_reply(reply.ok.payload.to_bytes())
     raise RuntimeError("the service does not answer query/models")
 
 
@@ -256,7 +256,7 @@ def _wait_ack(robot: KinematicRobot, tally: Tally, key: str, seq: int, timeout_s
     deadline = time.monotonic() + timeout_s
     while (left := deadline - time.monotonic()) > 0:
         try:
-            ack = decode_json(robot.accepted.get(timeout=left))
+            ack = decode_reply(robot.accepted.get(timeout=left))
         except queue.Empty:
             return  # counted as missing at the end
         tally.acks_seen += 1

@@ -42,7 +42,7 @@ from ..demos.generator import generate_trial
 from ..service.kinematic_robot import KinematicRobot
 from ..service.loop import ControlLoop
 from ..service.node import ServiceNode
-from ..service.protocol import decode_joint_command, decode_json
+from ..service.protocol import decode_joint_command, decode_reply
 from ..service.transport import free_loopback_port, open_session, peer_of, wait_for_subscriber
 
 __all__ = ["run", "zenoh_round_trip"]
@@ -132,7 +132,7 @@ def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, secon
                     robot.send_state()
                     next_send += period
                 try:
-                    s = decode_json(robot.statuses.get(timeout=0.0005))
+                    s = decode_reply(robot.statuses.get(timeout=0.0005))
                 except queue.Empty:
                     continue
                 if s.get("target") is not None and np.allclose(s["target"], target):

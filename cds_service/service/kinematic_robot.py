@@ -17,7 +17,7 @@ import numpy as np
 
 from ..config import ZenohSection
 from ..errors import CDSError
-from .protocol import Keys, decode_joint_command, decode_json, encode_joint_state, encode_json, seq_after
+from .protocol import Keys, decode_joint_command, decode_reply, encode_joint_state, encode_json, seq_after
 from .transport import open_session, wait_for_subscriber
 
 __all__ = ["KinematicRobot"]
@@ -123,7 +123,7 @@ class KinematicRobot:
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             try:
-                ack = decode_json(self.accepted.get(timeout=max(0.0, deadline - time.monotonic())))
+                ack = decode_reply(self.accepted.get(timeout=max(0.0, deadline - time.monotonic())))
             except queue.Empty:
                 return False
             if ack.get("key") == str(publisher.key_expr) and ack.get("seq") == seq:
@@ -155,7 +155,7 @@ class KinematicRobot:
                 item = q.get_nowait()
             except queue.Empty:
                 return out
-            out.append(decode_json(item) if decode else item)
+            out.append(decode_reply(item) if decode else item)
 
     def close(self) -> None:
         """Undeclare and close the session."""

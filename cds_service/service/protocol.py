@@ -46,12 +46,14 @@ __all__ = [
     "decode_reset",
     "encode_json",
     "decode_json",
+    "decode_reply",
     "plain",
     "excerpt",
     "seq_after",
     "MAX_JSON_BYTES",
     "MAX_JSON_DEPTH",
     "MAX_JSON_INT",
+    "MAX_REPLY_BYTES",
     "MAX_POSITION_M",
     "MAX_REASON_CHARS",
     "SEQ_MODULUS",
@@ -351,12 +353,16 @@ def _nesting_depth(buf: bytes) -> int:
     return deepest
 
 
-def decode_json(payload, key: str = "") -> dict:
-    """Parse a JSON object message and check its version (size and nesting are capped first)."""
+def decode_json(payload, key: str = "", max_bytes: int = MAX_JSON_BYTES) -> dict:
+    """Parse a JSON object message and check its version (size and nesting are capped first).
+
+    ``max_bytes`` is the input messages' cap; :func:`decode_reply` reads what the service
+    publishes (status, errors, acknowledgements, query replies), which may be larger.
+    """
     if not isinstance(payload, (bytes, bytearray, memoryview)):
         raise ProtocolError(f"payload must be bytes, got {type(payload).__name__}", key)
-    if len(payload) > MAX_JSON_BYTES:
-        raise ProtocolError(f"payload of {len(payload)} bytes is over the {MAX_JSON_BYTES}-byte limit", key)
+    if len(payload) > max_bytes:
+        raise ProtocolError(f"payload of {len(payload)} bytes is over the {max_bytes}-byte limit", key)
     buf = bytes(payload)
     depth = _nesting_depth(buf)
     if depth > MAX_JSON_DEPTH:
@@ -381,6 +387,15 @@ def _shown(value) -> str:
 
 def _is_number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
+
+
+#: What a reader of the service's own messages accepts (a query reply grows with the robot's joints).
+MAX_REPLY_BYTES = 1 << 20
+
+
+def decode_reply(payload, key: str = "") -> dict:
+    """Parse a JSON message the service published (the caps of :func:`decode_json`, at :data:`MAX_REPLY_BYTES`)."""
+    return decode_json(payload, key, MAX_REPLY_BYTES)
 
 
 def _number_list(data: dict, field: str, n: int, key: str, bound: float | None = None) -> np.ndarray:

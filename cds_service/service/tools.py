@@ -11,7 +11,7 @@ from ..config import Config
 from ..errors import CDSError
 from .loop import ControlLoop
 from .node import ServiceNode
-from .protocol import Keys, decode_json, encode_json
+from .protocol import Keys, decode_reply, encode_json
 from .transport import open_session, peer_of, wait_for_subscriber
 
 __all__ = ["serve", "send_target", "send_grasp", "monitor", "health"]
@@ -73,12 +73,12 @@ def _publish_once(config: Config, key_of, message: dict, timeout_s: float) -> in
         pub.put(encode_json(message))
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            if any(decode_json(raw).get("seq") == message["seq"] for raw in accepted):
+            if any(decode_reply(raw).get("seq") == message["seq"] for raw in accepted):
                 print(f"accepted by the service: {key_of(keys)} {message}")
                 _report_first_command(statuses, f"{kind}_seq", message["seq"], min(timeout_s, 2.0))
                 return 0
             for raw in errors:
-                err = decode_json(raw)
+                err = decode_reply(raw)
                 if err.get("key") == key_of(keys) and err.get("seq") in (None, message["seq"]):
                     print(f"rejected by the service: {err['reason']}", file=sys.stderr)
                     return 1
@@ -96,7 +96,7 @@ def _report_first_command(statuses: list, field: str, seq: int, timeout_s: float
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         for raw in list(statuses):
-            status = decode_json(raw)
+            status = decode_reply(raw)
             if status.get(field) == seq and status.get("command_seq") is not None:
                 print(f"first command reflecting it: seq {status['command_seq']} (tick {status['tick']})")
                 return
@@ -144,7 +144,7 @@ def monitor(config: Config, count: int | None = None, timeout_s: float | None = 
         while (count is None or lines["n"] < count) and (deadline is None or time.monotonic() < deadline):
             while events:
                 kind, raw = events.pop(0)
-                msg = decode_json(raw)
+                msg = decode_reply(raw)
                 if kind == "error":
                     out(f"REJECTED {msg['key']}: {msg['reason']}")
                     continue
@@ -175,7 +175,7 @@ def health(config: Config, timeout_s: float = 3.0, out=print) -> int:
     try:
         for reply in session.get(keys.query("health"), timeout=timeout_s):
             if reply.ok is not None:
-                body = decode_json(reply.ok.payload.to_bytes())
+                body = decode_reply(reply.ok.payload.to_bytes())
                 out(
                     f"alive: phase {body['phase']}, {body['ticks']} tick(s), {body['rejected']} rejected, watchdog {body['watchdog']}"
                 )

@@ -72,7 +72,7 @@ import numpy as np
 
 from ..errors import CDSError
 from ..kinematics.ik import IKSettings, WholeBodyIK
-from ..service.protocol import decode_json
+from ..service.protocol import decode_reply
 from .client import SimClient
 from .world import OBJECTS, STAND_HEIGHT, TABLE_TOP_Z
 
@@ -171,7 +171,7 @@ class ScenarioRunner:
 
     def _latest_status(self) -> dict:
         for raw in self.client.drain(self.client.statuses, decode=False):
-            self._status = decode_json(raw)
+            self._status = decode_reply(raw)
         return self._status
 
     def _aperture(self, frame: str) -> float:
