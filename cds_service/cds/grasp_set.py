@@ -457,6 +457,11 @@ class CDSController:
         return self._state is not None
 
     @property
+    def mode(self) -> str:
+        """``"coupled"`` (Algorithm 1), ``"uncoupled"`` or ``"clocked"`` (the two baselines)."""
+        return "clocked" if self.clocked else "coupled" if self.coupled else "uncoupled"
+
+    @property
     def explicit(self) -> bool:
         """True when the next slave increment is Algorithm 1's explicit step (False: the implicit fallback)."""
         p = self.params
@@ -564,7 +569,7 @@ class CDSController:
             self.model.cds,
             state,
             self.params,
-            coupled=self.coupled and not self.clocked,
+            coupled=self.mode == "coupled",
             xi_m_measured=measured,
             object_offset=self._object_offset,
         )

@@ -17,7 +17,15 @@ import numpy as np
 
 from ..config import ZenohSection
 from ..errors import CDSError
-from .protocol import Keys, decode_joint_command, decode_reply, encode_joint_state, encode_json, seq_after
+from .protocol import (
+    SEQ_MODULUS,
+    Keys,
+    decode_joint_command,
+    decode_reply,
+    encode_joint_state,
+    encode_json,
+    seq_after,
+)
 from .transport import open_session, wait_for_subscriber
 
 __all__ = ["KinematicRobot"]
@@ -80,7 +88,7 @@ class KinematicRobot:
 
     def restart(self) -> None:
         """Start over as a restarted robot process would: a new session (epoch), seq and time from 0."""
-        self.epoch = (self.epoch + 1 + secrets.randbits(31)) % 2**32 or 1
+        self.epoch = (self.epoch + 1 + secrets.randbits(31)) % SEQ_MODULUS or 1
         self.seq, self.t, self.event_seq = 0, 0.0, 0
 
     def wait_command(self, seq: int, timeout_s: float = 5.0):
@@ -95,7 +103,7 @@ class KinematicRobot:
             except queue.Empty:
                 return None
             cmd = decode_joint_command(payload, self.q.size)
-            if cmd.state_seq == seq % 2**32 or seq_after(cmd.state_seq, seq):
+            if cmd.state_seq == seq % SEQ_MODULUS or seq_after(cmd.state_seq, seq):
                 return arrival, cmd
 
     def step(self, timeout_s: float = 5.0):

@@ -265,12 +265,12 @@ class ControlLoop:
         self.rejected += 1
         return self._record(key, reason, seq)
 
-    def _rejection(self, exc: ProtocolError, key: str, now: float) -> dict:
-        return self._reject(exc.key or key, str(exc), now, exc.seq)
+    def _rejection(self, exc: ProtocolError, key: str) -> dict:
+        return self._reject(exc.key or key, str(exc), 0.0, exc.seq)
 
-    def reject_unhandled(self, key: str, exc: BaseException, now: float) -> dict:
+    def reject_unhandled(self, key: str, exc: BaseException) -> dict:
         """The error record for a message whose handling failed unexpectedly (counted as a rejection)."""
-        return self._reject(key, f"could not handle the message ({type(exc).__name__}: {excerpt(str(exc), 120)})", now)
+        return self._reject(key, f"could not handle the message ({type(exc).__name__}: {excerpt(str(exc), 120)})", 0.0)
 
     def _check_seq(self, key: str, seq: int | None, sender: str | None) -> None:
         """Order the messages of one named sender; a message without ``sender`` or ``seq`` is not ordered."""
@@ -330,7 +330,7 @@ class ControlLoop:
             state = decode_joint_state(payload, self.desc.n_joints, key)
             restart = self._is_restart(state, now)
         except ProtocolError as exc:
-            return self._rejection(exc, key, now)
+            return self._rejection(exc, key)
         if restart:
             self._restart()
         self._state = state
@@ -390,7 +390,7 @@ class ControlLoop:
             self._check_stamp(key, msg.stamp, msg.seq)
             self._check_seq(key, msg.seq, msg.sender)
         except ProtocolError as exc:
-            return self._rejection(exc, key, now)
+            return self._rejection(exc, key)
         self._remember_seq(key, msg.seq, msg.sender)
         R = np.eye(3) if msg.quat is None else quat_to_matrix(msg.quat)
         self._pending.target = (p, R, msg.hold, msg.object, msg.seq)
@@ -418,7 +418,7 @@ class ControlLoop:
             self._check_stamp(key, msg.stamp, msg.seq)
             self._check_seq(key, msg.seq, msg.sender)
         except ProtocolError as exc:
-            return self._rejection(exc, key, now)
+            return self._rejection(exc, key)
         self._remember_seq(key, msg.seq, msg.sender)
         self._pending.grasp = (msg.grasp, msg.seq)
         self._since_tick.append(("grasp", self._pending.grasp))
@@ -437,7 +437,7 @@ class ControlLoop:
             msg = decode_reset(payload, key)
             self._check_seq(key, msg.seq, msg.sender)
         except ProtocolError as exc:
-            return self._rejection(exc, key, now)
+            return self._rejection(exc, key)
         self._drop_reach()
         self._target_world = None
         self._applied_seqs = (None, None)
@@ -486,7 +486,7 @@ class ControlLoop:
             return self._reject(key, f"could not apply: {exc}", 0.0)
         except Exception as exc:  # noqa: BLE001 - a failure no check foresaw: the reach may be half-changed
             self._drop_reach()
-            return self.reject_unhandled(key, exc, 0.0)
+            return self.reject_unhandled(key, exc)
         return None
 
     def _apply_now(self) -> None:
@@ -633,10 +633,7 @@ class ControlLoop:
             return None
         if replaced[0] is not None:
             self._stream_ref = replaced
-        try:
-            out = self._tick(now, recomputed=True)
-        except Exception as exc:  # noqa: BLE001 - a fault: hold the posture (within the limits of the replaced command)
-            out = self._fault(now, exc)
+        out = self._tick_or_fault(now, recomputed=True)
         if out.command is not None:  # the next tick, on time, is less than dt after this command
             self._stream_ref = (out.command, now)
         self._compute_ms = (time.perf_counter() - t0) * 1e3
@@ -653,12 +650,15 @@ class ControlLoop:
         t0 = time.perf_counter()
         if advanced and self._last_command is not None:
             self._stream_ref = (self._last_command, self._command_time)
-        try:
-            out = self._tick(now, advanced=advanced)
-        except Exception as exc:  # noqa: BLE001 - whatever fails in a tick, the robot gets a safe command
-            out = self._fault(now, exc)
+        out = self._tick_or_fault(now, advanced=advanced)
         self._compute_ms = (time.perf_counter() - t0) * 1e3
         return out
+
+    def _tick_or_fault(self, now: float, **flags) -> TickOutput:
+        try:
+            return self._tick(now, **flags)
+        except Exception as exc:  # noqa: BLE001 - whatever fails in a tick, the robot gets a safe command
+            return self._fault(now, exc)
 
     def _held(self) -> np.ndarray:
         """The posture to hold: the last command, or the measured one inside the limits."""
@@ -669,7 +669,6 @@ class ControlLoop:
     def _fault(self, now: float, exc: BaseException) -> TickOutput:
         """A tick that failed: hold the posture, drop the reach, report it; the loop goes on."""
         self.faults += 1
-        self._rewind, self._since_tick = None, []
         hold = None
         if self._state is not None:
             held = self._held()
@@ -752,11 +751,11 @@ class ControlLoop:
             "time": self._state.time if self._state else None,
             "phase": self.phase,
             "grasp": ctrl.grasp,
-            "coupled": ctrl.coupled and not ctrl.clocked,
-            "mode": "clocked" if ctrl.clocked else "coupled" if ctrl.coupled else "uncoupled",
+            "coupled": ctrl.mode == "coupled",
+            "mode": ctrl.mode,
             "alpha": self._alpha_beta[0],
             "beta": self._alpha_beta[1],
-            "explicit_step": ctrl.explicit if ctrl.coupled and not ctrl.clocked else None,
+            "explicit_step": ctrl.explicit if ctrl.mode == "coupled" else None,
             "perturbations": ctrl.n_perturbations,
             "watchdog": self.phase == "holding",
             "rejected": self.rejected,

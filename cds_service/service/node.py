@@ -272,13 +272,18 @@ class ServiceNode:
         try:
             return self._handle_item(item)
         except Exception as exc:  # noqa: BLE001 - no message may stop the service
-            log.exception("handling a %s message failed", item[0])
-            key = self.keys.query(item[1]) if item[0] == "query" else f"cds/{self.keys.robot_id}/{item[0]}"
-            try:
-                self._publish_error(self.loop.reject_unhandled(key, exc, time.monotonic()))
-            except Exception:  # noqa: BLE001 - the errors key itself failed: the log has it
-                log.exception("publishing the error failed")
+            self._reject_failed(item, exc)
             return False
+
+    def _reject_failed(self, item, exc: BaseException) -> None:
+        """Log a message whose handling failed and reject it on the errors key."""
+        kind = item[0]
+        log.exception("handling a %s message failed", kind)
+        key = self.keys.query(item[1]) if kind == "query" else f"cds/{self.keys.robot_id}/{kind}"
+        try:
+            self._publish_error(self.loop.reject_unhandled(key, exc))
+        except Exception:  # noqa: BLE001 - the errors key itself failed: the log has it
+            log.exception("publishing the error failed")
 
     def _handle_item(self, item) -> bool:
         kind, payload, extra = item
@@ -442,8 +447,7 @@ class ServiceNode:
         try:
             return self._answer_now(item, next_tick)
         except Exception as exc:  # noqa: BLE001 - no message may stop the service
-            log.exception("answering a %s message failed", item[0])
-            self._publish_error(self.loop.reject_unhandled(f"cds/{self.keys.robot_id}/{item[0]}", exc, item[2]))
+            self._reject_failed(item, exc)
             return 0
 
     def _install_signals(self):

@@ -373,20 +373,12 @@ def decode_json(payload, key: str = "", max_bytes: int = MAX_JSON_BYTES) -> dict
         raise ProtocolError(f"payload is not valid JSON: {excerpt(str(exc), 120)}", key) from None
     if not isinstance(data, dict):
         raise ProtocolError(f"payload must be a JSON object, got {type(data).__name__}", key)
-    seq = data.get("seq")
-    seq = seq if type(seq) is int and 0 <= seq <= MAX_JSON_INT else None
     version = data.get("v")
     if type(version) is not int or version != PROTOCOL_VERSION:  # a bool is no version (True == 1 in Python)
-        raise ProtocolError(f"field 'v' must be {PROTOCOL_VERSION}, got {excerpt(repr(version), 40)}", key, seq)
+        raise ProtocolError(
+            f"field 'v' must be {PROTOCOL_VERSION}, got {excerpt(repr(version), 40)}", key, _optional_seq_of(data)
+        )
     return data
-
-
-def _shown(value) -> str:
-    return excerpt(repr(value), 80)
-
-
-def _is_number(x) -> bool:
-    return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
 #: What a reader of the service's own messages accepts (a query reply grows with the robot's joints).
@@ -396,6 +388,20 @@ MAX_REPLY_BYTES = 1 << 20
 def decode_reply(payload, key: str = "") -> dict:
     """Parse a JSON message the service published (the caps of :func:`decode_json`, at :data:`MAX_REPLY_BYTES`)."""
     return decode_json(payload, key, MAX_REPLY_BYTES)
+
+
+def _optional_seq_of(data: dict) -> int | None:
+    """The message's ``seq`` when it is a valid one (to name the message in an error), else None."""
+    seq = data.get("seq")
+    return seq if type(seq) is int and 0 <= seq <= MAX_JSON_INT else None
+
+
+def _shown(value) -> str:
+    return excerpt(repr(value), 80)
+
+
+def _is_number(x) -> bool:
+    return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
 def _number_list(data: dict, field: str, n: int, key: str, bound: float | None = None) -> np.ndarray:
@@ -461,11 +467,6 @@ def _message(payload, key: str, fields: set[str], parse):
         raise ProtocolError(str(exc), key, _optional_seq_of(data)) from None
     except Exception as exc:  # noqa: BLE001 - a decoder may only reject: whatever else goes wrong is a rejection too
         raise ProtocolError(f"malformed message ({type(exc).__name__}: {excerpt(str(exc), 80)})", key) from None
-
-
-def _optional_seq_of(data: dict) -> int | None:
-    seq = data.get("seq")
-    return seq if type(seq) is int and 0 <= seq <= MAX_JSON_INT else None
 
 
 @dataclass(frozen=True)

@@ -157,7 +157,7 @@ def _plot_reopening(out: Path, trials: list[dict], n: int = 8) -> Path | None:
         runs = [t for t in jumps if t["mode"] == mode][:n]
         for k, t in enumerate(runs):
             y = np.array([np.nan if v is None else v for v in t["aperture_around_onset"]], dtype=float)
-            x = np.arange(len(y)) * 0.01 - APERTURE_WINDOW_S[0]
+            x = np.arange(len(y)) * 0.01 - APERTURE_WINDOW_S[0]  # the demo's rigs tick at 100 Hz; a trial may end early
             ax.plot(x, y, color=colour, lw=1, alpha=0.7, label=f"{mode} ({len(runs)} trials)" if k == 0 else None)
     ax.axvline(0.0, color="gray", lw=1)
     ax.set_xlabel("time from the target jump [s]")

@@ -9,10 +9,19 @@ from ..service.node import ServiceNode
 from ..service.transport import free_loopback_port
 from .client import SimClient
 
-__all__ = ["SimRig", "MODES"]
+__all__ = ["SimRig", "MODES", "as_mode"]
 
 #: The service's modes: the CDS, and the two baselines it is measured against.
 MODES = ("coupled", "uncoupled", "clocked")
+
+
+def as_mode(mode: str | bool) -> str:
+    """One of :data:`MODES` (a bool says coupled or uncoupled); CDSError for anything else."""
+    if isinstance(mode, bool):
+        return "coupled" if mode else "uncoupled"
+    if mode not in MODES:
+        raise CDSError(f"unknown mode {mode!r}; choose one of {list(MODES)}")
+    return mode
 
 
 class SimRig:
@@ -29,11 +38,7 @@ class SimRig:
     """
 
     def __init__(self, grasp_set, mode: str | bool = "coupled", rate_hz: float = 100.0, overrides: dict | None = None):
-        if isinstance(mode, bool):
-            mode = "coupled" if mode else "uncoupled"
-        if mode not in MODES:
-            raise CDSError(f"unknown mode {mode!r}; choose one of {list(MODES)}")
-        self.mode = mode
+        self.mode = mode = as_mode(mode)
         self.coupled = mode == "coupled"
         self.config = load_config(
             overrides={

@@ -11,9 +11,10 @@ Scenarios (Shukla & Billard 2011, Sec. V), each with the sentence of the paper i
   perturbation costs each mode ("The robot starts moving towards a fixed target").
 - ``target_jump`` (Figs. 10-11): "a fixed target which is suddenly shifted to the
   right just before the completion of the task". The jump comes in the closing
-  phase, with the hand 2.5-4.5 cm from the object (after the demonstrations'
-  aperture peak, about 5 cm out), and moves the object 8-11 cm sideways, so that
-  the hand's new distance lies beyond the peak: the coupled fingers must re-open.
+  phase, with the hand 2-3.5 cm from the object (after the demonstrations'
+  aperture peak, about 5 cm out), and moves the object 7-9 cm sideways, away from
+  the side the hand comes from (as the demonstrations' targets jump), so that the
+  hand's new distance lies beyond the peak: the coupled fingers must re-open.
 - ``falling_object`` (Fig. 12): "the object is made to reappear at another
   location, however not supported against gravity so that it starts falling.
   This requires a fast adaptation from palm-down to palm-up grasp". Just before
@@ -74,6 +75,7 @@ from ..errors import CDSError
 from ..kinematics.ik import IKSettings, WholeBodyIK
 from ..service.protocol import decode_reply
 from .client import SimClient
+from .rig import as_mode
 from .world import OBJECTS, STAND_HEIGHT, TABLE_TOP_Z
 
 try:
@@ -145,6 +147,15 @@ class TrialResult:
         return {k: v for k, v in self.__dict__.items() if k != "log"}
 
 
+def _stalled(log: dict, t: float, free_since: float) -> bool:
+    """True when the logged hand moved less than _STALL_M over the last _STALL_S, all of it free to move."""
+    if t - free_since < _STALL_S or len(log["t"]) < 2:
+        return False
+    dt = log["t"][-1] - log["t"][-2]
+    ticks = round(_STALL_S / dt)
+    return len(log["hand"]) > ticks and float(np.linalg.norm(log["hand"][-1] - log["hand"][-ticks - 1])) < _STALL_M
+
+
 def _arrays(log: dict) -> dict:
     return {k: np.array(v) if k not in ("phase", "explicit") else v for k, v in log.items()}
 
@@ -155,7 +166,7 @@ class ScenarioRunner:
     def __init__(self, client: SimClient, coupled: bool | str):
         self.client = client
         self.world = client.world
-        self.mode = coupled if isinstance(coupled, str) else ("coupled" if coupled else "uncoupled")
+        self.mode = as_mode(coupled)
         self.coupled = self.mode == "coupled"
         self.ik = WholeBodyIK(IKSettings(dt=0.01))
         self._status: dict = {}
@@ -341,20 +352,15 @@ class ScenarioRunner:
                 # Off its stand and out of the hand: where the hand is going, there is nothing left to grasp.
                 res.note = "the object fell off its stand"
                 break
-            stall = round(_STALL_S / c.dt)
-            if (
-                constraint is None
-                and scenario != "falling_object"  # there the hand waits for the ball, on purpose
-                and (onset is not None or scenario == "reach")
-                and len(log["hand"]) > stall
-                and t - free_since >= _STALL_S
-                and float(np.linalg.norm(hand - log["hand"][-stall - 1])) < _STALL_M
-                and dist > _ARRIVED_M + spec.size / 2
-                and status.get("phase") != "converged"
-            ):
+            # The reach that is judged: after the onset (all of it in `reach`), with the hand free to move.
+            judged = constraint is None and (onset is not None or scenario == "reach")
+            converged = status.get("phase") == "converged"
+            short = dist > _ARRIVED_M + spec.size / 2
+            # The hand waits for the ball on purpose: only the other reaches can stall.
+            if judged and short and not converged and scenario != "falling_object" and _stalled(log, t, free_since):
                 res.note = "the hand stalled short of the object"  # pushing on it: nothing more will happen
                 break
-            if status.get("phase") == "converged" and (onset is not None or scenario == "reach") and constraint is None:
+            if judged and converged:
                 res.converged = True
                 res.time_to_grasp_s = t
                 break

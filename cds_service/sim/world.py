@@ -133,7 +133,7 @@ class SimWorld:
         self.lift_assist: dict[str, float] = {}
         for spec in OBJECTS.values():
             self.objects[spec.name] = self._object(spec)
-        self.command = nominal_posture(self.description)
+        self.command = nominal.copy()
         self.reset_robot(self.command)
 
     # -- building ------------------------------------------------------------------------------------
