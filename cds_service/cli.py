@@ -5,13 +5,15 @@ Sub-commands:
     cds sim [--gui] [--realtime] [--scenario S --trials N]   the PyBullet client
     cds generate-demos -o DIR [--seed N]       synthetic reach-and-grasp demonstrations
     cds learn DEMOS_DIR -o MODEL.json          learn the grasp set (one CDS per grasp) and alpha/beta
-    cds figures --out DIR                      the paper's 2D example, Figs. 3-7
+    cds figures --out DIR [--model M --demos D]   the paper's 2D example (Figs. 3-7); with a grasp set,
+                                               Figs. 5, 8 and 9 on the robot's grasp and the fit's profile
     cds bench lasa [--shapes A,B] [--json F] [--models-out DIR] [--jobs N]
     cds bench gmr                              GMR query cost beside a naive GMR
     cds bench cds                              one CDS step beside a naive step
     cds bench ik                               one IK tick beside damped least squares
     cds bench loop                             the service's tick and reaction latency over Zenoh
     cds bench fuzz [--messages N] [--json F]   hostile messages on every input key of a `cds serve` process
+    cds bench alphabeta [--trials N] [--json F]   recovery study of the alpha/beta fit (Fig. 9)
     cds serve --model M.json [--config F] [--lockstep]   the control service (Zenoh)
     cds send target X Y Z [--quat X Y Z W] [--hold] [--object X Y Z]   move the target (world frame)
     cds send grasp NAME                                  switch the grasp
@@ -149,6 +151,17 @@ def _cmd_bench_fuzz(args) -> int:
     return 0 if result["ok"] else 1
 
 
+def _cmd_bench_alphabeta(args) -> int:
+    from .bench.alphabeta import format_report, run, write_json
+
+    print(f"cds bench alphabeta: {args.trials} + {args.trials} CDS-made trials, seed {args.seed}", flush=True)
+    rep = run(trials=args.trials, seed=args.seed, jobs=args.jobs)
+    print(format_report(rep))
+    if args.json:
+        print(f"wrote {write_json(rep, args.json)}")
+    return 0
+
+
 def _cmd_bench_loop(args) -> int:
     from .bench.loop import run
 
@@ -177,10 +190,22 @@ def _cmd_generate(args) -> int:
     return 0
 
 
+def _positive(text: str) -> float:
+    """An argparse type: a finite number > 0."""
+    import math
+
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"must be finite and > 0, got {text}")
+    return value
+
+
 def _cmd_learn(args) -> int:
     import time
 
-    from .cds.alpha_beta import SLOPE_SIGNIFICANCE
     from .cds.grasp_set import learn_grasp_set
     from .demos import load_demonstrations
 
@@ -201,6 +226,7 @@ def _cmd_learn(args) -> int:
         fit_alpha_beta=not args.no_alpha_beta,
         progress=progress,
         jobs=args.jobs,
+        fit_dt=1.0 / args.rate_hz,
     )
     gs.save(args.out)
     print(f"\nwrote {args.out} ({len(gs.names)} grasp(s), {time.perf_counter() - t0:.1f} s)\n")
@@ -223,23 +249,22 @@ def _cmd_learn(args) -> int:
             )
     ab = gs.alpha_beta
     print("\nfit RMSE: velocity [m/s or rad/s] for DS, state [rad] for inference; max eig: of (A_k + A_k^T)/2")
-    print(f"alpha/beta from {ab.beta_vs_speed.n} perturbed trial(s):")
-    for name, fit, x in (("beta ", ab.beta_vs_speed, "mean speed [m/s]"), ("alpha", ab.alpha_vs_beta, "beta")):
-        used = (
-            "slope used"
-            if fit.p_value < SLOPE_SIGNIFICANCE
-            else f"slope not significant: the mean {fit.y_mean:.3f} is used"
-        )
-        print(
-            f"  {name} = {fit.intercept:.3f} + ({fit.slope:.3f}) * {x:<17} R^2 = {fit.r2:.3f}, p = {fit.p_value:.3g} ({used})"
-        )
+    print("\n".join(ab.describe()))
     return 0
 
 
 def _cmd_figures(args) -> int:
     from .figures import write_figures
 
+    if (args.model is None) != (args.demos is None):
+        raise CDSError("--model and --demos go together (the grasp set and the demonstrations it was learned from)")
     paths = write_figures(args.out)
+    if args.model is not None:
+        from .cds.grasp_set import GraspSet
+        from .demos import load_demonstrations
+        from .robot_figures import write_robot_figures
+
+        paths += write_robot_figures(GraspSet.load(args.model), load_demonstrations(args.demos), args.out)
     print(f"wrote {len(paths)} figure(s) to {args.out}: {', '.join(p.name for p in paths)}")
     return 0
 
@@ -373,10 +398,18 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("--no-alpha-beta", action="store_true", help="skip fitting alpha/beta to perturbed trials")
     learn.add_argument("--jobs", type=int, default=2, help="processes fitting alpha/beta (default: 2)")
     learn.add_argument("--seed", type=int, default=0)
+    learn.add_argument(
+        "--rate-hz",
+        type=_positive,
+        default=100.0,
+        help="the service rate the gains are for: alpha/beta are fitted with the slave stepped at it (default 100)",
+    )
     learn.set_defaults(func=_cmd_learn)
 
-    figs = sub.add_parser("figures", help="the paper's 2D example as PNG figures (Figs. 3-7)")
+    figs = sub.add_parser("figures", help="the paper's figures as PNG: the 2D example (Figs. 3-7), the robot's")
     figs.add_argument("--out", default="out/figures")
+    figs.add_argument("--model", default=None, help="grasp set: also Figs. 5, 8, 9 on the robot and the fit's profile")
+    figs.add_argument("--demos", default=None, help="the demonstrations the grasp set was learned from (with --model)")
     figs.set_defaults(func=_cmd_figures)
 
     bench = sub.add_parser("bench", help="benchmarks (figures beside a baseline)")
@@ -406,6 +439,12 @@ def build_parser() -> argparse.ArgumentParser:
     fuzz.add_argument("--model", default=None, help="grasp set file (default: a small one learned first)")
     fuzz.add_argument("--json", default=None, help="write the result record to this file")
     fuzz.set_defaults(func=_cmd_bench_fuzz)
+    ab = bsub.add_parser("alphabeta", help="recovery study: the alpha/beta fit on trials made at known gains")
+    ab.add_argument("--trials", type=int, default=40, help="trials per set, related and null (default: 40)")
+    ab.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    ab.add_argument("--jobs", type=int, default=2, help="worker processes (default: 2)")
+    ab.add_argument("--json", default=None, help="write the report to this file")
+    ab.set_defaults(func=_cmd_bench_alphabeta)
 
     serve = sub.add_parser("serve", help="run the CDS control service on Zenoh")
     serve.add_argument("--model", default=None, help="grasp set file (cds learn output)")

@@ -177,11 +177,14 @@ def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12) ->
     gs.save(out / "grasp_set.json")
     jump = plot_target_jump(gs, out / "target_jump.png")
     figs = write_figures(out / "figures")
+    from .robot_figures import write_robot_figures
+
+    figs += write_robot_figures(gs, trials, out / "figures")
     ab = gs.alpha_beta
     summary = {
         "grasps": gs.names,
         "target_jump": jump,
-        "alpha_beta": {"beta_vs_speed": vars(ab.beta_vs_speed), "alpha_vs_beta": vars(ab.alpha_vs_beta)},
+        "alpha_beta": {k: v for k, v in ab.to_dict().items() if k != "trials"},
     }
     (out / "cds_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(f"\n  grasp set ({', '.join(gs.names)}) -> {out / 'grasp_set.json'}")
@@ -190,14 +193,9 @@ def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12) ->
             f"  target jump, {name:<9}: fingers re-open {r['reopening_deg']:5.1f} deg, "
             f"final hand-target distance {1000 * r['final_distance_m']:.1f} mm"
         )
+    print("\n".join("  " + line for line in ab.describe()))
     print(
-        f"  alpha/beta vs speed: beta slope {ab.beta_vs_speed.slope:.2f} (R^2 {ab.beta_vs_speed.r2:.2f},"
-        f" p {ab.beta_vs_speed.p_value:.2g}), alpha vs beta slope {ab.alpha_vs_beta.slope:.2f}"
-        f" (R^2 {ab.alpha_vs_beta.r2:.2f}, p {ab.alpha_vs_beta.p_value:.2g}) over {ab.beta_vs_speed.n} trials"
-        " (a slope with p >= 0.05 is not used: the mean stands in)"
-    )
-    print(
-        f"  wrote target_jump.png, {len(figs)} figure(s) of the 2D example, cds_summary.json "
+        f"  wrote target_jump.png, {len(figs)} figure(s) (the 2D example and the robot's grasp), cds_summary.json "
         f"({time.perf_counter() - t0:.0f} s)"
     )
     return summary

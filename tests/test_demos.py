@@ -53,18 +53,19 @@ def test_grip_aperture_peaks_at_60_to_75_percent_and_scales_with_size():
     assert np.corrcoef([tr.object_size for tr in trs], opening)[0, 1] > 0.5
 
 
-def test_reopening_after_a_jump_falls_with_hand_speed():
-    from cds_service.cds.alpha_beta import mean_speed_before
-
-    speeds, reopen = [], []
-    for seed in range(30):
+def test_jumps_come_in_the_closing_phase_and_the_hand_reopens_to_the_objects_peak():
+    # Hoff & Arbib (1993) as the generator follows it: at the onset the hand is closing (past its
+    # aperture peak); after the reaction delay it opens again to about the peak aperture it had
+    # before the onset (the object's), whatever the hand speed: no speed term.
+    for seed in range(20):
         tr = generate_trial("power_palm_down", perturbed=True, random_state=seed)
         i = tr.onset_index
-        idx = tr.fingers[:, 4]
-        reopen.append(idx[i] - idx[i:].min())
-        speeds.append(mean_speed_before(tr))
-    slope = np.polyfit(speeds, reopen, 1)[0]
-    assert slope < 0
+        idx = tr.fingers[:, 4]  # index proximal: smaller is more open
+        k_peak = int(np.argmin(idx[:i]))
+        assert k_peak < i and idx[i] > idx[k_peak] + 0.02, seed  # closing at the onset
+        after = idx[i:]
+        assert abs(after.min() - idx[k_peak]) < 0.12, seed  # re-opened to the peak again
+        assert after[-1] > after.min() + 0.5, seed  # and closed on the new target
 
 
 def write_bad(tmp_path, name, **changes):

@@ -1,3 +1,4 @@
+
 import numpy as np
 import pytest
 
@@ -138,27 +139,92 @@ def _cds_made_trial(grasp_set, tr, alpha, beta):
 
 
 def test_a_trial_made_by_the_cds_itself_gives_back_its_gain_product(grasp_set, trials):
-    """The fit recovers alpha * beta of a trial made at known gains (alpha and beta apart: issue 18's study)."""
+    """The fit recovers c = alpha beta of a trial made at known gains (the recovery study: cds bench alphabeta)."""
     g = grasp_set["power_palm_down"]
     tr = next(t for t in trials if t.perturbed and t.grasp == "power_palm_down")
     fit = fit_trial_alpha_beta(g, _cds_made_trial(grasp_set, tr, 2.0, 0.5))
     assert fit["rms_error"] < 0.02
-    assert fit["alpha"] * fit["beta"] == pytest.approx(1.0, rel=0.3)
+    assert fit["gain"] == pytest.approx(1.0, rel=0.3)
+    assert fit["alpha"] * fit["beta"] == pytest.approx(fit["gain"])
+
+
+def test_a_linear_slave_identifies_the_gain_and_not_beta():
+    """Where f_s(beta z) = beta f_s(z), the fit cost is a function of alpha beta alone: beta is not identified."""
+    from cds_service.cds.alpha_beta import ReactionData, cost_profile, fit_reaction
+    from cds_service.cds.model import Slave
+    from cds_service.learning.gmm import GaussianMixture
+    from cds_service.learning.seds import StableDS
+    from cds_service.learning.serialization import LabeledGMM
+
+    d = 2
+    A = np.array([[[-4.0, 1.0], [-1.0, -3.0]]])
+    ds = StableDS(np.ones(1), np.zeros((1, d)), np.eye(d)[None], A, np.zeros(d), 0.01 * np.eye(d)[None])
+    inference = LabeledGMM(GaussianMixture(np.ones(1), np.zeros((1, d + 1)), np.eye(d + 1)[None]), [0], [1, 2])
+    slave = Slave("fingers", inference, ds)
+    dt, n = 0.01, 50
+    tildes = np.tile([-1.0, 0.5], (n, 1))  # the inferred posture jumped: the slave follows it
+    x, rec = np.zeros(d), [np.zeros(d)]
+    for tilde in tildes:
+        x, _ = slave.increment(x, tilde, 1.5, 0.8, dt)  # c = 1.2
+        rec.append(x)
+    data = ReactionData(slave, dt, 1, tildes, np.array(rec), 0.5 / (dt * slave.lipschitz))
+    grid = np.log([0.5, 1.0, 2.0])
+    C = cost_profile(data, grid, grid)
+    assert C[2, 0] == pytest.approx(C[0, 2], abs=1e-20)  # alpha beta = 1 both ways
+    assert C[0, 0] > 1e-4 and C[1, 1] > 1e-4  # c = 0.25 and 1: both wrong
+    fit = fit_reaction(data)
+    assert not fit["beta_identified"] and fit["beta"] == 1.0
+    assert fit["gain"] == pytest.approx(1.2, rel=0.01) and fit["rms_error"] < 1e-4
 
 
 def test_linear_fits_and_prediction():
     fit = LinearFit.fit([0.1, 0.2, 0.3], [3.0, 2.0, 1.0])
     assert fit.slope == pytest.approx(-10.0) and fit.r2 == pytest.approx(1.0)
     assert fit.p_value < 1e-6 and (fit.x_min, fit.x_max, fit.y_mean) == (0.1, 0.3, 2.0)
-    model = AlphaBetaModel(fit, LinearFit(2.0, 0.0, 1.0, 3))
-    assert model.predict(0.2) == pytest.approx((4.0, 2.0))
-    assert model.predict(5.0) == pytest.approx((2.0, 1.0))  # no extrapolation: the fitted range's edge
-    steep = AlphaBetaModel(LinearFit.fit([0.1, 0.2, 0.3], [30.0, 20.0, 10.0]), LinearFit(2.0, 0.0, 1.0, 3))
-    assert steep.predict(0.1) == (10.0, 10.0)  # clipped to the valid range
+    model = AlphaBetaModel(fit, LinearFit(0.0, 2.0, 0.0, 3))  # gain c from the speed, beta = 2
+    assert model.predict(0.2) == pytest.approx((1.0, 2.0))  # alpha = c / beta
+    assert model.predict(5.0) == pytest.approx((0.5, 2.0))  # no extrapolation: the fitted range's edge
+    steep = AlphaBetaModel(LinearFit.fit([0.1, 0.2, 0.3], [30.0, 20.0, 10.0]))  # beta not identified: 1
+    assert steep.predict(0.1) == (10.0, 1.0)  # clipped to the valid range
     with pytest.raises(ParameterError, match="mean hand speed"):
         model.predict(float("nan"))
     flat = LinearFit.fit([0.2, 0.2, 0.2], [1.0, 2.0, 3.0])
     assert (flat.slope, flat.intercept, flat.r2) == (0.0, 2.0, 0.0)
+
+
+def test_a_file_from_before_the_gain_parametrisation_is_refused_by_name():
+    with pytest.raises(ModelFormatError, match="gain_vs_speed"):
+        AlphaBetaModel.from_dict({"beta_vs_speed": vars(LinearFit(0.0, 1.0, 0.0, 3)), "alpha_vs_beta": None})
+    back = AlphaBetaModel.from_dict(AlphaBetaModel(LinearFit(0.0, 2.0, 0.0, 3)).to_dict())
+    assert back.predict(0.3) == (2.0, 1.0) and back.beta_vs_speed is None
+
+
+def test_held_out_trials_score_the_relations(grasp_set):
+    rep = grasp_set.alpha_beta
+    assert len(rep.trials) == 6 and sum(r["held_out"] for r in rep.trials) == 2  # every third of six
+    h = rep.held_out
+    assert h["trials"] == 2 and 0 < h["rms_fitted"] <= h["rms_predicted"] + 1e-12
+    assert all(r["samples"] == 25 for r in rep.trials)  # 0.5 s of a 50 Hz recording
+
+
+def test_fig5_on_the_robot_the_reopening_is_faster_with_alpha_and_larger_with_beta(grasp_set, trials):
+    from cds_service.robot_figures import INDEX_PROXIMAL, kinematic_jump
+
+    tr = next(t for t in trials if not t.perturbed and t.grasp == "power_palm_down")
+
+    def reopening(alpha, beta):
+        t, f = kinematic_jump(grasp_set, tr, alpha, beta)
+        idx = f[:, INDEX_PROXIMAL]
+        k0 = int(np.argmin(np.abs(t)))
+        win = idx[k0 : k0 + 50] - idx[k0]  # 0.5 s after the jump; opening lowers the angle
+        drop = -win.min()
+        t_half = t[k0 + int(np.argmax(win <= -drop / 2))]
+        return drop, t_half
+
+    slow, fast = reopening(0.5, 1.0), reopening(4.0, 1.0)
+    small, large = reopening(1.0, 0.5), reopening(1.0, 4.0)
+    assert fast[0] > 0.01 and fast[1] < slow[1]  # alpha: the re-opening comes sooner
+    assert large[0] > small[0] + 0.01  # beta: it is larger
 
 
 def test_a_slope_the_trials_do_not_support_is_not_used_for_prediction():
@@ -233,7 +299,7 @@ def test_a_ticks_physical_state_is_read_only_and_is_what_a_perturbation_starts_f
 
 def test_a_perturbation_keeps_the_slave_step_explicit_unless_told_otherwise(grasp_set, trials):
     tr = trials[0]
-    big = AlphaBetaModel(LinearFit(0.0, 6.2, 0.0, 6), LinearFit(0.0, 6.9, 0.0, 6))  # gains as fitted on the demo data
+    big = AlphaBetaModel(LinearFit(0.0, 6.9 * 6.2, 0.0, 6), LinearFit(0.0, 6.2, 0.0, 6))  # alpha 6.9, beta 6.2
     gs = GraspSet(grasp_set.grasps, big, grasp_set.report)
     for explicit_step in (True, False):
         ctrl = CDSController(gs, "power_palm_down", dt=0.01, explicit_step=explicit_step)
@@ -248,3 +314,12 @@ def test_a_perturbation_keeps_the_slave_step_explicit_unless_told_otherwise(gras
             assert (cmd.alpha, cmd.beta) == (6.9, 6.2)
         final = run(ctrl, 800)
         assert np.abs(final.fingers - gs["power_palm_down"].final_fingers).max() < 0.02
+
+
+def test_the_robot_figures_are_written(grasp_set, trials, tmp_path):
+    from cds_service.robot_figures import write_robot_figures
+
+    paths = write_robot_figures(grasp_set, trials, tmp_path)
+    names = sorted(p.name for p in paths)
+    assert names == ["alpha_beta_profile.png", "fig5_robot.png", "fig8_robot.png", "fig9_robot.png"]
+    assert all(p.stat().st_size > 10_000 for p in paths)

@@ -177,9 +177,10 @@ def test_welded_joints_hold_the_nominal_posture_where_the_full_robot_would(world
         q = world.command.copy()
         for w in (world, free):
             w.reset_robot(q)
-        for link in ("l_hand", "l_index_3_link", "r_hand", "head"):
-            if link in world.links:
-                np.testing.assert_allclose(world.link_position(link), free.link_position(link), atol=1e-9, err_msg=link)
+        # Merged into their parents or not, every link of the URDF is where the full robot has it.
+        for link in ("l_hand", "l_index_3_link", "r_hand", "r_power_grasp", "r_pinch", "head"):
+            for a, b in zip(world.link_pose(link), free.link_pose(link), strict=True):
+                np.testing.assert_allclose(a, b, atol=1e-6, err_msg=link)  # PyBullet composes in float32
         measured, _ = world.joint_state()
         np.testing.assert_allclose(measured[~world.moving], world._welded_q[~world.moving])
         bad = world.description.clip(q + 0.3 * ~world.moving)

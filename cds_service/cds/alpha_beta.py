@@ -1,18 +1,34 @@
 """alpha and beta from perturbed demonstrations (paper Sec. IV-B, Fig. 9).
 
-For each perturbed trial, the (alpha, beta) with which the CDS best reproduces
-the fingers after the onset are found by search; the master is closed on the
-recorded hand, so only the coupling parameters explain the fingers. Then the
-paper's two linear relations are fitted:
+Algorithm 1's slave step is ``xi_s_dot = f_s(beta (xi_s - xi_s~))``, ``xi_s += alpha
+xi_s_dot dt``. Where the slave DS is linear over the states a reaction visits,
+``f_s(beta z) = beta f_s(z)`` and the fingers depend on the *gain* ``c = alpha beta``
+alone: alpha and beta apart are then not identifiable from any recording (the fit
+cost is constant along ``alpha beta = c``; :func:`cost_profile` draws it). So each
+trial is fitted in ``(c, beta)``:
 
-    beta  = b0 + b1 * v     (v: mean hand speed before the onset [m/s]; b1 < 0 in humans)
-    alpha = a0 + a1 * beta  (a1 > 0: faster re-opening comes with larger re-opening)
+- ``c`` is found by search; its profile is sharp whenever the fingers react at all.
+- ``beta`` is *identified* only when its 95 % profile-likelihood interval (deviance
+  ``n ln(cost(beta) / cost_min) < 3.84``, ``c`` re-optimised for each beta) is closed
+  inside ``[ALPHA_BETA_MIN, ALPHA_BETA_MAX]``; otherwise the trial says nothing about it.
 
-and at run time alpha and beta are predicted from the hand speed observed before
-a perturbation, clipped to [ALPHA_BETA_MIN, ALPHA_BETA_MAX]. A relation is used only
-where the trials support its slope (p < 0.05, and inside the fitted range); otherwise
-the trials' mean stands in for it, so that a slope that is noise (one a change of
-floating-point rounding can flip) never decides the gains.
+The analysis is fixed in advance: the error is the mean squared finger error over
+the reaction, from :data:`REACTION_DELAY_S` after the onset (the human reaction delay)
+for :data:`REACTION_WINDOW_S`, starting from the recorded fingers; the slave is stepped at
+the rate the service runs it (``dt``, sub-stepping the recording), with the gain
+bounded so that the step is Algorithm 1's explicit one (``c dt L <= 0.5``), as at
+run time; one trial in :data:`HOLD_OUT_EVERY` is held out of the relations and
+scores them. The relations of Fig. 9 are then fitted:
+
+    c     = c0 + c1 * v     (v: mean hand speed before the onset [m/s])
+    beta  = b0 + b1 * v     (on the trials where beta is identified; else beta = 1)
+    alpha = a0 + a1 * beta  (Fig. 9(b), on the same trials; reported)
+
+At run time ``c`` and ``beta`` are predicted from the speed observed before a
+perturbation and ``alpha = c / beta``, clipped to ``[ALPHA_BETA_MIN, ALPHA_BETA_MAX]``.
+A relation is used only where the trials support its slope (p < 0.05, and inside the
+fitted range); otherwise the trials' mean stands in for it, so that a slope that is
+noise (one a change of floating-point rounding can flip) never decides the gains.
 """
 
 from __future__ import annotations
@@ -21,17 +37,43 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.optimize import minimize
+from scipy.optimize import minimize_scalar
 from scipy.stats import t as student_t
 
 from ..errors import ModelFormatError, ParameterError
+from .model import EXPLICIT_STEP_LIMIT
 
-__all__ = ["AlphaBetaModel", "LinearFit", "fit_trial_alpha_beta", "fit_alpha_beta_from_trials", "mean_speed_before"]
+__all__ = [
+    "AlphaBetaModel",
+    "LinearFit",
+    "ReactionData",
+    "cost_profile",
+    "fit_reaction",
+    "fit_trial_alpha_beta",
+    "fit_alpha_beta_from_trials",
+    "mean_speed_before",
+    "reaction_data",
+]
 
 ALPHA_BETA_MIN = 0.1
 ALPHA_BETA_MAX = 10.0
 #: A fitted slope is used for prediction when its p-value is below this (else the mean).
 SLOPE_SIGNIFICANCE = 0.05
+#: The reaction the fit looks at starts this long after the onset [s]: the human reaction
+#: delay to a target jump (about 100 ms, Paulignan et al., Exp. Brain Res. 1991), which the
+#: CDS, reacting at the next tick, does not reproduce.
+REACTION_DELAY_S = 0.1
+#: ... and lasts this long [s].
+REACTION_WINDOW_S = 0.5
+#: The slave step the fit runs at [s]: the service's default rate (100 Hz).
+DEFAULT_FIT_DT = 0.01
+#: Every this-many-th perturbed trial (in name order) is held out of the relations.
+HOLD_OUT_EVERY = 3
+#: A 95 % profile-likelihood interval: deviance below the chi-square(1) quantile.
+PROFILE_CHI2 = 3.84
+_BETA_GRID = 9
+#: The finest finger-angle difference a recording resolves [rad] (the residual floor of the profile test).
+FINGER_RESOLUTION_RAD = 0.002
 
 
 @dataclass(frozen=True)
@@ -109,31 +151,76 @@ def _slope_p_value(x: np.ndarray, resid: np.ndarray, slope: float) -> float:
 
 @dataclass(frozen=True)
 class AlphaBetaModel:
-    """Predicts (alpha, beta) from the mean hand speed before a perturbation."""
+    """Predicts (alpha, beta) from the mean hand speed before a perturbation.
 
-    beta_vs_speed: LinearFit
-    alpha_vs_beta: LinearFit
+    Attributes:
+        gain_vs_speed: c = alpha beta against the speed (every fitted trial).
+        beta_vs_speed: beta against the speed, on the trials that identify beta (None: too
+            few of them, and beta = 1 is used).
+        alpha_vs_beta: Fig. 9(b), alpha against beta on the same trials (reported only).
+        trials: The per-trial fits.
+        held_out: How the relations do on the held-out trials (see :func:`fit_alpha_beta_from_trials`).
+    """
+
+    gain_vs_speed: LinearFit
+    beta_vs_speed: LinearFit | None = None
+    alpha_vs_beta: LinearFit | None = None
     trials: list = field(default_factory=list, compare=False)
+    held_out: dict = field(default_factory=dict, compare=False)
 
     @classmethod
     def default(cls) -> AlphaBetaModel:
         """alpha = beta = 1 whatever the speed (no perturbed demonstrations)."""
-        return cls(LinearFit(0.0, 1.0, 0.0, 0), LinearFit(0.0, 1.0, 0.0, 0))
+        return cls(LinearFit(0.0, 1.0, 0.0, 0))
 
     def predict(self, mean_speed: float) -> tuple[float, float]:
         """(alpha, beta) for a mean hand speed [m/s] observed before the perturbation."""
         if not math.isfinite(mean_speed) or mean_speed < 0:
             raise ParameterError(f"mean hand speed must be finite and >= 0, got {mean_speed}")
-        beta = min(ALPHA_BETA_MAX, max(ALPHA_BETA_MIN, float(self.beta_vs_speed.predict(mean_speed))))
-        alpha = min(ALPHA_BETA_MAX, max(ALPHA_BETA_MIN, float(self.alpha_vs_beta.predict(beta))))
+        gain = max(ALPHA_BETA_MIN**2, float(self.gain_vs_speed.predict(mean_speed)))
+        beta = 1.0 if self.beta_vs_speed is None else float(self.beta_vs_speed.predict(mean_speed))
+        beta = min(ALPHA_BETA_MAX, max(ALPHA_BETA_MIN, beta))
+        alpha = min(ALPHA_BETA_MAX, max(ALPHA_BETA_MIN, gain / beta))
         return alpha, beta
+
+    def describe(self) -> list[str]:
+        """The fit in a few lines of text (for ``cds learn`` and the demo)."""
+        rows = self.trials
+        ident = sum(bool(r.get("beta_identified")) for r in rows)
+        at_bound = sum(bool(r.get("gain_at_bound")) for r in rows)
+        lines = [
+            f"alpha/beta from {len(rows)} perturbed trial(s): beta identified in {ident}, gain at a bound in {at_bound}"
+        ]
+        named = (("c = alpha beta", self.gain_vs_speed, "speed"), ("beta", self.beta_vs_speed, "speed"))
+        for name, fit, x in (*named, ("alpha", self.alpha_vs_beta, "beta")):
+            if fit is None:
+                lines.append(f"  {name}: not fitted (fewer than 3 trials identify beta; beta = 1 is used)")
+                continue
+            used = (
+                "slope used"
+                if fit.p_value < SLOPE_SIGNIFICANCE
+                else f"slope not significant: the mean {fit.y_mean:.3f} is used"
+            )
+            lines.append(
+                f"  {name} = {fit.intercept:.3f} + ({fit.slope:.3f}) * {x}   R^2 {fit.r2:.2f}, p {fit.p_value:.2g},"
+                f" n {fit.n} ({used})"
+            )
+        h = self.held_out
+        if h:
+            lines.append(
+                f"  held out ({h['trials']} trials): finger RMS {h['rms_predicted']:.4f} rad with the predicted gains,"
+                f" {h['rms_mean_gain']:.4f} with the mean gain, {h['rms_fitted']:.4f} with each trial's own fit"
+            )
+        return lines
 
     def to_dict(self) -> dict:
         """JSON-ready form."""
         return {
-            "beta_vs_speed": vars(self.beta_vs_speed),
-            "alpha_vs_beta": vars(self.alpha_vs_beta),
+            "gain_vs_speed": vars(self.gain_vs_speed),
+            "beta_vs_speed": None if self.beta_vs_speed is None else vars(self.beta_vs_speed),
+            "alpha_vs_beta": None if self.alpha_vs_beta is None else vars(self.alpha_vs_beta),
             "trials": list(self.trials),
+            "held_out": dict(self.held_out),
         }
 
     @classmethod
@@ -141,9 +228,17 @@ class AlphaBetaModel:
         """Inverse of :meth:`to_dict` (None gives the default)."""
         if data is None:
             return cls.default()
+        if "gain_vs_speed" not in data:
+            raise ModelFormatError(
+                "alpha_beta: written before the gain parametrisation (no 'gain_vs_speed'); learn the grasp set again"
+            )
         try:
+            opt = {k: None if data.get(k) is None else LinearFit(**data[k]) for k in ("beta_vs_speed", "alpha_vs_beta")}
             return cls(
-                LinearFit(**data["beta_vs_speed"]), LinearFit(**data["alpha_vs_beta"]), list(data.get("trials", []))
+                LinearFit(**data["gain_vs_speed"]),
+                trials=list(data.get("trials", [])),
+                held_out=dict(data.get("held_out", {})),
+                **opt,
             )
         except (KeyError, TypeError) as exc:
             raise ModelFormatError(f"alpha_beta: malformed ({exc})") from None
@@ -156,81 +251,172 @@ def mean_speed_before(trial) -> float:
     return float(path / max(trial.t[i] - trial.t[0], 1e-9))
 
 
-def _inferred_fingers(cds, xi_m, dt) -> np.ndarray:
-    """xi_f~ at every tick with the master closed on the recording (independent of alpha, beta)."""
-    j = cds.slave_names.index("fingers")
-    return np.array([cds.infer(xm + dt * cds.master.velocity_one(xm))[j] for xm in xi_m[:-1]])
+@dataclass(frozen=True)
+class ReactionData:
+    """One perturbed trial's reaction, ready to be reproduced at any (alpha, beta).
 
-
-def _finger_error(slave, tildes, xi_f, dt, alpha, beta) -> float:
-    """Mean squared finger error of the coupled reproduction over the recorded ticks."""
-    x = xi_f[0].copy()
-    err = 0.0
-    for i, tilde in enumerate(tildes, start=1):
-        x, _ = slave.increment(x, tilde, alpha, beta, dt)
-        d = x - xi_f[i]
-        err += float(d @ d)
-    return err / max(len(tildes), 1)
-
-
-def fit_trial_alpha_beta(grasp_model, trial) -> dict:
-    """(alpha, beta) that best reproduce one perturbed trial's fingers after the onset.
-
-    Search: 63 starts over log(alpha beta) and log(alpha / beta), alpha and beta in
-    [0.1, 10], the best three refined by Nelder-Mead. Returns the trial name, mean speed before the onset, alpha,
-    beta and the RMS finger error [rad] of the best fit.
+    Attributes:
+        slave: The finger slave.
+        dt: The step the slave is run at [s] (the service's).
+        substeps: Slave steps per recorded interval.
+        tildes: xi_f~ at every slave step, the master closed on the recording, shape (m * substeps, 9).
+        recorded: The recorded fingers at the onset and every sample after it, shape (m + 1, 9).
+        gain_max: The largest gain whose step is explicit at ``dt`` (c dt L <= 0.5).
     """
+
+    slave: object
+    dt: float
+    substeps: int
+    tildes: np.ndarray
+    recorded: np.ndarray
+    gain_max: float
+
+    def cost(self, alpha: float, beta: float) -> float:
+        """Mean squared finger error [rad^2] of Algorithm 1's reproduction at the recorded samples."""
+        x = self.recorded[0].copy()
+        err = 0.0
+        n = self.substeps
+        for i, tilde in enumerate(self.tildes, start=1):
+            x, _ = self.slave.increment(x, tilde, alpha, beta, self.dt)
+            if i % n == 0:
+                d = x - self.recorded[i // n]
+                err += float(d @ d)
+        return err / max(len(self.recorded) - 1, 1)
+
+
+def reaction_data(grasp_model, trial, dt: float = DEFAULT_FIT_DT) -> ReactionData:
+    """The reaction of ``trial`` (from :data:`REACTION_DELAY_S` after its onset, for :data:`REACTION_WINDOW_S`) at step ``dt``."""
     from .grasp_set import _goal_frame_trial
 
     if not trial.perturbed:
         raise ParameterError(f"trial {trial.name} is not perturbed")
+    if not (math.isfinite(dt) and dt > 0):
+        raise ParameterError(f"dt must be finite and > 0, got {dt}")
     t, xi_m, xi_f, _ = _goal_frame_trial(trial, grasp_model.final_fingers, grasp_model.palm_rotation)
-    i0 = trial.onset_index
-    dt = float(np.mean(np.diff(t)))
+    dt_rec = float(np.mean(np.diff(t)))
+    i0 = min(len(t) - 2, trial.onset_index + round(REACTION_DELAY_S / dt_rec))
+    n = max(1, round(dt_rec / dt))
+    m = max(1, min(len(t) - 1 - i0, round(REACTION_WINDOW_S / dt_rec)))
     cds = grasp_model.cds
+    j = cds.slave_names.index("fingers")
+    # Algorithm 1 infers from the master's next state: the recording, interpolated to the step.
+    frac = np.arange(1, m * n + 1) / n
+    k = np.minimum(np.floor(frac).astype(int), m - 1)
+    w = (frac - k)[:, None]
+    xm = xi_m[i0 + k] * (1 - w) + xi_m[i0 + k + 1] * w
+    tildes = np.array([cds.infer(x)[j] for x in xm])
     slave = cds.slave("fingers")
-    tildes = _inferred_fingers(cds, xi_m[i0:], dt)
-    xf = xi_f[i0:]
-    lo, hi = math.log(ALPHA_BETA_MIN), math.log(ALPHA_BETA_MAX)
+    gain_max = EXPLICIT_STEP_LIMIT / ((dt_rec / n) * slave.lipschitz) if slave.lipschitz > 0 else math.inf
+    return ReactionData(slave, dt_rec / n, n, tildes, xi_f[i0 : i0 + m + 1].copy(), gain_max)
 
-    # Search in u = log(alpha * beta), w = log(alpha / beta): where the slave DS is
-    # nearly linear the fingers depend on the product alone, a valley along w that
-    # defeats a search in (log alpha, log beta).
-    def ab(p):
-        a, b = np.clip([(p[0] + p[1]) / 2, (p[0] - p[1]) / 2], lo, hi)
-        return float(a), float(b)
 
-    def cost(p):
-        a, b = ab(p)
-        return _finger_error(slave, tildes, xf, dt, math.exp(a), math.exp(b))
+def cost_profile(data: ReactionData, log_alpha, log_beta) -> np.ndarray:
+    """The fit cost over a grid of (log alpha, log beta): shape (len(log_alpha), len(log_beta)).
 
-    starts = sorted(
-        (cost(p), p) for p in ((u, w) for u in np.linspace(2 * lo, 2 * hi, 9) for w in np.linspace(lo - hi, hi - lo, 7))
+    Gains beyond the explicit limit are NaN (the service never runs them).
+    """
+    out = np.full((len(log_alpha), len(log_beta)), np.nan)
+    for i, la in enumerate(log_alpha):
+        for k, lb in enumerate(log_beta):
+            a, b = math.exp(la), math.exp(lb)
+            if a * b <= data.gain_max * (1 + 1e-9):
+                out[i, k] = data.cost(a, b)
+    return out
+
+
+def _best_gain(data: ReactionData, beta: float, lo: float, hi: float) -> tuple[float, float]:
+    """The log gain in [lo, hi] with the least cost at this beta, and that cost (bounded Brent)."""
+    res = minimize_scalar(
+        lambda u: data.cost(math.exp(u) / beta, beta), bounds=(lo, hi), method="bounded", options={"xatol": 0.005}
     )
-    best_cost, best_p = starts[0]
-    for _, p in starts[:3]:  # the landscape has several valleys: refine the best three
-        res = minimize(cost, p, method="Nelder-Mead", options={"xatol": 0.01, "fatol": 1e-12, "maxiter": 80})
-        if res.fun < best_cost:
-            best_cost, best_p = float(res.fun), res.x
-    best_a, best_b = ab(best_p)
+    return float(res.x), float(res.fun)
+
+
+def fit_reaction(data: ReactionData) -> dict:
+    """The gain c = alpha beta and, where the reaction identifies it, beta.
+
+    For each beta of a grid over [ALPHA_BETA_MIN, ALPHA_BETA_MAX] the best gain is found
+    (bounded search in log c, alpha = c / beta kept in its bounds and c within the explicit
+    limit); that gives beta's profile. Returns ``gain``, ``alpha``, ``beta`` (beta = 1 and
+    alpha = c when beta is not identified), ``beta_identified``, ``gain_at_bound`` (the gain
+    at the edge of its range: the data wanted more, or less), the RMS finger error [rad]
+    and the samples fitted.
+    """
+    lo_b, hi_b = math.log(ALPHA_BETA_MIN), math.log(ALPHA_BETA_MAX)
+    c_hi = math.log(min(ALPHA_BETA_MAX**2, data.gain_max))
+    c_lo = math.log(ALPHA_BETA_MIN**2)
+    profile = []
+    for lb in np.linspace(lo_b, hi_b, _BETA_GRID):
+        lo, hi = max(c_lo, lo_b + lb), min(c_hi, hi_b + lb)  # alpha = c / beta in its bounds
+        if lo > hi:
+            continue
+        u, cost = _best_gain(data, math.exp(lb), lo, hi)
+        profile.append((cost, lb, u, lo, hi))
+    best = min(profile)
+    n = len(data.recorded) - 1
+    residuals = n * data.recorded.shape[1]  # squared-error terms in the mean
+    # The residual variance, floored at a recording's resolution: a fit that is exact (data
+    # made without noise) must not make every tiny difference of cost look significant.
+    floor = max(best[0], FINGER_RESOLUTION_RAD**2 * data.recorded.shape[1])
+    # beta is identified when, on both sides of the best beta, the data exclude some beta
+    # (deviance above the chi-square quantile) at which the best gain is free: a rise caused
+    # by the bounds on alpha = c / beta says nothing about beta.
+    k_best = profile.index(best)
+    excluded = [
+        residuals * math.log(max(p[0], floor) / floor) > PROFILE_CHI2 and p[3] + 0.01 < p[2] < p[4] - 0.01
+        for p in profile
+    ]
+    identified = any(excluded[:k_best]) and any(excluded[k_best + 1 :])
+    if identified:
+        cost, lb, u = best[0], best[1], best[2]
+    else:  # beta = 1: the gain alone, over its whole range
+        lb = 0.0
+        u, cost = _best_gain(data, 1.0, max(c_lo, lo_b), min(c_hi, hi_b))
+    gain = math.exp(u)
     return {
-        "trial": trial.name,
-        "grasp": trial.grasp,
-        "mean_speed": mean_speed_before(trial),
-        "alpha": math.exp(best_a),
-        "beta": math.exp(best_b),
-        "rms_error": math.sqrt(best_cost),
+        "gain": gain,
+        "alpha": gain / math.exp(lb),
+        "beta": math.exp(lb),
+        "beta_identified": bool(identified),
+        "gain_at_bound": bool(min(abs(u - c_lo), abs(u - c_hi)) < 0.02),
+        "rms_error": math.sqrt(cost),
+        "samples": n,
     }
 
 
+def fit_trial_alpha_beta(grasp_model, trial, dt: float = DEFAULT_FIT_DT) -> dict:
+    """:func:`fit_reaction` of one perturbed trial, with its name, grasp and mean speed before the onset."""
+    fit = fit_reaction(reaction_data(grasp_model, trial, dt))
+    return {"trial": trial.name, "grasp": trial.grasp, "mean_speed": mean_speed_before(trial)} | fit
+
+
 def _fit_one(job):
-    grasp_model, trial = job
-    return fit_trial_alpha_beta(grasp_model, trial)
+    grasp_model, trial, dt = job
+    return fit_trial_alpha_beta(grasp_model, trial, dt)
 
 
-def fit_alpha_beta_from_trials(grasp_set, trials, progress=None, jobs: int = 1) -> AlphaBetaModel:
-    """Fit every perturbed trial (in ``jobs`` processes), then the two linear relations of Fig. 9."""
-    work = [(grasp_set[tr.grasp], tr) for tr in trials]
+def _relations(rows) -> tuple[LinearFit, LinearFit | None, LinearFit | None]:
+    speeds = [r["mean_speed"] for r in rows]
+    gain = LinearFit.fit(speeds, [r["gain"] for r in rows])
+    ident = [r for r in rows if r["beta_identified"]]
+    if len(ident) < 3:
+        return gain, None, None
+    beta = LinearFit.fit([r["mean_speed"] for r in ident], [r["beta"] for r in ident])
+    return gain, beta, LinearFit.fit([r["beta"] for r in ident], [r["alpha"] for r in ident])
+
+
+def fit_alpha_beta_from_trials(
+    grasp_set, trials, progress=None, jobs: int = 1, dt: float = DEFAULT_FIT_DT
+) -> AlphaBetaModel:
+    """Fit every perturbed trial (in ``jobs`` processes) at step ``dt``, then the relations of Fig. 9.
+
+    Trials are taken in name order; every :data:`HOLD_OUT_EVERY`-th is held out of the
+    relations (when there are at least six) and scores them: ``held_out`` gives the RMS
+    finger error of those trials reproduced with the predicted gains, beside the same with
+    the fitted trials' mean gain (a relation that predicts nothing does no better than it).
+    """
+    trials = sorted(trials, key=lambda tr: tr.name)
+    work = [(grasp_set[tr.grasp], tr, dt) for tr in trials]
     rows = []
 
     def done(row):
@@ -248,7 +434,24 @@ def fit_alpha_beta_from_trials(grasp_set, trials, progress=None, jobs: int = 1) 
         with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
             for row in pool.map(_fit_one, work, chunksize=max(1, len(work) // (4 * jobs))):
                 done(row)
-    speeds = [r["mean_speed"] for r in rows]
-    betas = [r["beta"] for r in rows]
-    alphas = [r["alpha"] for r in rows]
-    return AlphaBetaModel(LinearFit.fit(speeds, betas), LinearFit.fit(betas, alphas), rows)
+    held = set(range(HOLD_OUT_EVERY - 1, len(rows), HOLD_OUT_EVERY)) if len(rows) >= 6 else set()
+    for i, r in enumerate(rows):
+        r["held_out"] = i in held
+    fitted = [r for r in rows if not r["held_out"]]
+    model = AlphaBetaModel(*_relations(fitted), trials=rows)
+    if held:
+        mean_gain = float(np.mean([r["gain"] for r in fitted]))
+        pred, const = [], []
+        for i in sorted(held):
+            data = reaction_data(work[i][0], work[i][1], dt)
+            a, b = model.predict(rows[i]["mean_speed"])
+            pred.append(data.cost(a, b))
+            const.append(data.cost(mean_gain, 1.0))
+        held_out = {
+            "trials": len(held),
+            "rms_predicted": math.sqrt(float(np.mean(pred))),
+            "rms_mean_gain": math.sqrt(float(np.mean(const))),
+            "rms_fitted": math.sqrt(float(np.mean([rows[i]["rms_error"] ** 2 for i in held]))),
+        }
+        model = AlphaBetaModel(*_relations(fitted), trials=rows, held_out=held_out)
+    return model

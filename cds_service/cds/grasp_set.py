@@ -25,7 +25,7 @@ import numpy as np
 from .._numeric import all_finite
 from ..errors import ModelFormatError, ParameterError, ShapeError
 from ..learning.serialization import model_from_dict, model_to_dict
-from .alpha_beta import ALPHA_BETA_MIN, AlphaBetaModel, fit_alpha_beta_from_trials
+from .alpha_beta import ALPHA_BETA_MIN, DEFAULT_FIT_DT, AlphaBetaModel, fit_alpha_beta_from_trials
 from .coupling import as_coupling
 from .learn import learn_cds
 from .model import CDSModel, CDSState, CouplingParams, Slave, explicit_gains, is_explicit, step
@@ -278,10 +278,13 @@ def learn_grasp_set(
     stability_margin: float = 1.0,
     progress=None,
     jobs: int = 1,
+    fit_dt: float = DEFAULT_FIT_DT,
 ) -> GraspSet:
     """Learn one CDS per grasp from the unperturbed trials, and alpha/beta from the perturbed ones.
 
-    ``jobs`` processes fit the perturbed trials' alpha and beta (the slow step).
+    ``jobs`` processes fit the perturbed trials' alpha and beta (the slow step), with the
+    slave stepped at ``fit_dt`` [s], the service's period (default 0.01 s: 100 Hz), so
+    that the gains are fitted at the rate they are used at.
 
     ``stability_margin`` floors every DS's contraction rate at that fraction of the
     data's own rate (see :func:`~cds_service.cds.learn.fit_stable_ds`). The default,
@@ -324,7 +327,7 @@ def learn_grasp_set(
         perturbed = [tr for tr in trials if tr.perturbed and tr.grasp in grasps]
         if perturbed:
             say(f"alpha/beta from {len(perturbed)} perturbed trial(s)")
-            gs.alpha_beta = fit_alpha_beta_from_trials(gs, perturbed, progress=say, jobs=jobs)
+            gs.alpha_beta = fit_alpha_beta_from_trials(gs, perturbed, progress=say, jobs=jobs, dt=fit_dt)
             gs.report["alpha_beta"] = gs.alpha_beta.to_dict()
     return gs
 

@@ -22,13 +22,21 @@ Models followed:
   palm down (2.5-2.9 rad about the forearm): a catch begins on the way to something
   else, and the palm turns over during the reach, by 55-70 % of the movement
   time (a catch has the palm ready before the ball arrives).
-- Target jumps: the target moves 8-14 cm sideways, away from the hand; the
-  correction is a second minimum-jerk displacement superimposed
-  on the first after a ~100 ms reaction delay (Flash & Henis, J. Cogn. Neurosci.
-  1991; Paulignan et al., Exp. Brain Res. 1991, who saw the grip re-open after a
-  jump). The re-opening amplitude falls linearly with the mean hand speed before
-  the jump, and lasts a fixed time, so a larger re-opening is also a faster one:
-  the two correlations of the CDS paper's Fig. 9.
+- Target jumps: in the closing phase, after the aperture peak and before the hand
+  arrives (as in the CDS paper's own data, Fig. 8: "just before the completion of the
+  task"); the target moves 8-14 cm sideways, away from the hand; the correction is a
+  second minimum-jerk displacement superimposed on the first after a ~100 ms reaction
+  delay (Flash & Henis, J. Cogn. Neurosci. 1991; Paulignan et al., Exp. Brain Res.
+  1991, who saw the grip re-open after a jump).
+- The re-opening follows Hoff & Arbib's model of reach-grasp coordination (J. Mot.
+  Behav. 25(3), 1993): after the reaction delay the grasp is re-planned for the new
+  transport time. The hand opens again, minimum jerk, to the peak aperture the object
+  calls for, and then closes. Closing takes the same *enclose time* as in the trial's own
+  reach, and ends as the hand arrives. The re-opening's amplitude is how far the hand had
+  closed at the onset. Its speed comes from the time left before the enclose phase. The
+  model has no speed term: nothing in it ties the re-opening to the hand speed before the
+  jump, so any such relation the alpha/beta fit finds comes from the data's own timing,
+  not from this generator.
 """
 
 from __future__ import annotations
@@ -45,7 +53,7 @@ from ..cds.rotations import exp_so3, log_so3, matrix_to_quat
 from ..errors import ParameterError
 from .format import DEFAULT_GRASPS, FINGER_RANGES_RAD, Trial, save_trial
 
-__all__ = ["GraspSpec", "GRASP_SPECS", "generate_trial", "generate_demonstrations", "REOPEN_INTERCEPT", "REOPEN_SLOPE"]
+__all__ = ["GraspSpec", "GRASP_SPECS", "generate_trial", "generate_demonstrations"]
 
 
 @dataclass(frozen=True)
@@ -83,11 +91,8 @@ GRASP_SPECS = {
     "pinch": GraspSpec(_OPEN, np.array([0.55, 1.30, 0.60, 0.55, 0.90, 0.70, 1.35, 2.10, 3.60]), np.eye(3), 0.02),
 }
 
-#: Re-opening after a jump: delta_aperture = REOPEN_INTERCEPT - REOPEN_SLOPE * mean speed [m/s].
-REOPEN_INTERCEPT = 0.75
-REOPEN_SLOPE = 1.6
-_REOPEN_SECONDS = 0.22
 _REACTION_S = 0.10
+_MIN_REOPEN_S = 0.15  # the shortest re-opening (when the new transport leaves less than the enclose time)
 
 
 def _aperture_profile(t, t_peak, t_close, a0, a_peak):
@@ -118,7 +123,8 @@ def generate_trial(
     new_target = target
     t_end = t_close + 0.3
     if perturbed:
-        onset = mt * rng.uniform(0.35, 0.6)
+        # The closing phase: after the aperture peak, before the hand arrives.
+        onset = rng.uniform(t_peak + 0.03 * mt, 0.85 * mt)
         # The target jumps sideways, perpendicular to the hand-target line in the
         # horizontal plane (as the targets of Paulignan et al. 1991 do for a hand on
         # its way): it always ends farther from the hand than before.
@@ -150,17 +156,18 @@ def generate_trial(
         s2 = minimum_jerk((t - t2) / mt2)[:, None]
         hand = hand + (new_target - target) * s2
         target_track[t >= onset] = new_target
-        idx = int(np.searchsorted(t, onset))
-        mean_speed = float(np.linalg.norm(np.diff(hand[: idx + 1], axis=0), axis=1).sum() / max(t[idx], 1e-9))
-        reopen = float(np.clip(REOPEN_INTERCEPT - REOPEN_SLOPE * mean_speed + rng.normal(0, 0.02), 0.05, 0.9))
+        # Hoff & Arbib (1993): re-plan the grasp for the new transport. Open again to the
+        # object's peak aperture, then close in the trial's own enclose time, ending as the
+        # hand arrives.
         a_on = float(np.interp(t2, t, aperture))
-        a_top = min(a_on + reopen, 1.0)
-        t_top = t2 + _REOPEN_SECONDS
-        t_close2 = t2 + mt2 * 1.1
+        a_top = float(np.clip(a_peak + rng.normal(0, 0.02), a_on, 1.0))
+        t_arrive = t2 + mt2 * 1.1
+        enclose = t_close - t_peak
+        t_top = max(t2 + _MIN_REOPEN_S, t_arrive - enclose)
         after = np.where(
             t < t_top,
-            a_on + (a_top - a_on) * minimum_jerk((t - t2) / _REOPEN_SECONDS),
-            a_top * (1.0 - minimum_jerk((t - t_top) / (t_close2 - t_top))),
+            a_on + (a_top - a_on) * minimum_jerk((t - t2) / (t_top - t2)),
+            a_top * (1.0 - minimum_jerk((t - t_top) / max(t_arrive - t_top, 1e-3))),
         )
         aperture = np.where(t < t2, aperture, after)
 

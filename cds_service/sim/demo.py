@@ -28,7 +28,7 @@ import numpy as np
 __all__ = ["run_demo", "summarise", "format_table", "TUNING_SEEDS", "DEFAULT_SEED_BASE", "REOPENED_MM"]
 
 _WORKERS = 2  # this machine's cores: each worker's physics keeps one busy
-_BLOCK = 5  # trials per block of work
+_BLOCK = 3  # trials per block of work (small: the last blocks leave one worker idle for less)
 #: The seeds every tuning decision was made on; the demo's figures come from others.
 TUNING_SEEDS = range(1000, 30000)
 #: Where the reported trials' seeds start (held out from tuning).

@@ -100,7 +100,7 @@ FRAME_EVERY_S = 0.1
 #: The aperture is kept from this long before the onset to this long after it [s] (the Fig. 11 plot).
 APERTURE_WINDOW_S = (0.3, 0.8)
 #: Gravity on the falling ball is divided by this (see the module docstring).
-FALL_SLOWDOWN = 25.0
+FALL_SLOWDOWN = 35.0
 _PALM_DOWN = np.diag([-1.0, -1.0, 1.0])  # palm frame in the world: fingers forward (-x), palm facing down
 _REACH_TIMEOUT_S = 5.0
 #: A reach whose hand moved less than _STALL_M in _STALL_S, short of the object, has stalled (it ends there).
@@ -196,11 +196,9 @@ class ScenarioRunner:
         w = self.world
         if frame.endswith("pinch"):
             return float(np.linalg.norm(w.fingertip("r", "thumb") - w.fingertip("r", "index")) - 0.012)
-        pos, orn = pb.getLinkState(w.robot, w.links[frame], computeForwardKinematics=True, physicsClientId=w.client)[
-            4:6
-        ]
-        axis = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)[:, 1]  # the grasp axis (across the palm)
-        d = w.fingertip("r", "index") - np.array(pos)
+        pos, R = w.link_pose(frame)
+        axis = R[:, 1]  # the grasp axis (across the palm)
+        d = w.fingertip("r", "index") - pos
         return 2.0 * float(np.linalg.norm(d - (d @ axis) * axis)) - 0.012
 
     def _frame(self, grasp: str) -> str:
@@ -407,11 +405,7 @@ class ScenarioRunner:
 
     def _palm_from_up_deg(self) -> float:
         """Angle [deg] between the direction the palm faces (the power-grasp frame's -z) and straight up."""
-        w = self.world
-        orn = pb.getLinkState(
-            w.robot, w.links["r_power_grasp"], computeForwardKinematics=True, physicsClientId=w.client
-        )[5]
-        normal = -np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)[:, 2]
+        normal = -self.world.link_pose("r_power_grasp")[1][:, 2]
         return float(np.degrees(np.arccos(np.clip(normal[2], -1.0, 1.0))))
 
     @staticmethod

@@ -14,6 +14,9 @@ and the robot holds its last accepted command.
 from __future__ import annotations
 
 import math
+import os
+import sys
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,7 +98,7 @@ class SimWorld:
             moved = {*TORSO_JOINTS, *arm_joints(side), *finger_joints(side)}
             welded = {n: float(nominal[i]) for i, n in enumerate(names) if n not in moved}
         file = resolved_urdf_file(urdf, text=welded_urdf_text(welded, urdf) if welded else None)
-        self.robot = pb.loadURDF(str(file), useFixedBase=True, physicsClientId=c)
+        self.robot, self._frames = _load_merged(file, c)
         by_name, self.links = {}, {}
         for j in range(pb.getNumJoints(self.robot, physicsClientId=c)):
             info = pb.getJointInfo(self.robot, j, physicsClientId=c)
@@ -238,11 +241,23 @@ class SimWorld:
         v[self.moving] = [s[1] for s in states]
         return q, v
 
+    def link_pose(self, link: str) -> tuple[np.ndarray, np.ndarray]:
+        """World position [m] and rotation matrix of a link frame of the URDF (merged ones included)."""
+        if link not in self._frames:
+            raise KeyError(f"unknown link {link!r}")
+        j, offset, turn = self._frames[link]
+        c = self.client
+        if j == -1:
+            pos, orn = pb.getBasePositionAndOrientation(self.robot, physicsClientId=c)
+        else:
+            pos, orn = pb.getLinkState(self.robot, j, computeForwardKinematics=True, physicsClientId=c)[4:6]
+        if offset is not None:
+            pos, orn = pb.multiplyTransforms(pos, orn, offset, turn)
+        return np.array(pos), np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
+
     def link_position(self, link: str) -> np.ndarray:
-        """World position [m] of a link frame."""
-        return np.array(
-            pb.getLinkState(self.robot, self.links[link], computeForwardKinematics=True, physicsClientId=self.client)[4]
-        )
+        """World position [m] of a link frame (:meth:`link_pose` without the rotation)."""
+        return self.link_pose(link)[0]
 
     def in_contact(self, a: int, b: int, link_a: int | None = None) -> bool:
         """True when bodies ``a`` and ``b`` touch (optionally only link ``link_a`` of ``a``)."""
@@ -251,10 +266,8 @@ class SimWorld:
 
     def fingertip(self, side: str, finger: str) -> np.ndarray:
         """World position [m] of the tip of a finger (end of its distal phalanx)."""
-        link = self.links[f"{side}_{finger}_3_link"]
-        pos, orn = pb.getLinkState(self.robot, link, computeForwardKinematics=True, physicsClientId=self.client)[4:6]
-        R = np.array(pb.getMatrixFromQuaternion(orn)).reshape(3, 3)
-        return np.array(pos) + R @ np.array([0.0168, 0.0, 0.0])
+        pos, R = self.link_pose(f"{side}_{finger}_3_link")
+        return pos + R @ np.array([0.0168, 0.0, 0.0])
 
     # -- commands and stepping -----------------------------------------------------------------------
     def check_command(self, q) -> np.ndarray:
@@ -345,3 +358,61 @@ class SimWorld:
         if self.client is not None:
             pb.disconnect(self.client)
             self.client = None
+
+
+@contextmanager
+def _quiet_stdout():
+    """Silence the C library's stdout (PyBullet prints every link it merges)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+
+
+def _load_merged(file, client: int):
+    """Load the robot with its fixed links merged into their parents (PyBullet's URDF_MERGE_FIXED_LINKS).
+
+    The bodies, masses and collision shapes are the same; the multibody has only the links
+    of movable joints (30 instead of 80 with the idle joints welded: a free physics step
+    took 0.43 ms instead of 0.55 ms, measured). Returns the body and, for every link of the
+    URDF, ``(merged link index, offset position, offset quaternion)`` (the offset is None
+    for a link that is still there), measured on the unmerged robot at its zero posture.
+    """
+    full = pb.loadURDF(str(file), useFixedBase=True, physicsClientId=client)
+    n = pb.getNumJoints(full, physicsClientId=client)
+    infos = [pb.getJointInfo(full, j, physicsClientId=client) for j in range(n)]
+    base = pb.getBodyInfo(full, physicsClientId=client)[0].decode()
+
+    def pose(j):
+        if j == -1:
+            return pb.getBasePositionAndOrientation(full, physicsClientId=client)
+        return pb.getLinkState(full, j, computeForwardKinematics=True, physicsClientId=client)[4:6]
+
+    def kept(j):  # the link a link is merged into: its nearest ancestor on a movable joint (or the base)
+        while j != -1 and infos[j][2] == pb.JOINT_FIXED:
+            j = infos[j][16]
+        return j
+
+    anchors = {}
+    for j in range(n):
+        a = kept(j)
+        if a != j:
+            inv = pb.invertTransform(*pose(a))
+            anchors[infos[j][12].decode()] = (a, pb.multiplyTransforms(*inv, *pose(j)))
+    kept_names = {-1: base} | {j: infos[j][12].decode() for j in range(n) if kept(j) == j}
+    pb.removeBody(full, physicsClientId=client)
+    with _quiet_stdout():
+        robot = pb.loadURDF(str(file), useFixedBase=True, flags=pb.URDF_MERGE_FIXED_LINKS, physicsClientId=client)
+    index = {
+        pb.getJointInfo(robot, j, physicsClientId=client)[12].decode(): j
+        for j in range(pb.getNumJoints(robot, physicsClientId=client))
+    }
+    by_kept = {j: -1 if j == -1 else index[name] for j, name in kept_names.items()}
+    frames = {name: (by_kept[j], None, None) for j, name in kept_names.items()}
+    frames |= {name: (by_kept[a], offset[0], offset[1]) for name, (a, offset) in anchors.items()}
+    return robot, frames

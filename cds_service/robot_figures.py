@@ -1,0 +1,235 @@
+"""The paper's alpha/beta figures on the robot's learned grasp (``cds figures --model M --demos D``).
+
+- ``alpha_beta_profile.png``: the fit cost over (log alpha, log beta) on three perturbed
+  demonstrations, with lines of constant alpha beta. A valley along them means that
+  only the gain alpha beta is identifiable (see :mod:`~cds_service.cds.alpha_beta`).
+- ``fig5_robot.png``: the paper's Fig. 5 on the learned ``power_palm_down`` grasp. These
+  are kinematic rollouts of the CDS, with a target jump in the closing phase, sweeping
+  alpha at beta = 1 and beta at alpha = 1. The plots show the index proximal joint and
+  the thumb-index tip distance (the robot's forward kinematics), against the time from
+  the jump.
+- ``fig8_robot.png``: the paper's Fig. 8. It shows the index proximal angle through the
+  perturbed demonstrations, aligned on the onset, as a mean with a +-1 SD band. Beside
+  it are the CDS's inferred angle (the master closed on each recording) and the CDS
+  reproduction at the gains the grasp set predicts.
+- ``fig9_robot.png``: the paper's Fig. 9. It shows the fitted gain and beta against the
+  hand speed before the jump, held-out trials marked, with the lines the grasp set uses.
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["write_robot_figures", "kinematic_jump", "HandAperture", "INDEX_PROXIMAL"]
+
+#: Index of the index finger's proximal motor in the 9 finger motors (FINGER_MOTORS).
+INDEX_PROXIMAL = 4
+_GRASP = "power_palm_down"
+
+
+class HandAperture:
+    """Thumb-index tip distance [m] of the right hand from its 9 finger motors (pinocchio forward kinematics)."""
+
+    def __init__(self, urdf=None, side: str = "r"):
+        import pinocchio as pin
+
+        from .kinematics.icub import finger_joints
+        from .kinematics.robot_model import resolved_urdf_text
+
+        self._pin = pin
+        self.model = pin.buildModelFromXML(resolved_urdf_text(urdf))
+        self.data = self.model.createData()
+        self._q_idx = [self.model.joints[self.model.getJointId(n)].idx_q for n in finger_joints(side)]
+        self._tips = [self.model.getFrameId(f"{side}_{f}_3_link") for f in ("thumb", "index")]
+
+    def __call__(self, motors) -> float:
+        """The distance [m] between the thumb and index tips at finger motors ``motors`` [rad], shape (9,)."""
+        from .kinematics.hand_coupling import motors_to_joints
+
+        q = self._pin.neutral(self.model)
+        q[self._q_idx] = motors_to_joints(np.asarray(motors, float))
+        self._pin.framesForwardKinematics(self.model, self.data, q)
+        tips = [self.data.oMf[f].act(np.array([0.0168, 0.0, 0.0])) for f in self._tips]
+        return float(np.linalg.norm(tips[0] - tips[1]))
+
+
+def kinematic_jump(grasp_set, trial, alpha: float, beta: float, dt: float = 0.01, jump_at_m: float = 0.03):
+    """A CDS rollout from ``trial``'s start, the target jumping 8 cm sideways when the hand is ``jump_at_m`` away.
+
+    From the jump on the slave runs at (alpha, beta) (explicit step kept: the gains must
+    satisfy alpha beta dt L <= 0.5). Returns (time from the jump [s], finger motors (n, 9)).
+    """
+    import dataclasses
+
+    from .cds.grasp_set import CDSController
+    from .cds.model import is_explicit
+
+    ctrl = CDSController(grasp_set, _GRASP, dt=dt, explicit_step=False)
+    ctrl.reset(
+        trial.hand_pos[0], _rot(trial.hand_quat[0]), trial.fingers[0], trial.target_pos[0], _rot(trial.target_quat[0])
+    )
+    if not is_explicit(alpha, beta, dt, ctrl.model.cds._lipschitz):
+        raise ValueError(f"alpha {alpha} beta {beta} break the explicit step at dt {dt}")
+    t, fingers, t_jump = [], [], None
+    for k in range(int(4.0 / dt)):
+        hand, _, q = ctrl.physical()
+        if t_jump is None and np.linalg.norm(hand - trial.target_pos[0]) < jump_at_m:
+            t_jump = k * dt
+            ctrl.set_target(trial.target_pos[0] + np.array([0.0, 0.08, 0.0]))
+            ctrl.params = dataclasses.replace(ctrl.params, alpha=alpha, beta=beta)
+        t.append(k * dt)
+        fingers.append(q)
+        ctrl.tick()
+    if t_jump is None:
+        raise ValueError("the hand never came within jump_at_m of the target")
+    return np.array(t) - t_jump, np.array(fingers)
+
+
+def _rot(quat):
+    from .cds.rotations import quat_to_matrix
+
+    return quat_to_matrix(np.asarray(quat, float))
+
+
+def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
+    """Write the four figures (see the module docstring) to ``out_dir``; returns the paths."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from .cds.alpha_beta import cost_profile, reaction_data
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    paths = []
+
+    def save(fig, name):
+        p = out / name
+        fig.savefig(p, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        paths.append(p)
+
+    gm = grasp_set[_GRASP]
+    perturbed = sorted((t for t in trials if t.perturbed and t.grasp == _GRASP), key=lambda t: t.name)
+    unperturbed = [t for t in trials if not t.perturbed and t.grasp == _GRASP]
+
+    # The fit cost's profile over (log alpha, log beta).
+    if perturbed:
+        grid = np.linspace(math.log(0.1), math.log(10.0), 25)
+        fig, axes = plt.subplots(1, min(3, len(perturbed)), figsize=(4.2 * min(3, len(perturbed)), 3.8), squeeze=False)
+        for ax, tr in zip(axes[0], perturbed[:3], strict=False):
+            data = reaction_data(gm, tr)
+            C = cost_profile(data, grid, grid)
+            im = ax.contourf(grid, grid, np.log10(np.sqrt(C)), levels=20, cmap="viridis")
+            for c in (0.25, 1.0, 4.0):
+                ax.plot(grid, math.log(c) - grid, "w--", lw=0.8)
+            ax.set(xlabel="log beta", ylabel="log alpha", title=f"{tr.name}", xlim=grid[[0, -1]], ylim=grid[[0, -1]])
+            fig.colorbar(im, ax=ax, label="log10 RMS finger error [rad]")
+        fig.suptitle(
+            "Fit cost over (alpha, beta): constant along alpha beta = c (dashed; blank: beyond the explicit step)",
+            fontsize=9,
+        )
+        save(fig, "alpha_beta_profile.png")
+
+    # Fig. 5 on the robot: sweep alpha at beta = 1, beta at alpha = 1.
+    if unperturbed:
+        aperture = HandAperture()
+        fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
+        for col, (name, values) in enumerate((("alpha", (0.5, 1.0, 2.0, 4.0)), ("beta", (0.5, 1.0, 2.0, 4.0)))):
+            for v in values:
+                a, b = (v, 1.0) if name == "alpha" else (1.0, v)
+                t, f = kinematic_jump(grasp_set, unperturbed[0], a, b)
+                keep = (t >= -0.2) & (t <= 1.2)
+                axes[0, col].plot(t[keep], np.degrees(f[keep, INDEX_PROXIMAL]), label=f"{name} = {v:g}")
+                axes[1, col].plot(t[keep], [1000 * aperture(q) for q in f[keep]], label=f"{name} = {v:g}")
+            axes[0, col].set_title(f"sweep {name} ({'beta' if name == 'alpha' else 'alpha'} = 1)", fontsize=9)
+            axes[0, col].set_ylabel("index proximal [deg]")
+            axes[1, col].set_ylabel("thumb-index tip distance [mm]")
+            axes[1, col].set_xlabel("time from the target jump [s]")
+            for ax in axes[:, col]:
+                ax.axvline(0.0, color="r", lw=1)
+                ax.legend(fontsize=7)
+        fig.suptitle("Fig. 5 on the robot's power_palm_down grasp: kinematic CDS rollouts, jump 3 cm from the target")
+        save(fig, "fig5_robot.png")
+
+    # Fig. 8: the inferred angle against the recorded one through the perturbation.
+    if perturbed:
+        from .cds.grasp_set import _goal_frame_trial
+
+        cds = gm.cds
+        j = cds.slave_names.index("fingers")
+        slave = cds.slave("fingers")
+        span = np.arange(-0.4, 1.0, 0.02)
+        rec, inf, rep = [], [], []
+        for tr in perturbed:
+            t, xi_m, xi_f, _ = _goal_frame_trial(tr, gm.final_fingers, gm.palm_rotation)
+            rel = t - tr.onset_time
+            dt = float(np.mean(np.diff(t)))
+            tilde = np.array([cds.infer(x)[j] for x in xi_m])
+            alpha, beta = grasp_set.alpha_beta.predict(_speed(tr))
+            x = xi_f[tr.onset_index].copy()
+            run = np.full_like(xi_f, np.nan)
+            run[tr.onset_index] = x
+            for i in range(tr.onset_index + 1, len(t)):
+                x, _ = slave.increment(x, tilde[i], alpha, beta, dt)
+                run[i] = x
+            base = gm.final_fingers[INDEX_PROXIMAL]
+            rec.append(np.interp(span, rel, base + xi_f[:, INDEX_PROXIMAL], left=np.nan, right=np.nan))
+            inf.append(np.interp(span, rel, base + tilde[:, INDEX_PROXIMAL], left=np.nan, right=np.nan))
+            rep.append(np.interp(span, rel, base + run[:, INDEX_PROXIMAL], left=np.nan, right=np.nan))
+        rec, inf, rep = (np.degrees(np.array(v)) for v in (rec, inf, rep))
+        fig, ax = plt.subplots(figsize=(6.5, 3.8))
+        m, sd = _nanmean(rec), _nanstd(rec)
+        ax.fill_between(span, m - sd, m + sd, color="tab:gray", alpha=0.3, label="demonstrations, mean +- 1 SD")
+        ax.plot(span, m, color="k", lw=1.5, label="demonstrations, mean")
+        ax.plot(span, _nanmean(inf), "--", color="tab:blue", label="CDS inferred (master on the recording)")
+        ax.plot(span, _nanmean(rep), color="tab:orange", label="CDS reproduction at the predicted gains")
+        ax.axvline(0.0, color="r", lw=1)
+        ax.set(xlabel="time from the target jump [s]", ylabel="index proximal [deg]")
+        ax.set_title(f"Fig. 8 on {_GRASP}: {len(perturbed)} perturbed demonstrations", fontsize=9)
+        ax.legend(fontsize=7)
+        save(fig, "fig8_robot.png")
+
+    # Fig. 9: the fitted gains against the speed before the jump.
+    rows = grasp_set.alpha_beta.trials
+    if rows:
+        ab = grasp_set.alpha_beta
+        fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+        for ax, key, fit in ((axes[0], "gain", ab.gain_vs_speed), (axes[1], "beta", ab.beta_vs_speed)):
+            for held, marker in ((False, "o"), (True, "x")):
+                sel = [r for r in rows if bool(r.get("held_out")) == held and (key == "gain" or r["beta_identified"])]
+                ax.plot([r["mean_speed"] for r in sel], [r[key] for r in sel], marker, ls="none",
+                        label=("held out" if held else "fitted") + f" ({len(sel)})")  # fmt: skip
+            if fit is not None and fit.n:
+                xs = np.linspace(fit.x_min, fit.x_max, 10)
+                ax.plot(xs, [fit.predict(x) for x in xs], "k-", lw=1,
+                        label=f"used: slope {fit.slope:.2f}, p {fit.p_value:.2g}")  # fmt: skip
+            ax.set(xlabel="mean hand speed before the jump [m/s]", ylabel=key if key == "beta" else "c = alpha beta")
+            ax.legend(fontsize=7)
+        axes[0].set_title("the gain c (identifiable)", fontsize=9)
+        axes[1].set_title("beta, on the trials that identify it", fontsize=9)
+        save(fig, "fig9_robot.png")
+    return paths
+
+
+def _speed(trial) -> float:
+    from .cds.alpha_beta import mean_speed_before
+
+    return mean_speed_before(trial)
+
+
+def _nanmean(a) -> np.ndarray:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # times no trial covers stay NaN
+        return np.nanmean(a, axis=0)
+
+
+def _nanstd(a) -> np.ndarray:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        return np.nanstd(a, axis=0)
