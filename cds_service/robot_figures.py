@@ -24,6 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import ParameterError
+
 __all__ = ["write_robot_figures", "kinematic_jump", "HandAperture", "INDEX_PROXIMAL"]
 
 #: Index of the index finger's proximal motor in the 9 finger motors (FINGER_MOTORS).
@@ -73,7 +75,9 @@ def kinematic_jump(grasp_set, trial, alpha: float, beta: float, dt: float = 0.01
         trial.hand_pos[0], _rot(trial.hand_quat[0]), trial.fingers[0], trial.target_pos[0], _rot(trial.target_quat[0])
     )
     if not is_explicit(alpha, beta, dt, ctrl.model.cds._lipschitz):
-        raise ValueError(f"alpha {alpha} beta {beta} break the explicit step at dt {dt}")
+        raise ParameterError(
+            f"alpha {alpha} and beta {beta} break the explicit step at dt {dt} (alpha beta dt L > 0.5)"
+        )
     t, fingers, t_jump = [], [], None
     for k in range(int(4.0 / dt)):
         hand, _, q = ctrl.physical()
@@ -85,7 +89,7 @@ def kinematic_jump(grasp_set, trial, alpha: float, beta: float, dt: float = 0.01
         fingers.append(q)
         ctrl.tick()
     if t_jump is None:
-        raise ValueError("the hand never came within jump_at_m of the target")
+        raise ParameterError(f"the hand never came within {jump_at_m} m of the target: no jump")
     return np.array(t) - t_jump, np.array(fingers)
 
 

@@ -160,6 +160,7 @@ class AlphaBetaModel:
         alpha_vs_beta: Fig. 9(b), alpha against beta on the same trials (reported only).
         trials: The per-trial fits.
         held_out: How the relations do on the held-out trials (see :func:`fit_alpha_beta_from_trials`).
+        dt: The slave step the gains were fitted at [s] (None: not fitted).
     """
 
     gain_vs_speed: LinearFit
@@ -167,6 +168,7 @@ class AlphaBetaModel:
     alpha_vs_beta: LinearFit | None = None
     trials: list = field(default_factory=list, compare=False)
     held_out: dict = field(default_factory=dict, compare=False)
+    dt: float | None = None
 
     @classmethod
     def default(cls) -> AlphaBetaModel:
@@ -188,8 +190,10 @@ class AlphaBetaModel:
         rows = self.trials
         ident = sum(bool(r.get("beta_identified")) for r in rows)
         at_bound = sum(bool(r.get("gain_at_bound")) for r in rows)
+        rate = "" if self.dt is None else f", fitted at {1 / self.dt:g} Hz"
         lines = [
-            f"alpha/beta from {len(rows)} perturbed trial(s): beta identified in {ident}, gain at a bound in {at_bound}"
+            f"alpha/beta from {len(rows)} perturbed trial(s){rate}: beta identified in {ident},"
+            f" gain at a bound in {at_bound}"
         ]
         named = (("c = alpha beta", self.gain_vs_speed, "speed"), ("beta", self.beta_vs_speed, "speed"))
         for name, fit, x in (*named, ("alpha", self.alpha_vs_beta, "beta")):
@@ -221,6 +225,7 @@ class AlphaBetaModel:
             "alpha_vs_beta": None if self.alpha_vs_beta is None else vars(self.alpha_vs_beta),
             "trials": list(self.trials),
             "held_out": dict(self.held_out),
+            "dt": self.dt,
         }
 
     @classmethod
@@ -238,6 +243,7 @@ class AlphaBetaModel:
                 LinearFit(**data["gain_vs_speed"]),
                 trials=list(data.get("trials", [])),
                 held_out=dict(data.get("held_out", {})),
+                dt=data.get("dt"),
                 **opt,
             )
         except (KeyError, TypeError) as exc:
@@ -438,7 +444,7 @@ def fit_alpha_beta_from_trials(
     for i, r in enumerate(rows):
         r["held_out"] = i in held
     fitted = [r for r in rows if not r["held_out"]]
-    model = AlphaBetaModel(*_relations(fitted), trials=rows)
+    model = AlphaBetaModel(*_relations(fitted), trials=rows, dt=dt)
     if held:
         mean_gain = float(np.mean([r["gain"] for r in fitted]))
         pred, const = [], []
@@ -453,5 +459,5 @@ def fit_alpha_beta_from_trials(
             "rms_mean_gain": math.sqrt(float(np.mean(const))),
             "rms_fitted": math.sqrt(float(np.mean([rows[i]["rms_error"] ** 2 for i in held]))),
         }
-        model = AlphaBetaModel(*_relations(fitted), trials=rows, held_out=held_out)
+        model = AlphaBetaModel(*_relations(fitted), trials=rows, held_out=held_out, dt=dt)
     return model

@@ -87,7 +87,8 @@ def summarise(trials: list[dict]) -> dict:
     is the share of the ticks after the onset whose slave step was Algorithm 1's explicit
     one (None when the mode has no coupled step); for ``falling_object``,
     ``palm_up_before_contact`` counts the trials whose palm came within 30 deg of facing
-    up before the ball first touched the hand.
+    up before the ball first touched the hand; ``ik_orientation_error_peak_rad`` is the largest
+    orientation error the IK left after the onset in any trial.
     """
     out: dict = {}
     for t in trials:
@@ -111,6 +112,10 @@ def summarise(trials: list[dict]) -> dict:
             }
             if scenario == "falling_object":
                 cell["palm_up_before_contact"] = sum(int(bool(t.get("palm_up_before_contact"))) for t in ts)
+            peaks = [
+                t["ik_orientation_error_peak_rad"] for t in ts if t.get("ik_orientation_error_peak_rad") is not None
+            ]
+            cell["ik_orientation_error_peak_rad"] = max(peaks) if peaks else None
             modes[mode] = cell
     return out
 

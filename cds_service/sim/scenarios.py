@@ -31,7 +31,9 @@ Scenarios (Shukla & Billard 2011, Sec. V), each with the sentence of the paper i
   8/8 and the other 12 12/12 (0.55 cm, the palm's centre: 5/8). A real fall (0.23 s for
   25 cm) is faster than this arm can turn its palm, so gravity on the ball is
   scaled down by ``FALL_SLOWDOWN`` while it falls (a documented factor; the ball
-  then takes about 1.1 s). The catch is not slowed: from the ball's first touch of
+  then takes about 1.3 s). With a factor of 25 the hand was still settling on the
+  interception point when far balls (30-40 cm out, near the body's midline) landed,
+  1 cm short, and 3 of 40 rolled off (tuning seeds 1000-1039); with 35, 1 of 40. The catch is not slowed: from the ball's first touch of
   the hand on, it has its full weight (a nearly weightless ball is pushed out of
   the palm by the closing fingers).
 - ``pinch_to_power`` (Fig. 13): "change the target object while the robot goes
@@ -138,6 +140,8 @@ class TrialResult:
     palm_up_s: float | None = None
     first_contact_s: float | None = None
     palm_up_before_contact: bool | None = None
+    #: The largest angle [rad] between the hand's orientation and the commanded one, as the IK left it, after the onset.
+    ik_orientation_error_peak_rad: float | None = None
     #: The aperture [mm] every tick from ``APERTURE_WINDOW_S[0]`` before the onset to ``[1]`` after it.
     aperture_around_onset: list | None = None
     log: dict = field(default_factory=dict)
@@ -157,7 +161,7 @@ def _stalled(log: dict, t: float, free_since: float) -> bool:
 
 
 def _arrays(log: dict) -> dict:
-    return {k: np.array(v) if k not in ("phase", "explicit") else v for k, v in log.items()}
+    return {k: np.array(v) if k not in ("phase", "explicit", "ik_ori") else v for k, v in log.items()}
 
 
 class ScenarioRunner:
@@ -252,7 +256,7 @@ class ScenarioRunner:
         if scenario == "target_jump":  # away from the side the hand comes from (+y), as in the demonstrations
             jump = -abs(jump)
         hold_s = rng.uniform(0.6, 1.0)
-        log = {k: [] for k in ("t", "aperture", "index_1", "hand", "object", "phase", "palm_deg", "explicit")}
+        log = {k: [] for k in ("t", "aperture", "index_1", "hand", "object", "phase", "palm_deg", "explicit", "ik_ori")}
         idx_index1 = w.description.index(["r_index_1"])[0]
         t0 = c.t
         onset = None
@@ -281,6 +285,7 @@ class ScenarioRunner:
                 ("phase", status.get("phase", "")),
                 ("palm_deg", self._palm_from_up_deg() if scenario == "falling_object" or record else None),
                 ("explicit", status.get("explicit_step")),
+                ("ik_ori", (status.get("ik") or {}).get("orientation_error_rad")),
             ):
                 log[k].append(v)
             if res.first_contact_s is None and onset is not None and w.in_contact(w.objects[name], w.robot):
@@ -425,6 +430,8 @@ class ScenarioRunner:
         res.reopen_delay_s = float(t[window][started[0]] - res.onset_s) if started.size else None
         flags = [e for e, a in zip(log["explicit"], after, strict=True) if a and e is not None]
         res.ticks_after_onset, res.explicit_ticks = len(flags), int(sum(flags))
+        ori = [e for e, a in zip(log["ik_ori"], after, strict=True) if a and e is not None]
+        res.ik_orientation_error_peak_rad = float(max(ori)) if ori else None
         dt = float(t[1] - t[0]) if len(t) > 1 else 0.01
         before, behind = (round(s / dt) for s in APERTURE_WINDOW_S)
         window_mm = (1000.0 * aperture[max(0, i0 - before) : i0 + behind + 1]).round(2).tolist()
