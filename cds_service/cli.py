@@ -155,7 +155,7 @@ def _cmd_bench_alphabeta(args) -> int:
     from .bench.alphabeta import format_report, run, write_json
 
     print(f"cds bench alphabeta: {args.trials} + {args.trials} CDS-made trials, seed {args.seed}", flush=True)
-    rep = run(trials=args.trials, seed=args.seed, jobs=args.jobs)
+    rep = run(trials=args.trials, seed=args.seed, jobs=args.jobs, grasp=args.grasp)
     print(format_report(rep))
     if args.json:
         print(f"wrote {write_json(rep, args.json)}")
@@ -443,6 +443,7 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--trials", type=int, default=40, help="trials per set, related and null (default: 40)")
     ab.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     ab.add_argument("--jobs", type=int, default=2, help="worker processes (default: 2)")
+    ab.add_argument("--grasp", default="power_palm_down", help="the grasp whose finger slave is studied")
     ab.add_argument("--json", default=None, help="write the report to this file")
     ab.set_defaults(func=_cmd_bench_alphabeta)
 

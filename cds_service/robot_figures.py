@@ -26,7 +26,7 @@ import numpy as np
 
 from .errors import ParameterError
 
-__all__ = ["write_robot_figures", "kinematic_jump", "HandAperture", "INDEX_PROXIMAL"]
+__all__ = ["write_robot_figures", "kinematic_jump", "sweep_top", "HandAperture", "INDEX_PROXIMAL"]
 
 #: Index of the index finger's proximal motor in the 9 finger motors (FINGER_MOTORS).
 INDEX_PROXIMAL = 4
@@ -93,6 +93,14 @@ def kinematic_jump(grasp_set, trial, alpha: float, beta: float, dt: float = 0.01
     return np.array(t) - t_jump, np.array(fingers)
 
 
+def sweep_top(grasp_set, dt: float = 0.01) -> float:
+    """The largest alpha (or beta, the other at 1) of the Fig. 5 sweep: 4, or less where the step would not be explicit."""
+    from .cds.model import EXPLICIT_STEP_LIMIT
+
+    lipschitz = grasp_set[_GRASP].cds._lipschitz
+    return min(4.0, 0.95 * EXPLICIT_STEP_LIMIT / (dt * lipschitz))
+
+
 def _rot(quat):
     from .cds.rotations import quat_to_matrix
 
@@ -143,14 +151,16 @@ def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
     # Fig. 5 on the robot: sweep alpha at beta = 1, beta at alpha = 1.
     if unperturbed:
         aperture = HandAperture()
+        top = sweep_top(grasp_set)
+        values = (top / 8, top / 4, top / 2, top)
         fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
-        for col, (name, values) in enumerate((("alpha", (0.5, 1.0, 2.0, 4.0)), ("beta", (0.5, 1.0, 2.0, 4.0)))):
+        for col, name in enumerate(("alpha", "beta")):
             for v in values:
                 a, b = (v, 1.0) if name == "alpha" else (1.0, v)
                 t, f = kinematic_jump(grasp_set, unperturbed[0], a, b)
                 keep = (t >= -0.2) & (t <= 1.2)
-                axes[0, col].plot(t[keep], np.degrees(f[keep, INDEX_PROXIMAL]), label=f"{name} = {v:g}")
-                axes[1, col].plot(t[keep], [1000 * aperture(q) for q in f[keep]], label=f"{name} = {v:g}")
+                axes[0, col].plot(t[keep], np.degrees(f[keep, INDEX_PROXIMAL]), label=f"{name} = {v:.2g}")
+                axes[1, col].plot(t[keep], [1000 * aperture(q) for q in f[keep]], label=f"{name} = {v:.2g}")
             axes[0, col].set_title(f"sweep {name} ({'beta' if name == 'alpha' else 'alpha'} = 1)", fontsize=9)
             axes[0, col].set_ylabel("index proximal [deg]")
             axes[1, col].set_ylabel("thumb-index tip distance [mm]")

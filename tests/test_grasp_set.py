@@ -207,7 +207,7 @@ def test_held_out_trials_score_the_relations(grasp_set):
 
 
 def test_fig5_on_the_robot_the_reopening_is_faster_with_alpha_and_larger_with_beta(grasp_set, trials):
-    from cds_service.robot_figures import INDEX_PROXIMAL, kinematic_jump
+    from cds_service.robot_figures import INDEX_PROXIMAL, kinematic_jump, sweep_top
 
     tr = next(t for t in trials if not t.perturbed and t.grasp == "power_palm_down")
 
@@ -220,8 +220,9 @@ def test_fig5_on_the_robot_the_reopening_is_faster_with_alpha_and_larger_with_be
         t_half = t[k0 + int(np.argmax(win <= -drop / 2))]
         return drop, t_half
 
-    slow, fast = reopening(0.5, 1.0), reopening(4.0, 1.0)
-    small, large = reopening(1.0, 0.5), reopening(1.0, 4.0)
+    top = sweep_top(grasp_set)  # 4, or the explicit step's limit
+    slow, fast = reopening(top / 8, 1.0), reopening(top, 1.0)
+    small, large = reopening(1.0, top / 8), reopening(1.0, top)
     assert fast[0] > 0.01 and fast[1] < slow[1]  # alpha: the re-opening comes sooner
     assert large[0] > small[0] + 0.01  # beta: it is larger
 

@@ -13,7 +13,11 @@ def test_learning_and_cds_showcases_write_their_outputs(tmp_path, capsys):
     assert (out / "models" / "Line.json").exists()
     metrics = json.loads((out / "lasa_metrics.json").read_text())
     assert metrics[0]["shape"] == "Line" and metrics[0]["stable"] is True
-    assert len(list((out / "figures").glob("fig*.png"))) == 5
+    names = sorted(p.name for p in (out / "figures").glob("*.png"))
+    assert len(names) == 9 and {"fig5_robot.png", "fig8_robot.png", "fig9_robot.png", "alpha_beta_profile.png"} <= set(
+        names
+    )
+    assert "gain_vs_speed" in json.loads((out / "cds_summary.json").read_text())["alpha_beta"]
     assert (out / "grasp_set.json").is_file()
     summary = json.loads((out / "cds_summary.json").read_text())
     assert summary["target_jump"]["coupled"]["reopening_deg"] > summary["target_jump"]["uncoupled"]["reopening_deg"]

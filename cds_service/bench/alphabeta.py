@@ -42,14 +42,15 @@ _GAIN_RANGE = (0.4, 3.8)  # clipped to (and, in the null, drawn from): below the
 _BETA_RANGE = (0.3, 1.6)
 _DT = 0.01  # the service's period
 _RECORD_EVERY = 2  # 50 Hz recordings
-_GRASP = "power_palm_down"
+#: The grasp whose finger slave the study runs on by default.
+DEFAULT_GRASP = "power_palm_down"
 
 
-def _learn(seed: int):
+def _learn(seed: int, grasp: str):
     from ..cds.grasp_set import learn_grasp_set
     from ..demos.generator import generate_trial
 
-    trials = [generate_trial(_GRASP, random_state=seed + i, name=f"u{i:02d}") for i in range(10)]
+    trials = [generate_trial(grasp, random_state=seed + i, name=f"u{i:02d}") for i in range(10)]
     return learn_grasp_set(trials, fit_alpha_beta=False, random_state=seed)
 
 
@@ -105,7 +106,7 @@ def make_trial(grasp_model, rng, related: bool, name: str) -> tuple[Trial, dict]
         fingers=grasp_model.final_fingers + np.array(fing) + rng.normal(0.0, 0.004, (n, 9)),
         target_pos=np.array(targets),
         target_quat=np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)),
-        grasp=_GRASP,
+        grasp=grasp_model.name,
         object_size=0.045,
         perturbed=True,
         onset_time=float(onset),
@@ -135,11 +136,15 @@ def _bootstrap(x, y, rng, n: int = 2000) -> dict:
     return {"slope": np.percentile(slopes, q).tolist(), "intercept": np.percentile(intercepts, q).tolist()}
 
 
-def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print) -> dict:
-    """The study: ``trials`` related and ``trials`` null trials; returns the JSON-ready report."""
+def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print, grasp: str = DEFAULT_GRASP) -> dict:
+    """The study on ``grasp``'s finger slave: ``trials`` related and ``trials`` null trials; the JSON-ready report."""
     if trials < 3:
         raise ParameterError(f"the study needs at least 3 trials per set to fit a line, got {trials}")
-    gm = _learn(seed)[_GRASP]
+    from ..demos.generator import GRASP_SPECS
+
+    if grasp not in GRASP_SPECS:
+        raise ParameterError(f"unknown grasp {grasp!r}; choose one of {list(GRASP_SPECS)}")
+    gm = _learn(seed, grasp)[grasp]
     work = [(gm, seed + k, True, f"related{k:03d}") for k in range(trials)]
     work += [(gm, seed + 10000 + k, False, f"null{k:03d}") for k in range(trials)]
     progress(f"  fitting {len(work)} CDS-made trials ({trials} related to speed, {trials} null) in {jobs} process(es)")
@@ -166,6 +171,7 @@ def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print) -> dict:
     null_gain = _bootstrap([r["speed"] for r in null], [r["gain"] for r in null], rng)
     gain_err = [abs(math.log(r["gain"] / r["truth"]["gain"])) for r in related]
     return {
+        "grasp": grasp,
         "truth": TRUTH,
         "recovered": recovered,
         "ci95": ci95,
@@ -181,7 +187,7 @@ def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print) -> dict:
 def format_report(rep: dict) -> str:
     """The study's figures as text, the truth beside them."""
     lines = [
-        f"speeds before the jump: {rep['speed_range'][0]:.3f}-{rep['speed_range'][1]:.3f} m/s;"
+        f"grasp {rep['grasp']}: speeds before the jump: {rep['speed_range'][0]:.3f}-{rep['speed_range'][1]:.3f} m/s;"
         f" fits at a bound: {100 * rep['at_bounds']:.0f} %; beta identified in {100 * rep['beta_identified']:.0f} %"
         f" of the trials; median |log(c_fit / c_true)| {rep['gain_log_error_median']:.3f}",
         f"{'relation':<36}{'truth':>10}{'recovered':>16}{'95 % interval':>22}{'inside':>8}",
