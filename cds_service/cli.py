@@ -5,6 +5,7 @@ Sub-commands:
     cds sim [--gui] [--realtime] [--scenario S --trials N]   the PyBullet client
     cds generate-demos -o DIR [--seed N]       synthetic reach-and-grasp demonstrations
     cds learn DEMOS_DIR -o MODEL.json          learn the grasp set (one CDS per grasp) and alpha/beta
+    cds robot [--urdf-out FILE]                the robot's URDF; exported with absolute mesh paths
     cds figures --out DIR [--model M --demos D]   the paper's 2D example (Figs. 3-7); with a grasp set,
                                                Figs. 5, 8 and 9 on the robot's grasp and the fit's profile
     cds bench lasa [--shapes A,B] [--json F] [--models-out DIR] [--jobs N]
@@ -27,6 +28,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+from pathlib import Path
 
 from .errors import CDSError
 
@@ -149,6 +151,22 @@ def _cmd_bench_fuzz(args) -> int:
         json_path=args.json,
     )
     return 0 if result["ok"] else 1
+
+
+def _cmd_robot(args) -> int:
+    from .kinematics.robot_model import load_description, resolved_urdf_text, robot_urdf_path
+
+    desc = load_description()
+    if args.urdf_out:
+        out = Path(args.urdf_out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(resolved_urdf_text())
+        print(f"wrote {out}: {robot_urdf_path().name} with absolute mesh paths ({desc.n_joints} joints)")
+    else:
+        print(
+            f"{robot_urdf_path()}: {desc.n_joints} joints (meshes as package:// references; --urdf-out FILE resolves them)"
+        )
+    return 0
 
 
 def _cmd_bench_alphabeta(args) -> int:
@@ -405,6 +423,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="the service rate the gains are for: alpha/beta are fitted with the slave stepped at it (default 100)",
     )
     learn.set_defaults(func=_cmd_learn)
+
+    robot = sub.add_parser("robot", help="where the robot's URDF is; export it with absolute mesh paths")
+    robot.add_argument("--urdf-out", default=None, metavar="FILE", help="write the URDF with absolute mesh paths here")
+    robot.set_defaults(func=_cmd_robot)
 
     figs = sub.add_parser("figures", help="the paper's figures as PNG: the 2D example (Figs. 3-7), the robot's")
     figs.add_argument("--out", default="out/figures")

@@ -1,7 +1,7 @@
 """``cds figures``: the paper's 2D example (Sec. III-B) as PNG figures (Figs. 3-7).
 
 Master xi_x, slave xi_f, Psi = identity, learned from synthetic demonstrations
-(:mod:`cds_service.cds.example2d`). A perturbation pushes xi_x away from the goal
+(:mod:`cds_service.demos.example2d`). A perturbation pushes xi_x away from the goal
 (+0.15) at t = 0.6 s, as in the paper's Figs. 5 and 7.
 """
 
@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .cds.example2d import learn_example
 from .cds.model import CDSState, CouplingParams, rollout
+from .demos.example2d import learn_example
 
 __all__ = ["write_figures", "perturbed_run"]
 

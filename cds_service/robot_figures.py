@@ -173,7 +173,7 @@ def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
 
     # Fig. 8: the inferred angle against the recorded one through the perturbation.
     if perturbed:
-        from .cds.grasp_set import _goal_frame_trial
+        from .cds.goal_frame import goal_frame_trial
 
         cds = gm.cds
         j = cds.slave_names.index("fingers")
@@ -181,7 +181,7 @@ def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
         span = np.arange(-0.4, 1.0, 0.02)
         rec, inf, rep = [], [], []
         for tr in perturbed:
-            t, xi_m, xi_f, _ = _goal_frame_trial(tr, gm.final_fingers, gm.palm_rotation)
+            t, xi_m, xi_f, _ = goal_frame_trial(tr, gm.final_fingers, gm.palm_rotation)
             rel = t - tr.onset_time
             dt = float(np.mean(np.diff(t)))
             tilde = np.array([cds.infer(x)[j] for x in xi_m])

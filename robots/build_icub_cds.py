@@ -1,5 +1,5 @@
 #!/usr/bin/env python3
-"""Build ``robots/icub_cds.urdf``: a fixed-base iCub upper body with articulated hands.
+"""Build ``cds_service/kinematics/data/icub_cds.urdf`` (shipped as package data): a fixed-base iCub upper body with articulated hands.
 
 Source: example-robot-data's ``icub.urdf`` (a run-time dependency; its meshes stay
 in that package and are referenced as ``package://example-robot-data/...``, which
@@ -46,7 +46,7 @@ from cds_service.kinematics.hand_coupling import FINGER_JOINTS, motors_to_joints
 from cds_service.kinematics.icub import SIDES, position_limits_rad, velocity_limit_rad_s
 from cds_service.kinematics.robot_files import icub_urdf_path
 
-OUTPUT = Path(__file__).with_name("icub_cds.urdf")
+OUTPUT = Path(__file__).resolve().parents[1] / "cds_service" / "kinematics" / "data" / "icub_cds.urdf"  # package data
 
 PALM_LENGTH = 0.069
 PALM_Y = (-0.012, 0.053)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from cds_service.cds import CDSModel, CDSState, CouplingParams, rollout, step
-from cds_service.cds.example2d import learn_example
+from cds_service.demos.example2d import learn_example
 from cds_service.errors import DataError, ParameterError, ShapeError
 from cds_service.figures import PUSH_AT, perturbed_run
 

@@ -41,6 +41,7 @@ from scipy.optimize import minimize_scalar
 from scipy.stats import t as student_t
 
 from ..errors import ModelFormatError, ParameterError
+from .goal_frame import goal_frame_trial
 from .model import EXPLICIT_STEP_LIMIT
 
 __all__ = [
@@ -292,13 +293,11 @@ class ReactionData:
 
 def reaction_data(grasp_model, trial, dt: float = DEFAULT_FIT_DT) -> ReactionData:
     """The reaction of ``trial`` (from :data:`REACTION_DELAY_S` after its onset, for :data:`REACTION_WINDOW_S`) at step ``dt``."""
-    from .grasp_set import _goal_frame_trial
-
     if not trial.perturbed:
         raise ParameterError(f"trial {trial.name} is not perturbed")
     if not (math.isfinite(dt) and dt > 0):
         raise ParameterError(f"dt must be finite and > 0, got {dt}")
-    t, xi_m, xi_f, _ = _goal_frame_trial(trial, grasp_model.final_fingers, grasp_model.palm_rotation)
+    t, xi_m, xi_f, _ = goal_frame_trial(trial, grasp_model.final_fingers, grasp_model.palm_rotation)
     dt_rec = float(np.mean(np.diff(t)))
     i0 = min(len(t) - 2, trial.onset_index + round(REACTION_DELAY_S / dt_rec))
     n = max(1, round(dt_rec / dt))

@@ -27,6 +27,7 @@ from ..errors import ModelFormatError, ParameterError, ShapeError
 from ..learning.serialization import model_from_dict, model_to_dict
 from .alpha_beta import ALPHA_BETA_MIN, DEFAULT_FIT_DT, AlphaBetaModel, fit_alpha_beta_from_trials
 from .coupling import as_coupling
+from .goal_frame import goal_frame_trial
 from .learn import learn_cds
 from .model import CDSModel, CDSState, CouplingParams, Slave, explicit_gains, is_explicit, step
 from .rotations import exp_so3, log_so3, project_to_so3, quat_to_matrix
@@ -257,16 +258,6 @@ def _clock_from(data, where: str) -> FingerClock | None:
 # Learning
 
 
-def _goal_frame_trial(trial, final_fingers, palm_rotation, upto=None):
-    sl = slice(None, upto)
-    Rt = quat_to_matrix(trial.target_quat[sl])
-    Rh = quat_to_matrix(trial.hand_quat[sl])
-    xi_m = trial.hand_pos[sl] - trial.target_pos[sl]
-    xi_f = trial.fingers[sl] - final_fingers
-    xi_o = np.array([log_so3((rt @ palm_rotation).T @ rh) for rt, rh in zip(Rt, Rh, strict=True)])
-    return trial.t[sl], xi_m, xi_f, xi_o
-
-
 def learn_grasp_set(
     trials,
     *,
@@ -305,7 +296,7 @@ def learn_grasp_set(
         t0 = time.perf_counter()
         final = np.mean([tr.fingers[-5:].mean(axis=0) for tr in trs], axis=0)
         rel = project_to_so3(sum(quat_to_matrix(tr.target_quat[-1]).T @ quat_to_matrix(tr.hand_quat[-1]) for tr in trs))
-        data = [_goal_frame_trial(tr, final, rel) for tr in trs]
+        data = [goal_frame_trial(tr, final, rel) for tr in trs]
         model, rep = learn_cds(
             [d[0] for d in data],
             [d[1] for d in data],

@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError
+from ..kinematics.hand_coupling import FINGER_MOTORS, FINGER_RANGES_RAD
 
 __all__ = [
     "FINGER_MOTORS",
@@ -37,22 +38,6 @@ __all__ = [
     "load_demonstrations",
 ]
 
-#: iCub hand motor axes 7..15, in order (anchors.md section 3).
-FINGER_MOTORS = (
-    "hand_finger",
-    "thumb_oppose",
-    "thumb_proximal",
-    "thumb_distal",
-    "index_proximal",
-    "index_distal",
-    "middle_proximal",
-    "middle_distal",
-    "pinky",
-)
-#: Motor ranges [rad] (simulator ranges in degrees: 0..60, 0..90, 0..90, 0..180, 0..90, 0..180, 0..90, 0..180, 0..270).
-FINGER_RANGES_RAD = np.deg2rad(
-    np.array([[0, 60], [0, 90], [0, 90], [0, 180], [0, 90], [0, 180], [0, 90], [0, 180], [0, 270]], dtype=float)
-)
 #: The default grasp set.
 DEFAULT_GRASPS = ("power_palm_down", "power_palm_up", "pinch")
 

@@ -48,10 +48,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cds.example2d import minimum_jerk
 from ..cds.rotations import exp_so3, log_so3, matrix_to_quat
 from ..errors import ParameterError
 from .format import DEFAULT_GRASPS, FINGER_RANGES_RAD, Trial, save_trial
+from .profiles import minimum_jerk
 
 __all__ = ["GraspSpec", "GRASP_SPECS", "generate_trial", "generate_demonstrations"]
 

@@ -22,10 +22,11 @@ from __future__ import annotations
 import numpy as np
 
 from .._numeric import all_finite
-from ..demos.format import FINGER_MOTORS, FINGER_RANGES_RAD
 from ..errors import DataError, ShapeError
 
 __all__ = [
+    "FINGER_MOTORS",
+    "FINGER_RANGES_RAD",
     "MOTOR_NAMES",
     "MOTOR_RANGES_RAD",
     "FINGER_JOINTS",
@@ -36,8 +37,24 @@ __all__ = [
     "joints_to_motors",
 ]
 
+#: iCub hand motor axes 7..15, in order (anchors.md section 3).
+FINGER_MOTORS = (
+    "hand_finger",
+    "thumb_oppose",
+    "thumb_proximal",
+    "thumb_distal",
+    "index_proximal",
+    "index_distal",
+    "middle_proximal",
+    "middle_distal",
+    "pinky",
+)
+#: Motor ranges [rad] (simulator ranges in degrees: 0..60, 0..90, 0..90, 0..180, 0..90, 0..180, 0..90, 0..180, 0..270).
+FINGER_RANGES_RAD = np.deg2rad(
+    np.array([[0, 60], [0, 90], [0, 90], [0, 180], [0, 90], [0, 180], [0, 90], [0, 180], [0, 270]], dtype=float)
+)
+#: The same names and ranges under the coupling's own names.
 MOTOR_NAMES = FINGER_MOTORS
-#: Motor ranges [rad], shape (9, 2): simulator ranges 0..60, 0..90, 0..90, 0..180, 0..90, 0..180, 0..90, 0..180, 0..270 deg.
 MOTOR_RANGES_RAD = FINGER_RANGES_RAD
 #: The 20 physical joints, in order.
 FINGER_JOINTS = tuple(f"{f}_{i}" for f in ("thumb", "index", "middle", "ring", "little") for i in range(4))

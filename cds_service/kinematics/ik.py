@@ -168,7 +168,7 @@ class WholeBodyIK:
 
     Args:
         settings: Weights, period and side; defaults to :class:`IKSettings`.
-        urdf: URDF path (default: ``robots/icub_cds.urdf``).
+        urdf: URDF path (default: the package's ``icub_cds.urdf``).
         q0: Initial joint positions [rad], canonical order, shape (n,) (default: :func:`nominal_posture`).
     """
 

@@ -1,4 +1,4 @@
-"""The robot this project drives: ``robots/icub_cds.urdf``, its joints and limits, and resolved copies.
+"""The robot this project drives: ``icub_cds.urdf`` (package data, built by ``robots/build_icub_cds.py``), its joints and limits, and resolved copies.
 
 Reading the URDF here is plain XML parsing (no Pinocchio), so the service can check
 commands against the limits without loading a kinematics library. The generated
@@ -13,6 +13,7 @@ import hashlib
 import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
+from importlib import resources
 from pathlib import Path
 
 import numpy as np
@@ -35,14 +36,18 @@ _URDF_NAME = "icub_cds.urdf"
 
 
 def robot_urdf_path() -> Path:
-    """The generated URDF in the repository's ``robots/`` folder.
+    """The generated URDF, shipped in the package (``cds_service/kinematics/data/``).
+
+    Its meshes are ``package://example-robot-data/...`` references: other tools want
+    :func:`resolved_urdf_text` (or ``cds robot --urdf-out FILE``), which makes them absolute.
 
     Raises:
-        CDSError: the file is missing (cds_service runs from a source checkout or an editable install).
+        CDSError: the file is missing, or the package is not installed as plain files.
     """
-    path = Path(__file__).resolve().parents[2] / "robots" / _URDF_NAME
+    ref = resources.files("cds_service.kinematics").joinpath("data", _URDF_NAME)
+    path = Path(str(ref))
     if not path.is_file():
-        raise CDSError(f"robot URDF not found at {path}: run from a source checkout (pip install -e .)")
+        raise CDSError(f"robot URDF not found at {path}: the package must be installed as files, with its data")
     return path
 
 

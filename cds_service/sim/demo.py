@@ -1,7 +1,7 @@
-"""The end-to-end demo: the service and the PyBullet client in lockstep over Zenoh, both modes.
+"""The end-to-end demo: the service and the PyBullet client in lockstep over Zenoh, in every mode.
 
-Two worker processes share the work: blocks of a few trials of one scenario in
-one mode, pulled from a queue. A worker runs each block on its own service (a
+One worker process per usable core (two on the 2-core machines here) shares the work:
+blocks of a few trials of one scenario in one mode, pulled from a queue. A worker runs each block on its own service (a
 :class:`~cds_service.service.node.ServiceNode` on a thread, an embedded Zenoh peer
 on a loopback port, in the block's mode) and its own simulation client
 connected to it: every joint state and command crosses a real Zenoh session.
@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import multiprocessing as mp
+import os
 import queue
 import time
 from pathlib import Path
@@ -27,7 +28,6 @@ import numpy as np
 
 __all__ = ["run_demo", "summarise", "format_table", "TUNING_SEEDS", "DEFAULT_SEED_BASE", "REOPENED_MM"]
 
-_WORKERS = 2  # this machine's cores: each worker's physics keeps one busy
 _BLOCK = 3  # trials per block of work (small: the last blocks leave one worker idle for less)
 #: The seeds every tuning decision was made on; the demo's figures come from others.
 TUNING_SEEDS = range(1000, 30000)
@@ -255,8 +255,10 @@ def run_demo(
         for scenario in scenarios:
             for first in range(0, trials, _BLOCK):
                 tasks.put((mode, scenario, list(range(first, min(trials, first + _BLOCK)))))
+    # One worker per usable core: each worker's physics keeps one busy.
+    n_workers = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
     workers = [
-        ctx.Process(target=_worker, args=(str(model), tasks, str(out), results, seed_base)) for _ in range(_WORKERS)
+        ctx.Process(target=_worker, args=(str(model), tasks, str(out), results, seed_base)) for _ in range(n_workers)
     ]
     if set(range(seed_base, seed_base + trials)) & set(TUNING_SEEDS):
         progress(f"  note: seeds {seed_base}..{seed_base + trials - 1} overlap the tuning seeds: figures are in-sample")

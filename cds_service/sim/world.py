@@ -1,4 +1,4 @@
-"""The PyBullet world: the robot of ``robots/``, a table and graspable objects (no transport here).
+"""The PyBullet world: the package's robot (``icub_cds.urdf``), a table and graspable objects (no transport here).
 
 Joint commands are applied with position control (per-joint force limits and
 gains from ``[sim]``). A control tick takes ``substeps`` physics steps when an
@@ -68,7 +68,7 @@ class SimWorld:
     Args:
         settings: The ``[sim]`` section (GUI, substeps, forces, gains).
         dt: Control period [s]; physics runs at dt / substeps (dt / free_substeps away from objects).
-        urdf: Robot URDF (default: ``robots/icub_cds.urdf``).
+        urdf: Robot URDF (default: the package's ``icub_cds.urdf``).
         side: The arm the service drives ("r" or "l"); with ``weld_idle_joints`` every joint but
             the torso's, that arm's and its hand's is welded at the nominal posture (its state
             reads the nominal posture, commands to it are checked and then have no effect).

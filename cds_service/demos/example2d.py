@@ -9,16 +9,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from .learn import learn_cds
-from .model import CDSModel
+from ..cds.learn import learn_cds
+from ..cds.model import CDSModel
+from .profiles import minimum_jerk
 
-__all__ = ["minimum_jerk", "example_demonstrations", "learn_example"]
-
-
-def minimum_jerk(tau: np.ndarray) -> np.ndarray:
-    """Minimum-jerk position profile s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5 on [0, 1] (clipped)."""
-    tau = np.clip(tau, 0.0, 1.0)
-    return tau**3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
+__all__ = ["example_demonstrations", "learn_example"]
 
 
 def example_demonstrations(n: int = 6, rate_hz: float = 50.0, random_state=0):

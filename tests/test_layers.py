@@ -1,0 +1,101 @@
+"""The package's layers only point down: learning -> cds -> kinematics -> demos -> service -> sim -> experiments.
+
+Every import inside ``cds_service`` (at module level or inside a function) is read from the
+source. A module may import its own layer's modules or lower layers', never a higher layer's,
+and the packages import each other in no circle.
+"""
+
+import ast
+from pathlib import Path
+
+import cds_service
+
+ROOT = Path(cds_service.__file__).parent
+#: Lower number, lower layer. Top-level modules not listed are experiments (the top).
+LAYERS = {
+    "errors": 0,
+    "_numeric": 0,
+    "config": 0,
+    "learning": 1,
+    "datasets": 1,
+    "cds": 2,
+    "kinematics": 3,
+    "demos": 4,
+    "service": 5,
+    "sim": 6,
+}
+TOP = 7
+
+
+def _layer(module: str) -> int:
+    return LAYERS.get(module.split(".")[0], TOP)
+
+
+def _imports():
+    """(importing module, imported module) for every import of cds_service by cds_service."""
+    for path in ROOT.rglob("*.py"):
+        rel = path.relative_to(ROOT).with_suffix("")
+        parts = list(rel.parts)
+        if parts[-1] == "__init__":
+            parts = parts[:-1]
+        here = ".".join(parts) or "__init__"
+        package = parts[:-1] if path.name != "__init__.py" else parts
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ImportFrom):
+                if node.level:
+                    base = package[: len(package) - (node.level - 1)]
+                    target = ".".join(base + ([node.module] if node.module else []))
+                elif node.module and node.module.startswith("cds_service."):
+                    target = node.module[len("cds_service.") :]
+                else:
+                    continue
+                names = [target] if node.module else [f"{target}.{a.name}".strip(".") for a in node.names]
+                for name in names:
+                    yield here, name
+            elif isinstance(node, ast.Import):
+                for a in node.names:
+                    if a.name.startswith("cds_service."):
+                        yield here, a.name[len("cds_service.") :]
+
+
+def test_no_import_points_up():
+    up = sorted(f"{a} imports {b}" for a, b in _imports() if a != "__init__" and b and _layer(b) > _layer(a))
+    assert not up, "imports that point up a layer:\n" + "\n".join(up)
+
+
+def test_packages_import_each_other_in_no_circle():
+    edges = {}
+    for a, b in _imports():
+        pa, pb = a.split(".")[0], b.split(".")[0] if b else ""
+        if pb and pa != pb and a != "__init__":
+            edges.setdefault(pa, set()).add(pb)
+
+    def reach(start):
+        seen, todo = set(), [start]
+        while todo:
+            for n in edges.get(todo.pop(), ()):
+                if n not in seen:
+                    seen.add(n)
+                    todo.append(n)
+        return seen
+
+    circles = sorted(p for p in edges if p in reach(p))
+    assert not circles, f"packages in an import circle: {circles}"
+
+
+def test_modules_import_each_other_in_no_circle():
+    edges = {}
+    for a, b in _imports():
+        edges.setdefault(a, set()).add(b)
+
+    def reach(start):
+        seen, todo = set(), [start]
+        while todo:
+            for n in edges.get(todo.pop(), ()):
+                if n not in seen:
+                    seen.add(n)
+                    todo.append(n)
+        return seen
+
+    circles = sorted(m for m in edges if m in reach(m) and m != "__init__")
+    assert not circles, f"modules in an import circle: {circles}"
