@@ -63,39 +63,35 @@ def test_no_import_points_up():
     assert not up, "imports that point up a layer:\n" + "\n".join(up)
 
 
+def _in_circles(edges: dict) -> list:
+    """The nodes of a directed graph that can reach themselves."""
+
+    def reach(start):
+        seen, todo = set(), [start]
+        while todo:
+            for n in edges.get(todo.pop(), ()):
+                if n not in seen:
+                    seen.add(n)
+                    todo.append(n)
+        return seen
+
+    return sorted(n for n in edges if n in reach(n))
+
+
 def test_packages_import_each_other_in_no_circle():
     edges = {}
     for a, b in _imports():
         pa, pb = a.split(".")[0], b.split(".")[0] if b else ""
         if pb and pa != pb and a != "__init__":
             edges.setdefault(pa, set()).add(pb)
-
-    def reach(start):
-        seen, todo = set(), [start]
-        while todo:
-            for n in edges.get(todo.pop(), ()):
-                if n not in seen:
-                    seen.add(n)
-                    todo.append(n)
-        return seen
-
-    circles = sorted(p for p in edges if p in reach(p))
+    circles = _in_circles(edges)
     assert not circles, f"packages in an import circle: {circles}"
 
 
 def test_modules_import_each_other_in_no_circle():
     edges = {}
     for a, b in _imports():
-        edges.setdefault(a, set()).add(b)
-
-    def reach(start):
-        seen, todo = set(), [start]
-        while todo:
-            for n in edges.get(todo.pop(), ()):
-                if n not in seen:
-                    seen.add(n)
-                    todo.append(n)
-        return seen
-
-    circles = sorted(m for m in edges if m in reach(m) and m != "__init__")
+        if a != "__init__":
+            edges.setdefault(a, set()).add(b)
+    circles = _in_circles(edges)
     assert not circles, f"modules in an import circle: {circles}"
