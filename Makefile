@@ -22,6 +22,7 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(BIN)/ruff check cds_service tests robots clients
+	$(BIN)/mypy
 	$(BIN)/python robots/build_icub_cds.py --check
 
 bench: $(STAMP)

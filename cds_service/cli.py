@@ -325,9 +325,9 @@ def _cmd_sim(args) -> int:
 
     overrides = {"sim.gui": True if args.gui else None}
     config = _config_from(args)
-    for k, v in overrides.items():
-        if v is not None:
-            config.set(k, v)
+    for key, value in overrides.items():
+        if value is not None:
+            config.set(key, value)
     client = SimClient(config)
     try:
         client.wait_for_service(timeout_s=args.timeout)

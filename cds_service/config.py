@@ -194,9 +194,17 @@ class Config:
         setattr(sec, key, _validate(f"[{section}] {key}", fields[key], value))
 
 
+def _default_of(f: dataclasses.Field) -> Any:
+    """A field's default value (from its default or its default factory)."""
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    factory: Any = f.default_factory
+    return factory()
+
+
 def _validate(name: str, f: dataclasses.Field, value: Any):
     meta = f.metadata
-    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    default = _default_of(f)
     kind = type(default)
     if kind is bool:
         if not isinstance(value, bool):
@@ -235,7 +243,7 @@ def _validate(name: str, f: dataclasses.Field, value: Any):
 
 
 def _parse_env(raw: str, f: dataclasses.Field):
-    default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+    default = _default_of(f)
     if isinstance(default, str):
         return raw
     try:
@@ -306,7 +314,7 @@ def defaults_toml() -> str:
         lines.append(f"[{section}]")
         for f in dataclasses.fields(cls):
             meta = f.metadata
-            default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+            default = _default_of(f)
             extra = ""
             if meta["range"] is not None:
                 extra = f" (range {meta['range'][0]:g}..{meta['range'][1]:g})"

@@ -97,6 +97,8 @@ def make_trial(grasp_model, rng, related: bool, name: str) -> tuple[Trial, dict]
         xf, _ = fingers.increment(xf, cds.infer(xm)[j], c / beta, beta, _DT)
         if onset is not None and k * _DT > onset + 1.0:
             break
+    if onset is None:
+        raise ParameterError(f"trial {name}: the hand never came within {onset_d:.3f} m of the target")
     n = len(t)
     trial = Trial(
         name=name,
@@ -159,7 +161,8 @@ def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print, grasp: s
     related = [r for r in rows if r["trial"].startswith("related")]
     null = [r for r in rows if r["trial"].startswith("null")]
     rng = np.random.default_rng(seed)
-    recovered, ci95 = {}, {}
+    recovered: dict[str, dict | None] = {}
+    ci95: dict[str, dict | None] = {}
     for key in ("gain", "beta"):
         use = related if key == "gain" else [r for r in related if r["beta_identified"]]
         if len(use) < 3:

@@ -13,6 +13,7 @@ import time
 
 import numpy as np
 
+from ..cds.coupling import as_coupling
 from ..cds.model import CDSModel, CDSState, CouplingParams, Slave, step
 from ..learning.gmm import GaussianMixture
 from ..learning.seds import StableDS
@@ -60,7 +61,7 @@ def random_cds(random_state=0) -> CDSModel:
         Slave("fingers", _random_inference(rng, 9), _random_stable(rng, 9)),
         Slave("orientation", _random_inference(rng, 3), _random_stable(rng, 3)),
     )
-    return CDSModel(_random_stable(rng, 3), slaves, "norm")
+    return CDSModel(_random_stable(rng, 3), slaves, as_coupling("norm"))
 
 
 def _naive_step(model: CDSModel, xi_m, xi_s, params):
@@ -103,13 +104,13 @@ def run(print_fn=print) -> dict:
             t0 = time.perf_counter()
             s = step(model, s, params)
             fast.append(time.perf_counter() - t0)
-    fast = np.array(fast) * 1e6
+    fast_us = np.array(fast) * 1e6
     fresh = timed(lambda: step(model, state, params), 3000)
     unc = timed(lambda: step(model, nxt, params, coupled=False), 3000)
     naive = timed(lambda: _naive_step(model, state.xi_m, state.xi_s, params), 200)
     res = {
-        "step_median_us": float(np.median(fast)),
-        "step_p99_us": float(np.percentile(fast, 99)),
+        "step_median_us": float(np.median(fast_us)),
+        "step_p99_us": float(np.percentile(fast_us, 99)),
         "fresh_state_median_us": float(np.median(fresh)),
         "uncoupled_median_us": float(np.median(unc)),
         "baseline_median_us": float(np.median(naive)),

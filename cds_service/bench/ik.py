@@ -33,7 +33,7 @@ def reachable_targets(ik: WholeBodyIK, n: int, random_state=0) -> list[tuple[np.
     idx = np.concatenate([d.groups(ik.settings.side)[k] for k in ("torso", "arm")])
     shoulder = d.index(arm_joints(ik.settings.side)[:3])
     lo, hi = d.lower[idx], d.upper[idx]
-    out = []
+    out: list = []
     probe = WholeBodyIK(ik.settings)
     while len(out) < n:
         q = ik.nominal.copy()
@@ -120,22 +120,22 @@ def run(n_targets: int = 30, ticks: int = 600, dt: float = 0.005, print_fn=print
             violations["baseline"] += violates(qb[base_shoulder])
         ours_e.append(status.position_error)
         base_e.append(dls.position_error(p))
-    ours_t, base_t = np.array(ours_t) * 1e3, np.array(base_t) * 1e3
-    ours_e, base_e = np.array(ours_e) * 1e3, np.array(base_e) * 1e3
+    ours_ms, base_ms = np.array(ours_t) * 1e3, np.array(base_t) * 1e3
+    ours_mm, base_mm = np.array(ours_e) * 1e3, np.array(base_e) * 1e3
     res = {
         "targets": n_targets,
         "ticks_per_target": ticks,
         "dt_s": dt,
-        "ours_median_ms": float(np.median(ours_t)),
-        "ours_p99_ms": float(np.percentile(ours_t, 99)),
-        "ours_error_median_mm": float(np.median(ours_e)),
-        "ours_error_max_mm": float(np.max(ours_e)),
-        "ours_within_1mm": int(np.sum(ours_e <= 1.0)),
-        "baseline_median_ms": float(np.median(base_t)),
-        "baseline_p99_ms": float(np.percentile(base_t, 99)),
-        "baseline_error_median_mm": float(np.median(base_e)),
-        "baseline_error_max_mm": float(np.max(base_e)),
-        "baseline_within_1mm": int(np.sum(base_e <= 1.0)),
+        "ours_median_ms": float(np.median(ours_ms)),
+        "ours_p99_ms": float(np.percentile(ours_ms, 99)),
+        "ours_error_median_mm": float(np.median(ours_mm)),
+        "ours_error_max_mm": float(np.max(ours_mm)),
+        "ours_within_1mm": int(np.sum(ours_mm <= 1.0)),
+        "baseline_median_ms": float(np.median(base_ms)),
+        "baseline_p99_ms": float(np.percentile(base_ms, 99)),
+        "baseline_error_median_mm": float(np.median(base_mm)),
+        "baseline_error_max_mm": float(np.max(base_mm)),
+        "baseline_within_1mm": int(np.sum(base_mm <= 1.0)),
         "ours_tendon_violations": violations["ours"],
         "baseline_tendon_violations": violations["baseline"],
     }

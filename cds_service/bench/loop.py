@@ -54,7 +54,8 @@ def zenoh_round_trip(n: int = 300) -> np.ndarray:
 
     z = ZenohSection(listen=[f"tcp/127.0.0.1:{free_loopback_port()}"])
     a, b = open_session(z), open_session(peer_of(z))
-    inbox_b, inbox_a = queue.SimpleQueue(), queue.SimpleQueue()
+    inbox_b: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    inbox_a: queue.SimpleQueue[float] = queue.SimpleQueue()
     sub_b = b.declare_subscriber("bench/ping", lambda s: inbox_b.put(s.payload.to_bytes()))
     sub_a = a.declare_subscriber("bench/pong", lambda s: inbox_a.put(time.perf_counter()))
     ping, pong = a.declare_publisher("bench/ping"), b.declare_publisher("bench/pong")
@@ -188,7 +189,8 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False) -
     import dataclasses
     import multiprocessing as mp
 
-    service_cpus, robot_cpus = pinning() if pinned else ([], None)
+    pins = pinning() if pinned else None
+    service_cpus, robot_cpus = pins if pins is not None else ([], None)
     config = load_config(
         overrides={
             "service.rate_hz": rate,

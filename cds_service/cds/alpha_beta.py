@@ -42,7 +42,7 @@ from scipy.stats import t as student_t
 
 from ..errors import ModelFormatError, ParameterError
 from .goal_frame import goal_frame_trial
-from .model import EXPLICIT_STEP_LIMIT
+from .model import EXPLICIT_STEP_LIMIT, Slave
 
 __all__ = [
     "AlphaBetaModel",
@@ -271,7 +271,7 @@ class ReactionData:
         gain_max: The largest gain whose step is explicit at ``dt`` (c dt L <= 0.5).
     """
 
-    slave: object
+    slave: Slave
     dt: float
     substeps: int
     tildes: np.ndarray

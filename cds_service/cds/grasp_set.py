@@ -407,7 +407,7 @@ class CDSController:
     explicit_step: bool = True
     clocked: bool = False
     _state: CDSState | None = field(default=None, init=False, repr=False)
-    _target: tuple | None = field(default=None, init=False, repr=False)
+    _target: tuple = field(default=(), init=False, repr=False)  # (position, rotation) once reset
     _path_length: float = field(default=0.0, init=False, repr=False)
     _elapsed: float = field(default=0.0, init=False, repr=False)
     _last_hand: np.ndarray | None = field(default=None, init=False, repr=False)
@@ -540,12 +540,17 @@ class CDSController:
     def _on_the_clock(self, s: CDSState) -> CDSState:
         """The step's state with the fingers where the clock has them one tick after the elapsed time."""
         clock = self.model.clock
+        if clock is None:
+            raise ModelFormatError(f"grasp {self.grasp!r} has no finger clock (a file from before it was learned)")
         xi_f, v_f = clock.at(self._elapsed + self.dt)
         eps2 = self.epsilon**2
+        # A state from before any step has no velocities: at rest.
+        master_dot = s.xi_m_dot if s.xi_m_dot is not None else np.zeros_like(s.xi_m)
+        slave_dots = s.xi_s_dot or tuple(np.zeros_like(x) for x in s.xi_s)
         # Converged: the hand and the palm at rest, and the clock run out (the replay has ended).
-        rest = [float(v @ v) < eps2 for v in (s.xi_m_dot, *s.xi_s_dot[1:])]
+        rest = [float(v @ v) < eps2 for v in (master_dot, *slave_dots[1:])]
         converged = all(rest) and self._elapsed + self.dt >= clock.duration_s
-        return CDSState(s.xi_m, (xi_f, *s.xi_s[1:]), s.xi_m_dot, (v_f, *s.xi_s_dot[1:]), None, s.t, converged)
+        return CDSState(s.xi_m, (xi_f, *s.xi_s[1:]), s.xi_m_dot, (v_f, *slave_dots[1:]), None, s.t, converged)
 
     def set_grasp(self, name: str) -> None:
         """Grasp-type perturbation: switch to another grasp of the set, keeping the physical state."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -118,6 +119,13 @@ class CDSModel:
     master: StableDS
     slaves: tuple[Slave, ...]
     coupling: Coupling = field(default=None)  # type: ignore[assignment]
+    # Derived in __post_init__ (not arguments, not compared):
+    _shapes: tuple = field(init=False, repr=False, compare=False)
+    _spans: tuple = field(init=False, repr=False, compare=False)
+    _slave_sums: Any = field(init=False, repr=False, compare=False)
+    _stacked_inference: Any = field(init=False, repr=False, compare=False)
+    _stacked_dynamics: Any = field(init=False, repr=False, compare=False)
+    _lipschitz: float = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
         coupling = as_coupling("norm" if self.coupling is None else self.coupling)

@@ -42,8 +42,8 @@ def matrix_to_quat(R) -> np.ndarray:
             q[j] = 0.25 * s
             q[k] = (m[k, j] + m[j, k]) / s
             q[n] = (m[n, j] + m[j, n]) / s
-        q = np.array(q)
-        out[i] = q if q[3] >= 0 else -q
+        qa = np.array(q)
+        out[i] = qa if qa[3] >= 0 else -qa
     return out.reshape(R.shape[:-2] + (4,))
 
 

@@ -199,8 +199,8 @@ def load_trial(path, grasps=DEFAULT_GRASPS) -> Trial:
             trial = _check_trial(path.name, data, grasps, problems)
     except (OSError, ValueError) as exc:
         raise DemonstrationError([f"{path.name}: cannot be read as NPZ: {exc}"]) from None
-    if problems:
-        raise DemonstrationError(problems)
+    if problems or trial is None:
+        raise DemonstrationError(problems or [f"{path.name}: no trial"])
     return trial
 
 

@@ -128,7 +128,7 @@ def generate_trial(
         # The target jumps sideways, perpendicular to the hand-target line in the
         # horizontal plane (as the targets of Paulignan et al. 1991 do for a hand on
         # its way): it always ends farther from the hand than before.
-        hand_at_onset = start + (target - start) * minimum_jerk(onset / mt)
+        hand_at_onset = start + (target - start) * float(minimum_jerk(np.asarray(onset / mt)))
         to_target = target - hand_at_onset
         side = np.array([-to_target[1], to_target[0], 0.0])
         side /= np.linalg.norm(side)

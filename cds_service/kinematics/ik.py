@@ -32,6 +32,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -159,8 +160,8 @@ class IKStatus:
 @dataclass
 class _Tasks:
     frame: str
-    position: object
-    orientation: object
+    position: Any  # placo's position task
+    orientation: Any  # placo's orientation task
 
 
 class WholeBodyIK:

@@ -75,6 +75,15 @@ def resolved_urdf_file(
     return out
 
 
+def _child_attr(element, tag: str, attr: str) -> str:
+    """``element``'s child ``tag``'s attribute ``attr``; CDSError naming what is missing."""
+    child = element.find(tag)
+    value = None if child is None else child.get(attr)
+    if value is None:
+        raise CDSError(f"URDF element <{element.tag} name={element.get('name')!r}> has no <{tag} {attr}=...>")
+    return value
+
+
 def chain_urdf_text(frames, path: str | Path | None = None) -> str:
     """The URDF cut down to the kinematic chain that carries ``frames`` (link names).
 
@@ -90,7 +99,7 @@ def chain_urdf_text(frames, path: str | Path | None = None) -> str:
     path = robot_urdf_path() if path is None else Path(path)
     root = ET.fromstring(path.read_text())
     joints = root.findall("joint")
-    by_child = {j.find("child").get("link"): j for j in joints}
+    by_child = {_child_attr(j, "child", "link"): j for j in joints}
     links = {link.get("name") for link in root.findall("link")}
     keep: set[str] = set()
     for frame in frames:
@@ -102,11 +111,11 @@ def chain_urdf_text(frames, path: str | Path | None = None) -> str:
             joint = by_child.get(link)
             if joint is None:
                 break
-            link = joint.find("parent").get("link")
-    parents = {by_child[f].find("parent").get("link") for f in frames if f in by_child}
+            link = _child_attr(joint, "parent", "link")
+    parents = {_child_attr(by_child[f], "parent", "link") for f in frames if f in by_child}
     for j in joints:  # the frames' fixed siblings (other frames of the same hand)
-        if j.get("type") == "fixed" and j.find("parent").get("link") in parents:
-            keep.add(j.find("child").get("link"))
+        if j.get("type") == "fixed" and _child_attr(j, "parent", "link") in parents:
+            keep.add(_child_attr(j, "child", "link"))
     for link in root.findall("link"):
         if link.get("name") not in keep:
             root.remove(link)
@@ -115,7 +124,7 @@ def chain_urdf_text(frames, path: str | Path | None = None) -> str:
             for element in link.findall(tag):
                 link.remove(element)
     for j in joints:
-        if j.find("child").get("link") not in keep:
+        if _child_attr(j, "child", "link") not in keep:
             root.remove(j)
     return ET.tostring(root, encoding="unicode")
 
@@ -143,7 +152,7 @@ def welded_urdf_text(angles: dict, path: str | Path | None = None) -> str:
         if origin is None:
             origin = ET.SubElement(joint, "origin", {"xyz": "0 0 0", "rpy": "0 0 0"})
         axis_el = joint.find("axis")
-        axis = np.array([float(v) for v in (axis_el.get("xyz") if axis_el is not None else "1 0 0").split()])
+        axis = np.array([float(v) for v in (axis_el.get("xyz", "1 0 0") if axis_el is not None else "1 0 0").split()])
         rpy = [float(v) for v in origin.get("rpy", "0 0 0").split()]
         R = Rotation.from_euler("xyz", rpy) * Rotation.from_rotvec(axis / np.linalg.norm(axis) * float(angle))
         origin.set("rpy", " ".join(f"{v:.12g}" for v in R.as_euler("xyz")))
@@ -218,8 +227,11 @@ def load_description(path: str | Path | None = None) -> RobotDescription:
     for joint in root.findall("joint"):
         if joint.get("type") not in ("revolute", "prismatic"):
             continue
-        limit = joint.find("limit")
-        limits[joint.get("name")] = (float(limit.get("lower")), float(limit.get("upper")), float(limit.get("velocity")))
+        name = joint.get("name")
+        if name is None:
+            raise CDSError(f"{path}: a {joint.get('type')} joint has no name")
+        lo, hi, vel = (float(_child_attr(joint, "limit", a)) for a in ("lower", "upper", "velocity"))
+        limits[name] = (lo, hi, vel)
     canonical = [*TORSO_JOINTS, *NECK_JOINTS]
     for side in SIDES:
         canonical += [*arm_joints(side), *finger_joints(side)]

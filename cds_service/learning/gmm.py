@@ -98,7 +98,7 @@ class GaussianMixture:
         """The mixture over a subset of the dimensions."""
         idx = np.asarray(dims, dtype=int)
         return GaussianMixture(
-            self.priors, self.means[:, idx], self.covariances[np.ix_(range(self.n_components), idx, idx)]
+            self.priors, self.means[:, idx], self.covariances[np.ix_(np.arange(self.n_components), idx, idx)]
         )
 
     def bic(self, X) -> float:
@@ -146,11 +146,11 @@ def kmeans_plusplus(X, n_components: int, random_state=None) -> np.ndarray:
 
 
 def _lloyd(X, centres, n_iter=20) -> np.ndarray:
-    labels = None
-    for _ in range(n_iter):
+    labels = np.full(len(X), -1)  # no point is in a cluster yet
+    for _ in range(max(1, n_iter)):
         d2 = ((X[:, None, :] - centres[None, :, :]) ** 2).sum(axis=2)
         new = d2.argmin(axis=1)
-        if labels is not None and np.array_equal(new, labels):
+        if np.array_equal(new, labels):
             break
         labels = new
         for k in range(centres.shape[0]):

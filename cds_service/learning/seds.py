@@ -523,7 +523,7 @@ def _log_diag_bounds(layout: _Layout) -> list:
 
     Gating and noise covariances can then neither collapse nor explode during the search.
     """
-    bounds = [(None, None)] * layout.size
+    bounds: list[tuple[float | None, float | None]] = [(None, None)] * layout.size
     for name in ("lsig", "lq"):
         if name in layout.slices:
             start = layout.slices[name].start

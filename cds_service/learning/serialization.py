@@ -161,8 +161,8 @@ def model_from_dict(data: dict, where: str = "model"):
             raise ModelFormatError(f"{where}: covariances or means disagree with dynamics.A ({k} components)")
         return model
     if kind == "gmm":
-        att = data.get("attractor")
-        return LabeledGMM(gmm, inp, out, None if att is None else _array(data, "attractor", 1, where), data.get("meta"))
+        attractor = None if data.get("attractor") is None else _array(data, "attractor", 1, where)
+        return LabeledGMM(gmm, inp, out, attractor, data.get("meta"))
     raise ModelFormatError(f"{where}: unknown kind {kind!r}; expected 'seds' or 'gmm'")
 
 

@@ -157,7 +157,7 @@ class KinematicRobot:
 
     def drain(self, q: queue.SimpleQueue, decode=True) -> list:
         """Everything received so far on one of the queues."""
-        out = []
+        out: list = []
         while True:
             try:
                 item = q.get_nowait()

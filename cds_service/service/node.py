@@ -295,7 +295,7 @@ class ServiceNode:
         if kind in ("target", "grasp", "reset"):
             handler = {"target": self.loop.on_target, "grasp": self.loop.on_grasp, "reset": self.loop.on_reset}[kind]
             error = handler(payload, extra)
-            if error is None:
+            if error is None and self.loop.last_accepted is not None:
                 self._pub_accepted.put(encode_json(self.loop.last_accepted))
             self._publish_error(error)
         elif kind == "query":
@@ -429,7 +429,8 @@ class ServiceNode:
                 self.advances += 1
             if self.timing is not None:
                 self.timing.append((t_start, took, answer, next_tick if answer == 2 else math.nan))
-        self._pub_accepted.put(encode_json(accepted))
+        if accepted is not None:
+            self._pub_accepted.put(encode_json(accepted))
         return answer
 
     def _idle_tick(self) -> None:

@@ -50,7 +50,7 @@ def _worker(model: str, tasks, out_dir: str, results, seed_base: int) -> None:
                 mode, scenario, seeds = tasks.get(timeout=1.0)
             except queue.Empty:
                 break
-            if rig is None or rig.mode != mode:
+            if rig is None or runner is None or rig.mode != mode:
                 if rig is not None:
                     rig.close()
                 rig = SimRig(GraspSet.load(model), mode)
@@ -58,7 +58,7 @@ def _worker(model: str, tasks, out_dir: str, results, seed_base: int) -> None:
             for k in seeds:
                 t0 = time.perf_counter()
                 snap = Path(out_dir) / f"snapshot_{scenario}_{mode}.png" if k == 0 else None
-                frames = [] if k == 0 else None
+                frames: list | None = [] if k == 0 else None
                 res = runner.run(scenario, seed=seed_base + k, record=k == 0, snapshot=snap, frames=frames)
                 if frames:
                     np.save(Path(out_dir) / f"frames_{scenario}_{mode}.npy", np.stack(frames))
@@ -322,7 +322,7 @@ def _animation(out: Path, scenario: str, modes) -> Path | None:
         width = row.shape[1] // len(clips)
         for k, mode in enumerate(clips):
             draw.text((k * width + 6, 4), f"{mode}  t = {0.1 * i:.1f} s", fill=(20, 20, 20))
-        panels.append(image.convert("P", palette=Image.ADAPTIVE, colors=128))
+        panels.append(image.convert("P", palette=Image.Palette.ADAPTIVE, colors=128))
     path = out / f"{scenario}.gif"
     panels[0].save(path, save_all=True, append_images=panels[1:], duration=100, loop=0, optimize=True)
     return path

@@ -256,7 +256,9 @@ class ScenarioRunner:
         if scenario == "target_jump":  # away from the side the hand comes from (+y), as in the demonstrations
             jump = -abs(jump)
         hold_s = rng.uniform(0.6, 1.0)
-        log = {k: [] for k in ("t", "aperture", "index_1", "hand", "object", "phase", "palm_deg", "explicit", "ik_ori")}
+        log: dict[str, list] = {
+            k: [] for k in ("t", "aperture", "index_1", "hand", "object", "phase", "palm_deg", "explicit", "ik_ori")
+        }
         idx_index1 = w.description.index(["r_index_1"])[0]
         t0 = c.t
         onset = None
@@ -334,7 +336,7 @@ class ScenarioRunner:
                     pb.changeConstraint(constraint, maxForce=500.0, physicsClientId=w.client)
             if tracking and name in w.lift_assist and w.in_contact(w.objects[name], w.robot):
                 w.lift_assist.pop(name)  # the fall is slowed, not the catch: the ball weighs in the hand
-            if tracking and t > onset:
+            if tracking and onset is not None and t > onset:
                 # The tracker's estimate of the falling ball: the hand still goes to the
                 # interception point; the fingers follow its distance from the ball.
                 c.send_target(target.tolist(), object=obj_now.tolist())
@@ -387,14 +389,14 @@ class ScenarioRunner:
             return res
         c.send_target((obj_now + np.array([0.0, 0.0, 0.10])).tolist(), hold=True)
         t_lift = c.t - t0
-        for k in range(int(_LIFT_S / c.dt)):
+        for tick in range(int(_LIFT_S / c.dt)):
             c.exchange()
-            self._frame_if_due(frames, t_lift + (k + 1) * c.dt, rest)
+            self._frame_if_due(frames, t_lift + (tick + 1) * c.dt, rest)
         held = True
         low = np.inf
-        for k in range(int(_HOLD_S / c.dt)):
+        for tick in range(int(_HOLD_S / c.dt)):
             c.exchange()
-            self._frame_if_due(frames, t_lift + _LIFT_S + (k + 1) * c.dt, rest)
+            self._frame_if_due(frames, t_lift + _LIFT_S + (tick + 1) * c.dt, rest)
             z = w.object_position(name)[2]
             low = min(low, z - rest[2])
             held = held and self._held(name)
