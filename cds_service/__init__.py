@@ -2,12 +2,16 @@
 
 An implementation of Shukla & Billard, "Coupled dynamical system based hand-arm
 grasp planning under real-time perturbations" (RSS 2011). The package follows
-the data's path:
+the data's path, and each layer imports only the layers below it
+(``tests/test_layers.py`` fails on an upward or circular import):
 
-    datasets -> learning (gmm, gmr, seds, constrained) -> cds -> kinematics -> service -> clients
+    learning, datasets -> cds -> kinematics -> demos -> service -> sim -> experiments
+    (gmm, gmr, seds,      (CDS, grasp   (robot, IK)  (format,    (loop, Zenoh  (PyBullet)  (cli, showcase,
+     constrained)          set, alpha/beta)           generator)  node)                     figures, bench)
 
 The core (``learning``, ``cds``, ``kinematics``) is pure Python/numpy and never
-imports transport or simulation packages.
+imports transport or simulation packages. The robot's URDF ships as package data
+(``cds robot --urdf-out FILE`` exports it with absolute mesh paths).
 """
 
 from .errors import (

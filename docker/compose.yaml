@@ -24,7 +24,14 @@ services:
     volumes:
       - ./config/service.toml:/etc/cds/cds.toml:ro
       - ./config/service-zenoh.json5:/etc/cds/zenoh.json5:ro
-      - ../out/demo/grasp_set.json:/etc/cds/grasp_set.json:ro
+      # Long syntax: without out/demo/grasp_set.json (made by `make demo`) the stack
+      # refuses to start, instead of creating an empty directory of that name.
+      - type: bind
+        source: ../out/demo/grasp_set.json
+        target: /etc/cds/grasp_set.json
+        read_only: true
+        bind:
+          create_host_path: false
     depends_on:
       - zenoh
   sim:

@@ -31,12 +31,14 @@ def test_compose_file_services_ports_and_config_paths_agree_with_the_shipped_fil
     assert "7447:7447" in services["zenoh"]["ports"]
     for name, svc in services.items():
         for volume in svc["volumes"]:
+            if isinstance(volume, dict):  # the learned model, made by `make demo`: never created if missing
+                assert volume["source"].endswith("out/demo/grasp_set.json") and volume["read_only"]
+                assert volume["bind"]["create_host_path"] is False
+                continue
             host = volume.split(":")[0]
-            if "out/demo" in host:
-                continue  # the learned model, made by `make demo`
             assert (DOCKER / host).resolve().is_file(), f"{name}: {host} is not shipped"
     for name in ("service", "sim"):
-        mounted = {v.split(":")[1]: v.split(":")[0] for v in services[name]["volumes"]}
+        mounted = {v.split(":")[1]: v.split(":")[0] for v in services[name]["volumes"] if isinstance(v, str)}
         config = load_config(DOCKER / mounted["/etc/cds/cds.toml"], environ={})
         assert config.zenoh.mode == "client" and config.zenoh.connect == ["tcp/zenoh:7447"]
         assert config.zenoh.config_file in mounted  # the zenoh credentials file is mounted where the TOML says

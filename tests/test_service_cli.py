@@ -87,6 +87,15 @@ def test_bad_config_is_refused_at_start(tmp_path):
     assert r.returncode == 2 and "[service] watchdog_timeout_s = -1.0: must be in [0.001, 10]" in r.stderr
 
 
+def test_a_missing_model_or_a_directory_in_its_place_is_refused_by_name_before_anything_starts(tmp_path):
+    # What a Docker bind mount of a file that does not exist leaves behind: an empty directory.
+    (tmp_path / "grasp_set.json").mkdir()
+    r = _cds("serve", "--model", str(tmp_path / "grasp_set.json"), "--listen", f"tcp/127.0.0.1:{free_port()}")
+    assert r.returncode == 2 and "a directory, not a grasp-set file" in r.stderr and "make demo" in r.stderr
+    r = _cds("serve", "--model", str(tmp_path / "nothing.json"), "--listen", f"tcp/127.0.0.1:{free_port()}")
+    assert r.returncode == 2 and "no such grasp-set file" in r.stderr
+
+
 # Each of these ended the service process before it was fenced (a client author found them).
 _KILLERS = {
     "target": [

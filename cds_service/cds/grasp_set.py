@@ -233,8 +233,20 @@ class GraspSet:
 
     @classmethod
     def load(cls, path) -> GraspSet:
-        """Read a file written by :meth:`save`."""
+        """Read a file written by :meth:`save`.
+
+        Raises:
+            ModelFormatError: the file is missing, is a directory, or is not a grasp set; the
+                message names the path.
+        """
         path = Path(path)
+        if path.is_dir():
+            raise ModelFormatError(
+                f"{path}: a directory, not a grasp-set file (a Docker bind mount of a file that did not exist"
+                " creates an empty directory in its place: run `make demo` or `cds learn` to make the model first)"
+            )
+        if not path.exists():
+            raise ModelFormatError(f"{path}: no such grasp-set file (make one with `make demo` or `cds learn`)")
         try:
             data = json.loads(path.read_text())
         except (OSError, json.JSONDecodeError) as exc:
