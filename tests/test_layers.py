@@ -95,3 +95,15 @@ def test_modules_import_each_other_in_no_circle():
             edges.setdefault(a, set()).add(b)
     circles = _in_circles(edges)
     assert not circles, f"modules in an import circle: {circles}"
+
+
+def test_no_function_in_the_service_or_the_simulation_is_over_60_lines():
+    long = []
+    for package in ("service", "sim"):
+        for path in (ROOT / package).glob("*.py"):
+            for node in ast.walk(ast.parse(path.read_text())):
+                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    n = node.end_lineno - node.lineno + 1
+                    if n > 60:
+                        long.append(f"{package}/{path.name}: {node.name} ({n} lines)")
+    assert not long, "functions over 60 lines:\n" + "\n".join(long)

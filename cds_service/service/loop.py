@@ -148,6 +148,18 @@ def _rot_z(deg: float) -> np.ndarray:
     return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def _with_arrival_tolerance(grasp_set: GraspSet, tol: float) -> GraspSet:
+    """The same models, with the arrival tolerance ``tol`` [m] in their coupling."""
+    return GraspSet(
+        {
+            n: dataclasses.replace(g, cds=dataclasses.replace(g.cds, coupling=norm_with_tolerance(tol)))
+            for n, g in grasp_set.grasps.items()
+        },
+        grasp_set.alpha_beta,
+        grasp_set.report,
+    )
+
+
 class ControlLoop:
     """CDS + IK + safety filter for one robot (see the module docstring).
 
@@ -172,17 +184,8 @@ class ControlLoop:
                 side=svc.side,
             )
         )
-        tol = svc.arrival_tolerance_m
-        if tol > 0:  # the same models, with the arrival tolerance in their coupling
-            grasp_set = GraspSet(
-                {
-                    n: dataclasses.replace(g, cds=dataclasses.replace(g.cds, coupling=norm_with_tolerance(tol)))
-                    for n, g in grasp_set.grasps.items()
-                },
-                grasp_set.alpha_beta,
-                grasp_set.report,
-            )
-            self.grasp_set = grasp_set
+        if svc.arrival_tolerance_m > 0:
+            grasp_set = self.grasp_set = _with_arrival_tolerance(grasp_set, svc.arrival_tolerance_m)
         self.desc = self.ik.description
         self._fingers_idx = self.desc.index(finger_joints(svc.side))
         self._step = self.desc.velocity * self.dt
@@ -192,8 +195,7 @@ class ControlLoop:
         self.R_task = _rot_z(svc.task_frame_yaw_deg)
         self._R_task_T = np.ascontiguousarray(self.R_task.T)
         self._hand_frames = {kind: self.ik.frame_name(kind) for kind in ("power", "pinch")}
-        self.ws_min = np.array(svc.workspace_min)
-        self.ws_max = np.array(svc.workspace_max)
+        self.ws_min, self.ws_max = np.array(svc.workspace_min), np.array(svc.workspace_max)
         self._ws_lo, self._ws_hi = self.ws_min.tolist(), self.ws_max.tolist()
         self.phase = "waiting"
         self._resume_phase = "idle"  # the phase the watchdog interrupted

@@ -225,6 +225,29 @@ def _plots(out: Path, logs: dict) -> list[Path]:
     return written
 
 
+def _collect(results, n_workers: int, total: int, progress) -> tuple[list, dict, list]:
+    """The workers' trials, the recorded logs by (scenario, mode), and their errors, as they come in."""
+    done, errors, all_trials, logs = 0, [], [], {}
+    t0 = time.perf_counter()
+    while done < n_workers:
+        kind, mode, payload, log = results.get(timeout=900)
+        if kind == "done":
+            done += 1
+        elif kind == "error":
+            errors.append(f"{mode}: {payload}")
+        else:
+            all_trials.append(payload)
+            if log:
+                logs[(payload["scenario"], mode)] = {"log": log, "onset_s": payload["onset_s"]}
+            mark = "grasped" if payload["success"] else "failed "
+            extra = " (premature closure)" if payload["premature_closure"] else ""
+            progress(
+                f"  [{time.perf_counter() - t0:5.0f} s] {len(all_trials):3d}/{total} {payload['scenario']:<15} {mode:<9}"
+                f" seed {payload['seed']}: {mark}{extra}"
+            )
+    return all_trials, logs, errors
+
+
 def run_demo(
     model: str | Path,
     out_dir: str | Path,
@@ -264,25 +287,8 @@ def run_demo(
         progress(f"  note: seeds {seed_base}..{seed_base + trials - 1} overlap the tuning seeds: figures are in-sample")
     for w in workers:
         w.start()
-    done, errors, all_trials, logs = 0, [], [], {}
-    total = len(modes) * trials * len(scenarios)
     t0 = time.perf_counter()
-    while done < len(workers):
-        kind, mode, payload, log = results.get(timeout=900)
-        if kind == "done":
-            done += 1
-        elif kind == "error":
-            errors.append(f"{mode}: {payload}")
-        else:
-            all_trials.append(payload)
-            if log:
-                logs[(payload["scenario"], mode)] = {"log": log, "onset_s": payload["onset_s"]}
-            mark = "grasped" if payload["success"] else "failed "
-            extra = " (premature closure)" if payload["premature_closure"] else ""
-            progress(
-                f"  [{time.perf_counter() - t0:5.0f} s] {len(all_trials):3d}/{total} {payload['scenario']:<15} {mode:<9}"
-                f" seed {payload['seed']}: {mark}{extra}"
-            )
+    all_trials, logs, errors = _collect(results, len(workers), len(modes) * trials * len(scenarios), progress)
     for w in workers:
         w.join(10)
     if errors:

@@ -70,6 +70,7 @@ the hand.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -164,6 +165,45 @@ def _arrays(log: dict) -> dict:
     return {k: np.array(v) if k not in ("phase", "explicit", "ik_ori") else v for k, v in log.items()}
 
 
+_OBJECT_OF = {
+    "reach": "cylinder",
+    "target_jump": "cylinder",
+    "falling_object": "ball",
+    "pinch_to_power": "cylinder",
+    "held_hand": "cylinder",
+}
+
+
+@dataclass
+class _Trial:
+    """One trial in progress: what it drew at the start and where it has got to."""
+
+    res: TrialResult
+    rng: np.random.Generator
+    name: str  # the object
+    grasp: str  # the grasp the reach starts with
+    size: float  # the object's width [m]
+    rest: np.ndarray  # where the object rested on its stand [m]
+    onset_dist: float  # the hand's distance from the object at the perturbation [m]
+    jump: float  # the target's sideways jump [m]
+    hold_s: float  # how long the held hand is held [s]
+    t0: float  # the client's clock at the start [s]
+    target: np.ndarray  # the target last sent [m]
+    record: bool
+    snapshot: str | Path | None
+    frames: list | None
+    log: dict = field(
+        default_factory=lambda: {
+            k: [] for k in ("t", "aperture", "index_1", "hand", "object", "phase", "palm_deg", "explicit", "ik_ori")
+        }
+    )
+    onset: float | None = None
+    constraint: int | None = None  # the held hand's constraint while it holds
+    tracking: bool = False  # a falling object whose position is sent every tick
+    arrived: bool = False  # the hand has reached the object since the onset: closing later is not premature
+    free_since: float = 0.0  # since when the hand has been free to move (the end of a held-hand hold)
+
+
 class ScenarioRunner:
     """Runs trials on a :class:`SimClient` connected to a service in lockstep."""
 
@@ -174,6 +214,7 @@ class ScenarioRunner:
         self.coupled = self.mode == "coupled"
         self.ik = WholeBodyIK(IKSettings(dt=0.01))
         self._status: dict = {}
+        self._index_1 = self.world.description.index(["r_index_1"])[0]
 
     # -- helpers -------------------------------------------------------------------------------------
     def _home(self, obj_pos: np.ndarray, rng) -> np.ndarray:
@@ -227,15 +268,24 @@ class ScenarioRunner:
         """
         if scenario not in SCENARIOS:
             raise CDSError(f"unknown scenario {scenario!r}; choose one of {list(SCENARIOS)}")
+        tr = self._start(scenario, seed, record, snapshot, frames)
+        self._reach(tr)
+        if tr.constraint is not None:
+            pb.removeConstraint(tr.constraint, physicsClientId=self.world.client)
+        res = tr.res
+        if tr.onset is None and not res.note and scenario != "reach":
+            res.note = "the hand never came close enough for the perturbation"
+        self._measure(res, tr.log)
+        self._lift_and_hold(tr)
+        if record:
+            res.log = _arrays(tr.log)
+        return res
+
+    # -- the phases of a trial -----------------------------------------------------------------------
+    def _start(self, scenario: str, seed: int, record: bool, snapshot, frames) -> _Trial:
+        """Place the object on its stand and the hand behind it; start the service's reach; draw the perturbation."""
         rng = np.random.default_rng(seed)
-        res = TrialResult(scenario, self.coupled, seed, self.mode)
-        name = {
-            "reach": "cylinder",
-            "target_jump": "cylinder",
-            "falling_object": "ball",
-            "pinch_to_power": "cylinder",
-            "held_hand": "cylinder",
-        }[scenario]
+        name = _OBJECT_OF[scenario]
         grasp = "pinch" if scenario == "pinch_to_power" else "power_palm_down"
         spec = OBJECTS[name]
         w, c = self.world, self.client
@@ -251,160 +301,166 @@ class ScenarioRunner:
         rest = w.object_position(name)
         if not (c.send_reset() and c.send_grasp(grasp) and c.send_target(rest.tolist())):
             raise CDSError("the service did not acknowledge the start of the trial")
+        self._status = {}  # the last trial's last status says nothing about this one
         onset_dist = rng.uniform(*_ONSET_M.get(scenario, _ONSET_DEFAULT_M))
         jump = rng.uniform(*_JUMP_M.get(scenario, _JUMP_DEFAULT_M)) * rng.choice([-1.0, 1.0])
         if scenario == "target_jump":  # away from the side the hand comes from (+y), as in the demonstrations
             jump = -abs(jump)
-        hold_s = rng.uniform(0.6, 1.0)
-        log: dict[str, list] = {
-            k: [] for k in ("t", "aperture", "index_1", "hand", "object", "phase", "palm_deg", "explicit", "ik_ori")
-        }
-        idx_index1 = w.description.index(["r_index_1"])[0]
-        t0 = c.t
-        onset = None
-        constraint = None
-        tracking = False
-        arrived = False  # the hand has reached the object since the onset: closing later is not premature
-        free_since = 0.0  # since when the hand has been free to move (the end of a held-hand hold)
-        target = rest.copy()
-        steps = int(_REACH_TIMEOUT_S / c.dt)
-        for _ in range(steps):
-            c.exchange()
-            t = c.t - t0
-            status = self._latest_status()
-            active = status.get("grasp", grasp)
-            hand = w.link_position(self._frame(active))
-            obj_now = w.object_position(name)
-            dist = float(np.linalg.norm(hand - obj_now))
-            aperture = self._aperture(self._frame(active))
-            q, _ = w.joint_state()
-            for k, v in (
-                ("t", t),
-                ("aperture", aperture),
-                ("index_1", q[idx_index1]),
-                ("hand", hand),
-                ("object", obj_now),
-                ("phase", status.get("phase", "")),
-                ("palm_deg", self._palm_from_up_deg() if scenario == "falling_object" or record else None),
-                ("explicit", status.get("explicit_step")),
-                ("ik_ori", (status.get("ik") or {}).get("orientation_error_rad")),
-            ):
-                log[k].append(v)
-            if res.first_contact_s is None and onset is not None and w.in_contact(w.objects[name], w.robot):
-                res.first_contact_s = t
-            if (
-                scenario != "reach"
-                and onset is None
-                and dist < onset_dist + (0.0 if scenario != "falling_object" else 0.01)
-            ):
-                onset = t
-                res.onset_s = t
-                if scenario == "target_jump":
-                    target = rest + np.array([0.0, jump, 0.0])
-                    w.set_stands(name, target)
-                    w.place(name, target)
-                    c.send_target(target.tolist())
-                elif scenario == "falling_object":
-                    w.set_stands(name, np.array([0.0, 0.0, TABLE_TOP_Z]))  # no stand: it falls onto the table if missed
-                    drop = rest + np.array([rng.uniform(-0.02, 0.02), jump, 0.25])
-                    w.place(name, drop)
-                    w.lift_assist[name] = FALL_SLOWDOWN
-                    # Where the hand intercepts it: the grasp axis 1.5 cm beyond the ball's line of fall,
-                    # so the ball drops into the cup of the palm (see CATCH_BEHIND_AXIS_M).
-                    target = np.array([drop[0], drop[1], rest[2] + 0.03]) + CATCH_BEHIND_AXIS_M * _FINGERS_AXIS
-                    c.send_grasp("power_palm_up")
-                    c.send_target(target.tolist(), object=drop.tolist())
-                    tracking = True
-                elif scenario == "pinch_to_power":
-                    c.send_grasp("power_palm_down")
-                elif scenario == "held_hand":
-                    link = w.links["r_hand"]
-                    pos, orn = pb.getLinkState(w.robot, link, physicsClientId=w.client)[4:6]
-                    constraint = pb.createConstraint(
-                        w.robot,
-                        link,
-                        -1,
-                        -1,
-                        pb.JOINT_FIXED,
-                        (0, 0, 0),
-                        (0, 0, 0),
-                        pos,
-                        (0, 0, 0, 1),
-                        orn,
-                        physicsClientId=w.client,
-                    )
-                    pb.changeConstraint(constraint, maxForce=500.0, physicsClientId=w.client)
-            if tracking and name in w.lift_assist and w.in_contact(w.objects[name], w.robot):
-                w.lift_assist.pop(name)  # the fall is slowed, not the catch: the ball weighs in the hand
-            if tracking and onset is not None and t > onset:
-                # The tracker's estimate of the falling ball: the hand still goes to the
-                # interception point; the fingers follow its distance from the ball.
-                c.send_target(target.tolist(), object=obj_now.tolist())
-            if snapshot is not None and onset is not None and abs(t - onset - 0.35) < c.dt / 2:
-                w.snapshot(snapshot, target=tuple(obj_now))
-            self._frame_if_due(frames, t, rest)
-            if constraint is not None and onset is not None and t - onset >= hold_s:
-                pb.removeConstraint(constraint, physicsClientId=w.client)
-                constraint = None
-                free_since = t  # the stall rule looks at the hand's motion from here on
-            watched = onset is not None or scenario in ("falling_object", "reach")  # closing too early counts
-            if dist <= _ARRIVED_M + spec.size / 2:
-                arrived = arrived or watched
-            elif watched and not arrived:
-                if aperture < spec.size and (onset is None or t - onset > 0.05):
-                    res.premature_closure = True
-            if obj_now[2] < rest[2] - _FELL_M and not w.in_contact(w.objects[name], w.robot):
-                # Off its stand and out of the hand: where the hand is going, there is nothing left to grasp.
-                res.note = "the object fell off its stand"
-                break
-            # The reach that is judged: after the onset (all of it in `reach`), with the hand free to move.
-            judged = constraint is None and (onset is not None or scenario == "reach")
-            converged = status.get("phase") == "converged"
-            short = dist > _ARRIVED_M + spec.size / 2
-            # The hand waits for the ball on purpose: only the other reaches can stall.
-            if judged and short and not converged and scenario != "falling_object" and _stalled(log, t, free_since):
-                res.note = "the hand stalled short of the object"  # pushing on it: nothing more will happen
-                break
-            if judged and converged:
-                res.converged = True
-                res.time_to_grasp_s = t
-                break
-        if constraint is not None:
-            pb.removeConstraint(constraint, physicsClientId=w.client)
-        if onset is None and not res.note and scenario != "reach":
-            res.note = "the hand never came close enough for the perturbation"
-        self._measure(res, log)
-        # Lift with the grasp held, then hold (unless the object is already out of the hand's reach).
-        w.lift_assist.pop(name, None)
-        obj_now = w.object_position(name)
-        fell = res.note == "the object fell off its stand"
-        if (
-            fell
-            or float(np.linalg.norm(obj_now - w.link_position(self._frame(self._status.get("grasp", grasp))))) > 0.05
+        return _Trial(
+            res=TrialResult(scenario, self.coupled, seed, self.mode),
+            rng=rng,
+            name=name,
+            grasp=grasp,
+            size=spec.size,
+            rest=rest,
+            onset_dist=onset_dist,
+            jump=jump,
+            hold_s=rng.uniform(0.6, 1.0),
+            t0=c.t,
+            target=rest.copy(),
+            record=record,
+            snapshot=snapshot,
+            frames=frames,
+        )
+
+    def _log_tick(self, tr: _Trial, t: float, status: dict, hand, obj_now, aperture: float) -> None:
+        q, _ = self.world.joint_state()
+        falling = tr.res.scenario == "falling_object"
+        for k, v in (
+            ("t", t),
+            ("aperture", aperture),
+            ("index_1", q[self._index_1]),
+            ("hand", hand),
+            ("object", obj_now),
+            ("phase", status.get("phase", "")),
+            ("palm_deg", self._palm_from_up_deg() if falling or tr.record else None),
+            ("explicit", status.get("explicit_step")),
+            ("ik_ori", (status.get("ik") or {}).get("orientation_error_rad")),
         ):
+            tr.log[k].append(v)
+
+    def _perturb(self, tr: _Trial) -> None:
+        """The scenario's perturbation, at the onset."""
+        w, c, scenario = self.world, self.client, tr.res.scenario
+        if scenario == "target_jump":
+            tr.target = tr.rest + np.array([0.0, tr.jump, 0.0])
+            w.set_stands(tr.name, tr.target)
+            w.place(tr.name, tr.target)
+            c.send_target(tr.target.tolist())
+        elif scenario == "falling_object":
+            w.set_stands(tr.name, np.array([0.0, 0.0, TABLE_TOP_Z]))  # no stand: it falls onto the table if missed
+            drop = tr.rest + np.array([tr.rng.uniform(-0.02, 0.02), tr.jump, 0.25])
+            w.place(tr.name, drop)
+            w.lift_assist[tr.name] = FALL_SLOWDOWN
+            # Where the hand intercepts it: the grasp axis 1.5 cm beyond the ball's line of fall,
+            # so the ball drops into the cup of the palm (see CATCH_BEHIND_AXIS_M).
+            tr.target = np.array([drop[0], drop[1], tr.rest[2] + 0.03]) + CATCH_BEHIND_AXIS_M * _FINGERS_AXIS
+            c.send_grasp("power_palm_up")
+            c.send_target(tr.target.tolist(), object=drop.tolist())
+            tr.tracking = True
+        elif scenario == "pinch_to_power":
+            c.send_grasp("power_palm_down")
+        elif scenario == "held_hand":
+            link = w.links["r_hand"]
+            pos, orn = pb.getLinkState(w.robot, link, physicsClientId=w.client)[4:6]
+            tr.constraint = pb.createConstraint(
+                w.robot, link, -1, -1, pb.JOINT_FIXED, (0, 0, 0), (0, 0, 0), pos, (0, 0, 0, 1), orn,
+                physicsClientId=w.client,
+            )  # fmt: skip
+            pb.changeConstraint(tr.constraint, maxForce=500.0, physicsClientId=w.client)
+
+    def _reach(self, tr: _Trial) -> None:
+        """Tick until the judged reach converges, stalls or loses its object (or times out)."""
+        w, c, res = self.world, self.client, tr.res
+        scenario, arrived_m = res.scenario, _ARRIVED_M + tr.size / 2
+        for _ in range(int(_REACH_TIMEOUT_S / c.dt)):
+            c.exchange()
+            t = c.t - tr.t0
+            status = self._latest_status()
+            frame = self._frame(status.get("grasp", tr.grasp))
+            hand, obj_now = w.link_position(frame), w.object_position(tr.name)
+            dist = float(np.linalg.norm(hand - obj_now))
+            aperture = self._aperture(frame)
+            self._log_tick(tr, t, status, hand, obj_now, aperture)
+            touching = w.in_contact(w.objects[tr.name], w.robot)
+            if res.first_contact_s is None and tr.onset is not None and touching:
+                res.first_contact_s = t
+            near = tr.onset_dist + (0.0 if scenario != "falling_object" else 0.01)
+            if scenario != "reach" and tr.onset is None and dist < near:
+                tr.onset = res.onset_s = t
+                self._perturb(tr)
+            self._follow(tr, t, obj_now)
+            watched = tr.onset is not None or scenario in ("falling_object", "reach")  # closing too early counts
+            if dist <= arrived_m:
+                tr.arrived = tr.arrived or watched
+            elif watched and not tr.arrived:
+                if aperture < tr.size and (tr.onset is None or t - tr.onset > 0.05):
+                    res.premature_closure = True
+            if self._ended(tr, t, status, dist > arrived_m, obj_now):
+                return
+
+    def _follow(self, tr: _Trial, t: float, obj_now) -> None:
+        """After the onset: the ball tracked, the snapshot and frames taken, the held hand let go."""
+        w, c = self.world, self.client
+        if tr.tracking and tr.name in w.lift_assist and w.in_contact(w.objects[tr.name], w.robot):
+            w.lift_assist.pop(tr.name)  # the fall is slowed, not the catch: the ball weighs in the hand
+        if tr.tracking and tr.onset is not None and t > tr.onset:
+            # The tracker's estimate of the falling ball: the hand still goes to the
+            # interception point; the fingers follow its distance from the ball.
+            c.send_target(tr.target.tolist(), object=obj_now.tolist())
+        if tr.snapshot is not None and tr.onset is not None and abs(t - tr.onset - 0.35) < c.dt / 2:
+            w.snapshot(tr.snapshot, target=tuple(obj_now))
+        self._frame_if_due(tr.frames, t, tr.rest)
+        if tr.constraint is not None and tr.onset is not None and t - tr.onset >= tr.hold_s:
+            pb.removeConstraint(tr.constraint, physicsClientId=w.client)
+            tr.constraint = None
+            tr.free_since = t  # the stall rule looks at the hand's motion from here on
+
+    def _ended(self, tr: _Trial, t: float, status: dict, short: bool, obj_now) -> bool:
+        """True when the reach is over: the object fell, the hand stalled, or the judged reach converged."""
+        w, res = self.world, tr.res
+        if obj_now[2] < tr.rest[2] - _FELL_M and not w.in_contact(w.objects[tr.name], w.robot):
+            # Off its stand and out of the hand: where the hand is going, there is nothing left to grasp.
+            res.note = "the object fell off its stand"
+            return True
+        # The reach that is judged: after the onset (all of it in `reach`), with the hand free to move.
+        judged = tr.constraint is None and (tr.onset is not None or res.scenario == "reach")
+        converged = status.get("phase") == "converged"
+        # The hand waits for the ball on purpose: only the other reaches can stall.
+        waits = res.scenario == "falling_object"
+        if judged and short and not converged and not waits and _stalled(tr.log, t, tr.free_since):
+            res.note = "the hand stalled short of the object"  # pushing on it: nothing more will happen
+            return True
+        if judged and converged:
+            res.converged = True
+            res.time_to_grasp_s = t
+            return True
+        return False
+
+    def _lift_and_hold(self, tr: _Trial) -> None:
+        """Lift with the grasp held, then hold (unless the object is already out of the hand's reach)."""
+        w, c, res = self.world, self.client, tr.res
+        w.lift_assist.pop(tr.name, None)
+        obj_now = w.object_position(tr.name)
+        fell = res.note == "the object fell off its stand"
+        hand = w.link_position(self._frame(self._status.get("grasp", tr.grasp)))
+        if fell or float(np.linalg.norm(obj_now - hand)) > 0.05:
             res.note = res.note or "the object was not in the hand when the lift began"
-            if record:
-                res.log = _arrays(log)
-            res.lifted_m = float(obj_now[2] - rest[2])
-            return res
+            res.lifted_m = float(obj_now[2] - tr.rest[2])
+            return
         c.send_target((obj_now + np.array([0.0, 0.0, 0.10])).tolist(), hold=True)
-        t_lift = c.t - t0
+        t_lift = c.t - tr.t0
         for tick in range(int(_LIFT_S / c.dt)):
             c.exchange()
-            self._frame_if_due(frames, t_lift + (tick + 1) * c.dt, rest)
-        held = True
-        low = np.inf
+            self._frame_if_due(tr.frames, t_lift + (tick + 1) * c.dt, tr.rest)
+        held, low = True, np.inf
         for tick in range(int(_HOLD_S / c.dt)):
             c.exchange()
-            self._frame_if_due(frames, t_lift + _LIFT_S + (tick + 1) * c.dt, rest)
-            z = w.object_position(name)[2]
-            low = min(low, z - rest[2])
-            held = held and self._held(name)
+            self._frame_if_due(tr.frames, t_lift + _LIFT_S + (tick + 1) * c.dt, tr.rest)
+            low = min(low, w.object_position(tr.name)[2] - tr.rest[2])
+            held = held and self._held(tr.name)
         res.lifted_m = float(low)
         res.success = bool(held and low >= 0.05)
-        if record:
-            res.log = _arrays(log)
-        return res
 
     def _frame_if_due(self, frames: list | None, t: float, around) -> None:
         if frames is not None and round(t / self.client.dt) % round(FRAME_EVERY_S / self.client.dt) == 0:

@@ -113,6 +113,20 @@ class SimWorld:
         for idx in self._finger_idx.values():
             finger[idx] = True
         self.forces = np.where(finger, self.settings.finger_force_nm, self.settings.arm_force_nm)[self.moving]
+        self._dress_links()
+        self._table()
+        self.stands: list[int] = []
+        self.objects: dict[str, int] = {}
+        self.lift_assist: dict[str, float] = {}
+        for spec in OBJECTS.values():
+            self.objects[spec.name] = self._object(spec)
+        self.command = nominal.copy()
+        self.reset_robot(self.command)
+
+    # -- building ------------------------------------------------------------------------------------
+    def _dress_links(self) -> None:
+        """The links' colours, and the hands' friction and finger armature."""
+        c = self.client
         for j in range(-1, pb.getNumJoints(self.robot, physicsClientId=c)):
             pb.changeVisualShape(self.robot, j, rgbaColor=(0.78, 0.78, 0.8, 1.0), physicsClientId=c)
         armature = self.settings.finger_armature_kgm2
@@ -130,16 +144,7 @@ class SimWorld:
             if any(f in name for f in ("thumb", "index", "middle", "ring", "little")) or name.endswith("_hand"):
                 pb.changeDynamics(self.robot, j, lateralFriction=2.0, spinningFriction=0.005, physicsClientId=c)
                 pb.changeVisualShape(self.robot, j, rgbaColor=(0.93, 0.8, 0.65, 1.0), physicsClientId=c)
-        self._table()
-        self.stands: list[int] = []
-        self.objects: dict[str, int] = {}
-        self.lift_assist: dict[str, float] = {}
-        for spec in OBJECTS.values():
-            self.objects[spec.name] = self._object(spec)
-        self.command = nominal.copy()
-        self.reset_robot(self.command)
 
-    # -- building ------------------------------------------------------------------------------------
     def _table(self) -> None:
         c = self.client
         # In front of the right arm only, so the left hand hanging by the body stays clear of it.
