@@ -31,6 +31,7 @@ bench: $(STAMP)
 	$(BIN)/cds bench cds
 	$(BIN)/cds bench ik
 	$(BIN)/cds bench loop
+	$(BIN)/cds bench alphabeta --json out/bench/alphabeta.json
 
 clean:
 	rm -rf $(VENV) out .pytest_cache
