@@ -204,6 +204,8 @@ def test_held_out_trials_score_the_relations(grasp_set):
     h = rep.held_out
     assert h["trials"] == 2 and 0 < h["rms_fitted"] <= h["rms_predicted"] + 1e-12
     assert all(r["samples"] == 25 for r in rep.trials)  # 0.5 s of a 50 Hz recording
+    text = "\n".join(rep.describe())
+    assert "fitted at 100 Hz" in text and "held out (2 trials)" in text and "c = alpha beta" in text
 
 
 def test_fig5_on_the_robot_the_reopening_is_faster_with_alpha_and_larger_with_beta(grasp_set, trials):

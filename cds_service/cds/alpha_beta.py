@@ -201,11 +201,12 @@ class AlphaBetaModel:
             if fit is None:
                 lines.append(f"  {name}: not fitted (fewer than 3 trials identify beta; beta = 1 is used)")
                 continue
-            used = (
-                "slope used"
-                if fit.p_value < SLOPE_SIGNIFICANCE
-                else f"slope not significant: the mean {fit.y_mean:.3f} is used"
-            )
+            if name == "alpha":  # Fig. 9(b): reported; the controller uses alpha = c / beta
+                used = "reported only: alpha = c / beta is used"
+            elif fit.p_value < SLOPE_SIGNIFICANCE:
+                used = "slope used"
+            else:
+                used = f"slope not significant: the mean {fit.y_mean:.3f} is used"
             lines.append(
                 f"  {name} = {fit.intercept:.3f} + ({fit.slope:.3f}) * {x}   R^2 {fit.r2:.2f}, p {fit.p_value:.2g},"
                 f" n {fit.n} ({used})"
