@@ -11,7 +11,7 @@ COPY --chown=cds:cds robots ./robots
 COPY --chown=cds:cds docker ./docker
 RUN docker/install.sh /opt/venv /opt/cds_service && chown -R cds:cds /opt/venv
 ENV PATH=/opt/venv/bin:$PATH
-USER cds
+USER 10001
 
 # The service's health queryable (cds/<id>/query/health), asked through the router.
 HEALTHCHECK --interval=10s --timeout=5s --start-period=20s --retries=3 \

@@ -46,7 +46,9 @@ def test_compose_file_services_ports_and_config_paths_agree_with_the_shipped_fil
     assert router["listen"]["endpoints"] == ["tcp/0.0.0.0:7447"]
     dictionary = router["transport"]["auth"]["usrpwd"]["dictionary_file"]
     assert dictionary in [v.split(":")[1] for v in services["zenoh"]["volumes"]]
-    assert "HEALTHCHECK" in (DOCKER / "Dockerfile").read_text() and "USER cds" in (DOCKER / "Dockerfile").read_text()
+    dockerfile = (DOCKER / "Dockerfile").read_text()
+    # A numeric USER (hadolint DL3066): the uid the image creates its user with.
+    assert "HEALTHCHECK" in dockerfile and "USER 10001" in dockerfile and "--uid 10001 cds" in dockerfile
 
 
 def test_every_identity_has_credentials_and_a_subject():
