@@ -19,7 +19,8 @@ def test_one_rate_times_real_ticks_and_matches_every_target_to_its_command(small
     assert r["ticks"] >= 200  # the node ticked on its own clock for the whole run
     assert r["targets"] >= 10 and r["targets_unanswered"] == 0  # each target's applying command was found by seq
     # the reported figures come from the ticks and answers above (no value of them is asserted: that is the benchmark's job)
-    assert not any(math.isnan(r[k]) for k in ("compute_p99_ms", "latency_p50_ms", "latency_p99_ms"))
+    assert not any(math.isnan(r[k]) for k in ("compute_p99_ms", "latency_p50_ms", "latency_p99_ms", "sustained_hz"))
+    assert 0 < r["sustained_hz"] < 2 * r["rate_hz"]  # ticks counted over the time they took
     assert 0.0 <= r["within_bound"] <= 1.0 and not math.isnan(r["within_bound"])
     assert r["latency_bound_ms"] == pytest.approx(5.5)
     assert sum(b["targets"] for b in r["by_answer"].values()) == r["targets"]  # every answer has its kind

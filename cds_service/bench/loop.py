@@ -235,6 +235,8 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False) -
         "rate_hz": rate,
         "pinned": {"service": service_cpus, "robot": robot_cpus} if pinned else None,
         "ticks": int(len(busy)),
+        # Ticks run per second between the first and the last (the rate the robot gets, sustained).
+        "sustained_hz": float((len(starts) - 1) / (starts[-1] - starts[0])) if len(starts) > 1 else float("nan"),
         "compute_p50_ms": float(np.median(compute) * 1e3),
         "compute_p99_ms": float(np.percentile(compute, 99) * 1e3),
         "jitter_p50_ms": float(np.median(jitter) * 1e3),
@@ -285,7 +287,7 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
         print_fn(
             f"  {r['rate_hz']:6.0f} Hz: tick compute p50 {r['compute_p50_ms']:.3f} ms  p99 {r['compute_p99_ms']:.3f} ms"
             f" (target p99 <= 1 ms) | jitter p50 {r['jitter_p50_ms']:.3f} ms  p99 {r['jitter_p99_ms']:.3f} ms"
-            f" | overruns {r['overruns']}/{r['ticks']}"
+            f" | overruns {r['overruns']}/{r['ticks']} | sustained {r['sustained_hz']:.0f} ticks/s"
         )
         print_fn(
             f"          a target between ticks: {r['recomputes']} recomputed ticks, compute p50"
