@@ -53,6 +53,19 @@ def perturbed_run(model, alpha=1.0, beta=1.0, coupled=True, start=(0.3, -0.9), p
     )
 
 
+def figure_saver(out: Path, paths: list):
+    """A ``save(fig, name)`` that writes ``fig`` to ``out / name``, closes it and appends the path to ``paths``."""
+    import matplotlib.pyplot as plt
+
+    def save(fig, name):
+        p = out / name
+        fig.savefig(p, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+        paths.append(p)
+
+    return save
+
+
 def write_figures(out_dir, random_state=0) -> list[Path]:
     """Write fig3..fig7 PNGs to ``out_dir``; returns the paths."""
     import matplotlib
@@ -64,13 +77,8 @@ def write_figures(out_dir, random_state=0) -> list[Path]:
     out.mkdir(parents=True, exist_ok=True)
     model, _, (times, xs, fs) = learn_example(random_state)
     master, slave = model.master, model.slaves[0]
-    paths = []
-
-    def save(fig, name):
-        p = out / name
-        fig.savefig(p, dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        paths.append(p)
+    paths: list[Path] = []
+    save = figure_saver(out, paths)
 
     # Fig. 3: demonstrations and the three GMMs.
     fig, ax = plt.subplots(1, 4, figsize=(15, 3.6))

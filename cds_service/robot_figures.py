@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ParameterError
+from .kinematics.icub import FINGERTIP_OFFSET_M
 
 __all__ = ["write_robot_figures", "kinematic_jump", "sweep_top", "HandAperture", "INDEX_PROXIMAL"]
 
@@ -55,7 +56,7 @@ class HandAperture:
         q = self._pin.neutral(self.model)
         q[self._q_idx] = motors_to_joints(np.asarray(motors, float))
         self._pin.framesForwardKinematics(self.model, self.data, q)
-        tips = [self.data.oMf[f].act(np.array([0.0168, 0.0, 0.0])) for f in self._tips]
+        tips = [self.data.oMf[f].act(np.array(FINGERTIP_OFFSET_M)) for f in self._tips]
         return float(np.linalg.norm(tips[0] - tips[1]))
 
 
@@ -114,17 +115,13 @@ def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .cds.alpha_beta import cost_profile, reaction_data
+    from .cds.alpha_beta import cost_profile, mean_speed_before, reaction_data
+    from .figures import figure_saver
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    paths = []
-
-    def save(fig, name):
-        p = out / name
-        fig.savefig(p, dpi=110, bbox_inches="tight")
-        plt.close(fig)
-        paths.append(p)
+    paths: list[Path] = []
+    save = figure_saver(out, paths)
 
     gm = grasp_set[_GRASP]
     perturbed = sorted((t for t in trials if t.perturbed and t.grasp == _GRASP), key=lambda t: t.name)
@@ -185,7 +182,7 @@ def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
             rel = t - tr.onset_time
             dt = float(np.mean(np.diff(t)))
             tilde = np.array([cds.infer(x)[j] for x in xi_m])
-            alpha, beta = grasp_set.alpha_beta.predict(_speed(tr))
+            alpha, beta = grasp_set.alpha_beta.predict(mean_speed_before(tr))
             x = xi_f[tr.onset_index].copy()
             run = np.full_like(xi_f, np.nan)
             run[tr.onset_index] = x
@@ -229,12 +226,6 @@ def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
         axes[1].set_title("beta, on the trials that identify it", fontsize=9)
         save(fig, "fig9_robot.png")
     return paths
-
-
-def _speed(trial) -> float:
-    from .cds.alpha_beta import mean_speed_before
-
-    return mean_speed_before(trial)
 
 
 def _nanmean(a) -> np.ndarray:

@@ -33,6 +33,7 @@ noise (one a change of floating-point rounding can flip) never decides the gains
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import dataclass, field
 
@@ -445,7 +446,7 @@ def fit_alpha_beta_from_trials(
         r["held_out"] = i in held
     fitted = [r for r in rows if not r["held_out"]]
     model = AlphaBetaModel(*_relations(fitted), trials=rows, dt=dt)
-    if held:
+    if held:  # the same relations, scored on the trials they did not see
         mean_gain = float(np.mean([r["gain"] for r in fitted]))
         pred, const = [], []
         for i in sorted(held):
@@ -459,5 +460,5 @@ def fit_alpha_beta_from_trials(
             "rms_mean_gain": math.sqrt(float(np.mean(const))),
             "rms_fitted": math.sqrt(float(np.mean([rows[i]["rms_error"] ** 2 for i in held]))),
         }
-        model = AlphaBetaModel(*_relations(fitted), trials=rows, held_out=held_out, dt=dt)
+        model = dataclasses.replace(model, held_out=held_out)
     return model

@@ -27,6 +27,7 @@ import numpy as np
 from .hand_coupling import FINGER_JOINTS, JOINT_RANGES_RAD
 
 __all__ = [
+    "FINGERTIP_OFFSET_M",
     "SIDES",
     "TORSO_JOINTS",
     "NECK_JOINTS",
@@ -43,6 +44,8 @@ __all__ = [
 ]
 
 SIDES = ("r", "l")
+#: A finger's tip in its distal phalanx link frame [m] (the end of the phalanx box).
+FINGERTIP_OFFSET_M = (0.0168, 0.0, 0.0)
 TORSO_JOINTS = ("torso_pitch", "torso_roll", "torso_yaw")
 NECK_JOINTS = ("neck_pitch", "neck_roll", "neck_yaw")
 ARM_JOINT_SUFFIXES = (

@@ -382,8 +382,7 @@ class ScenarioRunner:
             dist = float(np.linalg.norm(hand - obj_now))
             aperture = self._aperture(frame)
             self._log_tick(tr, t, status, hand, obj_now, aperture)
-            touching = w.in_contact(w.objects[tr.name], w.robot)
-            if res.first_contact_s is None and tr.onset is not None and touching:
+            if res.first_contact_s is None and tr.onset is not None and w.in_contact(w.objects[tr.name], w.robot):
                 res.first_contact_s = t
             near = tr.onset_dist + (0.0 if scenario != "falling_object" else 0.01)
             if scenario != "reach" and tr.onset is None and dist < near:

@@ -26,7 +26,7 @@ from .._numeric import all_finite
 from ..config import SimSection
 from ..errors import ProtocolError
 from ..kinematics.hand_coupling import joints_to_motors, motors_to_joints
-from ..kinematics.icub import TORSO_JOINTS, arm_joints, finger_joints
+from ..kinematics.icub import FINGERTIP_OFFSET_M, TORSO_JOINTS, arm_joints, finger_joints
 from ..kinematics.ik import nominal_posture
 from ..kinematics.robot_model import RobotDescription, load_description, resolved_urdf_file, welded_urdf_text
 
@@ -272,7 +272,7 @@ class SimWorld:
     def fingertip(self, side: str, finger: str) -> np.ndarray:
         """World position [m] of the tip of a finger (end of its distal phalanx)."""
         pos, R = self.link_pose(f"{side}_{finger}_3_link")
-        return pos + R @ np.array([0.0168, 0.0, 0.0])
+        return pos + R @ np.array(FINGERTIP_OFFSET_M)
 
     # -- commands and stepping -----------------------------------------------------------------------
     def check_command(self, q) -> np.ndarray:
