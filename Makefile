@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out/demo
 
-.PHONY: demo test lint bench clean
+.PHONY: demo test lint bench deploy-check clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 is required, found " + sys.version.split()[0]'
@@ -21,10 +21,10 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
-	$(BIN)/ruff check cds_service tests robots clients
+	$(BIN)/ruff check cds_service tests robots clients docker
 	$(BIN)/mypy
-	$(BIN)/hadolint docker/Dockerfile
-	$(BIN)/check-jsonschema --builtin-schema vendor.compose-spec docker/compose.yaml
+	$(BIN)/hadolint docker/Dockerfile docker/check/router/Dockerfile
+	$(BIN)/check-jsonschema --builtin-schema vendor.compose-spec docker/compose.yaml docker/check/compose.check.yaml
 	$(BIN)/python robots/build_icub_cds.py --check
 
 bench: $(STAMP)
@@ -34,6 +34,10 @@ bench: $(STAMP)
 	$(BIN)/cds bench ik
 	$(BIN)/cds bench loop
 	$(BIN)/cds bench alphabeta --json out/bench/alphabeta.json
+
+# The image built and the compose stack run for real (docs/deployment.md); needs dockerd.
+deploy-check: $(STAMP)
+	PATH="$(CURDIR)/$(BIN):$$PATH" bash docker/check/deploy-check.sh
 
 clean:
 	rm -rf $(VENV) out .pytest_cache

@@ -110,6 +110,27 @@ class ZenohSection:
     multicast_scouting: bool = _opt(False, "multicast scouting")
     gossip_scouting: bool = _opt(False, "gossip scouting")
     config_file: str = _opt("", "a zenoh JSON5 config (auth, access control, TLS); the keys above override it")
+    tls_root_ca: str = _opt("", "CA certificate (PEM) that tls/ endpoints are verified against")
+    tls_certificate: str = _opt("", "certificate (PEM) this session presents on its tls/ listen endpoints")
+    tls_private_key: str = _opt("", "private key (PEM) of tls_certificate")
+
+    def check_tls(self) -> None:
+        """Refuse by name the TLS settings zenoh would refuse obscurely, or only at the first connection.
+
+        Raises:
+            ConfigError: a certificate without its key (or the reverse), a tls/ listen
+                endpoint without them, or a file that does not exist.
+        """
+        if bool(self.tls_certificate) != bool(self.tls_private_key):
+            raise ConfigError("[zenoh] tls_certificate and tls_private_key go together: set both or neither")
+        if self.mode != "client" and any(e.startswith("tls/") for e in self.listen) and not self.tls_certificate:
+            raise ConfigError(
+                f"[zenoh] listen = {self.listen}: a tls/ endpoint needs tls_certificate and tls_private_key"
+            )
+        for key in ("tls_root_ca", "tls_certificate", "tls_private_key"):
+            path = getattr(self, key)
+            if path and not Path(path).is_file():
+                raise ConfigError(f"[zenoh] {key} = {path!r}: no such file")
 
 
 @dataclass
@@ -289,6 +310,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     for dotted, value in (overrides or {}).items():
         if value is not None:
             config.set(dotted, value)
+    config.zenoh.check_tls()
     svc = config.service
     if any(lo >= hi for lo, hi in zip(svc.workspace_min, svc.workspace_max, strict=True)):
         raise ConfigError(

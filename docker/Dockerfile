@@ -1,20 +1,30 @@
 # One image, two commands: `serve` (the CDS control service) and `sim` (the PyBullet client).
 #   docker build -f docker/Dockerfile -t cds_service .
-FROM python:3.11-slim
+# Two stages: the build stage installs the pinned dependencies and the package (a wheel,
+# not editable) into /opt/venv and prunes what neither command loads; the runtime stage
+# gets only that venv and the entrypoint: no pip, no sources, no headers, no test extras.
+# BASE must provide python3 with venv (python:3.11-slim, or the local stand-in that
+# `make deploy-check` makes where no registry can be reached).
+ARG BASE=python:3.11-slim
 
-ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 MPLBACKEND=Agg
+FROM ${BASE} AS build
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+WORKDIR /src
+COPY pyproject.toml README.md ./
+COPY cds_service ./cds_service
+COPY docker/requirements.txt docker/install.sh docker/prune_venv.py ./docker/
+RUN docker/install.sh /opt/venv /src && /opt/venv/bin/python docker/prune_venv.py /opt/venv
+
+FROM ${BASE}
+ENV PYTHONDONTWRITEBYTECODE=1 PYTHONUNBUFFERED=1 MPLBACKEND=Agg PATH=/opt/venv/bin:$PATH
 RUN useradd --create-home --uid 10001 cds
-WORKDIR /opt/cds_service
-COPY --chown=cds:cds pyproject.toml README.md ./
-COPY --chown=cds:cds cds_service ./cds_service
-COPY --chown=cds:cds robots ./robots
-COPY --chown=cds:cds docker ./docker
-RUN docker/install.sh /opt/venv /opt/cds_service && chown -R cds:cds /opt/venv
-ENV PATH=/opt/venv/bin:$PATH
+COPY --from=build /opt/venv /opt/venv
+COPY docker/entrypoint.sh /opt/cds_service/entrypoint.sh
 USER 10001
+WORKDIR /home/cds
 
 # The service's health queryable (cds/<id>/query/health), asked through the router.
 HEALTHCHECK --interval=10s --timeout=5s --start-period=20s --retries=3 \
-  CMD ["/opt/cds_service/docker/entrypoint.sh", "health"]
-ENTRYPOINT ["/opt/cds_service/docker/entrypoint.sh"]
+  CMD ["/opt/cds_service/entrypoint.sh", "health"]
+ENTRYPOINT ["/opt/cds_service/entrypoint.sh"]
 CMD ["serve"]

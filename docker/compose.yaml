@@ -24,14 +24,16 @@ services:
     volumes:
       - ./config/service.toml:/etc/cds/cds.toml:ro
       - ./config/service-zenoh.json5:/etc/cds/zenoh.json5:ro
-      # Long syntax: without out/demo/grasp_set.json (made by `make demo`) the stack
-      # refuses to start, instead of creating an empty directory of that name.
+      # Long syntax: without out/demo/grasp_set.json (made by `make demo`; or the file
+      # CDS_MODEL names) the stack refuses to start, instead of creating an empty
+      # directory of that name as the short syntax would. (The compose spec's
+      # `bind: {create_host_path: false}` says the same, but docker-compose 1.29
+      # rejects the key; the long syntax never creates the path in either.)
       - type: bind
-        source: ../out/demo/grasp_set.json
+        source: ${CDS_MODEL:-../out/demo/grasp_set.json}
         target: /etc/cds/grasp_set.json
         read_only: true
-        bind:
-          create_host_path: false
+    restart: unless-stopped  # e.g. when it starts before the router listens
     depends_on:
       - zenoh
   sim:
@@ -44,5 +46,6 @@ services:
     volumes:
       - ./config/sim.toml:/etc/cds/cds.toml:ro
       - ./config/sim-zenoh.json5:/etc/cds/zenoh.json5:ro
+    restart: unless-stopped
     depends_on:
       - service

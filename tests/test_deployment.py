@@ -6,6 +6,7 @@ import subprocess
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -32,8 +33,9 @@ def test_compose_file_services_ports_and_config_paths_agree_with_the_shipped_fil
     for name, svc in services.items():
         for volume in svc["volumes"]:
             if isinstance(volume, dict):  # the learned model, made by `make demo`: never created if missing
-                assert volume["source"].endswith("out/demo/grasp_set.json") and volume["read_only"]
-                assert volume["bind"]["create_host_path"] is False
+                assert volume["type"] == "bind" and volume["read_only"]
+                assert volume["source"].endswith("out/demo/grasp_set.json}")  # ${CDS_MODEL:-...}
+                assert volume.get("bind", {}).get("create_host_path", False) is False
                 continue
             host = volume.split(":")[0]
             assert (DOCKER / host).resolve().is_file(), f"{name}: {host} is not shipped"
@@ -149,3 +151,119 @@ def test_only_the_operator_may_move_the_target_through_the_router(tmp_path, smal
     finally:
         node.shutdown()
         router.close()
+
+
+@pytest.fixture(scope="module")
+def certs(tmp_path_factory):
+    """A CA and a router certificate for localhost, made by the shipped script (as docs/deployment.md says)."""
+    out = tmp_path_factory.mktemp("certs")
+    r = subprocess.run(
+        ["bash", str(DOCKER / "tls" / "make-certs.sh"), str(out), "localhost", "127.0.0.1"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def _tls_client(port: int, who: str | None, ca: Path | None, scheme: str = "tls"):
+    from cds_service.config import ZenohSection
+
+    host = "localhost" if scheme == "tls" else "127.0.0.1"
+    return ZenohSection(
+        mode="client",
+        listen=[],
+        connect=[f"{scheme}/{host}:{port}"],
+        config_file=str(DOCKER / "config" / f"{who}-zenoh.json5") if who else "",
+        tls_root_ca=str(ca) if ca else "",
+    )
+
+
+def test_tls_credentials_and_access_control_together_let_only_the_operator_move_the_robot(
+    tmp_path, certs, small_grasp_set
+):
+    zenoh = pytest.importorskip("zenoh")
+    pytest.importorskip("placo")
+    from conftest import free_port
+
+    from cds_service.errors import ConfigError
+    from cds_service.service.kinematic_robot import KinematicRobot
+    from cds_service.service.loop import ControlLoop
+    from cds_service.service.node import ServiceNode
+    from cds_service.service.protocol import Keys, encode_json
+    from cds_service.service.transport import open_session, wait_for_subscriber
+
+    port = free_port()
+    conf = _json5(DOCKER / "config" / "router.json5")
+    conf["listen"]["endpoints"] = [f"tls/127.0.0.1:{port}"]  # TLS only: no plain tcp endpoint
+    conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(DOCKER / "config" / "credentials.txt")
+    conf["transport"]["link"] = {
+        "tls": {
+            "root_ca_certificate": str(certs / "ca.pem"),
+            "listen_certificate": str(certs / "router.pem"),
+            "listen_private_key": str(certs / "router.key"),
+        }
+    }
+    (tmp_path / "router.json").write_text(json.dumps(conf))
+    router = zenoh.open(zenoh.Config.from_file(str(tmp_path / "router.json")))
+    ca = certs / "ca.pem"
+    config = load_config(overrides={"service.clock": "lockstep", "service.rate_hz": 100.0}, environ={})
+    config.zenoh = _tls_client(port, "service", ca)
+    loop = ControlLoop(small_grasp_set, config)
+    node = ServiceNode(loop, config)
+    thread = node.start()
+    robot = operator = None
+    try:
+        robot = KinematicRobot(_tls_client(port, "sim", ca), "icub", loop.ik.nominal, loop.dt)
+        robot.wait_for_service()
+        for _ in range(3):
+            robot.step()
+        q0 = robot.q.copy()
+        operator = open_session(_tls_client(port, "operator", ca))
+        keys = Keys("icub")
+        pub = operator.declare_publisher(keys.target)
+        assert wait_for_subscriber(pub, 10.0)
+        p, _ = loop.ik.frame_pose(loop.ik.frame_name("power"))
+        pub.put(encode_json({"position": (p + np.array([-0.12, -0.06, -0.04])).tolist(), "seq": 1}))
+        moved = 0.0
+        for _ in range(100):
+            robot.step()
+            moved = float(np.abs(robot.q - q0).max())
+        assert loop.phase in ("reaching", "converged") and moved > 0.05, (loop.phase, moved)
+
+        # Each missing piece alone keeps a client out: the CA, the credentials, TLS itself.
+        for section in (
+            _tls_client(port, "operator", None),
+            _tls_client(port, None, ca),
+            _tls_client(port, "operator", ca, scheme="tcp"),
+        ):
+            with pytest.raises(ConfigError, match="cannot open a zenoh session"):
+                open_session(section)
+        assert thread.is_alive()
+    finally:
+        for s in (operator, robot):
+            if s is not None:
+                s.close()
+        node.shutdown()
+        router.close()
+
+
+def test_tls_settings_zenoh_would_refuse_late_are_refused_by_name(tmp_path, certs):
+    from cds_service.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="tls_certificate and tls_private_key go together"):
+        load_config(overrides={"zenoh.tls_certificate": str(certs / "router.pem")}, environ={})
+    with pytest.raises(ConfigError, match="a tls/ endpoint needs tls_certificate"):
+        load_config(overrides={"zenoh.listen": ["tls/127.0.0.1:7447"]}, environ={})
+    with pytest.raises(ConfigError, match="tls_root_ca = .*: no such file"):
+        load_config(overrides={"zenoh.tls_root_ca": str(tmp_path / "missing.pem")}, environ={})
+    config = load_config(
+        overrides={
+            "zenoh.listen": ["tls/127.0.0.1:7447"],
+            "zenoh.tls_certificate": str(certs / "router.pem"),
+            "zenoh.tls_private_key": str(certs / "router.key"),
+        },
+        environ={},
+    )
+    assert config.zenoh.tls_certificate.endswith("router.pem")

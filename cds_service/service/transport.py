@@ -32,6 +32,7 @@ def free_loopback_port() -> int:
 def zenoh_config(section: ZenohSection):
     """A ``zenoh.Config``: the JSON5 file if any, then mode, endpoints and scouting from ``section``."""
     zenoh = _zenoh()
+    section.check_tls()
     if section.config_file:
         try:
             config = zenoh.Config.from_file(section.config_file)
@@ -45,6 +46,13 @@ def zenoh_config(section: ZenohSection):
     config.insert_json5("connect/endpoints", json.dumps(section.connect))
     config.insert_json5("scouting/multicast/enabled", json.dumps(section.multicast_scouting))
     config.insert_json5("scouting/gossip/enabled", json.dumps(section.gossip_scouting))
+    for key, zenoh_key in (
+        ("tls_root_ca", "root_ca_certificate"),
+        ("tls_certificate", "listen_certificate"),
+        ("tls_private_key", "listen_private_key"),
+    ):
+        if getattr(section, key):
+            config.insert_json5(f"transport/link/tls/{zenoh_key}", json.dumps(getattr(section, key)))
     return config
 
 
