@@ -325,3 +325,29 @@ def test_the_robot_figures_are_written(grasp_set, trials, tmp_path):
     names = sorted(p.name for p in paths)
     assert names == ["alpha_beta_profile.png", "fig5_robot.png", "fig8_robot.png", "fig9_robot.png"]
     assert all(p.stat().st_size > 10_000 for p in paths)
+
+
+def test_a_hand_past_a_half_turn_from_the_goal_turns_the_way_the_demonstrations_turned(small_grasp_set):
+    """Near a half turn a rotation has two rotation vectors; the chart nearer the inference is taken.
+
+    The palm-up demonstrations turn the palm about the forearm (-x), 2.5-2.9 rad. A hand a little
+    past the half turn that way is, by the principal logarithm, a little short of it the other
+    way (+x): started there, the coupling would pull the slave across the sphere towards the
+    demonstrations' side, a commanded orientation that jumps by nearly pi.
+    """
+    from cds_service.cds.rotations import exp_so3
+
+    model = small_grasp_set["power_palm_up"]
+    R_goal = model.goal_rotation(np.eye(3))
+    target = np.zeros(3)
+    hand = np.array([0.12, 0.10, 0.12])  # where the catch demonstrations start from, about
+    fingers = model.final_fingers + 0.5
+    for angle, sign in ((np.pi + 0.15, -1.0), (np.pi - 0.15, -1.0), (1.0, -1.0), (1.0, 1.0)):
+        R_hand = R_goal @ exp_so3(sign * angle * np.array([1.0, 0.0, 0.0]))
+        xi_m, (xi_f, xi_o) = model.to_goal(hand, R_hand, fingers, target, np.eye(3))
+        np.testing.assert_allclose(exp_so3(xi_o), R_goal.T @ R_hand, atol=1e-9)  # the same rotation
+        if angle > np.pi / 2:  # about -x, as demonstrated, even past the half turn (norm > pi)
+            assert xi_o[0] < 0 and np.linalg.norm(xi_o) == pytest.approx(angle)
+        else:  # far from a half turn there is one sensible chart: the principal one
+            assert np.sign(xi_o[0]) == sign and np.linalg.norm(xi_o) == pytest.approx(angle)
+    np.testing.assert_allclose(xi_m, hand - target)

@@ -129,11 +129,10 @@ def test_short_lockstep_run_of_each_scenario(rig, scenario):
     assert (res.onset_s is None) == (scenario == "reach"), res.note
     assert len(log["t"]) > 10 and np.all(np.diff(log["t"]) > 0)
     assert np.all(np.isfinite(log["aperture"]))
-    if scenario != "falling_object":
-        # The catch itself hinges on this small model's details: with the models that two other
-        # OpenBLAS kernels (Haswell, Prescott) learn, the palm turns more slowly on this seed, the ball
-        # is missed, and the hand closes once it has gone (counted as premature).
-        assert not res.premature_closure
+    # (The catch used to hinge on the small model's details: with the models two other OpenBLAS
+    # kernels learned, its palm-up slave started on the far side of a half turn, the palm turned
+    # late and the ball was missed. Checked by hand with Haswell, Prescott and SkylakeX kernels.)
+    assert not res.premature_closure
     # The runner's verdict against the world as the trial left it: the object held up in the hand,
     # 5 cm above where it rested, clear of table and stand.
     name, rest_z, held = _rest_and_held(runner, scenario)
@@ -148,10 +147,11 @@ def test_short_lockstep_run_of_each_scenario(rig, scenario):
         assert res.reopen_mm >= 5.0 and res.reopen_rad > 0.02 and res.reopen_delay_s < 0.2
     if scenario == "falling_object":  # the palm turns from facing down to facing up
         assert log["palm_deg"][0] > 150.0 and min(log["palm_deg"]) < 60.0
-        # ... smoothly (the arm turns it; nothing teleports), and the IK's lag behind the commanded
-        # orientation is measured (how large it gets depends on the learned gains: see the README).
+        # ... smoothly (the arm turns it; nothing teleports), and the commanded orientation is one
+        # the IK can follow: it never runs more than a third of a radian ahead of the palm (a slave
+        # pulled across the sphere, the bug of a hand a half turn from its goal, gave 3 rad here).
         assert np.abs(np.diff(log["palm_deg"])).max() < 15.0
-        assert 0.0 <= res.ik_orientation_error_peak_rad <= np.pi
+        assert res.ik_orientation_error_peak_rad < 0.35, res.ik_orientation_error_peak_rad
 
 
 @pytest.fixture(scope="module")

@@ -71,12 +71,25 @@ class GraspModel:
             )
 
     def to_goal(self, hand_pos, hand_R, fingers, target_pos, target_R):
-        """Physical state -> (xi_m, (xi_f, xi_o))."""
+        """Physical state -> (xi_m, (xi_f, xi_o)).
+
+        A rotation has two rotation vectors near a half turn: angle t about a, and
+        angle 2 pi - t about -a (``exp_so3`` maps both to the same matrix). The one
+        returned is the one nearer the orientation the inference model expects at
+        this ``xi_m``, so that a hand that starts a half turn from the goal turns the
+        way the demonstrations turned, instead of the coupling pulling the slave
+        across the sphere (a command that jumps by nearly pi).
+        """
         R_goal = np.asarray(target_R) @ self.palm_rotation
-        return (
-            np.asarray(hand_pos, float) - np.asarray(target_pos, float),
-            (np.asarray(fingers, float) - self.final_fingers, log_so3(R_goal.T @ np.asarray(hand_R, float))),
-        )
+        xi_m = np.asarray(hand_pos, float) - np.asarray(target_pos, float)
+        xi_o = log_so3(R_goal.T @ np.asarray(hand_R, float))
+        angle = float(np.linalg.norm(xi_o))
+        if angle > np.pi / 2:
+            other = xi_o * (1.0 - 2.0 * np.pi / angle)
+            expected = self.cds.infer(xi_m)[1]
+            if np.linalg.norm(other - expected) < np.linalg.norm(xi_o - expected):
+                xi_o = other
+        return xi_m, (np.asarray(fingers, float) - self.final_fingers, xi_o)
 
     def goal_rotation(self, target_R) -> np.ndarray:
         """R_goal = R_T R_rel(g): the hand orientation at the grasp of a target with orientation ``target_R``."""

@@ -181,7 +181,7 @@ class _Trial:
     res: TrialResult
     rng: np.random.Generator
     name: str  # the object
-    grasp: str  # the grasp the reach starts with
+    grasp: str  # the grasp last sent (the hand's frame follows what was sent, not a status that may lag)
     size: float  # the object's width [m]
     rest: np.ndarray  # where the object rested on its stand [m]
     onset_dist: float  # the hand's distance from the object at the perturbation [m]
@@ -355,11 +355,13 @@ class ScenarioRunner:
             # Where the hand intercepts it: the grasp axis 1.5 cm beyond the ball's line of fall,
             # so the ball drops into the cup of the palm (see CATCH_BEHIND_AXIS_M).
             tr.target = np.array([drop[0], drop[1], tr.rest[2] + 0.03]) + CATCH_BEHIND_AXIS_M * _FINGERS_AXIS
-            c.send_grasp("power_palm_up")
+            tr.grasp = "power_palm_up"
+            c.send_grasp(tr.grasp)
             c.send_target(tr.target.tolist(), object=drop.tolist())
             tr.tracking = True
         elif scenario == "pinch_to_power":
-            c.send_grasp("power_palm_down")
+            tr.grasp = "power_palm_down"
+            c.send_grasp(tr.grasp)
         elif scenario == "held_hand":
             link = w.links["r_hand"]
             pos, orn = pb.getLinkState(w.robot, link, physicsClientId=w.client)[4:6]
@@ -377,7 +379,7 @@ class ScenarioRunner:
             c.exchange()
             t = c.t - tr.t0
             status = self._latest_status()
-            frame = self._frame(status.get("grasp", tr.grasp))
+            frame = self._frame(tr.grasp)
             hand, obj_now = w.link_position(frame), w.object_position(tr.name)
             dist = float(np.linalg.norm(hand - obj_now))
             aperture = self._aperture(frame)
@@ -442,7 +444,7 @@ class ScenarioRunner:
         w.lift_assist.pop(tr.name, None)
         obj_now = w.object_position(tr.name)
         fell = res.note == "the object fell off its stand"
-        hand = w.link_position(self._frame(self._status.get("grasp", tr.grasp)))
+        hand = w.link_position(self._frame(tr.grasp))
         if fell or float(np.linalg.norm(obj_now - hand)) > 0.05:
             res.note = res.note or "the object was not in the hand when the lift began"
             res.lifted_m = float(obj_now[2] - tr.rest[2])
