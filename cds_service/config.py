@@ -13,6 +13,7 @@ import dataclasses
 import json
 import math
 import os
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +26,7 @@ __all__ = [
     "ZenohSection",
     "SimSection",
     "IKSection",
+    "Ros2Section",
     "LoggingSection",
     "Config",
     "load_config",
@@ -174,6 +176,24 @@ class IKSection:
 
 
 @dataclass
+class Ros2Section:
+    """``[ros2]``: ROS 2 topics over Zenoh, as rmw_zenoh speaks them (``docs/ros2.md``)."""
+
+    enabled: bool = _opt(False, "also publish and subscribe the ROS 2 topics (needs the ros2 extra: rosbags)")
+    domain_id: int = _opt(0, "ROS_DOMAIN_ID of the ROS 2 graph", range=(0, 232))
+    namespace: str = _opt("", "the topics' namespace (empty: /<robot_id>)")
+
+    def check(self) -> None:
+        """Refuse a namespace ROS 2 would refuse (ConfigError naming it)."""
+        chunk = r"[A-Za-z_][A-Za-z0-9_]*"
+        if self.namespace and not re.fullmatch(rf"/?{chunk}(/{chunk})*/?", self.namespace):
+            raise ConfigError(
+                f"[ros2] namespace = {self.namespace!r}: ROS 2 names are /-separated tokens of letters,"
+                " digits and underscores, each starting with a letter or underscore"
+            )
+
+
+@dataclass
 class LoggingSection:
     """``[logging]``."""
 
@@ -185,6 +205,7 @@ _SECTIONS = {
     "zenoh": ZenohSection,
     "sim": SimSection,
     "ik": IKSection,
+    "ros2": Ros2Section,
     "logging": LoggingSection,
 }
 
@@ -197,6 +218,7 @@ class Config:
     zenoh: ZenohSection = field(default_factory=ZenohSection)
     sim: SimSection = field(default_factory=SimSection)
     ik: IKSection = field(default_factory=IKSection)
+    ros2: Ros2Section = field(default_factory=Ros2Section)
     logging: LoggingSection = field(default_factory=LoggingSection)
 
     def to_dict(self) -> dict:
@@ -311,6 +333,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
         if value is not None:
             config.set(dotted, value)
     config.zenoh.check_tls()
+    config.ros2.check()
     svc = config.service
     if any(lo >= hi for lo, hi in zip(svc.workspace_min, svc.workspace_max, strict=True)):
         raise ConfigError(

@@ -267,3 +267,65 @@ def test_tls_settings_zenoh_would_refuse_late_are_refused_by_name(tmp_path, cert
         environ={},
     )
     assert config.zenoh.tls_certificate.endswith("router.pem")
+
+
+def test_the_router_acl_covers_the_ros2_topics_as_it_covers_the_native_keys(tmp_path, small_grasp_set):
+    zenoh = pytest.importorskip("zenoh")
+    pytest.importorskip("placo")
+    pytest.importorskip("rosbags")
+    from conftest import free_port
+    from test_ros2 import RosPeer
+
+    from cds_service.service.kinematic_robot import KinematicRobot
+    from cds_service.service.loop import ControlLoop
+    from cds_service.service.node import ServiceNode
+    from cds_service.service.ros2 import Ros2Codec
+    from cds_service.service.transport import open_session
+
+    port = free_port()
+    router = zenoh.open(_router_config(port, tmp_path))
+    config = load_config(
+        overrides={"service.clock": "lockstep", "service.rate_hz": 100.0, "ros2.enabled": True}, environ={}
+    )
+    config.zenoh = _client_config(port, "service")
+    loop = ControlLoop(small_grasp_set, config)
+    node = ServiceNode(loop, config)
+    node.start()
+    sessions = []
+    try:
+        robot = KinematicRobot(_client_config(port, "sim"), "icub", loop.ik.nominal, loop.dt)
+        sessions.append(robot)
+        robot.wait_for_service()
+        codec = Ros2Codec()
+        p, _ = loop.ik.frame_pose(loop.ik.frame_name("power"))
+        target = p + np.array([-0.12, -0.06, -0.04])
+        # The sim identity may not publish a ROS target: the router drops it.
+        sim_ros = open_session(_client_config(port, "sim"))
+        sessions.append(sim_ros)
+        RosPeer(sim_ros, codec).pose(target)
+        for _ in range(20):
+            robot.step()
+        assert loop.phase == "idle" and loop.last_accepted is None
+        # The operator may, and sees the service's ROS graph through the router.
+        operator = open_session(_client_config(port, "operator"))
+        sessions.append(operator)
+        tokens = [r.ok for r in operator.liveliness().get("@ros2_lv/0/**", timeout=2.0) if r.ok]
+        assert len(tokens) == 5
+        peer = RosPeer(operator, codec)
+        deadline = time.monotonic() + 5.0
+        while not peer.pub_target.matching_status.matching and time.monotonic() < deadline:
+            time.sleep(0.01)
+        peer.pose(target)
+        deadline = time.monotonic() + 5.0
+        while loop.last_accepted is None and time.monotonic() < deadline:
+            robot.step()
+        q0 = robot.q.copy()
+        for _ in range(30):
+            robot.step()
+        assert loop.phase == "reaching" and np.abs(robot.q - q0).max() > 0.01
+        assert peer.commands.qsize() > 0  # the operator receives the ROS joint commands
+    finally:
+        for s in sessions:
+            s.close()
+        node.shutdown()
+        router.close()

@@ -270,6 +270,10 @@ class ControlLoop:
     def _rejection(self, exc: ProtocolError, key: str) -> dict:
         return self._reject(exc.key or key, str(exc), 0.0, exc.seq)
 
+    def reject_invalid(self, key: str, reason: str, seq: int | None = None) -> dict:
+        """The error record for a message refused before it reached the loop (a ROS message that is not one)."""
+        return self._reject(key, reason, 0.0, seq)
+
     def reject_unhandled(self, key: str, exc: BaseException) -> dict:
         """The error record for a message whose handling failed unexpectedly (counted as a rejection)."""
         return self._reject(key, f"could not handle the message ({type(exc).__name__}: {excerpt(str(exc), 120)})", 0.0)

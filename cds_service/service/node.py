@@ -44,6 +44,7 @@ import queue
 import signal
 import threading
 import time
+from collections.abc import Callable
 
 from ..config import Config
 from ..errors import ConfigError
@@ -66,10 +67,12 @@ class Telemetry:
     Args:
         publisher: The zenoh publisher of the status key.
         max_backlog: Records that may wait before new ones are dropped.
+        also: Called with each record's JSON text after it is published (the ROS 2 status topic).
     """
 
-    def __init__(self, publisher, max_backlog: int = 64):
+    def __init__(self, publisher, max_backlog: int = 64, also: Callable[[str], None] | None = None):
         self._publisher = publisher
+        self._also = also
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
         self._max_backlog = max_backlog
         self.dropped = 0
@@ -91,7 +94,10 @@ class Telemetry:
     def _run(self) -> None:
         while (record := self._queue.get()) is not None:
             try:
-                self._publisher.put(encode_json(record))
+                payload = encode_json(record)
+                self._publisher.put(payload)
+                if self._also is not None:
+                    self._also(payload.decode())
             except Exception:  # noqa: BLE001 - a failed publication loses one record, never the thread
                 log.exception("status publication failed")
 
@@ -151,6 +157,13 @@ class ServiceNode:
         self._advance_margin_s = 0.1 / svc.rate_hz
         self._telemetry: Telemetry | None = None  # real time: statuses go through it
         self._declare()
+        self._ros2 = None
+        if self.config.ros2.enabled:
+            from .ros2 import Ros2Bridge
+
+            self._ros2 = Ros2Bridge(
+                self.session, self.config.ros2, self.keys.robot_id, loop.desc.joint_names, lambda *i: self._queue.put(i)
+            )
 
     # -- declarations --------------------------------------------------------------------------------
     def _declare(self) -> None:
@@ -198,6 +211,8 @@ class ServiceNode:
 
     def close(self) -> None:
         """Undeclare everything and close the session if we opened it."""
+        if self._ros2 is not None:
+            self._ros2.close()
         for entity in [
             *self._subs,
             *self._queryables,
@@ -292,6 +307,10 @@ class ServiceNode:
             self._publish_error(error)
             self._log_restarts()
             return error is None
+        if kind == "ros2_rejected":  # a ROS message that could not be translated (see service.ros2)
+            key, reason, seq = payload
+            self._publish_error(self.loop.reject_invalid(key, reason, seq))
+            return False
         if kind in ("target", "grasp", "reset"):
             handler = {"target": self.loop.on_target, "grasp": self.loop.on_grasp, "reset": self.loop.on_reset}[kind]
             error = handler(payload, extra)
@@ -337,13 +356,18 @@ class ServiceNode:
             self._publish_status(out, command)
         if command is not None:
             self._pub_command.put(command)
+            if self._ros2 is not None:
+                self._ros2.publish_command(out.command, self.loop.state_time)
         if status and not self._lockstep:
             self._publish_status(out, command)
 
     def _publish_status(self, out: TickOutput, command: bytes | None) -> None:
         record = out.status | {"command_seq": self._command_seq if command is not None else None}
         if self._telemetry is None:
-            self._pub_status.put(encode_json(record))
+            payload = encode_json(record)
+            self._pub_status.put(payload)
+            if self._ros2 is not None:
+                self._ros2.publish_status(payload.decode())
         else:  # plain values only cross the thread: the arrays belong to the loop
             self._telemetry.put(plain(record))
 
@@ -361,7 +385,8 @@ class ServiceNode:
                 unpin = self._pin()
                 self._run_lockstep(max_ticks, duration_s)
             else:
-                self._telemetry = Telemetry(self._pub_status)  # before pinning: its thread stays unpinned
+                also = self._ros2.publish_status if self._ros2 is not None else None
+                self._telemetry = Telemetry(self._pub_status, also=also)  # before pinning: its thread stays unpinned
                 try:
                     unpin = self._pin()
                     self._run_realtime(max_ticks, duration_s)

@@ -1,0 +1,342 @@
+"""ROS 2 over Zenoh, spoken as rmw_zenoh speaks it, with no ROS install.
+
+With ``[ros2] enabled = true`` the service also talks to ROS 2 nodes that run
+``RMW_IMPLEMENTATION=rmw_zenoh_cpp`` on the same Zenoh network (ros2/rmw_zenoh,
+``docs/design.md``). Under the namespace ``/<robot_id>`` (``[ros2] namespace``), node
+``cds_service``:
+
+================================  ===============================  =====
+topic                             type                             way
+================================  ===============================  =====
+``<ns>/joint_commands``           ``sensor_msgs/msg/JointState``   out, one per command tick
+``<ns>/cds/status``               ``std_msgs/msg/String``          out, the status record as JSON
+``<ns>/cds/target``               ``geometry_msgs/msg/PoseStamped`` in, the object's pose (world frame)
+``<ns>/cds/grasp``                ``std_msgs/msg/String``          in, a grasp name
+================================  ===============================  =====
+
+What goes on the wire is what rmw_zenoh puts there:
+
+- key expressions ``<domain_id>/<fully qualified name>/<DDS type name>/<RIHS01 type hash>``;
+- CDR payloads (little endian, with the 4-byte encapsulation header ``00 01 00 00``);
+- an attachment on every sample: the int64 sequence number, the int64 source
+  timestamp [ns since the epoch], the GID length (16) and the 16-byte publisher GID;
+- liveliness tokens ``@ros2_lv/<domain>/<session id>/<node id>/<entity id>/<kind>/...``
+  for the node (``NN``), its publishers (``MP``) and its subscriptions (``MS``), so
+  ``ros2 node list`` and ``ros2 topic list`` see them.
+
+CDR and the type hashes come from rosbags (``pip install 'cds_service[ros2]'``).
+
+An incoming ROS message is translated into the service's own message (a target with
+``position``, ``quat``, and as ``seq`` and ``sender`` the attachment's sequence number
+and the publisher's GID) and queued like one: it meets the same validation, ordering
+and safety as the native keys. What cannot be translated (bad CDR, a pose in another
+frame than ``world``, a bad attachment) is rejected on ``cds/<id>/errors`` with the
+ROS key named. The translation runs in zenoh's callback (it publishes nothing); the
+main thread does the rest.
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..config import Ros2Section
+from ..errors import ProtocolError
+from .protocol import encode_json
+
+__all__ = [
+    "JOINT_STATE",
+    "POSE_STAMPED",
+    "STRING",
+    "QOS_RELIABLE_VOLATILE_DEPTH_10",
+    "Ros2Codec",
+    "Ros2Topics",
+    "Ros2Bridge",
+    "topic_key",
+    "liveliness_key",
+    "dds_type_name",
+    "encode_attachment",
+    "decode_attachment",
+]
+
+JOINT_STATE = "sensor_msgs/msg/JointState"
+POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
+STRING = "std_msgs/msg/String"
+#: rmw_zenoh's compact QoS for reliable, volatile, keep-last 10 (``qos_to_keyexpr``: defaults left empty).
+QOS_RELIABLE_VOLATILE_DEPTH_10 = "::,10:,:,:,,"
+#: Frames a target pose may be given in: the service's world frame.
+WORLD_FRAMES = ("", "world")
+_ATTACHMENT = struct.Struct("<qqB")
+_GID_BYTES = 16
+
+
+def dds_type_name(type_name: str) -> str:
+    """``sensor_msgs/msg/JointState`` -> ``sensor_msgs::msg::dds_::JointState_`` (the name DDS and rmw_zenoh use)."""
+    package, kind, name = type_name.split("/")
+    return f"{package}::{kind}::dds_::{name}_"
+
+
+def _mangle(name: str) -> str:
+    """A name as one key chunk: every ``/`` written ``%``; an empty name is ``%``."""
+    return name.replace("/", "%") or "%"
+
+
+def topic_key(domain_id: int, topic: str, type_name: str, type_hash: str) -> str:
+    """The key expression of a topic: ``<domain>/<topic without its leading />/<DDS type>/<hash>``."""
+    return f"{domain_id}/{topic.strip('/')}/{dds_type_name(type_name)}/{type_hash}"
+
+
+def liveliness_key(
+    domain_id: int,
+    session_id: str,
+    node_id: int,
+    entity_id: int,
+    kind: str,
+    namespace: str,
+    node: str,
+    topic: tuple[str, str, str, str] | None = None,
+    enclave: str = "",
+) -> str:
+    """A liveliness token's key; ``topic`` is (name, type, hash, qos) for a publisher or subscription."""
+    if kind not in ("NN", "MP", "MS", "SS", "SC"):
+        raise ValueError(f"unknown entity kind {kind!r}")
+    key = (
+        f"@ros2_lv/{domain_id}/{session_id}/{node_id}/{entity_id}/{kind}/{_mangle(enclave)}/{_mangle(namespace)}/{node}"
+    )
+    if topic is not None:
+        name, type_name, type_hash, qos = topic
+        key += f"/{_mangle(name)}/{dds_type_name(type_name)}/{type_hash}/{qos}"
+    return key
+
+
+def encode_attachment(seq: int, stamp_ns: int, gid: bytes) -> bytes:
+    """The attachment rmw_zenoh puts on every sample (33 bytes)."""
+    if len(gid) != _GID_BYTES:
+        raise ValueError(f"a GID has {_GID_BYTES} bytes, got {len(gid)}")
+    return _ATTACHMENT.pack(seq, stamp_ns, _GID_BYTES) + gid
+
+
+def decode_attachment(data: bytes, key: str = "") -> tuple[int, int, bytes]:
+    """(sequence number, source timestamp [ns], GID) of an attachment; ProtocolError when malformed."""
+    if len(data) != _ATTACHMENT.size + _GID_BYTES:
+        raise ProtocolError(f"a ROS 2 attachment has {_ATTACHMENT.size + _GID_BYTES} bytes, got {len(data)}", key)
+    seq, stamp_ns, n = _ATTACHMENT.unpack_from(data)
+    if n != _GID_BYTES:
+        raise ProtocolError(f"a ROS 2 attachment's GID length is {_GID_BYTES}, got {n}", key)
+    return seq, stamp_ns, bytes(data[_ATTACHMENT.size :])
+
+
+class Ros2Codec:
+    """CDR for the three message types, and their RIHS01 hashes (rosbags' type store)."""
+
+    def __init__(self):
+        try:
+            from rosbags.typesys import Stores, get_typestore
+        except ImportError as exc:  # pragma: no cover - depends on the installed extras
+            raise ImportError("[ros2] needs rosbags: pip install 'cds_service[ros2]'") from exc
+        self.store = get_typestore(Stores.LATEST)
+        t = self.store.types
+        self._joint_state, self._header, self._time = (
+            t[JOINT_STATE],
+            t["std_msgs/msg/Header"],
+            t["builtin_interfaces/msg/Time"],
+        )
+        self._string = t[STRING]
+        self._empty = np.zeros(0)
+
+    def type_hash(self, type_name: str) -> str:
+        """RIHS01 hash of a message type (REP-2016)."""
+        return self.store.hash_rihs01(type_name)
+
+    def header(self, stamp_s: float, frame_id: str = ""):
+        """A std_msgs/Header at ``stamp_s`` [s]."""
+        sec = int(np.floor(stamp_s))
+        return self._header(stamp=self._time(sec=sec, nanosec=int((stamp_s - sec) * 1e9)), frame_id=frame_id)
+
+    def joint_state(self, stamp_s: float, names, positions) -> bytes:
+        """CDR of a JointState with positions only (no velocity or effort, as allowed)."""
+        msg = self._joint_state(
+            header=self.header(stamp_s),
+            name=list(names),
+            position=np.asarray(positions, dtype=np.float64),
+            velocity=self._empty,
+            effort=self._empty,
+        )
+        return bytes(self.store.serialize_cdr(msg, JOINT_STATE))
+
+    def string(self, text: str) -> bytes:
+        """CDR of a std_msgs/String."""
+        return bytes(self.store.serialize_cdr(self._string(data=text), STRING))
+
+    def decode(self, payload: bytes, type_name: str, key: str = ""):
+        """A message from CDR; ProtocolError naming ``key`` when the bytes are not one."""
+        try:
+            return self.store.deserialize_cdr(bytes(payload), type_name)
+        except Exception as exc:  # rosbags raises several types for truncated or garbled bytes
+            raise ProtocolError(f"not a CDR-encoded {type_name} ({type(exc).__name__}: {exc})", key) from None
+
+
+@dataclass(frozen=True)
+class Ros2Topics:
+    """The ROS 2 names of one robot's topics (``namespace`` empty: ``/<robot_id>``)."""
+
+    robot_id: str
+    namespace: str = ""
+
+    @property
+    def ns(self) -> str:
+        """The namespace, with its leading ``/`` and none trailing."""
+        ns = self.namespace or f"/{self.robot_id}"
+        return "/" + ns.strip("/")
+
+    @property
+    def joint_commands(self) -> str:
+        """Out: the joint position commands."""
+        return f"{self.ns}/joint_commands"
+
+    @property
+    def status(self) -> str:
+        """Out: the status records (JSON)."""
+        return f"{self.ns}/cds/status"
+
+    @property
+    def target(self) -> str:
+        """In: the object's pose."""
+        return f"{self.ns}/cds/target"
+
+    @property
+    def grasp(self) -> str:
+        """In: the grasp."""
+        return f"{self.ns}/cds/grasp"
+
+
+class Ros2Bridge:
+    """The service's ROS 2 node on its Zenoh session (see the module docstring).
+
+    Args:
+        session: The service's zenoh session.
+        section: ``[ros2]`` settings.
+        robot_id: The robot's id (the default namespace).
+        joint_names: The joint command's names, in order.
+        enqueue: Called from zenoh's threads with ``(kind, payload, arrival)``: kind
+            ``target`` or ``grasp`` with the translated native JSON, or ``ros2_rejected``
+            with ``(ros key, reason, seq)``.
+    """
+
+    node_name = "cds_service"
+
+    def __init__(self, session, section: Ros2Section, robot_id: str, joint_names, enqueue: Callable):
+        self.codec = Ros2Codec()
+        self.section = section
+        self.topics = Ros2Topics(robot_id, section.namespace)
+        self.joint_names = tuple(joint_names)
+        self._enqueue = enqueue
+        self._session = session
+        self._zid = str(session.zid())
+        self._seq = {"joint_commands": 0, "status": 0}
+        self._gid = {name: _gid(self._zid, i) for i, name in enumerate(("joint_commands", "status"), start=1)}
+        self.keys = {
+            "joint_commands": self._key(self.topics.joint_commands, JOINT_STATE),
+            "status": self._key(self.topics.status, STRING),
+            "target": self._key(self.topics.target, POSE_STAMPED),
+            "grasp": self._key(self.topics.grasp, STRING),
+        }
+        self._entities: list = []
+        self._declare()
+
+    def _key(self, topic: str, type_name: str) -> str:
+        return topic_key(self.section.domain_id, topic, type_name, self.codec.type_hash(type_name))
+
+    def _token(self, entity_id: int, kind: str, topic: str | None = None, type_name: str | None = None):
+        spec = None
+        if topic is not None and type_name is not None:
+            spec = (topic, type_name, self.codec.type_hash(type_name), QOS_RELIABLE_VOLATILE_DEPTH_10)
+        key = liveliness_key(
+            self.section.domain_id, self._zid, 0, entity_id, kind, self.topics.ns, self.node_name, spec
+        )
+        return self._session.liveliness().declare_token(key)
+
+    def _declare(self) -> None:
+        s, t = self._session, self.topics
+        self._pub_commands = s.declare_publisher(self.keys["joint_commands"])
+        self._pub_status = s.declare_publisher(self.keys["status"])
+        subs = [
+            s.declare_subscriber(self.keys["target"], lambda sample: self._on_sample("target", sample)),
+            s.declare_subscriber(self.keys["grasp"], lambda sample: self._on_sample("grasp", sample)),
+        ]
+        tokens = [
+            self._token(0, "NN"),
+            self._token(1, "MP", t.joint_commands, JOINT_STATE),
+            self._token(2, "MP", t.status, STRING),
+            self._token(3, "MS", t.target, POSE_STAMPED),
+            self._token(4, "MS", t.grasp, STRING),
+        ]
+        self._entities = [self._pub_commands, self._pub_status, *subs, *tokens]
+
+    # -- out -----------------------------------------------------------------------------------------
+    def _put(self, name: str, publisher, payload: bytes) -> None:
+        self._seq[name] += 1
+        publisher.put(payload, attachment=encode_attachment(self._seq[name], time.time_ns(), self._gid[name]))
+
+    def publish_command(self, positions, stamp_s: float) -> None:
+        """One JointState (sim or robot time ``stamp_s``) on ``<ns>/joint_commands``."""
+        self._put("joint_commands", self._pub_commands, self.codec.joint_state(stamp_s, self.joint_names, positions))
+
+    def publish_status(self, record_json: str) -> None:
+        """A status record (JSON text) as a std_msgs/String on ``<ns>/cds/status``."""
+        self._put("status", self._pub_status, self.codec.string(record_json))
+
+    # -- in (zenoh's threads: translate and queue, publish nothing) ----------------------------------
+    def _on_sample(self, kind: str, sample) -> None:
+        arrival = time.monotonic()
+        key = str(sample.key_expr)
+        seq = None
+        try:
+            raw = sample.attachment
+            sender = None
+            if raw is not None:
+                seq, _, gid = decode_attachment(raw.to_bytes(), key)
+                sender = f"ros2-{gid.hex()}"
+            native = self.translate(kind, sample.payload.to_bytes(), key, seq, sender)
+        except ProtocolError as exc:
+            self._enqueue("ros2_rejected", (key, str(exc), seq), arrival)
+            return
+        self._enqueue(kind, native, arrival)
+
+    def translate(self, kind: str, payload: bytes, key: str, seq: int | None, sender: str | None) -> bytes:
+        """A ROS message as the service's own JSON message (ProtocolError when it cannot be one)."""
+        if kind == "target":
+            msg = self.codec.decode(payload, POSE_STAMPED, key)
+            frame = msg.header.frame_id
+            if frame not in WORLD_FRAMES:
+                raise ProtocolError(f"frame_id {frame!r}: targets are poses in the world frame ('world' or '')", key)
+            p, q = msg.pose.position, msg.pose.orientation
+            body: dict = {"position": [p.x, p.y, p.z], "quat": [q.x, q.y, q.z, q.w]}
+            if not np.all(np.isfinite(body["position"] + body["quat"])):
+                raise ProtocolError(f"pose must be finite, got position {body['position']} quat {body['quat']}", key)
+        else:
+            body = {"grasp": self.codec.decode(payload, STRING, key).data}
+        if seq is not None and seq >= 0:
+            body["seq"] = seq
+        if sender is not None:
+            body["sender"] = sender
+        return encode_json(body)  # NaN or inf become null: the native check refuses them by name
+
+    def close(self) -> None:
+        """Undeclare the publishers, subscriptions and liveliness tokens."""
+        for entity in self._entities:
+            try:
+                entity.undeclare()
+            except Exception:  # noqa: BLE001 - already undeclared or session gone
+                pass
+        self._entities = []
+
+
+def _gid(zid: str, entity_id: int) -> bytes:
+    """A 16-byte GID unique to this session's entity (the session id's bytes, the entity id in the last)."""
+    raw = bytes.fromhex(zid.rjust(32, "0")[-32:]) if all(c in "0123456789abcdef" for c in zid) else zid.encode()
+    return (raw[:15] + bytes([entity_id])).ljust(_GID_BYTES, b"\0")

@@ -1,0 +1,207 @@
+"""ROS 2 over Zenoh as rmw_zenoh speaks it: golden keys, CDR round trips, and a loopback run."""
+
+import json
+import queue
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags")
+
+from cds_service.errors import ConfigError, ProtocolError  # noqa: E402
+from cds_service.service.ros2 import (  # noqa: E402
+    JOINT_STATE,
+    POSE_STAMPED,
+    QOS_RELIABLE_VOLATILE_DEPTH_10,
+    STRING,
+    Ros2Codec,
+    decode_attachment,
+    encode_attachment,
+    liveliness_key,
+    topic_key,
+)
+
+# From ros2/rmw_zenoh docs/design.md ("Topic and Service name mapping", "Graph Cache").
+STRING_HASH = "RIHS01_df668c740482bbd48fb39d76a70dfd4bd59db1288021743503259e948f6b1a18"
+
+
+@pytest.fixture(scope="module")
+def codec():
+    return Ros2Codec()
+
+
+def test_key_expressions_and_type_hashes_are_rmw_zenohs(codec):
+    assert codec.type_hash(STRING) == STRING_HASH
+    assert topic_key(0, "/chatter", STRING, STRING_HASH) == f"0/chatter/std_msgs::msg::dds_::String_/{STRING_HASH}"
+    assert (
+        topic_key(0, "/robot1/chatter", STRING, STRING_HASH)
+        == f"0/robot1/chatter/std_msgs::msg::dds_::String_/{STRING_HASH}"
+    )
+    assert (
+        liveliness_key(2, "aac3178e146ba6f1fc6e6a4085e77f21", 0, 0, "NN", "", "listener")
+        == "@ros2_lv/2/aac3178e146ba6f1fc6e6a4085e77f21/0/0/NN/%/%/listener"
+    )
+    sub = ("/chatter", STRING, STRING_HASH, QOS_RELIABLE_VOLATILE_DEPTH_10)
+    assert liveliness_key(2, "aac3178e146ba6f1fc6e6a4085e77f21", 0, 10, "MS", "", "listener", sub) == (
+        "@ros2_lv/2/aac3178e146ba6f1fc6e6a4085e77f21/0/10/MS/%/%/listener/%chatter/std_msgs::msg::dds_::String_/"
+        f"{STRING_HASH}/::,10:,:,:,,"
+    )
+    # A namespace is mangled like a topic name.
+    assert "/MP/%/%icub/cds_service/%icub%joint_commands/sensor_msgs::msg::dds_::JointState_/RIHS01_" in liveliness_key(
+        0,
+        "ab",
+        0,
+        1,
+        "MP",
+        "/icub",
+        "cds_service",
+        ("/icub/joint_commands", JOINT_STATE, codec.type_hash(JOINT_STATE), "q"),
+    )
+
+
+def test_cdr_round_trips_through_rosbags_with_the_encapsulation_header(codec):
+    names = [f"j{i}" for i in range(5)]
+    q = np.linspace(-1.0, 1.0, 5)
+    raw = codec.joint_state(12.25, names, q)
+    assert raw[:4] == b"\x00\x01\x00\x00"  # CDR, little endian
+    msg = codec.store.deserialize_cdr(raw, JOINT_STATE)
+    assert list(msg.name) == names and np.array_equal(msg.position, q) and msg.velocity.size == 0
+    assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (12, 250_000_000)
+    text = json.dumps({"phase": "reaching"})
+    assert codec.decode(codec.string(text), STRING).data == text
+    with pytest.raises(ProtocolError, match="not a CDR-encoded geometry_msgs/msg/PoseStamped"):
+        codec.decode(b"\x00\x01\x00\x00\x01", POSE_STAMPED, "0/icub/cds/target/x/y")
+
+
+def test_the_attachment_is_sequence_timestamp_and_gid():
+    gid = bytes(range(16))
+    raw = encode_attachment(7, 1_700_000_000_123_456_789, gid)
+    assert len(raw) == 33 and raw[:8] == (7).to_bytes(8, "little") and raw[16] == 16
+    assert decode_attachment(raw) == (7, 1_700_000_000_123_456_789, gid)
+    with pytest.raises(ProtocolError, match="33 bytes, got 32"):
+        decode_attachment(raw[:-1], "k")
+
+
+def test_a_ros_namespace_ros_would_refuse_is_refused_by_name():
+    from cds_service.config import load_config
+
+    assert load_config(overrides={"ros2.namespace": "/lab/icub_1"}, environ={}).ros2.namespace == "/lab/icub_1"
+    with pytest.raises(ConfigError, match=r"\[ros2\] namespace = '/lab/1icub'"):
+        load_config(overrides={"ros2.namespace": "/lab/1icub"}, environ={})
+    with pytest.raises(ConfigError, match=r"\[ros2\] domain_id = 300: must be in \[0, 232\]"):
+        load_config(overrides={"ros2.domain_id": 300}, environ={})
+
+
+class RosPeer:
+    """What a ROS 2 node on rmw_zenoh puts on the wire: CDR on the typed keys, with the attachment."""
+
+    def __init__(self, session, codec, domain=0):
+        self.session, self.codec, self.domain = session, codec, domain
+        self.gid, self.seq = bytes(range(100, 116)), 0
+        self.commands: queue.SimpleQueue = queue.SimpleQueue()
+        key = topic_key(domain, "/icub/joint_commands", JOINT_STATE, codec.type_hash(JOINT_STATE))
+        self._sub = session.declare_subscriber(key, lambda s: self.commands.put(s.payload.to_bytes()))
+        self.pub_target = session.declare_publisher(
+            topic_key(domain, "/icub/cds/target", POSE_STAMPED, codec.type_hash(POSE_STAMPED))
+        )
+        self.pub_grasp = session.declare_publisher(
+            topic_key(domain, "/icub/cds/grasp", STRING, codec.type_hash(STRING))
+        )
+
+    def _put(self, pub, payload):
+        self.seq += 1
+        pub.put(payload, attachment=encode_attachment(self.seq, time.time_ns(), self.gid))
+
+    def pose(self, position, frame_id="world", quat=(0.0, 0.0, 0.0, 1.0)):
+        t = self.codec.store.types
+        point, quaternion = t["geometry_msgs/msg/Point"], t["geometry_msgs/msg/Quaternion"]
+        msg = t[POSE_STAMPED](
+            header=self.codec.header(0.0, frame_id),
+            pose=t["geometry_msgs/msg/Pose"](position=point(*map(float, position)), orientation=quaternion(*quat)),
+        )
+        self._put(self.pub_target, bytes(self.codec.store.serialize_cdr(msg, POSE_STAMPED)))
+
+    def grasp(self, name):
+        self._put(self.pub_grasp, self.codec.string(name))
+
+
+@pytest.fixture
+def ros_rig(small_grasp_set):
+    pytest.importorskip("placo")
+    from test_service import Rig
+
+    from cds_service.service.transport import open_session, peer_of
+
+    rig = Rig(small_grasp_set, **{"ros2.enabled": True})
+    session = open_session(peer_of(rig.config.zenoh))
+    peer = RosPeer(session, Ros2Codec())
+    yield rig, peer, session
+    session.close()
+    rig.close()
+
+
+def _wait(pred, timeout=3.0):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if pred():
+            return True
+        time.sleep(0.002)
+    return False
+
+
+def test_a_ros_node_sees_the_topics_drives_the_robot_and_gets_every_command(ros_rig):
+    rig, peer, session = ros_rig
+    # The graph a ROS 2 node builds from the liveliness tokens: the node, two publishers, two subscriptions.
+    tokens = [str(r.ok.key_expr) for r in session.liveliness().get("@ros2_lv/0/**", timeout=2.0) if r.ok]
+    kinds = sorted(t.split("/")[5] for t in tokens)
+    assert kinds == ["MP", "MP", "MS", "MS", "NN"], tokens
+    assert any("/MS/%/%icub/cds_service/%icub%cds%target/geometry_msgs::msg::dds_::PoseStamped_/" in t for t in tokens)
+    assert _wait(lambda: peer.pub_target.matching_status.matching)
+
+    for _ in range(3):
+        rig.robot.step()
+    peer.grasp("pinch")
+    peer.pose(rig.target_near_hand(), frame_id="world")
+    acks: list = []
+    assert _wait(lambda: acks.extend(rig.robot.drain(rig.robot.accepted)) or len(acks) >= 2)
+    assert {a["key"] for a in acks} == {"cds/icub/grasp", "cds/icub/target"}  # the native path took them
+    before = rig.robot.q.copy()
+    rig.robot.step()  # within one tick, the reach starts
+    status = rig.status()
+    assert status["phase"] == "reaching" and status["grasp"] == "pinch"
+    assert np.abs(rig.robot.q - before).max() > 0.0
+    n_ticks = 40
+    for _ in range(n_ticks - 1):
+        rig.robot.step()
+    assert np.abs(rig.robot.q - before).max() > 0.01  # the pose moved the robot
+
+    # One JointState on the ROS key for every command tick, decodable by rosbags, equal to the native command.
+    assert _wait(lambda: peer.commands.qsize() >= n_ticks + 3)
+    cmds = [peer.codec.decode(peer.commands.get_nowait(), JOINT_STATE) for _ in range(peer.commands.qsize())]
+    assert len(cmds) == n_ticks + 3
+    assert list(cmds[-1].name) == list(rig.loop.desc.joint_names)
+    np.testing.assert_array_equal(cmds[-1].position, rig.robot.q)
+    stamps = [c.header.stamp.sec + 1e-9 * c.header.stamp.nanosec for c in cmds]
+    assert np.all(np.diff(stamps) > 0)
+
+
+def test_ros_messages_meet_the_native_validation_and_bad_ones_are_rejected_by_name(ros_rig):
+    rig, peer, _ = ros_rig
+    rig.robot.step()
+    peer.pose(rig.target_near_hand(), frame_id="base_link")
+    peer.pose([5.0, 0.0, 0.0])  # outside the workspace: the native check
+    peer.grasp("no_such_grasp")
+    peer.pose([float("nan"), 0.0, 0.0])
+    peer.pub_target.put(b"\x00\x01\x00\x00garbage")  # a ROS key, but not a PoseStamped (and no attachment)
+    errors = []
+    assert _wait(lambda: errors.extend(rig.robot.drain(rig.robot.errors)) or len(errors) >= 5)
+    reasons = {e["reason"]: e for e in errors}
+    text = " | ".join(reasons)
+    assert "frame_id 'base_link'" in text and "unknown grasp 'no_such_grasp'" in text
+    assert "not a CDR-encoded geometry_msgs/msg/PoseStamped" in text and "workspace" in text
+    assert "pose must be finite, got position [nan, 0.0, 0.0]" in text
+    frame = next(e for r, e in reasons.items() if "frame_id" in r)
+    assert frame["key"].startswith("0/icub/cds/target/geometry_msgs::msg::dds_::PoseStamped_/") and frame["seq"] == 1
+    cmd = rig.robot.step()  # the service goes on, holding the posture
+    assert np.all(np.isfinite(cmd.positions)) and rig.loop.phase != "reaching"
