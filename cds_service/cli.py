@@ -19,6 +19,8 @@ Sub-commands:
     cds send target X Y Z [--quat X Y Z W] [--hold] [--object X Y Z]   move the target (world frame)
     cds send grasp NAME                                  switch the grasp
     cds monitor [--count N]                              live status of the service
+    cds record -o FILE.mcap [--duration S]               record the robot's traffic (MCAP, ROS 2 schemas)
+    cds replay FILE.mcap [--speed X]                     send a recording's targets and grasps again
     cds health                                           ask the service's health queryable
     cds config [--defaults | --check F]                  every option, or check a file
 """
@@ -121,6 +123,18 @@ def _cmd_monitor(args) -> int:
     from .service.tools import monitor
 
     return monitor(_config_from(args), count=args.count, timeout_s=args.timeout)
+
+
+def _cmd_record(args) -> int:
+    from .service.tools import record
+
+    return record(_config_from(args), args.out, duration_s=args.duration)
+
+
+def _cmd_replay(args) -> int:
+    from .service.tools import replay
+
+    return replay(_config_from(args), args.file, speed=args.speed)
 
 
 def _cmd_health(args) -> int:
@@ -507,6 +521,18 @@ def build_parser() -> argparse.ArgumentParser:
     mon.add_argument("--timeout", type=float, default=None, help="stop after this many seconds")
     _zenoh_flags(mon)
     mon.set_defaults(func=_cmd_monitor)
+
+    rec = sub.add_parser("record", help="record one robot's traffic as MCAP with ROS 2 schemas (Foxglove opens it)")
+    rec.add_argument("-o", "--out", required=True, help="the .mcap file to write")
+    rec.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
+    _zenoh_flags(rec)
+    rec.set_defaults(func=_cmd_record)
+
+    rp = sub.add_parser("replay", help="send a recording's targets and grasps to the service, spaced as recorded")
+    rp.add_argument("file", help="an .mcap file written by `cds record` or `cds demo`")
+    rp.add_argument("--speed", type=float, default=1.0, help="faster (>1) or slower (<1) than recorded")
+    _zenoh_flags(rp)
+    rp.set_defaults(func=_cmd_replay)
 
     hl = sub.add_parser("health", help="ask the service's health queryable (exit 0 when alive)")
     hl.add_argument("--timeout", type=float, default=3.0)

@@ -14,7 +14,7 @@ from .node import ServiceNode
 from .protocol import Keys, decode_reply, encode_json
 from .transport import open_session, peer_of, wait_for_subscriber
 
-__all__ = ["serve", "send_target", "send_grasp", "monitor", "health"]
+__all__ = ["serve", "send_target", "send_grasp", "monitor", "health", "record", "replay"]
 
 
 def serve(config: Config, max_ticks: int | None = None, duration_s: float | None = None) -> int:
@@ -184,3 +184,44 @@ def health(config: Config, timeout_s: float = 3.0, out=print) -> int:
         return 1
     finally:
         session.close()
+
+
+def record(config: Config, path, duration_s: float | None = None, out=print) -> int:
+    """Record the robot's traffic to ``path`` (MCAP) for ``duration_s`` seconds, or until Ctrl-C."""
+    from .recording import Recorder
+
+    session = open_session(peer_of(config.zenoh))
+    try:
+        with Recorder(session, config.service.robot_id, path) as rec:
+            out(f"recording cds/{config.service.robot_id}/** to {path} (Ctrl-C to stop)")
+            try:
+                deadline = None if duration_s is None else time.monotonic() + duration_s
+                while deadline is None or time.monotonic() < deadline:
+                    time.sleep(0.05)
+            except KeyboardInterrupt:
+                pass
+        counts = ", ".join(f"{k} {v}" for k, v in sorted(rec.counts.items()))
+        out(f"wrote {path}: {counts or 'nothing received'}")
+        if rec.undecodable:
+            out(f"  ({rec.undecodable} message(s) could not be decoded and were left out)")
+        if rec.counts.get("joint_command") and not rec.counts.get("joint_state"):
+            out(
+                "  no joint states, only the service's output: Zenoh peers do not forward for one another;"
+                " record through a router, or run the service as one (cds serve --mode router)"
+            )
+    finally:
+        session.close()
+    return 0 if rec.counts else 1
+
+
+def replay(config: Config, path, speed: float = 1.0, out=print) -> int:
+    """Send a recording's targets, grasps and resets to the service, spaced as recorded."""
+    from .recording import replay as replay_events
+
+    session = open_session(peer_of(config.zenoh))
+    try:
+        n = replay_events(session, config.service.robot_id, path, speed=speed, out=out)
+    finally:
+        session.close()
+    out(f"replayed {n} message(s) from {path}")
+    return 0

@@ -17,6 +17,7 @@ in-sample).
 
 from __future__ import annotations
 
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -59,7 +60,8 @@ def _worker(model: str, tasks, out_dir: str, results, seed_base: int) -> None:
                 t0 = time.perf_counter()
                 snap = Path(out_dir) / f"snapshot_{scenario}_{mode}.png" if k == 0 else None
                 frames: list | None = [] if k == 0 else None
-                res = runner.run(scenario, seed=seed_base + k, record=k == 0, snapshot=snap, frames=frames)
+                with _recording(rig, out_dir, scenario, mode, k):
+                    res = runner.run(scenario, seed=seed_base + k, record=k == 0, snapshot=snap, frames=frames)
                 if frames:
                     np.save(Path(out_dir) / f"frames_{scenario}_{mode}.npy", np.stack(frames))
                 summary = res.summary()
@@ -72,6 +74,23 @@ def _worker(model: str, tasks, out_dir: str, results, seed_base: int) -> None:
         if rig is not None:
             rig.close()
         results.put(("done", None, None, None))
+
+
+@contextlib.contextmanager
+def _recording(rig, out_dir: str, scenario: str, mode: str, k: int):
+    """The first coupled trial of each scenario recorded as MCAP (``recordings/<scenario>.mcap``; needs the ros2 extra)."""
+    if k != 0 or mode != "coupled":
+        yield
+        return
+    try:
+        from ..service.recording import Recorder
+    except ImportError:  # without rosbags and mcap the demo runs, unrecorded
+        yield
+        return
+    # On the sim client's own session: it publishes the joint states, targets and grasps, and
+    # receives the service's commands and status (peers do not forward for one another).
+    with Recorder(rig.client.session, rig.config.service.robot_id, Path(out_dir) / "recordings" / f"{scenario}.mcap"):
+        yield
 
 
 def _mean(values: list) -> float | None:

@@ -1,0 +1,119 @@
+"""MCAP recording and replay: what the robot received is what the file holds, read by the independent reader."""
+
+import json
+import time
+
+import numpy as np
+import pytest
+
+pytest.importorskip("mcap_ros2")
+pytest.importorskip("placo")
+
+from test_service import Rig  # noqa: E402
+
+from cds_service.service.recording import Recorder, read_events, replay  # noqa: E402
+from cds_service.service.transport import open_session, peer_of  # noqa: E402
+
+
+@pytest.fixture
+def rig(small_grasp_set):
+    r = Rig(small_grasp_set)
+    yield r
+    r.close()
+
+
+def _read(path):
+    """Every message by topic, decoded by mcap-ros2-support from the file's own schemas."""
+    from types import SimpleNamespace
+
+    from mcap.reader import make_reader
+    from mcap_ros2.decoder import DecoderFactory
+
+    by_topic: dict = {}
+    with open(path, "rb") as f:
+        for schema, channel, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            by_topic.setdefault(channel.topic, []).append(SimpleNamespace(schema=schema, ros_msg=msg))
+    return by_topic
+
+
+def test_a_recorded_lockstep_run_reads_back_as_the_commands_the_robot_received(rig, tmp_path):
+    path = tmp_path / "run.mcap"
+    # On the robot's own session: it publishes the joint states, targets and grasps and receives
+    # the service's output (peers do not forward for each other; a deployment records through its router).
+    session = rig.robot.session
+    received = []
+    with Recorder(session, "icub", path) as rec:
+        rig.robot.send_grasp("pinch")
+        rig.robot.send_target(rig.target_near_hand().tolist())
+        for _ in range(30):
+            received.append(rig.robot.step().positions.copy())
+        jumped = rig.target_near_hand() + 0.02
+        rig.robot.send_target(jumped.tolist())  # a perturbation
+        for _ in range(20):
+            received.append(rig.robot.step().positions.copy())
+    assert rec.undecodable == 0
+    topics = _read(path)
+    assert set(topics) >= {"/icub/joint_states", "/icub/joint_commands", "/icub/cds/target", "/icub/cds/grasp"}
+    commands = [m.ros_msg for m in topics["/icub/joint_commands"]]
+    assert len(commands) == len(received)
+    for msg, q in zip(commands, received, strict=True):
+        np.testing.assert_array_equal(np.asarray(msg.position), q)
+    assert list(commands[0].name) == list(rig.loop.desc.joint_names)  # asked of the service
+    assert len(topics["/icub/joint_states"]) == len(received)
+    assert [m.ros_msg.data for m in topics["/icub/cds/grasp"]] == ["pinch"]
+    poses = [m.ros_msg.pose.position for m in topics["/icub/cds/target"]]
+    assert len(poses) == 2 and poses[1].x == jumped[0]
+    assert all(m.schema.encoding == "ros2msg" for ms in topics.values() for m in ms)
+    status = [json.loads(m.ros_msg.data) for m in topics["/icub/cds/status"]]
+    assert status and {"phase", "grasp"} <= set(status[-1])
+    keys = [k for _, k, _ in read_events(path)]
+    assert keys == ["grasp", "target", "target"]
+
+
+def test_replay_sends_the_recorded_targets_and_grasps_as_a_new_sender(rig, tmp_path):
+    path = tmp_path / "run.mcap"
+    session = open_session(peer_of(rig.config.zenoh))
+    try:
+        with Recorder(rig.robot.session, "icub", path):
+            rig.robot.send_grasp("pinch")
+            rig.robot.send_target(rig.target_near_hand().tolist())
+            rig.robot.step()
+        rig.robot.send_reset()
+        rig.robot.drain(rig.robot.accepted)
+        lines: list = []
+        assert replay(session, "icub", path, speed=50.0, out=lines.append) == 2
+    finally:
+        session.close()
+
+    acks: list = []
+    deadline = time.monotonic() + 3.0
+    while len(acks) < 2 and time.monotonic() < deadline:
+        acks += rig.robot.drain(rig.robot.accepted)
+        time.sleep(0.01)
+    # Zenoh orders one key, not two: at 50x the grasp and the target are 1 ms apart and may swap.
+    assert sorted((a["key"], a["seq"]) for a in acks) == [("cds/icub/grasp", 1), ("cds/icub/target", 2)]
+    assert all('"sender": "replay-' in line for line in lines)
+    rig.robot.step()
+    assert rig.loop.controller.grasp == "pinch" and rig.loop.phase == "reaching"
+
+
+def test_cds_record_through_a_service_in_router_mode_gets_both_sides(small_grasp_set, tmp_path):
+    import threading
+
+    from cds_service.service.tools import record
+
+    rig = Rig(small_grasp_set, **{"zenoh.mode": "router"})  # the robot and the recorder connect as clients
+    try:
+        lines: list = []
+        path = tmp_path / "cli.mcap"
+        t = threading.Thread(target=record, args=(rig.config, path), kwargs={"duration_s": 1.5, "out": lines.append})
+        t.start()
+        time.sleep(0.5)  # the recorder's subscriptions are declared
+        rig.robot.send_target(rig.target_near_hand().tolist())
+        for _ in range(20):
+            rig.robot.step()
+        t.join()
+    finally:
+        rig.close()
+    counts = dict(item.split(" ") for item in lines[-1].split(": ", 1)[1].split(", "))
+    assert int(counts["joint_state"]) == 20 and int(counts["joint_command"]) == 20 and counts["target"] == "1"
