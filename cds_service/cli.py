@@ -21,6 +21,7 @@ Sub-commands:
     cds monitor [--count N]                              live status of the service
     cds record -o FILE.mcap [--duration S]               record the robot's traffic (MCAP, ROS 2 schemas)
     cds replay FILE.mcap [--speed X]                     send a recording's targets and grasps again
+    cds view [--port P]                                  a live view of the robot in the browser
     cds health                                           ask the service's health queryable
     cds config [--defaults | --check F]                  every option, or check a file
 """
@@ -135,6 +136,12 @@ def _cmd_replay(args) -> int:
     from .service.tools import replay
 
     return replay(_config_from(args), args.file, speed=args.speed)
+
+
+def _cmd_view(args) -> int:
+    from .service.tools import view
+
+    return view(_config_from(args), host=args.host, port=args.port, duration_s=args.duration)
 
 
 def _cmd_health(args) -> int:
@@ -533,6 +540,13 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--speed", type=float, default=1.0, help="faster (>1) or slower (<1) than recorded")
     _zenoh_flags(rp)
     rp.set_defaults(func=_cmd_replay)
+
+    vw = sub.add_parser("view", help="a live view of the robot in the browser (viser)")
+    vw.add_argument("--host", default="127.0.0.1", help="address to serve the page on (default: loopback)")
+    vw.add_argument("--port", type=int, default=8080)
+    vw.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: Ctrl-C)")
+    _zenoh_flags(vw)
+    vw.set_defaults(func=_cmd_view)
 
     hl = sub.add_parser("health", help="ask the service's health queryable (exit 0 when alive)")
     hl.add_argument("--timeout", type=float, default=3.0)

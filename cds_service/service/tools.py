@@ -14,7 +14,7 @@ from .node import ServiceNode
 from .protocol import Keys, decode_reply, encode_json
 from .transport import open_session, peer_of, wait_for_subscriber
 
-__all__ = ["serve", "send_target", "send_grasp", "monitor", "health", "record", "replay"]
+__all__ = ["serve", "send_target", "send_grasp", "monitor", "health", "record", "replay", "view"]
 
 
 def serve(config: Config, max_ticks: int | None = None, duration_s: float | None = None) -> int:
@@ -224,4 +224,22 @@ def replay(config: Config, path, speed: float = 1.0, out=print) -> int:
     finally:
         session.close()
     out(f"replayed {n} message(s) from {path}")
+    return 0
+
+
+def view(config: Config, host: str = "127.0.0.1", port: int = 8080, duration_s: float | None = None, out=print) -> int:
+    """Serve the live view (``cds_service.service.view``) until ``duration_s`` or Ctrl-C."""
+    from .view import LiveView, check_view_extras
+
+    check_view_extras()
+    session = open_session(peer_of(config.zenoh))
+    live = None
+    try:
+        live = LiveView(session, config.service.robot_id, host=host, port=port, side=config.service.side)
+        out(f"cds view: open {live.url} (robot cds/{config.service.robot_id}; Ctrl-C to stop)")
+        live.run(duration_s)
+    finally:
+        if live is not None:
+            live.close()
+        session.close()
     return 0
