@@ -95,8 +95,8 @@ def run(print_fn=print) -> dict:
             samples.append(time.perf_counter() - t0)
         return np.array(samples) * 1e6
 
-    # As in the control loop, each step takes the state the previous one returned (so the
-    # state is validated once, when it enters); restarted every 250 steps, off the clock.
+    # As in the control loop, each step takes the state the previous one returned (every step
+    # validates the state it is given); restarted every 250 steps, off the clock.
     fast = []
     for _ in range(20):
         s = state
@@ -105,22 +105,17 @@ def run(print_fn=print) -> dict:
             s = step(model, s, params)
             fast.append(time.perf_counter() - t0)
     fast_us = np.array(fast) * 1e6
-    fresh = timed(lambda: step(model, state, params), 3000)
     unc = timed(lambda: step(model, nxt, params, coupled=False), 3000)
     naive = timed(lambda: _naive_step(model, state.xi_m, state.xi_s, params), 200)
     res = {
         "step_median_us": float(np.median(fast_us)),
         "step_p99_us": float(np.percentile(fast_us, 99)),
-        "fresh_state_median_us": float(np.median(fresh)),
         "uncoupled_median_us": float(np.median(unc)),
         "baseline_median_us": float(np.median(naive)),
     }
     print_fn("One CDS step: master d=3, fingers d=9, orientation d=3, K=8 in all five mixtures")
     print_fn(
         f"  coupled step (Algorithm 1)   median {res['step_median_us']:8.1f} us   p99 {res['step_p99_us']:8.1f} us   (target: median <= 100 us)"
-    )
-    print_fn(
-        f"  the same from a new state     median {res['fresh_state_median_us']:8.1f} us   (validates the state first)"
     )
     print_fn(f"  uncoupled step (baseline DS) median {res['uncoupled_median_us']:8.1f} us")
     print_fn(

@@ -370,17 +370,12 @@ def _rotation(value, name: str) -> np.ndarray:
     R = np.asarray(value, dtype=float)
     if R.shape != (3, 3) or not all_finite(R):
         raise ShapeError(f"{name} must be a finite 3x3 rotation matrix, got shape {R.shape}")
-    if np.abs(R @ R.T - _EYE).max() > 1e-6 or _det3(R.tolist()) < 0:
+    if np.abs(R @ R.T - _EYE).max() > 1e-6 or np.linalg.det(R) < 0:
         raise ParameterError(f"{name} is not a rotation (R R^T != I or det < 0)")
     return R.copy()
 
 
 _EYE = np.eye(3)
-
-
-def _det3(m) -> float:
-    (a, b, c), (d, e, f), (g, h, i) = m
-    return a * (e * i - f * h) - b * (d * i - f * g) + c * (d * h - e * g)
 
 
 @dataclass
@@ -437,8 +432,6 @@ class CDSController:
     _elapsed: float = field(default=0.0, init=False, repr=False)
     _last_hand: np.ndarray | None = field(default=None, init=False, repr=False)
     _object_offset: np.ndarray | None = field(default=None, init=False, repr=False)
-    _R_goal: tuple | None = field(default=None, init=False, repr=False)  # (grasp, target, R_goal)
-    _physical: tuple | None = field(default=None, init=False, repr=False)  # (state, grasp, target, physical())
     n_perturbations: int = field(default=0, init=False)
 
     def __post_init__(self):
@@ -511,19 +504,9 @@ class CDSController:
         self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon)
 
     def physical(self):
-        """The current (hand_pos, hand_rotation, fingers) in the world frame (read-only arrays)."""
+        """The current (hand_pos, hand_rotation, fingers) in the world frame."""
         s = self.state
-        last = self._physical  # a tick's, asked again by a perturbation before the next tick
-        if last is not None and last[0] is s and last[1] == self.grasp and last[2] is self._target:
-            return last[3]
-        cached = self._R_goal  # R_goal changes only with the grasp or the target: not every tick
-        if cached is None or cached[0] != self.grasp or cached[1] is not self._target:
-            cached = self._R_goal = (self.grasp, self._target, self.model.goal_rotation(self._target[1]))
-        out = self.model.from_goal(s.xi_m, s.xi_s, *self._target, R_goal=cached[2])
-        for a in out:
-            a.flags.writeable = False  # shared by the calls for this state
-        self._physical = (s, self.grasp, self._target, out)
-        return out
+        return self.model.from_goal(s.xi_m, s.xi_s, *self._target)
 
     def _perturbed(self, new_grasp: str, new_target) -> None:
         hand_pos, hand_R, fingers = self.physical()

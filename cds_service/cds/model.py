@@ -238,8 +238,6 @@ class CDSState:
     xi_s_tilde: tuple[np.ndarray, ...] | None = None
     t: float = 0.0
     converged: bool = False
-    # Set by step() on the states it returns (finite, shapes of their model): the next step skips re-checking them.
-    _trusted: object = field(default=None, init=False, repr=False, compare=False)
 
     @classmethod
     def initial(cls, xi_m, xi_s) -> CDSState:
@@ -310,8 +308,7 @@ def step(
     Raises:
         ShapeError, DataError: a state, measurement or offset that does not fit the model.
     """
-    if state._trusted is not model:
-        check_state(model, state)
+    check_state(model, state)
     xi_m = state.xi_m
     if xi_m_measured is not None:
         xi_m = np.asarray(xi_m_measured, dtype=float).reshape(-1)
@@ -354,7 +351,7 @@ def step(
     if not math.isfinite(sum(speeds)):  # a velocity that overflowed: the guarded per-mixture path
         return _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde, seen)
     converged = mm < eps2 and max(speeds) < eps2
-    out = CDSState(
+    return CDSState(
         xi_m_next,
         tuple(map(x_next.__getitem__, spans)),
         xi_m_dot,
@@ -363,9 +360,6 @@ def step(
         state.t + dt,
         converged,
     )
-    if math.isfinite(mm + x_next.dot(x_next) + xi_m_next.dot(xi_m_next)):
-        object.__setattr__(out, "_trusted", model)
-    return out
 
 
 def _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde, seen) -> CDSState:

@@ -110,6 +110,7 @@ class IKSettings:
             raise ParameterError(f"side must be 'r' or 'l', got {self.side!r}")
 
 
+@dataclass(frozen=True)
 class IKStatus:
     """Outcome of one IK tick.
 
@@ -119,42 +120,13 @@ class IKStatus:
         message: Empty, or why the command was held or adjusted.
         position_error: Distance [m] from the controlled frame to its target after the step.
         orientation_error: Angle [rad] between the frame's orientation and its target (0 if none).
-
-    The two errors need the forward kinematics of the command, which the next tick
-    does not; they are measured on first access (telemetry reads them every few ticks).
     """
 
-    __slots__ = ("ok", "frame", "message", "_measure", "_errors")
-
-    def __init__(self, ok: bool, frame: str, message: str = "", errors=None, measure=None):
-        self.ok = ok
-        self.frame = frame
-        self.message = message
-        self._errors = errors if measure is None else None
-        self._measure = measure
-
-    def _get(self) -> tuple[float, float]:
-        if self._errors is None:
-            self._errors = self._measure() if self._measure is not None else (0.0, 0.0)
-            self._measure = None
-        return self._errors
-
-    @property
-    def position_error(self) -> float:
-        """Distance [m] from the controlled frame to its target after the step."""
-        return self._get()[0]
-
-    @property
-    def orientation_error(self) -> float:
-        """Angle [rad] between the frame's orientation and its target (0 if none)."""
-        return self._get()[1]
-
-    def __repr__(self) -> str:
-        p, o = self._get()
-        return (
-            f"IKStatus(ok={self.ok}, position_error={p:.3g}, orientation_error={o:.3g},"
-            f" frame={self.frame!r}, message={self.message!r})"
-        )
+    ok: bool
+    frame: str
+    message: str = ""
+    position_error: float = 0.0
+    orientation_error: float = 0.0
 
 
 @dataclass
@@ -369,23 +341,11 @@ class WholeBodyIK:
         return np.minimum(np.maximum(q, self.description.lower), self.description.upper)
 
     def _status(self, ok: bool, frame: str, message: str) -> IKStatus:
-        """Errors against the last accepted target (0 before the first one), measured when read."""
+        """The step's errors against the last accepted target (0 before the first one)."""
         if self._last_target is None:
-            return IKStatus(ok, frame, message, errors=(0.0, 0.0))
-        p, R = self._last_target
-        q = self._q  # every reset and tick sets a new array: identity says whether the robot still holds it
-
-        def measure() -> tuple[float, float]:
-            if self._q is q:  # the robot still holds this command
-                self._fresh()
-                return self._errors(frame, p, R)
-            self._write(q)  # a later command is current: measure at this one, then write that one back
-            try:
-                return self._errors(frame, p, R)
-            finally:
-                self._unwritten = self._stale = True
-
-        return IKStatus(ok, frame, message, measure=measure)
+            return IKStatus(ok, frame, message)
+        self._fresh()  # the forward kinematics of the command just made
+        return IKStatus(ok, frame, message, *self._errors(frame, *self._last_target))
 
     def _errors(self, frame: str, p: np.ndarray, R: np.ndarray | None) -> tuple[float, float]:
         T = self._robot.get_T_world_frame(frame)
