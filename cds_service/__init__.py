@@ -5,9 +5,10 @@ grasp planning under real-time perturbations" (RSS 2011). The package follows
 the data's path, and each layer imports only the layers below it
 (``tests/test_layers.py`` fails on an upward or circular import):
 
-    learning, datasets -> cds -> kinematics -> demos -> service -> sim -> experiments
-    (gmm, gmr, seds,      (CDS, grasp   (robot, IK)  (format,    (loop, Zenoh  (PyBullet)  (cli, showcase,
-     constrained)          set, alpha/beta)           generator)  node)                     figures, bench)
+    learning, datasets -> cds -> kinematics -> demos -> service -> sim -> experiments, bench, cli
+    (gmm, gmr, seds,      (CDS, grasp   (robot, IK)  (format,    (loop, Zenoh,  (PyBullet  (demo, rig,
+     constrained)          set, alpha/beta)           generator)  ROS 2, MCAP,   world and  showcase,
+                                                                  live view)     scenarios) figures)
 
 The core (``learning``, ``cds``, ``kinematics``) is pure Python/numpy and never
 imports transport or simulation packages. The robot's URDF ships as package data

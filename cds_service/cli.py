@@ -293,7 +293,7 @@ def _cmd_learn(args) -> int:
 
 
 def _cmd_figures(args) -> int:
-    from .figures import write_figures
+    from .experiments.figures import write_figures
 
     if (args.model is None) != (args.demos is None):
         raise CDSError("--model and --demos go together (the grasp set and the demonstrations it was learned from)")
@@ -301,7 +301,7 @@ def _cmd_figures(args) -> int:
     if args.model is not None:
         from .cds.grasp_set import GraspSet
         from .demos import load_demonstrations
-        from .robot_figures import write_robot_figures
+        from .experiments.robot_figures import write_robot_figures
 
         paths += write_robot_figures(GraspSet.load(args.model), load_demonstrations(args.demos), args.out)
     print(f"wrote {len(paths)} figure(s) to {args.out}: {', '.join(p.name for p in paths)}")
@@ -312,8 +312,8 @@ def _cmd_demo(args) -> int:
     import time
     from pathlib import Path
 
-    from .showcase import run_cds_showcase, run_learning_showcase
-    from .sim.demo import format_table, run_demo
+    from .experiments.demo import format_table, run_demo
+    from .experiments.showcase import run_cds_showcase, run_learning_showcase
 
     t0 = time.perf_counter()
     out = Path(args.out)
@@ -330,7 +330,7 @@ def _cmd_demo(args) -> int:
         " lockstep over Zenoh (loopback)",
         flush=True,
     )
-    from .sim.demo import DEFAULT_SEED_BASE
+    from .experiments.demo import DEFAULT_SEED_BASE
 
     seed_base = DEFAULT_SEED_BASE if args.seed_base is None else args.seed_base
     modes = [m for m in args.modes.split(",") if m]

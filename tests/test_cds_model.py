@@ -6,7 +6,7 @@ import pytest
 from cds_service.cds import CDSModel, CDSState, CouplingParams, rollout, step
 from cds_service.demos.example2d import learn_example
 from cds_service.errors import DataError, ParameterError, ShapeError
-from cds_service.figures import PUSH_AT, perturbed_run
+from cds_service.experiments.figures import PUSH_AT, perturbed_run
 
 
 @pytest.fixture(scope="module")

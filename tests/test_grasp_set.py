@@ -209,7 +209,7 @@ def test_held_out_trials_score_the_relations(grasp_set):
 
 
 def test_fig5_on_the_robot_the_reopening_is_faster_with_alpha_and_larger_with_beta(grasp_set, trials):
-    from cds_service.robot_figures import INDEX_PROXIMAL, kinematic_jump, sweep_top
+    from cds_service.experiments.robot_figures import INDEX_PROXIMAL, kinematic_jump, sweep_top
 
     tr = next(t for t in trials if not t.perturbed and t.grasp == "power_palm_down")
 
@@ -320,7 +320,7 @@ def test_a_perturbation_keeps_the_slave_step_explicit_unless_told_otherwise(gras
 
 
 def test_the_robot_figures_are_written(grasp_set, trials, tmp_path):
-    from cds_service.robot_figures import write_robot_figures
+    from cds_service.experiments.robot_figures import write_robot_figures
 
     paths = write_robot_figures(grasp_set, trials, tmp_path)
     names = sorted(p.name for p in paths)

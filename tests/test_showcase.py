@@ -1,6 +1,6 @@
 import json
 
-from cds_service.showcase import run_cds_showcase, run_learning_showcase
+from cds_service.experiments.showcase import run_cds_showcase, run_learning_showcase
 
 
 def test_learning_and_cds_showcases_write_their_outputs(tmp_path, capsys):

@@ -8,8 +8,8 @@ pytest.importorskip("zenoh")
 
 
 from cds_service.errors import ProtocolError  # noqa: E402
+from cds_service.experiments.rig import SimRig  # noqa: E402
 from cds_service.service.protocol import decode_json, encode_joint_command  # noqa: E402
-from cds_service.sim.rig import SimRig  # noqa: E402
 from cds_service.sim.scenarios import SCENARIOS, ScenarioRunner  # noqa: E402
 from cds_service.sim.world import OBJECTS, STAND_HEIGHT, TABLE_TOP_Z, SimWorld  # noqa: E402
 

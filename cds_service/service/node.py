@@ -50,6 +50,7 @@ from ..config import Config
 from ..errors import ConfigError
 from .loop import ControlLoop, TickOutput
 from .protocol import Keys, encode_joint_command, encode_json, plain
+from .scheduling import Answer, AnswerPolicy
 from .transport import open_session
 
 __all__ = ["ServiceNode", "Telemetry"]
@@ -150,11 +151,7 @@ class ServiceNode:
         self._status_every = max(1, round(svc.rate_hz / svc.status_rate_hz))
         self._lockstep = svc.clock == "lockstep"
         self._recompute = loop.recomputable and not self._lockstep
-        # A decaying maximum of the recomputations' durations (command and status included), halving in about 0.35 s.
-        self._recompute_s = 0.0
-        self._recompute_decay = math.exp(-1.0 / (0.5 * svc.rate_hz))
-        # A tick is not advanced by less than this: it would gain less than applying the message costs.
-        self._advance_margin_s = 0.1 / svc.rate_hz
+        self._policy = AnswerPolicy(svc.rate_hz)  # when a message between ticks is answered at once
         self._telemetry: Telemetry | None = None  # real time: statuses go through it
         self._declare()
         self._ros2 = None
@@ -420,8 +417,9 @@ class ServiceNode:
         time instead of at the next tick. The last tick is recomputed with it when that
         ends before the next tick (see :meth:`ControlLoop.recompute`); otherwise the next
         tick runs now, in place of its slot on the grid, unless that slot is due within a
-        tenth of a period. Failing both, it is applied as usual and the next tick answers.
-        The acceptance is published after the command.
+        tenth of a period (the policy: :class:`~cds_service.service.scheduling.AnswerPolicy`).
+        Failing both, it is applied as usual and the next tick answers. The acceptance is
+        published after the command.
 
         Returns:
             How it was answered: 1 recomputed, 2 advanced, 0 by the next tick.
@@ -435,28 +433,27 @@ class ServiceNode:
         accepted = self.loop.last_accepted
         self._drain()  # what else has arrived by now goes into the answer as well
         t_start = time.monotonic()
-        out, answer = None, 0
-        cost = max(self._recompute_s, 2.0 * self.loop.last_compute_s)  # a tick and the message's perturbation
-        if t_start + cost < next_tick:  # otherwise the next tick would be delayed
-            out, answer = self.loop.recompute(t_start), 1
-        if out is None and next_tick - t_start > self._advance_margin_s:
-            out, answer = self.loop.tick(t_start, advanced=True), 2
+        out, answer = None, Answer.NEXT_TICK
+        if self._policy.should_recompute(t_start, next_tick, self.loop.last_compute_s):
+            out, answer = self.loop.recompute(t_start), Answer.RECOMPUTED
+        if out is None and self._policy.may_advance(t_start, next_tick):
+            out, answer = self.loop.tick(t_start, advanced=True), Answer.ADVANCED
         if out is None:
             self._publish_error(self.loop.apply_early())
-            answer = 0
+            answer = Answer.NEXT_TICK
         else:
             self._emit(out)
             took = time.monotonic() - t_start
-            if answer == 1:
+            if answer == Answer.RECOMPUTED:
                 self.recomputes += 1
-                self._recompute_s = max(self._recompute_s, took)
+                self._policy.recomputed(took)
             else:
                 self.advances += 1
             if self.timing is not None:
-                self.timing.append((t_start, took, answer, next_tick if answer == 2 else math.nan))
+                self.timing.append((t_start, took, int(answer), next_tick if answer == Answer.ADVANCED else math.nan))
         if accepted is not None:
             self._pub_accepted.put(encode_json(accepted))
-        return answer
+        return int(answer)
 
     def _idle_tick(self) -> None:
         """Lockstep with no joint state for a watchdog period: a tick (the watchdog) and its status."""
@@ -524,7 +521,7 @@ class ServiceNode:
                     self._handle(item)
                 continue
             answered = False
-            self._recompute_s *= self._recompute_decay
+            self._policy.tick()
             self._drain()  # everything that arrived before this tick applies to it
             t_start = time.monotonic()
             self._emit(self.loop.tick(t_start))

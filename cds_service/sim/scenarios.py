@@ -78,7 +78,6 @@ from ..errors import CDSError
 from ..kinematics.ik import IKSettings, WholeBodyIK
 from ..service.protocol import decode_reply
 from .client import SimClient
-from .rig import as_mode
 from .world import OBJECTS, STAND_HEIGHT, TABLE_TOP_Z
 
 try:
@@ -86,7 +85,20 @@ try:
 except ImportError as exc:  # pragma: no cover
     raise ImportError("the simulation needs pybullet: pip install 'cds_service[robot]'") from exc
 
-__all__ = ["SCENARIOS", "FALL_SLOWDOWN", "CATCH_BEHIND_AXIS_M", "TrialResult", "ScenarioRunner"]
+__all__ = ["SCENARIOS", "MODES", "as_mode", "FALL_SLOWDOWN", "CATCH_BEHIND_AXIS_M", "TrialResult", "ScenarioRunner"]
+
+#: The service's modes: the CDS, and the two baselines it is measured against.
+MODES = ("coupled", "uncoupled", "clocked")
+
+
+def as_mode(mode: str | bool) -> str:
+    """One of :data:`MODES` (a bool says coupled or uncoupled); CDSError for anything else."""
+    if isinstance(mode, bool):
+        return "coupled" if mode else "uncoupled"
+    if mode not in MODES:
+        raise CDSError(f"unknown mode {mode!r}; choose one of {list(MODES)}")
+    return mode
+
 
 SCENARIOS = ("reach", "target_jump", "falling_object", "pinch_to_power", "held_hand")
 #: Hand-object distance at the onset [m], and the jump's size (target_jump) [m].

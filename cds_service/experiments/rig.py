@@ -3,25 +3,13 @@
 from __future__ import annotations
 
 from ..config import load_config
-from ..errors import CDSError
 from ..service.loop import ControlLoop
 from ..service.node import ServiceNode
 from ..service.transport import free_loopback_port
-from .client import SimClient
+from ..sim.client import SimClient
+from ..sim.scenarios import MODES, as_mode
 
 __all__ = ["SimRig", "MODES", "as_mode"]
-
-#: The service's modes: the CDS, and the two baselines it is measured against.
-MODES = ("coupled", "uncoupled", "clocked")
-
-
-def as_mode(mode: str | bool) -> str:
-    """One of :data:`MODES` (a bool says coupled or uncoupled); CDSError for anything else."""
-    if isinstance(mode, bool):
-        return "coupled" if mode else "uncoupled"
-    if mode not in MODES:
-        raise CDSError(f"unknown mode {mode!r}; choose one of {list(MODES)}")
-    return mode
 
 
 class SimRig:

@@ -11,9 +11,9 @@ from pathlib import Path
 
 import numpy as np
 
-from .bench.lasa import format_table, run_lasa, write_json
-from .datasets.lasa import load_lasa_shape
-from .learning.serialization import load_model
+from ..bench.lasa import format_table, run_lasa, write_json
+from ..datasets.lasa import load_lasa_shape
+from ..learning.serialization import load_model
 
 __all__ = ["run_learning_showcase", "plot_streamlines"]
 
@@ -107,9 +107,9 @@ def plot_target_jump(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .cds.grasp_set import CDSController
-    from .cds.rotations import quat_to_matrix
-    from .demos.generator import generate_trial
+    from ..cds.grasp_set import CDSController
+    from ..cds.rotations import quat_to_matrix
+    from ..demos.generator import generate_trial
 
     tr = generate_trial(grasp, random_state=random_state)
     start = (tr.hand_pos[0], quat_to_matrix(tr.hand_quat[0]), tr.fingers[0], tr.target_pos[0])
@@ -160,9 +160,9 @@ def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12) ->
     import json
     import time
 
-    from .cds.grasp_set import learn_grasp_set
-    from .demos import load_demonstrations
-    from .demos.generator import generate_demonstrations
+    from ..cds.grasp_set import learn_grasp_set
+    from ..demos import load_demonstrations
+    from ..demos.generator import generate_demonstrations
     from .figures import write_figures
 
     out = Path(out_dir)

@@ -41,8 +41,8 @@ REOPENED_MM = 5.0
 def _worker(model: str, tasks, out_dir: str, results, seed_base: int) -> None:
     """Run blocks of trials from ``tasks`` until it is empty (a new rig whenever the mode changes)."""
     from ..cds.grasp_set import GraspSet
+    from ..sim.scenarios import ScenarioRunner
     from .rig import SimRig
-    from .scenarios import ScenarioRunner
 
     rig = runner = None
     try:
@@ -170,7 +170,7 @@ def _plot_reopening(out: Path, trials: list[dict], n: int = 8) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .scenarios import APERTURE_WINDOW_S
+    from ..sim.scenarios import APERTURE_WINDOW_S
 
     jumps = [t for t in trials if t["scenario"] == "target_jump" and t.get("aperture_around_onset")]
     if not jumps:
@@ -279,10 +279,9 @@ def run_demo(
     """Run every scenario in every mode, write ``results.json``, plots and snapshots; return the summary.
 
     Trial k of every scenario and mode has seed ``seed_base + k``; ``modes`` defaults to
-    coupled, uncoupled and clocked (:data:`~cds_service.sim.rig.MODES`).
+    coupled, uncoupled and clocked (:data:`~cds_service.sim.scenarios.MODES`).
     """
-    from .rig import MODES
-    from .scenarios import SCENARIOS
+    from ..sim.scenarios import MODES, SCENARIOS
 
     scenarios = tuple(scenarios or SCENARIOS)
     modes = tuple(modes or MODES)

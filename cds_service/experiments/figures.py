@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .cds.model import CDSState, CouplingParams, rollout
-from .demos.example2d import learn_example
+from ..cds.model import CDSState, CouplingParams, rollout
+from ..demos.example2d import learn_example
 
 __all__ = ["write_figures", "perturbed_run"]
 

@@ -24,8 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import ParameterError
-from .kinematics.icub import FINGERTIP_OFFSET_M
+from ..errors import ParameterError
+from ..kinematics.icub import FINGERTIP_OFFSET_M
 
 __all__ = ["write_robot_figures", "kinematic_jump", "sweep_top", "HandAperture", "INDEX_PROXIMAL"]
 
@@ -40,8 +40,8 @@ class HandAperture:
     def __init__(self, urdf=None, side: str = "r"):
         import pinocchio as pin
 
-        from .kinematics.icub import finger_joints
-        from .kinematics.robot_model import resolved_urdf_text
+        from ..kinematics.icub import finger_joints
+        from ..kinematics.robot_model import resolved_urdf_text
 
         self._pin = pin
         self.model = pin.buildModelFromXML(resolved_urdf_text(urdf))
@@ -51,7 +51,7 @@ class HandAperture:
 
     def __call__(self, motors) -> float:
         """The distance [m] between the thumb and index tips at finger motors ``motors`` [rad], shape (9,)."""
-        from .kinematics.hand_coupling import motors_to_joints
+        from ..kinematics.hand_coupling import motors_to_joints
 
         q = self._pin.neutral(self.model)
         q[self._q_idx] = motors_to_joints(np.asarray(motors, float))
@@ -68,8 +68,8 @@ def kinematic_jump(grasp_set, trial, alpha: float, beta: float, dt: float = 0.01
     """
     import dataclasses
 
-    from .cds.grasp_set import CDSController
-    from .cds.model import is_explicit
+    from ..cds.grasp_set import CDSController
+    from ..cds.model import is_explicit
 
     ctrl = CDSController(grasp_set, _GRASP, dt=dt, explicit_step=False)
     ctrl.reset(
@@ -96,14 +96,14 @@ def kinematic_jump(grasp_set, trial, alpha: float, beta: float, dt: float = 0.01
 
 def sweep_top(grasp_set, dt: float = 0.01) -> float:
     """The largest alpha (or beta, the other at 1) of the Fig. 5 sweep: 4, or less where the step would not be explicit."""
-    from .cds.model import EXPLICIT_STEP_LIMIT
+    from ..cds.model import EXPLICIT_STEP_LIMIT
 
     lipschitz = grasp_set[_GRASP].cds._lipschitz
     return min(4.0, 0.95 * EXPLICIT_STEP_LIMIT / (dt * lipschitz))
 
 
 def _rot(quat):
-    from .cds.rotations import quat_to_matrix
+    from ..cds.rotations import quat_to_matrix
 
     return quat_to_matrix(np.asarray(quat, float))
 
@@ -115,7 +115,7 @@ def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from .cds.alpha_beta import cost_profile, mean_speed_before, reaction_data
+    from ..cds.alpha_beta import cost_profile, mean_speed_before, reaction_data
     from .figures import figure_saver
 
     out = Path(out_dir)
@@ -170,7 +170,7 @@ def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
 
     # Fig. 8: the inferred angle against the recorded one through the perturbation.
     if perturbed:
-        from .cds.goal_frame import goal_frame_trial
+        from ..cds.goal_frame import goal_frame_trial
 
         cds = gm.cds
         j = cds.slave_names.index("fingers")
