@@ -205,3 +205,29 @@ def test_ros_messages_meet_the_native_validation_and_bad_ones_are_rejected_by_na
     assert frame["key"].startswith("0/icub/cds/target/geometry_msgs::msg::dds_::PoseStamped_/") and frame["seq"] == 1
     cmd = rig.robot.step()  # the service goes on, holding the posture
     assert np.all(np.isfinite(cmd.positions)) and rig.loop.phase != "reaching"
+
+
+def test_without_the_ros2_extra_the_service_and_the_recorder_say_what_to_install(
+    small_grasp_set, monkeypatch, tmp_path
+):
+    pytest.importorskip("placo")
+    import sys
+
+    from cds_service.config import load_config
+    from cds_service.errors import CDSError
+    from cds_service.service.loop import ControlLoop
+    from cds_service.service.node import ServiceNode
+    from cds_service.service.tools import record, replay
+    from cds_service.service.transport import free_loopback_port
+
+    monkeypatch.setitem(sys.modules, "rosbags.typesys", None)  # as if rosbags were not installed
+    config = load_config(
+        overrides={"ros2.enabled": True, "zenoh.listen": [f"tcp/127.0.0.1:{free_loopback_port()}"]}, environ={}
+    )
+    with pytest.raises(ConfigError, match=r"\[ros2\] enabled = true, but \[ros2\] needs rosbags: pip install"):
+        ServiceNode(ControlLoop(small_grasp_set, config), config)
+    with pytest.raises(CDSError, match="cds record needs the ros2 extra"):
+        record(config, tmp_path / "x.mcap", duration_s=0.1)
+    monkeypatch.setitem(sys.modules, "mcap.reader", None)
+    with pytest.raises(CDSError, match="cds replay needs the ros2 extra"):
+        replay(config, tmp_path / "x.mcap")

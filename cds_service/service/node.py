@@ -156,8 +156,13 @@ class ServiceNode:
         self._declare()
         self._ros2 = None
         if self.config.ros2.enabled:
-            from .ros2 import Ros2Bridge
+            from .ros2 import Ros2Bridge, Ros2Codec
 
+            try:
+                Ros2Codec()  # the extra is installed
+            except ImportError as exc:
+                self.close()
+                raise ConfigError(f"[ros2] enabled = true, but {exc}") from None
             self._ros2 = Ros2Bridge(
                 self.session, self.config.ros2, self.keys.robot_id, loop.desc.joint_names, lambda *i: self._queue.put(i)
             )
