@@ -68,6 +68,8 @@ def test_cdr_round_trips_through_rosbags_with_the_encapsulation_header(codec):
     msg = codec.store.deserialize_cdr(raw, JOINT_STATE)
     assert list(msg.name) == names and np.array_equal(msg.position, q) and msg.velocity.size == 0
     assert (msg.header.stamp.sec, msg.header.stamp.nanosec) == (12, 250_000_000)
+    stamp = codec.header(2.9999999999).stamp  # rounds up to the next second, never to 1e9 ns
+    assert (stamp.sec, stamp.nanosec) == (3, 0)
     text = json.dumps({"phase": "reaching"})
     assert codec.decode(codec.string(text), STRING).data == text
     with pytest.raises(ProtocolError, match="not a CDR-encoded geometry_msgs/msg/PoseStamped"):

@@ -154,8 +154,8 @@ class Ros2Codec:
 
     def header(self, stamp_s: float, frame_id: str = ""):
         """A std_msgs/Header at ``stamp_s`` [s]."""
-        sec = int(np.floor(stamp_s))
-        return self._header(stamp=self._time(sec=sec, nanosec=int((stamp_s - sec) * 1e9)), frame_id=frame_id)
+        sec, nanosec = divmod(round(stamp_s * 1e9), 1_000_000_000)  # nanosec in [0, 1e9), whatever the rounding
+        return self._header(stamp=self._time(sec=sec, nanosec=nanosec), frame_id=frame_id)
 
     def joint_state(self, stamp_s: float, names, positions) -> bytes:
         """CDR of a JointState with positions only (no velocity or effort, as allowed)."""
