@@ -116,13 +116,7 @@ class RosPeer:
         pub.put(payload, attachment=encode_attachment(self.seq, time.time_ns(), self.gid))
 
     def pose(self, position, frame_id="world", quat=(0.0, 0.0, 0.0, 1.0)):
-        t = self.codec.store.types
-        point, quaternion = t["geometry_msgs/msg/Point"], t["geometry_msgs/msg/Quaternion"]
-        msg = t[POSE_STAMPED](
-            header=self.codec.header(0.0, frame_id),
-            pose=t["geometry_msgs/msg/Pose"](position=point(*map(float, position)), orientation=quaternion(*quat)),
-        )
-        self._put(self.pub_target, bytes(self.codec.store.serialize_cdr(msg, POSE_STAMPED)))
+        self._put(self.pub_target, self.codec.pose_stamped(0.0, frame_id, position, quat))
 
     def grasp(self, name):
         self._put(self.pub_grasp, self.codec.string(name))

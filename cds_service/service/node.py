@@ -156,16 +156,19 @@ class ServiceNode:
         self._declare()
         self._ros2 = None
         if self.config.ros2.enabled:
-            from .ros2 import Ros2Bridge, Ros2Codec
+            from .ros2 import Ros2Bridge
 
-            try:
-                Ros2Codec()  # the extra is installed
+            try:  # the bridge loads rosbags before it declares anything
+                self._ros2 = Ros2Bridge(
+                    self.session,
+                    self.config.ros2,
+                    self.keys.robot_id,
+                    loop.desc.joint_names,
+                    lambda *i: self._queue.put(i),
+                )
             except ImportError as exc:
                 self.close()
                 raise ConfigError(f"[ros2] enabled = true, but {exc}") from None
-            self._ros2 = Ros2Bridge(
-                self.session, self.config.ros2, self.keys.robot_id, loop.desc.joint_names, lambda *i: self._queue.put(i)
-            )
 
     # -- declarations --------------------------------------------------------------------------------
     def _declare(self) -> None:

@@ -36,8 +36,6 @@ import threading
 import time
 from pathlib import Path
 
-import numpy as np
-
 from ..errors import CDSError, ProtocolError
 from .protocol import Keys, decode_joint_command, decode_joint_state, decode_reply, encode_json
 from .ros2 import JOINT_STATE, POSE_STAMPED, STRING, Ros2Codec, Ros2Topics
@@ -80,13 +78,14 @@ class Recorder:
         self.keys = Keys(robot_id)
         self.topics = Ros2Topics(robot_id)
         self.path = Path(path)
-        self.codec = Ros2Codec()
+        self.codec = Ros2Codec()  # both extras first: a missing one leaves no empty file behind
+        writer_cls = _writer_cls()
         self.counts: dict[str, int] = {}
         self.undecodable = 0
         self._joint_names = list(joint_names) if joint_names is not None else self._ask_joint_names(session)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = self.path.open("wb")
-        self._writer = _writer_cls()(self._file)
+        self._writer = writer_cls(self._file)
         self._writer.start(profile="ros2", library="cds_service")
         self._channels = self._register()
         self._queue: queue.SimpleQueue = queue.SimpleQueue()
@@ -146,16 +145,8 @@ class Recorder:
         c = self.codec
         if name in ("joint_state", "joint_command"):
             msg = decode_joint_state(payload) if name == "joint_state" else decode_joint_command(payload)
-            velocity = getattr(msg, "velocities", np.zeros(0))
-            store = c.store
-            js = store.types[JOINT_STATE](
-                header=c.header(msg.time),
-                name=self._names(msg.positions.size),
-                position=msg.positions,
-                velocity=np.asarray(velocity, dtype=np.float64),
-                effort=np.zeros(0),
-            )
-            return [(name, bytes(store.serialize_cdr(js, JOINT_STATE)))]
+            names = self._names(msg.positions.size)
+            return [(name, c.joint_state(msg.time, names, msg.positions, getattr(msg, "velocities", None)))]
         if name in ("status", "errors"):
             return [(name, c.string(payload.decode()))]
         out = []
@@ -163,23 +154,13 @@ class Recorder:
             body = json.loads(payload)
             out.append(("events", c.string(json.dumps({"key": name, "message": body}))))
             if name == "target":
-                out.append(("target", self._pose(body)))
+                pose = c.pose_stamped(
+                    float(body.get("stamp") or 0.0), "world", body["position"], body.get("quat") or (0, 0, 0, 1)
+                )
+                out.append(("target", pose))
             elif name == "grasp":
                 out.append(("grasp", c.string(str(body.get("grasp", "")))))
         return out
-
-    def _pose(self, body: dict) -> bytes:
-        t = self.codec.store.types
-        x, y, z = (float(v) for v in body["position"])
-        qx, qy, qz, qw = (float(v) for v in body.get("quat") or (0.0, 0.0, 0.0, 1.0))
-        msg = t[POSE_STAMPED](
-            header=self.codec.header(float(body.get("stamp") or 0.0), "world"),
-            pose=t["geometry_msgs/msg/Pose"](
-                position=t["geometry_msgs/msg/Point"](x=x, y=y, z=z),
-                orientation=t["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
-            ),
-        )
-        return bytes(self.codec.store.serialize_cdr(msg, POSE_STAMPED))
 
     def close(self, grace_s: float = 0.1) -> dict[str, int]:
         """Stop subscribing (after ``grace_s`` for samples still in flight), finish the file; the counts."""
@@ -201,7 +182,10 @@ class Recorder:
 
 def read_events(path: str | Path) -> list[tuple[int, str, dict]]:
     """The targets, grasps and resets of a recording, in order: (log time [ns], key, message)."""
-    from mcap.reader import make_reader
+    try:
+        from mcap.reader import make_reader
+    except ImportError as exc:  # pragma: no cover - depends on the installed extras
+        raise ImportError("reading a recording needs mcap: pip install 'cds_service[ros2]'") from exc
 
     events = []
     with Path(path).open("rb") as f:

@@ -157,16 +157,30 @@ class Ros2Codec:
         sec, nanosec = divmod(round(stamp_s * 1e9), 1_000_000_000)  # nanosec in [0, 1e9), whatever the rounding
         return self._header(stamp=self._time(sec=sec, nanosec=nanosec), frame_id=frame_id)
 
-    def joint_state(self, stamp_s: float, names, positions) -> bytes:
-        """CDR of a JointState with positions only (no velocity or effort, as allowed)."""
+    def joint_state(self, stamp_s: float, names, positions, velocities=None) -> bytes:
+        """CDR of a JointState: positions, and velocities when given (no effort, as allowed)."""
         msg = self._joint_state(
             header=self.header(stamp_s),
             name=list(names),
             position=np.asarray(positions, dtype=np.float64),
-            velocity=self._empty,
+            velocity=self._empty if velocities is None else np.asarray(velocities, dtype=np.float64),
             effort=self._empty,
         )
         return bytes(self.store.serialize_cdr(msg, JOINT_STATE))
+
+    def pose_stamped(self, stamp_s: float, frame_id: str, position, quat=(0.0, 0.0, 0.0, 1.0)) -> bytes:
+        """CDR of a PoseStamped (quaternion x, y, z, w)."""
+        t = self.store.types
+        x, y, z = (float(v) for v in position)
+        qx, qy, qz, qw = (float(v) for v in quat)
+        msg = t[POSE_STAMPED](
+            header=self.header(stamp_s, frame_id),
+            pose=t["geometry_msgs/msg/Pose"](
+                position=t["geometry_msgs/msg/Point"](x=x, y=y, z=z),
+                orientation=t["geometry_msgs/msg/Quaternion"](x=qx, y=qy, z=qz, w=qw),
+            ),
+        )
+        return bytes(self.store.serialize_cdr(msg, POSE_STAMPED))
 
     def string(self, text: str) -> bytes:
         """CDR of a std_msgs/String."""

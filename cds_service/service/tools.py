@@ -189,16 +189,14 @@ def health(config: Config, timeout_s: float = 3.0, out=print) -> int:
 def record(config: Config, path, duration_s: float | None = None, out=print) -> int:
     """Record the robot's traffic to ``path`` (MCAP) for ``duration_s`` seconds, or until Ctrl-C."""
     from .recording import Recorder
-    from .ros2 import Ros2Codec
 
-    try:
-        Ros2Codec()
-        from mcap.writer import Writer  # noqa: F401 - only checks that the extra is installed
-    except ImportError as exc:
-        raise CDSError(f"cds record needs the ros2 extra: pip install 'cds_service[ros2]' ({exc})") from None
     session = open_session(peer_of(config.zenoh))
     try:
-        with Recorder(session, config.service.robot_id, path) as rec:
+        try:
+            rec = Recorder(session, config.service.robot_id, path)
+        except ImportError as exc:
+            raise CDSError(f"cds record needs the ros2 extra: pip install 'cds_service[ros2]' ({exc})") from None
+        with rec:
             out(f"recording cds/{config.service.robot_id}/** to {path} (Ctrl-C to stop)")
             try:
                 deadline = None if duration_s is None else time.monotonic() + duration_s
@@ -224,13 +222,11 @@ def replay(config: Config, path, speed: float = 1.0, out=print) -> int:
     """Send a recording's targets, grasps and resets to the service, spaced as recorded."""
     from .recording import replay as replay_events
 
-    try:
-        from mcap.reader import make_reader  # noqa: F401 - only checks that the extra is installed
-    except ImportError as exc:
-        raise CDSError(f"cds replay needs the ros2 extra: pip install 'cds_service[ros2]' ({exc})") from None
     session = open_session(peer_of(config.zenoh))
     try:
         n = replay_events(session, config.service.robot_id, path, speed=speed, out=out)
+    except ImportError as exc:
+        raise CDSError(f"cds replay needs the ros2 extra: pip install 'cds_service[ros2]' ({exc})") from None
     finally:
         session.close()
     out(f"replayed {n} message(s) from {path}")
