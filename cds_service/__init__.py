@@ -11,7 +11,16 @@ the data's path, and each layer imports only the layers below it
                                                                   live view)     scenarios) figures)
 
 The core (``learning``, ``cds``, ``kinematics``) is pure Python/numpy and never
-imports transport or simulation packages. The robot's URDF ships as package data
+imports transport or simulation packages.
+
+Frames. ``world`` is the robot's root frame (targets and commands are in it);
+``task`` is the frame the demonstrations were recorded in (the world turned by
+``[service] task_frame_yaw_deg`` about z); ``goal`` is a CDS's goal frame (centred on
+the target, :mod:`cds_service.cds.goal_frame`). A name says which frame a quantity
+is in and what it is of: ``p_world_target`` (a position in the world), ``R_world_task``
+(the task frame's axes in the world: ``p_world = R_world_task @ p_task``),
+``p_task_hand``; public arguments keep plain names (``position``, ``rotation``) and
+say their frame in the docstring. The robot's URDF ships as package data
 (``cds robot --urdf-out FILE`` exports it with absolute mesh paths).
 """
 

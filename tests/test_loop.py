@@ -97,7 +97,7 @@ def test_a_far_but_bounded_object_is_followed_without_a_fault(loops):
     loop = loops()
     robot = Robot(loop)
     robot.reach()
-    p = loop._target_world
+    p = loop.state.target_world
     assert loop.on_target(encode_json({"position": p.tolist(), "object": [99.0, -99.0, 99.0]}), robot.now) is None
     previous = robot.q.copy()
     for _ in range(20):
@@ -217,7 +217,7 @@ def test_the_senders_remembered_are_bounded(loops):
     loop = loops()
     for i in range(3 * MAX_SENDERS):
         assert loop.on_grasp(encode_json({"grasp": "pinch", "seq": 10, "sender": f"s{i}"}), 0.0) is None
-    assert len(loop._seqs) == MAX_SENDERS
+    assert len(loop._inbox.seqs) == MAX_SENDERS
     error = loop.on_grasp(encode_json({"grasp": "pinch", "seq": 9, "sender": f"s{3 * MAX_SENDERS - 1}"}), 0.0)
     assert error is not None  # the most recent senders are the ones remembered
 
@@ -311,7 +311,7 @@ def test_fuzz_seq_resets_jumps_and_wraps_never_lock_the_robot_out(fuzz_loop, ops
             error = robot.state(seq=value)
             if error is not None:
                 assert "out of order" in error["reason"]
-                robot.seq = loop._state.seq  # the robot goes on from the sequence in use
+                robot.seq = loop.state.robot.seq  # the robot goes on from the sequence in use
         elif op == "epoch":
             robot.epoch = value if value != robot.epoch else value ^ 1
             robot.seq, robot.t = 0, 0.0

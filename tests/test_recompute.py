@@ -316,7 +316,7 @@ def test_the_real_time_service_runs_the_next_tick_early_when_a_recomputation_wou
     from test_service import Rig
 
     r = Rig(small_grasp_set, clock="realtime", **{"service.rate_hz": 20.0, "service.status_rate_hz": 20.0})
-    r.node._policy.should_recompute = lambda *_: False  # a recomputation never fits: advance instead
+    r.node.runner.policy.should_recompute = lambda *_: False  # a recomputation never fits: advance instead
     r.node.timing = []
     targets, statuses, seqs, health = _four_targets_mid_reach(r)
     advanced = [s for s in statuses if s["advanced"]]

@@ -458,15 +458,12 @@ def test_a_service_run_on_the_callers_thread_gives_its_cpus_back(small_grasp_set
         },
         environ={},
     )
-    node = ServiceNode(ControlLoop(small_grasp_set, config), config)
     seen = []
-    run_lockstep = node._run_lockstep
-    node._run_lockstep = lambda *args: seen.append(os.sched_getaffinity(0)) or run_lockstep(*args)
-    try:
+    with ServiceNode(ControlLoop(small_grasp_set, config), config) as node:
+        next_message = node.next_message  # the runner waits for messages on its (the control) thread
+        node.next_message = lambda timeout: seen.append(os.sched_getaffinity(0)) or next_message(timeout)
         node.run(duration_s=0.05)
-    finally:
-        node.close()
-    assert seen == [{min(before)}] and os.sched_getaffinity(0) == before
+    assert seen and all(cpus == {min(before)} for cpus in seen) and os.sched_getaffinity(0) == before
 
 
 def test_a_message_whose_handling_fails_is_rejected_and_the_service_goes_on(rig, monkeypatch):

@@ -39,6 +39,7 @@ import numpy as np
 from ..cds.grasp_set import GraspSet, learn_grasp_set
 from ..config import load_config
 from ..demos.generator import generate_trial
+from ..kinematics.ik import nominal_posture
 from ..service.kinematic_robot import KinematicRobot
 from ..service.loop import ControlLoop
 from ..service.node import ServiceNode
@@ -211,7 +212,7 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False) -
         args=(
             dataclasses.asdict(peer_of(config.zenoh)),
             config.service.robot_id,
-            loop.ik.nominal,
+            nominal_posture(loop.desc),
             p0,
             rate,
             seconds,

@@ -20,37 +20,36 @@ into a held posture (see :mod:`cds_service.service.loop`), and the node fences
 each message and each tick besides, so that anything that still goes wrong is
 logged and reported on the errors key while the service goes on serving.
 
-Clocks:
-
-- ``realtime``: the node ticks every 1 / rate_hz seconds of its own monotonic
-  clock, whatever arrives; a target or grasp between ticks is answered at once
-  by recomputing the last tick, or, when that would not end in time, by running
-  the next tick early in place of its slot (:meth:`ServiceNode._answer_now`).
-  ``service.cpu_affinity`` pins this thread to CPUs of its own.
-- ``lockstep``: one tick per accepted joint-state message, answered by one joint
-  command carrying that message's ``seq`` (simulation time drives everything,
-  so runs are deterministic and can go faster than real time). While no joint
-  state comes, the node wakes every watchdog period to publish status and
-  answer queries.
+When the loop ticks is the runner's business (:mod:`cds_service.service.runners`:
+lockstep, one tick per joint state; real time, a tick every period with messages
+between ticks answered at once); the node only moves messages. It is a context
+manager: ``with ServiceNode(loop) as node: node.run()`` undeclares everything on exit.
 """
 
 from __future__ import annotations
 
-import gc
+import contextlib
 import logging
-import math
 import os
 import queue
-import signal
 import threading
 import time
 from collections.abc import Callable
 
 from ..config import Config
-from ..errors import ConfigError
+from ..errors import ConfigError, ProtocolError
 from .loop import ControlLoop, TickOutput
-from .protocol import Keys, encode_joint_command, encode_json, plain
-from .scheduling import Answer, AnswerPolicy
+from .protocol import (
+    Keys,
+    decode_grasp,
+    decode_joint_state,
+    decode_reset,
+    decode_target,
+    encode_joint_command,
+    encode_json,
+    plain,
+)
+from .runners import RealtimeRunner, runner_for
 from .transport import open_session
 
 __all__ = ["ServiceNode", "Telemetry"]
@@ -139,20 +138,13 @@ class ServiceNode:
         self._thread: threading.Thread | None = None
         self._command_seq = 0
         self.ticks = 0
-        self.overruns = 0
-        self.recomputes = 0
-        self.advances = 0
         self._restarts_seen = 0
-        #: When a list, every tick appends (start [s, monotonic], compute [s], kind, slot [s]) to it
-        #: (``cds bench loop``): kind 0 for a tick on time, 1 recomputed, 2 advanced; slot is the
-        #: grid time the tick stands for (NaN for a recomputation).
-        self.timing: list | None = None
         svc = self.config.service
         self._status_every = max(1, round(svc.rate_hz / svc.status_rate_hz))
         self._lockstep = svc.clock == "lockstep"
-        self._recompute = loop.recomputable and not self._lockstep
-        self._policy = AnswerPolicy(svc.rate_hz)  # when a message between ticks is answered at once
         self._telemetry: Telemetry | None = None  # real time: statuses go through it
+        #: What decides when the loop ticks (:func:`~cds_service.service.runners.runner_for` the clock).
+        self.runner = runner_for(self)
         self._declare()
         self._ros2 = None
         if self.config.ros2.enabled:
@@ -192,6 +184,35 @@ class ServiceNode:
         self._pub_errors = s.declare_publisher(k.errors)
         self._pub_accepted = s.declare_publisher(k.accepted)
         self._token = s.liveliness().declare_token(k.alive)
+
+    def __enter__(self) -> ServiceNode:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._thread is not None:
+            self.shutdown()
+        else:
+            self.close()
+
+    @property
+    def stopping(self) -> bool:
+        """True once :meth:`stop` was called."""
+        return self._stop.is_set()
+
+    overruns = property(lambda self: self.runner.stats.overruns, doc="Ticks late by more than a period.")
+    recomputes = property(lambda self: self.runner.stats.recomputes, doc="Messages answered by a recomputed tick.")
+    advances = property(lambda self: self.runner.stats.advances, doc="Messages answered by an advanced tick.")
+
+    @property
+    def timing(self) -> list | None:
+        """The real-time runner's tick timing records (see :class:`~cds_service.service.runners.RealtimeRunner`)."""
+        return getattr(self.runner, "timing", None)
+
+    @timing.setter
+    def timing(self, value: list | None) -> None:
+        if not isinstance(self.runner, RealtimeRunner):
+            raise ConfigError("tick timing is recorded in real time only ([service] clock = realtime)")
+        self.runner.timing = value
 
     def stop(self) -> None:
         """Ask the loop to finish (thread-safe; also what SIGINT and SIGTERM do)."""
@@ -235,7 +256,8 @@ class ServiceNode:
             self.session.close()
 
     # -- message handling (main thread) --------------------------------------------------------------
-    def _publish_error(self, error: dict | None) -> None:
+    def publish_error(self, error: dict | None) -> None:
+        """Log and publish an error record (None: nothing)."""
         if error is not None:
             log.warning("%s %s: %s", "fault on" if error.get("fault") else "rejected", error["key"], error["reason"])
             self._pub_errors.put(encode_json(error))
@@ -243,11 +265,12 @@ class ServiceNode:
     def _log_restarts(self) -> None:
         if self.loop.restarts != self._restarts_seen:
             self._restarts_seen = self.loop.restarts
+            robot = self.loop.state.robot
             log.warning(
                 "the robot restarted (joint-state epoch %s, seq %s): commands start again from its posture,"
                 " the reach is dropped",
-                self.loop._state.epoch if self.loop._state else None,
-                self.loop._state.seq if self.loop._state else None,
+                robot.epoch if robot else None,
+                robot.seq if robot else None,
             )
 
     def _answer(self, name: str, query) -> None:
@@ -284,7 +307,11 @@ class ServiceNode:
         finally:
             query.drop()
 
-    def _handle(self, item) -> bool:
+    def next_message(self, timeout_s: float):
+        """The next queued item (kind, payload, extra), waiting up to ``timeout_s``; raises queue.Empty."""
+        return self._queue.get(timeout=timeout_s)
+
+    def handle(self, item) -> bool:
         """Process one queued item; True when it was an accepted joint state (lockstep tick trigger).
 
         Never raises: a message whose handling fails is rejected on the errors key.
@@ -292,50 +319,96 @@ class ServiceNode:
         try:
             return self._handle_item(item)
         except Exception as exc:  # noqa: BLE001 - no message may stop the service
-            self._reject_failed(item, exc)
+            self.reject_failed(item, exc)
             return False
 
-    def _reject_failed(self, item, exc: BaseException) -> None:
+    def reject_failed(self, item, exc: BaseException) -> None:
         """Log a message whose handling failed and reject it on the errors key."""
         kind = item[0]
         log.exception("handling a %s message failed", kind)
         key = self.keys.query(item[1]) if kind == "query" else f"cds/{self.keys.robot_id}/{kind}"
         try:
-            self._publish_error(self.loop.reject_unhandled(key, exc))
+            self.publish_error(self.loop.reject_unhandled(key, exc))
         except Exception:  # noqa: BLE001 - the errors key itself failed: the log has it
             log.exception("publishing the error failed")
 
+    def _decode(self, kind: str, payload):
+        """The typed message of a wire payload, decoded here at the edge (ProtocolError names what is wrong)."""
+        k = self.keys
+        if kind == "joint_state":
+            return decode_joint_state(payload, self.loop.desc.n_joints, k.joint_state)
+        decode, key = {"target": (decode_target, k.target), "grasp": (decode_grasp, k.grasp)}.get(
+            kind, (decode_reset, k.reset)
+        )
+        return decode(payload, key)
+
+    def _decoded(self, kind: str, payload):
+        """The typed message, or None after rejecting the payload on the errors key."""
+        try:
+            return self._decode(kind, payload)
+        except ProtocolError as exc:
+            self.publish_error(
+                self.loop.reject_invalid(exc.key or f"cds/{self.keys.robot_id}/{kind}", str(exc), exc.seq)
+            )
+            return None
+
     def _handle_item(self, item) -> bool:
         kind, payload, extra = item
-        if kind == "joint_state":
-            error = self.loop.on_joint_state(payload, extra)
-            self._publish_error(error)
-            self._log_restarts()
-            return error is None
         if kind == "ros2_rejected":  # a ROS message that could not be translated (see service.ros2)
             key, reason, seq = payload
-            self._publish_error(self.loop.reject_invalid(key, reason, seq))
+            self.publish_error(self.loop.reject_invalid(key, reason, seq))
             return False
-        if kind in ("target", "grasp", "reset"):
-            handler = {"target": self.loop.on_target, "grasp": self.loop.on_grasp, "reset": self.loop.on_reset}[kind]
-            error = handler(payload, extra)
-            if error is None and self.loop.last_accepted is not None:
-                self._pub_accepted.put(encode_json(self.loop.last_accepted))
-            self._publish_error(error)
-        elif kind == "query":
+        if kind == "query":
             self._answer(payload, extra)
+            return False
+        if kind not in ("joint_state", "target", "grasp", "reset"):
+            return False  # a wake-up
+        msg = self._decoded(kind, payload)
+        if msg is None:
+            return False
+        if kind == "joint_state":
+            error = self.loop.on_joint_state(msg, extra)
+            self.publish_error(error)
+            self._log_restarts()
+            return error is None
+        loop = self.loop
+        if kind == "target":
+            error = loop.on_target(msg, extra)
+        elif kind == "grasp":
+            error = loop.on_grasp(msg, extra)
+        else:
+            error = loop.on_reset(msg, extra)
+        if error is None and self.loop.last_accepted is not None:
+            self._pub_accepted.put(encode_json(self.loop.last_accepted))
+        self.publish_error(error)
         return False
 
-    def _drain(self) -> None:
+    def drain(self) -> None:
         """Handle everything already queued, without waiting."""
         while True:
             try:
                 item = self._queue.get_nowait()
             except queue.Empty:
                 return
-            self._handle(item)
+            self.handle(item)
 
-    def _emit(self, out: TickOutput) -> None:
+    def take_message(self, item, early: bool = True) -> tuple[dict | None, dict | None]:
+        """Give a target or grasp to the loop; (its acknowledgement to publish, or None; its error, published)."""
+        kind, payload, arrival = item
+        msg = self._decoded(kind, payload)
+        if msg is None:
+            return None, self.loop.last_error
+        take = self.loop.on_target if kind == "target" else self.loop.on_grasp
+        error = take(msg, arrival, early=early)
+        self.publish_error(error)
+        return (self.loop.last_accepted if error is None else None), error
+
+    def publish_accepted(self, record: dict | None) -> None:
+        """Publish an acknowledgement (None: nothing)."""
+        if record is not None:
+            self._pub_accepted.put(encode_json(record))
+
+    def emit(self, out: TickOutput) -> None:
         """Publish a tick's command and, every few ticks or when it applied a message, its status.
 
         In lockstep the status goes first, so a driver holding a tick's command also
@@ -349,7 +422,7 @@ class ServiceNode:
 
     def _emit_tick(self, out: TickOutput) -> None:
         if out.error is not None:
-            self._publish_error(out.error)
+            self.publish_error(out.error)
         if not out.recomputed:
             self.ticks += 1
         command = None
@@ -376,166 +449,25 @@ class ServiceNode:
         else:  # plain values only cross the thread: the arrays belong to the loop
             self._telemetry.put(plain(record))
 
-    # -- main loops ----------------------------------------------------------------------------------
-    def run(self, max_ticks: int | None = None, duration_s: float | None = None) -> None:
-        """Run until :meth:`stop`, SIGINT/SIGTERM, ``max_ticks`` ticks or ``duration_s`` seconds."""
-        restore = self._install_signals()
-        # Everything built so far (models, IK, session) lives as long as the service: move it out of
-        # the cyclic collector's sight, so that a full collection (about 15 ms here) never lands in a tick.
-        gc.collect()
-        gc.freeze()
-        unpin = None
+    def emit_waiting(self, out: TickOutput) -> None:
+        """Lockstep with no joint state for a watchdog period: the watchdog tick's error and status."""
         try:
-            if self.config.service.clock == "lockstep":
-                unpin = self._pin()
-                self._run_lockstep(max_ticks, duration_s)
-            else:
-                also = self._ros2.publish_status if self._ros2 is not None else None
-                self._telemetry = Telemetry(self._pub_status, also=also)  # before pinning: its thread stays unpinned
-                try:
-                    unpin = self._pin()
-                    self._run_realtime(max_ticks, duration_s)
-                finally:
-                    self._telemetry.close()
-        finally:
-            if unpin is not None:
-                os.sched_setaffinity(0, unpin)
-            gc.unfreeze()
-            for sig, handler in restore:
-                signal.signal(sig, handler)
-
-    def _pin(self) -> set | None:
-        """Run this (the control) thread on ``service.cpu_affinity``; returns the CPUs to restore, or None.
-
-        Only the calling thread moves (Linux applies affinity per thread): zenoh's threads
-        and the telemetry thread, started before, keep every CPU.
-        """
-        cpus = self.config.service.cpu_affinity
-        if not cpus:
-            return None
-        allowed = os.sched_getaffinity(0)
-        os.sched_setaffinity(0, cpus)
-        log.info("control thread pinned to CPU(s) %s", sorted(cpus))
-        return allowed
-
-    def _answer_now(self, item, next_tick: float) -> int:
-        """Take a target or grasp and answer it with a command at once, when that gains time.
-
-        A message accepted between two ticks is then answered within about one compute
-        time instead of at the next tick. The last tick is recomputed with it when that
-        ends before the next tick (see :meth:`ControlLoop.recompute`); otherwise the next
-        tick runs now, in place of its slot on the grid, unless that slot is due within a
-        tenth of a period (the policy: :class:`~cds_service.service.scheduling.AnswerPolicy`).
-        Failing both, it is applied as usual and the next tick answers. The acceptance is
-        published after the command.
-
-        Returns:
-            How it was answered: 1 recomputed, 2 advanced, 0 by the next tick.
-        """
-        kind, payload, arrival = item
-        take = self.loop.on_target if kind == "target" else self.loop.on_grasp
-        error = take(payload, arrival, early=False)
-        if error is not None:
-            self._publish_error(error)
-            return 0
-        accepted = self.loop.last_accepted
-        self._drain()  # what else has arrived by now goes into the answer as well
-        t_start = time.monotonic()
-        out, answer = None, Answer.NEXT_TICK
-        if self._policy.should_recompute(t_start, next_tick, self.loop.last_compute_s):
-            out, answer = self.loop.recompute(t_start), Answer.RECOMPUTED
-        if out is None and self._policy.may_advance(t_start, next_tick):
-            out, answer = self.loop.tick(t_start, advanced=True), Answer.ADVANCED
-        if out is None:
-            self._publish_error(self.loop.apply_early())
-            answer = Answer.NEXT_TICK
-        else:
-            self._emit(out)
-            took = time.monotonic() - t_start
-            if answer == Answer.RECOMPUTED:
-                self.recomputes += 1
-                self._policy.recomputed(took)
-            else:
-                self.advances += 1
-            if self.timing is not None:
-                self.timing.append((t_start, took, int(answer), next_tick if answer == Answer.ADVANCED else math.nan))
-        if accepted is not None:
-            self._pub_accepted.put(encode_json(accepted))
-        return int(answer)
-
-    def _idle_tick(self) -> None:
-        """Lockstep with no joint state for a watchdog period: a tick (the watchdog) and its status."""
-        out = self.loop.tick(time.monotonic())
-        try:
-            if out.error is not None:
-                self._publish_error(out.error)
+            self.publish_error(out.error)
             self._pub_status.put(encode_json(out.status | {"lockstep_waiting": True}))
         except Exception:  # noqa: BLE001 - a failed status loses one record, never the service
             log.exception("publishing a waiting status failed")
 
-    def _answer_now_fenced(self, item, next_tick: float) -> int:
-        """:meth:`_answer_now`, with a failure turned into a rejection of the message (returns 0)."""
+    @contextlib.contextmanager
+    def telemetry_thread(self):
+        """Statuses go through a :class:`Telemetry` thread while inside (real time)."""
+        also = self._ros2.publish_status if self._ros2 is not None else None
+        self._telemetry = Telemetry(self._pub_status, also=also)
         try:
-            return self._answer_now(item, next_tick)
-        except Exception as exc:  # noqa: BLE001 - no message may stop the service
-            self._reject_failed(item, exc)
-            return 0
+            yield self._telemetry
+        finally:
+            self._telemetry.close()
 
-    def _install_signals(self):
-        if threading.current_thread() is not threading.main_thread():
-            return []
-        restore = []
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            restore.append((sig, signal.getsignal(sig)))
-            signal.signal(sig, lambda *_: self.stop())
-        return restore
-
-    def _done(self, max_ticks, deadline) -> bool:
-        return (
-            self._stop.is_set() or (max_ticks is not None and self.ticks >= max_ticks) or time.monotonic() >= deadline
-        )
-
-    def _run_lockstep(self, max_ticks, duration_s) -> None:
-        deadline = time.monotonic() + (math.inf if duration_s is None else duration_s)
-        wait = self.config.service.watchdog_timeout_s
-        while not self._done(max_ticks, deadline):
-            try:
-                item = self._queue.get(timeout=wait)
-            except queue.Empty:
-                self._idle_tick()
-                continue
-            if self._handle(item):
-                self._emit(self.loop.tick(time.monotonic()))
-
-    def _run_realtime(self, max_ticks, duration_s) -> None:
-        period = 1.0 / self.config.service.rate_hz
-        start = time.monotonic()
-        deadline = start + (math.inf if duration_s is None else duration_s)
-        next_tick = start
-        answered = False  # at most one recomputed or advanced tick between two ticks on time
-        while not self._done(max_ticks, deadline):
-            now = time.monotonic()
-            if now < next_tick:
-                try:
-                    item = self._queue.get(timeout=next_tick - now)
-                except queue.Empty:
-                    continue
-                if self._recompute and not answered and item[0] in ("target", "grasp"):
-                    answer = self._answer_now_fenced(item, next_tick)
-                    answered = answer != 0
-                    if answer == 2:  # the advanced tick took the next slot
-                        next_tick += period
-                else:
-                    self._handle(item)
-                continue
-            answered = False
-            self._policy.tick()
-            self._drain()  # everything that arrived before this tick applies to it
-            t_start = time.monotonic()
-            self._emit(self.loop.tick(t_start))
-            if self.timing is not None:
-                self.timing.append((t_start, time.monotonic() - t_start, 0, next_tick))
-            next_tick += period
-            if time.monotonic() > next_tick + period:  # fell behind by more than a tick: skip, do not burst
-                self.overruns += 1
-                next_tick = time.monotonic() + period
+    # -- running -------------------------------------------------------------------------------------
+    def run(self, max_ticks: int | None = None, duration_s: float | None = None) -> None:
+        """Run the node's :attr:`runner` until :meth:`stop`, SIGINT/SIGTERM, ``max_ticks`` ticks or ``duration_s`` s."""
+        self.runner.run(max_ticks, duration_s)

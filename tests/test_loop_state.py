@@ -1,0 +1,159 @@
+"""The loop's state as a value: a tick never alters the state it started from, and the loop runs without placo."""
+
+import dataclasses
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from point_ik import BASE, PointIK
+
+from cds_service.config import load_config
+from cds_service.service.loop import ControlLoop, LoopState
+from cds_service.service.protocol import encode_joint_state, encode_json
+
+DT = 0.01
+TARGET = BASE + np.array([-0.04, -0.03, -0.02])
+
+
+def _loop(grasp_set, **overrides) -> ControlLoop:
+    config = load_config(overrides={"service.rate_hz": 1.0 / DT, "service.clock": "lockstep", **overrides}, environ={})
+    return ControlLoop(grasp_set, config, ik=PointIK())
+
+
+def _feed(loop: ControlLoop, q, k: int) -> None:
+    assert loop.on_joint_state(encode_joint_state(k, k * DT, q), k * DT) is None
+
+
+def _reaching(loop: ControlLoop, ticks: int = 20):
+    """Start a reach to TARGET and run it ``ticks`` ticks (the robot follows each command); the posture."""
+    q = loop.ik.nominal.copy()
+    _feed(loop, q, 1)
+    loop.tick(DT)
+    assert loop.on_target(encode_json({"position": TARGET.tolist()}), DT) is None
+    for k in range(2, ticks + 2):
+        _feed(loop, q, k)
+        q = loop.tick(k * DT).command
+    assert loop.phase == "reaching"
+    return q, ticks + 2
+
+
+def _arrays(state: LoopState) -> dict:
+    """Every array a state holds (its controller's included), copied."""
+    ctrl = state.controller
+    out = {"last_command": state.last_command, "xi_m": ctrl.state.xi_m, "hand": ctrl._last_hand}
+    out |= {f"xi_s{i}": x for i, x in enumerate(ctrl.state.xi_s)}
+    return {k: np.array(v) for k, v in out.items()}
+
+
+def _frozen(state: LoopState):
+    """What to compare a state with later: its fields, its controller's, and copies of their arrays."""
+    fields = {f.name: getattr(state, f.name) for f in dataclasses.fields(LoopState)}
+    return fields, dict(vars(state.controller)), _arrays(state)
+
+
+def _assert_unchanged(state: LoopState, frozen) -> None:
+    fields, ctrl_fields, arrays = frozen
+    assert all(getattr(state, n) is v for n, v in fields.items())
+    assert vars(state.controller).keys() == ctrl_fields.keys()
+    assert all(vars(state.controller)[n] is v for n, v in ctrl_fields.items())
+    for name, value in _arrays(state).items():
+        np.testing.assert_array_equal(value, arrays[name], err_msg=name)
+
+
+def test_a_tick_and_a_perturbation_leave_the_state_they_started_from_as_it_was(small_grasp_set):
+    loop = _loop(small_grasp_set)
+    q, k = _reaching(loop)
+    # A plain tick.
+    before, frozen = loop.state, _frozen(loop.state)
+    _feed(loop, q, k)
+    q = loop.tick(k * DT).command
+    assert loop.state.controller is not before.controller and not np.array_equal(q, before.last_command)
+    _assert_unchanged(before, frozen)
+    # A target jump applied mid-reach, then a tick.
+    k += 1
+    before, frozen = loop.state, _frozen(loop.state)
+    assert loop.on_target(encode_json({"position": (TARGET + [0.0, -0.05, 0.0]).tolist()}), k * DT) is None
+    _feed(loop, q, k)
+    loop.tick(k * DT)
+    assert loop.state.controller.n_perturbations == before.controller.n_perturbations + 1
+    _assert_unchanged(before, frozen)
+    with pytest.raises(ValueError):  # commands in a state are read-only
+        loop.state.last_command[0] = 0.0
+
+
+def test_step_is_a_function_of_the_state(small_grasp_set):
+    loop = _loop(small_grasp_set)
+    q, k = _reaching(loop)
+    _feed(loop, q, k)
+    s = loop.state
+    a_state, a = loop.step(s, k * DT)
+    b_state, b = loop.step(s, k * DT)
+    np.testing.assert_array_equal(a.command, b.command)
+    np.testing.assert_array_equal(a_state.controller.state.xi_m, b_state.controller.state.xi_m)
+    assert encode_json(a.status) == encode_json(b.status)
+    assert loop.state is s  # step does not keep its result: tick does
+
+
+def test_a_reset_gives_the_state_a_new_loop_starts_with(small_grasp_set):
+    loop = _loop(small_grasp_set)
+    q, k = _reaching(loop)
+    assert loop.state.last_ik is not None and loop.state.target_world is not None
+    assert loop.on_reset(encode_json({}), k * DT) is None
+    new = _loop(small_grasp_set).state
+    for f in dataclasses.fields(LoopState):
+        if f.name in ("controller", "tick_count"):
+            continue
+        mine, theirs = getattr(loop.state, f.name), getattr(new, f.name)
+        assert np.array_equal(mine, theirs) if isinstance(mine, np.ndarray) else mine == theirs, f.name
+    assert not loop.state.controller.started and loop.state.tick_count == k - 1
+    _feed(loop, q, 1)
+    status = loop.tick(DT).status
+    assert "ik" not in status and status["target"] is None and status["phase"] == "idle"
+
+
+def test_the_loop_reaches_with_any_ik_and_never_imports_placo(small_grasp_set_path):
+    """In a fresh interpreter where placo cannot be imported, a reach with the numpy IK converges on the target."""
+    tests = Path(__file__).parent
+    script = f"""
+import sys
+sys.modules["placo"] = None  # any import of placo now fails
+sys.path.insert(0, {str(tests)!r})
+import json
+import numpy as np
+from point_ik import PointIK
+from cds_service.cds.grasp_set import GraspSet
+from cds_service.config import load_config
+from cds_service.service.loop import ControlLoop
+from cds_service.service.protocol import encode_joint_state, encode_json
+config = load_config(overrides={{"service.rate_hz": 100.0, "service.clock": "lockstep"}}, environ={{}})
+ik = PointIK()
+loop = ControlLoop(GraspSet.load({str(small_grasp_set_path)!r}), config, ik=ik)
+q = ik.nominal.copy()
+target = {TARGET.tolist()!r}
+phases = []
+for k in range(1, 1500):
+    loop.on_joint_state(encode_joint_state(k, k * 0.01, q), k * 0.01)
+    if k == 2:
+        assert loop.on_target(encode_json({{"position": target}}), k * 0.01) is None
+    q = loop.tick(k * 0.01).command
+    phases.append(loop.phase)
+    if loop.phase == "converged":
+        break
+ik.reset(q)
+print(json.dumps({{"phase": loop.phase, "error": float(np.linalg.norm(ik.frame_position("x") - target)),
+                  "ik_ticks": ik.ticks, "placo": "placo" in sys.modules and sys.modules["placo"] is not None}}))
+"""
+    out = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    res = json.loads(out.stdout.strip().splitlines()[-1])
+    assert res["phase"] == "converged" and res["error"] < 0.005 and res["ik_ticks"] > 10 and not res["placo"], res
+
+
+def test_the_loop_keeps_its_state_in_few_fields(small_grasp_set):
+    """The loop's changing state is one value; the rest is configuration, tools and the messages' bookkeeping."""
+    loop = _loop(small_grasp_set)
+    assert len(vars(loop)) <= 15, sorted(vars(loop))
+    assert isinstance(loop.state, LoopState)
