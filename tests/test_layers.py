@@ -107,3 +107,10 @@ def test_no_function_in_the_service_or_the_simulation_is_over_60_lines():
                     if n > 60:
                         long.append(f"{package}/{path.name}: {node.name} ({n} lines)")
     assert not long, "functions over 60 lines:\n" + "\n".join(long)
+
+
+def test_the_benchmarks_sit_apart_from_the_library():
+    """``cds_service.bench`` is run by the CLI (``cds bench``) and the showcase only: no library code imports it."""
+    users = {a for a, b in _imports() if b.split(".")[0] == "bench" and a.split(".")[0] != "bench"}
+    assert users <= {"cli", "experiments.showcase"}, users
+    assert not [b for a, b in _imports() if a.startswith("bench") and b.startswith("experiments")]
