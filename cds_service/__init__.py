@@ -19,8 +19,11 @@ Frames. ``world`` is the robot's root frame (targets and commands are in it);
 the target, :mod:`cds_service.cds.goal_frame`). A name says which frame a quantity
 is in and what it is of: ``p_world_target`` (a position in the world), ``R_world_task``
 (the task frame's axes in the world: ``p_world = R_world_task @ p_task``),
-``p_task_hand``; public arguments keep plain names (``position``, ``rotation``) and
-say their frame in the docstring. The robot's URDF ships as package data
+``p_task_hand``. Names carry their frame where frames meet (the service loop, between
+world and task); a module that works in one frame says which at its top and keeps
+plain names (the CDS in its goal frame uses the paper's ``xi_m``, ``xi_s``,
+``R_goal``; the simulation and the IK work in the world), and public arguments keep
+plain names (``position``, ``rotation``) with their frame in the docstring. The robot's URDF ships as package data
 (``cds robot --urdf-out FILE`` exports it with absolute mesh paths).
 """
 
