@@ -31,9 +31,13 @@ Scenarios (Shukla & Billard 2011, Sec. V), each with the sentence of the paper i
   8/8 and the other 12 12/12 (0.55 cm, the palm's centre: 5/8). A real fall (0.23 s for
   25 cm) is faster than this arm can turn its palm, so gravity on the ball is
   scaled down by ``FALL_SLOWDOWN`` while it falls (a documented factor; the ball
-  then takes about 1.3 s). With a factor of 25 the hand was still settling on the
+  then takes about 1.4 s). With a factor of 25 the hand was still settling on the
   interception point when far balls (30-40 cm out, near the body's midline) landed,
-  1 cm short, and 3 of 40 rolled off (tuning seeds 1000-1039); with 35, 1 of 40. The catch is not slowed: from the ball's first touch of
+  1 cm short, and 3 of 40 rolled off (tuning seeds 1000-1039); with 35, 5 of 60
+  failed (seeds 1000-1059): the ball landed while the palm's turn was still about
+  7 deg short of level, rolled 1-3 cm along the grasp axis, and three rolled off the
+  palm's edge during the lift (two fell past the hand); with 45, 60 of 60, and 40 of
+  40 on seeds 1060-1099. The catch is not slowed: from the ball's first touch of
   the hand on, it has its full weight (a nearly weightless ball is pushed out of
   the palm by the closing fingers).
 - ``pinch_to_power`` (Fig. 13): "change the target object while the robot goes
@@ -115,7 +119,7 @@ FRAME_EVERY_S = 0.1
 #: The aperture is kept from this long before the onset to this long after it [s] (the Fig. 11 plot).
 APERTURE_WINDOW_S = (0.3, 0.8)
 #: Gravity on the falling ball is divided by this (see the module docstring).
-FALL_SLOWDOWN = 35.0
+FALL_SLOWDOWN = 45.0
 _PALM_DOWN = np.diag([-1.0, -1.0, 1.0])  # palm frame in the world: fingers forward (-x), palm facing down
 _REACH_TIMEOUT_S = 5.0
 #: A reach whose hand moved less than _STALL_M in _STALL_S, short of the object, has stalled (it ends there).
