@@ -151,7 +151,7 @@ class LoopState:
 
     The controller is held as a value: whoever changes it changes a copy
     (``copy.copy``; its steps rebind its fields and never write into them, which
-    ``tests/test_loop.py`` checks), so an earlier state is never altered and
+    ``tests/test_loop_state.py`` checks), so an earlier state is never altered and
     recomputing a tick is a tick on the state before it.
 
     Attributes:
@@ -192,7 +192,7 @@ class LoopState:
     restarts: int = 0
 
     def replace(self, **changes) -> LoopState:
-        """This state with ``changes`` (field: value); like :func:`dataclasses.replace`, a tenth of its cost."""
+        """This state with ``changes`` (field: value); :func:`dataclasses.replace` without re-running ``__init__``."""
         unknown = changes.keys() - _LOOP_STATE_FIELDS
         if unknown:
             raise TypeError(f"LoopState has no field(s) {sorted(unknown)}")
@@ -200,11 +200,11 @@ class LoopState:
         new.__dict__.update(self.__dict__, **changes)
         return new
 
-    def with_command(self, q: np.ndarray, now: float, stream_ref: tuple | None = None) -> LoopState:
-        """This state with ``q`` as the last command (made read-only), at ``now``."""
+    def with_command(self, q: np.ndarray, now: float) -> LoopState:
+        """This state with ``q`` as the last command (made read-only), at ``now``, and no stream reference."""
         q = np.array(q, dtype=float)
         q.flags.writeable = False
-        return self.replace(last_command=q, command_time=now, stream_ref=stream_ref)
+        return self.replace(last_command=q, command_time=now, stream_ref=None)
 
 
 _LOOP_STATE_FIELDS = frozenset(f.name for f in dataclasses.fields(LoopState))
@@ -361,14 +361,14 @@ class ControlLoop:
         return None if self.state.last_command is None else self.state.last_command.copy()
 
     # -- inputs --------------------------------------------------------------------------------------
-    def _record(self, key: str, reason: str, seq: int | None = None, **extra) -> dict:
-        record = {"key": key, "reason": excerpt(reason), "seq": seq, "time": self.state_time, **extra}
-        self._inbox.last_error = record | {"unix_time": self.unix_clock()}
-        return self._inbox.last_error
+    def _error_record(self, key: str, reason: str, seq: int | None, t: float, **extra) -> dict:
+        """An error record for the errors key: ``t`` is the robot's time [s] it refers to."""
+        return {"key": key, "reason": excerpt(reason), "seq": seq, "time": t, **extra, "unix_time": self.unix_clock()}
 
     def _reject(self, key: str, reason: str, seq: int | None = None) -> dict:
         self._inbox.rejected += 1
-        return self._record(key, reason, seq)
+        self._inbox.last_error = self._error_record(key, reason, seq, self.state_time)
+        return self._inbox.last_error
 
     def _rejection(self, exc: ProtocolError, key: str) -> dict:
         return self._reject(exc.key or key, str(exc), exc.seq)
@@ -693,14 +693,9 @@ class ControlLoop:
         if not (self.can_recompute and self._fresh_state(self.state, now)):
             return None
         t0 = time.perf_counter()
-        cur, replay = self.state, self._inbox.since_tick
-        s = dataclasses.replace(
-            self._before_tick,
-            robot=cur.robot,
-            robot_arrival=cur.robot_arrival,
-            faults=cur.faults,
-            restarts=cur.restarts,
-        )
+        cur, replay, base = self.state, self._inbox.since_tick, self._before_tick
+        assert base is not None  # can_recompute
+        s = base.replace(robot=cur.robot, robot_arrival=cur.robot_arrival, faults=cur.faults, restarts=cur.restarts)
         try:
             for kind, value in replay:
                 s = s.replace(**{f"pending_{kind}": value})
@@ -767,17 +762,14 @@ class ControlLoop:
         after = self._dropped(s.replace(faults=s.faults + 1))
         if hold is not None:  # the next tick keeps to the velocity limits from the held posture
             after = after.with_command(hold, now)
-        error = {
-            "key": self.keys.joint_command,
-            "reason": excerpt(
-                f"tick {s.tick_count} failed ({type(exc).__name__}: {excerpt(str(exc), 120)}): holding the posture;"
-                " the reach is dropped (send a target to start again)"
-            ),
-            "seq": None,
-            "time": s.robot.time if s.robot is not None else 0.0,
-            "fault": True,
-            "unix_time": self.unix_clock(),
-        }
+        error = self._error_record(
+            self.keys.joint_command,
+            f"tick {s.tick_count} failed ({type(exc).__name__}: {excerpt(str(exc), 120)}): holding the posture;"
+            " the reach is dropped (send a target to start again)",
+            None,
+            s.robot.time if s.robot is not None else 0.0,
+            fault=True,
+        )
         state_seq = s.robot.seq if s.robot is not None else -1
         command = None if hold is None else np.array(hold)
         return after, TickOutput(command, state_seq, self._status(after, now), error=error)

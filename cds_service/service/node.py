@@ -334,13 +334,10 @@ class ServiceNode:
 
     def _decode(self, kind: str, payload):
         """The typed message of a wire payload, decoded here at the edge (ProtocolError names what is wrong)."""
-        k = self.keys
         if kind == "joint_state":
-            return decode_joint_state(payload, self.loop.desc.n_joints, k.joint_state)
-        decode, key = {"target": (decode_target, k.target), "grasp": (decode_grasp, k.grasp)}.get(
-            kind, (decode_reset, k.reset)
-        )
-        return decode(payload, key)
+            return decode_joint_state(payload, self.loop.desc.n_joints, self.keys.joint_state)
+        decode = {"target": decode_target, "grasp": decode_grasp, "reset": decode_reset}[kind]
+        return decode(payload, getattr(self.keys, kind))
 
     def _decoded(self, kind: str, payload):
         """The typed message, or None after rejecting the payload on the errors key."""
@@ -363,25 +360,16 @@ class ServiceNode:
             return False
         if kind not in ("joint_state", "target", "grasp", "reset"):
             return False  # a wake-up
+        if kind != "joint_state":
+            self.publish_accepted(self.take_message(item)[0])
+            return False
         msg = self._decoded(kind, payload)
         if msg is None:
             return False
-        if kind == "joint_state":
-            error = self.loop.on_joint_state(msg, extra)
-            self.publish_error(error)
-            self._log_restarts()
-            return error is None
-        loop = self.loop
-        if kind == "target":
-            error = loop.on_target(msg, extra)
-        elif kind == "grasp":
-            error = loop.on_grasp(msg, extra)
-        else:
-            error = loop.on_reset(msg, extra)
-        if error is None and self.loop.last_accepted is not None:
-            self._pub_accepted.put(encode_json(self.loop.last_accepted))
+        error = self.loop.on_joint_state(msg, extra)
         self.publish_error(error)
-        return False
+        self._log_restarts()
+        return error is None
 
     def drain(self) -> None:
         """Handle everything already queued, without waiting."""
@@ -393,15 +381,23 @@ class ServiceNode:
             self.handle(item)
 
     def take_message(self, item, early: bool = True) -> tuple[dict | None, dict | None]:
-        """Give a target or grasp to the loop; (its acknowledgement to publish, or None; its error, published)."""
+        """Give a target, grasp or reset to the loop: (its acknowledgement to publish, or None; its error, published).
+
+        ``early`` as in :meth:`ControlLoop.on_target <cds_service.service.loop.ControlLoop.on_target>`.
+        """
         kind, payload, arrival = item
         msg = self._decoded(kind, payload)
         if msg is None:
             return None, self.loop.last_error
-        take = self.loop.on_target if kind == "target" else self.loop.on_grasp
-        error = take(msg, arrival, early=early)
+        loop = self.loop
+        if kind == "target":
+            error = loop.on_target(msg, arrival, early=early)
+        elif kind == "grasp":
+            error = loop.on_grasp(msg, arrival, early=early)
+        else:
+            error = loop.on_reset(msg, arrival)
         self.publish_error(error)
-        return (self.loop.last_accepted if error is None else None), error
+        return (loop.last_accepted if error is None else None), error
 
     def publish_accepted(self, record: dict | None) -> None:
         """Publish an acknowledgement (None: nothing)."""
