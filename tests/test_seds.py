@@ -121,3 +121,26 @@ def test_k_below_one_and_too_few_points(rng):
 def test_bad_stability_margin(rng):
     with pytest.raises(ParameterError, match="stability_margin must be > 0"):
         fit_seds(rng.normal(size=(50, 2)), rng.normal(size=(50, 2)), 1, stability_margin=0.0)
+
+
+def test_gating_covariances_stay_positive_definite_on_data_in_a_subspace():
+    # Postures of 9 finger motors driven by two synergies: the data never leave a 2-D
+    # subspace, and L L^T of the fitted factors can lose its small eigenvalues to rounding
+    # (a learned finger slave once had 1e-19 of the largest, and failed to load). The fit
+    # floors them at EM's regularisation.
+    rng = np.random.default_rng(3)
+    basis = np.linalg.qr(rng.normal(size=(9, 2)))[0].T
+    t = np.linspace(0.0, 2.0, 100)
+    X, V = [], []
+    for i in range(6):
+        a = (1.0 + 0.1 * i) * np.exp(-2 * t)
+        b = 0.3 * (1 + 0.2 * i) * np.sin(3 * t) * np.exp(-2 * t)
+        P = np.outer(a, basis[0]) + np.outer(b, basis[1])
+        X.append(P)
+        V.append(np.gradient(P, t, axis=0))
+    X, V = np.vstack(X), np.vstack(V)
+    model = fit_seds(X, V, 2, random_state=0, reg_covar=1e-6)
+    # The fit works on positions scaled to unit size: the floor is 1e-6 of their mean variance.
+    floor = 1e-6 * float(np.mean(np.var(X, axis=0)))
+    assert np.linalg.eigvalsh(model.covariances).min() >= 0.99 * floor
+    np.linalg.cholesky(model.covariances)  # what loading the model does

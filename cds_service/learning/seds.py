@@ -363,7 +363,9 @@ def fit_seds(
             steps at control rates need not contract; ``fit_info["stability_margin"]``
             holds eps.
         random_state: Seed for the EM initialisation.
-        reg_covar: Relative covariance regularisation for EM.
+        reg_covar: Relative covariance regularisation (times the data's mean variance): EM's,
+            and the floor under the fitted gating covariances' eigenvalues, so that they stay
+            positive definite in directions the data never leave.
         bic_stride: Use every ``bic_stride``-th point for BIC model selection. BIC
             assumes independent samples; successive samples of a trajectory are
             strongly correlated, and on densely sampled demonstrations plain BIC
@@ -443,7 +445,7 @@ def fit_seds(
     a, mu, Lsig, M, S, Lq = problem.unpack(theta)
     A = _gain(M, S, eps)
     priors = np.exp(a - logsumexp(a))
-    covs = Lsig @ np.swapaxes(Lsig, 1, 2)
+    covs = _floored(Lsig @ np.swapaxes(Lsig, 1, 2), reg_covar * float(np.mean(np.var(Y, axis=0))))
     if Lq is not None:
         noise = Lq @ np.swapaxes(Lq, 1, 2)
     else:
@@ -516,6 +518,22 @@ def _minimize_subset(problem, theta, free, max_iter, bounds=None):
     out = base.copy()
     out[free] = res.x
     return out, float(res.fun), int(res.nit)
+
+
+def _floored(covs: np.ndarray, floor: float) -> np.ndarray:
+    """The covariances with every eigenvalue below ``floor`` raised to it (the others untouched).
+
+    The Cholesky factor keeps the search's covariances positive definite in exact arithmetic
+    only: where the data never leave a subspace (a 9-D finger posture moves on one or two
+    synergies), L L^T can lose its small eigenvalues to rounding (1e-19 of the largest,
+    measured on a learned finger slave, which then failed to load). EM's floor keeps them
+    positive definite; a covariance already above it is returned bit for bit.
+    """
+    out = covs.copy()
+    w, V = np.linalg.eigh(covs)
+    for k in np.flatnonzero(w.min(axis=1) < floor):
+        out[k] = (V[k] * np.maximum(w[k], floor)) @ V[k].T
+    return out
 
 
 def _log_diag_bounds(layout: _Layout) -> list:
