@@ -14,7 +14,7 @@ Sub-commands:
     cds bench ik                               one IK tick beside damped least squares
     cds bench loop                             the service's tick and reaction latency over Zenoh
     cds bench fuzz [--messages N] [--json F]   hostile messages on every input key of a `cds serve` process
-    cds bench alphabeta [--trials N] [--json F]   recovery study of the alpha/beta fit (Fig. 9)
+    cds bench alphabeta [--trials N] [--seeds K] [--json F]   recovery study of the alpha/beta fit (Fig. 9)
     cds serve --model M.json [--config F] [--lockstep]   the control service (Zenoh)
     cds send target X Y Z [--quat X Y Z W] [--hold] [--object X Y Z]   move the target (world frame)
     cds send grasp NAME                                  switch the grasp
@@ -33,7 +33,7 @@ import os
 import sys
 from pathlib import Path
 
-from .errors import CDSError
+from .errors import CDSError, ParameterError
 
 __all__ = ["main", "build_parser"]
 
@@ -191,11 +191,21 @@ def _cmd_robot(args) -> int:
 
 
 def _cmd_bench_alphabeta(args) -> int:
-    from .bench.alphabeta import format_report, run, write_json
+    from .bench.alphabeta import format_report, format_seeds, run, run_seeds, write_json
 
-    print(f"cds bench alphabeta: {args.trials} + {args.trials} CDS-made trials, seed {args.seed}", flush=True)
-    rep = run(trials=args.trials, seed=args.seed, jobs=args.jobs, grasp=args.grasp)
+    if args.seeds < 1:
+        raise ParameterError(f"--seeds must be >= 1, got {args.seeds}")
+    seeds = list(range(args.seed, args.seed + args.seeds))
+    print(
+        f"cds bench alphabeta: {args.trials} + {args.trials} CDS-made trials, seeds {seeds[0]}-{seeds[-1]}", flush=True
+    )
+    if len(seeds) == 1:
+        rep = run(trials=args.trials, seed=args.seed, jobs=args.jobs, grasp=args.grasp)
+    else:
+        rep = run_seeds(seeds, trials=args.trials, jobs=args.jobs, grasp=args.grasp)
     print(format_report(rep))
+    if len(seeds) > 1:
+        print(format_seeds(rep))
     if args.json:
         print(f"wrote {write_json(rep, args.json)}")
     return 0
@@ -484,7 +494,8 @@ def build_parser() -> argparse.ArgumentParser:
     fuzz.set_defaults(func=_cmd_bench_fuzz)
     ab = bsub.add_parser("alphabeta", help="recovery study: the alpha/beta fit on trials made at known gains")
     ab.add_argument("--trials", type=int, default=40, help="trials per set, related and null (default: 40)")
-    ab.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+    ab.add_argument("--seed", type=int, default=50000, help="first seed (default: 50000; 1000-29999 are tuning seeds)")
+    ab.add_argument("--seeds", type=int, default=1, help="run this many seeds from --seed, one line each (default: 1)")
     ab.add_argument("--jobs", type=int, default=2, help="worker processes (default: 2)")
     ab.add_argument("--grasp", default="power_palm_down", help="the grasp whose finger slave is studied")
     ab.add_argument("--json", default=None, help="write the report to this file")

@@ -29,3 +29,32 @@ def test_the_cli_writes_the_json(tmp_path, capsys):
     assert main(["bench", "alphabeta", "--trials", "4", "--jobs", "1", "--json", str(path)]) == 0
     rep = json.loads(path.read_text())
     assert len(rep["trials"]) == 8 and "wrote" in capsys.readouterr().out
+
+
+def test_the_trials_are_made_with_the_explicit_step_of_the_slave_they_run_on():
+    """Algorithm 1's explicit step, c dt L <= 0.5, as the service runs it: a truth above it is clipped, and said so."""
+    import numpy as np
+
+    from cds_service.bench.alphabeta import _learn, make_trial
+    from cds_service.cds.model import EXPLICIT_STEP_LIMIT
+
+    gm = _learn(7, "power_palm_down")["power_palm_down"]
+    limit = EXPLICIT_STEP_LIMIT / (0.01 * gm.cds.slave("fingers").lipschitz)
+    for k in range(6):
+        _, truth = make_trial(gm, np.random.default_rng(100 + k), related=k % 2 == 0, name=f"t{k}")
+        assert truth["gain"] <= limit * (1 + 1e-12)
+        assert truth["clipped"] in (True, False)
+
+
+def test_several_seeds_give_one_line_each(tmp_path, capsys):
+    path = tmp_path / "ab.json"
+    assert (
+        main(["bench", "alphabeta", "--trials", "4", "--seeds", "2", "--seed", "7", "--jobs", "1", "--json", str(path)])
+        == 0
+    )
+    rep = json.loads(path.read_text())
+    assert [r["seed"] for r in rep["repeats"]] == [7, 8]
+    assert set(rep["repeats"][0]["inside"]) == {"gain_slope", "gain_intercept", "beta_slope", "beta_intercept"}
+    out = capsys.readouterr().out
+    assert "inside on 2 seeds" in out
+    assert main(["bench", "alphabeta", "--seeds", "0"]) == 2

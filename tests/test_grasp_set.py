@@ -174,6 +174,57 @@ def test_a_linear_slave_identifies_the_gain_and_not_beta():
     fit = fit_reaction(data)
     assert not fit["beta_identified"] and fit["beta"] == 1.0
     assert fit["gain"] == pytest.approx(1.2, rel=0.01) and fit["rms_error"] < 1e-4
+    assert data.beta_effect(1.2) < 1e-12  # beta's own effect: none on a linear slave
+
+
+def _bending_slave():
+    """A 1-D finger slave whose gain is -1 near its attractor and -12 from about 0.5 on."""
+    from cds_service.cds.model import Slave
+    from cds_service.learning.gmm import GaussianMixture
+    from cds_service.learning.seds import StableDS
+    from cds_service.learning.serialization import LabeledGMM
+
+    ds = StableDS(
+        np.array([0.5, 0.5]), np.array([[0.0], [0.8]]), np.array([[[0.02]], [[0.02]]]),
+        np.array([[[-1.0]], [[-12.0]]]), np.zeros(1), 0.01 * np.ones((2, 1, 1)),
+    )  # fmt: skip
+    inference = LabeledGMM(GaussianMixture(np.ones(1), np.zeros((1, 2)), np.eye(2)[None]), [0], [1])
+    return Slave("fingers", inference, ds)
+
+
+def test_where_the_slave_bends_beta_has_its_own_effect_and_is_identified():
+    from cds_service.cds.alpha_beta import ReactionData, fit_reaction
+
+    slave = _bending_slave()
+    dt, n = 0.01, 50
+    tildes = np.full((n, 1), -0.6)  # the inferred posture jumped open: the error reaches the bend
+    x, rec = np.zeros(1), [np.zeros(1)]
+    for tilde in tildes:
+        # c = 0.3, beta = 1.5: a smaller beta needs up to 12 times the gain, still an explicit step
+        x, _ = slave.increment(x, tilde, 0.2, 1.5, dt)
+        rec.append(x)
+    data = ReactionData(slave, dt, 1, tildes, np.array(rec), 0.5 / (dt * slave.lipschitz))
+    assert data.beta_effect(0.3) > 0.02  # beta 0.3 against 1.6 at the same c: reactions apart
+    fit = fit_reaction(data)
+    assert fit["beta_identified"] and fit["beta"] == pytest.approx(1.5, rel=0.1)
+    assert fit["gain"] == pytest.approx(0.3, rel=0.05)
+
+
+def test_beta_relation_only_where_most_trials_identify_beta():
+    """A line through the few trials that identify beta would select them on the outcome."""
+    from cds_service.cds.alpha_beta import BETA_IDENTIFIED_SHARE, _relations
+
+    def rows(identified):
+        return [
+            {"mean_speed": 0.2 + 0.05 * i, "gain": 2.0 - i * 0.1, "beta": 1.5 - 0.1 * i, "alpha": 1.0,
+             "beta_identified": i < identified}
+            for i in range(12)
+        ]  # fmt: skip
+
+    few = int(BETA_IDENTIFIED_SHARE * 12) - 1
+    assert _relations(rows(few))[1] is None
+    gain, beta, _ = _relations(rows(12))
+    assert beta is not None and beta.slope == pytest.approx(-2.0) and gain.slope == pytest.approx(-2.0)
 
 
 def test_linear_fits_and_prediction():

@@ -18,8 +18,9 @@ Each trial is fitted as the grasp set's learning fits it
 refitted on the fitted values. The figures are the recovered slope and intercept with
 bootstrap 95 % intervals (trials resampled) against the truth, the share of fits at a
 bound, how many trials identify beta, and the null's slope interval: the baseline a
-relation must beat. Seeds: trial k of the related set uses ``seed + k``, of the null
-``seed + 10000 + k``; the grasp set is learned from seed ``seed``.
+relation must beat. Seeds: trial k of the related set draws from the stream ``(seed, 0, k)``,
+of the null from ``(seed, 1, k)``, demonstration i of the grasp set from ``(seed, 2, i)``: two
+seeds share no draw, so a run over several seeds repeats the study independently.
 """
 
 from __future__ import annotations
@@ -30,15 +31,29 @@ from pathlib import Path
 
 import numpy as np
 
-from ..cds.alpha_beta import LinearFit, fit_trial_alpha_beta, mean_speed_before
+from ..cds.alpha_beta import (
+    BETA_EFFECT_RANGE,
+    BETA_IDENTIFIED_SHARE,
+    LinearFit,
+    fit_trial_alpha_beta,
+    mean_speed_before,
+    reaction_data,
+)
+from ..cds.model import EXPLICIT_STEP_LIMIT
 from ..demos.format import Trial
 from ..errors import ParameterError
 
-__all__ = ["TRUTH", "make_trial", "run", "format_report"]
+__all__ = ["TRUTH", "TUNING_SEEDS", "make_trial", "run", "run_seeds", "format_report", "format_seeds"]
+
+#: The seeds the study's design (ranges, noise, the fit's analysis) was tried on; figures are
+#: reported on others (the CLI's default starts at 50000).
+TUNING_SEEDS = range(1000, 30000)
 
 #: The relations the related set is made with: value = intercept + slope * mean speed [m/s].
-TRUTH = {"gain": {"intercept": 4.0, "slope": -4.0}, "beta": {"intercept": 1.6, "slope": -1.5}}
-_GAIN_RANGE = (0.4, 3.8)  # clipped to (and, in the null, drawn from): below the explicit limit at 100 Hz
+TRUTH = {"gain": {"intercept": 3.0, "slope": -3.0}, "beta": {"intercept": 1.6, "slope": -1.5}}
+#: c is clipped to (and, in the null, drawn from) this range, and to the slave's explicit limit at
+#: 100 Hz (2.8-4.1 on the slaves measured; the truth's c stays below 2.3 over the study's speeds).
+_GAIN_RANGE = (0.4, 2.6)
 _BETA_RANGE = (0.3, 1.6)
 _DT = 0.01  # the service's period
 _RECORD_EVERY = 2  # 50 Hz recordings
@@ -50,17 +65,20 @@ def _learn(seed: int, grasp: str):
     from ..cds.grasp_set import learn_grasp_set
     from ..demos.generator import generate_trial
 
-    trials = [generate_trial(grasp, random_state=seed + i, name=f"u{i:02d}") for i in range(10)]
+    trials = [generate_trial(grasp, random_state=(seed, 2, i), name=f"u{i:02d}") for i in range(10)]
     return learn_grasp_set(trials, fit_alpha_beta=False, random_state=seed)
 
 
-def _truth(speed: float, rng, related: bool) -> tuple[float, float]:
+def _truth(speed: float, rng, related: bool, gain_max: float) -> tuple[float, float, bool]:
+    """(c, beta) for a trial, and whether c had to be clipped to the slave's explicit step."""
     if related:
         gain = TRUTH["gain"]["intercept"] + TRUTH["gain"]["slope"] * speed + rng.normal(0.0, 0.1)
         beta = TRUTH["beta"]["intercept"] + TRUTH["beta"]["slope"] * speed + rng.normal(0.0, 0.05)
     else:
         gain, beta = rng.uniform(*_GAIN_RANGE), rng.uniform(*_BETA_RANGE)
-    return float(np.clip(gain, *_GAIN_RANGE)), float(np.clip(beta, *_BETA_RANGE))
+    hi = min(_GAIN_RANGE[1], gain_max)
+    clipped = gain > hi
+    return float(np.clip(gain, _GAIN_RANGE[0], hi)), float(np.clip(beta, *_BETA_RANGE)), bool(clipped)
 
 
 def make_trial(grasp_model, rng, related: bool, name: str) -> tuple[Trial, dict]:
@@ -77,6 +95,9 @@ def make_trial(grasp_model, rng, related: bool, name: str) -> tuple[Trial, dict]
     t, hand, fing, targets = [], [], [], []
     onset = None
     gains = (1.0, 1.0)
+    clipped = False
+    # Algorithm 1's explicit step, as the service runs it: c dt L <= 0.5 on this slave.
+    gain_max = EXPLICIT_STEP_LIMIT / (_DT * fingers.lipschitz)
     path = 0.0
     for k in range(int(4.0 / _DT)):
         if onset is None and np.linalg.norm(xm) < onset_d:
@@ -84,7 +105,8 @@ def make_trial(grasp_model, rng, related: bool, name: str) -> tuple[Trial, dict]
             target = side.copy()
             xm = xm - side  # the hand stays; its offset from the new target grows
             speed = path / max(onset, 1e-9)
-            gains = _truth(speed, rng, related)
+            gain, beta, clipped = _truth(speed, rng, related, gain_max)
+            gains = (gain, beta)
         if k % _RECORD_EVERY == 0:
             t.append(k * _DT)
             hand.append(target + xm)
@@ -114,14 +136,15 @@ def make_trial(grasp_model, rng, related: bool, name: str) -> tuple[Trial, dict]
         onset_time=float(onset),
         synthetic=True,
     )
-    return trial, {"gain": gains[0], "beta": gains[1], "alpha": gains[0] / gains[1]}
+    return trial, {"gain": gains[0], "beta": gains[1], "alpha": gains[0] / gains[1], "clipped": clipped}
 
 
 def _fit_job(job):
     grasp_model, seed, related, name = job
     trial, truth = make_trial(grasp_model, np.random.default_rng(seed), related, name)
     fit = fit_trial_alpha_beta(grasp_model, trial, dt=_DT)
-    return fit | {"truth": truth, "speed": mean_speed_before(trial)}
+    effect = reaction_data(grasp_model, trial, _DT).beta_effect(truth["gain"], BETA_EFFECT_RANGE)
+    return fit | {"truth": truth, "speed": mean_speed_before(trial), "beta_effect": effect}
 
 
 def _bootstrap(x, y, rng, n: int = 2000) -> dict:
@@ -147,8 +170,8 @@ def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print, grasp: s
     if grasp not in GRASP_SPECS:
         raise ParameterError(f"unknown grasp {grasp!r}; choose one of {list(GRASP_SPECS)}")
     gm = _learn(seed, grasp)[grasp]
-    work = [(gm, seed + k, True, f"related{k:03d}") for k in range(trials)]
-    work += [(gm, seed + 10000 + k, False, f"null{k:03d}") for k in range(trials)]
+    work = [(gm, (seed, 0, k), True, f"related{k:03d}") for k in range(trials)]
+    work += [(gm, (seed, 1, k), False, f"null{k:03d}") for k in range(trials)]
     progress(f"  fitting {len(work)} CDS-made trials ({trials} related to speed, {trials} null) in {jobs} process(es)")
     if jobs <= 1:
         rows = [_fit_job(w) for w in work]
@@ -165,7 +188,7 @@ def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print, grasp: s
     ci95: dict[str, dict | None] = {}
     for key in ("gain", "beta"):
         use = related if key == "gain" else [r for r in related if r["beta_identified"]]
-        if len(use) < 3:
+        if len(use) < max(3, BETA_IDENTIFIED_SHARE * len(related)):  # as cds learn fits it
             recovered[key], ci95[key] = None, None
             continue
         f = LinearFit.fit([r["speed"] for r in use], [r[key] for r in use])
@@ -180,6 +203,9 @@ def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print, grasp: s
         "ci95": ci95,
         "at_bounds": sum(r["gain_at_bound"] for r in rows) / len(rows),
         "beta_identified": sum(r["beta_identified"] for r in rows) / len(rows),
+        "truth_clipped": sum(r["truth"]["clipped"] for r in rows) / len(rows),
+        # beta's own effect: the reaction at the trial's c with beta at either end of its range.
+        "beta_effect_median_rad": float(np.median([r["beta_effect"] for r in rows])),
         "null_slope_ci95": null_gain["slope"],
         "gain_log_error_median": float(np.median(gain_err)),
         "speed_range": [min(r["speed"] for r in rows), max(r["speed"] for r in rows)],
@@ -187,12 +213,79 @@ def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print, grasp: s
     }
 
 
+def _inside(rep: dict, key: str, part: str) -> bool | None:
+    if rep["recovered"][key] is None:
+        return None
+    lo, hi = rep["ci95"][key][part]
+    return bool(lo <= rep["truth"][key][part] <= hi)
+
+
+def run_seeds(seeds, trials: int = 40, jobs: int = 2, progress=print, grasp: str = DEFAULT_GRASP) -> dict:
+    """:func:`run` on each seed; the first seed's report, with ``repeats``: one summary per seed."""
+    reports = []
+    for seed in seeds:
+        progress(f"seed {seed}")
+        reports.append(run(trials, seed, jobs, progress, grasp))
+    out = dict(reports[0])
+    out["repeats"] = [
+        {
+            "seed": seed,
+            "inside": {f"{k}_{p}": _inside(r, k, p) for k in ("gain", "beta") for p in ("slope", "intercept")},
+            "recovered": r["recovered"],
+            "ci95": r["ci95"],
+            "null_slope_ci95": r["null_slope_ci95"],
+            "null_contains_0": bool(r["null_slope_ci95"][0] <= 0.0 <= r["null_slope_ci95"][1]),
+            "beta_identified": r["beta_identified"],
+            "at_bounds": r["at_bounds"],
+            "truth_clipped": r["truth_clipped"],
+            "beta_effect_median_rad": r["beta_effect_median_rad"],
+        }
+        for seed, r in zip(seeds, reports, strict=True)
+    ]
+    return out
+
+
+def format_seeds(rep: dict) -> str:
+    """One line per seed: which truths lie inside their intervals, and the null."""
+    mark = {True: "yes", False: "NO", None: "n/i"}
+    lines = [
+        f"{'seed':>6}{'c slope':>9}{'c icpt':>8}{'b slope':>9}{'b icpt':>8}{'b slope 95 %':>20}{'null c':>8}"
+        f"{'beta id':>9}{'b effect':>10}{'bound':>7}{'clip':>6}"
+    ]
+    for r in rep["repeats"]:
+        i = r["inside"]
+        ci = r["ci95"]["beta"]
+        b_ci = "-" if ci is None else f"[{ci['slope'][0]:.2f}, {ci['slope'][1]:.2f}]"
+        lines.append(
+            f"{r['seed']:>6}{mark[i['gain_slope']]:>9}{mark[i['gain_intercept']]:>8}{mark[i['beta_slope']]:>9}"
+            f"{mark[i['beta_intercept']]:>8}{b_ci:>20}{mark[r['null_contains_0']]:>8}{100 * r['beta_identified']:>8.0f}%"
+            f"{1000 * r['beta_effect_median_rad']:>6.1f} mr"
+            f"{100 * r['at_bounds']:>6.0f}%{100 * r['truth_clipped']:>5.0f}%"
+        )
+    n = len(rep["repeats"])
+    count = {k: sum(r["inside"][k] is True for r in rep["repeats"]) for k in rep["repeats"][0]["inside"]}
+    nulls = sum(r["null_contains_0"] for r in rep["repeats"])
+    detected = sum(
+        r["ci95"]["beta"] is not None and (r["ci95"]["beta"]["slope"][1] < 0 or r["ci95"]["beta"]["slope"][0] > 0)
+        for r in rep["repeats"]
+    )
+    lines.append(
+        f"inside on {n} seeds: c slope {count['gain_slope']}, c intercept {count['gain_intercept']},"
+        f" beta slope {count['beta_slope']}, beta intercept {count['beta_intercept']}"
+        f" (n/i: beta identified in fewer than half the trials); beta slope interval excludes 0 on {detected};"
+        f" null c interval contains 0 on {nulls}"
+    )
+    return "\n".join(lines)
+
+
 def format_report(rep: dict) -> str:
     """The study's figures as text, the truth beside them."""
     lines = [
         f"grasp {rep['grasp']}: speeds before the jump: {rep['speed_range'][0]:.3f}-{rep['speed_range'][1]:.3f} m/s;"
         f" fits at a bound: {100 * rep['at_bounds']:.0f} %; beta identified in {100 * rep['beta_identified']:.0f} %"
-        f" of the trials; median |log(c_fit / c_true)| {rep['gain_log_error_median']:.3f}",
+        f" of the trials; median |log(c_fit / c_true)| {rep['gain_log_error_median']:.3f}; beta's own effect"
+        f" (beta {BETA_EFFECT_RANGE[0]} against {BETA_EFFECT_RANGE[1]} at the trial's c) {1000 * rep['beta_effect_median_rad']:.1f}"
+        " mrad median (the recording's noise: 4 mrad a motor)",
         f"{'relation':<36}{'truth':>10}{'recovered':>16}{'95 % interval':>22}{'inside':>8}",
     ]
     for key, label in (("gain", "c = alpha beta vs speed"), ("beta", "beta vs speed")):

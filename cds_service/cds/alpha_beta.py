@@ -21,7 +21,8 @@ run time; one trial in :data:`HOLD_OUT_EVERY` is held out of the relations and
 scores them. The relations of Fig. 9 are then fitted:
 
     c     = c0 + c1 * v     (v: mean hand speed before the onset [m/s])
-    beta  = b0 + b1 * v     (on the trials where beta is identified; else beta = 1)
+    beta  = b0 + b1 * v     (on the trials where beta is identified, when at least half of
+                             them are: BETA_IDENTIFIED_SHARE; else beta = 1)
     alpha = a0 + a1 * beta  (Fig. 9(b), on the same trials; reported)
 
 At run time ``c`` and ``beta`` are predicted from the speed observed before a
@@ -47,6 +48,7 @@ from .model import EXPLICIT_STEP_LIMIT, Slave
 
 __all__ = [
     "AlphaBetaModel",
+    "BETA_IDENTIFIED_SHARE",
     "LinearFit",
     "ReactionData",
     "cost_profile",
@@ -73,7 +75,15 @@ DEFAULT_FIT_DT = 0.01
 HOLD_OUT_EVERY = 3
 #: A 95 % profile-likelihood interval: deviance below the chi-square(1) quantile.
 PROFILE_CHI2 = 3.84
+#: beta's profile is evaluated at this many log-spaced points over [ALPHA_BETA_MIN, ALPHA_BETA_MAX], then refined.
 _BETA_GRID = 9
+#: beta's relation is fitted only when at least this share of the trials identify beta. Fitting
+#: a line through a minority of trials selects them on the outcome (on a slave that is linear
+#: over most reactions, the few trials that identify beta are the ones whose beta reached the
+#: slave's bend) and gives slopes far from the truth (the recovery study, ``cds bench alphabeta``).
+BETA_IDENTIFIED_SHARE = 0.5
+#: The betas whose reactions at one gain :meth:`ReactionData.beta_effect` compares.
+BETA_EFFECT_RANGE = (0.3, 1.6)
 #: The finest finger-angle difference a recording resolves [rad] (the residual floor of the profile test).
 FINGER_RESOLUTION_RAD = 0.002
 
@@ -157,8 +167,8 @@ class AlphaBetaModel:
 
     Attributes:
         gain_vs_speed: c = alpha beta against the speed (every fitted trial).
-        beta_vs_speed: beta against the speed, on the trials that identify beta (None: too
-            few of them, and beta = 1 is used).
+        beta_vs_speed: beta against the speed, on the trials that identify beta (None: fewer
+            than 3 or than :data:`BETA_IDENTIFIED_SHARE` of the trials do, and beta = 1 is used).
         alpha_vs_beta: Fig. 9(b), alpha against beta on the same trials (reported only).
         trials: The per-trial fits.
         held_out: How the relations do on the held-out trials (see :func:`fit_alpha_beta_from_trials`).
@@ -200,7 +210,10 @@ class AlphaBetaModel:
         named = (("c = alpha beta", self.gain_vs_speed, "speed"), ("beta", self.beta_vs_speed, "speed"))
         for name, fit, x in (*named, ("alpha", self.alpha_vs_beta, "beta")):
             if fit is None:
-                lines.append(f"  {name}: not fitted (fewer than 3 trials identify beta; beta = 1 is used)")
+                lines.append(
+                    f"  {name}: not fitted (fewer than 3 or than {BETA_IDENTIFIED_SHARE:.0%} of the trials identify beta;"
+                    " beta = 1 is used)"
+                )
                 continue
             if name == "alpha":  # Fig. 9(b): reported; the controller uses alpha = c / beta
                 used = "reported only: alpha = c / beta is used"
@@ -212,6 +225,14 @@ class AlphaBetaModel:
                 f"  {name} = {fit.intercept:.3f} + ({fit.slope:.3f}) * {x}   R^2 {fit.r2:.2f}, p {fit.p_value:.2g},"
                 f" n {fit.n} ({used})"
             )
+        effects: dict[str, list[float]] = {}
+        for r in rows:
+            if "beta_effect" in r:
+                effects.setdefault(r["grasp"], []).append(r["beta_effect"])
+        if effects:
+            lo, hi = BETA_EFFECT_RANGE
+            per = ", ".join(f"{g} {1000 * float(np.median(v)):.1f}" for g, v in sorted(effects.items()))
+            lines.append(f"  beta's own effect (beta {lo} against {hi} at each trial's c), median [mrad]: {per}")
         h = self.held_out
         if h:
             lines.append(
@@ -280,17 +301,31 @@ class ReactionData:
     recorded: np.ndarray
     gain_max: float
 
-    def cost(self, alpha: float, beta: float) -> float:
-        """Mean squared finger error [rad^2] of Algorithm 1's reproduction at the recorded samples."""
+    def reproduce(self, alpha: float, beta: float) -> np.ndarray:
+        """Algorithm 1's fingers at the recorded samples, from the recorded onset, shape (m + 1, 9)."""
         x = self.recorded[0].copy()
-        err = 0.0
+        out = [x]
         n = self.substeps
         for i, tilde in enumerate(self.tildes, start=1):
             x, _ = self.slave.increment(x, tilde, alpha, beta, self.dt)
             if i % n == 0:
-                d = x - self.recorded[i // n]
-                err += float(d @ d)
-        return err / max(len(self.recorded) - 1, 1)
+                out.append(x)
+        return np.array(out)
+
+    def cost(self, alpha: float, beta: float) -> float:
+        """Mean squared finger error [rad^2] of Algorithm 1's reproduction at the recorded samples."""
+        d = self.reproduce(alpha, beta)[1:] - self.recorded[1:]
+        return float((d * d).sum()) / max(len(self.recorded) - 1, 1)
+
+    def beta_effect(self, gain: float, betas: tuple[float, float] = BETA_EFFECT_RANGE) -> float:
+        """RMS difference [rad] (the 9 motors' vector) between reproductions at one gain and two betas.
+
+        beta's own effect on this reaction: 0 where the slave is linear over the states the
+        reaction visits (only alpha beta counts there); a trial can identify beta only where
+        it is well above the recording's noise.
+        """
+        a, b = (self.reproduce(gain / beta, beta) for beta in betas)
+        return float(np.sqrt(((a - b) ** 2).sum(axis=1).mean()))
 
 
 def reaction_data(grasp_model, trial, dt: float = DEFAULT_FIT_DT) -> ReactionData:
@@ -339,27 +374,49 @@ def _best_gain(data: ReactionData, beta: float, lo: float, hi: float) -> tuple[f
     return float(res.x), float(res.fun)
 
 
-def fit_reaction(data: ReactionData) -> dict:
-    """The gain c = alpha beta and, where the reaction identifies it, beta.
+def _profile_point(data: ReactionData, lb: float) -> tuple[float, float, float, float, float] | None:
+    """beta's profile at log beta ``lb``: (cost, lb, best log gain, its lower and upper bound), or None.
 
-    For each beta of a grid over [ALPHA_BETA_MIN, ALPHA_BETA_MAX] the best gain is found
-    (bounded search in log c, alpha = c / beta kept in its bounds and c within the explicit
-    limit); that gives beta's profile. Returns ``gain``, ``alpha``, ``beta`` (beta = 1 and
-    alpha = c when beta is not identified), ``beta_identified``, ``gain_at_bound`` (the gain
-    at the edge of its range: the data wanted more, or less), the RMS finger error [rad]
-    and the samples fitted.
+    The gain's range keeps alpha = c / beta inside [ALPHA_BETA_MIN, ALPHA_BETA_MAX] and c
+    within the explicit step.
     """
     lo_b, hi_b = math.log(ALPHA_BETA_MIN), math.log(ALPHA_BETA_MAX)
     c_hi = math.log(min(ALPHA_BETA_MAX**2, data.gain_max))
-    c_lo = math.log(ALPHA_BETA_MIN**2)
-    profile = []
-    for lb in np.linspace(lo_b, hi_b, _BETA_GRID):
-        lo, hi = max(c_lo, lo_b + lb), min(c_hi, hi_b + lb)  # alpha = c / beta in its bounds
-        if lo > hi:
-            continue
-        u, cost = _best_gain(data, math.exp(lb), lo, hi)
-        profile.append((cost, lb, u, lo, hi))
-    best = min(profile)
+    lo, hi = max(math.log(ALPHA_BETA_MIN**2), lo_b + lb), min(c_hi, hi_b + lb)
+    if lo > hi:
+        return None
+    u, cost = _best_gain(data, math.exp(lb), lo, hi)
+    return cost, lb, u, lo, hi
+
+
+def _profile_cost(data: ReactionData, lb: float) -> float:
+    p = _profile_point(data, lb)
+    return math.inf if p is None else p[0]
+
+
+def fit_reaction(data: ReactionData) -> dict:
+    """The gain c = alpha beta and, where the reaction identifies it, beta.
+
+    beta's profile is the least cost over the gain at each beta (bounded search in log c),
+    on a grid over [ALPHA_BETA_MIN, ALPHA_BETA_MAX] refined around its minimum. The gain is
+    the profile's minimum: where only alpha beta counts the profile is flat and that gain is
+    the same at every beta; where beta counts too, a gain taken at a beta the data do not
+    want would be biased. Returns ``gain``, ``alpha``, ``beta`` (beta = 1 and alpha = c when
+    beta is not identified), ``beta_identified``, ``beta_best`` (the profile's minimum,
+    identified or not), ``gain_at_bound`` (the gain at the edge of its range: the data
+    wanted more, or less), the RMS finger error [rad] at the fitted gain and the samples fitted.
+    """
+    lo_b, hi_b = math.log(ALPHA_BETA_MIN), math.log(ALPHA_BETA_MAX)
+    c_lo, c_hi = math.log(ALPHA_BETA_MIN**2), math.log(min(ALPHA_BETA_MAX**2, data.gain_max))
+    points = (_profile_point(data, float(lb)) for lb in np.linspace(lo_b, hi_b, _BETA_GRID))
+    profile = [p for p in points if p is not None]
+    k_best = profile.index(min(profile))
+    left, right = profile[max(k_best - 1, 0)][1], profile[min(k_best + 1, len(profile) - 1)][1]
+    refined = minimize_scalar(
+        lambda lb: _profile_cost(data, lb),
+        bounds=(left, right), method="bounded", options={"xatol": 0.02},
+    )  # fmt: skip
+    best = min(profile[k_best], _profile_point(data, float(refined.x)) or profile[k_best])
     n = len(data.recorded) - 1
     residuals = n * data.recorded.shape[1]  # squared-error terms in the mean
     # The residual variance, floored at a recording's resolution: a fit that is exact (data
@@ -368,23 +425,22 @@ def fit_reaction(data: ReactionData) -> dict:
     # beta is identified when, on both sides of the best beta, the data exclude some beta
     # (deviance above the chi-square quantile) at which the best gain is free: a rise caused
     # by the bounds on alpha = c / beta says nothing about beta.
-    k_best = profile.index(best)
     excluded = [
         residuals * math.log(max(p[0], floor) / floor) > PROFILE_CHI2 and p[3] + 0.01 < p[2] < p[4] - 0.01
         for p in profile
     ]
-    identified = any(excluded[:k_best]) and any(excluded[k_best + 1 :])
-    if identified:
-        cost, lb, u = best[0], best[1], best[2]
-    else:  # beta = 1: the gain alone, over its whole range
-        lb = 0.0
-        u, cost = _best_gain(data, 1.0, max(c_lo, lo_b), min(c_hi, hi_b))
+    below = [e for e, p in zip(excluded, profile, strict=True) if p[1] < best[1]]
+    above = [e for e, p in zip(excluded, profile, strict=True) if p[1] > best[1]]
+    identified = any(below) and any(above)
+    cost, lb, u = best[0], best[1], best[2]
     gain = math.exp(u)
+    beta = math.exp(lb) if identified else 1.0
     return {
         "gain": gain,
-        "alpha": gain / math.exp(lb),
-        "beta": math.exp(lb),
+        "alpha": gain / beta,
+        "beta": beta,
         "beta_identified": bool(identified),
+        "beta_best": math.exp(lb),
         "gain_at_bound": bool(min(abs(u - c_lo), abs(u - c_hi)) < 0.02),
         "rms_error": math.sqrt(cost),
         "samples": n,
@@ -392,9 +448,19 @@ def fit_reaction(data: ReactionData) -> dict:
 
 
 def fit_trial_alpha_beta(grasp_model, trial, dt: float = DEFAULT_FIT_DT) -> dict:
-    """:func:`fit_reaction` of one perturbed trial, with its name, grasp and mean speed before the onset."""
-    fit = fit_reaction(reaction_data(grasp_model, trial, dt))
-    return {"trial": trial.name, "grasp": trial.grasp, "mean_speed": mean_speed_before(trial)} | fit
+    """:func:`fit_reaction` of one perturbed trial, with its name, grasp and mean speed before the onset.
+
+    Also ``beta_effect`` [rad]: :meth:`ReactionData.beta_effect` at the fitted gain, beta's own
+    effect on this reaction.
+    """
+    data = reaction_data(grasp_model, trial, dt)
+    fit = fit_reaction(data)
+    effect = data.beta_effect(fit["gain"], BETA_EFFECT_RANGE)
+    return (
+        {"trial": trial.name, "grasp": trial.grasp, "mean_speed": mean_speed_before(trial)}
+        | fit
+        | {"beta_effect": effect}
+    )
 
 
 def _fit_one(job):
@@ -406,7 +472,7 @@ def _relations(rows) -> tuple[LinearFit, LinearFit | None, LinearFit | None]:
     speeds = [r["mean_speed"] for r in rows]
     gain = LinearFit.fit(speeds, [r["gain"] for r in rows])
     ident = [r for r in rows if r["beta_identified"]]
-    if len(ident) < 3:
+    if len(ident) < max(3, BETA_IDENTIFIED_SHARE * len(rows)):
         return gain, None, None
     beta = LinearFit.fit([r["mean_speed"] for r in ident], [r["beta"] for r in ident])
     return gain, beta, LinearFit.fit([r["beta"] for r in ident], [r["alpha"] for r in ident])

@@ -5,7 +5,9 @@
   only the gain alpha beta is identifiable (see :mod:`~cds_service.cds.alpha_beta`).
 - ``fig5_robot.png``: the paper's Fig. 5 on the learned ``power_palm_down`` grasp. These
   are kinematic rollouts of the CDS, with a target jump in the closing phase, sweeping
-  alpha at beta = 1 and beta at alpha = 1. The plots show the index proximal joint and
+  alpha at beta = 1, beta at alpha = 1, and beta at a fixed gain alpha beta = 1 (beta's
+  own effect: the curves coincide where only the gain counts), the last also on
+  ``power_palm_up``, whose slave bends at the errors of its recorded perturbed trials. The plots show the index proximal joint and
   the thumb-index tip distance (the robot's forward kinematics), against the time from
   the jump.
 - ``fig8_robot.png``: the paper's Fig. 8. It shows the index proximal angle through the
@@ -32,6 +34,10 @@ __all__ = ["write_robot_figures", "kinematic_jump", "sweep_top", "HandAperture",
 #: Index of the index finger's proximal motor in the 9 finger motors (FINGER_MOTORS).
 INDEX_PROXIMAL = 4
 _GRASP = "power_palm_down"
+#: The grasp of the synthetic set whose finger slave bends at the errors of its recorded
+#: perturbed trials (beta's own effect 537-817 mrad on make demo's, against 0.0 on the other
+#: two). Its Fig. 5 column shows whether it also bends where the robot's own reaction goes.
+_BENDING_GRASP = "power_palm_up"
 
 
 class HandAperture:
@@ -60,8 +66,10 @@ class HandAperture:
         return float(np.linalg.norm(tips[0] - tips[1]))
 
 
-def kinematic_jump(grasp_set, trial, alpha: float, beta: float, dt: float = 0.01, jump_at_m: float = 0.03):
-    """A CDS rollout from ``trial``'s start, the target jumping 8 cm sideways when the hand is ``jump_at_m`` away.
+def kinematic_jump(
+    grasp_set, trial, alpha: float, beta: float, dt: float = 0.01, jump_at_m: float = 0.03, grasp: str = _GRASP
+):
+    """A CDS rollout of ``grasp`` from ``trial``'s start, the target jumping 8 cm sideways when the hand is ``jump_at_m`` away.
 
     From the jump on the slave runs at (alpha, beta) (explicit step kept: the gains must
     satisfy alpha beta dt L <= 0.5). Returns (time from the jump [s], finger motors (n, 9)).
@@ -71,7 +79,7 @@ def kinematic_jump(grasp_set, trial, alpha: float, beta: float, dt: float = 0.01
     from ..cds.grasp_set import CDSController
     from ..cds.model import is_explicit
 
-    ctrl = CDSController(grasp_set, _GRASP, dt=dt, explicit_step=False)
+    ctrl = CDSController(grasp_set, grasp, dt=dt, explicit_step=False)
     ctrl.reset(
         trial.hand_pos[0], _rot(trial.hand_quat[0]), trial.fingers[0], trial.target_pos[0], _rot(trial.target_quat[0])
     )
@@ -115,7 +123,7 @@ def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from ..cds.alpha_beta import cost_profile, mean_speed_before, reaction_data
+    from ..cds.alpha_beta import ALPHA_BETA_MAX, cost_profile, mean_speed_before, reaction_data
     from .figures import figure_saver
 
     out = Path(out_dir)
@@ -145,27 +153,45 @@ def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
         )
         save(fig, "alpha_beta_profile.png")
 
-    # Fig. 5 on the robot: sweep alpha at beta = 1, beta at alpha = 1.
+    # Fig. 5 on the robot: sweep alpha at beta = 1, beta at alpha = 1, and beta at a fixed gain
+    # c = alpha beta = 1 (alpha = 1 / beta): beta's own effect, none where only c counts.
     if unperturbed:
         aperture = HandAperture()
         top = sweep_top(grasp_set)
         values = (top / 8, top / 4, top / 2, top)
-        fig, axes = plt.subplots(2, 2, figsize=(10, 6), sharex=True)
-        for col, name in enumerate(("alpha", "beta")):
-            for v in values:
-                a, b = (v, 1.0) if name == "alpha" else (1.0, v)
-                t, f = kinematic_jump(grasp_set, unperturbed[0], a, b)
+        fixed_c = tuple(b for b in (0.3, 0.6, 1.0, 1.6) if 1.0 / b <= ALPHA_BETA_MAX)
+        sweeps = [
+            (_GRASP, unperturbed[0], "alpha", "beta = 1", [((v, 1.0), f"alpha = {v:.2g}") for v in values]),
+            (_GRASP, unperturbed[0], "beta", "alpha = 1", [((1.0, v), f"beta = {v:.2g}") for v in values]),
+            (_GRASP, unperturbed[0], "beta", "c = 1", [((1.0 / b, b), f"beta = {b:.2g}") for b in fixed_c]),
+        ]
+        # The slave that bends at its recorded trials' errors, when the set has one: does beta act
+        # on its own in the robot's reaction, where the fingers stay near the inferred posture?
+        bending = next((t for t in trials if not t.perturbed and t.grasp == _BENDING_GRASP), None)
+        if bending is not None and _BENDING_GRASP in grasp_set.names:
+            runs = [((1.0 / b, b), f"beta = {b:.2g}") for b in fixed_c]
+            sweeps.append((_BENDING_GRASP, bending, "beta", "c = 1", runs))
+        fig, axes = plt.subplots(2, len(sweeps), figsize=(4.7 * len(sweeps), 6), sharex=True, squeeze=False)
+        for col, (grasp, start, name, fixed, runs) in enumerate(sweeps):
+            peaks = []
+            for (a, b), label in runs:
+                t, f = kinematic_jump(grasp_set, start, a, b, grasp=grasp)
                 keep = (t >= -0.2) & (t <= 1.2)
-                axes[0, col].plot(t[keep], np.degrees(f[keep, INDEX_PROXIMAL]), label=f"{name} = {v:.2g}")
-                axes[1, col].plot(t[keep], [1000 * aperture(q) for q in f[keep]], label=f"{name} = {v:.2g}")
-            axes[0, col].set_title(f"sweep {name} ({'beta' if name == 'alpha' else 'alpha'} = 1)", fontsize=9)
+                ap = np.array([1000 * aperture(q) for q in f[keep]])
+                peaks.append(ap[t[keep] >= 0].max())
+                axes[0, col].plot(t[keep], np.degrees(f[keep, INDEX_PROXIMAL]), label=label)
+                axes[1, col].plot(t[keep], ap, label=label)
+            axes[0, col].set_title(
+                f"{grasp}: sweep {name} ({fixed})\npeak aperture after the jump {min(peaks):.1f}-{max(peaks):.1f} mm",
+                fontsize=9,
+            )
             axes[0, col].set_ylabel("index proximal [deg]")
             axes[1, col].set_ylabel("thumb-index tip distance [mm]")
             axes[1, col].set_xlabel("time from the target jump [s]")
             for ax in axes[:, col]:
                 ax.axvline(0.0, color="r", lw=1)
                 ax.legend(fontsize=7)
-        fig.suptitle("Fig. 5 on the robot's power_palm_down grasp: kinematic CDS rollouts, jump 3 cm from the target")
+        fig.suptitle("Fig. 5 on the robot: kinematic CDS rollouts, target jump 3 cm from the target")
         save(fig, "fig5_robot.png")
 
     # Fig. 8: the inferred angle against the recorded one through the perturbation.
