@@ -225,14 +225,18 @@ class AlphaBetaModel:
                 f"  {name} = {fit.intercept:.3f} + ({fit.slope:.3f}) * {x}   R^2 {fit.r2:.2f}, p {fit.p_value:.2g},"
                 f" n {fit.n} ({used})"
             )
-        effects: dict[str, list[float]] = {}
+        by_grasp: dict[str, list[dict]] = {}
         for r in rows:
             if "beta_effect" in r:
-                effects.setdefault(r["grasp"], []).append(r["beta_effect"])
-        if effects:
+                by_grasp.setdefault(r["grasp"], []).append(r)
+        if by_grasp:  # beta lives in a slave: where it counts, and where it is identified, grasp by grasp
             lo, hi = BETA_EFFECT_RANGE
-            per = ", ".join(f"{g} {1000 * float(np.median(v)):.1f}" for g, v in sorted(effects.items()))
-            lines.append(f"  beta's own effect (beta {lo} against {hi} at each trial's c), median [mrad]: {per}")
+            per = ", ".join(
+                f"{g} {1000 * float(np.median([r['beta_effect'] for r in v])):.1f} mrad"
+                f" (identified in {sum(bool(r.get('beta_identified')) for r in v)}/{len(v)})"
+                for g, v in sorted(by_grasp.items())
+            )
+            lines.append(f"  beta's own effect (beta {lo} against {hi} at each trial's c), median: {per}")
         h = self.held_out
         if h:
             lines.append(
