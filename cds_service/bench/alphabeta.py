@@ -37,7 +37,6 @@ from ..cds.alpha_beta import (
     LinearFit,
     fit_trial_alpha_beta,
     mean_speed_before,
-    reaction_data,
 )
 from ..cds.model import EXPLICIT_STEP_LIMIT
 from ..demos.format import Trial
@@ -142,9 +141,8 @@ def make_trial(grasp_model, rng, related: bool, name: str) -> tuple[Trial, dict]
 def _fit_job(job):
     grasp_model, seed, related, name = job
     trial, truth = make_trial(grasp_model, np.random.default_rng(seed), related, name)
-    fit = fit_trial_alpha_beta(grasp_model, trial, dt=_DT)
-    effect = reaction_data(grasp_model, trial, _DT).beta_effect(truth["gain"], BETA_EFFECT_RANGE)
-    return fit | {"truth": truth, "speed": mean_speed_before(trial), "beta_effect": effect}
+    fit = fit_trial_alpha_beta(grasp_model, trial, dt=_DT)  # with beta's own effect at the fitted c
+    return fit | {"truth": truth, "speed": mean_speed_before(trial)}
 
 
 def _bootstrap(x, y, rng, n: int = 2000) -> dict:
@@ -204,7 +202,7 @@ def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print, grasp: s
         "at_bounds": sum(r["gain_at_bound"] for r in rows) / len(rows),
         "beta_identified": sum(r["beta_identified"] for r in rows) / len(rows),
         "truth_clipped": sum(r["truth"]["clipped"] for r in rows) / len(rows),
-        # beta's own effect: the reaction at the trial's c with beta at either end of its range.
+        # beta's own effect: the reactions at the trial's fitted c with beta at either end of its range.
         "beta_effect_median_rad": float(np.median([r["beta_effect"] for r in rows])),
         "null_slope_ci95": null_gain["slope"],
         "gain_log_error_median": float(np.median(gain_err)),
@@ -218,6 +216,11 @@ def _inside(rep: dict, key: str, part: str) -> bool | None:
         return None
     lo, hi = rep["ci95"][key][part]
     return bool(lo <= rep["truth"][key][part] <= hi)
+
+
+def _null_contains_0(rep: dict) -> bool:
+    lo, hi = rep["null_slope_ci95"]
+    return bool(lo <= 0.0 <= hi)
 
 
 def run_seeds(seeds, trials: int = 40, jobs: int = 2, progress=print, grasp: str = DEFAULT_GRASP) -> dict:
@@ -234,7 +237,7 @@ def run_seeds(seeds, trials: int = 40, jobs: int = 2, progress=print, grasp: str
             "recovered": r["recovered"],
             "ci95": r["ci95"],
             "null_slope_ci95": r["null_slope_ci95"],
-            "null_contains_0": bool(r["null_slope_ci95"][0] <= 0.0 <= r["null_slope_ci95"][1]),
+            "null_contains_0": _null_contains_0(r),
             "beta_identified": r["beta_identified"],
             "at_bounds": r["at_bounds"],
             "truth_clipped": r["truth_clipped"],
@@ -284,7 +287,7 @@ def format_report(rep: dict) -> str:
         f"grasp {rep['grasp']}: speeds before the jump: {rep['speed_range'][0]:.3f}-{rep['speed_range'][1]:.3f} m/s;"
         f" fits at a bound: {100 * rep['at_bounds']:.0f} %; beta identified in {100 * rep['beta_identified']:.0f} %"
         f" of the trials; median |log(c_fit / c_true)| {rep['gain_log_error_median']:.3f}; beta's own effect"
-        f" (beta {BETA_EFFECT_RANGE[0]} against {BETA_EFFECT_RANGE[1]} at the trial's c) {1000 * rep['beta_effect_median_rad']:.1f}"
+        f" (beta {BETA_EFFECT_RANGE[0]} against {BETA_EFFECT_RANGE[1]} at the trial's fitted c) {1000 * rep['beta_effect_median_rad']:.1f}"
         " mrad median (the recording's noise: 4 mrad a motor)",
         f"{'relation':<36}{'truth':>10}{'recovered':>16}{'95 % interval':>22}{'inside':>8}",
     ]
@@ -295,7 +298,7 @@ def format_report(rep: dict) -> str:
                 lines.append(f"{label + ' ' + part:<36}{truth:>10.2f}{'not identified':>16}")
                 continue
             lo, hi = rep["ci95"][key][part]
-            inside = "yes" if lo <= truth <= hi else "NO"
+            inside = "yes" if _inside(rep, key, part) else "NO"
             lines.append(
                 f"{label + ' ' + part:<36}{truth:>10.2f}{rep['recovered'][key][part]:>16.2f}"
                 f"{f'[{lo:.2f}, {hi:.2f}]':>22}{inside:>8}"
@@ -303,7 +306,7 @@ def format_report(rep: dict) -> str:
     lo, hi = rep["null_slope_ci95"]
     lines.append(
         f"{'null: c vs speed slope':<36}{0.0:>10.2f}{'':>16}{f'[{lo:.2f}, {hi:.2f}]':>22}"
-        f"{'yes' if lo <= 0 <= hi else 'NO':>8}"
+        f"{'yes' if _null_contains_0(rep) else 'NO':>8}"
     )
     return "\n".join(lines)
 
