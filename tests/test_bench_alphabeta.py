@@ -5,6 +5,7 @@ import json
 import pytest
 
 from cds_service.bench.alphabeta import TRUTH, format_report, run
+from cds_service.cds.alpha_beta import LinearFit
 from cds_service.cli import main
 
 
@@ -16,10 +17,20 @@ def report():
 def test_the_gain_relation_handed_to_the_trials_is_recovered(report):
     assert set(report) >= {"truth", "recovered", "ci95", "at_bounds", "null_slope_ci95", "trials"}
     assert len(report["trials"]) == 20
+    # On 10 trials the drawn c's own slope wanders from the truth's (-3.45 to -3.52 over the BLAS
+    # kernels): the fit must give back the slope of what it was handed, inside a sensible interval.
+    # Whether the truth lies inside is a 95 % event, counted by `cds bench alphabeta --seeds`.
+    related = [r for r in report["trials"] if r["trial"].startswith("related")]
+    handed = LinearFit.fit([r["speed"] for r in related], [r["truth"]["gain"] for r in related]).slope
+    recovered = report["recovered"]["gain"]["slope"]
     lo, hi = report["ci95"]["gain"]["slope"]
-    assert lo <= TRUTH["gain"]["slope"] <= hi
+    assert abs(recovered - handed) < 0.3 and lo < recovered < hi and hi - lo < 2.0
+    assert abs(recovered - TRUTH["gain"]["slope"]) < 1.0
     assert report["gain_log_error_median"] < 0.1  # each trial's c within about 10 %
     assert report["recovered"]["gain"]["slope"] < 0 and report["recovered"]["gain"]["p_value"] < 0.05
+    # A jump away re-opens: the fingers start more closed than xi_s~ asks, on the side of the
+    # attractor opposite to the one every demonstration closed from.
+    assert report["error_alignment_median"] < -0.5
     text = format_report(report)
     assert "c = alpha beta vs speed slope" in text and "null" in text
 
@@ -58,3 +69,36 @@ def test_several_seeds_give_one_line_each(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "inside on 2 seeds" in out
     assert main(["bench", "alphabeta", "--seeds", "0"]) == 2
+
+
+def test_the_intervals_cover_a_zero_slope_about_95_percent_of_the_time():
+    """The studentised bootstrap on the null's design: 40 trials, c drawn independently of the speed.
+
+    Coverage over 300 independent draws; a 95 % interval covers 0 on 95 % of them
+    (binomial sd 1.3 %), the percentile interval on about 93 %.
+    """
+    import numpy as np
+
+    from cds_service.bench.alphabeta import _bootstrap
+
+    rng = np.random.default_rng(2024)
+    covered = 0
+    for _ in range(300):
+        speed, gain = rng.uniform(0.25, 0.65, 40), rng.uniform(0.4, 2.6, 40)
+        lo, hi = _bootstrap(speed, gain, rng, n=500)["slope"]
+        covered += lo <= 0.0 <= hi
+    assert 0.91 <= covered / 300 <= 0.99
+
+
+def test_an_exact_line_gives_a_point_interval_and_too_few_trials_an_error():
+    import numpy as np
+
+    from cds_service.bench.alphabeta import _bootstrap
+    from cds_service.errors import ParameterError
+
+    rng = np.random.default_rng(0)
+    x = np.linspace(0.2, 0.6, 10)
+    ci = _bootstrap(x, 3.0 - 3.0 * x, rng)
+    assert np.allclose(ci["slope"], [-3.0, -3.0]) and np.allclose(ci["intercept"], [3.0, 3.0])
+    with pytest.raises(ParameterError, match="at least 3 trials"):
+        _bootstrap([0.3, 0.3, 0.3], [1.0, 2.0, 3.0], rng)

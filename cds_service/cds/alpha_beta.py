@@ -331,6 +331,22 @@ class ReactionData:
         a, b = (self.reproduce(gain / beta, beta) for beta in betas)
         return float(np.sqrt(((a - b) ** 2).sum(axis=1).mean()))
 
+    def error_alignment(self) -> float:
+        """Cosine between the reaction's first error and the side of the attractor the slave was taught on.
+
+        The error is ``x - xi_s~`` at the first fitted sample, the taught side the gating
+        means' prior-weighted mean. -1: the slave is asked to move from where no
+        demonstration was (fingers more closed than xi_s~ asks, when every demonstration
+        closed from open), so its field there is the mixture's extrapolation, and beta has
+        an effect of its own only where the components' tails meet along the error (about
+        half of the recovery study's learned slaves). 0 when either vector is zero.
+        """
+        ds = self.slave.dynamics
+        taught = np.asarray(ds.priors) @ np.asarray(ds.means)
+        error = self.recorded[0] - self.tildes[0]
+        norm = float(np.linalg.norm(error) * np.linalg.norm(taught))
+        return float(error @ taught) / norm if norm > 0 else 0.0
+
 
 def reaction_data(grasp_model, trial, dt: float = DEFAULT_FIT_DT) -> ReactionData:
     """The reaction of ``trial`` (from :data:`REACTION_DELAY_S` after its onset, for :data:`REACTION_WINDOW_S`) at step ``dt``."""
@@ -455,7 +471,7 @@ def fit_trial_alpha_beta(grasp_model, trial, dt: float = DEFAULT_FIT_DT) -> dict
     """:func:`fit_reaction` of one perturbed trial, with its name, grasp and mean speed before the onset.
 
     Also ``beta_effect`` [rad]: :meth:`ReactionData.beta_effect` at the fitted gain, beta's own
-    effect on this reaction.
+    effect on this reaction; and ``error_alignment``: :meth:`ReactionData.error_alignment`.
     """
     data = reaction_data(grasp_model, trial, dt)
     fit = fit_reaction(data)
@@ -463,7 +479,7 @@ def fit_trial_alpha_beta(grasp_model, trial, dt: float = DEFAULT_FIT_DT) -> dict
     return (
         {"trial": trial.name, "grasp": trial.grasp, "mean_speed": mean_speed_before(trial)}
         | fit
-        | {"beta_effect": effect}
+        | {"beta_effect": effect, "error_alignment": data.error_alignment()}
     )
 
 
