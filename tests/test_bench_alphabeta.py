@@ -21,7 +21,7 @@ def test_the_gain_relation_handed_to_the_trials_is_recovered(report):
     # kernels): the fit must give back the slope of what it was handed, inside a sensible interval.
     # Whether the truth lies inside is a 95 % event, counted by `cds bench alphabeta --seeds`.
     related = [r for r in report["trials"] if r["trial"].startswith("related")]
-    handed = LinearFit.fit([r["speed"] for r in related], [r["truth"]["gain"] for r in related]).slope
+    handed = LinearFit.fit([r["mean_speed"] for r in related], [r["truth"]["gain"] for r in related]).slope
     recovered = report["recovered"]["gain"]["slope"]
     lo, hi = report["ci95"]["gain"]["slope"]
     assert abs(recovered - handed) < 0.3 and lo < recovered < hi and hi - lo < 2.0

@@ -212,7 +212,7 @@ def test_where_the_slave_bends_beta_has_its_own_effect_and_is_identified():
 
 def test_beta_relation_only_where_most_trials_identify_beta():
     """A line through the few trials that identify beta would select them on the outcome."""
-    from cds_service.cds.alpha_beta import BETA_IDENTIFIED_SHARE, _relations
+    from cds_service.cds.alpha_beta import BETA_IDENTIFIED_SHARE, fit_relations
 
     def rows(identified):
         return [
@@ -222,8 +222,8 @@ def test_beta_relation_only_where_most_trials_identify_beta():
         ]  # fmt: skip
 
     few = int(BETA_IDENTIFIED_SHARE * 12) - 1
-    assert _relations(rows(few))[1] is None
-    gain, beta, _ = _relations(rows(12))
+    assert fit_relations(rows(few))[1] is None
+    gain, beta, _ = fit_relations(rows(12))
     assert beta is not None and beta.slope == pytest.approx(-2.0) and gain.slope == pytest.approx(-2.0)
 
 
@@ -249,7 +249,7 @@ def test_a_file_from_before_the_gain_parametrisation_is_refused_by_name():
     assert back.predict(0.3) == (2.0, 1.0) and back.beta_vs_speed is None
 
 
-def test_held_out_trials_score_the_relations(grasp_set):
+def test_held_out_trials_score_thefit_relations(grasp_set):
     rep = grasp_set.alpha_beta
     assert len(rep.trials) == 6 and sum(r["held_out"] for r in rep.trials) == 2  # every third of six
     h = rep.held_out

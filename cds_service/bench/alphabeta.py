@@ -33,10 +33,8 @@ import numpy as np
 
 from ..cds.alpha_beta import (
     BETA_EFFECT_RANGE,
-    BETA_IDENTIFIED_SHARE,
-    LinearFit,
+    fit_relations,
     fit_trial_alpha_beta,
-    mean_speed_before,
 )
 from ..cds.model import EXPLICIT_STEP_LIMIT
 from ..demos.format import Trial
@@ -142,7 +140,7 @@ def _fit_job(job):
     grasp_model, seed, related, name = job
     trial, truth = make_trial(grasp_model, np.random.default_rng(seed), related, name)
     fit = fit_trial_alpha_beta(grasp_model, trial, dt=_DT)  # with beta's own effect at the fitted c
-    return fit | {"truth": truth, "speed": mean_speed_before(trial)}
+    return fit | {"truth": truth}
 
 
 def _line_with_se(x: np.ndarray, y: np.ndarray):
@@ -209,15 +207,15 @@ def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print, grasp: s
     rng = np.random.default_rng(seed)
     recovered: dict[str, dict | None] = {}
     ci95: dict[str, dict | None] = {}
-    for key in ("gain", "beta"):
-        use = related if key == "gain" else [r for r in related if r["beta_identified"]]
-        if len(use) < max(3, BETA_IDENTIFIED_SHARE * len(related)):  # as cds learn fits it
+    gain_fit, beta_fit, _ = fit_relations(related)  # as cds learn fits them
+    identified = [r for r in related if r["beta_identified"]]
+    for key, f, use in (("gain", gain_fit, related), ("beta", beta_fit, identified)):
+        if f is None:
             recovered[key], ci95[key] = None, None
             continue
-        f = LinearFit.fit([r["speed"] for r in use], [r[key] for r in use])
         recovered[key] = {"slope": f.slope, "intercept": f.intercept, "r2": f.r2, "p_value": f.p_value, "n": f.n}
-        ci95[key] = _bootstrap([r["speed"] for r in use], [r[key] for r in use], rng)
-    null_gain = _bootstrap([r["speed"] for r in null], [r["gain"] for r in null], rng)
+        ci95[key] = _bootstrap([r["mean_speed"] for r in use], [r[key] for r in use], rng)
+    null_gain = _bootstrap([r["mean_speed"] for r in null], [r["gain"] for r in null], rng)
     gain_err = [abs(math.log(r["gain"] / r["truth"]["gain"])) for r in related]
     return {
         "grasp": grasp,
@@ -233,7 +231,7 @@ def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print, grasp: s
         "error_alignment_median": float(np.median([r["error_alignment"] for r in rows])),
         "null_slope_ci95": null_gain["slope"],
         "gain_log_error_median": float(np.median(gain_err)),
-        "speed_range": [min(r["speed"] for r in rows), max(r["speed"] for r in rows)],
+        "speed_range": [min(r["mean_speed"] for r in rows), max(r["mean_speed"] for r in rows)],
         "trials": [{k: v for k, v in r.items() if k != "grasp"} for r in rows],
     }
 

@@ -55,6 +55,7 @@ __all__ = [
     "fit_reaction",
     "fit_trial_alpha_beta",
     "fit_alpha_beta_from_trials",
+    "fit_relations",
     "mean_speed_before",
     "reaction_data",
 ]
@@ -488,7 +489,12 @@ def _fit_one(job):
     return fit_trial_alpha_beta(grasp_model, trial, dt)
 
 
-def _relations(rows) -> tuple[LinearFit, LinearFit | None, LinearFit | None]:
+def fit_relations(rows) -> tuple[LinearFit, LinearFit | None, LinearFit | None]:
+    """Fig. 9's lines through per-trial fits: (c vs speed, beta vs speed, alpha vs beta).
+
+    beta's and alpha's lines are fitted on the trials that identify beta, and are None where
+    fewer than 3 or than :data:`BETA_IDENTIFIED_SHARE` of the trials do.
+    """
     speeds = [r["mean_speed"] for r in rows]
     gain = LinearFit.fit(speeds, [r["gain"] for r in rows])
     ident = [r for r in rows if r["beta_identified"]]
@@ -531,7 +537,7 @@ def fit_alpha_beta_from_trials(
     for i, r in enumerate(rows):
         r["held_out"] = i in held
     fitted = [r for r in rows if not r["held_out"]]
-    model = AlphaBetaModel(*_relations(fitted), trials=rows, dt=dt)
+    model = AlphaBetaModel(*fit_relations(fitted), trials=rows, dt=dt)
     if held:  # the same relations, scored on the trials they did not see
         mean_gain = float(np.mean([r["gain"] for r in fitted]))
         pred, const = [], []
