@@ -15,6 +15,8 @@ Sub-commands:
     cds bench loop                             the service's tick and reaction latency over Zenoh
     cds bench fuzz [--messages N] [--json F]   hostile messages on every input key of a `cds serve` process
     cds bench alphabeta [--trials N] [--seeds K] [--json F]   recovery study of the alpha/beta fit (Fig. 9)
+    cds bench turn [--placements N] [--json F]  the palm's fastest half turn at the joint velocity limits
+    cds bench catch [--flights F,..] [--trials N]   the catch at real gravity against the ball's flight time
     cds serve --model M.json [--config F] [--lockstep]   the control service (Zenoh)
     cds send target X Y Z [--quat X Y Z W] [--hold] [--object X Y Z]   move the target (world frame)
     cds send grasp NAME                                  switch the grasp
@@ -211,6 +213,34 @@ def _cmd_bench_alphabeta(args) -> int:
     return 0
 
 
+def _cmd_bench_turn(args) -> int:
+    import json
+    from pathlib import Path
+
+    from .bench.turn import format_report, run
+
+    print(f"cds bench turn: palm down -> palm up at {args.placements} catch point(s), whole-body IK", flush=True)
+    result = run(placements=args.placements, random_state=args.seed)
+    print(format_report(result))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
+    return 0
+
+
+def _cmd_bench_catch(args) -> int:
+    from .experiments.catch import format_table, run
+
+    flights = [float(f) for f in args.flights.split(",") if f]
+    print(f"cds bench catch: {args.trials} trial(s) x {len(flights)} flight time(s) x {args.modes}", flush=True)
+    summary = run(
+        args.model, args.out, flights, args.trials, [m for m in args.modes.split(",") if m], args.seed_base
+    )
+    print(format_table(summary))
+    print(f"wrote {args.out}/catch.json and catch.md")
+    return 0
+
+
 def _cmd_bench_loop(args) -> int:
     from .bench.loop import run
 
@@ -344,7 +374,10 @@ def _cmd_demo(args) -> int:
 
     seed_base = DEFAULT_SEED_BASE if args.seed_base is None else args.seed_base
     modes = [m for m in args.modes.split(",") if m]
-    summary = run_demo(model, out, trials=args.trials, scenarios=scenarios, seed_base=seed_base, modes=modes)
+    summary = run_demo(
+        model, out, trials=args.trials, scenarios=scenarios, seed_base=seed_base, modes=modes,
+        fig13_trials=args.fig13_trials,
+    )  # fmt: skip
     print()
     print(format_table(summary))
     print(f"\nwrote {out / 'results.json'}, plots and snapshots to {out} ({time.perf_counter() - t0:.0f} s in all)")
@@ -403,6 +436,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated scenarios",
     )
     demo.add_argument("--modes", default="coupled,uncoupled,clocked", help="comma-separated modes")
+    demo.add_argument(
+        "--fig13-trials",
+        type=int,
+        default=3,
+        help="trials per mode of the pinch-to-power switch at each of Fig. 13's three instants (default 3; 0: none)",
+    )
     demo.add_argument(
         "--seed-base",
         type=int,
@@ -500,6 +539,19 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--grasp", default="power_palm_down", help="the grasp whose finger slave is studied")
     ab.add_argument("--json", default=None, help="write the report to this file")
     ab.set_defaults(func=_cmd_bench_alphabeta)
+    turn = bsub.add_parser("turn", help="the shortest palm-down to palm-up turn the joint velocity limits allow")
+    turn.add_argument("--placements", type=int, default=10, help="catch points (default 10)")
+    turn.add_argument("--seed", type=int, default=0, help="seed of the catch points")
+    turn.add_argument("--json", default=None, help="also write the figures as JSON")
+    turn.set_defaults(func=_cmd_bench_turn)
+    catch = bsub.add_parser("catch", help="the tossed-ball catch at real gravity against the flight time")
+    catch.add_argument("--model", default="out/demo/grasp_set.json", help="grasp set (default: the demo's)")
+    catch.add_argument("--out", default="out/bench/catch", help="output folder")
+    catch.add_argument("--flights", default="0.5,0.7,0.9,1.0,1.2,1.4", help="flight times [s], comma-separated")
+    catch.add_argument("--trials", type=int, default=10, help="trials per flight time and mode (default 10)")
+    catch.add_argument("--modes", default="coupled,uncoupled,clocked", help="comma-separated modes")
+    catch.add_argument("--seed-base", type=int, default=50000, help="trial k has seed BASE + k (default: held out)")
+    catch.set_defaults(func=_cmd_bench_catch)
 
     serve = sub.add_parser("serve", help="run the CDS control service on Zenoh")
     serve.add_argument("--model", default=None, help="grasp set file (cds learn output)")

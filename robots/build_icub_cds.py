@@ -68,8 +68,12 @@ THUMB_BASE = np.array([-0.010, -0.016, 0.006])
 #: between the thumb root and the finger roots (so the thumb closes behind it, the fingers in front).
 POWER_CYLINDER_RADIUS = 0.015
 POWER_GAP = 0.006
-#: Nominal pinch posture (9 motors [rad]) used to place the pinch frame: thumb opposed, thumb and index flexed.
-PINCH_MOTORS = np.array([0.55, 1.30, 0.60, 0.55, 0.90, 0.70, 1.35, 2.10, 3.60])
+#: Nominal pinch posture (9 motors [rad]) used to place the pinch frame: the index flexed at its root to
+#: point down (index proximal 1.45 rad, further than the power grasp's 1.35: the pinch has the smaller
+#: aperture, paper Fig. 13), the opposed thumb's tip 2.2 cm behind the index tip at the same depth
+#: (a 2.2 cm cube between the pads is held with 1.2 cm of squeeze). The demonstrations' pinch
+#: (``cds_service.demos.generator.GRASP_SPECS``) closes to the same posture.
+PINCH_MOTORS = np.array([0.55, 1.23, 0.43, 0.37, 1.45, 0.30, 1.35, 2.10, 3.60])
 
 _MIRROR = np.diag([1.0, 1.0, -1.0])
 

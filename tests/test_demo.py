@@ -48,7 +48,9 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path, small_grasp_set_p
             assert cell["trials"] == 1
             assert cell["successes"] == int(t["success"]) and cell["premature_closures"] == int(t["premature_closure"])
             assert cell["mean_time_to_grasp_s"] == t["time_to_grasp_s"]
-            assert cell["reopen_mm_mean"] == t["reopen_mm"] and cell["reopened"] == int(t["reopen_mm"] >= 5.0)
+            assert cell["reopen_mm_mean"] == t["reopen_mm"] and cell["reopen_rad_median"] == t["reopen_rad"]
+            assert cell["reopened"] == int(t["reopen_rad"] >= 0.05)
+            assert cell["reopened_0_1_rad"] == int(t["reopen_rad"] >= 0.1)
             explicit = t["explicit_ticks"] / t["ticks_after_onset"] if mode == "coupled" else None
             assert cell["explicit_step_share"] == explicit
     assert json.loads((out / "run.json").read_text())["tuning_seeds"] == [1000, 29999]
@@ -61,3 +63,28 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path, small_grasp_set_p
         "held_hand.gif",
     ):
         assert (out / name).stat().st_size > 1000
+
+
+def test_the_catch_bench_reports_every_flight_it_ran(tmp_path, small_grasp_set_path):
+    out = tmp_path / "catch"
+    r = subprocess.run(
+        [sys.executable, "-m", "cds_service", "bench", "catch", "--model", str(small_grasp_set_path), "--out", str(out),
+         "--flights", "1.2", "--trials", "1", "--modes", "coupled"],
+        capture_output=True, text=True, timeout=600, env={**__import__("os").environ, "MPLBACKEND": "Agg"},
+    )  # fmt: skip
+    assert r.returncode == 0, r.stderr[-3000:]
+    cells = json.loads((out / "catch.json").read_text())["cells"]
+    (cell,) = cells.values()
+    c = cell["coupled"]
+    assert c["scenario"] == "falling_object" and c["params"] == {"flight_s": 1.2} and c["flight_s"] == [1.2, 1.2]
+    row = f"| 1.20 s | {c['successes']}/1 | {c['premature_closures']}/1 | {c['palm_up_before_contact']}/1 |"
+    assert row in (out / "catch.md").read_text()
+
+
+def test_a_cell_with_a_bad_parameter_is_refused_before_anything_runs(tmp_path, small_grasp_set_path):
+    from cds_service.errors import CDSError
+    from cds_service.experiments.demo import Cell, run_cells
+
+    with pytest.raises(CDSError, match="unknown scenario parameter"):
+        run_cells(small_grasp_set_path, tmp_path, [Cell("x", "reach", {"speed": 2.0}, 1)])
+    assert not list(tmp_path.iterdir())  # no worker started, nothing written

@@ -56,7 +56,7 @@ def test_grip_aperture_peaks_at_60_to_75_percent_and_scales_with_size():
 def test_jumps_come_in_the_closing_phase_and_the_hand_reopens_to_the_objects_peak():
     # Hoff & Arbib (1993) as the generator follows it: at the onset the hand is closing (past its
     # aperture peak); after the reaction delay it opens again to about the peak aperture it had
-    # before the onset (the object's), whatever the hand speed: no speed term.
+    # before the onset (the object's).
     for seed in range(20):
         tr = generate_trial("power_palm_down", perturbed=True, random_state=seed)
         i = tr.onset_index
@@ -66,6 +66,24 @@ def test_jumps_come_in_the_closing_phase_and_the_hand_reopens_to_the_objects_pea
         after = idx[i:]
         assert abs(after.min() - idx[k_peak]) < 0.12, seed  # re-opened to the peak again
         assert after[-1] > after.min() + 0.5, seed  # and closed on the new target
+
+
+def test_a_hand_moving_faster_at_the_jump_reopens_more_slowly():
+    """The synthetic demonstrator's Fig. 9 property: the re-opening's duration grows with the hand speed."""
+    from cds_service.cds.alpha_beta import mean_speed_before
+
+    speeds, durations = [], []
+    for seed in range(40):
+        tr = generate_trial("power_palm_down", perturbed=True, random_state=seed)
+        i = tr.onset_index
+        idx = tr.fingers[:, 4].copy()
+        # From the reaction (0.1 s after the onset) to the most open posture after it.
+        k0 = i + int(round(0.1 / (tr.t[1] - tr.t[0])))
+        k_top = k0 + int(np.argmin(idx[k0:]))
+        speeds.append(mean_speed_before(tr))
+        durations.append(tr.t[k_top] - tr.t[k0])
+    r = np.corrcoef(speeds, durations)[0, 1]
+    assert r > 0.5, r  # faster before the jump, slower re-opening (so a smaller gain c = alpha beta)
 
 
 def write_bad(tmp_path, name, **changes):

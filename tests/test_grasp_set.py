@@ -103,6 +103,30 @@ def test_grasp_set_file_round_trip(tmp_path, grasp_set):
     assert loaded.alpha_beta.predict(0.2) == grasp_set.alpha_beta.predict(0.2)
 
 
+def test_the_inference_is_asked_no_farther_out_than_the_demonstrations_went(tmp_path, grasp_set):
+    import dataclasses
+    import json
+
+    cds = grasp_set["pinch"].cds
+    assert 0.15 < cds.psi_max < 0.5  # the reach starts about 0.25 m from the target
+    edge = cds.infer(np.array([cds.psi_max, 0.0, 0.0]))
+    for far in (1.0, 10.0):  # an object a metre away closes no finger past what the farthest demonstration did
+        for got, expected in zip(cds.infer(np.array([0.0, far, 0.0])), edge, strict=True):
+            np.testing.assert_allclose(got, expected, rtol=0, atol=1e-12)
+    unbounded = dataclasses.replace(cds, psi_max=float("inf"))
+    assert not np.allclose(unbounded.infer(np.array([1.0, 0.0, 0.0]))[0], edge[0], atol=1e-3)
+    with pytest.raises(ParameterError, match="psi_max must be a positive number"):
+        dataclasses.replace(cds, psi_max=-0.1)
+    # Kept in the file; a file without it (from before the bound) loads unbounded.
+    data = json.loads(grasp_set.save(tmp_path / "gs.json").read_text())
+    assert data["grasps"]["pinch"]["psi_max"] == cds.psi_max
+    del data["grasps"]["pinch"]["psi_max"]
+    assert GraspSet.from_dict(data)["pinch"].cds.psi_max == float("inf")
+    data["grasps"]["pinch"]["psi_max"] = "far"
+    with pytest.raises(ModelFormatError, match="grasp 'pinch'.*psi_max must be a positive number"):
+        GraspSet.from_dict(data)
+
+
 def test_unknown_grasp_and_bad_files(tmp_path, grasp_set):
     with pytest.raises(
         ParameterError, match=r"unknown grasp 'lateral'; this grasp set has \['power_palm_down', 'pinch'\]"

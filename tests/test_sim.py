@@ -116,7 +116,7 @@ def test_the_sim_reports_a_command_it_refuses(rig):
 
 def _rest_and_held(runner, scenario):
     """Where the scenario's object rested (its centre height [m]), and whether it is now off table and stand."""
-    name = {"falling_object": "ball"}.get(scenario, "cylinder")
+    name = {"falling_object": "ball"}.get(scenario, "cylinder")  # pinch_to_power ends on the cylinder
     rest_z = TABLE_TOP_Z + STAND_HEIGHT + OBJECTS[name].size / 2
     return name, rest_z, runner._held(name)
 
@@ -137,14 +137,19 @@ def test_short_lockstep_run_of_each_scenario(rig, scenario):
     # 5 cm above where it rested, clear of table and stand.
     name, rest_z, held = _rest_and_held(runner, scenario)
     assert res.success == (held and rig.client.world.object_position(name)[2] > rest_z + 0.05)
-    if scenario in ("reach", "pinch_to_power", "held_hand"):  # coupled, these grasp and lift on this seed
+    if scenario in ("reach", "held_hand"):  # coupled, these grasp and lift on this seed
         assert res.success and res.converged, res.note
+    # The aperture is one formula all trial: no tick moves it further than the fingers can (a
+    # switch of grasp that changed the formula made it jump by 9-12 cm in one tick).
+    assert np.abs(np.diff(log["aperture"])).max() < 0.02
     assert res.converged == (res.time_to_grasp_s is not None)
     if res.onset_s is not None:
         assert not res.converged or res.time_to_grasp_s > res.onset_s
         assert res.explicit_ticks == res.ticks_after_onset > 0  # Algorithm 1's explicit slave step throughout
     if scenario == "target_jump":  # the jump comes in the closing phase: the coupled fingers re-open
         assert res.reopen_mm >= 5.0 and res.reopen_rad > 0.02 and res.reopen_delay_s < 0.2
+    if scenario == "pinch_to_power":  # the power grasp asks for the larger aperture: the index joint opens
+        assert res.reopen_rad > 0.05
     if scenario == "falling_object":  # the palm turns from facing down to facing up
         assert log["palm_deg"][0] > 150.0 and min(log["palm_deg"]) < 60.0
         # ... smoothly (the arm turns it; nothing teleports), and the commanded orientation is one
@@ -166,7 +171,7 @@ def test_uncoupled_fingers_close_on_their_own_clock_and_do_not_reopen(rig, uncou
     runs = {}
     for mode, r in (("coupled", rig), ("uncoupled", uncoupled_rig)):
         runner = ScenarioRunner(r.client, mode)
-        runs[mode] = {s: runner.run(s, seed=2, record=True) for s in ("reach", "target_jump")}
+        runs[mode] = {s: runner.run(s, seed=2, record=True) for s in ("reach", "target_jump", "pinch_to_power")}
     for mode, by in runs.items():
         log = by["reach"].log
         d = np.linalg.norm(np.array(log["hand"]) - np.array(log["object"]), axis=1)
@@ -176,6 +181,10 @@ def test_uncoupled_fingers_close_on_their_own_clock_and_do_not_reopen(rig, uncou
     assert runs["uncoupled"]["reach"].premature_closure and not runs["coupled"]["reach"].premature_closure
     # After the jump the coupled fingers open again; the uncoupled ones keep closing.
     assert runs["coupled"]["target_jump"].reopen_rad > runs["uncoupled"]["target_jump"].reopen_rad + 0.02
+    # At the switch to power the coupled fingers follow the new grasp's more open posture; the
+    # uncoupled ones, on their own clock, do not (what their joints did: about nothing).
+    p2p = {mode: by["pinch_to_power"] for mode, by in runs.items()}
+    assert p2p["coupled"].reopen_rad > p2p["uncoupled"].reopen_rad + 0.05
 
 
 def test_welded_joints_hold_the_nominal_posture_where_the_full_robot_would(world):

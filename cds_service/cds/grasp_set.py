@@ -181,6 +181,7 @@ class GraspSet:
                 raise ModelFormatError(f"grasp {name!r}: a custom coupling {g.cds.coupling.name!r} cannot be saved")
             grasps[name] = {
                 "coupling": g.cds.coupling.name,
+                **({"psi_max": g.cds.psi_max} if math.isfinite(g.cds.psi_max) else {}),
                 "master": model_to_dict(g.cds.master),
                 "slaves": {
                     s.name: {"inference": model_to_dict(s.inference_gmm), "dynamics": model_to_dict(s.dynamics)}
@@ -221,7 +222,12 @@ class GraspSet:
                     )
                     for sn, sd in g["slaves"].items()
                 )
-                cds = CDSModel(model_from_dict(g["master"], f"{w}.master"), slaves, as_coupling(g["coupling"]))
+                cds = CDSModel(
+                    model_from_dict(g["master"], f"{w}.master"),
+                    slaves,
+                    as_coupling(g["coupling"]),
+                    g.get("psi_max", math.inf),  # files from before the bound: unbounded
+                )
                 grasps[name] = GraspModel(
                     name,
                     cds,

@@ -164,4 +164,6 @@ def learn_cds(
             "seconds": time.perf_counter() - t0,
         }
         built.append(Slave(name, inf, s_model))
-    return CDSModel(m_model, tuple(built), coupling), report
+    psi_max = float(np.linalg.norm(psi, axis=1).max())
+    report["psi_max"] = psi_max
+    return CDSModel(m_model, tuple(built), coupling, psi_max), report

@@ -119,6 +119,11 @@ class CDSModel:
     master: StableDS
     slaves: tuple[Slave, ...]
     coupling: Coupling = field(default=None)  # type: ignore[assignment]
+    #: The largest ||Psi|| the demonstrations reached. The inference is asked at most that far
+    #: out: beyond it the mixture's linear extrapolation says nothing the demonstrations did
+    #: (an object a metre away would close the fingers past their final posture), so a hand
+    #: farther away is treated as the farthest demonstrated one (the start of the reach).
+    psi_max: float = math.inf
     # Derived in __post_init__ (not arguments, not compared):
     _shapes: tuple = field(init=False, repr=False, compare=False)
     _spans: tuple = field(init=False, repr=False, compare=False)
@@ -131,6 +136,10 @@ class CDSModel:
         coupling = as_coupling("norm" if self.coupling is None else self.coupling)
         object.__setattr__(self, "coupling", coupling)
         object.__setattr__(self, "slaves", tuple(self.slaves))
+        psi_max = self.psi_max
+        if isinstance(psi_max, bool) or not isinstance(psi_max, int | float) or not psi_max > 0.0:
+            raise ParameterError(f"psi_max must be a positive number (inf: unbounded), got {psi_max!r}")
+        object.__setattr__(self, "psi_max", float(psi_max))
         d_c = coupling.check(self.master.n_dims)
         if np.abs(self.master.attractor).max() > 0:
             raise ParameterError("the master DS must have its attractor at the origin (goal frame)")
@@ -183,9 +192,15 @@ class CDSModel:
                 return s
         raise ParameterError(f"unknown slave {name!r}; this model has {list(self.slave_names)}")
 
-    def infer(self, xi_m: np.ndarray) -> tuple[np.ndarray, ...]:
-        """xi_s~ = E[xi_s | Psi(xi_m)] for every slave."""
+    def psi(self, xi_m: np.ndarray) -> np.ndarray:
+        """Psi(xi_m), shortened to ``psi_max`` where it reaches beyond the demonstrations."""
         psi = self.coupling(np.asarray(xi_m, float))
+        norm = float(np.linalg.norm(psi))
+        return psi * (self.psi_max / norm) if norm > self.psi_max else psi
+
+    def infer(self, xi_m: np.ndarray) -> tuple[np.ndarray, ...]:
+        """xi_s~ = E[xi_s | Psi(xi_m)] for every slave (Psi bounded by ``psi_max``)."""
+        psi = self.psi(xi_m)
         return tuple(s.inference.predict_one(psi) for s in self.slaves)
 
 
@@ -333,9 +348,9 @@ def step(
         # Infer slave (all slaves at once), then increment slave with alpha and beta.
         scalar = model.coupling.scalar
         tilde = (
-            model._stacked_inference.predict_scalar(scalar(seen))
+            model._stacked_inference.predict_scalar(min(scalar(seen), model.psi_max))  # a norm: >= 0
             if scalar is not None
-            else model._stacked_inference.predict_one(model.coupling(seen))
+            else model._stacked_inference.predict_one(model.psi(seen))
         )
         if not is_explicit(alpha, beta, dt, model._lipschitz):  # large gains: each slave's stable implicit step
             return _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde, seen)

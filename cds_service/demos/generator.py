@@ -31,12 +31,16 @@ Models followed:
 - The re-opening follows Hoff & Arbib's model of reach-grasp coordination (J. Mot.
   Behav. 25(3), 1993): after the reaction delay the grasp is re-planned for the new
   transport time. The hand opens again, minimum jerk, to the peak aperture the object
-  calls for, and then closes. Closing takes the same *enclose time* as in the trial's own
-  reach, and ends as the hand arrives. The re-opening's amplitude is how far the hand had
-  closed at the onset. Its speed comes from the time left before the enclose phase. The
-  model has no speed term: nothing in it ties the re-opening to the hand speed before the
-  jump, so any such relation the alpha/beta fit finds comes from the data's own timing,
-  not from this generator.
+  calls for, and then closes, ending as the hand arrives. The re-opening's amplitude is
+  how far the hand had closed at the onset.
+- The re-opening's pace depends on the hand's speed before the jump, as the CDS paper
+  found in its subjects (Fig. 9: beta falls with the hand's speed and alpha rises with
+  beta, so the gain c = alpha beta falls with the speed): the re-opening lasts
+  ``REOPEN_S_AT_REF * (v / SPEED_REF_M_S) ** REOPEN_SPEED_EXPONENT`` (0.30 s at 0.25 m/s,
+  exponent 0.75, times a jitter of +-10 %; at least 0.15 s and never past the hand's
+  arrival), v the mean hand speed from the start to the jump. A hand that was moving
+  faster re-opens more slowly, so a fit of c against v finds a falling line. This is a
+  property of this synthetic demonstrator, with these parameters, not a measured fact.
 """
 
 from __future__ import annotations
@@ -87,12 +91,19 @@ GRASP_SPECS = {
     "power_palm_up": GraspSpec(
         _OPEN, np.array([0.35, 1.45, 0.60, 0.80, 1.35, 2.70, 1.35, 2.70, 3.80]), _rot_x(math.pi), 0.045
     ),
-    # Pinch from above: palm down, thumb and index meet under the palm.
-    "pinch": GraspSpec(_OPEN, np.array([0.55, 1.30, 0.60, 0.55, 0.90, 0.70, 1.35, 2.10, 3.60]), np.eye(3), 0.02),
+    # Pinch from above: palm down, the index pointing down from its root and the opposed thumb
+    # meet under the palm. Its index proximal joint closes further than the power grasp's (1.45
+    # against 1.35 rad): the pinch has the smaller aperture, so a switch to power re-opens the
+    # hand (paper Fig. 13). The posture that places the robot's pinch frame (robots/build_icub_cds.py).
+    "pinch": GraspSpec(_OPEN, np.array([0.55, 1.23, 0.43, 0.37, 1.45, 0.30, 1.35, 2.10, 3.60]), np.eye(3), 0.02),
 }
 
 _REACTION_S = 0.10
-_MIN_REOPEN_S = 0.15  # the shortest re-opening (when the new transport leaves less than the enclose time)
+_MIN_REOPEN_S = 0.15  # the shortest re-opening
+#: The re-opening's duration at the reference speed [s], the reference [m/s] and the power of the speed.
+REOPEN_S_AT_REF = 0.30
+SPEED_REF_M_S = 0.25
+REOPEN_SPEED_EXPONENT = 0.75
 
 
 def _aperture_profile(t, t_peak, t_close, a0, a_peak):
@@ -157,13 +168,15 @@ def generate_trial(
         hand = hand + (new_target - target) * s2
         target_track[t >= onset] = new_target
         # Hoff & Arbib (1993): re-plan the grasp for the new transport. Open again to the
-        # object's peak aperture, then close in the trial's own enclose time, ending as the
-        # hand arrives.
+        # object's peak aperture, then close, ending as the hand arrives.
         a_on = float(np.interp(t2, t, aperture))
         a_top = float(np.clip(a_peak + rng.normal(0, 0.02), a_on, 1.0))
         t_arrive = t2 + mt2 * 1.1
-        enclose = t_close - t_peak
-        t_top = max(t2 + _MIN_REOPEN_S, t_arrive - enclose)
+        # The re-opening's pace from the hand's speed before the jump (the module docstring).
+        before = t < onset
+        speed = float(np.linalg.norm(np.diff(hand[before], axis=0), axis=1).sum() / max(t[before][-1], 1e-9))
+        reopen_s = REOPEN_S_AT_REF * (speed / SPEED_REF_M_S) ** REOPEN_SPEED_EXPONENT * rng.uniform(0.9, 1.1)
+        t_top = t2 + min(max(reopen_s, _MIN_REOPEN_S), t_arrive - t2 - _MIN_REOPEN_S)
         after = np.where(
             t < t_top,
             a_on + (a_top - a_on) * minimum_jerk((t - t2) / (t_top - t2)),

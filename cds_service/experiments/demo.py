@@ -23,32 +23,66 @@ import multiprocessing as mp
 import os
 import queue
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_demo", "summarise", "format_table", "TUNING_SEEDS", "DEFAULT_SEED_BASE", "REOPENED_MM"]
+__all__ = [
+    "Cell",
+    "run_cells",
+    "run_demo",
+    "summarise",
+    "format_table",
+    "TUNING_SEEDS",
+    "DEFAULT_SEED_BASE",
+    "REOPENED_RAD",
+    "FIG13_INSTANTS_M",
+]
 
 _BLOCK = 3  # trials per block of work (small: the last blocks leave one worker idle for less)
 #: The seeds every tuning decision was made on; the demo's figures come from others.
 TUNING_SEEDS = range(1000, 30000)
 #: Where the reported trials' seeds start (held out from tuning).
 DEFAULT_SEED_BASE = 50000
-#: A trial re-opened when its aperture rose by at least this much after the onset [mm].
-REOPENED_MM = 5.0
+#: A trial re-opened when its index proximal joint opened by at least this much after the onset [rad]
+#: (about 3 deg; the paper's Figs. 8, 11 and 13 show this joint).
+REOPENED_RAD = 0.05
+#: Fig. 13's three instants of the grasp switch: the hand's distance from the object [m] early,
+#: in the middle and late in the reach (which starts about 0.24 m out).
+FIG13_INSTANTS_M = {"early": 0.17, "middle": 0.11, "late": 0.06}
+
+
+@dataclass(frozen=True)
+class Cell:
+    """Trials of one scenario with one setting of its parameters, in every mode.
+
+    Attributes:
+        label: The cell's name in the results (the scenario's, for its default parameters).
+        scenario: One of :data:`~cds_service.sim.scenarios.SCENARIOS`.
+        params: Overrides of the scenario's parameters (:func:`~cds_service.sim.scenarios.scenario_params`).
+        trials: Trials per mode; trial k has seed ``seed_base + k`` in every mode.
+        record: Whether the first trial of each mode keeps its time series (plots, GIFs).
+    """
+
+    label: str
+    scenario: str
+    params: dict = field(default_factory=dict)
+    trials: int = 20
+    record: bool = True
 
 
 def _worker(model: str, tasks, out_dir: str, results, seed_base: int) -> None:
     """Run blocks of trials from ``tasks`` until it is empty (a new rig whenever the mode changes)."""
     from ..cds.grasp_set import GraspSet
-    from ..sim.scenarios import ScenarioRunner
+    from ..sim.scenarios import ScenarioRunner, scenario_params
     from .rig import SimRig
 
     rig = runner = None
     try:
         while True:
             try:
-                mode, scenario, seeds = tasks.get(timeout=1.0)
+                mode, cell, seeds = tasks.get(timeout=1.0)
             except queue.Empty:
                 break
             if rig is None or runner is None or rig.mode != mode:
@@ -56,15 +90,20 @@ def _worker(model: str, tasks, out_dir: str, results, seed_base: int) -> None:
                     rig.close()
                 rig = SimRig(GraspSet.load(model), mode)
                 runner = ScenarioRunner(rig.client, mode)
+            params = scenario_params(cell.scenario, **cell.params)
             for k in seeds:
                 t0 = time.perf_counter()
-                snap = Path(out_dir) / f"snapshot_{scenario}_{mode}.png" if k == 0 else None
-                frames: list | None = [] if k == 0 else None
-                with _recording(rig, out_dir, scenario, mode, k):
-                    res = runner.run(scenario, seed=seed_base + k, record=k == 0, snapshot=snap, frames=frames)
+                first = k == 0 and cell.record
+                main = first and cell.label == cell.scenario  # the scenario's own cell: snapshots and GIFs
+                snap = Path(out_dir) / f"snapshot_{cell.label}_{mode}.png" if main else None
+                frames: list | None = [] if main else None
+                with _recording(rig, out_dir, cell.label, mode, k if main else -1):
+                    res = runner.run(
+                        cell.scenario, seed=seed_base + k, record=first, snapshot=snap, frames=frames, params=params
+                    )
                 if frames:
-                    np.save(Path(out_dir) / f"frames_{scenario}_{mode}.npy", np.stack(frames))
-                summary = res.summary()
+                    np.save(Path(out_dir) / f"frames_{cell.label}_{mode}.npy", np.stack(frames))
+                summary = res.summary() | {"cell": cell.label, "params": cell.params}
                 summary["wall_s"] = time.perf_counter() - t0
                 log = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in res.log.items()}
                 results.put(("trial", mode, summary, log))
@@ -98,39 +137,57 @@ def _mean(values: list) -> float | None:
     return float(np.mean(values)) if values else None
 
 
-def summarise(trials: list[dict]) -> dict:
-    """Per scenario and mode: trials, successes, premature closures, time to grasp, re-opening, explicit steps.
+def _median(values: list) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.median(values)) if values else None
 
-    ``reopen_mm_mean`` and ``reopen_rad_mean`` average the trials' re-opening after the
-    onset, ``reopened`` counts those of at least :data:`REOPENED_MM`; ``explicit_step_share``
-    is the share of the ticks after the onset whose slave step was Algorithm 1's explicit
-    one (None when the mode has no coupled step); for ``falling_object``,
-    ``palm_up_before_contact`` counts the trials whose palm came within 30 deg of facing
-    up before the ball first touched the hand; ``ik_orientation_error_peak_rad`` is the largest
-    orientation error the IK left after the onset in any trial.
+
+def summarise(trials: list[dict]) -> dict:
+    """Per cell (a scenario and its parameters) and mode: successes, closures, times, re-openings, gains.
+
+    ``reopen_rad_mean``/``_median`` are the index proximal joint's re-opening after the
+    onset and ``reopened`` counts the trials whose joint opened by at least
+    :data:`REOPENED_RAD` (``reopened_0_1_rad``: by 0.1 rad); ``reopen_mm_mean`` is the
+    aperture's rise (the measure of the grasp the trial started with, the same all trial).
+    ``explicit_step_share`` is the share of the ticks after the onset whose slave step was
+    Algorithm 1's explicit one (None when the mode has no coupled step); ``c_predicted``
+    is the range of the gain c = alpha beta the service predicted at the perturbations from
+    the hand's speed (None without one); for ``falling_object``, ``palm_up_before_contact``
+    counts the trials whose palm came within 30 deg of facing up before the ball first
+    touched the hand, and ``flight_s`` is the flight times drawn; ``ik_orientation_error_peak_rad``
+    is the largest orientation error the IK left after the onset in any trial.
     """
     out: dict = {}
     for t in trials:
         mode = t.get("mode") or ("coupled" if t["coupled"] else "uncoupled")
-        out.setdefault(t["scenario"], {}).setdefault(mode, []).append(t)
-    for scenario, modes in out.items():
+        out.setdefault(t.get("cell") or t["scenario"], {}).setdefault(mode, []).append(t)
+    for modes in out.values():
         for mode, ts in modes.items():
             times = [t["time_to_grasp_s"] for t in ts if t["time_to_grasp_s"] is not None]
             ticks = sum(t.get("ticks_after_onset", 0) for t in ts)
+            rads = [t.get("reopen_rad") for t in ts]
+            gains = [t["c_predicted"] for t in ts if t.get("c_predicted") is not None]
             cell = {
+                "scenario": ts[0]["scenario"],
+                "params": ts[0].get("params") or {},
                 "trials": len(ts),
                 "successes": sum(int(t["success"]) for t in ts),
                 "premature_closures": sum(int(t["premature_closure"]) for t in ts),
                 "mean_time_to_grasp_s": _mean(times),
                 "converged": len(times),
                 "reopen_mm_mean": _mean([t.get("reopen_mm") for t in ts]),
-                "reopen_rad_mean": _mean([t.get("reopen_rad") for t in ts]),
-                "reopened": sum(int((t.get("reopen_mm") or 0.0) >= REOPENED_MM) for t in ts),
+                "reopen_rad_mean": _mean(rads),
+                "reopen_rad_median": _median(rads),
+                "reopened": sum(int((r or 0.0) >= REOPENED_RAD) for r in rads),
+                "reopened_0_1_rad": sum(int((r or 0.0) >= 0.1) for r in rads),
                 "reopen_delay_s_mean": _mean([t.get("reopen_delay_s") for t in ts]),
                 "explicit_step_share": sum(t.get("explicit_ticks", 0) for t in ts) / ticks if ticks else None,
+                "c_predicted": [min(gains), max(gains)] if gains else None,
             }
-            if scenario == "falling_object":
+            if cell["scenario"] == "falling_object":
                 cell["palm_up_before_contact"] = sum(int(bool(t.get("palm_up_before_contact"))) for t in ts)
+                flights = [t["flight_s"] for t in ts if t.get("flight_s") is not None]
+                cell["flight_s"] = [min(flights), max(flights)] if flights else None
             peaks = [
                 t["ik_orientation_error_peak_rad"] for t in ts if t.get("ik_orientation_error_peak_rad") is not None
             ]
@@ -140,12 +197,12 @@ def summarise(trials: list[dict]) -> dict:
 
 
 def format_table(summary: dict) -> str:
-    """The results as a text table."""
+    """The results as a text table (one machine's run: the figures depend on its rounding)."""
     lines = [
-        f"{'scenario':<16}{'mode':<11}{'success':>10}{'premature':>11}{'time to grasp':>15}"
-        f"{'re-opened':>11}{'re-open mm':>12}{'explicit':>10}{'palm up':>9}"
+        f"{'cell':<24}{'mode':<11}{'success':>9}{'premature':>11}{'time to grasp':>15}"
+        f"{'re-opened':>11}{'>=0.1 rad':>10}{'idx rad':>9}{'re-open mm':>12}{'explicit':>10}{'palm up':>9}"
     ]
-    for scenario, modes in summary.items():
+    for label, modes in summary.items():
         for mode in ("coupled", "uncoupled", "clocked"):
             if mode not in modes:
                 continue
@@ -153,12 +210,15 @@ def format_table(summary: dict) -> str:
             rate = f"{c['successes']}/{c['trials']}"
             t = "-" if c["mean_time_to_grasp_s"] is None else f"{c['mean_time_to_grasp_s']:.2f} s"
             mm = "-" if c["reopen_mm_mean"] is None else f"{c['reopen_mm_mean']:.1f}"
+            rad = "-" if c["reopen_rad_median"] is None else f"{c['reopen_rad_median']:.3f}"
             share = "-" if c["explicit_step_share"] is None else f"{100 * c['explicit_step_share']:.0f} %"
             palm = f"{c['palm_up_before_contact']}/{c['trials']}" if "palm_up_before_contact" in c else "-"
-            reopened = f"{c['reopened']}/{c['trials']}" if scenario != "reach" else "-"
+            perturbed = c["scenario"] != "reach"
+            reopened = f"{c['reopened']}/{c['trials']}" if perturbed else "-"
+            tenth = f"{c['reopened_0_1_rad']}/{c['trials']}" if perturbed else "-"
             lines.append(
-                f"{scenario:<16}{mode:<11}{rate:>10}{c['premature_closures']:>11}{t:>15}{reopened:>11}{mm:>12}"
-                f"{share:>10}{palm:>9}"
+                f"{label:<24}{mode:<11}{rate:>9}{c['premature_closures']:>11}{t:>15}{reopened:>11}{tenth:>10}"
+                f"{rad:>9}{mm:>12}{share:>10}{palm:>9}"
             )
     return "\n".join(lines)
 
@@ -201,8 +261,10 @@ def _plots(out: Path, logs: dict) -> list[Path]:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    written = []
-    scenarios = sorted({s for s, _ in logs})
+    written: list[Path] = []
+    scenarios = sorted({s for s, _ in logs if "@" not in s})
+    if not scenarios:
+        return written
     fig, axes = plt.subplots(len(scenarios), 1, figsize=(7, 2.4 * len(scenarios)), squeeze=False)
     for ax, scenario in zip(axes[:, 0], scenarios, strict=True):
         for mode, style in (("coupled", "-"), ("uncoupled", "--"), ("clocked", ":")):
@@ -244,8 +306,68 @@ def _plots(out: Path, logs: dict) -> list[Path]:
     return written
 
 
+def _model_index_joint(grasp_set, grasp: str, distance: np.ndarray) -> np.ndarray:
+    """What ``grasp``'s inference model asks of the index proximal joint [rad] at each hand distance [m]."""
+    from ..kinematics.hand_coupling import FINGER_MOTORS
+
+    g = grasp_set[grasp]
+    j = FINGER_MOTORS.index("index_proximal")
+    # The fingers are the first slave (GraspModel checks); Psi is the hand's distance.
+    return np.array([g.final_fingers[j] + g.cds.infer(np.array([d, 0.0, 0.0]))[0][j] for d in distance])
+
+
+def _plot_fig13(out: Path, logs: dict, model: Path) -> Path | None:
+    """Fig. 13 on the robot: the index proximal joint around a pinch-to-power switch at three instants.
+
+    Each panel: the joint in every mode, the switch (grey line), and what each grasp's
+    learned model asks at the hand's distance (dashed: the pinch's, dotted: the power
+    grasp's), so that the coupled hand can be seen leaving one model for the other.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..cds.grasp_set import GraspSet
+
+    cells = [f"pinch_to_power@{name}" for name in FIG13_INSTANTS_M]
+    if not any((c, "coupled") in logs for c in cells):
+        return None
+    grasps = GraspSet.load(model)
+    fig, axes = plt.subplots(1, len(cells), figsize=(4.2 * len(cells), 3.4), sharey=True, squeeze=False)
+    colours = {"coupled": "tab:blue", "uncoupled": "tab:red", "clocked": "tab:green"}
+    for ax, cell, (name, dist) in zip(axes[0], cells, FIG13_INSTANTS_M.items(), strict=True):
+        for mode, colour in colours.items():
+            entry = logs.get((cell, mode))
+            if not entry or not entry["log"].get("t"):
+                continue
+            log = entry["log"]
+            ax.plot(log["t"], np.rad2deg(log["index_1"]), color=colour, lw=1.5, label=mode)
+            if mode == "coupled":
+                d = np.linalg.norm(np.array(log["hand"]) - np.array(log["object"]), axis=1)
+                for grasp, style in (("pinch", "--"), ("power_palm_down", ":")):
+                    ax.plot(
+                        log["t"], np.rad2deg(_model_index_joint(grasps, grasp, d)), style, color="k", lw=1,
+                        label=f"{grasp}: the model at the hand's distance",
+                    )  # fmt: skip
+                if entry["onset_s"] is not None:
+                    ax.axvline(entry["onset_s"], color="gray", lw=1)
+        ax.set_xlim(0.0, 1.6)  # the reach and the grasp; the hand then rests on the object
+        ax.set_title(f"switch {name}: hand {100 * dist:.0f} cm from the object", fontsize=9)
+        ax.set_xlabel("time [s]")
+    axes[0, 0].set_ylabel("index proximal joint [deg]")
+    handles, labels = axes[0, 0].get_legend_handles_labels()
+    fig.legend(handles, labels, fontsize=7, loc="lower center", ncol=5, frameon=False)
+    fig.suptitle("Pinch to power (cf. paper Fig. 13): the larger aperture is the smaller joint value", fontsize=9)
+    fig.tight_layout(rect=(0.0, 0.07, 1.0, 1.0))
+    path = out / "fig13_pinch_to_power.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def _collect(results, n_workers: int, total: int, progress) -> tuple[list, dict, list]:
-    """The workers' trials, the recorded logs by (scenario, mode), and their errors, as they come in."""
+    """The workers' trials, the recorded logs by (cell, mode), and their errors, as they come in."""
     done, errors, all_trials, logs = 0, [], [], {}
     t0 = time.perf_counter()
     while done < n_workers:
@@ -257,14 +379,74 @@ def _collect(results, n_workers: int, total: int, progress) -> tuple[list, dict,
         else:
             all_trials.append(payload)
             if log:
-                logs[(payload["scenario"], mode)] = {"log": log, "onset_s": payload["onset_s"]}
+                logs[(payload["cell"], mode)] = {"log": log, "onset_s": payload["onset_s"]}
             mark = "grasped" if payload["success"] else "failed "
             extra = " (premature closure)" if payload["premature_closure"] else ""
             progress(
-                f"  [{time.perf_counter() - t0:5.0f} s] {len(all_trials):3d}/{total} {payload['scenario']:<15} {mode:<9}"
+                f"  [{time.perf_counter() - t0:5.0f} s] {len(all_trials):3d}/{total} {payload['cell']:<24} {mode:<9}"
                 f" seed {payload['seed']}: {mark}{extra}"
             )
     return all_trials, logs, errors
+
+
+def run_cells(
+    model: str | Path, out_dir: str | Path, cells, modes=None, seed_base: int = DEFAULT_SEED_BASE, progress=print
+) -> tuple[list[dict], dict]:
+    """Run every cell in every mode on the worker processes; returns the trials and the recorded logs.
+
+    Trial k of every cell and mode has seed ``seed_base + k``; ``modes`` defaults to
+    coupled, uncoupled and clocked (:data:`~cds_service.sim.scenarios.MODES`).
+    """
+    from ..sim.scenarios import MODES, scenario_params
+
+    cells = tuple(cells)
+    modes = tuple(modes or MODES)
+    for cell in cells:
+        scenario_params(cell.scenario, **cell.params)  # a bad cell is refused before anything runs
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    ctx = mp.get_context("spawn")
+    results, tasks = ctx.Queue(), ctx.Queue()
+    # Blocks of a few trials, coupled ones first: both workers pull the next block when
+    # they finish one, so neither waits for the other (coupled trials run longer: they
+    # lift and hold), and each builds a new service and sim only when the mode changes.
+    for mode in modes:
+        for cell in cells:
+            for first in range(0, cell.trials, _BLOCK):
+                tasks.put((mode, cell, list(range(first, min(cell.trials, first + _BLOCK)))))
+    # One worker per usable core: each worker's physics keeps one busy.
+    n_workers = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
+    workers = [
+        ctx.Process(target=_worker, args=(str(model), tasks, str(out), results, seed_base)) for _ in range(n_workers)
+    ]
+    most = max(c.trials for c in cells)
+    if set(range(seed_base, seed_base + most)) & set(TUNING_SEEDS):
+        progress(f"  note: seeds {seed_base}..{seed_base + most - 1} overlap the tuning seeds: figures are in-sample")
+    for w in workers:
+        w.start()
+    total = len(modes) * sum(c.trials for c in cells)
+    all_trials, logs, errors = _collect(results, len(workers), total, progress)
+    for w in workers:
+        w.join(10)
+    if errors:
+        raise RuntimeError("the demo failed: " + "; ".join(errors))
+    order = [c.label for c in cells]
+    all_trials.sort(key=lambda t: (order.index(t["cell"]), modes.index(t["mode"]), t["seed"]))
+    return all_trials, logs
+
+
+def demo_cells(trials: int = 20, scenarios=None, fig13_trials: int = 3) -> list[Cell]:
+    """The demo's cells: every scenario at its defaults, and Fig. 13's three instants of the grasp switch."""
+    from ..sim.scenarios import SCENARIOS
+
+    scenarios = tuple(scenarios or SCENARIOS)
+    cells = [Cell(s, s, {}, trials) for s in scenarios]
+    if "pinch_to_power" in scenarios and fig13_trials > 0:
+        cells += [
+            Cell(f"pinch_to_power@{name}", "pinch_to_power", {"onset_m": dist}, fig13_trials)
+            for name, dist in FIG13_INSTANTS_M.items()
+        ]
+    return cells
 
 
 def run_demo(
@@ -275,54 +457,87 @@ def run_demo(
     progress=print,
     seed_base: int = DEFAULT_SEED_BASE,
     modes=None,
+    fig13_trials: int = 3,
 ) -> dict:
-    """Run every scenario in every mode, write ``results.json``, plots and snapshots; return the summary.
+    """Run every scenario in every mode, write ``results.json``, ``results.md``, plots and snapshots; return the summary.
 
     Trial k of every scenario and mode has seed ``seed_base + k``; ``modes`` defaults to
-    coupled, uncoupled and clocked (:data:`~cds_service.sim.scenarios.MODES`).
+    coupled, uncoupled and clocked (:data:`~cds_service.sim.scenarios.MODES`). With
+    ``pinch_to_power`` among the scenarios, ``fig13_trials`` trials per mode run the switch
+    at each of :data:`FIG13_INSTANTS_M` (Fig. 13).
     """
-    from ..sim.scenarios import MODES, SCENARIOS
+    from ..sim.scenarios import MODES
 
-    scenarios = tuple(scenarios or SCENARIOS)
     modes = tuple(modes or MODES)
+    cells = demo_cells(trials, scenarios, fig13_trials)
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    ctx = mp.get_context("spawn")
-    results, tasks = ctx.Queue(), ctx.Queue()
-    # Blocks of a few trials, coupled ones first: both workers pull the next block when
-    # they finish one, so neither waits for the other (coupled trials run longer: they
-    # lift and hold), and each builds a new service and sim only when the mode changes.
-    for mode in modes:
-        for scenario in scenarios:
-            for first in range(0, trials, _BLOCK):
-                tasks.put((mode, scenario, list(range(first, min(trials, first + _BLOCK)))))
-    # One worker per usable core: each worker's physics keeps one busy.
-    n_workers = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
-    workers = [
-        ctx.Process(target=_worker, args=(str(model), tasks, str(out), results, seed_base)) for _ in range(n_workers)
-    ]
-    if set(range(seed_base, seed_base + trials)) & set(TUNING_SEEDS):
-        progress(f"  note: seeds {seed_base}..{seed_base + trials - 1} overlap the tuning seeds: figures are in-sample")
-    for w in workers:
-        w.start()
     t0 = time.perf_counter()
-    all_trials, logs, errors = _collect(results, len(workers), len(modes) * trials * len(scenarios), progress)
-    for w in workers:
-        w.join(10)
-    if errors:
-        raise RuntimeError("the demo failed: " + "; ".join(errors))
-    all_trials.sort(key=lambda t: (scenarios.index(t["scenario"]), modes.index(t["mode"]), t["seed"]))
+    all_trials, logs = run_cells(model, out, cells, modes, seed_base, progress)
     summary = summarise(all_trials)
+    seconds = time.perf_counter() - t0
     (out / "results.json").write_text(json.dumps(summary, indent=1) + "\n")
     (out / "trials.json").write_text(json.dumps(all_trials, indent=1) + "\n")
     tuning = [TUNING_SEEDS.start, TUNING_SEEDS.stop - 1]
     run = {"seed_base": seed_base, "seeds": [seed_base, seed_base + trials - 1], "tuning_seeds": tuning}
-    (out / "run.json").write_text(json.dumps(run | {"seconds": time.perf_counter() - t0}, indent=1) + "\n")
+    (out / "run.json").write_text(json.dumps(run | {"seconds": seconds}, indent=1) + "\n")
+    (out / "results.md").write_text(results_markdown(summary, run, _gains_report(Path(model))))
     _plots(out, logs)
     _plot_reopening(out, all_trials)
-    for scenario in scenarios:
-        _animation(out, scenario, modes)
+    _plot_fig13(out, logs, Path(model))
+    for cell in cells:
+        if cell.label == cell.scenario:
+            _animation(out, cell.label, modes)
     return summary
+
+
+def _gains_report(model: Path) -> str:
+    """The grasp set's alpha/beta relations as ``cds learn`` reports them (whether each slope is used)."""
+    from ..cds.grasp_set import GraspSet
+
+    ab = GraspSet.load(model).alpha_beta
+    fit = ab.gain_vs_speed
+    edge = (
+        f"\n  (fitted over mean hand speeds {fit.x_min:.3f}-{fit.x_max:.3f} m/s: a speed outside is predicted"
+        " at the nearer edge)"
+        if fit is not None and fit.x_min is not None and fit.x_max is not None
+        else ""
+    )
+    return "\n".join(ab.describe()) + edge
+
+
+def results_markdown(summary: dict, run: dict, gains: str = "") -> str:
+    """The run's table as markdown, with where its seeds came from and the gains' relations (written by ``cds demo``)."""
+    lo, hi = run["seeds"]
+    head = (
+        "# `cds demo` results\n\n"
+        f"Written by `cds demo` from its own run: seeds {lo}-{hi} (tuning seeds "
+        f"{run['tuning_seeds'][0]}-{run['tuning_seeds'][1]}), one machine. Success counts hinge on the learned\n"
+        "models, which depend on the BLAS kernel's rounding: another CPU gives other counts.\n\n"
+        "Columns: success; premature closures; mean time to grasp; trials whose index proximal joint\n"
+        f"re-opened by >= {REOPENED_RAD} rad and by >= 0.1 rad after the onset; the median re-opening\n"
+        "of that joint [rad]; the aperture's mean rise [mm]; the share of Algorithm 1's explicit slave\n"
+        "steps after the onset; palm up before the ball's first contact.\n\n"
+    )
+    gain_lines = [
+        f"- `{label}` {mode}: c = alpha beta predicted {c['c_predicted'][0]:.3f}-{c['c_predicted'][1]:.3f}"
+        for label, modes in summary.items()
+        for mode, c in modes.items()
+        if mode == "coupled" and c.get("c_predicted")
+    ]
+    flights = [
+        f"- `{label}`: flight {c['flight_s'][0]:.2f}-{c['flight_s'][1]:.2f} s"
+        for label, modes in summary.items()
+        for mode, c in modes.items()
+        if mode == "coupled" and c.get("flight_s")
+    ]
+    relations = (
+        "\nThe gain c = alpha beta is predicted at every perturbation from the hand's speed before it, by the\n"
+        "relation `cds learn` fitted to the perturbed demonstrations (a slope that is not significant is not used:\n"
+        "the mean stands in):\n\n```\n" + gains.strip("\n") + "\n```\n"
+        if gains
+        else ""
+    )
+    return head + "```\n" + format_table(summary) + "\n```\n\n" + "\n".join(gain_lines + flights) + "\n" + relations
 
 
 def _animation(out: Path, scenario: str, modes) -> Path | None:

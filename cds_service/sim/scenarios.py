@@ -18,46 +18,45 @@ Scenarios (Shukla & Billard 2011, Sec. V), each with the sentence of the paper i
 - ``falling_object`` (Fig. 12): "the object is made to reappear at another
   location, however not supported against gravity so that it starts falling.
   This requires a fast adaptation from palm-down to palm-up grasp". Just before
-  the hand arrives (hand within 8-12 cm), the object (a ball)
-  reappears 4-7 cm aside and 25 cm up and falls; the grasp switches to
-  ``power_palm_up``. As in the paper, the arm goes to where it will intercept
-  the ball (the target: under the ball, at the catch height) while the fingers
-  follow the hand's distance from the ball: a tracker sends the ball's position
-  every tick in the target message's ``object`` field. The interception point
-  puts the grasp axis ``CATCH_BEHIND_AXIS_M`` (1.5 cm) beyond the ball's line of
-  fall, so the ball lands in the cup of the palm: aimed at the grasp axis itself
-  (the finger roots), 8 of 20 balls were swept out over the heel of the palm by
-  the closing fingers in a full demo run; 1.5 cm back, those 8 seeds were caught
-  8/8 and the other 12 12/12 (0.55 cm, the palm's centre: 5/8). A real fall (0.23 s for
-  25 cm) is faster than this arm can turn its palm, so gravity on the ball is
-  scaled down by ``FALL_SLOWDOWN`` while it falls (a documented factor; the ball
-  then takes about 1.4 s). With a factor of 25 the hand was still settling on the
-  interception point when far balls (30-40 cm out, near the body's midline) landed,
-  1 cm short, and 3 of 40 rolled off (tuning seeds 1000-1039); with 35, 5 of 60
-  failed (seeds 1000-1059): the ball landed while the palm's turn was still about
-  7 deg short of level, rolled 1-3 cm along the grasp axis, and three rolled off the
-  palm's edge during the lift (two fell past the hand); with 45, 60 of 60, and 40 of
-  40 on seeds 1060-1099. The catch is not slowed: from the ball's first touch of
-  the hand on, it has its full weight (a nearly weightless ball is pushed out of
-  the palm by the closing fingers).
+  the hand arrives (hand within 10-14 cm), the ball is tossed from 30 cm in front,
+  at full gravity (no scaling anywhere), on an arc that brings it down 4-7 cm aside
+  of where it rested after ``flight_s`` (1.2 s by default, an arc 1.7 m high that
+  lands at about 6 m/s: the palm's half turn alone takes 0.72-0.86 s at the joint
+  velocity limits, ``cds bench turn``); the grasp switches to ``power_palm_up``.
+  The ball is a foam ball (:data:`~cds_service.sim.world.OBJECTS`). As in Kim et
+  al.'s catching, the arm goes to where it will intercept the ball, predicted from
+  the ball's observed flight (:class:`~cds_service.sim.interception.BallisticPredictor`,
+  refined every tick; the target is sent again when the prediction moves by more than
+  5 mm), and the fingers and the palm follow the ball's time to arrival (the target
+  message's ``object`` field, :data:`APPROACH_M_S`). The interception point puts the
+  grasp axis ``CATCH_BEHIND_AXIS_M`` (1.5 cm) beyond the ball's line of fall, so the
+  ball lands in the cup of the palm.
 - ``pinch_to_power`` (Fig. 13): "change the target object while the robot goes
-  for the pinch grasp". The reach starts as a pinch on the cylinder; when the
-  hand is within 8-12 cm the grasp switches to ``power_palm_down``.
+  for the pinch grasp". The reach starts as a pinch on the small cube; when the
+  hand is within 8-12 cm the object is changed, in place, for the larger cylinder
+  and the grasp switches to ``power_palm_down``. The power grasp needs the larger
+  aperture (the smaller index proximal joint), so the coupled fingers re-open.
 - ``held_hand``: a temporal perturbation ("this order needs to be maintained under
   spatial, temporal and grasp-type perturbations", Sec. III-B). When the hand is
   within 8-12 cm, the hand is held in place for 0.6-1.0 s (a fixed constraint),
   then released; the fingers have to wait for it.
 
-Recorded every tick: the thumb-index aperture, the index proximal joint, the
-palm's angle from facing up, and whether the service's last slave step was
-Algorithm 1's explicit one. After an onset: the re-opening (the largest rise of
-the aperture [mm] and the largest drop of the index proximal joint [rad] within
-0.5 s, and the delay to the start of the rise, the first tick 1 mm above the
-aperture at the onset), and for the ball the time the palm came within 30 deg of
-facing up, against the ball's first contact with the hand.
+Every perturbation's instant and size are parameters (:class:`ScenarioParams`),
+with the values above as defaults.
+
+Recorded every tick: the hand's aperture (from the fingers alone, across the grasp
+the trial ends with and by that one formula all trial, so a switch of grasp cannot
+move it: the thumb-index tip distance for a pinch, the opening across the grasp axis
+for a power grasp; see ``ScenarioRunner._aperture``), the index proximal joint, the
+palm's angle from facing up, and whether the service's last slave step was Algorithm
+1's explicit one. After an onset: the re-opening (the largest rise of the aperture
+[mm] and the largest drop of the index proximal joint [rad] within 0.5 s, and the
+delay to the start of the rise, the first tick 1 mm above the aperture at the
+onset): fingers that do not move re-open by zero. For the ball: the time the palm
+came within 30 deg of facing up, against the ball's first contact with the hand.
 
 Success: the object ends up raised >= 5 cm above where it rested and stays so
-for 1 s, touching neither table nor stand. Premature closure: the thumb-index
+for 1 s, touching neither table nor stand. Premature closure: the
 aperture drops below the object's size while the hand is still more than 2 cm
 from it, before it first reaches it (watched from the onset on, from the start
 in ``reach`` and ``falling_object``). Time to grasp: from the start of the reach
@@ -73,7 +72,8 @@ the hand.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -82,6 +82,7 @@ from ..errors import CDSError
 from ..kinematics.ik import IKSettings, WholeBodyIK
 from ..service.protocol import decode_reply
 from .client import SimClient
+from .interception import GRAVITY_M_S2, BallisticPredictor, toss_velocity
 from .world import OBJECTS, STAND_HEIGHT, TABLE_TOP_Z
 
 try:
@@ -89,7 +90,19 @@ try:
 except ImportError as exc:  # pragma: no cover
     raise ImportError("the simulation needs pybullet: pip install 'cds_service[robot]'") from exc
 
-__all__ = ["SCENARIOS", "MODES", "as_mode", "FALL_SLOWDOWN", "CATCH_BEHIND_AXIS_M", "TrialResult", "ScenarioRunner"]
+__all__ = [
+    "SCENARIOS",
+    "MODES",
+    "as_mode",
+    "ScenarioParams",
+    "scenario_params",
+    "PARAMETERS",
+    "reopening",
+    "APPROACH_M_S",
+    "CATCH_BEHIND_AXIS_M",
+    "TrialResult",
+    "ScenarioRunner",
+]
 
 #: The service's modes: the CDS, and the two baselines it is measured against.
 MODES = ("coupled", "uncoupled", "clocked")
@@ -105,11 +118,70 @@ def as_mode(mode: str | bool) -> str:
 
 
 SCENARIOS = ("reach", "target_jump", "falling_object", "pinch_to_power", "held_hand")
-#: Hand-object distance at the onset [m], and the jump's size (target_jump) [m].
-_ONSET_M = {"target_jump": (0.02, 0.035)}
-_ONSET_DEFAULT_M = (0.08, 0.12)
-_JUMP_M = {"target_jump": (0.07, 0.09)}
-_JUMP_DEFAULT_M = (0.04, 0.07)
+
+
+def _span(name: str, value, lo: float, hi: float) -> tuple[float, float]:
+    """A (low, high) range from a number or a pair, inside [lo, hi]; CDSError naming ``name`` otherwise."""
+    pair = (value, value) if isinstance(value, int | float) and not isinstance(value, bool) else value
+    try:
+        a, b = (float(v) for v in pair)
+    except (TypeError, ValueError):
+        raise CDSError(f"{name} must be a number or a (low, high) pair, got {value!r}") from None
+    if not (math.isfinite(a) and math.isfinite(b)) or a > b or a < lo or b > hi:
+        raise CDSError(f"{name} must lie in [{lo:g}, {hi:g}] with low <= high, got {value!r}")
+    return a, b
+
+
+@dataclass(frozen=True)
+class ScenarioParams:
+    """When a perturbation comes and how large it is; each range is drawn uniformly per trial.
+
+    A field given as one number is that value in every trial. :func:`scenario_params`
+    gives each scenario's defaults (the module docstring's values).
+
+    Attributes:
+        onset_m: The hand's distance from the object at the perturbation [m] (the
+            instant: the reach starts about 0.24 m out).
+        jump_m: The target's sideways jump (``target_jump``), the ball's landing point
+            aside of where it rested (``falling_object``) [m].
+        flight_s: The tossed ball's flight, from its release to the catch height [s].
+        hold_s: How long the held hand is held (``held_hand``) [s].
+        grasp: The grasp the reach starts with (the first grasp of ``pinch_to_power``
+            is always ``pinch``).
+    """
+
+    onset_m: tuple[float, float] = (0.08, 0.12)
+    jump_m: tuple[float, float] = (0.04, 0.07)
+    flight_s: tuple[float, float] = (1.2, 1.2)
+    hold_s: tuple[float, float] = (0.6, 1.0)
+    grasp: str = "power_palm_down"
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in (("onset_m", 0.005, 0.5), ("jump_m", 0.0, 0.25), ("flight_s", 0.2, 3.0), ("hold_s", 0.0, 3.0)):
+            object.__setattr__(self, name, _span(name, getattr(self, name), lo, hi))
+        if self.grasp not in ("power_palm_down", "power_palm_up", "pinch"):
+            raise CDSError(f"grasp must be one of ['power_palm_down', 'power_palm_up', 'pinch'], got {self.grasp!r}")
+
+
+#: Each scenario's defaults (the others keep :class:`ScenarioParams`' own).
+_DEFAULTS: dict[str, dict] = {
+    "target_jump": {"onset_m": (0.02, 0.035), "jump_m": (0.07, 0.09)},
+    "falling_object": {"onset_m": (0.10, 0.14)},
+    "pinch_to_power": {"grasp": "pinch"},
+}
+PARAMETERS = tuple(f.name for f in fields(ScenarioParams))
+
+
+def scenario_params(scenario: str, **overrides) -> ScenarioParams:
+    """``scenario``'s parameters: its defaults with ``overrides`` (names of :class:`ScenarioParams`' fields)."""
+    if scenario not in SCENARIOS:
+        raise CDSError(f"unknown scenario {scenario!r}; choose one of {list(SCENARIOS)}")
+    unknown = sorted(set(overrides) - set(PARAMETERS))
+    if unknown:
+        raise CDSError(f"unknown scenario parameter(s) {unknown}; choose from {list(PARAMETERS)}")
+    params = replace(ScenarioParams(), **_DEFAULTS.get(scenario, {}))
+    return replace(params, **overrides)
+
 _REOPEN_WINDOW_S = 0.5
 _REOPEN_START_M = 0.001
 _PALM_UP_DEG = 30.0
@@ -118,8 +190,19 @@ FRAME_SIZE = (240, 180)
 FRAME_EVERY_S = 0.1
 #: The aperture is kept from this long before the onset to this long after it [s] (the Fig. 11 plot).
 APERTURE_WINDOW_S = (0.3, 0.8)
-#: Gravity on the falling ball is divided by this (see the module docstring).
-FALL_SLOWDOWN = 45.0
+#: The ball is tossed from this far in front of where it lands (world -x) [m], released this far above the catch height [m].
+_TOSS_FROM_M = 0.30
+_TOSS_ABOVE_M = 0.05
+#: The interception point is sent again when its prediction moves by more than this [m].
+_REAIM_M = 0.005
+#: A thrown ball is handed to the coupling by its time to arrival: the target message's
+#: ``object`` is put this many metres per second of flight left above the interception
+#: point [m/s], the demonstrations' mean approach speed (a 0.25 m reach in about 1 s). The
+#: ball's own distance would not do: at 5 m/s it crosses the demonstrated range (the last
+#: 0.3 m) in 60 ms, too late for the palm's 0.8 s half turn (``cds bench turn``).
+APPROACH_M_S = 0.25
+#: The fingertip distance [m] less this is the hand's aperture (a phalanx's thickness).
+_PHALANX_M = 0.012
 _PALM_DOWN = np.diag([-1.0, -1.0, 1.0])  # palm frame in the world: fingers forward (-x), palm facing down
 _REACH_TIMEOUT_S = 5.0
 #: A reach whose hand moved less than _STALL_M in _STALL_S, short of the object, has stalled (it ends there).
@@ -147,6 +230,12 @@ class TrialResult:
     converged: bool = False
     time_to_grasp_s: float | None = None
     onset_s: float | None = None
+    #: The drawn perturbation: the hand's distance at the onset [m], the jump [m], the ball's flight [s].
+    onset_m: float | None = None
+    jump_m: float | None = None
+    flight_s: float | None = None
+    #: The gain c = alpha beta the service used after the perturbation (its status, 3 ticks on).
+    c_predicted: float | None = None
     lifted_m: float = 0.0
     note: str = ""
     reopen_mm: float | None = None
@@ -168,6 +257,33 @@ class TrialResult:
         return {k: v for k, v in self.__dict__.items() if k != "log"}
 
 
+def reopening(t, aperture, index_1, onset_s: float, window_s: float = _REOPEN_WINDOW_S):
+    """The fingers' re-opening after a perturbation at ``onset_s`` [s], from the fingers' own records.
+
+    Args:
+        t: Times [s], shape (n,), increasing.
+        aperture: The hand's aperture [m] at each time (one formula for the whole trial).
+        index_1: The index proximal joint [rad] at each time.
+        onset_s: The perturbation's instant [s].
+        window_s: How long after the onset the re-opening is looked for [s].
+
+    Returns:
+        (the aperture's largest rise [mm], the index joint's largest drop [rad], the delay [s]
+        to the first tick 1 mm above the aperture at the onset, or None): both figures are 0
+        for fingers that do not move.
+    """
+    t, aperture, index_1 = (np.asarray(v, dtype=float) for v in (t, aperture, index_1))
+    after = t >= onset_s
+    if not after.any():
+        return 0.0, 0.0, None
+    i0 = int(np.argmax(after))
+    window = after & (t <= onset_s + window_s)
+    rise = aperture[window] - aperture[i0]
+    started = np.flatnonzero(rise > _REOPEN_START_M)
+    delay = float(t[window][started[0]] - onset_s) if started.size else None
+    return float(1000.0 * max(0.0, rise.max())), float(max(0.0, index_1[i0] - index_1[window].min())), delay
+
+
 def _stalled(log: dict, t: float, free_since: float) -> bool:
     """True when the logged hand moved less than _STALL_M over the last _STALL_S, all of it free to move."""
     if t - free_since < _STALL_S or len(log["t"]) < 2:
@@ -181,13 +297,11 @@ def _arrays(log: dict) -> dict:
     return {k: np.array(v) if k not in ("phase", "explicit", "ik_ori") else v for k, v in log.items()}
 
 
-_OBJECT_OF = {
-    "reach": "cylinder",
-    "target_jump": "cylinder",
-    "falling_object": "ball",
-    "pinch_to_power": "cylinder",
-    "held_hand": "cylinder",
-}
+#: The object each scenario starts on (a pinch takes the small cube, the power grasps the cylinder).
+_OBJECT_OF = {"falling_object": "ball", "pinch_to_power": "cube"}
+_OBJECT_OF_GRASP = {"pinch": "cube"}
+#: The grasp a scenario ends with, where it switches: its aperture is measured across that grasp all trial.
+_FINAL_GRASP = {"pinch_to_power": "power_palm_down", "falling_object": "power_palm_up"}
 
 
 @dataclass
@@ -203,8 +317,10 @@ class _Trial:
     onset_dist: float  # the hand's distance from the object at the perturbation [m]
     jump: float  # the target's sideways jump [m]
     hold_s: float  # how long the held hand is held [s]
+    flight_s: float  # the tossed ball's flight to the catch height [s]
     t0: float  # the client's clock at the start [s]
     target: np.ndarray  # the target last sent [m]
+    aperture_frame: str  # the aperture is measured across the final grasp all trial (see _aperture)
     record: bool
     snapshot: str | Path | None
     frames: list | None
@@ -215,7 +331,9 @@ class _Trial:
     )
     onset: float | None = None
     constraint: int | None = None  # the held hand's constraint while it holds
-    tracking: bool = False  # a falling object whose position is sent every tick
+    tracker: BallisticPredictor | None = None  # a thrown object's flight, observed every tick
+    catch_z: float = 0.0  # the height [m] at which the hand receives a thrown object
+    aimed: bool = False  # an interception point has been predicted and sent
     arrived: bool = False  # the hand has reached the object since the onset: closing later is not premature
     free_since: float = 0.0  # since when the hand has been free to move (the end of a held-hand hold)
 
@@ -233,12 +351,12 @@ class ScenarioRunner:
         self._index_1 = self.world.description.index(["r_index_1"])[0]
 
     # -- helpers -------------------------------------------------------------------------------------
-    def _home(self, obj_pos: np.ndarray, rng) -> np.ndarray:
-        """A posture with the power-grasp frame behind, beside and above the object (as the demos start)."""
+    def _home(self, obj_pos: np.ndarray, rng, frame: str) -> np.ndarray:
+        """A posture with the grasp's frame behind, beside and above the object (as the demos start)."""
         goal = obj_pos + np.array([0.20, 0.08, 0.09]) + rng.uniform(-0.02, 0.02, 3)
         self.ik.reset(self.ik.nominal)
         for _ in range(400):
-            q, _ = self.ik.tick(goal, _PALM_DOWN, np.zeros(9), "power")
+            q, _ = self.ik.tick(goal, _PALM_DOWN, np.zeros(9), frame)
         return q
 
     def _latest_status(self) -> dict:
@@ -247,20 +365,23 @@ class ScenarioRunner:
         return self._status
 
     def _aperture(self, frame: str) -> float:
-        """The hand's opening [m] for the object at the grasp frame.
+        """The hand's opening [m] across the grasp of ``frame``, from the fingers alone.
 
-        Pinch: thumb-index tip distance less a phalanx thickness. Power: twice the distance,
-        across the finger plane, from the grasp axis to the index tip, less a phalanx
-        thickness (the thumb lies along the palm until it closes). Open, it is many
-        centimetres; wrapped on the object, about the object's size.
+        Pinch: the thumb-index tip distance less a phalanx thickness. Power: twice the
+        distance, across the finger plane, from the grasp axis to the index tip, less a
+        phalanx thickness (the thumb lies along the palm until it closes). Open, it is many
+        centimetres; wrapped on the object, about the object's size. Both are fixed in the
+        hand, so they change only when the finger joints move; a trial measures with one of
+        them throughout: across the grasp it ends with (the power grasp, after a switch to it),
+        the one premature closure is judged against.
         """
         w = self.world
         if frame.endswith("pinch"):
-            return float(np.linalg.norm(w.fingertip("r", "thumb") - w.fingertip("r", "index")) - 0.012)
+            return float(np.linalg.norm(w.fingertip("r", "thumb") - w.fingertip("r", "index")) - _PHALANX_M)
         pos, R = w.link_pose(frame)
         axis = R[:, 1]  # the grasp axis (across the palm)
         d = w.fingertip("r", "index") - pos
-        return 2.0 * float(np.linalg.norm(d - (d @ axis) * axis)) - 0.012
+        return 2.0 * float(np.linalg.norm(d - (d @ axis) * axis)) - _PHALANX_M
 
     def _frame(self, grasp: str) -> str:
         return "r_pinch" if grasp == "pinch" else "r_power_grasp"
@@ -273,18 +394,24 @@ class ScenarioRunner:
 
     # -- one trial -----------------------------------------------------------------------------------
     def run(
-        self, scenario: str, seed: int, record: bool = False, snapshot=None, frames: list | None = None
+        self,
+        scenario: str,
+        seed: int,
+        record: bool = False,
+        snapshot=None,
+        frames: list | None = None,
+        params: ScenarioParams | None = None,
     ) -> TrialResult:
         """Run one trial of ``scenario`` with randomisation ``seed``.
 
-        With ``record``, the result carries its time series; with ``snapshot`` (a path), an
-        offscreen image is taken 0.35 s after the perturbation onset; with ``frames`` (a list),
-        an offscreen image (:data:`FRAME_SIZE`) is appended every :data:`FRAME_EVERY_S`, to the
-        end of the hold, for an animation.
+        ``params`` sets the perturbation's instant and size (default:
+        ``scenario_params(scenario)``). With ``record``, the result carries its time series;
+        with ``snapshot`` (a path), an offscreen image is taken 0.35 s after the perturbation
+        onset; with ``frames`` (a list), an offscreen image (:data:`FRAME_SIZE`) is appended
+        every :data:`FRAME_EVERY_S`, to the end of the hold, for an animation.
         """
-        if scenario not in SCENARIOS:
-            raise CDSError(f"unknown scenario {scenario!r}; choose one of {list(SCENARIOS)}")
-        tr = self._start(scenario, seed, record, snapshot, frames)
+        params = scenario_params(scenario) if params is None else params
+        tr = self._start(scenario, seed, record, snapshot, frames, params)
         self._reach(tr)
         if tr.constraint is not None:
             pb.removeConstraint(tr.constraint, physicsClientId=self.world.client)
@@ -298,11 +425,11 @@ class ScenarioRunner:
         return res
 
     # -- the phases of a trial -----------------------------------------------------------------------
-    def _start(self, scenario: str, seed: int, record: bool, snapshot, frames) -> _Trial:
+    def _start(self, scenario: str, seed: int, record: bool, snapshot, frames, params: ScenarioParams) -> _Trial:
         """Place the object on its stand and the hand behind it; start the service's reach; draw the perturbation."""
         rng = np.random.default_rng(seed)
-        name = _OBJECT_OF[scenario]
-        grasp = "pinch" if scenario == "pinch_to_power" else "power_palm_down"
+        grasp = "pinch" if scenario == "pinch_to_power" else params.grasp
+        name = _OBJECT_OF.get(scenario, _OBJECT_OF_GRASP.get(grasp, "cylinder"))
         spec = OBJECTS[name]
         w, c = self.world, self.client
         w.park_all()
@@ -311,19 +438,28 @@ class ScenarioRunner:
         )
         w.set_stands(name, obj)
         w.place(name, obj)
-        w.reset_robot(self._home(obj, rng))
+        w.reset_robot(self._home(obj, rng, self._frame(grasp)))
         for _ in range(5):  # let the object settle on its stand
             w.step()
         rest = w.object_position(name)
         if not (c.send_reset() and c.send_grasp(grasp) and c.send_target(rest.tolist())):
             raise CDSError("the service did not acknowledge the start of the trial")
         self._status = {}  # the last trial's last status says nothing about this one
-        onset_dist = rng.uniform(*_ONSET_M.get(scenario, _ONSET_DEFAULT_M))
-        jump = rng.uniform(*_JUMP_M.get(scenario, _JUMP_DEFAULT_M)) * rng.choice([-1.0, 1.0])
+        onset_dist = rng.uniform(*params.onset_m)
+        jump = rng.uniform(*params.jump_m) * rng.choice([-1.0, 1.0])
         if scenario == "target_jump":  # away from the side the hand comes from (+y), as in the demonstrations
             jump = -abs(jump)
+        hold_s, flight_s = rng.uniform(*params.hold_s), rng.uniform(*params.flight_s)
         return _Trial(
-            res=TrialResult(scenario, self.coupled, seed, self.mode),
+            res=TrialResult(
+                scenario,
+                self.coupled,
+                seed,
+                self.mode,
+                onset_m=None if scenario == "reach" else float(onset_dist),
+                jump_m=float(jump) if scenario in ("target_jump", "falling_object") else None,
+                flight_s=float(flight_s) if scenario == "falling_object" else None,
+            ),
             rng=rng,
             name=name,
             grasp=grasp,
@@ -331,9 +467,11 @@ class ScenarioRunner:
             rest=rest,
             onset_dist=onset_dist,
             jump=jump,
-            hold_s=rng.uniform(0.6, 1.0),
+            hold_s=hold_s,
+            flight_s=flight_s,
             t0=c.t,
             target=rest.copy(),
+            aperture_frame=self._frame(_FINAL_GRASP.get(scenario, grasp)),
             record=record,
             snapshot=snapshot,
             frames=frames,
@@ -365,19 +503,27 @@ class ScenarioRunner:
             c.send_target(tr.target.tolist())
         elif scenario == "falling_object":
             w.set_stands(tr.name, np.array([0.0, 0.0, TABLE_TOP_Z]))  # no stand: it falls onto the table if missed
-            drop = tr.rest + np.array([tr.rng.uniform(-0.02, 0.02), tr.jump, 0.25])
-            w.place(tr.name, drop)
-            w.lift_assist[tr.name] = FALL_SLOWDOWN
-            # Where the hand intercepts it: the grasp axis 1.5 cm beyond the ball's line of fall,
-            # so the ball drops into the cup of the palm (see CATCH_BEHIND_AXIS_M).
-            tr.target = np.array([drop[0], drop[1], tr.rest[2] + 0.03]) + CATCH_BEHIND_AXIS_M * _FINGERS_AXIS
+            # Tossed from in front of the robot to come down aside of where it rested, at full gravity.
+            tr.catch_z = float(tr.rest[2]) + 0.03
+            land = np.array([tr.rest[0] + tr.rng.uniform(-0.02, 0.02), tr.rest[1] + tr.jump, tr.catch_z])
+            release = land + np.array([-_TOSS_FROM_M, 0.0, _TOSS_ABOVE_M])
+            w.place(tr.name, release)
+            w.throw(tr.name, toss_velocity(release, land, tr.flight_s, GRAVITY_M_S2))
+            tr.tracker = BallisticPredictor(GRAVITY_M_S2)
+            tr.tracker.observe(0.0, release)
             tr.grasp = "power_palm_up"
-            c.send_grasp(tr.grasp)
-            c.send_target(tr.target.tolist(), object=drop.tolist())
-            tr.tracking = True
+            c.send_grasp(tr.grasp)  # the target follows with the first prediction (see _follow)
         elif scenario == "pinch_to_power":
+            # The target object changes in place: the small cube gives way to the larger cylinder.
+            w.park(tr.name)
+            tr.name, tr.size = "cylinder", OBJECTS["cylinder"].size
+            centre = np.array([tr.rest[0], tr.rest[1], TABLE_TOP_Z + STAND_HEIGHT + tr.size / 2 + 5e-4])
+            w.set_stands(tr.name, centre)
+            w.place(tr.name, centre)
+            tr.rest = tr.target = centre
             tr.grasp = "power_palm_down"
             c.send_grasp(tr.grasp)
+            c.send_target(tr.target.tolist())
         elif scenario == "held_hand":
             link = w.links["r_hand"]
             pos, orn = pb.getLinkState(w.robot, link, physicsClientId=w.client)[4:6]
@@ -398,15 +544,17 @@ class ScenarioRunner:
             frame = self._frame(tr.grasp)
             hand, obj_now = w.link_position(frame), w.object_position(tr.name)
             dist = float(np.linalg.norm(hand - obj_now))
-            aperture = self._aperture(frame)
+            aperture = self._aperture(tr.aperture_frame)
             self._log_tick(tr, t, status, hand, obj_now, aperture)
             if res.first_contact_s is None and tr.onset is not None and w.in_contact(w.objects[tr.name], w.robot):
                 res.first_contact_s = t
-            near = tr.onset_dist + (0.0 if scenario != "falling_object" else 0.01)
-            if scenario != "reach" and tr.onset is None and dist < near:
+            if scenario != "reach" and tr.onset is None and dist < tr.onset_dist:
                 tr.onset = res.onset_s = t
                 self._perturb(tr)
             self._follow(tr, t, obj_now)
+            if tr.onset is not None and res.c_predicted is None and t - tr.onset >= 3 * c.dt - 1e-9:
+                if status.get("alpha") is not None and status.get("beta") is not None:
+                    res.c_predicted = float(status["alpha"]) * float(status["beta"])
             watched = tr.onset is not None or scenario in ("falling_object", "reach")  # closing too early counts
             if dist <= arrived_m:
                 tr.arrived = tr.arrived or watched
@@ -419,12 +567,19 @@ class ScenarioRunner:
     def _follow(self, tr: _Trial, t: float, obj_now) -> None:
         """After the onset: the ball tracked, the snapshot and frames taken, the held hand let go."""
         w, c = self.world, self.client
-        if tr.tracking and tr.name in w.lift_assist and w.in_contact(w.objects[tr.name], w.robot):
-            w.lift_assist.pop(tr.name)  # the fall is slowed, not the catch: the ball weighs in the hand
-        if tr.tracking and tr.onset is not None and t > tr.onset:
-            # The tracker's estimate of the falling ball: the hand still goes to the
-            # interception point; the fingers follow its distance from the ball.
-            c.send_target(tr.target.tolist(), object=obj_now.tolist())
+        if tr.tracker is not None and tr.onset is not None and t > tr.onset:
+            # The ball's flight as observed, refined every tick: the hand goes to where it
+            # will cross the catch height, the fingers follow its distance from the ball.
+            tr.tracker.observe(t - tr.onset, obj_now)
+            crossing = tr.tracker.crossing(tr.catch_z)
+            if crossing is not None:
+                # The grasp axis 1.5 cm beyond the ball's line of fall (see CATCH_BEHIND_AXIS_M).
+                aim = crossing[1] + CATCH_BEHIND_AXIS_M * _FINGERS_AXIS
+                if not tr.aimed or float(np.linalg.norm(aim - tr.target)) > _REAIM_M:
+                    tr.target, tr.aimed = aim, True  # a new interception point: the target moves
+                # The fingers and the palm follow the ball's time to arrival (see APPROACH_M_S).
+                ahead = tr.target + np.array([0.0, 0.0, APPROACH_M_S * max(0.0, crossing[0] - tr.tracker.elapsed)])
+                c.send_target(tr.target.tolist(), object=ahead.tolist())  # else only the object moved
         if tr.snapshot is not None and tr.onset is not None and abs(t - tr.onset - 0.35) < c.dt / 2:
             w.snapshot(tr.snapshot, target=tuple(obj_now))
         self._frame_if_due(tr.frames, t, tr.rest)
@@ -457,7 +612,6 @@ class ScenarioRunner:
     def _lift_and_hold(self, tr: _Trial) -> None:
         """Lift with the grasp held, then hold (unless the object is already out of the hand's reach)."""
         w, c, res = self.world, self.client, tr.res
-        w.lift_assist.pop(tr.name, None)
         obj_now = w.object_position(tr.name)
         fell = res.note == "the object fell off its stand"
         hand = w.link_position(self._frame(tr.grasp))
@@ -496,13 +650,8 @@ class ScenarioRunner:
         t = np.array(log["t"])
         after = t >= res.onset_s
         i0 = int(np.argmax(after))
-        window = after & (t <= res.onset_s + _REOPEN_WINDOW_S)
-        aperture, index_1 = np.array(log["aperture"]), np.array(log["index_1"])
-        rise = aperture[window] - aperture[i0]
-        res.reopen_mm = float(1000.0 * max(0.0, rise.max()))
-        res.reopen_rad = float(max(0.0, index_1[i0] - index_1[window].min()))
-        started = np.flatnonzero(rise > _REOPEN_START_M)
-        res.reopen_delay_s = float(t[window][started[0]] - res.onset_s) if started.size else None
+        aperture = np.array(log["aperture"])
+        res.reopen_mm, res.reopen_rad, res.reopen_delay_s = reopening(t, aperture, log["index_1"], res.onset_s)
         flags = [e for e, a in zip(log["explicit"], after, strict=True) if a and e is not None]
         res.ticks_after_onset, res.explicit_ticks = len(flags), int(sum(flags))
         ori = [e for e, a in zip(log["ik_ori"], after, strict=True) if a and e is not None]

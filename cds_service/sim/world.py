@@ -45,7 +45,12 @@ STAND_HEIGHT = 0.05
 
 @dataclass(frozen=True)
 class ObjectSpec:
-    """A graspable object: ``size`` is its width across the grasp [m] (diameter or side)."""
+    """A graspable object: ``size`` is its width across the grasp [m] (diameter or side).
+
+    ``soft`` gives a deformable object's contact (stiffness [N/m], damping [N s/m]);
+    None is Bullet's rigid contact. ``rolling_friction`` is Bullet's rolling friction
+    coefficient [m]: a ball of radius r rolls down a slope steeper than atan(coefficient / r).
+    """
 
     name: str
     shape: str  # "cylinder" (axis along world y), "box" or "sphere"
@@ -53,12 +58,16 @@ class ObjectSpec:
     length: float
     mass: float
     rgba: tuple
+    soft: tuple[float, float] | None = None
+    rolling_friction: float = 0.0005
 
 
 OBJECTS = {
     "cylinder": ObjectSpec("cylinder", "cylinder", 0.03, 0.14, 0.08, (0.85, 0.35, 0.2, 1.0)),
     "cube": ObjectSpec("cube", "box", 0.022, 0.022, 0.02, (0.2, 0.5, 0.9, 1.0)),
-    "ball": ObjectSpec("ball", "sphere", 0.04, 0.04, 0.03, (0.3, 0.75, 0.3, 1.0)),
+    # A foam ball (a 30 g ball arriving at 5 m/s stops within about a centimetre), which rolls
+    # down slopes of more than about 6 deg (Bullet's rigid ball bounced off the palm at 5 m/s).
+    "ball": ObjectSpec("ball", "sphere", 0.04, 0.04, 0.03, (0.3, 0.75, 0.3, 1.0), (5000.0, 30.0), 0.002),
 }
 
 
@@ -117,7 +126,6 @@ class SimWorld:
         self._table()
         self.stands: list[int] = []
         self.objects: dict[str, int] = {}
-        self.lift_assist: dict[str, float] = {}
         for spec in OBJECTS.values():
             self.objects[spec.name] = self._object(spec)
         self.command = nominal.copy()
@@ -170,8 +178,17 @@ class SimWorld:
             vis = pb.createVisualShape(pb.GEOM_SPHERE, radius=spec.size / 2, rgbaColor=spec.rgba, physicsClientId=c)
         body = pb.createMultiBody(spec.mass, col, vis, (0.0, -2.0, 0.5), physicsClientId=c)  # parked off the table
         pb.changeDynamics(
-            body, -1, lateralFriction=1.2, spinningFriction=0.002, rollingFriction=0.0005, physicsClientId=c
+            body,
+            -1,
+            lateralFriction=1.2,
+            spinningFriction=0.002,
+            rollingFriction=spec.rolling_friction,
+            restitution=0.0,
+            physicsClientId=c,
         )
+        if spec.soft is not None:
+            stiffness, damping = spec.soft
+            pb.changeDynamics(body, -1, contactStiffness=stiffness, contactDamping=damping, physicsClientId=c)
         return body
 
     def set_stands(self, name: str, centre) -> None:
@@ -228,11 +245,22 @@ class SimWorld:
         )
         pb.resetBaseVelocity(self.objects[name], (0, 0, 0), (0, 0, 0), physicsClientId=self.client)
 
+    def throw(self, name: str, velocity) -> None:
+        """Set object ``name`` moving at ``velocity`` [m/s] from where it is (then only gravity and contacts act)."""
+        v = np.asarray(velocity, dtype=float).reshape(3)
+        if not all_finite(v):
+            raise ProtocolError(f"throw velocity holds NaN or inf: {v.tolist()}")
+        pb.resetBaseVelocity(self.objects[name], v.tolist(), (0, 0, 0), physicsClientId=self.client)
+
+    def park(self, name: str) -> None:
+        """Move object ``name`` off the table, at rest."""
+        k = list(self.objects).index(name)
+        self.place(name, (0.5, -1.0 - 0.3 * k, 0.5))
+
     def park_all(self) -> None:
         """Move every object off the table."""
-        for k, name in enumerate(self.objects):
-            self.place(name, (0.5, -1.0 - 0.3 * k, 0.5))
-        self.lift_assist.clear()
+        for name in self.objects:
+            self.park(name)
 
     def object_position(self, name: str) -> np.ndarray:
         """Position [m] of an object's centre."""
@@ -321,13 +349,6 @@ class SimWorld:
             pb.setTimeStep(self.dt / n, physicsClientId=c)
             self._substeps_now = n
         for _ in range(n):
-            for name, factor in self.lift_assist.items():  # slowed fall: part of gravity cancelled
-                body = self.objects[name]
-                mass = pb.getDynamicsInfo(body, -1, physicsClientId=c)[0]
-                pos = pb.getBasePositionAndOrientation(body, physicsClientId=c)[0]
-                pb.applyExternalForce(
-                    body, -1, (0, 0, mass * 9.81 * (1.0 - 1.0 / factor)), pos, pb.WORLD_FRAME, physicsClientId=c
-                )
             pb.stepSimulation(physicsClientId=c)
 
     def _near_contact(self) -> bool:

@@ -1338,7 +1338,7 @@
     </inertial>
   </link>
   <joint name="r_pinch_fixed_joint" type="fixed">
-    <origin xyz="0.071596045 -0.0133305951 0.0562623324" rpy="3.14159265 0 0" />
+    <origin xyz="0.0583306908 -0.0114282585 0.0641864449" rpy="3.14159265 0 0" />
     <parent link="r_hand" />
     <child link="r_pinch" />
   </joint>
@@ -1935,7 +1935,7 @@
     </inertial>
   </link>
   <joint name="l_pinch_fixed_joint" type="fixed">
-    <origin xyz="0.071596045 -0.0133305951 -0.0562623324" rpy="0 0 0" />
+    <origin xyz="0.0583306908 -0.0114282585 -0.0641864449" rpy="0 0 0" />
     <parent link="l_hand" />
     <child link="l_pinch" />
   </joint>

@@ -1,0 +1,60 @@
+"""The scenarios' parameters and the re-opening measure, without the simulation."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("pybullet")
+
+from cds_service.errors import CDSError  # noqa: E402
+from cds_service.sim.scenarios import PARAMETERS, ScenarioParams, reopening, scenario_params  # noqa: E402
+
+
+def test_each_scenario_has_its_defaults_and_takes_overrides():
+    assert scenario_params("target_jump").onset_m == (0.02, 0.035)
+    assert scenario_params("target_jump").jump_m == (0.07, 0.09)
+    assert scenario_params("falling_object").flight_s == (1.2, 1.2)
+    assert scenario_params("falling_object").onset_m == (0.10, 0.14)
+    assert scenario_params("pinch_to_power").grasp == "pinch"
+    p = scenario_params("falling_object", flight_s=0.8, onset_m=(0.05, 0.06))
+    assert p.flight_s == (0.8, 0.8) and p.onset_m == (0.05, 0.06)
+    assert set(PARAMETERS) == {"onset_m", "jump_m", "flight_s", "hold_s", "grasp"}
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "message"),
+    [
+        ({"onset_m": 0.0}, "onset_m must lie in"),
+        ({"onset_m": (0.1, 0.05)}, "onset_m must lie in"),
+        ({"flight_s": 10.0}, "flight_s must lie in"),
+        ({"jump_m": "far"}, "jump_m must be a number"),
+        ({"hold_s": float("nan")}, "hold_s must lie in"),
+        ({"grasp": "fist"}, "grasp must be one of"),
+    ],
+)
+def test_bad_parameters_are_refused_by_name(kwargs, message):
+    with pytest.raises(CDSError, match=message):
+        ScenarioParams(**kwargs)
+
+
+def test_unknown_scenarios_and_parameters_are_refused_by_name():
+    with pytest.raises(CDSError, match="unknown scenario 'juggle'"):
+        scenario_params("juggle")
+    with pytest.raises(CDSError, match=r"unknown scenario parameter\(s\) \['speed'\]"):
+        scenario_params("reach", speed=2.0)
+
+
+def test_fingers_that_do_not_move_reopen_by_zero():
+    t = np.arange(0.0, 2.0, 0.01)
+    still = reopening(t, np.full_like(t, 0.031), np.full_like(t, 0.8), onset_s=1.0)
+    assert still == (0.0, 0.0, None)
+
+
+def test_a_reopening_is_what_the_fingers_did_after_the_onset():
+    t = np.arange(0.0, 2.0, 0.01)
+    index_1 = np.where(t < 1.1, 0.9, 0.9 - 0.2 * np.clip((t - 1.1) / 0.2, 0.0, 1.0))  # opens 0.2 rad
+    aperture = np.where(t < 1.1, 0.03, 0.03 + 0.015 * np.clip((t - 1.1) / 0.2, 0.0, 1.0))  # 15 mm wider
+    mm, rad, delay = reopening(t, aperture, index_1, onset_s=1.0)
+    assert mm == pytest.approx(15.0) and rad == pytest.approx(0.2)
+    assert 0.1 < delay < 0.13  # 1 mm above the aperture at the onset, 13 ms into the rise
+    # Before the onset the fingers may do anything: only what follows it counts.
+    assert reopening(t, aperture[::-1], index_1[::-1], onset_s=1.5)[:2] == (0.0, 0.0)
