@@ -51,6 +51,8 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path, small_grasp_set_p
             assert cell["reopen_mm_mean"] == t["reopen_mm"] and cell["reopen_rad_median"] == t["reopen_rad"]
             assert cell["reopened"] == int(t["reopen_rad"] >= 0.05)
             assert cell["reopened_0_1_rad"] == int(t["reopen_rad"] >= 0.1)
+            speed = t["speed_before_m_s"]
+            assert cell["speed_before_m_s"] == [speed, speed] and 0.05 < speed < 2.0
             explicit = t["explicit_ticks"] / t["ticks_after_onset"] if mode == "coupled" else None
             assert cell["explicit_step_share"] == explicit
     assert json.loads((out / "run.json").read_text())["tuning_seeds"] == [1000, 29999]

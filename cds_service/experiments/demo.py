@@ -152,7 +152,8 @@ def summarise(trials: list[dict]) -> dict:
     ``explicit_step_share`` is the share of the ticks after the onset whose slave step was
     Algorithm 1's explicit one (None when the mode has no coupled step); ``c_predicted``
     is the range of the gain c = alpha beta the service predicted at the perturbations from
-    the hand's speed (None without one); for ``falling_object``, ``palm_up_before_contact``
+    the hand's speed (None without one), from the hand's measured mean speeds before the onset
+    ``speed_before_m_s`` (their range); for ``falling_object``, ``palm_up_before_contact``
     counts the trials whose palm came within 30 deg of facing up before the ball first
     touched the hand, and ``flight_s`` is the flight times drawn; ``ik_orientation_error_peak_rad``
     is the largest orientation error the IK left after the onset in any trial.
@@ -167,6 +168,7 @@ def summarise(trials: list[dict]) -> dict:
             ticks = sum(t.get("ticks_after_onset", 0) for t in ts)
             rads = [t.get("reopen_rad") for t in ts]
             gains = [t["c_predicted"] for t in ts if t.get("c_predicted") is not None]
+            speeds = [t["speed_before_m_s"] for t in ts if t.get("speed_before_m_s") is not None]
             cell = {
                 "scenario": ts[0]["scenario"],
                 "params": ts[0].get("params") or {},
@@ -183,6 +185,7 @@ def summarise(trials: list[dict]) -> dict:
                 "reopen_delay_s_mean": _mean([t.get("reopen_delay_s") for t in ts]),
                 "explicit_step_share": sum(t.get("explicit_ticks", 0) for t in ts) / ticks if ticks else None,
                 "c_predicted": [min(gains), max(gains)] if gains else None,
+                "speed_before_m_s": [min(speeds), max(speeds)] if speeds else None,
             }
             if cell["scenario"] == "falling_object":
                 cell["palm_up_before_contact"] = sum(int(bool(t.get("palm_up_before_contact"))) for t in ts)
@@ -520,6 +523,11 @@ def results_markdown(summary: dict, run: dict, gains: str = "") -> str:
     )
     gain_lines = [
         f"- `{label}` {mode}: c = alpha beta predicted {c['c_predicted'][0]:.3f}-{c['c_predicted'][1]:.3f}"
+        + (
+            f" from hand speeds {c['speed_before_m_s'][0]:.3f}-{c['speed_before_m_s'][1]:.3f} m/s before the onset"
+            if c.get("speed_before_m_s")
+            else ""
+        )
         for label, modes in summary.items()
         for mode, c in modes.items()
         if mode == "coupled" and c.get("c_predicted")

@@ -236,6 +236,8 @@ class TrialResult:
     flight_s: float | None = None
     #: The gain c = alpha beta the service used after the perturbation (its status, 3 ticks on).
     c_predicted: float | None = None
+    #: The hand's measured mean speed from the start of the reach to the onset [m/s] (what c is predicted from).
+    speed_before_m_s: float | None = None
     lifted_m: float = 0.0
     note: str = ""
     reopen_mm: float | None = None
@@ -652,6 +654,9 @@ class ScenarioRunner:
         i0 = int(np.argmax(after))
         aperture = np.array(log["aperture"])
         res.reopen_mm, res.reopen_rad, res.reopen_delay_s = reopening(t, aperture, log["index_1"], res.onset_s)
+        if i0 > 0:  # the grasp frame's path before the onset (one frame until then)
+            path = float(np.linalg.norm(np.diff(np.array(log["hand"][: i0 + 1]), axis=0), axis=1).sum())
+            res.speed_before_m_s = path / max(float(t[i0] - t[0]), 1e-9)
         flags = [e for e, a in zip(log["explicit"], after, strict=True) if a and e is not None]
         res.ticks_after_onset, res.explicit_ticks = len(flags), int(sum(flags))
         ori = [e for e, a in zip(log["ik_ori"], after, strict=True) if a and e is not None]
