@@ -29,6 +29,7 @@ from ..kinematics.hand_coupling import joints_to_motors, motors_to_joints
 from ..kinematics.icub import FINGERTIP_OFFSET_M, TORSO_JOINTS, arm_joints, finger_joints
 from ..kinematics.ik import nominal_posture
 from ..kinematics.robot_model import RobotDescription, load_description, resolved_urdf_file, welded_urdf_text
+from .interception import GRAVITY_M_S2
 
 try:
     import pybullet as pb
@@ -95,7 +96,7 @@ class SimWorld:
         self.dt = dt
         self.client = pb.connect(pb.GUI if self.settings.gui else pb.DIRECT)
         c = self.client
-        pb.setGravity(0, 0, -9.81, physicsClientId=c)
+        pb.setGravity(0, 0, -GRAVITY_M_S2, physicsClientId=c)  # the real one: nothing in the scene is slowed
         pb.setTimeStep(dt / self.settings.substeps, physicsClientId=c)
         self._substeps_now = self.settings.substeps
         pb.setPhysicsEngineParameter(numSolverIterations=self.settings.solver_iterations, physicsClientId=c)
