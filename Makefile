@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out/demo
 
-.PHONY: demo test lint bench deploy-check clean
+.PHONY: demo experiments test lint bench deploy-check clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 is required, found " + sys.version.split()[0]'
@@ -16,6 +16,13 @@ $(STAMP): pyproject.toml
 
 demo: $(STAMP)
 	$(BIN)/cds demo --out $(OUT)
+
+# The full tables and the success maps: the shipped spec through `cds sweep` (about an
+# hour on 2 cores; --resume picks up an interrupted run), then docs/sweeps-paper.md.
+# RAY_ADDRESS=HOST:PORT runs it on a cluster.
+experiments: $(STAMP)
+	$(BIN)/cds sweep sweeps/paper.toml --out out/sweeps/paper --model $(OUT)/grasp_set.json --resume
+	$(BIN)/cds sweep report out/sweeps/paper/trials.parquet --out docs/sweeps-paper
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

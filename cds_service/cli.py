@@ -17,6 +17,8 @@ Sub-commands:
     cds bench alphabeta [--trials N] [--seeds K] [--json F]   recovery study of the alpha/beta fit (Fig. 9)
     cds bench turn [--placements N] [--json F]  the palm's fastest half turn at the joint velocity limits
     cds bench catch [--flights F,..] [--trials N]   the catch at real gravity against the ball's flight time
+    cds sweep SPEC.toml [--out DIR] [--resume] [--address A]   perturbation sweeps on Ray (Parquet rows, report)
+    cds sweep report RESULTS.parquet [--out DIR]   success rates with Wilson intervals, plots, heat maps
     cds serve --model M.json [--config F] [--lockstep]   the control service (Zenoh)
     cds send target X Y Z [--quat X Y Z W] [--hold] [--object X Y Z]   move the target (world frame)
     cds send grasp NAME                                  switch the grasp
@@ -40,6 +42,17 @@ from .errors import CDSError, ParameterError
 __all__ = ["main", "build_parser"]
 
 
+def _map_fn(args):
+    """Where ``--jobs`` and ``--address`` send parallel fits: None (this process) or a Ray mapper."""
+    if args.jobs < 1:
+        raise ParameterError(f"--jobs must be >= 1, got {args.jobs}")
+    if args.jobs == 1 and not args.address:
+        return None
+    from .parallel import mapper
+
+    return mapper(address=args.address, num_cpus=args.jobs if not args.address else None)
+
+
 def _cmd_bench_lasa(args) -> int:
     from .bench.lasa import format_table, run_lasa, write_json
     from .datasets.lasa import LASA_SHAPES
@@ -54,7 +67,9 @@ def _cmd_bench_lasa(args) -> int:
             flush=True,
         )
 
-    results = run_lasa(shapes, jobs=args.jobs, random_state=args.seed, models_out=args.models_out, progress=progress)
+    results = run_lasa(
+        shapes, map_fn=_map_fn(args), random_state=args.seed, models_out=args.models_out, progress=progress
+    )
     print()
     print(format_table(results))
     if args.json:
@@ -202,9 +217,9 @@ def _cmd_bench_alphabeta(args) -> int:
         f"cds bench alphabeta: {args.trials} + {args.trials} CDS-made trials, seeds {seeds[0]}-{seeds[-1]}", flush=True
     )
     if len(seeds) == 1:
-        rep = run(trials=args.trials, seed=args.seed, jobs=args.jobs, grasp=args.grasp)
+        rep = run(trials=args.trials, seed=args.seed, map_fn=_map_fn(args), grasp=args.grasp)
     else:
-        rep = run_seeds(seeds, trials=args.trials, jobs=args.jobs, grasp=args.grasp)
+        rep = run_seeds(seeds, trials=args.trials, map_fn=_map_fn(args), grasp=args.grasp)
     print(format_report(rep))
     if len(seeds) > 1:
         print(format_seeds(rep))
@@ -233,9 +248,7 @@ def _cmd_bench_catch(args) -> int:
 
     flights = [float(f) for f in args.flights.split(",") if f]
     print(f"cds bench catch: {args.trials} trial(s) x {len(flights)} flight time(s) x {args.modes}", flush=True)
-    summary = run(
-        args.model, args.out, flights, args.trials, [m for m in args.modes.split(",") if m], args.seed_base
-    )
+    summary = run(args.model, args.out, flights, args.trials, [m for m in args.modes.split(",") if m], args.seed_base)
     print(format_table(summary))
     print(f"wrote {args.out}/catch.json and catch.md")
     return 0
@@ -304,7 +317,7 @@ def _cmd_learn(args) -> int:
         random_state=args.seed,
         fit_alpha_beta=not args.no_alpha_beta,
         progress=progress,
-        jobs=args.jobs,
+        map_fn=_map_fn(args),
         fit_dt=1.0 / args.rate_hz,
     )
     gs.save(args.out)
@@ -359,7 +372,7 @@ def _cmd_demo(args) -> int:
     out = Path(args.out)
     model = out / "grasp_set.json"
     if args.lasa:
-        run_learning_showcase(args.out, shapes=args.shapes.split(","), jobs=args.jobs)
+        run_learning_showcase(args.out, shapes=args.shapes.split(","), map_fn=_map_fn(args))
     if not model.is_file() or args.relearn:
         run_cds_showcase(args.out, n_unperturbed=args.cds_trials, n_perturbed=args.cds_perturbed)
     else:
@@ -376,12 +389,73 @@ def _cmd_demo(args) -> int:
     modes = [m for m in args.modes.split(",") if m]
     summary = run_demo(
         model, out, trials=args.trials, scenarios=scenarios, seed_base=seed_base, modes=modes,
-        fig13_trials=args.fig13_trials,
+        fig13_trials=args.fig13_trials, address=args.address,
     )  # fmt: skip
     print()
     print(format_table(summary))
     print(f"\nwrote {out / 'results.json'}, plots and snapshots to {out} ({time.perf_counter() - t0:.0f} s in all)")
     return 0
+
+
+def _cmd_bench_engine(args) -> int:
+    from .experiments.engine_bench import run
+
+    rep = run(args.model, trials=args.trials, repeats=args.repeats)
+    print(
+        f"{rep['trials']} trials: pool {', '.join(f'{t:.1f}' for t in rep['seconds']['pool'])} s, "
+        f"Ray {', '.join(f'{t:.1f}' for t in rep['seconds']['ray'])} s: Ray/pool = {rep['ray_over_pool']:.3f}; "
+        f"successes {rep['successes']}; trials whose outcome differs between runs: "
+        f"{rep['outcomes_that_differ_between_runs'] or 'none'}"
+    )
+    return 0
+
+
+def _cmd_sweep(args) -> int:
+    import time
+
+    from .experiments.sweep import SweepError, load_spec, run_sweep
+    from .experiments.sweep_report import report
+
+    if args.spec == "report":
+        if not args.results:
+            raise SweepError("cds sweep report RESULTS.parquet: name the results file")
+        results = Path(args.results)
+        out = Path(args.out) if args.out else results.parent / "report"
+        for path in report(results, out):
+            print(f"wrote {path}")
+        return 0
+    if args.results:
+        raise SweepError(f"cds sweep SPEC: one spec, got also {args.results!r} (cds sweep report RESULTS for a report)")
+    spec = load_spec(args.spec)  # refused here, before anything runs
+    out = Path(args.out or f"out/sweeps/{spec.name}")
+    results = out / "trials.parquet"
+    model = Path(spec.model or args.model)
+    grasp_set = _grasp_set_for(model)
+    tasks = spec.tasks()
+    print(
+        f"cds sweep {spec.name}: {len(tasks)} trial(s) ({len(spec.cells)} cell(s) x modes x {len(spec.seeds)} seed(s))"
+        f" -> {results}",
+        flush=True,
+    )
+    t0 = time.perf_counter()
+    rows = run_sweep(spec, results, grasp_set, resume=args.resume, address=args.address)
+    errors = sum(1 for r in rows if r.get("error"))
+    print(f"{len(rows)} trial(s) in {results}, {errors} raised ({time.perf_counter() - t0:.0f} s)")
+    for path in report(results, out / "report"):
+        print(f"wrote {path}")
+    return 0
+
+
+def _grasp_set_for(model: Path) -> dict:
+    """The grasp set to sweep with, as data: ``model``, learned as ``cds demo`` learns it when it is absent."""
+    from .cds.grasp_set import GraspSet
+
+    if not model.is_file():
+        from .experiments.showcase import run_cds_showcase
+
+        print(f"cds sweep: no grasp set at {model}: learning it as cds demo does", flush=True)
+        run_cds_showcase(model.parent)
+    return GraspSet.load(model).to_dict()
 
 
 def _cmd_sim(args) -> int:
@@ -453,7 +527,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     demo.add_argument("--lasa", action="store_true", help="also learn and plot LASA shapes (the learning showcase)")
     demo.add_argument("--shapes", default="Angle,CShape,Sine,GShape", help="LASA shapes for --lasa")
-    demo.add_argument("--jobs", type=int, default=2, help="worker processes for --lasa (default: 2)")
+    demo.add_argument("--jobs", type=int, default=2, help="CPUs for --lasa's fits (default: 2; 1: in this process)")
+    demo.add_argument("--address", default=None, help="a running Ray cluster (default: RAY_ADDRESS, else local Ray)")
     demo.add_argument("--cds-trials", type=int, default=12, help="synthetic unperturbed trials per grasp (default 12)")
     demo.add_argument("--cds-perturbed", type=int, default=12, help="synthetic perturbed trials per grasp (default 12)")
     demo.set_defaults(func=_cmd_demo)
@@ -484,7 +559,10 @@ def build_parser() -> argparse.ArgumentParser:
     learn.add_argument("-o", "--out", required=True, help="grasp-set file to write (JSON)")
     learn.add_argument("--k-inference", type=int, default=5, help="K of each inference model (default 5)")
     learn.add_argument("--no-alpha-beta", action="store_true", help="skip fitting alpha/beta to perturbed trials")
-    learn.add_argument("--jobs", type=int, default=2, help="processes fitting alpha/beta (default: 2)")
+    learn.add_argument(
+        "--jobs", type=int, default=2, help="CPUs fitting alpha/beta (default: 2, on a local Ray; 1: in this process)"
+    )
+    learn.add_argument("--address", default=None, help="fit on a running Ray cluster")
     learn.add_argument("--seed", type=int, default=0)
     learn.add_argument(
         "--rate-hz",
@@ -510,7 +588,8 @@ def build_parser() -> argparse.ArgumentParser:
     lasa.add_argument("--shapes", default="", help="comma-separated shape names (default: all 26)")
     lasa.add_argument("--json", default=None, help="write one record per shape to this file")
     lasa.add_argument("--models-out", default=None, help="write each model as <shape>.json here")
-    lasa.add_argument("--jobs", type=int, default=1, help="worker processes (default: 1)")
+    lasa.add_argument("--jobs", type=int, default=1, help="CPUs (default: 1, in this process; > 1: on a local Ray)")
+    lasa.add_argument("--address", default=None, help="run on a running Ray cluster")
     lasa.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
     lasa.set_defaults(func=_cmd_bench_lasa)
     gmr = bsub.add_parser("gmr", help="cost of one GMR query and of a batch")
@@ -535,7 +614,8 @@ def build_parser() -> argparse.ArgumentParser:
     ab.add_argument("--trials", type=int, default=40, help="trials per set, related and null (default: 40)")
     ab.add_argument("--seed", type=int, default=50000, help="first seed (default: 50000; 1000-29999 are tuning seeds)")
     ab.add_argument("--seeds", type=int, default=1, help="run this many seeds from --seed, one line each (default: 1)")
-    ab.add_argument("--jobs", type=int, default=2, help="worker processes (default: 2)")
+    ab.add_argument("--jobs", type=int, default=2, help="CPUs (default: 2, on a local Ray; 1: in this process)")
+    ab.add_argument("--address", default=None, help="run on a running Ray cluster")
     ab.add_argument("--grasp", default="power_palm_down", help="the grasp whose finger slave is studied")
     ab.add_argument("--json", default=None, help="write the report to this file")
     ab.set_defaults(func=_cmd_bench_alphabeta)
@@ -552,6 +632,32 @@ def build_parser() -> argparse.ArgumentParser:
     catch.add_argument("--modes", default="coupled,uncoupled,clocked", help="comma-separated modes")
     catch.add_argument("--seed-base", type=int, default=50000, help="trial k has seed BASE + k (default: held out)")
     catch.set_defaults(func=_cmd_bench_catch)
+
+    sweep = sub.add_parser(
+        "sweep",
+        help="perturbation sweeps on Ray: cds sweep SPEC.toml, or cds sweep report RESULTS.parquet",
+        description="Run a sweep spec (docs/sweeps.md) on Ray, one Parquet row per trial; or, as "
+        "`cds sweep report RESULTS.parquet`, write its success table and plots.",
+    )
+    sweep.add_argument("spec", help="the spec (TOML), or the word report")
+    sweep.add_argument("results", nargs="?", help="with report: the results file (trials.parquet)")
+    sweep.add_argument(
+        "--out", default=None, help="output folder (default: out/sweeps/NAME; report: RESULTS' folder/report)"
+    )
+    sweep.add_argument("--resume", action="store_true", help="skip the trials already in the results, append the rest")
+    sweep.add_argument(
+        "--address", default=None, help="a running Ray cluster (default: RAY_ADDRESS, else a local Ray started now)"
+    )
+    sweep.add_argument(
+        "--model", default="out/demo/grasp_set.json", help="grasp set when the spec names none (learned if absent)"
+    )
+    sweep.set_defaults(func=_cmd_sweep)
+
+    eng = bsub.add_parser("engine", help="the demo's trials through Ray beside the process pool (issue 30)")
+    eng.add_argument("--model", default="out/demo/grasp_set.json")
+    eng.add_argument("--trials", type=int, default=2, help="trials per scenario and mode (default 2: 30 trials)")
+    eng.add_argument("--repeats", type=int, default=1)
+    eng.set_defaults(func=_cmd_bench_engine)
 
     serve = sub.add_parser("serve", help="run the CDS control service on Zenoh")
     serve.add_argument("--model", default=None, help="grasp set file (cds learn output)")

@@ -69,6 +69,19 @@ class ServiceSection:
         "keep the gains predicted at a perturbation within Algorithm 1's explicit slave step"
         " (alpha beta dt L <= 0.5: alpha gives way first); false lets larger gains run the implicit step",
     )
+    speed_scale: float = _opt(
+        1.0,
+        "scales the master DS's velocity: the hand reaches this many times faster (the learned field's"
+        " direction and its stability unchanged)",
+        range=(0.2, 5.0),
+    )
+    gains: list = _opt(
+        [],
+        "[alpha, beta] used at every perturbation instead of the ones predicted from the hand's speed"
+        " (empty: predicted, paper Fig. 9)",
+        length=(0, 2),
+        items=float,
+    )
     carry_speed_m_s: float = _opt(0.08, "speed of moves with the grasp held (hold: true) [m/s]", range=(0.001, 1.0))
     arrival_tolerance_m: float = _opt(
         0.005,
@@ -266,11 +279,15 @@ def _validate(name: str, f: dataclasses.Field, value: Any):
         if not isinstance(value, list):
             raise ConfigError(f"{name} = {value!r}: must be a list")
         if meta["length"] is not None:
-            if len(value) != meta["length"] or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) for x in value
+            lengths = meta["length"] if isinstance(meta["length"], tuple) else (meta["length"],)
+            if len(value) not in lengths or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in value
             ):
-                raise ConfigError(f"{name} = {value!r}: must be a list of {meta['length']} numbers")
+                n = " or ".join(str(k) for k in lengths)
+                raise ConfigError(f"{name} = {value!r}: must be a list of {n} finite numbers")
             value = [float(x) for x in value]
+            if meta["items"] is float and any(x <= 0 for x in value):
+                raise ConfigError(f"{name} = {value!r}: every number must be > 0")
         elif meta["items"] is int:
             if not all(isinstance(x, int) and not isinstance(x, bool) and x >= 0 for x in value):
                 raise ConfigError(f"{name} = {value!r}: must be a list of integers >= 0")

@@ -8,11 +8,13 @@
 ARG BASE=python:3.11-slim
 
 FROM ${BASE} AS build
-ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1
+# SWEEP=1 adds Ray and pyarrow (the sweep image: `docker compose --profile sweep`).
+ARG SWEEP=0
+ENV PIP_NO_CACHE_DIR=1 PIP_DISABLE_PIP_VERSION_CHECK=1 CDS_SWEEP=${SWEEP}
 WORKDIR /src
 COPY pyproject.toml README.md ./
 COPY cds_service ./cds_service
-COPY docker/requirements.txt docker/install.sh docker/prune_venv.py ./docker/
+COPY docker/requirements.txt docker/requirements-sweep.txt docker/install.sh docker/prune_venv.py ./docker/
 RUN docker/install.sh /opt/venv /src && /opt/venv/bin/python docker/prune_venv.py /opt/venv
 
 FROM ${BASE}

@@ -49,3 +49,47 @@ services:
     restart: unless-stopped
     depends_on:
       - service
+
+  # --- Sweeps on a Ray cluster (profile "sweep"; docs/sweeps.md) -------------------
+  # A head and N workers from the project's image built with SWEEP=1, token
+  # authentication on every node (RAY_AUTH_TOKEN, e.g. from `ray get-auth-token --generate`):
+  #   RAY_AUTH_TOKEN=... docker compose -f docker/compose.yaml --profile sweep up -d --scale ray-worker=3 ray-head ray-worker
+  #   RAY_AUTH_TOKEN=... docker compose -f docker/compose.yaml --profile sweep run --rm sweep sweep sweeps/paper.toml --resume
+  ray-head:
+    profiles: ["sweep"]
+    image: cds_service:sweep
+    build:
+      context: ..
+      dockerfile: docker/Dockerfile
+      args:
+        SWEEP: "1"
+    command: ["ray", "start", "--head", "--port", "6379", "--num-cpus", "${RAY_HEAD_CPUS:-1}",
+              "--include-dashboard=false", "--disable-usage-stats", "--block"]
+    environment: &ray-env
+      RAY_AUTH_MODE: token
+      RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:-}  # the same token on every node; Ray refuses to start without one
+    shm_size: 2gb
+  ray-worker:
+    profiles: ["sweep"]
+    image: cds_service:sweep
+    command: ["ray", "start", "--address", "ray-head:6379", "--num-cpus", "${RAY_WORKER_CPUS:-1}",
+              "--disable-usage-stats", "--block"]
+    environment: *ray-env
+    shm_size: 2gb
+    depends_on:
+      - ray-head
+  # The driver: runs a spec on the cluster; the specs, the grasp set and the results are
+  # the host's sweeps/ and out/ folders (the workers get the grasp set as data).
+  sweep:
+    profiles: ["sweep"]
+    image: cds_service:sweep
+    command: ["sweep", "sweeps/paper.toml", "--resume"]
+    working_dir: /work
+    environment:
+      <<: *ray-env
+      RAY_ADDRESS: ray-head:6379
+    volumes:
+      - ../sweeps:/work/sweeps:ro
+      - ../out:/work/out
+    depends_on:
+      - ray-head

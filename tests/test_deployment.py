@@ -26,8 +26,19 @@ def _json5(path: Path) -> dict:
 
 def test_compose_file_services_ports_and_config_paths_agree_with_the_shipped_files():
     compose = yaml.safe_load((DOCKER / "compose.yaml").read_text())
-    services = compose["services"]
+    every = compose["services"]
+    services = {n: s for n, s in every.items() if "profiles" not in s}
     assert set(services) == {"zenoh", "service", "sim"}
+    sweep = {n: s for n, s in every.items() if s.get("profiles") == ["sweep"]}
+    assert set(sweep) == {"ray-head", "ray-worker", "sweep"}
+    for svc in sweep.values():  # one image, token authentication on every node
+        assert svc["image"] == "cds_service:sweep" and svc["environment"]["RAY_AUTH_MODE"] == "token"
+    assert sweep["ray-head"]["build"]["args"]["SWEEP"] == "1"
+    assert "ray-head:6379" in sweep["ray-worker"]["command"]
+    assert sweep["sweep"]["environment"]["RAY_ADDRESS"] == "ray-head:6379"
+    assert all(
+        (DOCKER / v.split(":")[0]).resolve().is_dir() or v.startswith("../out") for v in sweep["sweep"]["volumes"]
+    )
     assert services["zenoh"]["image"].startswith("eclipse/zenoh:")
     assert "7447:7447" in services["zenoh"]["ports"]
     for name, svc in services.items():

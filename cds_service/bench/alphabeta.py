@@ -182,8 +182,12 @@ def _bootstrap(x, y, rng, n: int = 2000) -> dict:
     return out
 
 
-def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print, grasp: str = DEFAULT_GRASP) -> dict:
-    """The study on ``grasp``'s finger slave: ``trials`` related and ``trials`` null trials; the JSON-ready report."""
+def run(trials: int = 40, seed: int = 0, map_fn=None, progress=print, grasp: str = DEFAULT_GRASP) -> dict:
+    """The study on ``grasp``'s finger slave: ``trials`` related and ``trials`` null trials; the JSON-ready report.
+
+    ``map_fn(fn, items)`` runs the fits (default: the builtin ``map``, in this process;
+    :func:`cds_service.parallel.mapper`: on Ray).
+    """
     if trials < 3:
         raise ParameterError(f"the study needs at least 3 trials per set to fit a line, got {trials}")
     from ..demos.generator import GRASP_SPECS
@@ -193,15 +197,8 @@ def run(trials: int = 40, seed: int = 0, jobs: int = 2, progress=print, grasp: s
     gm = _learn(seed, grasp)[grasp]
     work = [(gm, (seed, 0, k), True, f"related{k:03d}") for k in range(trials)]
     work += [(gm, (seed, 1, k), False, f"null{k:03d}") for k in range(trials)]
-    progress(f"  fitting {len(work)} CDS-made trials ({trials} related to speed, {trials} null) in {jobs} process(es)")
-    if jobs <= 1:
-        rows = [_fit_job(w) for w in work]
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-            rows = list(pool.map(_fit_job, work, chunksize=4))
+    progress(f"  fitting {len(work)} CDS-made trials ({trials} related to speed, {trials} null)")
+    rows = list((map_fn or map)(_fit_job, work))
     related = [r for r in rows if r["trial"].startswith("related")]
     null = [r for r in rows if r["trial"].startswith("null")]
     rng = np.random.default_rng(seed)
@@ -248,12 +245,12 @@ def _null_contains_0(rep: dict) -> bool:
     return bool(lo <= 0.0 <= hi)
 
 
-def run_seeds(seeds, trials: int = 40, jobs: int = 2, progress=print, grasp: str = DEFAULT_GRASP) -> dict:
+def run_seeds(seeds, trials: int = 40, map_fn=None, progress=print, grasp: str = DEFAULT_GRASP) -> dict:
     """:func:`run` on each seed; the first seed's report, with ``repeats``: one summary per seed."""
     reports = []
     for seed in seeds:
         progress(f"seed {seed}")
-        reports.append(run(trials, seed, jobs, progress, grasp))
+        reports.append(run(trials, seed, map_fn, progress, grasp))
     out = dict(reports[0])
     out["repeats"] = [
         {

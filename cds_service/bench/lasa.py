@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import json
 import time
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -172,8 +171,16 @@ def _scores(predict, predict_one, data, train, test) -> dict:
     }
 
 
-def run_lasa(shapes=LASA_SHAPES, *, jobs: int = 1, random_state: int = 0, models_out=None, progress=None):
-    """Run :func:`run_shape` on each shape (in ``jobs`` processes); results in order."""
+def _shape_job(job) -> ShapeResult:
+    return run_shape(*job)
+
+
+def run_lasa(shapes=LASA_SHAPES, *, map_fn=None, random_state: int = 0, models_out=None, progress=None):
+    """Run :func:`run_shape` on each shape; results in order.
+
+    ``map_fn(fn, items)`` runs the shapes (default: the builtin ``map``, one after the
+    other in this process; :func:`cds_service.parallel.mapper`: on Ray).
+    """
     shapes = list(shapes)
     for s in shapes:
         if s not in LASA_SHAPES:
@@ -181,18 +188,10 @@ def run_lasa(shapes=LASA_SHAPES, *, jobs: int = 1, random_state: int = 0, models
 
             raise ParameterError(f"unknown LASA shape {s!r}; choose from {list(LASA_SHAPES)}")
     results = []
-    if jobs <= 1:
-        for s in shapes:
-            results.append(run_shape(s, random_state, models_out))
-            if progress:
-                progress(results[-1])
-        return results
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(run_shape, s, random_state, models_out) for s in shapes]
-        for f in futures:
-            results.append(f.result())
-            if progress:
-                progress(results[-1])
+    for r in (map_fn or map)(_shape_job, [(s, random_state, models_out) for s in shapes]):
+        results.append(r)
+        if progress:
+            progress(r)
     return results
 
 

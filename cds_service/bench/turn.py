@@ -75,7 +75,9 @@ def run(placements: int = 10, dt: float = 0.01, random_state: int = 0, max_s: fl
                 "orientation_error_rad": status.orientation_error,
             }
         )
-    spans: dict[str, list | None] = {k: [min(r[k] for r in rows), max(r[k] for r in rows)] for k in ("ik_s", "optimal_s")}
+    spans: dict[str, list | None] = {
+        k: [min(r[k] for r in rows), max(r[k] for r in rows)] for k in ("ik_s", "optimal_s")
+    }
     ups = [r["palm_up_30deg_s"] for r in rows if r["palm_up_30deg_s"] is not None]
     spans["palm_up_30deg_s"] = [min(ups), max(ups)] if ups else None
     return {"placements": rows, "range": spans, "dt": dt, "random_state": random_state}

@@ -505,10 +505,12 @@ def fit_relations(rows) -> tuple[LinearFit, LinearFit | None, LinearFit | None]:
 
 
 def fit_alpha_beta_from_trials(
-    grasp_set, trials, progress=None, jobs: int = 1, dt: float = DEFAULT_FIT_DT
+    grasp_set, trials, progress=None, map_fn=None, dt: float = DEFAULT_FIT_DT
 ) -> AlphaBetaModel:
-    """Fit every perturbed trial (in ``jobs`` processes) at step ``dt``, then the relations of Fig. 9.
+    """Fit every perturbed trial at step ``dt``, then the relations of Fig. 9.
 
+    ``map_fn(fn, items)`` runs the per-trial fits (the slow step; default: the builtin
+    ``map``, here in this process); :func:`cds_service.parallel.mapper` runs them on Ray.
     Trials are taken in name order; every :data:`HOLD_OUT_EVERY`-th is held out of the
     relations (when there are at least six) and scores them: ``held_out`` gives the RMS
     finger error of those trials reproduced with the predicted gains, beside the same with
@@ -517,22 +519,10 @@ def fit_alpha_beta_from_trials(
     trials = sorted(trials, key=lambda tr: tr.name)
     work = [(grasp_set[tr.grasp], tr, dt) for tr in trials]
     rows = []
-
-    def done(row):
+    for row in (map_fn or map)(_fit_one, work):
         rows.append(row)
         if progress and len(rows) % 6 == 0:
             progress(f"alpha/beta: {len(rows)}/{len(work)} trials")
-
-    if jobs <= 1 or len(work) < 2:
-        for job in work:
-            done(_fit_one(job))
-    else:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn")) as pool:
-            for row in pool.map(_fit_one, work, chunksize=max(1, len(work) // (4 * jobs))):
-                done(row)
     held = set(range(HOLD_OUT_EVERY - 1, len(rows), HOLD_OUT_EVERY)) if len(rows) >= 6 else set()
     for i, r in enumerate(rows):
         r["held_out"] = i in held

@@ -299,12 +299,13 @@ def learn_grasp_set(
     fit_alpha_beta: bool = True,
     stability_margin: float = 1.0,
     progress=None,
-    jobs: int = 1,
+    map_fn=None,
     fit_dt: float = DEFAULT_FIT_DT,
 ) -> GraspSet:
     """Learn one CDS per grasp from the unperturbed trials, and alpha/beta from the perturbed ones.
 
-    ``jobs`` processes fit the perturbed trials' alpha and beta (the slow step), with the
+    ``map_fn(fn, items)`` runs the fits of the perturbed trials' alpha and beta (the slow
+    step; default: the builtin ``map``; :func:`cds_service.parallel.mapper` runs them on Ray), with the
     slave stepped at ``fit_dt`` [s], the service's period (default 0.01 s: 100 Hz), so
     that the gains are fitted at the rate they are used at.
 
@@ -349,7 +350,7 @@ def learn_grasp_set(
         perturbed = [tr for tr in trials if tr.perturbed and tr.grasp in grasps]
         if perturbed:
             say(f"alpha/beta from {len(perturbed)} perturbed trial(s)")
-            gs.alpha_beta = fit_alpha_beta_from_trials(gs, perturbed, progress=say, jobs=jobs, dt=fit_dt)
+            gs.alpha_beta = fit_alpha_beta_from_trials(gs, perturbed, progress=say, map_fn=map_fn, dt=fit_dt)
             gs.report["alpha_beta"] = gs.alpha_beta.to_dict()
     return gs
 
@@ -421,6 +422,9 @@ class CDSController:
             the demonstrations' mean trajectory on a clock (:class:`FingerClock`) started at
             :meth:`reset`: it keeps time, but does not see the hand. Needs a grasp set
             with clocks.
+        speed_scale: The master DS's velocity scale (:class:`~cds_service.cds.model.CouplingParams`).
+        gains: (alpha, beta) used at every perturbation instead of the predicted ones
+            (None: predicted from the hand's mean speed, paper Fig. 9).
     """
 
     grasp_set: GraspSet
@@ -432,6 +436,8 @@ class CDSController:
     beta: float = 1.0
     explicit_step: bool = True
     clocked: bool = False
+    speed_scale: float = 1.0
+    gains: tuple[float, float] | None = None
     _state: CDSState | None = field(default=None, init=False, repr=False)
     _target: tuple = field(default=(), init=False, repr=False)  # (position, rotation) once reset
     _path_length: float = field(default=0.0, init=False, repr=False)
@@ -448,7 +454,12 @@ class CDSController:
                 raise ParameterError(
                     f"the clocked baseline needs finger clocks; grasps {missing} have none (learn again)"
                 )
-        self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon)
+        if self.gains is not None:
+            if len(self.gains) != 2:
+                raise ParameterError(f"gains must be (alpha, beta), got {self.gains!r}")
+            CouplingParams(*self.gains)  # raises on a gain that is not a finite number > 0
+            self.gains = (float(self.gains[0]), float(self.gains[1]))
+        self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon, self.speed_scale)
 
     def __copy__(self) -> CDSController:
         # A shallow copy (the control loop keeps one each tick, to recompute it), without
@@ -507,7 +518,7 @@ class CDSController:
         self._state = CDSState.initial(xi_m, xi_s)
         self._path_length, self._elapsed = 0.0, 0.0
         self._last_hand = hand_pos
-        self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon)
+        self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon, self.speed_scale)
 
     def physical(self):
         """The current (hand_pos, hand_rotation, fingers) in the world frame."""
@@ -521,10 +532,13 @@ class CDSController:
         xi_m, xi_s = self.model.to_goal(hand_pos, hand_R, fingers, *new_target)
         s = self.state
         self._state = CDSState(xi_m, xi_s, s.xi_m_dot, s.xi_s_dot, None, s.t, False)
-        alpha, beta = self.grasp_set.alpha_beta.predict(self.mean_hand_speed)
+        if self.gains is None:
+            alpha, beta = self.grasp_set.alpha_beta.predict(self.mean_hand_speed)
+        else:
+            alpha, beta = self.gains
         if self.explicit_step:
             alpha, beta = explicit_gains(alpha, beta, self.dt, self.model.cds._lipschitz, ALPHA_BETA_MIN)
-        self.params = CouplingParams(alpha, beta, self.dt, self.epsilon)
+        self.params = CouplingParams(alpha, beta, self.dt, self.epsilon, self.speed_scale)
         self.n_perturbations += 1
 
     def set_target(self, target_pos, target_rotation=None, object_pos=None) -> bool:

@@ -213,15 +213,18 @@ class CouplingParams:
         beta: Amplitude of the slave's reaction (> 0).
         dt: Time step [s] (> 0).
         epsilon: Convergence threshold on ||xi_dot|| (> 0).
+        speed_scale: The master DS's velocity is scaled by this (> 0): a faster or slower
+            reach along the same learned field, still globally stable.
     """
 
     alpha: float = 1.0
     beta: float = 1.0
     dt: float = 0.01
     epsilon: float = 1e-3
+    speed_scale: float = 1.0
 
     def __post_init__(self):
-        for name in ("alpha", "beta", "dt", "epsilon"):
+        for name in ("alpha", "beta", "dt", "epsilon", "speed_scale"):
             value = getattr(self, name)
             if type(value) is float and 0.0 < value < math.inf:  # the common case, checked cheaply
                 continue
@@ -333,6 +336,8 @@ def step(
     alpha, beta = params.alpha, params.beta
     # Increment master.
     xi_m_dot = model.master.velocity_one(xi_m)
+    if params.speed_scale != 1.0:
+        xi_m_dot = params.speed_scale * xi_m_dot
     mm = float(xi_m_dot @ xi_m_dot)
     xi_m_next = xi_m + dt * xi_m_dot
     spans = model._spans

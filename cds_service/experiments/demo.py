@@ -142,6 +142,11 @@ def _median(values: list) -> float | None:
     return float(np.median(values)) if values else None
 
 
+def _params(value) -> dict:
+    """A trial's scenario parameters (a dict, or its JSON text as a Parquet row holds it)."""
+    return json.loads(value) if isinstance(value, str) else dict(value or {})
+
+
 def summarise(trials: list[dict]) -> dict:
     """Per cell (a scenario and its parameters) and mode: successes, closures, times, re-openings, gains.
 
@@ -171,7 +176,7 @@ def summarise(trials: list[dict]) -> dict:
             speeds = [t["speed_before_m_s"] for t in ts if t.get("speed_before_m_s") is not None]
             cell = {
                 "scenario": ts[0]["scenario"],
-                "params": ts[0].get("params") or {},
+                "params": _params(ts[0].get("params")),
                 "trials": len(ts),
                 "successes": sum(int(t["success"]) for t in ts),
                 "premature_closures": sum(int(t["premature_closure"]) for t in ts),
@@ -392,8 +397,79 @@ def _collect(results, n_workers: int, total: int, progress) -> tuple[list, dict,
     return all_trials, logs, errors
 
 
+def cell_tasks(cells, modes, seed_base: int = DEFAULT_SEED_BASE) -> list[dict]:
+    """The trials of ``cells`` in every mode, as tasks for :func:`~cds_service.experiments.trial.run_trials`.
+
+    Coupled trials first (they run longest: they lift and hold); the first trial of each
+    scenario's own cell in each mode keeps its time series, a snapshot and animation
+    frames, and its coupled run is recorded as MCAP.
+    """
+    tasks = []
+    for mode in modes:
+        for cell in cells:
+            for k in range(cell.trials):
+                first = k == 0 and cell.record
+                main = first and cell.label == cell.scenario  # the scenario's own cell: snapshots and GIFs
+                tasks.append(
+                    {
+                        "label": cell.label,
+                        "scenario": cell.scenario,
+                        "mode": mode,
+                        "seed": seed_base + k,
+                        "params": dict(cell.params),
+                        "record": first,
+                        "snapshot": main,
+                        "frames": main,
+                        "recording": main and mode == "coupled",
+                    }
+                )
+    return tasks
+
+
+def _run_cells_ray(model, out: Path, cells, modes, seed_base: int, progress, address=None):
+    from ..cds.grasp_set import GraspSet
+    from .trial import run_trials
+
+    tasks = cell_tasks(cells, modes, seed_base)
+    grasp_set = GraspSet.load(model).to_dict()
+    all_trials, logs, errors = [], {}, []
+    t0 = time.perf_counter()
+    for i, row, artifacts in run_trials(grasp_set, tasks, address=address):
+        task = tasks[i]
+        label, mode = task["label"], task["mode"]
+        if row.get("error"):
+            errors.append(f"{label} {mode} seed {task['seed']}: {row['error']}")
+            continue
+        if "snapshot.png" in artifacts:
+            (out / f"snapshot_{label}_{mode}.png").write_bytes(artifacts["snapshot.png"])
+        if "frames" in artifacts:
+            np.save(out / f"frames_{label}_{mode}.npy", artifacts["frames"])
+        if "recording.mcap" in artifacts:
+            (out / "recordings").mkdir(exist_ok=True)
+            (out / "recordings" / f"{label}.mcap").write_bytes(artifacts["recording.mcap"])
+        log = row.pop("log", None)
+        summary = row | {"cell": label, "params": task["params"]}
+        all_trials.append(summary)
+        if log:
+            logs[(label, mode)] = {"log": log, "onset_s": summary["onset_s"]}
+        mark = "grasped" if summary["success"] else "failed "
+        extra = " (premature closure)" if summary["premature_closure"] else ""
+        progress(
+            f"  [{time.perf_counter() - t0:5.0f} s] {len(all_trials):3d}/{len(tasks)} {label:<24} {mode:<9}"
+            f" seed {summary['seed']}: {mark}{extra}"
+        )
+    return all_trials, logs, errors
+
+
 def run_cells(
-    model: str | Path, out_dir: str | Path, cells, modes=None, seed_base: int = DEFAULT_SEED_BASE, progress=print
+    model: str | Path,
+    out_dir: str | Path,
+    cells,
+    modes=None,
+    seed_base: int = DEFAULT_SEED_BASE,
+    progress=print,
+    engine: str = "ray",
+    address: str | None = None,
 ) -> tuple[list[dict], dict]:
     """Run every cell in every mode on the worker processes; returns the trials and the recorded logs.
 
@@ -408,6 +484,16 @@ def run_cells(
         scenario_params(cell.scenario, **cell.params)  # a bad cell is refused before anything runs
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    most = max(c.trials for c in cells)
+    if set(range(seed_base, seed_base + most)) & set(TUNING_SEEDS):
+        progress(f"  note: seeds {seed_base}..{seed_base + most - 1} overlap the tuning seeds: figures are in-sample")
+    order = [c.label for c in cells]
+    if engine == "ray":
+        all_trials, logs, errors = _run_cells_ray(model, out, cells, modes, seed_base, progress, address)
+        if errors:
+            raise RuntimeError("the demo failed: " + "; ".join(errors))
+        all_trials.sort(key=lambda t: (order.index(t["cell"]), modes.index(t["mode"]), t["seed"]))
+        return all_trials, logs
     ctx = mp.get_context("spawn")
     results, tasks = ctx.Queue(), ctx.Queue()
     # Blocks of a few trials, coupled ones first: both workers pull the next block when
@@ -422,9 +508,6 @@ def run_cells(
     workers = [
         ctx.Process(target=_worker, args=(str(model), tasks, str(out), results, seed_base)) for _ in range(n_workers)
     ]
-    most = max(c.trials for c in cells)
-    if set(range(seed_base, seed_base + most)) & set(TUNING_SEEDS):
-        progress(f"  note: seeds {seed_base}..{seed_base + most - 1} overlap the tuning seeds: figures are in-sample")
     for w in workers:
         w.start()
     total = len(modes) * sum(c.trials for c in cells)
@@ -433,7 +516,6 @@ def run_cells(
         w.join(10)
     if errors:
         raise RuntimeError("the demo failed: " + "; ".join(errors))
-    order = [c.label for c in cells]
     all_trials.sort(key=lambda t: (order.index(t["cell"]), modes.index(t["mode"]), t["seed"]))
     return all_trials, logs
 
@@ -461,6 +543,7 @@ def run_demo(
     seed_base: int = DEFAULT_SEED_BASE,
     modes=None,
     fig13_trials: int = 3,
+    address: str | None = None,
 ) -> dict:
     """Run every scenario in every mode, write ``results.json``, ``results.md``, plots and snapshots; return the summary.
 
@@ -475,8 +558,12 @@ def run_demo(
     cells = demo_cells(trials, scenarios, fig13_trials)
     out = Path(out_dir)
     t0 = time.perf_counter()
-    all_trials, logs = run_cells(model, out, cells, modes, seed_base, progress)
-    summary = summarise(all_trials)
+    all_trials, logs = run_cells(model, out, cells, modes, seed_base, progress, address=address)
+    from .sweep import read_rows, write_rows
+
+    # One row per trial (the sweeps' format); results.json is summarised from the same rows.
+    write_rows(out / "trials.parquet", all_trials)
+    summary = summarise(read_rows(out / "trials.parquet"))
     seconds = time.perf_counter() - t0
     (out / "results.json").write_text(json.dumps(summary, indent=1) + "\n")
     (out / "trials.json").write_text(json.dumps(all_trials, indent=1) + "\n")

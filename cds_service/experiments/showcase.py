@@ -51,8 +51,8 @@ def plot_streamlines(ax, model, demos, title: str) -> None:
     ax.set_yticks([])
 
 
-def run_learning_showcase(out_dir, shapes=("Angle", "CShape", "Sine", "GShape"), jobs: int = 2) -> list[Path]:
-    """Learn ``shapes``, print the table, write models, JSON and PNGs; returns the PNG paths."""
+def run_learning_showcase(out_dir, shapes=("Angle", "CShape", "Sine", "GShape"), map_fn=None) -> list[Path]:
+    """Learn ``shapes`` (through ``map_fn``, see :func:`~cds_service.bench.lasa.run_lasa`), print the table, write models, JSON and PNGs; returns the PNG paths."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -64,7 +64,7 @@ def run_learning_showcase(out_dir, shapes=("Angle", "CShape", "Sine", "GShape"),
     print(f"cds demo: learning {len(shapes)} LASA shape(s) with SEDS -> {out}", flush=True)
     results = run_lasa(
         shapes,
-        jobs=jobs,
+        map_fn=map_fn,
         models_out=str(models_dir),
         progress=lambda r: print(f"  learned {r.shape:<12} K={r.K} in {r.fit_seconds:.1f} s", flush=True),
     )
@@ -171,8 +171,10 @@ def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12) ->
     print(f"\ncds demo: the Coupled Dynamical System on SYNTHETIC reach-and-grasp demonstrations -> {out}", flush=True)
     generate_demonstrations(demos, n_unperturbed=n_unperturbed, n_perturbed=n_perturbed, random_state=0)
     trials = load_demonstrations(demos)
+    from ..parallel import mapper
+
     gs = learn_grasp_set(
-        trials, progress=lambda m: print(f"  [{time.perf_counter() - t0:5.1f} s] {m}", flush=True), jobs=2
+        trials, progress=lambda m: print(f"  [{time.perf_counter() - t0:5.1f} s] {m}", flush=True), map_fn=mapper()
     )
     gs.save(out / "grasp_set.json")
     jump = plot_target_jump(gs, out / "target_jump.png")

@@ -318,6 +318,8 @@ class ControlLoop:
             coupled=svc.coupled,
             explicit_step=svc.explicit_step,
             clocked=svc.clocked,
+            speed_scale=svc.speed_scale,
+            gains=tuple(svc.gains) if svc.gains else None,
         )
 
     @staticmethod

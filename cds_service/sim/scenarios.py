@@ -157,7 +157,12 @@ class ScenarioParams:
     grasp: str = "power_palm_down"
 
     def __post_init__(self) -> None:
-        for name, lo, hi in (("onset_m", 0.005, 0.5), ("jump_m", 0.0, 0.25), ("flight_s", 0.2, 3.0), ("hold_s", 0.0, 3.0)):
+        for name, lo, hi in (
+            ("onset_m", 0.005, 0.5),
+            ("jump_m", 0.0, 0.25),
+            ("flight_s", 0.2, 3.0),
+            ("hold_s", 0.0, 3.0),
+        ):
             object.__setattr__(self, name, _span(name, getattr(self, name), lo, hi))
         if self.grasp not in ("power_palm_down", "power_palm_up", "pinch"):
             raise CDSError(f"grasp must be one of ['power_palm_down', 'power_palm_up', 'pinch'], got {self.grasp!r}")
@@ -181,6 +186,7 @@ def scenario_params(scenario: str, **overrides) -> ScenarioParams:
         raise CDSError(f"unknown scenario parameter(s) {unknown}; choose from {list(PARAMETERS)}")
     params = replace(ScenarioParams(), **_DEFAULTS.get(scenario, {}))
     return replace(params, **overrides)
+
 
 _REOPEN_WINDOW_S = 0.5
 _REOPEN_START_M = 0.001

@@ -1,0 +1,176 @@
+"""The one engine for parallel work: Ray, started locally on demand or joined by address.
+
+Every parallel job of the project goes through here: the demo's and the sweeps'
+simulated trials (:func:`run_actors`, on actors that each hold their own service and
+PyBullet client: :class:`~cds_service.experiments.trial.TrialWorker`), and the
+benchmarks' and ``cds learn``'s fits (:func:`mapper`, plain Ray tasks).
+
+Where it runs:
+
+- by default, a local Ray instance started on the first call, with one CPU per core
+  and nothing to set up (no dashboard);
+- with ``address`` (``--address`` on the command line) or ``RAY_ADDRESS``, a running
+  cluster (``ray start --head`` and ``ray start --address HEAD:PORT`` on the workers):
+  the same code, every node's CPUs.
+
+Nothing is lost: a trial that raises comes back as a row with its error, and a worker
+process that dies (killed, out of memory) is restarted by Ray and its trial run again.
+The physics client is made inside each worker and never leaves it.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+__all__ = [
+    "init",
+    "cluster_cpus",
+    "mapper",
+    "run_actors",
+    "TRIAL_RETRIES",
+]
+
+#: How often a trial whose worker process died is run again (on the restarted worker).
+TRIAL_RETRIES = 3
+
+
+def _ray():
+    try:
+        import ray
+    except ImportError as exc:  # the sweep extra
+        raise RuntimeError("parallel runs need Ray: pip install 'cds_service[sweep]'") from exc
+    return ray
+
+
+def init(address: str | None = None, num_cpus: int | None = None) -> None:
+    """Connect to Ray once per process: ``address`` (or ``RAY_ADDRESS``), else a local instance.
+
+    A local instance gets ``num_cpus`` CPUs (default: the cores this process may use).
+    Called again, it keeps the connection it has.
+    """
+    ray = _ray()
+    if ray.is_initialized():
+        return
+    address = address or os.environ.get("RAY_ADDRESS") or None
+    # Each worker's numpy on one thread: a trial is one CPU, and a second BLAS thread per
+    # worker would only fight the next worker for its core.
+    env = {"env_vars": {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}}
+    if address:
+        ray.init(address=address, runtime_env=env, log_to_driver=False)
+    else:
+        if num_cpus is None:
+            num_cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
+        ray.init(num_cpus=num_cpus, include_dashboard=False, runtime_env=env, log_to_driver=False)
+
+
+def cluster_cpus() -> int:
+    """The CPUs of every node Ray can use (after :func:`init`)."""
+    return max(1, int(_ray().cluster_resources().get("CPU", 1)))
+
+
+def mapper(
+    cpus: float = 1.0,
+    address: str | None = None,
+    num_cpus: int | None = None,
+    progress: Callable[[int, int], None] | None = None,
+):
+    """A ``map(fn, items)`` that runs each call as a Ray task, results in the items' order.
+
+    ``fn`` must be importable (a module-level function) and its arguments picklable. The
+    returned callable is what the core's parallel steps take (``map_fn=``), so the core
+    itself never imports Ray. ``address`` and ``num_cpus`` are :func:`init`'s (Ray starts
+    on the first call); ``progress(done, total)`` is called as results come in.
+    """
+
+    def run(fn: Callable, items: Iterable) -> list:
+        items = list(items)
+        if not items:
+            return []
+        init(address, num_cpus)
+        ray = _ray()
+        remote = ray.remote(num_cpus=cpus, max_retries=TRIAL_RETRIES)(fn)
+        refs = [remote.remote(x) for x in items]
+        index = {r: i for i, r in enumerate(refs)}
+        out: list[Any] = [None] * len(refs)
+        pending = list(refs)
+        while pending:
+            ready, pending = ray.wait(pending, num_returns=1)
+            for r in ready:
+                out[index[r]] = ray.get(r)
+            if progress is not None:
+                progress(len(refs) - len(pending), len(refs))
+        return out
+
+    return run
+
+
+def run_actors(
+    actor: type,
+    args: tuple,
+    tasks: list,
+    *,
+    method: str = "run",
+    group: Callable[[Any], Any] | None = None,
+    address: str | None = None,
+    cpus: float = 1.0,
+    workers: int | None = None,
+    lost: Callable[[BaseException], Any] | None = None,
+) -> Iterator[tuple[int, Any]]:
+    """Run ``actor(*args).method(task)`` for every task on a pool of Ray actors; yield ``(index, result)``.
+
+    One actor per ``cpus`` CPUs of the cluster (or ``workers``), each given its next task
+    when it returns one: the next in order, preferring one of the same ``group`` as its
+    last (an actor that keeps state per group, a simulation rig per mode, say, rebuilds it
+    less). An actor whose process dies is restarted with the same ``args`` and its task run
+    again, up to :data:`TRIAL_RETRIES` times; after that ``lost(exc)`` is its result (the
+    exception is raised without ``lost``). The actors are closed (their ``close`` method,
+    when they have one) and stopped at the end, also when the caller stops early.
+    """
+    if not tasks:
+        return
+    init(address)
+    ray = _ray()
+    n = min(workers or max(1, int(cluster_cpus() // cpus)), len(tasks))
+    cls = ray.remote(num_cpus=cpus, max_restarts=-1, max_task_retries=TRIAL_RETRIES)(actor)
+    refs = [ray.put(a) for a in args]  # held here for the whole run: a restarted actor gets them again
+    actors = [cls.remote(*refs) for _ in range(n)]
+    key = group or (lambda _t: None)
+    todo = list(range(len(tasks)))
+    running: dict = {}
+
+    def take(last: int | None) -> int:
+        if last is not None:
+            want = key(tasks[last])
+            for pos, j in enumerate(todo):
+                if key(tasks[j]) == want:
+                    return todo.pop(pos)
+        return todo.pop(0)
+
+    try:
+        for a in actors:
+            if todo:
+                i = take(None)
+                running[getattr(a, method).remote(tasks[i])] = (i, a)
+        while running:
+            ready, _ = ray.wait(list(running), num_returns=1)
+            i, a = running.pop(ready[0])
+            try:
+                out = ray.get(ready[0])
+            except Exception as exc:  # the actor died more often than it may be restarted
+                if lost is None:
+                    raise
+                out = lost(exc)
+            if todo:
+                j = take(i)
+                running[getattr(a, method).remote(tasks[j])] = (j, a)
+            yield i, out
+    finally:
+        if hasattr(actor, "close"):
+            try:
+                ray.get([a.close.remote() for a in actors], timeout=30)
+            except Exception:  # an actor that is gone or stuck: killed below
+                pass
+        for a in actors:
+            ray.kill(a, no_restart=True)

@@ -1,0 +1,293 @@
+"""``cds sweep``: specs checked before anything runs, trials on Ray, rows kept through errors, kills and resumes."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from cds_service.experiments.sweep import SweepError, parse_spec, read_rows, run_sweep, trial_key, write_rows
+from cds_service.experiments.sweep_report import report, wilson
+
+pytest.importorskip("ray")
+pytest.importorskip("pyarrow")
+
+
+def _spec(**blocks):
+    head = {"name": "t", "seeds": 2, "modes": ["coupled"]}
+    return {"sweep": head | blocks.pop("sweep", {}), **blocks}
+
+
+# -- the spec ------------------------------------------------------------------------------------
+
+
+def test_a_grid_expands_to_every_combination_in_every_mode_and_seed():
+    spec = parse_spec(
+        _spec(
+            sweep={"modes": ["coupled", "clocked"], "seeds": 3},
+            grid=[{"scenario": "target_jump", "onset_m": [0.02, 0.05], "jump_m": [0.04, 0.07, 0.1]}],
+        )
+    )
+    tasks = spec.tasks()
+    assert len(tasks) == 2 * 3 * 2 * 3
+    assert len({t["key"] for t in tasks}) == len(tasks)
+    assert {t["params"]["onset_m"] for t in tasks} == {0.02, 0.05}
+    assert {t["mode"] for t in tasks} == {"coupled", "clocked"}
+
+
+def test_random_draws_are_reproducible_and_inside_their_bounds():
+    data = _spec(random=[{"scenario": "falling_object", "draws": 5, "flight_s": {"low": 0.8, "high": 1.3}}])
+    a, b = parse_spec(data).tasks(), parse_spec(data).tasks()
+    flights = [t["params"]["flight_s"] for t in a]
+    assert flights == [t["params"]["flight_s"] for t in b]
+    assert len(set(flights)) == 5 and all(0.8 <= f <= 1.3 for f in flights)
+
+
+def test_the_service_keys_become_service_overrides():
+    spec = parse_spec(_spec(grid=[{"scenario": "reach", "speed_scale": [0.5, 1.5], "alpha": 2.0, "beta": 1.0}]))
+    over = [t["overrides"] for t in spec.tasks()]
+    assert {o["service.speed_scale"] for o in over} == {0.5, 1.5}
+    assert all(o["service.gains"] == [2.0, 1.0] for o in over)
+
+
+def test_a_trial_key_depends_on_its_settings_and_seed_only():
+    t = {"scenario": "reach", "mode": "coupled", "seed": 3, "settings": {"onset_m": 0.1}, "label": "a"}
+    assert trial_key(t) == trial_key(t | {"label": "b"})
+    assert trial_key(t) != trial_key(t | {"seed": 4})
+    assert trial_key(t) != trial_key(t | {"settings": {"onset_m": 0.11}})
+
+
+@pytest.mark.parametrize(
+    ("data", "names"),
+    [
+        (_spec(grid=[{"scenario": "reach", "speed": [1.0]}]), "speed"),
+        (_spec(grid=[{"scenario": "target_jump", "onset_m": [0.02, 0.9]}]), "onset_m"),
+        (_spec(grid=[{"scenario": "target_jump", "jump_m": []}]), "jump_m"),
+        (_spec(grid=[{"scenario": "reach", "speed_scale": 9.0}]), "speed_scale"),
+        (_spec(grid=[{"scenario": "reach", "alpha": 2.0}]), "alpha"),
+        (_spec(grid=[{"scenario": "reach", "alpha": -1.0, "beta": 1.0}]), "alpha"),
+        (_spec(grid=[{"scenario": "swim"}]), "scenario"),
+        (_spec(sweep={"seeds": 0}, grid=[{"scenario": "reach"}]), "seeds"),
+        (_spec(sweep={"modes": ["fast"]}, grid=[{"scenario": "reach"}]), "modes"),
+        (_spec(sweep={"colour": 1}, grid=[{"scenario": "reach"}]), "colour"),
+        (_spec(), "grid"),
+        (_spec(grid=[{"scenario": "reach", "draws": 3}]), "draws"),
+        (_spec(grid=[{"scenario": "reach", "onset_m": {"low": 0.1, "high": 0.2}}]), "onset_m"),
+    ],
+)
+def test_a_bad_spec_is_refused_naming_the_key(data, names):
+    with pytest.raises(SweepError, match=names):
+        parse_spec(data)
+
+
+def test_cli_refuses_a_bad_spec_before_anything_runs(tmp_path, capsys):
+    from cds_service.cli import main
+
+    spec = tmp_path / "bad.toml"
+    spec.write_text('[sweep]\nseeds = 2\n[[grid]]\nscenario = "target_jump"\nonset_m = [0.02, 0.7]\n')
+    assert main(["sweep", str(spec), "--out", str(tmp_path / "out"), "--model", str(tmp_path / "none.json")]) == 2
+    assert "onset_m" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists() and not (tmp_path / "none.json").exists()
+
+
+# -- results -------------------------------------------------------------------------------------
+
+
+def test_rows_round_trip_through_parquet_with_nested_values(tmp_path):
+    rows = [
+        {"key": "a", "success": True, "params": {"onset_m": 0.1}, "trace": [1.0, None], "speed": [0.2, 0.3]},
+        {"key": "b", "success": False, "error": "boom", "c": 1.5},
+    ]
+    path = tmp_path / "r.parquet"
+    write_rows(path, rows)
+    back = read_rows(path)
+    assert [r["key"] for r in back] == ["a", "b"]
+    assert json.loads(back[0]["params"]) == {"onset_m": 0.1}
+    assert back[0]["speed"] == [0.2, 0.3] and back[1]["error"] == "boom" and back[0]["error"] is None
+    assert not path.with_name(path.name + ".tmp").exists()
+
+
+def test_wilson_intervals():
+    lo, hi = wilson(10, 20)
+    assert lo < 0.5 < hi and hi - lo < 0.45
+    assert wilson(0, 20)[0] == 0.0 and wilson(20, 20)[1] == pytest.approx(1.0)
+    assert wilson(0, 0) == (0.0, 1.0)
+
+
+# -- on Ray ----------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def grasp_set_data(small_grasp_set):
+    return small_grasp_set.to_dict()
+
+
+@pytest.fixture(scope="session")
+def local_ray():
+    """One local Ray for the whole session (its start costs about 5 s)."""
+    from cds_service import parallel
+
+    parallel.init(num_cpus=2)
+    yield
+    import ray
+
+    ray.shutdown()
+
+
+def test_a_trial_that_raises_is_a_row_with_its_error_and_the_rest_runs(local_ray, grasp_set_data):
+    from cds_service.experiments.trial import run_trials
+
+    tasks = [
+        {"scenario": "reach", "mode": "coupled", "seed": 1000, "params": {"grasp": "no_such_grasp"}},
+        {"scenario": "reach", "mode": "coupled", "seed": 1000, "params": {}},
+    ]
+    rows = {i: row for i, row, _ in run_trials(grasp_set_data, tasks)}
+    assert "grasp" in rows[0]["error"]
+    assert rows[1]["error"] is None and rows[1]["success"] in (True, False)
+    assert rows[1]["node_id"] and rows[1]["pid"] != os.getpid()
+
+
+def test_a_worker_killed_mid_sweep_costs_only_its_trial_which_runs_again(local_ray, grasp_set_data):
+    from cds_service.experiments.trial import run_trials
+
+    tasks = [{"scenario": "reach", "mode": "coupled", "seed": 1000 + k, "params": {}} for k in range(5)]
+    seen, killed = {}, None
+    for i, row, _ in run_trials(grasp_set_data, tasks):
+        seen[i] = row
+        if killed is None:
+            # This worker has already been given its next trial: kill it in the middle of it.
+            killed = row["pid"]
+            time.sleep(0.5)
+            os.kill(killed, signal.SIGKILL)
+    assert sorted(seen) == list(range(5))
+    assert all(r["error"] is None for r in seen.values()), [r["error"] for r in seen.values()]
+    later = [r["pid"] for i, r in seen.items()]
+    assert len(set(later)) >= 3  # two workers and the one restarted in place of the killed one
+
+
+def test_a_sweep_interrupted_resumes_without_running_a_finished_trial_again(local_ray, grasp_set_data, tmp_path):
+    spec = parse_spec(
+        _spec(sweep={"seeds": [1000, 1001]}, grid=[{"scenario": "reach", "grasp": ["pinch", "power_palm_down"]}])
+    )
+    results = tmp_path / "trials.parquet"
+
+    class Stop(Exception):
+        pass
+
+    def stop_after_two(row):
+        if len(read_rows(results)) >= 2:
+            raise Stop
+
+    with pytest.raises(Stop):
+        run_sweep(spec, results, grasp_set_data, progress=False, on_row=stop_after_two)
+    first = {r["key"]: r["finished_unix_s"] for r in read_rows(results)}
+    assert len(first) == 2
+    with pytest.raises(SweepError, match="resume"):
+        run_sweep(spec, results, grasp_set_data, progress=False)
+    rows = run_sweep(spec, results, grasp_set_data, resume=True, progress=False)
+    again = {r["key"]: r["finished_unix_s"] for r in read_rows(results)}
+    assert len(rows) == len(again) == 4 == len(spec.tasks())
+    assert {k: again[k] for k in first} == first  # the finished trials kept, not run again
+    report(results, tmp_path / "report")
+    text = (tmp_path / "report" / "report.md").read_text()
+    assert "| grasp | coupled |" in text and text.count("/2 [") == 2
+
+
+def test_the_report_plots_each_axis_and_a_heat_map_for_two(tmp_path):
+    rows = [
+        {"label": "jump", "scenario": "target_jump", "mode": m, "seed": s, "sweep": "t", "key": f"{m}{o}{j}{s}",
+         "settings": json.dumps({"onset_m": o, "jump_m": j}), "success": (m == "coupled") or s == 0,
+         "reopen_rad": 0.08 if m == "coupled" else 0.0, "error": None}
+        for m in ("coupled", "clocked") for o in (0.02, 0.1) for j in (0.04, 0.07) for s in range(4)
+    ]  # fmt: skip
+    write_rows(tmp_path / "r.parquet", rows)
+    files = report(tmp_path / "r.parquet", tmp_path / "rep")
+    names = sorted(p.name for p in files)
+    assert names == ["jump_jump_m.png", "jump_onset_m.png", "jump_onset_m_jump_m.png", "report.md"]
+    text = (tmp_path / "rep" / "report.md").read_text()
+    assert "| 0.02 | 0.04 | 4/4 [51-100 %]; re-opened 4 | 1/4 [5-70 %]; re-opened 0 |" in text
+
+
+def _env():
+    env = dict(os.environ, RAY_AUTH_MODE="token", PYTHONUNBUFFERED="1")
+    env.pop("RAY_ADDRESS", None)
+    return env
+
+
+def _cds(*args) -> list[str]:
+    return [sys.executable, "-m", "cds_service", *args]
+
+
+def test_a_killed_driver_leaves_a_readable_file_and_resume_finishes_it(tmp_path, small_grasp_set_path):
+    spec = tmp_path / "s.toml"
+    spec.write_text(
+        f'[sweep]\nname = "k"\nseeds = 3\nseed_base = 1000\nmodes = ["coupled"]\nmodel = "{small_grasp_set_path}"\n'
+        '[[grid]]\nscenario = "reach"\ngrasp = ["pinch", "power_palm_down"]\n'
+    )
+    out = tmp_path / "out"
+    results = out / "trials.parquet"
+    proc = subprocess.Popen(_cds("sweep", str(spec), "--out", str(out)), env=_env(), start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    try:
+        deadline = time.monotonic() + 240
+        while time.monotonic() < deadline and len(read_rows(results)) < 2:
+            assert proc.poll() is None, "the sweep ended before it could be killed"
+            time.sleep(0.2)
+        os.killpg(proc.pid, signal.SIGKILL)  # the driver and the local Ray it started
+    finally:
+        proc.wait(30)
+    kept = {r["key"]: r["finished_unix_s"] for r in read_rows(results)}
+    assert 2 <= len(kept) < 6
+    done = subprocess.run(_cds("sweep", str(spec), "--out", str(out), "--resume"), env=_env(), capture_output=True,
+                          text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    rows = read_rows(results)
+    assert len(rows) == 6 and len({r["key"] for r in rows}) == 6
+    assert {r["key"]: r["finished_unix_s"] for r in rows if r["key"] in kept} == kept
+
+
+def test_a_sweep_runs_on_both_nodes_of_a_two_node_cluster(tmp_path, small_grasp_set_path):
+    from cds_service.service.transport import free_loopback_port
+
+    port = free_loopback_port()
+    env = _env()
+    ray_bin = str(Path(sys.executable).with_name("ray"))
+    nodes = [
+        subprocess.Popen([ray_bin, "start", "--head", "--num-cpus", "1", "--port", str(port),
+                          "--include-dashboard=false", "--block"], env=env, start_new_session=True,
+                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
+    ]  # fmt: skip
+    try:
+        address = f"127.0.0.1:{port}"
+        time.sleep(8)
+        nodes.append(
+            subprocess.Popen([ray_bin, "start", "--address", address, "--num-cpus", "1", "--block"], env=env,
+                             start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        )  # fmt: skip
+        time.sleep(6)
+        spec = tmp_path / "c.toml"
+        spec.write_text(
+            f'[sweep]\nname = "c"\nseeds = 3\nseed_base = 1000\nmodes = ["coupled"]\nmodel = "{small_grasp_set_path}"\n'
+            '[[grid]]\nscenario = "reach"\ngrasp = ["pinch", "power_palm_down"]\n'
+        )
+        done = subprocess.run(_cds("sweep", str(spec), "--out", str(tmp_path / "out"), "--address", address),
+                              env=env, capture_output=True, text=True, timeout=300)  # fmt: skip
+        assert done.returncode == 0, done.stderr[-3000:]
+        rows = read_rows(tmp_path / "out" / "trials.parquet")
+        assert len(rows) == 6 and all(r["error"] is None for r in rows)
+        assert len({r["node_id"] for r in rows}) == 2
+    finally:
+        for p in reversed(nodes):
+            try:
+                os.killpg(p.pid, signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+        for p in nodes:
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                os.killpg(p.pid, signal.SIGKILL)
