@@ -18,11 +18,11 @@ demo: $(STAMP)
 	$(BIN)/cds demo --out $(OUT)
 
 # The full tables and the success maps: the shipped spec through `cds sweep` (about an
-# hour on 2 cores; --resume picks up an interrupted run), then docs/sweeps-paper.md.
+# hour on 2 cores; --resume picks up an interrupted run), then docs/sweeps-paper/.
 # RAY_ADDRESS=HOST:PORT runs it on a cluster.
 experiments: $(STAMP)
 	$(BIN)/cds sweep sweeps/paper.toml --out out/sweeps/paper --model $(OUT)/grasp_set.json --resume
-	$(BIN)/cds sweep report out/sweeps/paper/trials.parquet --out docs/sweeps-paper
+	$(BIN)/cds sweep report out/sweeps/paper/trials.parquet --out docs/sweeps-paper --model $(OUT)/grasp_set.json
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

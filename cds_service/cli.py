@@ -254,6 +254,26 @@ def _cmd_bench_catch(args) -> int:
     return 0
 
 
+def _cmd_bench_cluster(args) -> int:
+    import json
+
+    from .experiments.cluster_bench import run
+
+    print(f"cds bench cluster: the demo's trials ({args.trials} per scenario and mode) on one Ray node, then two")
+    rep = run(args.model, trials=args.trials)
+    one, two = rep["runs"][1], rep["runs"][2]
+    print(
+        f"{rep['trials']} trials: 1 node {one['seconds']:.1f} s ({one['trials_per_s']:.3f} trials/s), "
+        f"2 nodes {two['seconds']:.1f} s ({two['trials_per_s']:.3f} trials/s, rows from {two['nodes_used']} nodes): "
+        f"2 nodes / 1 node = {rep['speedup']:.2f}x; successes {one['successes']} and {two['successes']}; "
+        f"trials whose outcome differs: {', '.join(rep['outcomes_that_differ']) or 'none'}"
+    )
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(rep, indent=1) + "\n")
+    return 0
+
+
 def _cmd_bench_loop(args) -> int:
     from .bench.loop import run
 
@@ -397,19 +417,6 @@ def _cmd_demo(args) -> int:
     return 0
 
 
-def _cmd_bench_engine(args) -> int:
-    from .experiments.engine_bench import run
-
-    rep = run(args.model, trials=args.trials, repeats=args.repeats)
-    print(
-        f"{rep['trials']} trials: pool {', '.join(f'{t:.1f}' for t in rep['seconds']['pool'])} s, "
-        f"Ray {', '.join(f'{t:.1f}' for t in rep['seconds']['ray'])} s: Ray/pool = {rep['ray_over_pool']:.3f}; "
-        f"successes {rep['successes']}; trials whose outcome differs between runs: "
-        f"{rep['outcomes_that_differ_between_runs'] or 'none'}"
-    )
-    return 0
-
-
 def _cmd_sweep(args) -> int:
     import time
 
@@ -421,7 +428,7 @@ def _cmd_sweep(args) -> int:
             raise SweepError("cds sweep report RESULTS.parquet: name the results file")
         results = Path(args.results)
         out = Path(args.out) if args.out else results.parent / "report"
-        for path in report(results, out):
+        for path in report(results, out, model=args.model):
             print(f"wrote {path}")
         return 0
     if args.results:
@@ -429,7 +436,7 @@ def _cmd_sweep(args) -> int:
     spec = load_spec(args.spec)  # refused here, before anything runs
     out = Path(args.out or f"out/sweeps/{spec.name}")
     results = out / "trials.parquet"
-    model = Path(spec.model or args.model)
+    model = Path(spec.model or args.model or "out/demo/grasp_set.json")
     grasp_set = _grasp_set_for(model)
     tasks = spec.tasks()
     print(
@@ -441,7 +448,7 @@ def _cmd_sweep(args) -> int:
     rows = run_sweep(spec, results, grasp_set, resume=args.resume, address=args.address)
     errors = sum(1 for r in rows if r.get("error"))
     print(f"{len(rows)} trial(s) in {results}, {errors} raised ({time.perf_counter() - t0:.0f} s)")
-    for path in report(results, out / "report"):
+    for path in report(results, out / "report", model=model):
         print(f"wrote {path}")
     return 0
 
@@ -498,12 +505,18 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``cds``."""
     p = argparse.ArgumentParser(prog="cds", description="Coupled Dynamical Systems for reach-and-grasp.")
     sub = p.add_subparsers(dest="command", required=True)
+    from .experiments.demo import DEMO_FIG13_TRIALS, DEMO_TRIALS
 
     demo = sub.add_parser(
         "demo", help="the end-to-end demo: learn, then every scenario coupled and uncoupled in PyBullet"
     )
     demo.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
-    demo.add_argument("--trials", type=int, default=20, help="trials per scenario and mode (default: 20)")
+    demo.add_argument(
+        "--trials",
+        type=int,
+        default=DEMO_TRIALS,
+        help=f"trials per scenario and mode (default: {DEMO_TRIALS}: a few minutes; the full tables: make experiments)",
+    )
     demo.add_argument(
         "--scenarios",
         default="reach,target_jump,falling_object,pinch_to_power,held_hand",
@@ -513,8 +526,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument(
         "--fig13-trials",
         type=int,
-        default=3,
-        help="trials per mode of the pinch-to-power switch at each of Fig. 13's three instants (default 3; 0: none)",
+        default=DEMO_FIG13_TRIALS,
+        help="trials per mode of the pinch-to-power switch at each of Fig. 13's three instants"
+        f" (default {DEMO_FIG13_TRIALS}; 0: none)",
     )
     demo.add_argument(
         "--seed-base",
@@ -632,6 +646,13 @@ def build_parser() -> argparse.ArgumentParser:
     catch.add_argument("--modes", default="coupled,uncoupled,clocked", help="comma-separated modes")
     catch.add_argument("--seed-base", type=int, default=50000, help="trial k has seed BASE + k (default: held out)")
     catch.set_defaults(func=_cmd_bench_catch)
+    cl = bsub.add_parser(
+        "cluster", help="a sweep's throughput on a two-node Ray cluster on this machine against one node"
+    )
+    cl.add_argument("--model", default="out/demo/grasp_set.json", help="grasp set (default: the demo's)")
+    cl.add_argument("--trials", type=int, default=2, help="trials per scenario and mode (default 2: 30 trials)")
+    cl.add_argument("--json", default=None, help="also write the figures as JSON")
+    cl.set_defaults(func=_cmd_bench_cluster)
 
     sweep = sub.add_parser(
         "sweep",
@@ -649,15 +670,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--address", default=None, help="a running Ray cluster (default: RAY_ADDRESS, else a local Ray started now)"
     )
     sweep.add_argument(
-        "--model", default="out/demo/grasp_set.json", help="grasp set when the spec names none (learned if absent)"
+        "--model",
+        default=None,
+        help="grasp set when the spec names none (default out/demo/grasp_set.json, learned if absent); "
+        "report: the sweep's grasp set, for the gains' relation",
     )
     sweep.set_defaults(func=_cmd_sweep)
-
-    eng = bsub.add_parser("engine", help="the demo's trials through Ray beside the process pool (issue 30)")
-    eng.add_argument("--model", default="out/demo/grasp_set.json")
-    eng.add_argument("--trials", type=int, default=2, help="trials per scenario and mode (default 2: 30 trials)")
-    eng.add_argument("--repeats", type=int, default=1)
-    eng.set_defaults(func=_cmd_bench_engine)
 
     serve = sub.add_parser("serve", help="run the CDS control service on Zenoh")
     serve.add_argument("--model", default=None, help="grasp set file (cds learn output)")

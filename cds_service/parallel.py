@@ -20,8 +20,15 @@ The physics client is made inside each worker and never leaves it.
 
 from __future__ import annotations
 
+import contextlib
 import os
+import signal
+import socket
+import subprocess
+import sys
+import time
 from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
 from typing import Any
 
 __all__ = [
@@ -29,6 +36,7 @@ __all__ = [
     "cluster_cpus",
     "mapper",
     "run_actors",
+    "LocalCluster",
     "TRIAL_RETRIES",
 ]
 
@@ -62,7 +70,8 @@ def init(address: str | None = None, num_cpus: int | None = None) -> None:
     else:
         if num_cpus is None:
             num_cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-        ray.init(num_cpus=num_cpus, include_dashboard=False, runtime_env=env, log_to_driver=False)
+        # "local": a new instance of our own, never one a past `ray start` left on this machine.
+        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, runtime_env=env, log_to_driver=False)
 
 
 def cluster_cpus() -> int:
@@ -174,3 +183,90 @@ def run_actors(
                 pass
         for a in actors:
             ray.kill(a, no_restart=True)
+
+
+class LocalCluster:
+    """A Ray cluster of separate nodes on this machine, as ``ray start`` makes one (tests, benchmarks).
+
+    The head node starts on a loopback port; :meth:`add_node` starts another node that
+    joins it, each with its own CPUs, raylet and worker processes, exactly as a second
+    machine would join. Every node runs with ``RAY_AUTH_MODE=token`` (the nodes share
+    ``~/.ray/auth_token``; without it a second node is refused). Used as a context
+    manager, every node is stopped at the end (its process group; ``ray stop`` would stop
+    every Ray on the machine).
+
+    Args:
+        port: The head's port (a free loopback port by default).
+        cpus: The head node's CPUs.
+    """
+
+    def __init__(self, port: int | None = None, cpus: int = 1):
+        self.port = port or _free_port()
+        self.address = f"127.0.0.1:{self.port}"
+        self.env = dict(os.environ, RAY_AUTH_MODE="token")
+        self.env.pop("RAY_ADDRESS", None)
+        self._nodes: list[subprocess.Popen] = []
+        self._start(["--head", "--port", str(self.port), "--include-dashboard=false"], cpus)
+        deadline = time.monotonic() + 120
+        while not _listening(self.port):
+            if self._nodes[0].poll() is not None or time.monotonic() > deadline:
+                self.close()
+                raise RuntimeError(f"the Ray head on port {self.port} did not start")
+            time.sleep(0.2)
+
+    def _start(self, args: list[str], cpus: int) -> None:
+        ray_bin = str(Path(sys.executable).with_name("ray"))
+        cmd = [ray_bin, "start", *args, "--num-cpus", str(cpus), "--block"]
+        self._nodes.append(
+            subprocess.Popen(cmd, env=self.env, start_new_session=True, stdout=subprocess.DEVNULL,
+                             stderr=subprocess.DEVNULL)
+        )  # fmt: skip
+
+    def add_node(self, cpus: int = 1) -> None:
+        """Start one more node on this machine that joins the head (see :meth:`wait_for`)."""
+        self._start(["--address", self.address], cpus)
+
+    def wait_for(self, nodes: int, timeout_s: float = 120.0) -> None:
+        """Wait until ``nodes`` nodes are alive (asked by a driver of its own, so any process may wait)."""
+        probe = (
+            "import sys, time, ray\n"
+            "ray.init(address=sys.argv[1], log_to_driver=False)\n"
+            "while sum(1 for n in ray.nodes() if n.get('Alive')) < int(sys.argv[2]):\n"
+            "    time.sleep(0.2)\n"
+        )
+        try:
+            subprocess.run([sys.executable, "-c", probe, self.address, str(nodes)], env=self.env, check=True,
+                           timeout=timeout_s, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+        except (subprocess.SubprocessError, OSError) as exc:
+            raise RuntimeError(f"the local Ray cluster at {self.address} did not reach {nodes} live nodes") from exc
+
+    def close(self) -> None:
+        """Stop every node (newest first)."""
+        for p in reversed(self._nodes):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(p.pid, signal.SIGTERM)
+        for p in self._nodes:
+            try:
+                p.wait(30)
+            except subprocess.TimeoutExpired:
+                with contextlib.suppress(ProcessLookupError):
+                    os.killpg(p.pid, signal.SIGKILL)
+        self._nodes.clear()
+
+    def __enter__(self) -> LocalCluster:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def _listening(port: int) -> bool:
+    with socket.socket() as s:
+        s.settimeout(0.5)
+        return s.connect_ex(("127.0.0.1", port)) == 0

@@ -3,10 +3,10 @@
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
-from pathlib import Path
 
 import pytest
 
@@ -100,12 +100,14 @@ def test_cli_refuses_a_bad_spec_before_anything_runs(tmp_path, capsys):
 def test_rows_round_trip_through_parquet_with_nested_values(tmp_path):
     rows = [
         {"key": "a", "success": True, "params": {"onset_m": 0.1}, "trace": [1.0, None], "speed": [0.2, 0.3]},
-        {"key": "b", "success": False, "error": "boom", "c": 1.5},
+        {"key": "b", "success": False, "error": "boom", "c": 1.5, "trace": None},
+        {"key": "c", "success": True, "trace": [None, 2.0, 3.0]},  # a padded trace after a plain one
     ]
     path = tmp_path / "r.parquet"
     write_rows(path, rows)
     back = read_rows(path)
-    assert [r["key"] for r in back] == ["a", "b"]
+    assert [r["key"] for r in back] == ["a", "b", "c"]
+    assert [r["trace"] for r in back] == [[1.0, None], None, [None, 2.0, 3.0]]
     assert json.loads(back[0]["params"]) == {"onset_m": 0.1}
     assert back[0]["speed"] == [0.2, 0.3] and back[1]["error"] == "boom" and back[0]["error"] is None
     assert not path.with_name(path.name + ".tmp").exists()
@@ -116,6 +118,25 @@ def test_wilson_intervals():
     assert lo < 0.5 < hi and hi - lo < 0.45
     assert wilson(0, 20)[0] == 0.0 and wilson(20, 20)[1] == pytest.approx(1.0)
     assert wilson(0, 0) == (0.0, 1.0)
+
+
+def test_a_trial_gives_the_same_row_whatever_its_worker_ran_before(grasp_set_data):
+    """A trial is a function of its task: the resume keys and the cluster's scheduling rely on it."""
+    from cds_service.experiments.trial import TrialWorker
+
+    def task(scenario, seed):
+        return {"scenario": scenario, "mode": "coupled", "seed": seed, "params": {}, "overrides": {}}
+
+    figures = ("success", "lifted_m", "premature_closure", "first_contact_s", "time_to_grasp_s", "reopen_rad")
+    worker = TrialWorker(grasp_set_data)
+    try:
+        first = worker.run(task("held_hand", 1001))["row"]
+        worker.run(task("reach", 1000))  # another trial, another object: it grasps, lifts and holds
+        again = worker.run(task("held_hand", 1001))["row"]
+    finally:
+        worker.close()
+    assert first["error"] is None and again["error"] is None
+    assert {k: again[k] for k in figures} == {k: first[k] for k in figures}
 
 
 # -- on Ray ----------------------------------------------------------------------------------------
@@ -207,7 +228,7 @@ def test_the_report_plots_each_axis_and_a_heat_map_for_two(tmp_path):
     write_rows(tmp_path / "r.parquet", rows)
     files = report(tmp_path / "r.parquet", tmp_path / "rep")
     names = sorted(p.name for p in files)
-    assert names == ["jump_jump_m.png", "jump_onset_m.png", "jump_onset_m_jump_m.png", "report.md"]
+    assert names == ["jump_jump_m.png", "jump_onset_m.png", "jump_onset_m_jump_m.png", "overview.png", "report.md"]
     text = (tmp_path / "rep" / "report.md").read_text()
     assert "| 0.02 | 0.04 | 4/4 [51-100 %]; re-opened 4 | 1/4 [5-70 %]; re-opened 0 |" in text
 
@@ -251,43 +272,20 @@ def test_a_killed_driver_leaves_a_readable_file_and_resume_finishes_it(tmp_path,
 
 
 def test_a_sweep_runs_on_both_nodes_of_a_two_node_cluster(tmp_path, small_grasp_set_path):
-    from cds_service.service.transport import free_loopback_port
+    from cds_service.parallel import LocalCluster
 
-    port = free_loopback_port()
-    env = _env()
-    ray_bin = str(Path(sys.executable).with_name("ray"))
-    nodes = [
-        subprocess.Popen([ray_bin, "start", "--head", "--num-cpus", "1", "--port", str(port),
-                          "--include-dashboard=false", "--block"], env=env, start_new_session=True,
-                         stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL),
-    ]  # fmt: skip
-    try:
-        address = f"127.0.0.1:{port}"
-        time.sleep(8)
-        nodes.append(
-            subprocess.Popen([ray_bin, "start", "--address", address, "--num-cpus", "1", "--block"], env=env,
-                             start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        )  # fmt: skip
-        time.sleep(6)
+    with LocalCluster(cpus=1) as cluster:  # a head with one CPU and a second node with one, as `ray start` makes them
+        cluster.add_node(cpus=1)
+        cluster.wait_for(2)
         spec = tmp_path / "c.toml"
         spec.write_text(
             f'[sweep]\nname = "c"\nseeds = 3\nseed_base = 1000\nmodes = ["coupled"]\nmodel = "{small_grasp_set_path}"\n'
             '[[grid]]\nscenario = "reach"\ngrasp = ["pinch", "power_palm_down"]\n'
         )
-        done = subprocess.run(_cds("sweep", str(spec), "--out", str(tmp_path / "out"), "--address", address),
-                              env=env, capture_output=True, text=True, timeout=300)  # fmt: skip
+        done = subprocess.run(_cds("sweep", str(spec), "--out", str(tmp_path / "out"), "--address", cluster.address),
+                              env=cluster.env, capture_output=True, text=True, timeout=300)  # fmt: skip
         assert done.returncode == 0, done.stderr[-3000:]
-        rows = read_rows(tmp_path / "out" / "trials.parquet")
-        assert len(rows) == 6 and all(r["error"] is None for r in rows)
-        assert len({r["node_id"] for r in rows}) == 2
-    finally:
-        for p in reversed(nodes):
-            try:
-                os.killpg(p.pid, signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-        for p in nodes:
-            try:
-                p.wait(30)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
+    rows = read_rows(tmp_path / "out" / "trials.parquet")
+    assert len(rows) == 6 and all(r["error"] is None for r in rows)
+    assert len({r["node_id"] for r in rows}) == 2
+    assert {r["hostname"] for r in rows} == {socket.gethostname()}  # two nodes, one machine

@@ -1,10 +1,11 @@
 """The end-to-end demo: the service and the PyBullet client in lockstep over Zenoh, in every mode.
 
-One worker process per usable core (two on the 2-core machines here) shares the work:
-blocks of a few trials of one scenario in one mode, pulled from a queue. A worker runs each block on its own service (a
-:class:`~cds_service.service.node.ServiceNode` on a thread, an embedded Zenoh peer
-on a loopback port, in the block's mode) and its own simulation client
-connected to it: every joint state and command crosses a real Zenoh session.
+Each trial runs on a Ray worker (:mod:`cds_service.parallel`, one CPU a trial; a local
+Ray by default, a cluster with ``--address``) that keeps its rig across trials: a
+:class:`~cds_service.service.node.ServiceNode` on a thread, an embedded Zenoh peer on a
+loopback port, in the trial's mode, and its own simulation client connected to it:
+every joint state and command crosses a real Zenoh session
+(:mod:`~cds_service.experiments.trial`, the same workers ``cds sweep`` uses).
 Seeds are shared, so both modes see the same placements, onsets and jump sizes.
 
 Seeds: every choice made so far by looking at trial outcomes (the catch offset, the
@@ -17,16 +18,14 @@ in-sample).
 
 from __future__ import annotations
 
-import contextlib
 import json
-import multiprocessing as mp
-import os
-import queue
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from .trial import DEFAULT_SEED_BASE, TUNING_SEEDS
 
 __all__ = [
     "Cell",
@@ -34,17 +33,20 @@ __all__ = [
     "run_demo",
     "summarise",
     "format_table",
+    "figures_markdown",
     "TUNING_SEEDS",
     "DEFAULT_SEED_BASE",
+    "DEMO_TRIALS",
+    "DEMO_FIG13_TRIALS",
     "REOPENED_RAD",
     "FIG13_INSTANTS_M",
 ]
 
-_BLOCK = 3  # trials per block of work (small: the last blocks leave one worker idle for less)
-#: The seeds every tuning decision was made on; the demo's figures come from others.
-TUNING_SEEDS = range(1000, 30000)
-#: Where the reported trials' seeds start (held out from tuning).
-DEFAULT_SEED_BASE = 50000
+#: ``cds demo``'s trials per scenario and mode, and per mode at each of Fig. 13's instants:
+#: a view of the mechanism in a few minutes. The full tables (20 seeds a cell) and the
+#: success maps come from ``make experiments`` (``sweeps/paper.toml`` through ``cds sweep``).
+DEMO_TRIALS = 6
+DEMO_FIG13_TRIALS = 2
 #: A trial re-opened when its index proximal joint opened by at least this much after the onset [rad]
 #: (about 3 deg; the paper's Figs. 8, 11 and 13 show this joint).
 REOPENED_RAD = 0.05
@@ -70,66 +72,6 @@ class Cell:
     params: dict = field(default_factory=dict)
     trials: int = 20
     record: bool = True
-
-
-def _worker(model: str, tasks, out_dir: str, results, seed_base: int) -> None:
-    """Run blocks of trials from ``tasks`` until it is empty (a new rig whenever the mode changes)."""
-    from ..cds.grasp_set import GraspSet
-    from ..sim.scenarios import ScenarioRunner, scenario_params
-    from .rig import SimRig
-
-    rig = runner = None
-    try:
-        while True:
-            try:
-                mode, cell, seeds = tasks.get(timeout=1.0)
-            except queue.Empty:
-                break
-            if rig is None or runner is None or rig.mode != mode:
-                if rig is not None:
-                    rig.close()
-                rig = SimRig(GraspSet.load(model), mode)
-                runner = ScenarioRunner(rig.client, mode)
-            params = scenario_params(cell.scenario, **cell.params)
-            for k in seeds:
-                t0 = time.perf_counter()
-                first = k == 0 and cell.record
-                main = first and cell.label == cell.scenario  # the scenario's own cell: snapshots and GIFs
-                snap = Path(out_dir) / f"snapshot_{cell.label}_{mode}.png" if main else None
-                frames: list | None = [] if main else None
-                with _recording(rig, out_dir, cell.label, mode, k if main else -1):
-                    res = runner.run(
-                        cell.scenario, seed=seed_base + k, record=first, snapshot=snap, frames=frames, params=params
-                    )
-                if frames:
-                    np.save(Path(out_dir) / f"frames_{cell.label}_{mode}.npy", np.stack(frames))
-                summary = res.summary() | {"cell": cell.label, "params": cell.params}
-                summary["wall_s"] = time.perf_counter() - t0
-                log = {key: (v.tolist() if isinstance(v, np.ndarray) else v) for key, v in res.log.items()}
-                results.put(("trial", mode, summary, log))
-    except Exception as exc:  # reported to the parent, which fails the demo with the reason
-        results.put(("error", "worker", f"{type(exc).__name__}: {exc}", None))
-    finally:
-        if rig is not None:
-            rig.close()
-        results.put(("done", None, None, None))
-
-
-@contextlib.contextmanager
-def _recording(rig, out_dir: str, scenario: str, mode: str, k: int):
-    """The first coupled trial of each scenario recorded as MCAP (``recordings/<scenario>.mcap``; needs the ros2 extra)."""
-    if k != 0 or mode != "coupled":
-        yield
-        return
-    try:
-        from ..service.recording import Recorder
-    except ImportError:  # without rosbags and mcap the demo runs, unrecorded
-        yield
-        return
-    # On the sim client's own session: it publishes the joint states, targets and grasps, and
-    # receives the service's commands and status (peers do not forward for one another).
-    with Recorder(rig.client.session, rig.config.service.robot_id, Path(out_dir) / "recordings" / f"{scenario}.mcap"):
-        yield
 
 
 def _mean(values: list) -> float | None:
@@ -169,7 +111,7 @@ def summarise(trials: list[dict]) -> dict:
         out.setdefault(t.get("cell") or t["scenario"], {}).setdefault(mode, []).append(t)
     for modes in out.values():
         for mode, ts in modes.items():
-            times = [t["time_to_grasp_s"] for t in ts if t["time_to_grasp_s"] is not None]
+            times = [t["time_to_grasp_s"] for t in ts if t.get("time_to_grasp_s") is not None]
             ticks = sum(t.get("ticks_after_onset", 0) for t in ts)
             rads = [t.get("reopen_rad") for t in ts]
             gains = [t["c_predicted"] for t in ts if t.get("c_predicted") is not None]
@@ -178,8 +120,8 @@ def summarise(trials: list[dict]) -> dict:
                 "scenario": ts[0]["scenario"],
                 "params": _params(ts[0].get("params")),
                 "trials": len(ts),
-                "successes": sum(int(t["success"]) for t in ts),
-                "premature_closures": sum(int(t["premature_closure"]) for t in ts),
+                "successes": sum(int(bool(t.get("success"))) for t in ts),
+                "premature_closures": sum(int(bool(t.get("premature_closure"))) for t in ts),
                 "mean_time_to_grasp_s": _mean(times),
                 "converged": len(times),
                 "reopen_mm_mean": _mean([t.get("reopen_mm") for t in ts]),
@@ -206,8 +148,9 @@ def summarise(trials: list[dict]) -> dict:
 
 def format_table(summary: dict) -> str:
     """The results as a text table (one machine's run: the figures depend on its rounding)."""
+    w = max([24, *(len(label) + 2 for label in summary)])
     lines = [
-        f"{'cell':<24}{'mode':<11}{'success':>9}{'premature':>11}{'time to grasp':>15}"
+        f"{'cell':<{w}}{'mode':<11}{'success':>9}{'premature':>11}{'time to grasp':>15}"
         f"{'re-opened':>11}{'>=0.1 rad':>10}{'idx rad':>9}{'re-open mm':>12}{'explicit':>10}{'palm up':>9}"
     ]
     for label, modes in summary.items():
@@ -225,7 +168,7 @@ def format_table(summary: dict) -> str:
             reopened = f"{c['reopened']}/{c['trials']}" if perturbed else "-"
             tenth = f"{c['reopened_0_1_rad']}/{c['trials']}" if perturbed else "-"
             lines.append(
-                f"{label:<24}{mode:<11}{rate:>9}{c['premature_closures']:>11}{t:>15}{reopened:>11}{tenth:>10}"
+                f"{label:<{w}}{mode:<11}{rate:>9}{c['premature_closures']:>11}{t:>15}{reopened:>11}{tenth:>10}"
                 f"{rad:>9}{mm:>12}{share:>10}{palm:>9}"
             )
     return "\n".join(lines)
@@ -374,29 +317,6 @@ def _plot_fig13(out: Path, logs: dict, model: Path) -> Path | None:
     return path
 
 
-def _collect(results, n_workers: int, total: int, progress) -> tuple[list, dict, list]:
-    """The workers' trials, the recorded logs by (cell, mode), and their errors, as they come in."""
-    done, errors, all_trials, logs = 0, [], [], {}
-    t0 = time.perf_counter()
-    while done < n_workers:
-        kind, mode, payload, log = results.get(timeout=900)
-        if kind == "done":
-            done += 1
-        elif kind == "error":
-            errors.append(f"{mode}: {payload}")
-        else:
-            all_trials.append(payload)
-            if log:
-                logs[(payload["cell"], mode)] = {"log": log, "onset_s": payload["onset_s"]}
-            mark = "grasped" if payload["success"] else "failed "
-            extra = " (premature closure)" if payload["premature_closure"] else ""
-            progress(
-                f"  [{time.perf_counter() - t0:5.0f} s] {len(all_trials):3d}/{total} {payload['cell']:<24} {mode:<9}"
-                f" seed {payload['seed']}: {mark}{extra}"
-            )
-    return all_trials, logs, errors
-
-
 def cell_tasks(cells, modes, seed_base: int = DEFAULT_SEED_BASE) -> list[dict]:
     """The trials of ``cells`` in every mode, as tasks for :func:`~cds_service.experiments.trial.run_trials`.
 
@@ -468,10 +388,9 @@ def run_cells(
     modes=None,
     seed_base: int = DEFAULT_SEED_BASE,
     progress=print,
-    engine: str = "ray",
     address: str | None = None,
 ) -> tuple[list[dict], dict]:
-    """Run every cell in every mode on the worker processes; returns the trials and the recorded logs.
+    """Run every cell in every mode on Ray workers; returns the trials and the recorded logs.
 
     Trial k of every cell and mode has seed ``seed_base + k``; ``modes`` defaults to
     coupled, uncoupled and clocked (:data:`~cds_service.sim.scenarios.MODES`).
@@ -488,32 +407,7 @@ def run_cells(
     if set(range(seed_base, seed_base + most)) & set(TUNING_SEEDS):
         progress(f"  note: seeds {seed_base}..{seed_base + most - 1} overlap the tuning seeds: figures are in-sample")
     order = [c.label for c in cells]
-    if engine == "ray":
-        all_trials, logs, errors = _run_cells_ray(model, out, cells, modes, seed_base, progress, address)
-        if errors:
-            raise RuntimeError("the demo failed: " + "; ".join(errors))
-        all_trials.sort(key=lambda t: (order.index(t["cell"]), modes.index(t["mode"]), t["seed"]))
-        return all_trials, logs
-    ctx = mp.get_context("spawn")
-    results, tasks = ctx.Queue(), ctx.Queue()
-    # Blocks of a few trials, coupled ones first: both workers pull the next block when
-    # they finish one, so neither waits for the other (coupled trials run longer: they
-    # lift and hold), and each builds a new service and sim only when the mode changes.
-    for mode in modes:
-        for cell in cells:
-            for first in range(0, cell.trials, _BLOCK):
-                tasks.put((mode, cell, list(range(first, min(cell.trials, first + _BLOCK)))))
-    # One worker per usable core: each worker's physics keeps one busy.
-    n_workers = max(1, len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1)
-    workers = [
-        ctx.Process(target=_worker, args=(str(model), tasks, str(out), results, seed_base)) for _ in range(n_workers)
-    ]
-    for w in workers:
-        w.start()
-    total = len(modes) * sum(c.trials for c in cells)
-    all_trials, logs, errors = _collect(results, len(workers), total, progress)
-    for w in workers:
-        w.join(10)
+    all_trials, logs, errors = _run_cells_ray(model, out, cells, modes, seed_base, progress, address)
     if errors:
         raise RuntimeError("the demo failed: " + "; ".join(errors))
     all_trials.sort(key=lambda t: (order.index(t["cell"]), modes.index(t["mode"]), t["seed"]))
@@ -537,12 +431,12 @@ def demo_cells(trials: int = 20, scenarios=None, fig13_trials: int = 3) -> list[
 def run_demo(
     model: str | Path,
     out_dir: str | Path,
-    trials: int = 20,
+    trials: int = DEMO_TRIALS,
     scenarios=None,
     progress=print,
     seed_base: int = DEFAULT_SEED_BASE,
     modes=None,
-    fig13_trials: int = 3,
+    fig13_trials: int = DEMO_FIG13_TRIALS,
     address: str | None = None,
 ) -> dict:
     """Run every scenario in every mode, write ``results.json``, ``results.md``, plots and snapshots; return the summary.
@@ -559,7 +453,7 @@ def run_demo(
     out = Path(out_dir)
     t0 = time.perf_counter()
     all_trials, logs = run_cells(model, out, cells, modes, seed_base, progress, address=address)
-    from .sweep import read_rows, write_rows
+    from .rows import read_rows, write_rows
 
     # One row per trial (the sweeps' format); results.json is summarised from the same rows.
     write_rows(out / "trials.parquet", all_trials)
@@ -570,7 +464,7 @@ def run_demo(
     tuning = [TUNING_SEEDS.start, TUNING_SEEDS.stop - 1]
     run = {"seed_base": seed_base, "seeds": [seed_base, seed_base + trials - 1], "tuning_seeds": tuning}
     (out / "run.json").write_text(json.dumps(run | {"seconds": seconds}, indent=1) + "\n")
-    (out / "results.md").write_text(results_markdown(summary, run, _gains_report(Path(model))))
+    (out / "results.md").write_text(results_markdown(summary, run, gains_report(model)))
     _plots(out, logs)
     _plot_reopening(out, all_trials)
     _plot_fig13(out, logs, Path(model))
@@ -580,11 +474,11 @@ def run_demo(
     return summary
 
 
-def _gains_report(model: Path) -> str:
+def gains_report(model) -> str:
     """The grasp set's alpha/beta relations as ``cds learn`` reports them (whether each slope is used)."""
     from ..cds.grasp_set import GraspSet
 
-    ab = GraspSet.load(model).alpha_beta
+    ab = GraspSet.load(Path(model)).alpha_beta
     fit = ab.gain_vs_speed
     edge = (
         f"\n  (fitted over mean hand speeds {fit.x_min:.3f}-{fit.x_max:.3f} m/s: a speed outside is predicted"
@@ -603,11 +497,21 @@ def results_markdown(summary: dict, run: dict, gains: str = "") -> str:
         f"Written by `cds demo` from its own run: seeds {lo}-{hi} (tuning seeds "
         f"{run['tuning_seeds'][0]}-{run['tuning_seeds'][1]}), one machine. Success counts hinge on the learned\n"
         "models, which depend on the BLAS kernel's rounding: another CPU gives other counts.\n\n"
-        "Columns: success; premature closures; mean time to grasp; trials whose index proximal joint\n"
-        f"re-opened by >= {REOPENED_RAD} rad and by >= 0.1 rad after the onset; the median re-opening\n"
-        "of that joint [rad]; the aperture's mean rise [mm]; the share of Algorithm 1's explicit slave\n"
-        "steps after the onset; palm up before the ball's first contact.\n\n"
     )
+    return head + figures_markdown(summary, gains)
+
+
+#: What each column of :func:`format_table` counts.
+COLUMNS = (
+    "Columns: success; premature closures; mean time to grasp; trials whose index proximal joint\n"
+    f"re-opened by >= {REOPENED_RAD} rad and by >= 0.1 rad after the onset; the median re-opening\n"
+    "of that joint [rad]; the aperture's mean rise [mm]; the share of Algorithm 1's explicit slave\n"
+    "steps after the onset; palm up before the ball's first contact.\n"
+)
+
+
+def figures_markdown(summary: dict, gains: str = "") -> str:
+    """:func:`summarise`'s figures as markdown: the table, the predicted gains and flights, the gains' relation."""
     gain_lines = [
         f"- `{label}` {mode}: c = alpha beta predicted {c['c_predicted'][0]:.3f}-{c['c_predicted'][1]:.3f}"
         + (
@@ -632,7 +536,9 @@ def results_markdown(summary: dict, run: dict, gains: str = "") -> str:
         if gains
         else ""
     )
-    return head + "```\n" + format_table(summary) + "\n```\n\n" + "\n".join(gain_lines + flights) + "\n" + relations
+    return (
+        COLUMNS + "\n```\n" + format_table(summary) + "\n```\n\n" + "\n".join(gain_lines + flights) + "\n" + relations
+    )
 
 
 def _animation(out: Path, scenario: str, modes) -> Path | None:

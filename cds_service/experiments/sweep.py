@@ -38,7 +38,6 @@ import hashlib
 import itertools
 import json
 import math
-import os
 import subprocess
 import sys
 import time
@@ -50,6 +49,8 @@ import numpy as np
 
 from ..errors import CDSError
 from ..sim.scenarios import MODES, PARAMETERS, SCENARIOS
+from .rows import read_rows, write_rows
+from .trial import DEFAULT_SEED_BASE
 
 __all__ = [
     "SweepSpec",
@@ -103,7 +104,7 @@ class SweepSpec:
 def _task(cell: dict, mode: str, seed: int) -> dict:
     settings = cell["settings"]
     params = {k: v for k, v in settings.items() if k not in SERVICE_KEYS}
-    overrides = {}
+    overrides: dict[str, object] = {}
     if "speed_scale" in settings:
         overrides["service.speed_scale"] = float(settings["speed_scale"])
     if "alpha" in settings:
@@ -235,7 +236,6 @@ def parse_spec(data: dict, where: str = "spec") -> SweepSpec:
     bad = sorted(set(head) - known_head)
     if bad:
         raise SweepError(f"{where} [sweep]: unknown key(s) {bad}; keys: {sorted(known_head)}")
-    from .demo import DEFAULT_SEED_BASE
 
     seeds = _seeds(head.get("seeds", 20), head.get("seed_base", DEFAULT_SEED_BASE))
     modes = _modes(head.get("modes", list(MODES)), "[sweep]")
@@ -303,52 +303,6 @@ def expand(spec: SweepSpec) -> list[dict]:
 # Results: one row per trial, Parquet
 
 
-def _flat(row: dict) -> dict:
-    """A row with nested values as JSON text (Parquet columns of one type each)."""
-    out = {}
-    for k, v in row.items():
-        if k == "log":
-            continue
-        if isinstance(v, dict) or (
-            isinstance(v, list | tuple) and v and not all(isinstance(x, int | float) for x in v)
-        ):
-            out[k] = json.dumps(v, sort_keys=True)
-        elif isinstance(v, tuple):
-            out[k] = list(v)
-        elif isinstance(v, np.generic):
-            out[k] = v.item()
-        else:
-            out[k] = v
-    return out
-
-
-def write_rows(path, rows: list[dict]) -> None:
-    """Write every row to ``path`` (Parquet), atomically: a temporary file, then a rename."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    flat = [_flat(r) for r in rows]
-    columns = list(dict.fromkeys(k for r in flat for k in r))
-    table = pa.Table.from_pylist([{c: r.get(c) for c in columns} for r in flat])
-    tmp = path.with_name(path.name + ".tmp")
-    pq.write_table(table, tmp)
-    with open(tmp, "rb") as f:
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
-
-
-def read_rows(path) -> list[dict]:
-    """The rows of a results file (an empty list when there is none)."""
-    import pyarrow.parquet as pq
-
-    path = Path(path)
-    if not path.is_file():
-        return []
-    return pq.read_table(path).to_pylist()
-
-
 def _commit() -> str:
     here = Path(__file__).resolve().parent
     try:
@@ -365,7 +319,7 @@ def _versions() -> str:
     from importlib import metadata
 
     names = ("cds_service", "numpy", "scipy", "pin", "placo", "pybullet", "eclipse-zenoh", "ray", "pyarrow")
-    found = {}
+    found: dict[str, str | None] = {}
     for n in names:
         try:
             found[n] = metadata.version(n)

@@ -15,9 +15,11 @@ import json
 import math
 from pathlib import Path
 
-__all__ = ["wilson", "cells", "report", "format_markdown"]
+__all__ = ["wilson", "cells", "report", "format_markdown", "figures", "failures"]
 
 _MODES = ("coupled", "uncoupled", "clocked")
+#: Axes first in tables and on a heat map's x: the scenario, then the perturbation's instant.
+_AXIS_ORDER = ("scenario", "onset_m", "onset_s", "flight_s")
 _COLOURS = {"coupled": "tab:blue", "uncoupled": "tab:red", "clocked": "tab:green"}
 
 
@@ -42,7 +44,8 @@ def _axes(rows: list[dict]) -> list[str]:
     for r in rows:
         for k, v in _settings(r).items():
             values.setdefault(k, set()).add(json.dumps(v))
-    return [k for k, vs in values.items() if len(vs) > 1]
+    axes = [k for k, vs in values.items() if len(vs) > 1]
+    return sorted(axes, key=lambda k: (_AXIS_ORDER.index(k) if k in _AXIS_ORDER else len(_AXIS_ORDER), k))
 
 
 def cells(rows: list[dict], by: tuple[str, ...]) -> dict:
@@ -93,6 +96,65 @@ def format_markdown(rows: list[dict]) -> str:
             lines.append("| " + " | ".join(cols) + " |")
         parts.append("\n".join(lines))
     return "\n\n".join(parts) + "\n"
+
+
+def failures(rows: list[dict]) -> str:
+    """Why the trials that did not succeed failed: per label, cell and mode, the trial's note counted.
+
+    A trial's note is what its runner saw (the object fell off its stand, the hand
+    stalled short of it, ...); a failure without one is "not held" (the lift did not
+    raise the object 5 cm and hold it 1 s); a premature closure is counted besides.
+    """
+    parts = []
+    for label in dict.fromkeys(r["label"] for r in rows):
+        lrows = [r for r in rows if r["label"] == label]
+        axes = _axes(lrows)
+        groups: dict = {}
+        for r in lrows:
+            if r.get("success") and not r.get("error"):
+                continue
+            reason = "raised" if r.get("error") else (r.get("note") or "not held")
+            g = groups.setdefault((_cell_name(r, axes), r["mode"]), {"reasons": {}, "premature": 0, "n": 0})
+            g["reasons"][reason] = g["reasons"].get(reason, 0) + 1
+            g["premature"] += int(bool(r.get("premature_closure")))
+            g["n"] += 1
+        if not groups:
+            continue
+        lines = [
+            f"### {label}",
+            "",
+            "| cell | mode | failed | why (trials) | premature closure |",
+            "|---|---|---|---|---|",
+        ]
+        order = {m: i for i, m in enumerate(_MODES)}
+        for (cell, mode), g in sorted(groups.items(), key=lambda kv: (kv[0][0], order.get(kv[0][1], 9))):
+            why = "; ".join(f"{k} {v}" for k, v in sorted(g["reasons"].items(), key=lambda kv: -kv[1]))
+            lines.append(f"| {cell} | {mode} | {g['n']} | {why} | {g['premature']} |")
+        parts.append("\n".join(lines))
+    return "\n\n".join(parts) + "\n"
+
+
+def _cell_name(row: dict, axes: list[str]) -> str:
+    """A row's cell in the figures table: the scenario, or the values of the label's axes."""
+    s = _settings(row)
+    if set(axes) <= {"scenario"}:
+        return row["scenario"]
+    return " ".join(f"{k}={s.get(k):g}" if isinstance(s.get(k), int | float) else f"{k}={s.get(k)}" for k in axes)
+
+
+def figures(rows: list[dict]) -> str:
+    """Per label, every figure the demo reports (:func:`~cds_service.experiments.demo.summarise`), from the rows."""
+    from .demo import figures_markdown, summarise
+
+    parts = []
+    for label in dict.fromkeys(r["label"] for r in rows):
+        lrows = [r for r in rows if r["label"] == label and not r.get("error")]
+        if not lrows:
+            continue
+        axes = _axes(lrows)
+        trials = [r | {"cell": _cell_name(r, axes), "params": r["settings"]} for r in lrows]
+        parts.append(f"### {label}\n\n" + figures_markdown(summarise(trials)))
+    return "\n".join(parts)
 
 
 def _plot_axis(out: Path, label: str, rows: list[dict], axis: str) -> Path:
@@ -148,9 +210,10 @@ def _plot_heat(out: Path, label: str, rows: list[dict], axes: tuple[str, str]) -
         ax.set_xticks(range(len(xs)), [f"{x:g}" for x in xs], fontsize=7)
         ax.set_yticks(range(len(ys)), [f"{y:g}" for y in ys], fontsize=7)
         ax.set_xlabel(axes[0])
-        ax.set_ylabel(axes[1])
         ax.set_title(mode, fontsize=9)
-    fig.colorbar(im, ax=axs[0].tolist(), shrink=0.8, label="success rate [%/100]")
+    axs[0][0].set_ylabel(axes[1])
+    fig.subplots_adjust(wspace=0.25, top=0.82)
+    fig.colorbar(im, ax=axs[0].tolist(), shrink=0.8, label="success rate (cells in %)")
     fig.suptitle(f"{label}: success over {axes[0]} and {axes[1]}", fontsize=9)
     path = out / f"{_safe(label)}_{axes[0]}_{axes[1]}.png"
     fig.savefig(path, dpi=110, bbox_inches="tight")
@@ -158,13 +221,61 @@ def _plot_heat(out: Path, label: str, rows: list[dict], axes: tuple[str, str]) -
     return path
 
 
+def _plot_overview(out: Path, rows: list[dict]) -> Path | None:
+    """One panel per label with a numeric axis: success against its first axis (the others pooled), per mode."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    panels = []
+    for label in dict.fromkeys(r["label"] for r in rows):
+        lrows = [r for r in rows if r["label"] == label]
+        axes = _numeric_axes(lrows)
+        if axes:
+            panels.append((label, lrows, axes[0], axes[1:]))
+    if not panels:
+        return None
+    fig, axs = plt.subplots(1, len(panels), figsize=(3.7 * len(panels), 3.2), squeeze=False)
+    for ax, (label, lrows, axis, pooled) in zip(axs[0], panels, strict=True):
+        counts = cells(lrows, (axis,))
+        for mode in _MODES:
+            pts = sorted((json.loads(k[2][0]), c) for k, c in counts.items() if k[1] == mode)
+            if not pts:
+                continue
+            x = [p for p, _ in pts]
+            ci = [wilson(c["successes"], c["n"]) for _, c in pts]
+            ax.fill_between(x, [lo for lo, _ in ci], [hi for _, hi in ci], color=_COLOURS[mode], alpha=0.15, lw=0)
+            ax.plot(x, [c["successes"] / c["n"] for _, c in pts], "o-", color=_COLOURS[mode], label=mode, ms=3)
+        ax.set_ylim(-0.03, 1.03)
+        ax.set_xlabel(axis + (f" (pooled over {', '.join(pooled)})" if pooled else ""), fontsize=8)
+        ax.set_title(label, fontsize=9)
+    axs[0][0].set_ylabel("success rate (95 % Wilson band)", fontsize=8)
+    axs[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    path = out / "overview.png"
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _numeric_axes(lrows: list[dict]) -> list[str]:
+    return [a for a in _axes(lrows) if all(isinstance(json.loads(r["settings"]).get(a), int | float) for r in lrows)]
+
+
 def _safe(label: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in label)
 
 
-def report(results, out_dir) -> list[Path]:
-    """Write ``report.md`` and the plots for the rows in ``results`` (Parquet) to ``out_dir``; return the files."""
-    from .sweep import SweepError, read_rows
+def report(results, out_dir, model=None) -> list[Path]:
+    """Write ``report.md`` and the plots for the rows in ``results`` (Parquet) to ``out_dir``; return the files.
+
+    With ``model`` (the grasp set the sweep ran), the report also gives the relation the
+    gains were predicted by.
+    """
+    from .demo import gains_report
+    from .rows import read_rows
+    from .sweep import SweepError
 
     rows = read_rows(results)
     if not rows:
@@ -179,18 +290,30 @@ def report(results, out_dir) -> list[Path]:
         f"Written by `cds sweep report` from {len(rows)} trial(s) in `{Path(results).name}` "
         f"(code {', '.join(commits)}; {len(nodes)} Ray node(s)). Each cell: successes/trials "
         "[Wilson 95 % interval]. Counts hinge on the learned models, which depend on the BLAS kernel's "
-        "rounding: another CPU gives other counts.\n\n" + format_markdown(rows)
+        "rounding: another CPU gives other counts.\n\n## Success\n\n"
+        + format_markdown(rows)
+        + "\n## Every figure\n\nThe trials that ran to their end (not those that raised), as `cds demo` "
+        "reports them.\n\n" + figures(rows) + "\n## Why trials failed\n\n" + failures(rows)
     )
+    if model is not None:
+        text += (
+            "\n## The gains' relation\n\nThe gain c = alpha beta is predicted at every perturbation from the "
+            "hand's speed before it, by the relation `cds learn` fitted to the perturbed demonstrations of "
+            f"`{Path(model).name}` (a slope that is not significant is not used: the mean stands in):\n\n```\n"
+            + gains_report(model).strip("\n")
+            + "\n```\n"
+        )
     path = out / "report.md"
     path.write_text(text)
     written.append(path)
     for label in dict.fromkeys(r["label"] for r in rows):
         lrows = [r for r in rows if r["label"] == label]
-        axes = [
-            a for a in _axes(lrows) if all(isinstance(json.loads(r["settings"]).get(a), int | float) for r in lrows)
-        ]
+        axes = _numeric_axes(lrows)
         for a in axes:
             written.append(_plot_axis(out, label, lrows, a))
         if len(axes) == 2:
             written.append(_plot_heat(out, label, lrows, (axes[0], axes[1])))
+    overview = _plot_overview(out, rows)
+    if overview is not None:
+        written.append(overview)
     return written

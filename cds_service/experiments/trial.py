@@ -10,10 +10,20 @@ import tempfile
 import time
 from collections.abc import Iterator
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-__all__ = ["run_trial", "run_trials", "TrialWorker"]
+if TYPE_CHECKING:
+    from ..sim.scenarios import ScenarioRunner
+    from .rig import SimRig
+
+#: The seeds every tuning decision was made on; reported figures come from others.
+TUNING_SEEDS = range(1000, 30000)
+#: Where the reported trials' seeds start (held out from tuning).
+DEFAULT_SEED_BASE = 50000
+
+__all__ = ["run_trial", "run_trials", "TrialWorker", "TUNING_SEEDS", "DEFAULT_SEED_BASE"]
 
 
 def run_trial(rig, runner, task: dict) -> tuple[dict, dict]:
@@ -84,21 +94,22 @@ class TrialWorker:
 
         self._grasp_set = GraspSet.from_dict(grasp_set)
         self._key: tuple | None = None
-        self._rig = self._runner = None
+        self._rig: SimRig | None = None
+        self._runner: ScenarioRunner | None = None
 
     def pid(self) -> int:
         """This worker's process id."""
         return os.getpid()
 
-    def _rig_for(self, mode: str, overrides: dict):
+    def _rig_for(self, mode: str, overrides: dict) -> tuple[SimRig, ScenarioRunner]:
         from ..sim.scenarios import ScenarioRunner
         from .rig import SimRig
 
         key = (mode, tuple(sorted((k, repr(v)) for k, v in overrides.items())))
-        if key != self._key or self._rig is None:
+        if key != self._key or self._rig is None or self._runner is None:
             self.close()
-            self._rig = SimRig(self._grasp_set, mode, overrides=overrides)
-            self._runner = ScenarioRunner(self._rig.client, mode)
+            rig = SimRig(self._grasp_set, mode, overrides=overrides)
+            self._rig, self._runner = rig, ScenarioRunner(rig.client, mode)
             self._key = key
         return self._rig, self._runner
 
@@ -130,8 +141,7 @@ class TrialWorker:
             try:
                 self._rig.close()
             finally:
-                self._rig = self._runner = None
-                self._key = None
+                self._rig, self._runner, self._key = None, None, None
 
 
 def _where() -> dict:
@@ -143,19 +153,6 @@ def _where() -> dict:
         if ray.is_initialized():
             node = ray.get_runtime_context().get_node_id()
     except Exception:  # pragma: no cover - outside Ray
-        node = None
-    return {"node_id": node, "hostname": platform.node(), "pid": os.getpid()}
-
-
-def _where() -> dict:
-    """The node and process a trial ran on."""
-    node = None
-    try:
-        import ray
-
-        if ray.is_initialized():
-            node = ray.get_runtime_context().get_node_id()
-    except Exception:  # outside Ray
         node = None
     return {"node_id": node, "hostname": platform.node(), "pid": os.getpid()}
 

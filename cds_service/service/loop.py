@@ -286,6 +286,9 @@ class ControlLoop:
         self.keys = Keys(svc.robot_id)
         dt = 1.0 / svc.rate_hz
         self.ik = ik or _default_ik(self.config, dt)
+        # The default IK is built again at a reset: its solver keeps a warm start (task
+        # weights, the free joints' targets) that would carry one episode into the next.
+        self._ik_factory = None if ik is not None else (lambda: _default_ik(self.config, dt))
         if svc.arrival_tolerance_m > 0:
             grasp_set = _with_arrival_tolerance(grasp_set, svc.arrival_tolerance_m)
         self.grasp_set = grasp_set
@@ -544,6 +547,9 @@ class ControlLoop:
     def on_reset(self, message: ResetMsg | bytes, now: float) -> dict | None:
         """Start over (a new episode): the state a new loop starts with, bar the counters and the grasp.
 
+        The default IK is built anew (a given one is reset from the next joint state, as
+        every tick resets it).
+
         The next joint state is taken as it is (the robot may have been moved by hand or
         teleported in simulation); the next target starts a new reach. Every sender's
         sequence is forgotten (the reset's own sender keeps its order).
@@ -556,6 +562,8 @@ class ControlLoop:
             return self._rejection(exc, key)
         s = self.state
         self._forget_tick()
+        if self._ik_factory is not None:
+            self.ik = self._ik_factory()
         self.state = self._fresh(
             self._new_controller(s.controller.grasp), tick_count=s.tick_count, faults=s.faults, restarts=s.restarts
         )

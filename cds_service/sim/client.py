@@ -26,11 +26,13 @@ class SimClient(KinematicRobot):
 
     Args:
         config: Configuration (``[sim]``, ``[zenoh]``, robot id, rate).
-        world: An existing world (default: a new one from ``config``).
+        world: An existing world (default: a new one from ``config``, which
+            :meth:`fresh_world` may build again).
     """
 
     def __init__(self, config: Config, world: SimWorld | None = None):
         dt = 1.0 / config.service.rate_hz
+        self._owns_world = world is None
         self.world = world or SimWorld(config.sim, dt=dt, side=config.service.side)
         q, _ = self.world.joint_state()
         super().__init__(peer_of(config.zenoh), config.service.robot_id, q, dt)
@@ -55,6 +57,21 @@ class SimClient(KinematicRobot):
         self.world.step()
         self.t += self.dt
         return applied
+
+    def fresh_world(self) -> SimWorld:
+        """The world, built anew if it has been stepped since it was built; returns it.
+
+        A trial that starts in a fresh world depends on its own setup alone: the engine
+        keeps state from one trial to the next (contact caches, sleeping bodies) that
+        teleporting the bodies back does not clear, and that changes a later trial's
+        outcome (the same seed grasped or dropped after different trials). Building the
+        world costs about half a second. A world given to the constructor is kept as it is.
+        """
+        if self._owns_world and self.world.stepped:
+            old = self.world
+            self.world = SimWorld(self.config.sim, dt=old.dt, side=self.config.service.side)
+            old.close()
+        return self.world
 
     def apply(self, cmd):
         """Apply a decoded joint command; a refused one is reported on the sim errors key (returns None)."""

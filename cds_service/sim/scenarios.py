@@ -362,6 +362,7 @@ class ScenarioRunner:
     def _home(self, obj_pos: np.ndarray, rng, frame: str) -> np.ndarray:
         """A posture with the grasp's frame behind, beside and above the object (as the demos start)."""
         goal = obj_pos + np.array([0.20, 0.08, 0.09]) + rng.uniform(-0.02, 0.02, 3)
+        self.ik = WholeBodyIK(IKSettings(dt=0.01))  # no warm start from the last trial's home
         self.ik.reset(self.ik.nominal)
         for _ in range(400):
             q, _ = self.ik.tick(goal, _PALM_DOWN, np.zeros(9), frame)
@@ -439,7 +440,11 @@ class ScenarioRunner:
         grasp = "pinch" if scenario == "pinch_to_power" else params.grasp
         name = _OBJECT_OF.get(scenario, _OBJECT_OF_GRASP.get(grasp, "cylinder"))
         spec = OBJECTS[name]
-        w, c = self.world, self.client
+        c = self.client
+        # A trial's outcome is a function of its seed, not of the trials before: a fresh world,
+        # and the robot's clock from 0 as a restarted robot's (a new epoch the service answers).
+        self.world = w = c.fresh_world()
+        c.restart()
         w.park_all()
         obj = np.array(
             [rng.uniform(-0.40, -0.34), rng.uniform(0.06, 0.14), TABLE_TOP_Z + STAND_HEIGHT + spec.size / 2 + 5e-4]

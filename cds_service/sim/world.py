@@ -131,6 +131,8 @@ class SimWorld:
             self.objects[spec.name] = self._object(spec)
         self.command = nominal.copy()
         self.reset_robot(self.command)
+        #: Whether the physics has been stepped since the world was built.
+        self.stepped = False
 
     # -- building ------------------------------------------------------------------------------------
     def _dress_links(self) -> None:
@@ -351,6 +353,7 @@ class SimWorld:
             self._substeps_now = n
         for _ in range(n):
             pb.stepSimulation(physicsClientId=c)
+        self.stepped = True
 
     def _near_contact(self) -> bool:
         """True when an object is within ``contact_margin_m`` of the robot (or touching it)."""
