@@ -505,6 +505,13 @@ def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``cds``."""
     p = argparse.ArgumentParser(prog="cds", description="Coupled Dynamical Systems for reach-and-grasp.")
     sub = p.add_subparsers(dest="command", required=True)
+    for add in (_add_demo, _add_offline, _add_bench, _add_sweep, _add_service, _add_tools):
+        add(sub)
+    return p
+
+
+def _add_demo(sub) -> None:
+    """``cds demo``: learn, then every scenario in every mode."""
     from .experiments.demo import DEMO_FIG13_TRIALS, DEMO_TRIALS
 
     demo = sub.add_parser(
@@ -547,6 +554,9 @@ def build_parser() -> argparse.ArgumentParser:
     demo.add_argument("--cds-perturbed", type=int, default=12, help="synthetic perturbed trials per grasp (default 12)")
     demo.set_defaults(func=_cmd_demo)
 
+
+def _add_offline(sub) -> None:
+    """``sim``, ``generate-demos``, ``learn``, ``robot`` and ``figures``."""
     sim = sub.add_parser("sim", help="the PyBullet simulation client (connects to a running `cds serve`)")
     sim.add_argument("--gui", action="store_true", help="PyBullet GUI instead of headless")
     sim.add_argument("--realtime", action="store_true", help="stream in real time (serve without --lockstep)")
@@ -596,8 +606,17 @@ def build_parser() -> argparse.ArgumentParser:
     figs.add_argument("--demos", default=None, help="the demonstrations the grasp set was learned from (with --model)")
     figs.set_defaults(func=_cmd_figures)
 
+
+def _add_bench(sub) -> None:
+    """``cds bench ...``: every benchmark, each beside a baseline."""
     bench = sub.add_parser("bench", help="benchmarks (figures beside a baseline)")
     bsub = bench.add_subparsers(dest="bench", required=True)
+    _add_bench_speed(bsub)
+    _add_bench_studies(bsub)
+
+
+def _add_bench_speed(bsub) -> None:
+    """The benchmarks of the learning, the CDS, the IK and the service."""
     lasa = bsub.add_parser("lasa", help="SEDS on the LASA handwriting dataset")
     lasa.add_argument("--shapes", default="", help="comma-separated shape names (default: all 26)")
     lasa.add_argument("--json", default=None, help="write one record per shape to this file")
@@ -624,6 +643,10 @@ def build_parser() -> argparse.ArgumentParser:
     fuzz.add_argument("--model", default=None, help="grasp set file (default: a small one learned first)")
     fuzz.add_argument("--json", default=None, help="write the result record to this file")
     fuzz.set_defaults(func=_cmd_bench_fuzz)
+
+
+def _add_bench_studies(bsub) -> None:
+    """The studies: alpha/beta recovery, the palm's turn, the catch, a cluster's throughput."""
     ab = bsub.add_parser("alphabeta", help="recovery study: the alpha/beta fit on trials made at known gains")
     ab.add_argument("--trials", type=int, default=40, help="trials per set, related and null (default: 40)")
     ab.add_argument("--seed", type=int, default=50000, help="first seed (default: 50000; 1000-29999 are tuning seeds)")
@@ -654,6 +677,9 @@ def build_parser() -> argparse.ArgumentParser:
     cl.add_argument("--json", default=None, help="also write the figures as JSON")
     cl.set_defaults(func=_cmd_bench_cluster)
 
+
+def _add_sweep(sub) -> None:
+    """``cds sweep SPEC`` and ``cds sweep report RESULTS``."""
     sweep = sub.add_parser(
         "sweep",
         help="perturbation sweeps on Ray: cds sweep SPEC.toml, or cds sweep report RESULTS.parquet",
@@ -677,6 +703,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sweep.set_defaults(func=_cmd_sweep)
 
+
+def _add_service(sub) -> None:
+    """``cds serve`` and ``cds send``."""
     serve = sub.add_parser("serve", help="run the CDS control service on Zenoh")
     serve.add_argument("--model", default=None, help="grasp set file (cds learn output)")
     serve.add_argument("--rate", type=float, default=None, help="control rate [Hz] (default 200)")
@@ -710,6 +739,9 @@ def build_parser() -> argparse.ArgumentParser:
         _zenoh_flags(sp)
     send.set_defaults(func=_cmd_send)
 
+
+def _add_tools(sub) -> None:
+    """The service's tools: ``monitor``, ``record``, ``replay``, ``view``, ``health``, ``config``."""
     mon = sub.add_parser("monitor", help="live status of the service")
     mon.add_argument("--count", type=int, default=None, help="stop after N status lines")
     mon.add_argument("--timeout", type=float, default=None, help="stop after this many seconds")
@@ -744,7 +776,6 @@ def build_parser() -> argparse.ArgumentParser:
     conf.add_argument("--defaults", action="store_true", help="print the defaults as TOML (the default action)")
     conf.add_argument("--check", default=None, metavar="FILE", help="validate a configuration file")
     conf.set_defaults(func=_cmd_config)
-    return p
 
 
 def main(argv=None) -> int:

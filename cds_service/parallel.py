@@ -145,22 +145,12 @@ def run_actors(
     cls = ray.remote(num_cpus=cpus, max_restarts=-1, max_task_retries=TRIAL_RETRIES)(actor)
     refs = [ray.put(a) for a in args]  # held here for the whole run: a restarted actor gets them again
     actors = [cls.remote(*refs) for _ in range(n)]
-    key = group or (lambda _t: None)
-    todo = list(range(len(tasks)))
+    todo = _Queue(tasks, group or (lambda _t: None))
     running: dict = {}
-
-    def take(last: int | None) -> int:
-        if last is not None:
-            want = key(tasks[last])
-            for pos, j in enumerate(todo):
-                if key(tasks[j]) == want:
-                    return todo.pop(pos)
-        return todo.pop(0)
-
     try:
         for a in actors:
             if todo:
-                i = take(None)
+                i = todo.take(None)
                 running[getattr(a, method).remote(tasks[i])] = (i, a)
         while running:
             ready, _ = ray.wait(list(running), num_returns=1)
@@ -172,17 +162,42 @@ def run_actors(
                     raise
                 out = lost(exc)
             if todo:
-                j = take(i)
+                j = todo.take(i)
                 running[getattr(a, method).remote(tasks[j])] = (j, a)
             yield i, out
     finally:
-        if hasattr(actor, "close"):
-            try:
-                ray.get([a.close.remote() for a in actors], timeout=30)
-            except Exception:  # an actor that is gone or stuck: killed below
-                pass
-        for a in actors:
-            ray.kill(a, no_restart=True)
+        _stop(actors, closing=hasattr(actor, "close"))
+
+
+class _Queue:
+    """The tasks not yet given out, in order; :meth:`take` prefers one of the group the last one was of."""
+
+    def __init__(self, tasks: list, key: Callable[[Any], Any]):
+        self._tasks, self._key = tasks, key
+        self._todo = list(range(len(tasks)))
+
+    def __bool__(self) -> bool:
+        return bool(self._todo)
+
+    def take(self, last: int | None) -> int:
+        if last is not None:
+            want = self._key(self._tasks[last])
+            for pos, j in enumerate(self._todo):
+                if self._key(self._tasks[j]) == want:
+                    return self._todo.pop(pos)
+        return self._todo.pop(0)
+
+
+def _stop(actors: list, closing: bool) -> None:
+    """Close the actors (their ``close``, when ``closing``), then stop them, whatever state they are in."""
+    ray = _ray()
+    if closing:
+        try:
+            ray.get([a.close.remote() for a in actors], timeout=30)
+        except Exception:  # an actor that is gone or stuck: killed below
+            pass
+    for a in actors:
+        ray.kill(a, no_restart=True)
 
 
 class LocalCluster:

@@ -226,6 +226,49 @@ def _check_settings(scenario: str, settings: dict, where: str) -> None:
                 raise SweepError(f"{where} {k} = {v!r}: a finite number > 0")
 
 
+def _block_cells(kind: str, block, at: str, rng, modes: tuple[str, ...]) -> list[dict]:
+    """The cells of one ``[[grid]]`` or ``[[random]]`` block (``at`` names it in errors)."""
+    if not isinstance(block, dict):
+        raise SweepError(f"{at}: a table")
+    out: list[dict] = []
+    bad = sorted(set(block) - set(SWEEP_KEYS) - set(_BLOCK_KEYS))
+    if bad:
+        raise SweepError(f"{at}: unknown key(s) {bad}; sweepable: {list(SWEEP_KEYS)} (and {list(_BLOCK_KEYS)})")
+    scenarios = _axis("scenario", block.get("scenario"), at, rng, None)
+    for s in scenarios:
+        if s not in SCENARIOS:
+            raise SweepError(f"{at} scenario = {s!r}: choose from {list(SCENARIOS)}")
+    draws = None
+    if kind == "random":
+        draws = block.get("draws")
+        if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
+            raise SweepError(f"{at} draws = {draws!r}: a count >= 1")
+    elif "draws" in block:
+        raise SweepError(f"{at} draws: only a [[random]] block draws")
+    cell_modes = _modes(block["modes"], at) if "modes" in block else modes
+    axes = {k: _axis(k, block[k], at, rng, draws) for k in SWEEP_KEYS if k in block}
+    drawn = [k for k in axes if isinstance(block[k], dict) and "low" in block[k]]
+    fixed = {k: v for k, v in axes.items() if k not in drawn}
+    grid = list(itertools.product(*fixed.values()))
+    points = (
+        [dict(zip(fixed, combo, strict=True)) for combo in grid]
+        if kind == "grid"
+        else [
+            dict(zip(fixed, combo, strict=True)) | {k: float(axes[k][i]) for k in drawn}
+            for combo in grid
+            for i in range(draws or 0)
+        ]
+    )
+    for scenario in scenarios:
+        for point in points:
+            settings = {k: (float(v) if isinstance(v, int | float) and not isinstance(v, bool) else v)
+                        for k, v in point.items()}  # fmt: skip
+            _check_settings(scenario, settings, f"{at} ({scenario})")
+            label = block.get("label") or scenario
+            out.append({"label": label, "scenario": scenario, "settings": settings, "modes": cell_modes})
+    return out
+
+
 def parse_spec(data: dict, where: str = "spec") -> SweepSpec:
     """Check a spec's tables and expand its blocks into cells (see the module docstring)."""
     unknown_tables = sorted(set(data) - {"sweep", "grid", "random"})
@@ -246,47 +289,9 @@ def parse_spec(data: dict, where: str = "spec") -> SweepSpec:
     blocks = [("grid", b) for b in data.get("grid", [])] + [("random", b) for b in data.get("random", [])]
     if not blocks:
         raise SweepError(f"{where}: no [[grid]] or [[random]] block: an empty grid runs nothing")
-    keys = SWEEP_KEYS
     cells: list[dict] = []
     for n, (kind, block) in enumerate(blocks):
-        at = f"[[{kind}]] #{n + 1}"
-        if not isinstance(block, dict):
-            raise SweepError(f"{at}: a table")
-        bad = sorted(set(block) - set(keys) - set(_BLOCK_KEYS))
-        if bad:
-            raise SweepError(f"{at}: unknown key(s) {bad}; sweepable: {list(keys)} (and {list(_BLOCK_KEYS)})")
-        scenarios = _axis("scenario", block.get("scenario"), at, rng, None)
-        for s in scenarios:
-            if s not in SCENARIOS:
-                raise SweepError(f"{at} scenario = {s!r}: choose from {list(SCENARIOS)}")
-        draws = None
-        if kind == "random":
-            draws = block.get("draws")
-            if isinstance(draws, bool) or not isinstance(draws, int) or draws < 1:
-                raise SweepError(f"{at} draws = {draws!r}: a count >= 1")
-        elif "draws" in block:
-            raise SweepError(f"{at} draws: only a [[random]] block draws")
-        cell_modes = _modes(block["modes"], at) if "modes" in block else modes
-        axes = {k: _axis(k, block[k], at, rng, draws) for k in keys if k in block}
-        drawn = [k for k in axes if isinstance(block[k], dict) and "low" in block[k]]
-        fixed = {k: v for k, v in axes.items() if k not in drawn}
-        grid = list(itertools.product(*fixed.values()))
-        points = (
-            [dict(zip(fixed, combo, strict=True)) for combo in grid]
-            if kind == "grid"
-            else [
-                dict(zip(fixed, combo, strict=True)) | {k: float(axes[k][i]) for k in drawn}
-                for combo in grid
-                for i in range(draws or 0)
-            ]
-        )
-        for scenario in scenarios:
-            for point in points:
-                settings = {k: (float(v) if isinstance(v, int | float) and not isinstance(v, bool) else v)
-                            for k, v in point.items()}  # fmt: skip
-                _check_settings(scenario, settings, f"{at} ({scenario})")
-                label = block.get("label") or scenario
-                cells.append({"label": label, "scenario": scenario, "settings": settings, "modes": cell_modes})
+        cells += _block_cells(kind, block, f"[[{kind}]] #{n + 1}", rng, modes)
     name = head.get("name", Path(where).stem if where != "spec" else "sweep")
     model = head.get("model", "")
     if not isinstance(model, str):

@@ -85,7 +85,10 @@ class TrialWorker:
 
     Made with the grasp set as data (its ``to_dict()``), so that a worker on another node
     needs no file. A rig (:class:`~cds_service.experiments.rig.SimRig`) is built for a
-    mode and the service's overrides, and rebuilt only when one of them changes. Run as a
+    mode and the service's overrides, and rebuilt only when one of them changes; each trial
+    still starts in a physics world built anew, with fresh IKs and the robot's clock from 0
+    (:meth:`~cds_service.sim.scenarios.ScenarioRunner.run`), so a row depends on its task
+    alone, not on the trials this worker ran before. Run as a
     Ray actor by :func:`run_trials`; usable as a plain object in one process too.
     """
 

@@ -183,7 +183,7 @@ class LoopState:
     last_command: np.ndarray | None = None
     command_time: float = -math.inf
     stream_ref: tuple | None = None
-    carry: tuple | None = None
+    carry: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
     target_world: np.ndarray | None = None
     applied_seqs: tuple = (None, None)
     last_ik: Any = None
@@ -265,6 +265,20 @@ def _default_ik(config: Config, dt: float) -> HandIK:
             side=config.service.side,
         )
     )
+
+
+def _joints(s: LoopState) -> JointState:
+    """The state's latest joint state (a tick that has none raises: a fault, never a crash)."""
+    if s.robot is None:
+        raise CDSError("no joint state yet")
+    return s.robot
+
+
+def _needed(q_start: np.ndarray | None) -> np.ndarray:
+    """The measured start, which applying a target outside a reach needs."""
+    if q_start is None:
+        raise CDSError("applying a target outside a reach needs the measured start")
+    return q_start
 
 
 class ControlLoop:
@@ -578,7 +592,7 @@ class ControlLoop:
 
     def _measured_start(self, s: LoopState) -> np.ndarray:
         """Measured joints, with the fingers taken from the last command (so a grip keeps squeezing)."""
-        q = s.robot.positions.copy()
+        q = _joints(s).positions.copy()
         if s.last_command is not None:
             q[self._c.fingers_idx] = s.last_command[self._c.fingers_idx]
         return q
@@ -645,7 +659,7 @@ class ControlLoop:
         R_task_world = R_world_task.T
         if hold:
             _, R_task_hand = self._hand_task(self._frame_kind(ctrl.grasp))
-            held = s.last_command if s.last_command is not None else q_start
+            held = s.last_command if s.last_command is not None else _needed(q_start)
             fingers = np.array(held[self._c.fingers_idx])
             carry = (R_task_world @ p_world_target, R_task_hand, fingers)
             return s.replace(phase="carrying", carry=carry), True
@@ -655,7 +669,7 @@ class ControlLoop:
         started = s.phase != "reaching"
         if started:
             p_task_hand, R_task_hand = self._hand_task(self._frame_kind(ctrl.grasp))
-            ctrl.reset(p_task_hand, R_task_hand, self._fingers_motors(q_start), *goal)
+            ctrl.reset(p_task_hand, R_task_hand, self._fingers_motors(_needed(q_start)), *goal)
             s = s.replace(phase="reaching")
         moved = ctrl.set_target(*goal, object_pos=p_task_object)  # after a reset: the same target, only the object
         return s, started or moved or grasp is not None
@@ -668,7 +682,7 @@ class ControlLoop:
         in time stay close in space.
         """
         desc = self.desc
-        ref = s.last_command if s.last_command is not None else desc.clip(s.robot.positions)
+        ref = s.last_command if s.last_command is not None else desc.clip(_joints(s).positions)
         if not all_finite(q):
             q = ref.copy()
         q = np.minimum(np.maximum(q, ref - self._c.step), ref + self._c.step)
@@ -761,14 +775,14 @@ class ControlLoop:
         """The posture to hold: the last command, or the measured one inside the limits."""
         if s.last_command is not None:
             return s.last_command
-        return self.desc.clip(s.robot.positions)
+        return self.desc.clip(_joints(s).positions)
 
     def _fault(self, s: LoopState, now: float, exc: BaseException) -> tuple[LoopState, TickOutput]:
         """A tick that failed: hold the posture, drop the reach, report it; the loop goes on."""
         hold = None
         if s.robot is not None:
             held = self._held(s)
-            hold = held if all_finite(held) else self.desc.clip(s.robot.positions)
+            hold = held if all_finite(held) else self.desc.clip(_joints(s).positions)
         after = self._dropped(s.replace(faults=s.faults + 1))
         if hold is not None:  # the next tick keeps to the velocity limits from the held posture
             after = after.with_command(hold, now)
@@ -793,7 +807,7 @@ class ControlLoop:
             hold = self._held(s)
             s = s.replace(tick_count=s.tick_count + 1, resume_phase=resume, phase="holding")
             s = s.with_command(hold, now)
-            return s, TickOutput(np.array(hold), s.robot.seq, self._status(s, now))
+            return s, TickOutput(np.array(hold), _joints(s).seq, self._status(s, now))
         phase = s.resume_phase if s.phase == "holding" else s.phase
         s = s.replace(tick_count=s.tick_count + 1, phase="idle" if phase == "waiting" else phase)
         q_start = self._measured_start(s)
@@ -803,7 +817,7 @@ class ControlLoop:
         q = self._safe(s, q, now)
         s = s.with_command(q, now)
         status = self._status(s, now, recomputed, advanced)
-        return s, TickOutput(np.array(q), s.robot.seq, status, applied, recomputed, advanced)
+        return s, TickOutput(np.array(q), _joints(s).seq, status, applied, recomputed, advanced)
 
     def _apply_pending(self, s: LoopState, q_start: np.ndarray) -> tuple[LoopState, bool]:
         """``s`` with the target and grasp received since the last tick applied; True when there was one."""
@@ -832,6 +846,8 @@ class ControlLoop:
             p_task_hand = self._hand_position(frame)
             # Carrying is not a CDS reach: a straight move at a gentle capped speed, so that
             # the grasp is not shaken loose (the learned reach peaks near 0.5 m/s).
+            if s.carry is None:
+                raise CDSError("carrying without a carry goal")
             p_task_goal, R_task_hold, fingers_q = s.carry
             to_goal = p_task_goal - p_task_hand
             dist = float(np.linalg.norm(to_goal))

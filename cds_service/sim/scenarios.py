@@ -413,6 +413,10 @@ class ScenarioRunner:
     ) -> TrialResult:
         """Run one trial of ``scenario`` with randomisation ``seed``.
 
+        The trial starts in a fresh world (:meth:`~cds_service.sim.client.SimClient.fresh_world`) with the robot
+        restarted (its clock from 0) and fresh IKs: its outcome depends on ``scenario``,
+        ``seed`` and ``params`` alone, not on the trials run before it.
+
         ``params`` sets the perturbation's instant and size (default:
         ``scenario_params(scenario)``). With ``record``, the result carries its time series;
         with ``snapshot`` (a path), an offscreen image is taken 0.35 s after the perturbation
