@@ -113,6 +113,19 @@ def test_rows_round_trip_through_parquet_with_nested_values(tmp_path):
     assert not path.with_name(path.name + ".tmp").exists()
 
 
+def test_a_results_file_that_cannot_be_read_is_refused_and_left_as_it_is(tmp_path):
+    from cds_service.errors import CDSError
+
+    results = tmp_path / "trials.parquet"
+    results.write_bytes(b"not parquet")
+    spec = parse_spec(_spec(grid=[{"scenario": "reach"}]))
+    with pytest.raises(CDSError, match="not a readable results file"):
+        run_sweep(spec, results, {}, resume=True, progress=False)
+    assert results.read_bytes() == b"not parquet"
+    with pytest.raises(CDSError, match="no results file"):
+        report(tmp_path / "missing.parquet", tmp_path / "rep")
+
+
 def test_wilson_intervals():
     lo, hi = wilson(10, 20)
     assert lo < 0.5 < hi and hi - lo < 0.45

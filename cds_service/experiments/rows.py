@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..errors import CDSError
+
 __all__ = ["read_rows", "write_rows"]
 
 
@@ -61,4 +63,7 @@ def read_rows(path) -> list[dict]:
     path = Path(path)
     if not path.is_file():
         return []
-    return pq.read_table(path).to_pylist()
+    try:
+        return pq.read_table(path).to_pylist()
+    except (OSError, ValueError) as exc:  # pyarrow's ArrowInvalid is a ValueError
+        raise CDSError(f"{path}: not a readable results file ({type(exc).__name__}: {exc})") from None

@@ -277,6 +277,8 @@ def report(results, out_dir, model=None) -> list[Path]:
     from .rows import read_rows
     from .sweep import SweepError
 
+    if not Path(results).is_file():
+        raise SweepError(f"no results file at {results}")
     rows = read_rows(results)
     if not rows:
         raise SweepError(f"no trials in {results}")
