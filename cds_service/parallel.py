@@ -13,6 +13,9 @@ Where it runs:
   cluster (``ray start --head`` and ``ray start --address HEAD:PORT`` on the workers):
   the same code, every node's CPUs.
 
+:class:`LocalCluster` starts such a cluster of separate nodes on this machine (the
+tests' and ``cds bench cluster``'s).
+
 Nothing is lost: a trial that raises comes back as a row with its error, and a worker
 process that dies (killed, out of memory) is restarted by Ray and its trial run again.
 The physics client is made inside each worker and never leaves it.

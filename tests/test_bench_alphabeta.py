@@ -11,7 +11,7 @@ from cds_service.cli import main
 
 @pytest.fixture(scope="module")
 def report():
-    return run(trials=10, seed=7, jobs=1, progress=lambda _m: None)
+    return run(trials=10, seed=7, progress=lambda _m: None)
 
 
 def test_the_gain_relation_handed_to_the_trials_is_recovered(report):

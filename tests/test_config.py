@@ -30,7 +30,7 @@ def test_file_then_environment_then_flags(tmp_path):
         ("[service]\nspeed = 1\n", r"unknown key 'speed' in \[service\]"),
         ("[servcie]\nrate_hz = 1\n", r"unknown section \[servcie\]"),
         ("[zenoh]\nlisten = 'tcp/1.2.3.4:1'\n", r"\[zenoh\] listen = 'tcp/1.2.3.4:1': must be a list"),
-        ("[service]\nworkspace_min = [0, 0]\n", r"must be a list of 3 numbers"),
+        ("[service]\nworkspace_min = [0, 0]\n", r"must be a list of 3 finite numbers"),
         ("[service]\nworkspace_min = [1, 1, 1]\n", r"workspace_min .* must be below workspace_max"),
         ("[sim]\ngui = 'yes'\n", r"\[sim\] gui = 'yes': must be true or false"),
         ("[service]\ncpu_affinity = [-1]\n", r"cpu_affinity = \[-1\]: must be a list of integers >= 0"),

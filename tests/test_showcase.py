@@ -5,7 +5,7 @@ from cds_service.experiments.showcase import run_cds_showcase, run_learning_show
 
 def test_learning_and_cds_showcases_write_their_outputs(tmp_path, capsys):
     out = tmp_path / "demo"
-    run_learning_showcase(out, shapes=("Line",), jobs=1)
+    run_learning_showcase(out, shapes=("Line",))
     run_cds_showcase(out, n_unperturbed=6, n_perturbed=2)
     pngs = sorted(p.name for p in out.glob("*.png"))
     assert pngs == ["lasa_streamlines.png", "streamlines_Line.png", "target_jump.png"]
