@@ -69,6 +69,11 @@ services:
       RAY_AUTH_MODE: token
       RAY_AUTH_TOKEN: ${RAY_AUTH_TOKEN:-}  # the same token on every node; Ray refuses to start without one
     shm_size: 2gb
+    healthcheck: &ray-health  # the cluster answers (the image's own check asks for the CDS service)
+      test: ["CMD", "ray", "status", "--address", "ray-head:6379"]
+      interval: 10s
+      timeout: 8s
+      start_period: 20s
   ray-worker:
     profiles: ["sweep"]
     image: cds_service:sweep
@@ -76,6 +81,7 @@ services:
               "--disable-usage-stats", "--block"]
     environment: *ray-env
     shm_size: 2gb
+    healthcheck: *ray-health
     depends_on:
       - ray-head
   # The driver: runs a spec on the cluster; the specs, the grasp set and the results are
@@ -85,6 +91,8 @@ services:
     image: cds_service:sweep
     command: ["sweep", "sweeps/paper.toml", "--resume"]
     working_dir: /work
+    healthcheck:
+      disable: true  # a run that ends, not a service
     environment:
       <<: *ray-env
       RAY_ADDRESS: ray-head:6379
