@@ -157,24 +157,28 @@ def figures(rows: list[dict]) -> str:
     return "\n".join(parts)
 
 
+def _draw_rates(ax, rows: list[dict], axis: str, ms: float) -> None:
+    """Success against ``axis`` (the other axes pooled), a line and a Wilson 95 % band per mode."""
+    counts = cells(rows, (axis,))
+    for mode in _MODES:
+        pts = sorted((json.loads(k[2][0]), c) for k, c in counts.items() if k[1] == mode)
+        if not pts:
+            continue
+        x = [p for p, _ in pts]
+        ci = [wilson(c["successes"], c["n"]) for _, c in pts]
+        ax.fill_between(x, [lo for lo, _ in ci], [hi for _, hi in ci], color=_COLOURS[mode], alpha=0.15, lw=0)
+        ax.plot(x, [c["successes"] / c["n"] for _, c in pts], "o-", color=_COLOURS[mode], label=mode, ms=ms)
+    ax.set_ylim(-0.03, 1.03)
+
+
 def _plot_axis(out: Path, label: str, rows: list[dict], axis: str) -> Path:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    counts = cells(rows, (axis,))
     fig, ax = plt.subplots(figsize=(5.2, 3.4))
-    for mode in _MODES:
-        pts = sorted((json.loads(k[2][0]), c) for k, c in counts.items() if k[1] == mode)
-        if not pts:
-            continue
-        x = [p for p, _ in pts]
-        rate = [c["successes"] / c["n"] for _, c in pts]
-        ci = [wilson(c["successes"], c["n"]) for _, c in pts]
-        ax.fill_between(x, [lo for lo, _ in ci], [hi for _, hi in ci], color=_COLOURS[mode], alpha=0.15, lw=0)
-        ax.plot(x, rate, "o-", color=_COLOURS[mode], label=mode, ms=4)
-    ax.set_ylim(-0.03, 1.03)
+    _draw_rates(ax, rows, axis, ms=4)
     ax.set_xlabel(axis)
     ax.set_ylabel("success rate (95 % Wilson band)")
     ax.set_title(f"{label}: success against {axis}", fontsize=9)
@@ -238,16 +242,7 @@ def _plot_overview(out: Path, rows: list[dict]) -> Path | None:
         return None
     fig, axs = plt.subplots(1, len(panels), figsize=(3.7 * len(panels), 3.2), squeeze=False)
     for ax, (label, lrows, axis, pooled) in zip(axs[0], panels, strict=True):
-        counts = cells(lrows, (axis,))
-        for mode in _MODES:
-            pts = sorted((json.loads(k[2][0]), c) for k, c in counts.items() if k[1] == mode)
-            if not pts:
-                continue
-            x = [p for p, _ in pts]
-            ci = [wilson(c["successes"], c["n"]) for _, c in pts]
-            ax.fill_between(x, [lo for lo, _ in ci], [hi for _, hi in ci], color=_COLOURS[mode], alpha=0.15, lw=0)
-            ax.plot(x, [c["successes"] / c["n"] for _, c in pts], "o-", color=_COLOURS[mode], label=mode, ms=3)
-        ax.set_ylim(-0.03, 1.03)
+        _draw_rates(ax, lrows, axis, ms=3)
         ax.set_xlabel(axis + (f" (pooled over {', '.join(pooled)})" if pooled else ""), fontsize=8)
         ax.set_title(label, fontsize=9)
     axs[0][0].set_ylabel("success rate (95 % Wilson band)", fontsize=8)

@@ -104,11 +104,12 @@ class TrialWorker:
         """This worker's process id."""
         return os.getpid()
 
-    def _rig_for(self, mode: str, overrides: dict) -> tuple[SimRig, ScenarioRunner]:
+    def _rig_for(self, task: dict) -> tuple[SimRig, ScenarioRunner]:
         from ..sim.scenarios import ScenarioRunner
         from .rig import SimRig
 
-        key = (mode, tuple(sorted((k, repr(v)) for k, v in overrides.items())))
+        mode, overrides = task["mode"], dict(task.get("overrides") or {})
+        key = _rig_group(task)  # the key run_trials hands trials out by
         if key != self._key or self._rig is None or self._runner is None:
             self.close()
             rig = SimRig(self._grasp_set, mode, overrides=overrides)
@@ -127,7 +128,7 @@ class TrialWorker:
         t0 = time.perf_counter()
         row: dict = {"error": None}
         try:
-            rig, runner = self._rig_for(task["mode"], dict(task.get("overrides") or {}))
+            rig, runner = self._rig_for(task)
             result, artifacts = run_trial(rig, runner, task)
             row |= result
         except Exception as exc:  # a row with its error; the rig is rebuilt for the next trial
