@@ -258,17 +258,23 @@ class LocalCluster:
         except (subprocess.SubprocessError, OSError) as exc:
             raise RuntimeError(f"the local Ray cluster at {self.address} did not reach {nodes} live nodes") from exc
 
-    def close(self) -> None:
-        """Stop every node (newest first)."""
+    def close(self, grace_s: float = 3.0) -> None:
+        """Stop every node: SIGTERM to each node's processes (newest first), SIGKILL after ``grace_s``.
+
+        The raylets and their workers go at the SIGTERM; a node's ``ray start --block`` and
+        its GCS may take half a minute more over it, which a throw-away cluster need not wait.
+        """
         for p in reversed(self._nodes):
             with contextlib.suppress(ProcessLookupError):
                 os.killpg(p.pid, signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
         for p in self._nodes:
             try:
-                p.wait(30)
+                p.wait(max(0.0, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 with contextlib.suppress(ProcessLookupError):
                     os.killpg(p.pid, signal.SIGKILL)
+                p.wait(10)
         self._nodes.clear()
 
     def __enter__(self) -> LocalCluster:

@@ -1,5 +1,13 @@
+import os
+
 import numpy as np
 import pytest
+
+# The session's Ray (ray_cluster) authenticates by token, as a real cluster's nodes do; Ray
+# reads the mode when it is imported, so it is set before any test imports it, and every
+# driver process a test starts inherits it.
+os.environ["RAY_AUTH_MODE"] = "token"
+os.environ.pop("RAY_ADDRESS", None)
 
 
 @pytest.fixture
@@ -36,3 +44,31 @@ def small_grasp_set(small_grasp_set_path):
     from cds_service.cds.grasp_set import GraspSet
 
     return GraspSet.load(small_grasp_set_path)
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    """The session's one Ray: two nodes of one CPU each on this machine, as ``ray start`` makes them.
+
+    Every test that runs trials on Ray joins it: in this process (:func:`ray_driver`) or as
+    a driver process of its own (``--address``, ``RAY_ADDRESS``), so Ray starts once a session.
+    """
+    pytest.importorskip("ray")
+    from cds_service.parallel import LocalCluster
+
+    with LocalCluster(cpus=1) as cluster:
+        cluster.add_node(cpus=1)
+        cluster.wait_for(2)
+        yield cluster
+
+
+@pytest.fixture(scope="session")
+def ray_driver(ray_cluster):
+    """This process joined to the session's cluster as a driver."""
+    import ray
+
+    from cds_service import parallel
+
+    parallel.init(address=ray_cluster.address)
+    yield ray_cluster
+    ray.shutdown()

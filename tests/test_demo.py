@@ -11,7 +11,12 @@ pytest.importorskip("pybullet")
 pytest.importorskip("zenoh")
 
 
-def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path, small_grasp_set_path):
+def _on(cluster) -> dict:
+    """The environment of a command that runs its trials on the session's Ray cluster."""
+    return cluster.env | {"RAY_ADDRESS": cluster.address, "MPLBACKEND": "Agg"}
+
+
+def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path, small_grasp_set_path, ray_cluster):
     out = tmp_path / "demo"
     out.mkdir()
     shutil.copy(small_grasp_set_path, out / "grasp_set.json")
@@ -31,7 +36,7 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path, small_grasp_set_p
         capture_output=True,
         text=True,
         timeout=600,
-        env={**__import__("os").environ, "MPLBACKEND": "Agg"},
+        env=_on(ray_cluster),
     )
     assert r.returncode == 0, r.stderr[-3000:]
     assert "success" in r.stdout and "premature" in r.stdout
@@ -67,12 +72,12 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path, small_grasp_set_p
         assert (out / name).stat().st_size > 1000
 
 
-def test_the_catch_bench_reports_every_flight_it_ran(tmp_path, small_grasp_set_path):
+def test_the_catch_bench_reports_every_flight_it_ran(tmp_path, small_grasp_set_path, ray_cluster):
     out = tmp_path / "catch"
     r = subprocess.run(
         [sys.executable, "-m", "cds_service", "bench", "catch", "--model", str(small_grasp_set_path), "--out", str(out),
          "--flights", "1.2", "--trials", "1", "--modes", "coupled"],
-        capture_output=True, text=True, timeout=600, env={**__import__("os").environ, "MPLBACKEND": "Agg"},
+        capture_output=True, text=True, timeout=600, env=_on(ray_cluster),
     )  # fmt: skip
     assert r.returncode == 0, r.stderr[-3000:]
     cells = json.loads((out / "catch.json").read_text())["cells"]

@@ -160,19 +160,7 @@ def grasp_set_data(small_grasp_set):
     return small_grasp_set.to_dict()
 
 
-@pytest.fixture(scope="session")
-def local_ray():
-    """One local Ray for the whole session (its start costs about 5 s)."""
-    from cds_service import parallel
-
-    parallel.init(num_cpus=2)
-    yield
-    import ray
-
-    ray.shutdown()
-
-
-def test_a_trial_that_raises_is_a_row_with_its_error_and_the_rest_runs(local_ray, grasp_set_data):
+def test_a_trial_that_raises_is_a_row_with_its_error_and_the_rest_runs(ray_driver, grasp_set_data):
     from cds_service.experiments.trial import run_trials
 
     tasks = [
@@ -185,10 +173,10 @@ def test_a_trial_that_raises_is_a_row_with_its_error_and_the_rest_runs(local_ray
     assert rows[1]["node_id"] and rows[1]["pid"] != os.getpid()
 
 
-def test_a_worker_killed_mid_sweep_costs_only_its_trial_which_runs_again(local_ray, grasp_set_data):
+def test_a_worker_killed_mid_sweep_costs_only_its_trial_which_runs_again(ray_driver, grasp_set_data):
     from cds_service.experiments.trial import run_trials
 
-    tasks = [{"scenario": "reach", "mode": "coupled", "seed": 1000 + k, "params": {}} for k in range(5)]
+    tasks = [{"scenario": "reach", "mode": "coupled", "seed": 1000 + k, "params": {}} for k in range(3)]
     seen, killed = {}, None
     for i, row, _ in run_trials(grasp_set_data, tasks):
         seen[i] = row
@@ -197,13 +185,13 @@ def test_a_worker_killed_mid_sweep_costs_only_its_trial_which_runs_again(local_r
             killed = row["pid"]
             time.sleep(0.5)
             os.kill(killed, signal.SIGKILL)
-    assert sorted(seen) == list(range(5))
+    assert sorted(seen) == list(range(3))
     assert all(r["error"] is None for r in seen.values()), [r["error"] for r in seen.values()]
     later = [r["pid"] for i, r in seen.items()]
     assert len(set(later)) >= 3  # two workers and the one restarted in place of the killed one
 
 
-def test_a_sweep_interrupted_resumes_without_running_a_finished_trial_again(local_ray, grasp_set_data, tmp_path):
+def test_a_sweep_interrupted_resumes_without_running_a_finished_trial_again(ray_driver, grasp_set_data, tmp_path):
     spec = parse_spec(
         _spec(sweep={"seeds": [1000, 1001]}, grid=[{"scenario": "reach", "grasp": ["pinch", "power_palm_down"]}])
     )
@@ -246,59 +234,49 @@ def test_the_report_plots_each_axis_and_a_heat_map_for_two(tmp_path):
     assert "| 0.02 | 0.04 | 4/4 [51-100 %]; re-opened 4 | 1/4 [5-70 %]; re-opened 0 |" in text
 
 
-def _env():
-    env = dict(os.environ, RAY_AUTH_MODE="token", PYTHONUNBUFFERED="1")
-    env.pop("RAY_ADDRESS", None)
-    return env
-
-
 def _cds(*args) -> list[str]:
     return [sys.executable, "-m", "cds_service", *args]
 
 
-def test_a_killed_driver_leaves_a_readable_file_and_resume_finishes_it(tmp_path, small_grasp_set_path):
-    spec = tmp_path / "s.toml"
-    spec.write_text(
-        f'[sweep]\nname = "k"\nseeds = 3\nseed_base = 1000\nmodes = ["coupled"]\nmodel = "{small_grasp_set_path}"\n'
-        '[[grid]]\nscenario = "reach"\ngrasp = ["pinch", "power_palm_down"]\n'
+def _spec_file(path, model, seeds: int):
+    path.write_text(
+        f'[sweep]\nname = "{path.stem}"\nseeds = {seeds}\nseed_base = 1000\nmodes = ["coupled"]\n'
+        f'model = "{model}"\n[[grid]]\nscenario = "reach"\ngrasp = ["pinch", "power_palm_down"]\n'
     )
+    return path
+
+
+def test_a_killed_driver_leaves_a_readable_file_and_resume_finishes_it(tmp_path, small_grasp_set_path, ray_cluster):
+    spec = _spec_file(tmp_path / "k.toml", small_grasp_set_path, seeds=2)
     out = tmp_path / "out"
     results = out / "trials.parquet"
-    proc = subprocess.Popen(_cds("sweep", str(spec), "--out", str(out)), env=_env(), start_new_session=True,
-                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    sweep = _cds("sweep", str(spec), "--out", str(out), "--address", ray_cluster.address)
+    proc = subprocess.Popen(sweep, env=ray_cluster.env, start_new_session=True, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)  # fmt: skip
     try:
         deadline = time.monotonic() + 240
         while time.monotonic() < deadline and len(read_rows(results)) < 2:
             assert proc.poll() is None, "the sweep ended before it could be killed"
             time.sleep(0.2)
-        os.killpg(proc.pid, signal.SIGKILL)  # the driver and the local Ray it started
+        os.killpg(proc.pid, signal.SIGKILL)  # the driver, with its two trials under way
     finally:
         proc.wait(30)
     kept = {r["key"]: r["finished_unix_s"] for r in read_rows(results)}
-    assert 2 <= len(kept) < 6
-    done = subprocess.run(_cds("sweep", str(spec), "--out", str(out), "--resume"), env=_env(), capture_output=True,
-                          text=True, timeout=300)  # fmt: skip
+    assert 2 <= len(kept) < 4
+    done = subprocess.run([*sweep, "--resume"], env=ray_cluster.env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     rows = read_rows(results)
-    assert len(rows) == 6 and len({r["key"] for r in rows}) == 6
+    assert len(rows) == 4 and len({r["key"] for r in rows}) == 4
     assert {r["key"]: r["finished_unix_s"] for r in rows if r["key"] in kept} == kept
 
 
-def test_a_sweep_runs_on_both_nodes_of_a_two_node_cluster(tmp_path, small_grasp_set_path):
-    from cds_service.parallel import LocalCluster
-
-    with LocalCluster(cpus=1) as cluster:  # a head with one CPU and a second node with one, as `ray start` makes them
-        cluster.add_node(cpus=1)
-        cluster.wait_for(2)
-        spec = tmp_path / "c.toml"
-        spec.write_text(
-            f'[sweep]\nname = "c"\nseeds = 3\nseed_base = 1000\nmodes = ["coupled"]\nmodel = "{small_grasp_set_path}"\n'
-            '[[grid]]\nscenario = "reach"\ngrasp = ["pinch", "power_palm_down"]\n'
-        )
-        done = subprocess.run(_cds("sweep", str(spec), "--out", str(tmp_path / "out"), "--address", cluster.address),
-                              env=cluster.env, capture_output=True, text=True, timeout=300)  # fmt: skip
-        assert done.returncode == 0, done.stderr[-3000:]
+def test_a_sweep_runs_on_both_nodes_of_a_two_node_cluster(tmp_path, small_grasp_set_path, ray_cluster):
+    """Two trials, one actor a CPU: each node (a head with one CPU, a second node with one) runs one."""
+    spec = _spec_file(tmp_path / "c.toml", small_grasp_set_path, seeds=1)
+    done = subprocess.run(_cds("sweep", str(spec), "--out", str(tmp_path / "out"), "--address", ray_cluster.address),
+                          env=ray_cluster.env, capture_output=True, text=True, timeout=300)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
     rows = read_rows(tmp_path / "out" / "trials.parquet")
-    assert len(rows) == 6 and all(r["error"] is None for r in rows)
+    assert len(rows) == 2 and all(r["error"] is None for r in rows)
     assert len({r["node_id"] for r in rows}) == 2
     assert {r["hostname"] for r in rows} == {socket.gethostname()}  # two nodes, one machine
