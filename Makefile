@@ -24,8 +24,9 @@ experiments: $(STAMP)
 	$(BIN)/cds sweep sweeps/paper.toml --out out/sweeps/paper --model $(OUT)/grasp_set.json --resume
 	$(BIN)/cds sweep report out/sweeps/paper/trials.parquet --out docs/sweeps-paper --model $(OUT)/grasp_set.json
 
+# One worker a core (pytest-xdist); the tests on the session's Ray cluster share one worker.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check cds_service tests robots clients docker

@@ -17,7 +17,7 @@ def rng():
 
 def free_port() -> int:
     """A TCP port on 127.0.0.1 that was free a moment ago."""
-    from cds_service.service.transport import free_loopback_port
+    from cds_service.service.session import free_loopback_port
 
     return free_loopback_port()
 
@@ -72,3 +72,14 @@ def ray_driver(ray_cluster):
     parallel.init(address=ray_cluster.address)
     yield ray_cluster
     ray.shutdown()
+
+
+def pytest_collection_modifyitems(config, items):
+    """With ``-n`` (pytest-xdist, ``--dist loadgroup``), every test on the session's Ray runs in one worker.
+
+    So the cluster starts once however many workers there are, and its two CPUs are not
+    shared with a second test of its own.
+    """
+    for item in items:
+        if "ray_cluster" in getattr(item, "fixturenames", ()):
+            item.add_marker(pytest.mark.xdist_group("ray"))

@@ -21,8 +21,8 @@ def _load(name):
 @pytest.fixture
 def service(small_grasp_set):
     from cds_service.config import load_config
-    from cds_service.service.loop import ControlLoop
-    from cds_service.service.node import ServiceNode
+    from cds_service.service.control.loop import ControlLoop
+    from cds_service.service.transport.node import ServiceNode
 
     port = free_port()
     config = load_config(overrides={"service.clock": "lockstep", "zenoh.listen": [f"tcp/127.0.0.1:{port}"]}, environ={})
@@ -90,10 +90,10 @@ def test_the_sim_client_runs_a_trial(service):
 
 def test_the_perturbation_session_is_accepted_by_a_real_time_service(small_grasp_set):
     from cds_service.config import load_config
-    from cds_service.service.kinematic_robot import KinematicRobot
-    from cds_service.service.loop import ControlLoop
-    from cds_service.service.node import ServiceNode
-    from cds_service.service.transport import peer_of
+    from cds_service.service.control.loop import ControlLoop
+    from cds_service.service.session import peer_of
+    from cds_service.service.transport.node import ServiceNode
+    from cds_service.sim.kinematic_robot import KinematicRobot
 
     port = free_port()
     config = load_config(overrides={"service.clock": "realtime", "zenoh.listen": [f"tcp/127.0.0.1:{port}"]}, environ={})

@@ -116,10 +116,10 @@ def test_only_the_operator_may_move_the_target_through_the_router(tmp_path, smal
     from conftest import free_port
 
     from cds_service.errors import ConfigError
-    from cds_service.service.loop import ControlLoop
-    from cds_service.service.node import ServiceNode
+    from cds_service.service.control.loop import ControlLoop
     from cds_service.service.protocol import Keys, encode_json
-    from cds_service.service.transport import open_session, wait_for_subscriber
+    from cds_service.service.session import open_session, wait_for_subscriber
+    from cds_service.service.transport.node import ServiceNode
 
     port = free_port()
     router = zenoh.open(_router_config(port, tmp_path))
@@ -199,11 +199,11 @@ def test_tls_credentials_and_access_control_together_let_only_the_operator_move_
     from conftest import free_port
 
     from cds_service.errors import ConfigError
-    from cds_service.service.kinematic_robot import KinematicRobot
-    from cds_service.service.loop import ControlLoop
-    from cds_service.service.node import ServiceNode
+    from cds_service.service.control.loop import ControlLoop
     from cds_service.service.protocol import Keys, encode_json
-    from cds_service.service.transport import open_session, wait_for_subscriber
+    from cds_service.service.session import open_session, wait_for_subscriber
+    from cds_service.service.transport.node import ServiceNode
+    from cds_service.sim.kinematic_robot import KinematicRobot
 
     port = free_port()
     conf = _json5(DOCKER / "config" / "router.json5")
@@ -287,11 +287,11 @@ def test_the_router_acl_covers_the_ros2_topics_as_it_covers_the_native_keys(tmp_
     from conftest import free_port
     from test_ros2 import RosPeer
 
-    from cds_service.service.kinematic_robot import KinematicRobot
-    from cds_service.service.loop import ControlLoop
-    from cds_service.service.node import ServiceNode
-    from cds_service.service.ros2 import Ros2Codec
-    from cds_service.service.transport import open_session
+    from cds_service.service.bridges.ros2 import Ros2Codec
+    from cds_service.service.control.loop import ControlLoop
+    from cds_service.service.session import open_session
+    from cds_service.service.transport.node import ServiceNode
+    from cds_service.sim.kinematic_robot import KinematicRobot
 
     port = free_port()
     router = zenoh.open(_router_config(port, tmp_path))

@@ -97,15 +97,35 @@ def test_modules_import_each_other_in_no_circle():
     assert not circles, f"modules in an import circle: {circles}"
 
 
-def test_no_function_in_the_service_or_the_simulation_is_over_60_lines():
+def test_the_service_rooms_point_one_way():
+    """Inside ``service``: the control core knows no transport and no bridge, the bridges no node."""
+    rooms = {"protocol": 0, "session": 0, "control": 1, "bridges": 1, "transport": 2, "tools": 3}
+
+    def room(module: str) -> str | None:
+        parts = module.split(".")
+        return parts[1] if parts[0] == "service" and len(parts) > 1 else None
+
+    edges, wrong = {}, []
+    for a, b in _imports():
+        ra, rb = room(a), room(b)
+        if ra is None or rb is None or ra == rb or rb not in rooms:
+            continue
+        edges.setdefault(ra, set()).add(rb)
+        if rooms[rb] >= rooms[ra]:
+            wrong.append(f"{a} imports {b}")
+    assert set(rooms) >= {room(m) for m, _ in _imports() if room(m)}, "a module of service/ in no room"
+    assert not wrong, "imports between the service's rooms that do not point down:\n" + "\n".join(sorted(wrong))
+    assert not _in_circles(edges)
+
+
+def test_no_function_of_the_package_is_over_60_lines():
     long = []
-    for package in ("service", "sim"):
-        for path in (ROOT / package).glob("*.py"):
-            for node in ast.walk(ast.parse(path.read_text())):
-                if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
-                    n = node.end_lineno - node.lineno + 1
-                    if n > 60:
-                        long.append(f"{package}/{path.name}: {node.name} ({n} lines)")
+    for path in ROOT.rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                if n > 60:
+                    long.append(f"{path.relative_to(ROOT)}: {node.name} ({n} lines)")
     assert not long, "functions over 60 lines:\n" + "\n".join(long)
 
 

@@ -8,7 +8,7 @@ import pytest
 pytest.importorskip("placo")
 
 from cds_service.config import load_config  # noqa: E402
-from cds_service.service.loop import MAX_SENDERS, ControlLoop  # noqa: E402
+from cds_service.service.control.loop import MAX_SENDERS, ControlLoop  # noqa: E402
 from cds_service.service.protocol import MAX_REASON_CHARS, encode_joint_state, encode_json  # noqa: E402
 
 DT = 0.01

@@ -11,7 +11,7 @@ import pytest
 from point_ik import BASE, PointIK
 
 from cds_service.config import load_config
-from cds_service.service.loop import ControlLoop, LoopState
+from cds_service.service.control.loop import ControlLoop, LoopState
 from cds_service.service.protocol import encode_joint_state, encode_json
 
 DT = 0.01
@@ -126,7 +126,7 @@ import numpy as np
 from point_ik import PointIK
 from cds_service.cds.grasp_set import GraspSet
 from cds_service.config import load_config
-from cds_service.service.loop import ControlLoop
+from cds_service.service.control.loop import ControlLoop
 from cds_service.service.protocol import encode_joint_state, encode_json
 config = load_config(overrides={{"service.rate_hz": 100.0, "service.clock": "lockstep"}}, environ={{}})
 ik = PointIK()

@@ -11,8 +11,8 @@ pytest.importorskip("placo")
 
 from test_service import Rig  # noqa: E402
 
-from cds_service.service.recording import Recorder, read_events, replay  # noqa: E402
-from cds_service.service.transport import open_session, peer_of  # noqa: E402
+from cds_service.service.bridges.recording import Recorder, read_events, replay  # noqa: E402
+from cds_service.service.session import open_session, peer_of  # noqa: E402
 
 
 @pytest.fixture

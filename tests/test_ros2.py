@@ -10,7 +10,7 @@ import pytest
 pytest.importorskip("rosbags")
 
 from cds_service.errors import ConfigError, ProtocolError  # noqa: E402
-from cds_service.service.ros2 import (  # noqa: E402
+from cds_service.service.bridges.ros2 import (  # noqa: E402
     JOINT_STATE,
     POSE_STAMPED,
     QOS_RELIABLE_VOLATILE_DEPTH_10,
@@ -127,7 +127,7 @@ def ros_rig(small_grasp_set):
     pytest.importorskip("placo")
     from test_service import Rig
 
-    from cds_service.service.transport import open_session, peer_of
+    from cds_service.service.session import open_session, peer_of
 
     rig = Rig(small_grasp_set, **{"ros2.enabled": True})
     session = open_session(peer_of(rig.config.zenoh))
@@ -211,10 +211,10 @@ def test_without_the_ros2_extra_the_service_and_the_recorder_say_what_to_install
 
     from cds_service.config import load_config
     from cds_service.errors import CDSError
-    from cds_service.service.loop import ControlLoop
-    from cds_service.service.node import ServiceNode
+    from cds_service.service.control.loop import ControlLoop
+    from cds_service.service.session import free_loopback_port
     from cds_service.service.tools import record, replay
-    from cds_service.service.transport import free_loopback_port
+    from cds_service.service.transport.node import ServiceNode
 
     monkeypatch.setitem(sys.modules, "rosbags.typesys", None)  # as if rosbags were not installed
     config = load_config(

@@ -4,7 +4,7 @@ import math
 
 import pytest
 
-from cds_service.service.scheduling import Answer, AnswerPolicy
+from cds_service.service.control.scheduling import Answer, AnswerPolicy
 
 
 def test_a_recomputation_is_chosen_only_when_it_ends_before_the_next_tick():

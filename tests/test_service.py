@@ -16,11 +16,11 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
 from cds_service.config import load_config  # noqa: E402
-from cds_service.service.kinematic_robot import KinematicRobot  # noqa: E402
-from cds_service.service.loop import ControlLoop  # noqa: E402
-from cds_service.service.node import ServiceNode  # noqa: E402
+from cds_service.service.control.loop import ControlLoop  # noqa: E402
 from cds_service.service.protocol import decode_json, encode_joint_state, encode_json  # noqa: E402
-from cds_service.service.transport import open_session, peer_of  # noqa: E402
+from cds_service.service.session import open_session, peer_of  # noqa: E402
+from cds_service.service.transport.node import ServiceNode  # noqa: E402
+from cds_service.sim.kinematic_robot import KinematicRobot  # noqa: E402
 
 
 class Rig:
@@ -377,7 +377,7 @@ class _Publisher:
 
 
 def test_telemetry_publishes_in_order_off_the_calling_thread_and_drops_when_behind():
-    from cds_service.service.node import Telemetry
+    from cds_service.service.transport.node import Telemetry
 
     pub = _Publisher()
     t = Telemetry(pub)

@@ -117,7 +117,7 @@ def driven_service(small_grasp_set_path):
     """A lockstep ``cds serve`` process and a kinematic robot (this process) connected to it."""
     from cds_service.config import ZenohSection
     from cds_service.kinematics.ik import IKSettings, WholeBodyIK
-    from cds_service.service.kinematic_robot import KinematicRobot
+    from cds_service.sim.kinematic_robot import KinematicRobot
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     proc = _serve(small_grasp_set_path, endpoint, "--lockstep")

@@ -160,35 +160,29 @@ def grasp_set_data(small_grasp_set):
     return small_grasp_set.to_dict()
 
 
-def test_a_trial_that_raises_is_a_row_with_its_error_and_the_rest_runs(ray_driver, grasp_set_data):
+def test_a_killed_worker_costs_only_its_trial_and_a_trial_that_raises_is_a_row(ray_driver, grasp_set_data):
+    """One worker process is killed by its pid mid-trial: that trial runs again on its restarted actor.
+
+    A trial that raises (an unknown grasp) comes back as a row with its error; the rest run.
+    """
     from cds_service.experiments.trial import run_trials
 
-    tasks = [
-        {"scenario": "reach", "mode": "coupled", "seed": 1000, "params": {"grasp": "no_such_grasp"}},
-        {"scenario": "reach", "mode": "coupled", "seed": 1000, "params": {}},
-    ]
-    rows = {i: row for i, row, _ in run_trials(grasp_set_data, tasks)}
-    assert "grasp" in rows[0]["error"]
-    assert rows[1]["error"] is None and rows[1]["success"] in (True, False)
-    assert rows[1]["node_id"] and rows[1]["pid"] != os.getpid()
-
-
-def test_a_worker_killed_mid_sweep_costs_only_its_trial_which_runs_again(ray_driver, grasp_set_data):
-    from cds_service.experiments.trial import run_trials
-
-    tasks = [{"scenario": "reach", "mode": "coupled", "seed": 1000 + k, "params": {}} for k in range(3)]
+    # The raising trial first: it returns at once, so whichever worker finishes a real trial
+    # first is given the last one, and is killed in the middle of it.
+    tasks = [{"scenario": "reach", "mode": "coupled", "seed": 1000, "params": {"grasp": "no_such_grasp"}}]
+    tasks += [{"scenario": "reach", "mode": "coupled", "seed": 1000 + k, "params": {}} for k in range(3)]
     seen, killed = {}, None
     for i, row, _ in run_trials(grasp_set_data, tasks):
         seen[i] = row
-        if killed is None:
-            # This worker has already been given its next trial: kill it in the middle of it.
+        if killed is None and row["error"] is None:
             killed = row["pid"]
             time.sleep(0.5)
             os.kill(killed, signal.SIGKILL)
-    assert sorted(seen) == list(range(3))
-    assert all(r["error"] is None for r in seen.values()), [r["error"] for r in seen.values()]
-    later = [r["pid"] for i, r in seen.items()]
-    assert len(set(later)) >= 3  # two workers and the one restarted in place of the killed one
+    assert sorted(seen) == list(range(4))
+    assert "grasp" in seen[0]["error"]
+    assert all(seen[i]["error"] is None for i in (1, 2, 3)), [r["error"] for r in seen.values()]
+    assert all(r["node_id"] and r["pid"] != os.getpid() for r in seen.values())
+    assert len({r["pid"] for r in seen.values()}) >= 3  # two workers and the one restarted in place of the killed one
 
 
 def test_a_sweep_interrupted_resumes_without_running_a_finished_trial_again(ray_driver, grasp_set_data, tmp_path):
@@ -246,7 +240,15 @@ def _spec_file(path, model, seeds: int):
     return path
 
 
-def test_a_killed_driver_leaves_a_readable_file_and_resume_finishes_it(tmp_path, small_grasp_set_path, ray_cluster):
+def test_a_sweep_on_a_two_node_cluster_survives_a_killed_driver_and_resumes(
+    tmp_path, small_grasp_set_path, ray_cluster
+):
+    """The session's cluster: a head with one CPU and a second node with one, as ``ray start`` makes them.
+
+    The driver is killed with two trials done and two under way; the file it leaves is
+    readable, and ``--resume`` runs only the two that did not finish, one actor a node (so
+    the rows name both nodes, whichever ran the first two).
+    """
     spec = _spec_file(tmp_path / "k.toml", small_grasp_set_path, seeds=2)
     out = tmp_path / "out"
     results = out / "trials.parquet"
@@ -266,17 +268,7 @@ def test_a_killed_driver_leaves_a_readable_file_and_resume_finishes_it(tmp_path,
     done = subprocess.run([*sweep, "--resume"], env=ray_cluster.env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     rows = read_rows(results)
-    assert len(rows) == 4 and len({r["key"] for r in rows}) == 4
+    assert len(rows) == 4 and len({r["key"] for r in rows}) == 4 and all(r["error"] is None for r in rows)
     assert {r["key"]: r["finished_unix_s"] for r in rows if r["key"] in kept} == kept
-
-
-def test_a_sweep_runs_on_both_nodes_of_a_two_node_cluster(tmp_path, small_grasp_set_path, ray_cluster):
-    """Two trials, one actor a CPU: each node (a head with one CPU, a second node with one) runs one."""
-    spec = _spec_file(tmp_path / "c.toml", small_grasp_set_path, seeds=1)
-    done = subprocess.run(_cds("sweep", str(spec), "--out", str(tmp_path / "out"), "--address", ray_cluster.address),
-                          env=ray_cluster.env, capture_output=True, text=True, timeout=300)  # fmt: skip
-    assert done.returncode == 0, done.stderr[-3000:]
-    rows = read_rows(tmp_path / "out" / "trials.parquet")
-    assert len(rows) == 2 and all(r["error"] is None for r in rows)
     assert len({r["node_id"] for r in rows}) == 2
     assert {r["hostname"] for r in rows} == {socket.gethostname()}  # two nodes, one machine

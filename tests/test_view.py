@@ -12,7 +12,7 @@ pytest.importorskip("viser")
 pytest.importorskip("yourdfpy")
 
 from cds_service.service.protocol import Keys, encode_joint_command, encode_json  # noqa: E402
-from cds_service.service.transport import free_loopback_port  # noqa: E402
+from cds_service.service.session import free_loopback_port  # noqa: E402
 
 CHROMIUM = shutil.which("chromium")
 if CHROMIUM is None and os.environ.get("CDS_BROWSER_TESTS"):  # .ci/run installs it and sets this
@@ -55,8 +55,8 @@ def view():
     import zenoh
 
     from cds_service.config import ZenohSection
-    from cds_service.service.transport import zenoh_config
-    from cds_service.service.view import LiveView
+    from cds_service.service.bridges.view import LiveView
+    from cds_service.service.session import zenoh_config
 
     port = free_loopback_port()
     session = zenoh.open(zenoh_config(ZenohSection(listen=[f"tcp/127.0.0.1:{port}"])))
@@ -102,12 +102,16 @@ def test_commands_target_and_status_reach_the_scene(view):
 @needs_browser
 def test_the_page_draws_the_robot_where_it_stands(view, tmp_path):
     v, _ = view
-    with_robot = _screenshot(v.url, tmp_path / "robot.png", tmp_path)
-    v.robot.show_visual = False
-    empty = _screenshot(v.url, tmp_path / "empty.png", tmp_path)
-    changed = np.abs(with_robot - empty).sum(axis=2) > 30.0
-    h, w = changed.shape
-    robot_region = changed[int(0.15 * h) : int(0.7 * h), int(0.25 * w) : int(0.6 * w)]
-    floor_region = changed[int(0.8 * h) :, : int(0.2 * w)]  # far from the robot and its shadow
+    for _attempt in range(3):  # a busy machine may take the screenshot before the meshes have streamed in
+        v.robot.show_visual = True
+        with_robot = _screenshot(v.url, tmp_path / "robot.png", tmp_path)
+        v.robot.show_visual = False
+        empty = _screenshot(v.url, tmp_path / "empty.png", tmp_path)
+        changed = np.abs(with_robot - empty).sum(axis=2) > 30.0
+        h, w = changed.shape
+        robot_region = changed[int(0.15 * h) : int(0.7 * h), int(0.25 * w) : int(0.6 * w)]
+        floor_region = changed[int(0.8 * h) :, : int(0.2 * w)]  # far from the robot and its shadow
+        if robot_region.mean() > 0.10:
+            break
     assert robot_region.mean() > 0.10, robot_region.mean()  # the robot fills the view where it stands
     assert floor_region.mean() < 0.02, floor_region.mean()

@@ -48,9 +48,9 @@ import numpy as np
 
 from ..config import ZenohSection
 from ..kinematics.ik import IKSettings, WholeBodyIK
-from ..service.kinematic_robot import KinematicRobot
 from ..service.protocol import MAX_JSON_BYTES, decode_joint_command, decode_reply, encode_joint_state, encode_json
-from ..service.transport import free_loopback_port
+from ..service.session import free_loopback_port
+from ..sim.kinematic_robot import KinematicRobot
 
 __all__ = ["run", "Tally"]
 

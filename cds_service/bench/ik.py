@@ -92,6 +92,17 @@ class DLSBaseline:
         return float(np.linalg.norm(self.data.oMf[self.frame].translation - p))
 
 
+def _figures(key: str, ms: np.ndarray, mm: np.ndarray) -> dict:
+    """One controller's tick times [ms] and final errors [mm], keyed ``{key}_...``."""
+    return {
+        f"{key}_median_ms": float(np.median(ms)),
+        f"{key}_p99_ms": float(np.percentile(ms, 99)),
+        f"{key}_error_median_mm": float(np.median(mm)),
+        f"{key}_error_max_mm": float(np.max(mm)),
+        f"{key}_within_1mm": int(np.sum(mm <= 1.0)),
+    }
+
+
 def run(n_targets: int = 30, ticks: int = 600, dt: float = 0.005, print_fn=print) -> dict:
     """Track ``n_targets`` reachable palm poses with both controllers; print and return the figures."""
     ik = WholeBodyIK(IKSettings(dt=dt))
@@ -120,25 +131,10 @@ def run(n_targets: int = 30, ticks: int = 600, dt: float = 0.005, print_fn=print
             violations["baseline"] += violates(qb[base_shoulder])
         ours_e.append(status.position_error)
         base_e.append(dls.position_error(p))
-    ours_ms, base_ms = np.array(ours_t) * 1e3, np.array(base_t) * 1e3
-    ours_mm, base_mm = np.array(ours_e) * 1e3, np.array(base_e) * 1e3
-    res = {
-        "targets": n_targets,
-        "ticks_per_target": ticks,
-        "dt_s": dt,
-        "ours_median_ms": float(np.median(ours_ms)),
-        "ours_p99_ms": float(np.percentile(ours_ms, 99)),
-        "ours_error_median_mm": float(np.median(ours_mm)),
-        "ours_error_max_mm": float(np.max(ours_mm)),
-        "ours_within_1mm": int(np.sum(ours_mm <= 1.0)),
-        "baseline_median_ms": float(np.median(base_ms)),
-        "baseline_p99_ms": float(np.percentile(base_ms, 99)),
-        "baseline_error_median_mm": float(np.median(base_mm)),
-        "baseline_error_max_mm": float(np.max(base_mm)),
-        "baseline_within_1mm": int(np.sum(base_mm <= 1.0)),
-        "ours_tendon_violations": violations["ours"],
-        "baseline_tendon_violations": violations["baseline"],
-    }
+    res = {"targets": n_targets, "ticks_per_target": ticks, "dt_s": dt}
+    for key, times, errors in (("ours", ours_t, ours_e), ("baseline", base_t, base_e)):
+        res |= _figures(key, np.array(times) * 1e3, np.array(errors) * 1e3)
+    res |= {"ours_tendon_violations": violations["ours"], "baseline_tendon_violations": violations["baseline"]}
     print_fn(
         f"IK tick (solve + kinematics update): {n_targets} reachable palm poses, {ticks} ticks of {dt * 1e3:.0f} ms each,"
         " from the nominal posture"

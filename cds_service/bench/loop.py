@@ -40,11 +40,11 @@ from ..cds.grasp_set import GraspSet, learn_grasp_set
 from ..config import load_config
 from ..demos.generator import generate_trial
 from ..kinematics.ik import nominal_posture
-from ..service.kinematic_robot import KinematicRobot
-from ..service.loop import ControlLoop
-from ..service.node import ServiceNode
+from ..service.control.loop import ControlLoop
 from ..service.protocol import decode_joint_command, decode_reply
-from ..service.transport import free_loopback_port, open_session, peer_of, wait_for_subscriber
+from ..service.session import free_loopback_port, open_session, peer_of, wait_for_subscriber
+from ..service.transport.node import ServiceNode
+from ..sim.kinematic_robot import KinematicRobot
 
 __all__ = ["run", "zenoh_round_trip"]
 
@@ -186,7 +186,12 @@ def pinning() -> tuple[list[int], list[int]] | None:
     return ([cpus[-1]], cpus[:-1]) if len(cpus) >= 2 else None
 
 
-def _one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False) -> dict:
+def _one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False, answering: bool = True) -> dict:
+    """One run at ``rate``: the service on a thread here, the kinematic robot in a process; its figures.
+
+    ``answering=False`` turns off answering a target between ticks (``service.recompute_on_message``:
+    no recomputed or advanced tick), the baseline the answers are measured against.
+    """
     import dataclasses
     import multiprocessing as mp
 
@@ -197,6 +202,7 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False) -
             "service.rate_hz": rate,
             "service.clock": "realtime",
             "service.cpu_affinity": service_cpus,
+            "service.recompute_on_message": answering,
             "zenoh.listen": [f"tcp/127.0.0.1:{free_loopback_port()}"],
         },
         environ={},
@@ -207,55 +213,58 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False) -
     p0, _ = loop.ik.frame_pose(loop.ik.frame_name("power"))
     ctx = mp.get_context("spawn")
     results = ctx.Queue()
-    proc = ctx.Process(
-        target=_robot_process,
-        args=(
-            dataclasses.asdict(peer_of(config.zenoh)),
-            config.service.robot_id,
-            nominal_posture(loop.desc),
-            p0,
-            rate,
-            seconds,
-            results,
-            robot_cpus,
-        ),
-    )
+    robot = (dataclasses.asdict(peer_of(config.zenoh)), config.service.robot_id, nominal_posture(loop.desc), p0)
+    proc = ctx.Process(target=_robot_process, args=(*robot, rate, seconds, results, robot_cpus))
     proc.start()
     node.start(duration_s=seconds + 4.0)
     latencies, kinds, missed = results.get(timeout=seconds + 60.0)
     proc.join(10)
     node.shutdown()
-    timing = np.array(node.timing)
+    figures = _tick_figures(np.array(node.timing), rate) | _reaction_figures(latencies, kinds, missed, rate)
+    pinned_on = {"service": service_cpus, "robot": robot_cpus} if pinned else None
+    return {"rate_hz": rate, "pinned": pinned_on, "answering": answering, "overruns": node.overruns} | figures
+
+
+def _p(values, q: float) -> float:
+    """The ``q``-th percentile [ms] of ``values`` [s] (NaN when there are none)."""
+    return float(np.percentile(values, q) * 1e3) if len(values) else float("nan")
+
+
+def _tick_figures(timing: np.ndarray, rate: float) -> dict:
+    """Tick compute and jitter, and the recomputed and advanced ticks, from the runner's timing records."""
     again = timing[timing[:, 2] == 1]  # recomputations: not on the tick grid
     early = timing[timing[:, 2] == 2]  # advanced ticks: before their slot
     busy = timing[(timing[:, 1] > 0) & (timing[:, 2] == 0)]
     starts, compute, slots = busy[:, 0], busy[:, 1], busy[:, 3]
-    period = 1.0 / rate
     jitter = np.abs(np.diff(starts) - np.diff(slots))  # against the grid (an advanced tick skips a slot)
     return {
-        "rate_hz": rate,
-        "pinned": {"service": service_cpus, "robot": robot_cpus} if pinned else None,
         "ticks": int(len(busy)),
         # Ticks run per second between the first and the last (the rate the robot gets, sustained).
         "sustained_hz": float((len(starts) - 1) / (starts[-1] - starts[0])) if len(starts) > 1 else float("nan"),
-        "compute_p50_ms": float(np.median(compute) * 1e3),
-        "compute_p99_ms": float(np.percentile(compute, 99) * 1e3),
-        "jitter_p50_ms": float(np.median(jitter) * 1e3),
-        "jitter_p99_ms": float(np.percentile(jitter, 99) * 1e3),
-        "overruns": node.overruns,
+        "compute_p50_ms": _p(compute, 50),
+        "compute_p99_ms": _p(compute, 99),
+        "jitter_p50_ms": _p(jitter, 50),
+        "jitter_p99_ms": _p(jitter, 99),
         "recomputes": int(len(again)),
-        "recompute_p50_ms": float(np.median(again[:, 1]) * 1e3) if len(again) else float("nan"),
-        "recompute_p99_ms": float(np.percentile(again[:, 1], 99) * 1e3) if len(again) else float("nan"),
+        "recompute_p50_ms": _p(again[:, 1], 50),
+        "recompute_p99_ms": _p(again[:, 1], 99),
         "advances": int(len(early)),
-        "advance_p50_ms": float(np.median(early[:, 1]) * 1e3) if len(early) else float("nan"),
-        "advance_p99_ms": float(np.percentile(early[:, 1], 99) * 1e3) if len(early) else float("nan"),
-        "advance_lead_p50_ms": float(np.median(early[:, 3] - early[:, 0]) * 1e3) if len(early) else float("nan"),
+        "advance_p50_ms": _p(early[:, 1], 50),
+        "advance_p99_ms": _p(early[:, 1], 99),
+        "advance_lead_p50_ms": _p(early[:, 3] - early[:, 0], 50),
+    }
+
+
+def _reaction_figures(latencies: list, kinds: list, missed: int, rate: float) -> dict:
+    """The reaction to a target (send to command arrival) against one tick + 0.5 ms, and by answering tick."""
+    bound = 1.0 / rate + 0.0005
+    return {
         "targets": len(latencies),
         "targets_unanswered": missed,
-        "latency_p50_ms": float(np.median(latencies) * 1e3) if latencies else float("nan"),
-        "latency_p99_ms": float(np.percentile(latencies, 99) * 1e3) if latencies else float("nan"),
-        "latency_bound_ms": (period + 0.0005) * 1e3,
-        "within_bound": float(np.mean(np.array(latencies) <= period + 0.0005)) if latencies else float("nan"),
+        "latency_p50_ms": _p(latencies, 50),
+        "latency_p99_ms": _p(latencies, 99),
+        "latency_bound_ms": bound * 1e3,
+        "within_bound": float(np.mean(np.array(latencies) <= bound)) if latencies else float("nan"),
         "by_answer": {  # which tick answered: a recomputed one, an advanced one, or the next tick on time
             kind: {
                 "targets": len(sel),
@@ -275,11 +284,17 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
     results = [_one_rate(gs, rate, seconds) for rate in (200.0, 1000.0)]
     if pinning() is not None:
         results.append(_one_rate(gs, 1000.0, seconds, pinned=True))
+    # The baseline of the answers between ticks: 200 Hz with every target answered by the next tick.
+    results.append(_one_rate(gs, 200.0, seconds, answering=False))
     print_fn(f"Service loop over Zenoh loopback (real-time clock, kinematic robot, {seconds:g} s per run)")
     print_fn(
         f"  baseline: Zenoh round trip  p50 {np.median(rtt) * 1e3:.3f} ms   p99 {np.percentile(rtt, 99) * 1e3:.3f} ms"
     )
     for r in results:
+        if not r["answering"]:
+            print_fn(
+                "  no answer between ticks (service.recompute_on_message = false): every target waits for the next tick"
+            )
         if r["pinned"]:
             print_fn(
                 f"  pinned: control thread on CPU {r['pinned']['service']} (service.cpu_affinity),"
@@ -308,7 +323,14 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
                 for kind, b in r["by_answer"].items()
             )
         )
+    with_, without = results[0], results[-1]
+    gain = 1.0 - with_["latency_p99_ms"] / without["latency_p99_ms"]
+    print_fn(
+        f"  at 200 Hz, reaction p99 {with_['latency_p99_ms']:.2f} ms answering between ticks,"
+        f" {without['latency_p99_ms']:.2f} ms without: {gain:.0%} better (the answers stay if >= 20 %)"
+    )
     return {
+        "answering_gain_p99": gain,
         "zenoh_rtt_p50_ms": float(np.median(rtt) * 1e3),
         "zenoh_rtt_p99_ms": float(np.percentile(rtt, 99) * 1e3),
         "rates": results,

@@ -325,26 +325,10 @@ def learn_grasp_set(
         raise ParameterError("no unperturbed trials to learn from")
     grasps, report = {}, {}
     for name, trs in by_grasp.items():
-        t0 = time.perf_counter()
-        final = np.mean([tr.fingers[-5:].mean(axis=0) for tr in trs], axis=0)
-        rel = project_to_so3(sum(quat_to_matrix(tr.target_quat[-1]).T @ quat_to_matrix(tr.hand_quat[-1]) for tr in trs))
-        data = [goal_frame_trial(tr, final, rel) for tr in trs]
-        model, rep = learn_cds(
-            [d[0] for d in data],
-            [d[1] for d in data],
-            {"fingers": [d[2] for d in data], "orientation": [d[3] for d in data]},
-            coupling="norm",
-            k_master=k_master,
-            k_inference=k_inference,
-            k_slave=k_slave,
-            random_state=random_state,
-            stability_margin=stability_margin,
-            progress=lambda m, name=name: say(f"{name}: {m}"),
-        )
-        rep["seconds"] = time.perf_counter() - t0
-        report[name] = rep
-        size = float(np.mean([tr.object_size for tr in trs]))
-        grasps[name] = GraspModel(name, model, final, rel, size, FingerClock.learn(data))
+        grasps[name], report[name] = _learn_grasp(
+            name, trs, k_master, k_inference, k_slave, random_state, stability_margin,
+            lambda m, name=name: say(f"{name}: {m}"),
+        )  # fmt: skip
     gs = GraspSet(grasps, report={"grasps": report})
     if fit_alpha_beta:
         perturbed = [tr for tr in trials if tr.perturbed and tr.grasp in grasps]
@@ -353,6 +337,29 @@ def learn_grasp_set(
             gs.alpha_beta = fit_alpha_beta_from_trials(gs, perturbed, progress=say, map_fn=map_fn, dt=fit_dt)
             gs.report["alpha_beta"] = gs.alpha_beta.to_dict()
     return gs
+
+
+def _learn_grasp(name, trs, k_master, k_inference, k_slave, random_state, stability_margin, say):
+    """One grasp's model from its unperturbed trials, in its goal frame; (model, report)."""
+    t0 = time.perf_counter()
+    final = np.mean([tr.fingers[-5:].mean(axis=0) for tr in trs], axis=0)
+    rel = project_to_so3(sum(quat_to_matrix(tr.target_quat[-1]).T @ quat_to_matrix(tr.hand_quat[-1]) for tr in trs))
+    data = [goal_frame_trial(tr, final, rel) for tr in trs]
+    model, rep = learn_cds(
+        [d[0] for d in data],
+        [d[1] for d in data],
+        {"fingers": [d[2] for d in data], "orientation": [d[3] for d in data]},
+        coupling="norm",
+        k_master=k_master,
+        k_inference=k_inference,
+        k_slave=k_slave,
+        random_state=random_state,
+        stability_margin=stability_margin,
+        progress=say,
+    )
+    rep["seconds"] = time.perf_counter() - t0
+    size = float(np.mean([tr.object_size for tr in trs]))
+    return GraspModel(name, model, final, rel, size, FingerClock.learn(data)), rep
 
 
 # ---------------------------------------------------------------------------------

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -12,7 +13,7 @@ from ..learning._checks import as_points, gmm_n_parameters
 from ..learning.constrained import fit_origin_gmm
 from ..learning.gmr import GMR
 from ..learning.metrics import velocity_rmse
-from ..learning.seds import fit_seds
+from ..learning.seds import StableDS, fit_seds
 from .coupling import as_coupling
 from .model import CDSModel, Slave
 
@@ -126,44 +127,63 @@ def learn_cds(
     say = progress or (lambda _msg: None)
     report: dict = {"trials": n}
 
+    fit = _Fit(times, k_max, random_state, max_iter, stability_margin)
     t0 = time.perf_counter()
     say("master DS (SEDS)")
-    m_model = fit_stable_ds(
-        list(zip(times, master, strict=True)), k_master, k_max, random_state, max_iter, stability_margin
-    )
+    m_model = fit.stable_ds(master, k_master)
     xm = np.vstack(master)
-    vm = np.vstack([finite_difference_velocities(t, x) for t, x in zip(times, master, strict=True)])
-    report["master"] = {
-        "K": m_model.n_components,
-        "velocity_rmse": velocity_rmse(m_model.velocity(xm), vm),
-        "stability": m_model.stability().as_dict(),
-        "seconds": time.perf_counter() - t0,
-    }
+    report["master"] = fit.ds_report(m_model, master, t0)
     psi = np.array([coupling(x) for x in xm])
     built = []
     for name, trials in slaves.items():
-        t0 = time.perf_counter()
-        xs = np.vstack(trials)
-        if len(xs) != len(xm):
-            raise ShapeError(f"slave {name!r} has {len(xs)} samples in all, the master {len(xm)}")
-        say(f"{name}: inference model (origin-constrained GMM)")
-        inf = fit_origin_gmm(psi, xs, k_inference, random_state=random_state)
-        gmr = GMR(inf.gmm, inf.input_dims, inf.output_dims)
-        say(f"{name}: slave DS (SEDS)")
-        s_model = fit_stable_ds(
-            list(zip(times, trials, strict=True)), k_slave, k_max, random_state, max_iter, stability_margin
-        )
-        vs = np.vstack([finite_difference_velocities(t, x) for t, x in zip(times, trials, strict=True)])
-        report[name] = {
-            "K_inference": k_inference,
-            "inference_rmse": float(np.sqrt(np.mean((gmr.predict(psi) - xs) ** 2))),
-            "inference_at_zero": float(np.abs(gmr.predict(np.zeros((1, psi.shape[1])))).max()),
-            "K": s_model.n_components,
-            "velocity_rmse": velocity_rmse(s_model.velocity(xs), vs),
-            "stability": s_model.stability().as_dict(),
-            "seconds": time.perf_counter() - t0,
-        }
-        built.append(Slave(name, inf, s_model))
+        slave, report[name] = fit.slave(name, trials, psi, k_inference, k_slave, say)
+        built.append(slave)
     psi_max = float(np.linalg.norm(psi, axis=1).max())
     report["psi_max"] = psi_max
     return CDSModel(m_model, tuple(built), coupling, psi_max), report
+
+
+@dataclass(frozen=True)
+class _Fit:
+    """How :func:`learn_cds` fits each DS of one model, and reports on it."""
+
+    times: Sequence[np.ndarray]
+    k_max: int
+    random_state: object
+    max_iter: int
+    stability_margin: float
+
+    def stable_ds(self, trials: Sequence[np.ndarray], k: int | None) -> StableDS:
+        return fit_stable_ds(
+            list(zip(self.times, trials, strict=True)), k, self.k_max, self.random_state, self.max_iter,
+            self.stability_margin,
+        )  # fmt: skip
+
+    def slave(self, name: str, trials, psi: np.ndarray, k_inference: int, k_slave: int | None, say):
+        """One slave's inference model P(Psi(xi_m), xi_s) and DS, and its report."""
+        t0 = time.perf_counter()
+        xs = np.vstack(trials)
+        if len(xs) != len(psi):
+            raise ShapeError(f"slave {name!r} has {len(xs)} samples in all, the master {len(psi)}")
+        say(f"{name}: inference model (origin-constrained GMM)")
+        inf = fit_origin_gmm(psi, xs, k_inference, random_state=self.random_state)
+        gmr = GMR(inf.gmm, inf.input_dims, inf.output_dims)
+        say(f"{name}: slave DS (SEDS)")
+        model = self.stable_ds(trials, k_slave)
+        report = {
+            "K_inference": k_inference,
+            "inference_rmse": float(np.sqrt(np.mean((gmr.predict(psi) - xs) ** 2))),
+            "inference_at_zero": float(np.abs(gmr.predict(np.zeros((1, psi.shape[1])))).max()),
+        }
+        return Slave(name, inf, model), report | self.ds_report(model, trials, t0)
+
+    def ds_report(self, model: StableDS, trials: Sequence[np.ndarray], t0: float) -> dict:
+        """K, velocity RMSE against the demonstrations' finite differences, stability, seconds since ``t0``."""
+        x = np.vstack(trials)
+        v = np.vstack([finite_difference_velocities(t, xi) for t, xi in zip(self.times, trials, strict=True)])
+        return {
+            "K": model.n_components,
+            "velocity_rmse": velocity_rmse(model.velocity(x), v),
+            "stability": model.stability().as_dict(),
+            "seconds": time.perf_counter() - t0,
+        }

@@ -320,66 +320,79 @@ def step(
             paper's ball catch, Sec. V). None (the default) is Algorithm 1 as it
             stands: the object is at the target.
 
-    Returns:
-        The next state.
-
-    Raises:
-        ShapeError, DataError: a state, measurement or offset that does not fit the model.
+    Returns the next state; raises ShapeError or DataError for a state, measurement or
+    offset that does not fit the model.
     """
     check_state(model, state)
-    xi_m = state.xi_m
-    if xi_m_measured is not None:
-        xi_m = np.asarray(xi_m_measured, dtype=float).reshape(-1)
-        if xi_m.shape != state.xi_m.shape or not all_finite(xi_m):
-            raise DataError(f"measured xi_m must be finite with shape {state.xi_m.shape}, got {xi_m}")
+    xi_m = state.xi_m if xi_m_measured is None else _measured(xi_m_measured, state.xi_m.shape)
     dt = params.dt
-    alpha, beta = params.alpha, params.beta
     # Increment master.
     xi_m_dot = model.master.velocity_one(xi_m)
     if params.speed_scale != 1.0:
         xi_m_dot = params.speed_scale * xi_m_dot
-    mm = float(xi_m_dot @ xi_m_dot)
     xi_m_next = xi_m + dt * xi_m_dot
     spans = model._spans
     x = np.concatenate(state.xi_s) if len(spans) > 1 else state.xi_s[0]
     tilde = seen = None
     if coupled:
-        seen = xi_m_next
-        if object_offset is not None:
-            offset = np.asarray(object_offset, dtype=float).reshape(-1)
-            if offset.shape != xi_m.shape or not all_finite(offset):
-                raise DataError(f"object_offset must be finite with shape {xi_m.shape}, got {offset}")
-            seen = xi_m_next - offset
+        seen = xi_m_next if object_offset is None else xi_m_next - _offset(object_offset, xi_m.shape)
         # Infer slave (all slaves at once), then increment slave with alpha and beta.
-        scalar = model.coupling.scalar
-        tilde = (
-            model._stacked_inference.predict_scalar(min(scalar(seen), model.psi_max))  # a norm: >= 0
-            if scalar is not None
-            else model._stacked_inference.predict_one(model.psi(seen))
-        )
-        if not is_explicit(alpha, beta, dt, model._lipschitz):  # large gains: each slave's stable implicit step
+        tilde = _inferred(model, seen)
+        if not is_explicit(params.alpha, params.beta, dt, model._lipschitz):  # large gains: stable implicit steps
             return _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde, seen)
         z = x - tilde
-        z *= beta
+        z *= params.beta
         v = model._stacked_dynamics.predict_one(z)
-        x_next = x + (alpha * dt) * v
+        x_next = x + (params.alpha * dt) * v
     else:
         v = model._stacked_dynamics.predict_one(x)
         x_next = x + dt * v
-    eps2 = params.epsilon**2
+    return _stacked_state(model, state, params, xi_m_next, xi_m_dot, x_next, v, tilde, seen)
+
+
+def _stacked_state(model: CDSModel, state, params, xi_m_next, xi_m_dot, x_next, v, tilde, seen) -> CDSState:
+    """The next state from the stacked slaves' increment (``x_next``, velocity ``v``).
+
+    A velocity that overflowed takes the guarded per-mixture path instead.
+    """
     speeds = model._slave_sums.dot(v * v).tolist()  # ||xi_s_dot||^2 per slave
-    if not math.isfinite(sum(speeds)):  # a velocity that overflowed: the guarded per-mixture path
+    if not math.isfinite(sum(speeds)):
         return _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde, seen)
-    converged = mm < eps2 and max(speeds) < eps2
+    eps2 = params.epsilon**2
+    spans = model._spans
     return CDSState(
         xi_m_next,
         tuple(map(x_next.__getitem__, spans)),
         xi_m_dot,
         tuple(map(v.__getitem__, spans)),
         None if tilde is None else tuple(map(tilde.__getitem__, spans)),
-        state.t + dt,
-        converged,
+        state.t + params.dt,
+        float(xi_m_dot @ xi_m_dot) < eps2 and max(speeds) < eps2,
     )
+
+
+def _inferred(model: CDSModel, seen: np.ndarray) -> np.ndarray:
+    """E[xi_s | Psi(seen)] of every slave at once (stacked)."""
+    scalar = model.coupling.scalar
+    if scalar is not None:
+        return model._stacked_inference.predict_scalar(min(scalar(seen), model.psi_max))  # a norm: >= 0
+    return model._stacked_inference.predict_one(model.psi(seen))
+
+
+def _measured(xi_m_measured, shape: tuple) -> np.ndarray:
+    """The measured master state, checked against the state's ``shape``."""
+    xi_m = np.asarray(xi_m_measured, dtype=float).reshape(-1)
+    if xi_m.shape != shape or not all_finite(xi_m):
+        raise DataError(f"measured xi_m must be finite with shape {shape}, got {xi_m}")
+    return xi_m
+
+
+def _offset(object_offset, shape: tuple) -> np.ndarray:
+    """The object's offset from the target, checked against the master's ``shape``."""
+    offset = np.asarray(object_offset, dtype=float).reshape(-1)
+    if offset.shape != shape or not all_finite(offset):
+        raise DataError(f"object_offset must be finite with shape {shape}, got {offset}")
+    return offset
 
 
 def _step_per_slave(model, state, params, xi_m_next, xi_m_dot, tilde, seen) -> CDSState:

@@ -113,9 +113,8 @@ def save_trial(path, trial: Trial) -> Path:
     return path
 
 
-def _check_trial(name: str, data, grasps, problems: list[str]) -> Trial | None:
-    start = len(problems)
-    where = f"{name}: trial {Path(name).stem}"
+def _checked_arrays(data, where: str, problems: list[str]) -> dict[str, np.ndarray]:
+    """The time series present, numeric, of the right shape and finite; a problem for each other one."""
     arrays = {}
     for key, shape in _ARRAYS.items():
         if key not in data:
@@ -137,28 +136,27 @@ def _check_trial(name: str, data, grasps, problems: list[str]) -> Trial | None:
             )
             continue
         arrays[key] = arr
-    scalars = {}
-    for key in _SCALARS:
-        if key not in data:
-            problems.append(f"{where}: {key}: missing field")
-            continue
-        scalars[key] = np.asarray(data[key]).item()
-    if "t" in arrays:
-        t = arrays["t"]
-        if len(t) < 2:
-            problems.append(f"{where}: t: needs at least 2 samples, got {len(t)}")
-        else:
-            dt = np.diff(t)
-            if np.any(dt <= 0):
-                problems.append(f"{where}: t: not strictly increasing (first at sample {int(np.argmax(dt <= 0)) + 1})")
-            elif np.abs(dt - dt.mean()).max() > 1e-6 + 1e-3 * dt.mean():
-                problems.append(f"{where}: t: not sampled at a fixed rate (steps {dt.min():.5g}..{dt.max():.5g} s)")
-        for key, arr in arrays.items():
-            if key != "t" and len(arr) != len(t):
-                problems.append(f"{where}: {key}: {len(arr)} samples but t has {len(t)}")
-    for key in ("hand_quat", "target_quat"):
-        if key in arrays and np.abs(np.linalg.norm(arrays[key], axis=1) - 1.0).max() > 1e-3:
-            problems.append(f"{where}: {key}: quaternions are not unit norm")
+    return arrays
+
+
+def _check_times(arrays: dict[str, np.ndarray], where: str, problems: list[str]) -> None:
+    """t: at least two samples, strictly increasing, at a fixed rate; every series as long as t."""
+    t = arrays["t"]
+    if len(t) < 2:
+        problems.append(f"{where}: t: needs at least 2 samples, got {len(t)}")
+    else:
+        dt = np.diff(t)
+        if np.any(dt <= 0):
+            problems.append(f"{where}: t: not strictly increasing (first at sample {int(np.argmax(dt <= 0)) + 1})")
+        elif np.abs(dt - dt.mean()).max() > 1e-6 + 1e-3 * dt.mean():
+            problems.append(f"{where}: t: not sampled at a fixed rate (steps {dt.min():.5g}..{dt.max():.5g} s)")
+    for key, arr in arrays.items():
+        if key != "t" and len(arr) != len(t):
+            problems.append(f"{where}: {key}: {len(arr)} samples but t has {len(t)}")
+
+
+def _check_labels(scalars: dict, arrays: dict[str, np.ndarray], grasps, where: str, problems: list[str]) -> None:
+    """The grasp labels known, the object size positive, a perturbed trial's onset inside its recording."""
     if "grasp" in scalars and str(scalars["grasp"]) not in grasps:
         problems.append(f"{where}: grasp: unknown grasp label {scalars['grasp']!r}; known: {list(grasps)}")
     if scalars.get("new_grasp") and str(scalars["new_grasp"]) not in grasps:
@@ -171,6 +169,25 @@ def _check_trial(name: str, data, grasps, problems: list[str]) -> Trial | None:
             problems.append(
                 f"{where}: onset_time: a perturbed trial needs an onset inside the recording, got {onset!r}"
             )
+
+
+def _check_trial(name: str, data, grasps, problems: list[str]) -> Trial | None:
+    """The trial in ``data`` (an npz's fields), or None with every problem appended to ``problems``."""
+    start = len(problems)
+    where = f"{name}: trial {Path(name).stem}"
+    arrays = _checked_arrays(data, where, problems)
+    scalars = {}
+    for key in _SCALARS:
+        if key not in data:
+            problems.append(f"{where}: {key}: missing field")
+            continue
+        scalars[key] = np.asarray(data[key]).item()
+    if "t" in arrays:
+        _check_times(arrays, where, problems)
+    for key in ("hand_quat", "target_quat"):
+        if key in arrays and np.abs(np.linalg.norm(arrays[key], axis=1) - 1.0).max() > 1e-3:
+            problems.append(f"{where}: {key}: quaternions are not unit norm")
+    _check_labels(scalars, arrays, grasps, where, problems)
     if len(problems) > start:
         return None
     return Trial(

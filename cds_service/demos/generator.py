@@ -130,86 +130,20 @@ def generate_trial(
     a0 = rng.uniform(0.45, 0.6)
     a_peak = float(np.clip(0.55 + 6.0 * size + rng.normal(0, 0.02), a0 + 0.1, 1.0))
 
-    onset = math.nan
-    new_target = target
+    onset, new_target, mt2 = math.nan, target, math.nan
     t_end = t_close + 0.3
     if perturbed:
-        # The closing phase: after the aperture peak, before the hand arrives.
-        onset = rng.uniform(t_peak + 0.03 * mt, 0.85 * mt)
-        # The target jumps sideways, perpendicular to the hand-target line in the
-        # horizontal plane (as the targets of Paulignan et al. 1991 do for a hand on
-        # its way): it always ends farther from the hand than before.
-        hand_at_onset = start + (target - start) * float(minimum_jerk(np.asarray(onset / mt)))
-        to_target = target - hand_at_onset
-        side = np.array([-to_target[1], to_target[0], 0.0])
-        side /= np.linalg.norm(side)
-        new_target = target + rng.choice([-1.0, 1.0]) * rng.uniform(0.08, 0.14) * side
-        mt2 = rng.uniform(0.75, 0.95)
+        onset, new_target, mt2 = _jump(rng, start, target, mt, t_peak)
         t_end = onset + _REACTION_S + mt2 * 1.15 + 0.3
     t = np.arange(0.0, t_end, 1.0 / rate_hz)
-
-    # The hand comes over the object first and descends onto it last (the final
-    # approach is perpendicular to the grasped surface, Smeets & Brenner 1999):
-    # horizontal transport over [0, 0.8 mt], vertical over [0.25 mt, mt].
-    s = np.stack([minimum_jerk(t / (0.8 * mt))] * 2 + [minimum_jerk((t - 0.25 * mt) / (0.75 * mt))], axis=1)
-    hand = start + (target - start) * s
+    hand = _reach(t, start, target, mt)
     target_track = np.repeat(target[None], len(t), axis=0)
-    aperture = _aperture_profile(t, t_peak, t_close, a0, a_peak)
-    # After the peak, the grip closes with the hand's remaining path (not with time), so it
-    # is closed on the object when the hand arrives; the fingers' closure then maps to the
-    # hand's distance smoothly over the last part of the reach (what the coupling infers).
-    progress = 1.0 - np.linalg.norm(hand - target, axis=1) / np.linalg.norm(start - target)
-    p_peak = float(np.interp(t_peak, t, progress))
-    closing = a_peak * (1.0 - np.clip((progress - p_peak) / (1.0 - p_peak), 0.0, 1.0))
-    aperture = np.where(t < t_peak, aperture, closing)
+    aperture = _aperture(t, hand, start, target, t_peak, t_close, a0, a_peak)
     if perturbed:
-        t2 = onset + _REACTION_S
-        s2 = minimum_jerk((t - t2) / mt2)[:, None]
-        hand = hand + (new_target - target) * s2
+        hand, aperture = _replanned(rng, t, hand, aperture, onset, mt2, a_peak, new_target - target)
         target_track[t >= onset] = new_target
-        # Hoff & Arbib (1993): re-plan the grasp for the new transport. Open again to the
-        # object's peak aperture, then close, ending as the hand arrives.
-        a_on = float(np.interp(t2, t, aperture))
-        a_top = float(np.clip(a_peak + rng.normal(0, 0.02), a_on, 1.0))
-        t_arrive = t2 + mt2 * 1.1
-        # The re-opening's pace from the hand's speed before the jump (the module docstring).
-        before = t < onset
-        speed = float(np.linalg.norm(np.diff(hand[before], axis=0), axis=1).sum() / max(t[before][-1], 1e-9))
-        reopen_s = REOPEN_S_AT_REF * (speed / SPEED_REF_M_S) ** REOPEN_SPEED_EXPONENT * rng.uniform(0.9, 1.1)
-        t_top = t2 + min(max(reopen_s, _MIN_REOPEN_S), t_arrive - t2 - _MIN_REOPEN_S)
-        after = np.where(
-            t < t_top,
-            a_on + (a_top - a_on) * minimum_jerk((t - t2) / (t_top - t2)),
-            a_top * (1.0 - minimum_jerk((t - t_top) / max(t_arrive - t_top, 1e-3))),
-        )
-        aperture = np.where(t < t2, aperture, after)
-
-    # Each motor follows the aperture with its own small timing and gain differences.
-    fingers = np.empty((len(t), 9))
-    for j in range(9):
-        lag = rng.uniform(-0.03, 0.03)
-        a_j = np.interp(t - lag, t, aperture) * rng.uniform(0.95, 1.05)
-        fingers[:, j] = spec.final_fingers[j] + a_j * (spec.open_fingers[j] - spec.final_fingers[j])
-    fingers += rng.normal(0.0, 0.004, fingers.shape)
-    fingers = np.clip(fingers, FINGER_RANGES_RAD[:, 0], FINGER_RANGES_RAD[:, 1])
-
-    # Palm orientation: from a random start to the grasp's, minimum jerk over the reach.
-    R_goal = spec.palm_rotation
-    if grasp == "power_palm_up":
-        # A catch starts from the hand's way to something else: palm down. The palm turns over
-        # about the forearm (the task frame's -x), 2.5-2.9 rad, during the reach.
-        axis = np.array([-1.0, 0.0, 0.0]) + rng.normal(0.0, 0.1, 3)
-        axis /= np.linalg.norm(axis)
-        R_start = R_goal @ exp_so3(axis * rng.uniform(2.5, 2.9))
-        turn = rng.uniform(0.55, 0.7)  # done early: a catch has the palm ready before the ball arrives
-    else:
-        axis = rng.normal(size=3)
-        axis /= np.linalg.norm(axis)
-        R_start = R_goal @ exp_so3(axis * rng.uniform(0.4, 0.8))
-        turn = rng.uniform(0.9, 1.0)
-    w0 = log_so3(R_goal.T @ R_start)
-    so = minimum_jerk(t / (mt * turn))
-    hand_R = np.array([R_goal @ exp_so3(w0 * (1.0 - si)) for si in so])
+    fingers = _finger_motors(rng, t, aperture, spec)
+    hand_R = _palm(rng, t, grasp, spec, mt)
     hand += rng.normal(0.0, 0.0005, hand.shape)
 
     return Trial(
@@ -227,6 +161,99 @@ def generate_trial(
         new_grasp="",
         synthetic=True,
     )
+
+
+def _jump(rng, start, target, mt: float, t_peak: float) -> tuple[float, np.ndarray, float]:
+    """A perturbed trial's target jump: (onset [s], the new target, the second movement's time [s])."""
+    # The closing phase: after the aperture peak, before the hand arrives.
+    onset = rng.uniform(t_peak + 0.03 * mt, 0.85 * mt)
+    # The target jumps sideways, perpendicular to the hand-target line in the
+    # horizontal plane (as the targets of Paulignan et al. 1991 do for a hand on
+    # its way): it always ends farther from the hand than before.
+    hand_at_onset = start + (target - start) * float(minimum_jerk(np.asarray(onset / mt)))
+    to_target = target - hand_at_onset
+    side = np.array([-to_target[1], to_target[0], 0.0])
+    side /= np.linalg.norm(side)
+    new_target = target + rng.choice([-1.0, 1.0]) * rng.uniform(0.08, 0.14) * side
+    return onset, new_target, rng.uniform(0.75, 0.95)
+
+
+def _reach(t: np.ndarray, start: np.ndarray, target: np.ndarray, mt: float) -> np.ndarray:
+    """The hand's path: it comes over the object first and descends onto it last.
+
+    The final approach is perpendicular to the grasped surface (Smeets & Brenner 1999):
+    horizontal transport over [0, 0.8 mt], vertical over [0.25 mt, mt].
+    """
+    s = np.stack([minimum_jerk(t / (0.8 * mt))] * 2 + [minimum_jerk((t - 0.25 * mt) / (0.75 * mt))], axis=1)
+    return start + (target - start) * s
+
+
+def _aperture(t, hand, start, target, t_peak: float, t_close: float, a0: float, a_peak: float) -> np.ndarray:
+    """The aperture in [0, 1]: it opens with time, and after the peak closes with the hand's remaining path.
+
+    So it is closed on the object when the hand arrives; the fingers' closure then maps to
+    the hand's distance smoothly over the last part of the reach (what the coupling infers).
+    """
+    aperture = _aperture_profile(t, t_peak, t_close, a0, a_peak)
+    progress = 1.0 - np.linalg.norm(hand - target, axis=1) / np.linalg.norm(start - target)
+    p_peak = float(np.interp(t_peak, t, progress))
+    closing = a_peak * (1.0 - np.clip((progress - p_peak) / (1.0 - p_peak), 0.0, 1.0))
+    return np.where(t < t_peak, aperture, closing)
+
+
+def _replanned(rng, t, hand, aperture, onset: float, mt2: float, a_peak: float, jump: np.ndarray):
+    """The hand and the aperture after a jump of ``jump`` [m] at ``onset``: (hand, aperture).
+
+    Hoff & Arbib (1993): the grasp is re-planned for the new transport. It opens again
+    to the object's peak aperture, then closes, ending as the hand arrives; the
+    re-opening's pace comes from the hand's speed before the jump (the module docstring).
+    """
+    t2 = onset + _REACTION_S
+    hand = hand + jump * minimum_jerk((t - t2) / mt2)[:, None]
+    a_on = float(np.interp(t2, t, aperture))
+    a_top = float(np.clip(a_peak + rng.normal(0, 0.02), a_on, 1.0))
+    t_arrive = t2 + mt2 * 1.1
+    before = t < onset
+    speed = float(np.linalg.norm(np.diff(hand[before], axis=0), axis=1).sum() / max(t[before][-1], 1e-9))
+    reopen_s = REOPEN_S_AT_REF * (speed / SPEED_REF_M_S) ** REOPEN_SPEED_EXPONENT * rng.uniform(0.9, 1.1)
+    t_top = t2 + min(max(reopen_s, _MIN_REOPEN_S), t_arrive - t2 - _MIN_REOPEN_S)
+    after = np.where(
+        t < t_top,
+        a_on + (a_top - a_on) * minimum_jerk((t - t2) / (t_top - t2)),
+        a_top * (1.0 - minimum_jerk((t - t_top) / max(t_arrive - t_top, 1e-3))),
+    )
+    return hand, np.where(t < t2, aperture, after)
+
+
+def _finger_motors(rng, t: np.ndarray, aperture: np.ndarray, spec: GraspSpec) -> np.ndarray:
+    """The nine motors: each follows the aperture with its own small timing and gain differences."""
+    fingers = np.empty((len(t), 9))
+    for j in range(9):
+        lag = rng.uniform(-0.03, 0.03)
+        a_j = np.interp(t - lag, t, aperture) * rng.uniform(0.95, 1.05)
+        fingers[:, j] = spec.final_fingers[j] + a_j * (spec.open_fingers[j] - spec.final_fingers[j])
+    fingers += rng.normal(0.0, 0.004, fingers.shape)
+    return np.clip(fingers, FINGER_RANGES_RAD[:, 0], FINGER_RANGES_RAD[:, 1])
+
+
+def _palm(rng, t: np.ndarray, grasp: str, spec: GraspSpec, mt: float) -> np.ndarray:
+    """The palm's orientation: from a random start to the grasp's, minimum jerk over the reach."""
+    R_goal = spec.palm_rotation
+    if grasp == "power_palm_up":
+        # A catch starts from the hand's way to something else: palm down. The palm turns over
+        # about the forearm (the task frame's -x), 2.5-2.9 rad, during the reach.
+        axis = np.array([-1.0, 0.0, 0.0]) + rng.normal(0.0, 0.1, 3)
+        axis /= np.linalg.norm(axis)
+        R_start = R_goal @ exp_so3(axis * rng.uniform(2.5, 2.9))
+        turn = rng.uniform(0.55, 0.7)  # done early: a catch has the palm ready before the ball arrives
+    else:
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        R_start = R_goal @ exp_so3(axis * rng.uniform(0.4, 0.8))
+        turn = rng.uniform(0.9, 1.0)
+    w0 = log_so3(R_goal.T @ R_start)
+    so = minimum_jerk(t / (mt * turn))
+    return np.array([R_goal @ exp_so3(w0 * (1.0 - si)) for si in so])
 
 
 def generate_demonstrations(

@@ -2,7 +2,7 @@
 
 Each trial runs on a Ray worker (:mod:`cds_service.parallel`, one CPU a trial; a local
 Ray by default, a cluster with ``--address``) that keeps its rig across trials: a
-:class:`~cds_service.service.node.ServiceNode` on a thread, an embedded Zenoh peer on a
+:class:`~cds_service.service.transport.node.ServiceNode` on a thread, an embedded Zenoh peer on a
 loopback port, in the trial's mode, and its own simulation client connected to it:
 every joint state and command crosses a real Zenoh session
 (:mod:`~cds_service.experiments.trial`, the same workers ``cds sweep`` uses).

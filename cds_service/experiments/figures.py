@@ -71,16 +71,25 @@ def write_figures(out_dir, random_state=0) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     model, _, (times, xs, fs) = learn_example(random_state)
-    master, slave = model.master, model.slaves[0]
     paths: list[Path] = []
     save = figure_saver(out, paths)
+    save(_fig3(model, times, xs, fs), "fig3_gmms.png")
+    save(_fig4(model, xs, fs), "fig4_reproductions.png")
+    save(_fig5(model), "fig5_alpha_beta.png")
+    save(_fig6(model), "fig6_streamlines.png")
+    save(_fig7(model), "fig7_coupled_vs_uncoupled.png")
+    return paths
 
-    # Fig. 3: demonstrations and the three GMMs.
+
+def _fig3(model, times, xs, fs):
+    """Fig. 3: Demonstrations and the three GMMs."""
+    import matplotlib.pyplot as plt
+
+    master, slave = model.master, model.slaves[0]
     fig, ax = plt.subplots(1, 4, figsize=(15, 3.6))
     vx = [np.gradient(x[:, 0], t) for t, x in zip(times, xs, strict=True)]
     vf = [np.gradient(f[:, 0], t) for t, f in zip(times, fs, strict=True)]
@@ -104,9 +113,15 @@ def write_figures(out_dir, random_state=0) -> list[Path]:
     _ellipses(ax[3], slave.dynamics.to_gmm(), [0, 1], "tab:purple")
     ax[3].set(title=r"(d) slave $P(\xi_f, \dot\xi_f)$", xlabel=r"$\xi_f$", ylabel=r"$\dot\xi_f$")
     fig.suptitle("Fig. 3: the three GMMs of the 2D example (synthetic demonstrations)")
-    save(fig, "fig3_gmms.png")
+    return fig
 
-    # Fig. 4: reproductions with a perturbation, several alpha.
+
+def _fig4(model, xs, fs):
+    """Fig. 4: Reproductions with a perturbation, several alpha."""
+    import matplotlib.pyplot as plt
+
+    grid = np.linspace(0, 0.4, 100)[:, None]
+    slave = model.slaves[0]
     fig, ax = plt.subplots(figsize=(6, 4.5))
     for x, f in zip(xs, fs, strict=True):
         ax.plot(x[:, 0], f[:, 0], color="0.8", lw=1)
@@ -119,9 +134,13 @@ def write_figures(out_dir, random_state=0) -> list[Path]:
         title=r"Fig. 4: reproductions, push of $\xi_x$ at 0.6 s, several $\alpha$", xlabel=r"$\xi_x$", ylabel=r"$\xi_f$"
     )
     ax.legend(fontsize=8)
-    save(fig, "fig4_reproductions.png")
+    return fig
 
-    # Fig. 5: xi_f against time around the perturbation, for alpha and for beta.
+
+def _fig5(model):
+    """Fig. 5: xi_f against time around the perturbation, for alpha and for beta."""
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(1, 2, figsize=(12, 4))
     for a in [0.5, 1.0, 2.0, 5.0]:
         tr = perturbed_run(model, alpha=a)
@@ -138,9 +157,15 @@ def write_figures(out_dir, random_state=0) -> list[Path]:
         a_.set(title=title, xlabel="t [s]", ylabel=r"$\xi_f$", xlim=(0, 3))
         a_.legend(fontsize=8)
     fig.suptitle(r"Fig. 5: $\xi_f$ around a perturbation (red line: $\xi_x$ pushed away from the goal)")
-    save(fig, "fig5_alpha_beta.png")
+    return fig
 
-    # Fig. 6: streamlines of the coupled system in the (xi_x, xi_f) plane.
+
+def _fig6(model):
+    """Fig. 6: Streamlines of the coupled system in the (xi_x, xi_f) plane."""
+    import matplotlib.pyplot as plt
+
+    grid = np.linspace(0, 0.4, 100)[:, None]
+    master, slave = model.master, model.slaves[0]
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
     gx, gf = np.meshgrid(np.linspace(-0.05, 0.45, 40), np.linspace(-1.3, 0.2, 40))
     for a_, alpha in zip(ax, [0.5, 5.0], strict=True):
@@ -157,9 +182,13 @@ def write_figures(out_dir, random_state=0) -> list[Path]:
     fig.suptitle(
         r"Fig. 6: streamlines; larger $\alpha$ pulls the state faster onto the demonstrated $(\xi_x, \xi_f)$ relation (red)"
     )
-    save(fig, "fig6_streamlines.png")
+    return fig
 
-    # Fig. 7: coupled vs uncoupled.
+
+def _fig7(model):
+    """Fig. 7: Coupled vs uncoupled."""
+    import matplotlib.pyplot as plt
+
     fig, ax = plt.subplots(1, 2, figsize=(12, 4.5))
     co, un = perturbed_run(model, coupled=True), perturbed_run(model, coupled=False)
     ax[0].plot(co.xi_m[:, 0], co.xi_s[0][:, 0], "b-", label="coupled")
@@ -174,5 +203,4 @@ def write_figures(out_dir, random_state=0) -> list[Path]:
     ax[1].set(title="(b) against time", xlabel="t [s]", xlim=(0, 4))
     ax[1].legend(fontsize=8)
     fig.suptitle("Fig. 7: the same push with and without coupling")
-    save(fig, "fig7_coupled_vs_uncoupled.png")
-    return paths
+    return fig

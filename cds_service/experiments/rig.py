@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 from ..config import load_config
-from ..service.loop import ControlLoop
-from ..service.node import ServiceNode
-from ..service.transport import free_loopback_port
+from ..service.control.loop import ControlLoop
+from ..service.session import free_loopback_port
+from ..service.transport.node import ServiceNode
 from ..sim.client import SimClient
 from ..sim.scenarios import MODES, as_mode
 
@@ -15,7 +15,7 @@ __all__ = ["SimRig", "MODES", "as_mode"]
 class SimRig:
     """A service node on a thread (lockstep, its own loopback port) and a sim client on Zenoh.
 
-    The :class:`~cds_service.service.node.ServiceNode` and the :class:`SimClient` talk over
+    The :class:`~cds_service.service.transport.node.ServiceNode` and the :class:`SimClient` talk over
     a real Zenoh session, as in a deployment.
 
     Args:

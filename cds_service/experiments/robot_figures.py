@@ -121,137 +121,161 @@ def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
-    from ..cds.alpha_beta import ALPHA_BETA_MAX, cost_profile, mean_speed_before, reaction_data
     from .figures import figure_saver
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     paths: list[Path] = []
     save = figure_saver(out, paths)
-
     gm = grasp_set[_GRASP]
     perturbed = sorted((t for t in trials if t.perturbed and t.grasp == _GRASP), key=lambda t: t.name)
     unperturbed = [t for t in trials if not t.perturbed and t.grasp == _GRASP]
-
-    # The fit cost's profile over (log alpha, log beta).
     if perturbed:
-        grid = np.linspace(math.log(0.1), math.log(10.0), 25)
-        fig, axes = plt.subplots(1, min(3, len(perturbed)), figsize=(4.2 * min(3, len(perturbed)), 3.8), squeeze=False)
-        for ax, tr in zip(axes[0], perturbed[:3], strict=False):
-            data = reaction_data(gm, tr)
-            C = cost_profile(data, grid, grid)
-            im = ax.contourf(grid, grid, np.log10(np.sqrt(C)), levels=20, cmap="viridis")
-            for c in (0.25, 1.0, 4.0):
-                ax.plot(grid, math.log(c) - grid, "w--", lw=0.8)
-            ax.set(xlabel="log beta", ylabel="log alpha", title=f"{tr.name}", xlim=grid[[0, -1]], ylim=grid[[0, -1]])
-            fig.colorbar(im, ax=ax, label="log10 RMS finger error [rad]")
-        fig.suptitle(
-            "Fit cost over (alpha, beta): constant along alpha beta = c (dashed; blank: beyond the explicit step)",
+        save(_profile_figure(gm, perturbed), "alpha_beta_profile.png")
+    if unperturbed:
+        save(_fig5_robot(grasp_set, trials, unperturbed), "fig5_robot.png")
+    if perturbed:
+        save(_fig8_robot(grasp_set, gm, perturbed), "fig8_robot.png")
+    if grasp_set.alpha_beta.trials:
+        save(_fig9_robot(grasp_set), "fig9_robot.png")
+    return paths
+
+
+def _profile_figure(gm, perturbed):
+    """The fit cost's profile over (log alpha, log beta)."""
+    import matplotlib.pyplot as plt
+
+    from ..cds.alpha_beta import cost_profile, reaction_data
+
+    grid = np.linspace(math.log(0.1), math.log(10.0), 25)
+    fig, axes = plt.subplots(1, min(3, len(perturbed)), figsize=(4.2 * min(3, len(perturbed)), 3.8), squeeze=False)
+    for ax, tr in zip(axes[0], perturbed[:3], strict=False):
+        data = reaction_data(gm, tr)
+        C = cost_profile(data, grid, grid)
+        im = ax.contourf(grid, grid, np.log10(np.sqrt(C)), levels=20, cmap="viridis")
+        for c in (0.25, 1.0, 4.0):
+            ax.plot(grid, math.log(c) - grid, "w--", lw=0.8)
+        ax.set(xlabel="log beta", ylabel="log alpha", title=f"{tr.name}", xlim=grid[[0, -1]], ylim=grid[[0, -1]])
+        fig.colorbar(im, ax=ax, label="log10 RMS finger error [rad]")
+    fig.suptitle(
+        "Fit cost over (alpha, beta): constant along alpha beta = c (dashed; blank: beyond the explicit step)",
+        fontsize=9,
+    )
+    return fig
+
+
+def _fig5_robot(grasp_set, trials, unperturbed):
+    """Fig. 5 on the robot: sweep alpha at beta = 1, beta at alpha = 1, and beta at a fixed gain.
+
+    At c = alpha beta = 1 (alpha = 1 / beta) the sweep shows beta's own effect, none where only c counts.
+    """
+    import matplotlib.pyplot as plt
+
+    from ..cds.alpha_beta import ALPHA_BETA_MAX
+
+    aperture = HandAperture()
+    top = sweep_top(grasp_set)
+    values = (top / 8, top / 4, top / 2, top)
+    fixed_c = tuple(b for b in (0.3, 0.6, 1.0, 1.6) if 1.0 / b <= ALPHA_BETA_MAX)
+    sweeps = [
+        (_GRASP, unperturbed[0], "alpha", "beta = 1", [((v, 1.0), f"alpha = {v:.2g}") for v in values]),
+        (_GRASP, unperturbed[0], "beta", "alpha = 1", [((1.0, v), f"beta = {v:.2g}") for v in values]),
+        (_GRASP, unperturbed[0], "beta", "c = 1", [((1.0 / b, b), f"beta = {b:.2g}") for b in fixed_c]),
+    ]
+    # The slave that bends at its recorded trials' errors, when the set has one: does beta act
+    # on its own in the robot's reaction, where the fingers stay near the inferred posture?
+    bending = next((t for t in trials if not t.perturbed and t.grasp == _BENDING_GRASP), None)
+    if bending is not None and _BENDING_GRASP in grasp_set.names:
+        runs = [((1.0 / b, b), f"beta = {b:.2g}") for b in fixed_c]
+        sweeps.append((_BENDING_GRASP, bending, "beta", "c = 1", runs))
+    fig, axes = plt.subplots(2, len(sweeps), figsize=(4.7 * len(sweeps), 6), sharex=True, squeeze=False)
+    for col, (grasp, start, name, fixed, runs) in enumerate(sweeps):
+        peaks = []
+        for (a, b), label in runs:
+            t, f = kinematic_jump(grasp_set, start, a, b, grasp=grasp)
+            keep = (t >= -0.2) & (t <= 1.2)
+            ap = np.array([1000 * aperture(q) for q in f[keep]])
+            peaks.append(ap[t[keep] >= 0].max())
+            axes[0, col].plot(t[keep], np.degrees(f[keep, INDEX_PROXIMAL]), label=label)
+            axes[1, col].plot(t[keep], ap, label=label)
+        axes[0, col].set_title(
+            f"{grasp}: sweep {name} ({fixed})\npeak aperture after the jump {min(peaks):.1f}-{max(peaks):.1f} mm",
             fontsize=9,
         )
-        save(fig, "alpha_beta_profile.png")
-
-    # Fig. 5 on the robot: sweep alpha at beta = 1, beta at alpha = 1, and beta at a fixed gain
-    # c = alpha beta = 1 (alpha = 1 / beta): beta's own effect, none where only c counts.
-    if unperturbed:
-        aperture = HandAperture()
-        top = sweep_top(grasp_set)
-        values = (top / 8, top / 4, top / 2, top)
-        fixed_c = tuple(b for b in (0.3, 0.6, 1.0, 1.6) if 1.0 / b <= ALPHA_BETA_MAX)
-        sweeps = [
-            (_GRASP, unperturbed[0], "alpha", "beta = 1", [((v, 1.0), f"alpha = {v:.2g}") for v in values]),
-            (_GRASP, unperturbed[0], "beta", "alpha = 1", [((1.0, v), f"beta = {v:.2g}") for v in values]),
-            (_GRASP, unperturbed[0], "beta", "c = 1", [((1.0 / b, b), f"beta = {b:.2g}") for b in fixed_c]),
-        ]
-        # The slave that bends at its recorded trials' errors, when the set has one: does beta act
-        # on its own in the robot's reaction, where the fingers stay near the inferred posture?
-        bending = next((t for t in trials if not t.perturbed and t.grasp == _BENDING_GRASP), None)
-        if bending is not None and _BENDING_GRASP in grasp_set.names:
-            runs = [((1.0 / b, b), f"beta = {b:.2g}") for b in fixed_c]
-            sweeps.append((_BENDING_GRASP, bending, "beta", "c = 1", runs))
-        fig, axes = plt.subplots(2, len(sweeps), figsize=(4.7 * len(sweeps), 6), sharex=True, squeeze=False)
-        for col, (grasp, start, name, fixed, runs) in enumerate(sweeps):
-            peaks = []
-            for (a, b), label in runs:
-                t, f = kinematic_jump(grasp_set, start, a, b, grasp=grasp)
-                keep = (t >= -0.2) & (t <= 1.2)
-                ap = np.array([1000 * aperture(q) for q in f[keep]])
-                peaks.append(ap[t[keep] >= 0].max())
-                axes[0, col].plot(t[keep], np.degrees(f[keep, INDEX_PROXIMAL]), label=label)
-                axes[1, col].plot(t[keep], ap, label=label)
-            axes[0, col].set_title(
-                f"{grasp}: sweep {name} ({fixed})\npeak aperture after the jump {min(peaks):.1f}-{max(peaks):.1f} mm",
-                fontsize=9,
-            )
-            axes[0, col].set_ylabel("index proximal [deg]")
-            axes[1, col].set_ylabel("thumb-index tip distance [mm]")
-            axes[1, col].set_xlabel("time from the target jump [s]")
-            for ax in axes[:, col]:
-                ax.axvline(0.0, color="r", lw=1)
-                ax.legend(fontsize=7)
-        fig.suptitle("Fig. 5 on the robot: kinematic CDS rollouts, target jump 3 cm from the target")
-        save(fig, "fig5_robot.png")
-
-    # Fig. 8: the inferred angle against the recorded one through the perturbation.
-    if perturbed:
-        from ..cds.goal_frame import goal_frame_trial
-
-        cds = gm.cds
-        j = cds.slave_names.index("fingers")
-        slave = cds.slave("fingers")
-        span = np.arange(-0.4, 1.0, 0.02)
-        rec, inf, rep = [], [], []
-        for tr in perturbed:
-            t, xi_m, xi_f, _ = goal_frame_trial(tr, gm.final_fingers, gm.palm_rotation)
-            rel = t - tr.onset_time
-            dt = float(np.mean(np.diff(t)))
-            tilde = np.array([cds.infer(x)[j] for x in xi_m])
-            alpha, beta = grasp_set.alpha_beta.predict(mean_speed_before(tr))
-            x = xi_f[tr.onset_index].copy()
-            run = np.full_like(xi_f, np.nan)
-            run[tr.onset_index] = x
-            for i in range(tr.onset_index + 1, len(t)):
-                x, _ = slave.increment(x, tilde[i], alpha, beta, dt)
-                run[i] = x
-            base = gm.final_fingers[INDEX_PROXIMAL]
-            rec.append(np.interp(span, rel, base + xi_f[:, INDEX_PROXIMAL], left=np.nan, right=np.nan))
-            inf.append(np.interp(span, rel, base + tilde[:, INDEX_PROXIMAL], left=np.nan, right=np.nan))
-            rep.append(np.interp(span, rel, base + run[:, INDEX_PROXIMAL], left=np.nan, right=np.nan))
-        rec, inf, rep = (np.degrees(np.array(v)) for v in (rec, inf, rep))
-        fig, ax = plt.subplots(figsize=(6.5, 3.8))
-        m, sd = _nanmean(rec), _nanstd(rec)
-        ax.fill_between(span, m - sd, m + sd, color="tab:gray", alpha=0.3, label="demonstrations, mean +- 1 SD")
-        ax.plot(span, m, color="k", lw=1.5, label="demonstrations, mean")
-        ax.plot(span, _nanmean(inf), "--", color="tab:blue", label="CDS inferred (master on the recording)")
-        ax.plot(span, _nanmean(rep), color="tab:orange", label="CDS reproduction at the predicted gains")
-        ax.axvline(0.0, color="r", lw=1)
-        ax.set(xlabel="time from the target jump [s]", ylabel="index proximal [deg]")
-        ax.set_title(f"Fig. 8 on {_GRASP}: {len(perturbed)} perturbed demonstrations", fontsize=9)
-        ax.legend(fontsize=7)
-        save(fig, "fig8_robot.png")
-
-    # Fig. 9: the fitted gains against the speed before the jump.
-    rows = grasp_set.alpha_beta.trials
-    if rows:
-        ab = grasp_set.alpha_beta
-        fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
-        for ax, key, fit in ((axes[0], "gain", ab.gain_vs_speed), (axes[1], "beta", ab.beta_vs_speed)):
-            for held, marker in ((False, "o"), (True, "x")):
-                sel = [r for r in rows if bool(r.get("held_out")) == held and (key == "gain" or r["beta_identified"])]
-                ax.plot([r["mean_speed"] for r in sel], [r[key] for r in sel], marker, ls="none",
-                        label=("held out" if held else "fitted") + f" ({len(sel)})")  # fmt: skip
-            if fit is not None and fit.n:
-                xs = np.linspace(fit.x_min, fit.x_max, 10)
-                ax.plot(xs, [fit.predict(x) for x in xs], "k-", lw=1,
-                        label=f"used: slope {fit.slope:.2f}, p {fit.p_value:.2g}")  # fmt: skip
-            ax.set(xlabel="mean hand speed before the jump [m/s]", ylabel=key if key == "beta" else "c = alpha beta")
+        axes[0, col].set_ylabel("index proximal [deg]")
+        axes[1, col].set_ylabel("thumb-index tip distance [mm]")
+        axes[1, col].set_xlabel("time from the target jump [s]")
+        for ax in axes[:, col]:
+            ax.axvline(0.0, color="r", lw=1)
             ax.legend(fontsize=7)
-        axes[0].set_title("the gain c (identifiable)", fontsize=9)
-        axes[1].set_title("beta, on the trials that identify it", fontsize=9)
-        save(fig, "fig9_robot.png")
-    return paths
+    fig.suptitle("Fig. 5 on the robot: kinematic CDS rollouts, target jump 3 cm from the target")
+    return fig
+
+
+def _fig8_robot(grasp_set, gm, perturbed):
+    """Fig. 8: the inferred angle against the recorded one through the perturbation."""
+    import matplotlib.pyplot as plt
+
+    from ..cds.alpha_beta import mean_speed_before
+    from ..cds.goal_frame import goal_frame_trial
+
+    cds = gm.cds
+    j = cds.slave_names.index("fingers")
+    slave = cds.slave("fingers")
+    span = np.arange(-0.4, 1.0, 0.02)
+    rec, inf, rep = [], [], []
+    for tr in perturbed:
+        t, xi_m, xi_f, _ = goal_frame_trial(tr, gm.final_fingers, gm.palm_rotation)
+        rel = t - tr.onset_time
+        dt = float(np.mean(np.diff(t)))
+        tilde = np.array([cds.infer(x)[j] for x in xi_m])
+        alpha, beta = grasp_set.alpha_beta.predict(mean_speed_before(tr))
+        x = xi_f[tr.onset_index].copy()
+        run = np.full_like(xi_f, np.nan)
+        run[tr.onset_index] = x
+        for i in range(tr.onset_index + 1, len(t)):
+            x, _ = slave.increment(x, tilde[i], alpha, beta, dt)
+            run[i] = x
+        base = gm.final_fingers[INDEX_PROXIMAL]
+        rec.append(np.interp(span, rel, base + xi_f[:, INDEX_PROXIMAL], left=np.nan, right=np.nan))
+        inf.append(np.interp(span, rel, base + tilde[:, INDEX_PROXIMAL], left=np.nan, right=np.nan))
+        rep.append(np.interp(span, rel, base + run[:, INDEX_PROXIMAL], left=np.nan, right=np.nan))
+    rec, inf, rep = (np.degrees(np.array(v)) for v in (rec, inf, rep))
+    fig, ax = plt.subplots(figsize=(6.5, 3.8))
+    m, sd = _nanmean(rec), _nanstd(rec)
+    ax.fill_between(span, m - sd, m + sd, color="tab:gray", alpha=0.3, label="demonstrations, mean +- 1 SD")
+    ax.plot(span, m, color="k", lw=1.5, label="demonstrations, mean")
+    ax.plot(span, _nanmean(inf), "--", color="tab:blue", label="CDS inferred (master on the recording)")
+    ax.plot(span, _nanmean(rep), color="tab:orange", label="CDS reproduction at the predicted gains")
+    ax.axvline(0.0, color="r", lw=1)
+    ax.set(xlabel="time from the target jump [s]", ylabel="index proximal [deg]")
+    ax.set_title(f"Fig. 8 on {_GRASP}: {len(perturbed)} perturbed demonstrations", fontsize=9)
+    ax.legend(fontsize=7)
+    return fig
+
+
+def _fig9_robot(grasp_set):
+    """Fig. 9: the fitted gains against the speed before the jump."""
+    import matplotlib.pyplot as plt
+
+    rows = grasp_set.alpha_beta.trials
+    ab = grasp_set.alpha_beta
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.8))
+    for ax, key, fit in ((axes[0], "gain", ab.gain_vs_speed), (axes[1], "beta", ab.beta_vs_speed)):
+        for held, marker in ((False, "o"), (True, "x")):
+            sel = [r for r in rows if bool(r.get("held_out")) == held and (key == "gain" or r["beta_identified"])]
+            ax.plot([r["mean_speed"] for r in sel], [r[key] for r in sel], marker, ls="none",
+                    label=("held out" if held else "fitted") + f" ({len(sel)})")  # fmt: skip
+        if fit is not None and fit.n:
+            xs = np.linspace(fit.x_min, fit.x_max, 10)
+            ax.plot(xs, [fit.predict(x) for x in xs], "k-", lw=1,
+                    label=f"used: slope {fit.slope:.2f}, p {fit.p_value:.2g}")  # fmt: skip
+        ax.set(xlabel="mean hand speed before the jump [m/s]", ylabel=key if key == "beta" else "c = alpha beta")
+        ax.legend(fontsize=7)
+    axes[0].set_title("the gain c (identifiable)", fontsize=9)
+    axes[1].set_title("beta, on the trials that identify it", fontsize=9)
+    return fig
 
 
 def _nanmean(a) -> np.ndarray:

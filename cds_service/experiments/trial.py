@@ -70,7 +70,7 @@ def _recording(rig, path: Path | None):
         yield
         return
     try:
-        from ..service.recording import Recorder
+        from ..service.bridges.recording import Recorder
     except ImportError:
         yield
         return

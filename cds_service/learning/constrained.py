@@ -16,6 +16,8 @@ meets E[y | 0] = 0 to round-off (tested to 1e-9).
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 from scipy.special import logsumexp
 
@@ -72,74 +74,118 @@ def fit_origin_gmm(
     dy = Y.shape[1]
     n_params = (k - 1) + k * (dx + dx * (dx + 1) // 2 + dy * dx + dy * (dy + 1) // 2)
     check_enough_points(n, n_params, f"a {k}-component origin-constrained GMM")
-    rng = _rng(random_state)
-    reg_x = reg_covar * (float(np.mean(np.var(X, axis=0))) or 1.0) * np.eye(dx)
-    reg_y = reg_covar * (float(np.mean(np.var(Y, axis=0))) or 1.0) * np.eye(dy)
-    ridge = reg_covar * (float(np.mean(X * X)) or 1.0) * np.eye(dx)
-
+    data = _EMData.of(X, Y, k, reg_covar)
     Z = np.hstack([X, Y])
-    labels = _lloyd(Z, kmeans_plusplus(Z, k, rng))
+    labels = _lloyd(Z, kmeans_plusplus(Z, k, _rng(random_state)))
     resp = np.zeros((n, k))
     resp[np.arange(n), labels] = 1.0
-
-    Z = np.hstack([X, np.ones((n, 1))])  # design [x, 1]
-    e_c = np.zeros(dx + 1)
-    e_c[-1] = 1.0
-
-    def gating(resp):
-        nk = resp.sum(axis=0) + 10 * np.finfo(float).eps
-        priors = nk / nk.sum()
-        mu = (resp.T @ X) / nk[:, None]
-        S = np.empty((k, dx, dx))
-        for j in range(k):
-            dxj = X - mu[j]
-            S[j] = (resp[:, j, None] * dxj).T @ dxj / nk[j] + reg_x
-        return nk, priors, mu, 0.5 * (S + np.swapaxes(S, 1, 2))
-
-    def experts(resp, nk, priors, mu, S):
-        # h_k(0): the gate weights at x = 0 under the current gating.
-        logw = np.array([np.log(priors[j]) + _log_gauss(-mu[j][None], S[j])[0] for j in range(k)])
-        w = np.exp(logw - logsumexp(logw))
-        theta_u = np.empty((k, dx + 1, dy))
-        ginv_e = np.empty((k, dx + 1))
-        for j in range(k):
-            Zw = resp[:, j, None] * Z
-            G = Zw.T @ Z
-            G[:dx, :dx] += ridge * nk[j]
-            G[-1, -1] += 1e-12 * nk[j]
-            theta_u[j] = np.linalg.solve(G, Zw.T @ Y)
-            ginv_e[j] = np.linalg.solve(G, e_c)
-        # Minimise the summed squared errors subject to sum_k w_k c_k = 0 (per output).
-        lam = (w @ theta_u[:, -1, :]) / float((w * w) @ ginv_e[:, -1])
-        theta = theta_u - (w[:, None, None] * ginv_e[:, :, None]) * lam[None, None, :]
-        B = np.swapaxes(theta[:, :dx, :], 1, 2)
-        c = theta[:, -1, :]
-        Q = np.empty((k, dy, dy))
-        for j in range(k):
-            res = Y - X @ B[j].T - c[j]
-            Q[j] = (resp[:, j, None] * res).T @ res / nk[j] + reg_y
-        return B, c, 0.5 * (Q + np.swapaxes(Q, 1, 2))
-
-    def m_step(resp):
-        nk, priors, mu, S = gating(resp)
-        B, c, Q = experts(resp, nk, priors, mu, S)
-        return priors, mu, S, B, c, Q
-
-    params = m_step(resp)
+    params = _m_step(data, resp)
     prev = -np.inf
     for _ in range(max_iter):
-        priors, mu, S, B, c, Q = params
-        logp = np.empty((n, k))
-        for j in range(k):
-            logp[:, j] = np.log(priors[j]) + _log_gauss(X - mu[j], S[j]) + _log_gauss(Y - X @ B[j].T - c[j], Q[j])
+        logp = _log_joint(data, params)
         norm = logsumexp(logp, axis=1, keepdims=True)
         ll = float(norm.mean())
-        resp = np.exp(logp - norm)
-        params = m_step(resp)
+        params = _m_step(data, np.exp(logp - norm))
         if abs(ll - prev) < tol * max(1.0, abs(ll)):
             break
         prev = ll
+    return LabeledGMM(
+        _joint(params),
+        range(dx),
+        range(dx, dx + dy),
+        meta={"origin_constrained": True, "log_likelihood": float(ll * n)},
+    )
+
+
+@dataclass(frozen=True)
+class _EMData:
+    """The data and the fixed regularisations of one EM run."""
+
+    X: np.ndarray
+    Y: np.ndarray
+    k: int
+    design: np.ndarray  # [x, 1]
+    reg_x: np.ndarray
+    reg_y: np.ndarray
+    ridge: np.ndarray
+
+    @classmethod
+    def of(cls, X: np.ndarray, Y: np.ndarray, k: int, reg_covar: float) -> _EMData:
+        dx, dy = X.shape[1], Y.shape[1]
+        return cls(
+            X,
+            Y,
+            k,
+            np.hstack([X, np.ones((len(X), 1))]),
+            reg_covar * (float(np.mean(np.var(X, axis=0))) or 1.0) * np.eye(dx),
+            reg_covar * (float(np.mean(np.var(Y, axis=0))) or 1.0) * np.eye(dy),
+            reg_covar * (float(np.mean(X * X)) or 1.0) * np.eye(dx),
+        )
+
+
+def _gating(data: _EMData, resp: np.ndarray):
+    """The gating (counts, priors, means, covariances of x) from the responsibilities."""
+    X, k, dx = data.X, data.k, data.X.shape[1]
+    nk = resp.sum(axis=0) + 10 * np.finfo(float).eps
+    priors = nk / nk.sum()
+    mu = (resp.T @ X) / nk[:, None]
+    S = np.empty((k, dx, dx))
+    for j in range(k):
+        dxj = X - mu[j]
+        S[j] = (resp[:, j, None] * dxj).T @ dxj / nk[j] + data.reg_x
+    return nk, priors, mu, 0.5 * (S + np.swapaxes(S, 1, 2))
+
+
+def _experts(data: _EMData, resp: np.ndarray, nk, priors, mu, S):
+    """The experts (B, c, Q) by weighted least squares under sum_k h_k(0) c_k = 0."""
+    X, Y, Z, k = data.X, data.Y, data.design, data.k
+    dx, dy = X.shape[1], Y.shape[1]
+    e_c = np.zeros(dx + 1)
+    e_c[-1] = 1.0
+    # h_k(0): the gate weights at x = 0 under the current gating.
+    logw = np.array([np.log(priors[j]) + _log_gauss(-mu[j][None], S[j])[0] for j in range(k)])
+    w = np.exp(logw - logsumexp(logw))
+    theta_u = np.empty((k, dx + 1, dy))
+    ginv_e = np.empty((k, dx + 1))
+    for j in range(k):
+        Zw = resp[:, j, None] * Z
+        G = Zw.T @ Z
+        G[:dx, :dx] += data.ridge * nk[j]
+        G[-1, -1] += 1e-12 * nk[j]
+        theta_u[j] = np.linalg.solve(G, Zw.T @ Y)
+        ginv_e[j] = np.linalg.solve(G, e_c)
+    # Minimise the summed squared errors subject to sum_k w_k c_k = 0 (per output).
+    lam = (w @ theta_u[:, -1, :]) / float((w * w) @ ginv_e[:, -1])
+    theta = theta_u - (w[:, None, None] * ginv_e[:, :, None]) * lam[None, None, :]
+    B = np.swapaxes(theta[:, :dx, :], 1, 2)
+    c = theta[:, -1, :]
+    Q = np.empty((k, dy, dy))
+    for j in range(k):
+        res = Y - X @ B[j].T - c[j]
+        Q[j] = (resp[:, j, None] * res).T @ res / nk[j] + data.reg_y
+    return B, c, 0.5 * (Q + np.swapaxes(Q, 1, 2))
+
+
+def _m_step(data: _EMData, resp: np.ndarray):
+    nk, priors, mu, S = _gating(data, resp)
+    B, c, Q = _experts(data, resp, nk, priors, mu, S)
+    return priors, mu, S, B, c, Q
+
+
+def _log_joint(data: _EMData, params) -> np.ndarray:
+    """log pi_k N(x; mu_k, S_k) N(y; B_k x + c_k, Q_k), shape (N, K)."""
     priors, mu, S, B, c, Q = params
+    X, Y = data.X, data.Y
+    logp = np.empty((len(X), data.k))
+    for j in range(data.k):
+        logp[:, j] = np.log(priors[j]) + _log_gauss(X - mu[j], S[j]) + _log_gauss(Y - X @ B[j].T - c[j], Q[j])
+    return logp
+
+
+def _joint(params) -> GaussianMixture:
+    """The components as Gaussians over [x, y]."""
+    priors, mu, S, B, c, Q = params
+    k, dx, dy = len(priors), mu.shape[1], c.shape[1]
     means = np.hstack([mu, np.einsum("kij,kj->ki", B, mu) + c])
     cov = np.empty((k, dx + dy, dx + dy))
     cross = B @ S
@@ -148,10 +194,4 @@ def fit_origin_gmm(
     cov[:, :dx, dx:] = np.swapaxes(cross, 1, 2)
     yy = cross @ np.swapaxes(B, 1, 2) + Q
     cov[:, dx:, dx:] = 0.5 * (yy + np.swapaxes(yy, 1, 2))
-    gmm = GaussianMixture(priors, means, cov)
-    return LabeledGMM(
-        gmm,
-        range(dx),
-        range(dx, dx + dy),
-        meta={"origin_constrained": True, "log_likelihood": float(ll * n)},
-    )
+    return GaussianMixture(priors, means, cov)

@@ -22,6 +22,23 @@ Objectives: ``"mse"`` (mean squared velocity error, the SEDS authors' LASA
 setting) and ``"likelihood"`` (negative log-likelihood of the joint data).
 Both are minimised with L-BFGS-B on analytic gradients, starting from an EM fit
 of the joint data projected onto the stable set.
+
+Three choices of :func:`fit_seds` go beyond the paper:
+
+- **A relative stability margin.** Every eigenvalue of (A_k + A_k^T)/2 is <= -eps with
+  eps = m * rms|xi_dot| / rms|xi - xi*|, the data's own rate [1/s] times the margin m.
+  An absolute margin near 0 gives systems that are stable on paper but spiral for
+  minutes far from the data, and whose explicit-Euler steps at control rates need not
+  contract.
+- **BIC on thinned data** (``bic_stride``). BIC assumes independent samples; successive
+  samples of a trajectory are strongly correlated, and on densely sampled
+  demonstrations plain BIC keeps adding components up to the largest K offered.
+  Thinning the data for the selection only (the fit uses all points) restores its
+  trade-off.
+- **A ridge on the gains** (``gain_penalty``): lambda * sum_k ||A_k||_F^2 is added to the
+  objective, lambda = gain_penalty * mean|xi_dot|^2 / rate^2. Without it, directions the
+  data never explores (common in 9-D finger spaces) can take gains of hundreds of 1/s,
+  which no explicit-Euler control loop integrates stably.
 """
 
 from __future__ import annotations
@@ -356,37 +373,75 @@ def fit_seds(
         attractor: xi*, shape (d,); the origin when None.
         k_range: Candidate K values for BIC selection.
         max_iter: L-BFGS-B iteration limit.
-        stability_margin: Relative margin m > 0. Every eigenvalue of (A_k + A_k^T)/2 is
-            <= -eps with eps = m * rms|xi_dot| / rms|xi - xi*|, the data's own rate
-            [1/s]. An absolute margin near 0 gives systems that are stable on paper
-            but spiral for minutes far from the data, and whose explicit-Euler
-            steps at control rates need not contract; ``fit_info["stability_margin"]``
-            holds eps.
+        stability_margin: Relative margin m > 0 (module docstring): every eigenvalue of
+            (A_k + A_k^T)/2 is <= -eps, eps = m times the data's rate; ``fit_info["stability_margin"]`` is eps.
         random_state: Seed for the EM initialisation.
-        reg_covar: Relative covariance regularisation (times the data's mean variance): EM's,
-            and the floor under the fitted gating covariances' eigenvalues, so that they stay
-            positive definite in directions the data never leave.
-        bic_stride: Use every ``bic_stride``-th point for BIC model selection. BIC
-            assumes independent samples; successive samples of a trajectory are
-            strongly correlated, and on densely sampled demonstrations plain BIC
-            keeps adding components up to the largest K offered. Thinning the data
-            for selection only (the fit uses all points) restores its trade-off.
-        gain_penalty: Relative ridge on the gains (0: plain SEDS), adds lambda * sum_k
-            ||A_k||_F^2 to the objective, lambda = gain_penalty * mean|xi_dot|^2 / rate^2. Without it,
-            directions the data never explores (common in 9-D finger spaces) can take
-            gains of hundreds of 1/s, which no explicit-Euler control loop integrates
-            stably; ``fit_info["max_gain"]`` reports max_k ||A_k||_2.
+        reg_covar: Relative covariance regularisation (times the data's mean variance) of EM
+            and of the floor under the fitted gating covariances' eigenvalues.
+        bic_stride: Select K by BIC on every ``bic_stride``-th point (module docstring).
+        gain_penalty: Relative ridge on the gains, 0 for plain SEDS (module docstring);
+            ``fit_info["max_gain"]`` reports max_k ||A_k||_2.
 
     Returns:
-        A :class:`StableDS` whose ``fit_info`` records the objective, K, BIC
-        table, iterations, seconds and its stability report.
+        A :class:`StableDS` whose ``fit_info`` records the objective, K, BIC table,
+        iterations, seconds and its stability report.
 
     Raises:
         DataError, ShapeError, ParameterError, ObjectiveError: bad input.
-        StabilityError: the optimised model fails its stability check (never
-            returned unstable).
+        StabilityError: the optimised model fails its stability check (never returned unstable).
     """
     t0 = time.perf_counter()
+    X, V, att, n_components = _checked(X, Xdot, n_components, objective, attractor, stability_margin)
+    Y, W, scale, rate = _normalised(X, V, att)
+    eps = stability_margin * (rate if rate > 0 else 1.0)
+    joint, bics = _joint_gmm(Y, W, n_components, objective, k_range, bic_stride, random_state, reg_covar)
+    layout = _Layout(joint.n_components, X.shape[1], with_noise=objective == "likelihood")
+    problem = _Problem(Y, W, layout, objective, eps, _ridge(gain_penalty, W, rate, objective))
+    theta, j0, cost, n_iter = _optimise(problem, _initial_theta(joint, layout, eps), max_iter)
+    model = _model(problem, theta, eps, reg_covar, scale, att)
+    report = _checked_stable(model)
+    model.fit_info.update(
+        objective=objective, n_components=joint.n_components, bic=bics, initial_cost=float(j0),
+        final_cost=float(cost), n_iter=n_iter, seconds=time.perf_counter() - t0, stability=report.as_dict(),
+        stability_margin=eps, max_gain=float(np.linalg.norm(model.A, ord=2, axis=(1, 2)).max()),
+    )  # fmt: skip
+    return model
+
+
+def _normalised(X: np.ndarray, V: np.ndarray, att: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """States and velocities shifted to the attractor and scaled by one factor: (Y, W, scale, rate [1/s]).
+
+    The gains A_k are unchanged by a common scale; the rate is rms|W| / rms|Y|.
+    """
+    Y = X - att
+    scale = float(np.abs(Y).max()) or 1.0
+    Y, W = Y / scale, V / scale
+    rate = float(np.sqrt((W * W).sum(axis=1).mean() / max((Y * Y).sum(axis=1).mean(), 1e-300)))
+    return Y, W, scale, rate
+
+
+def _checked_stable(model: StableDS) -> StabilityReport:
+    """The model's stability report; StabilityError when it fails (a model is never returned unstable)."""
+    report = model.stability()
+    if not report.stable:
+        raise StabilityError(
+            f"SEDS produced a model that fails the stability check: max eigenvalues "
+            f"{report.max_eigenvalues.tolist()}, attractor residual {report.attractor_residual}",
+            report.max_eigenvalues,
+        )
+    return report
+
+
+def _ridge(gain_penalty: float, W: np.ndarray, rate: float, objective: str) -> float:
+    """The gain ridge's lambda (module docstring), in the objective's units."""
+    lam = gain_penalty * float((W * W).sum(axis=1).mean()) / max(rate, 1e-12) ** 2
+    if objective == "likelihood":
+        lam /= max(float((W * W).sum(axis=1).mean()), 1e-12)  # the likelihood is not in velocity^2 units
+    return lam
+
+
+def _checked(X, Xdot, n_components, objective, attractor, stability_margin):
+    """:func:`fit_seds`'s arguments checked: (X, Xdot, attractor, n_components)."""
     if objective not in OBJECTIVES:
         raise ObjectiveError(f"unknown objective {objective!r}; choose one of {list(OBJECTIVES)}")
     X = as_points(X, "X")
@@ -399,36 +454,32 @@ def fit_seds(
     att = np.zeros(d) if attractor is None else as_points(np.atleast_2d(attractor), "attractor", d)[0]
     if n_components is not None:
         n_components = check_n_components(n_components)
+    return X, V, att, n_components
 
-    # Shift to the attractor and scale positions and velocities by one factor:
-    # the gains A_k are unchanged by a common scale.
-    Y = X - att
-    scale = float(np.abs(Y).max()) or 1.0
-    Y, W = Y / scale, V / scale
-    rate = float(np.sqrt((W * W).sum(axis=1).mean() / max((Y * Y).sum(axis=1).mean(), 1e-300)))
-    eps = stability_margin * (rate if rate > 0 else 1.0)
+
+def _joint_gmm(Y, W, n_components, objective, k_range, bic_stride, random_state, reg_covar):
+    """The EM fit of P(xi, xi_dot) SEDS starts from, K by BIC when not given; (gmm, BIC table)."""
     joint_data = np.hstack([Y, W])
     if n_components is None:
         if bic_stride < 1:
             raise ParameterError(f"bic_stride must be >= 1, got {bic_stride}")
         best, bics = select_gmm_bic(joint_data[::bic_stride], k_range, random_state=random_state, reg_covar=reg_covar)
-        joint = fit_gmm(joint_data, best.n_components, random_state=random_state, reg_covar=reg_covar).gmm
-    else:
-        check_enough_points(
-            len(Y), _n_seds_params(n_components, d, objective), f"a {n_components}-component SEDS model"
-        )
-        joint, bics = fit_gmm(joint_data, n_components, random_state=random_state, reg_covar=reg_covar).gmm, {}
-    k = joint.n_components
-    layout = _Layout(k, d, with_noise=objective == "likelihood")
-    lam = gain_penalty * float((W * W).sum(axis=1).mean()) / max(rate, 1e-12) ** 2
-    if objective == "likelihood":
-        lam /= max(float((W * W).sum(axis=1).mean()), 1e-12)  # the likelihood is not in velocity^2 units
-    problem = _Problem(Y, W, layout, objective, eps, lam)
-    theta0 = _initial_theta(joint, layout, eps)
-    # Stage 1: with the gating fixed at the EM fit, the best stable gains are a
-    # convex problem (a quadratic in A_k over A_k + A_k^T <= -2 eps I); solving it
-    # first gives stage 2 (all parameters, the SEDS problem) a start far from the
-    # poor local minima that a projected EM guess falls into.
+        return fit_gmm(joint_data, best.n_components, random_state=random_state, reg_covar=reg_covar).gmm, bics
+    check_enough_points(
+        len(Y), _n_seds_params(n_components, Y.shape[1], objective), f"a {n_components}-component SEDS model"
+    )
+    return fit_gmm(joint_data, n_components, random_state=random_state, reg_covar=reg_covar).gmm, {}
+
+
+def _optimise(problem: _Problem, theta0: np.ndarray, max_iter: int) -> tuple[np.ndarray, float, float, int]:
+    """SEDS's optimisation from ``theta0``: (theta, initial cost, final cost, iterations).
+
+    Stage 1: with the gating fixed at the EM fit, the best stable gains are a convex
+    problem (a quadratic in A_k over A_k + A_k^T <= -2 eps I); solving it first gives
+    stage 2 (all parameters, the SEDS problem) a start far from the poor local minima
+    that a projected EM guess falls into. A result worse than the start is not taken.
+    """
+    layout = problem.lay
     dyn = np.zeros(layout.size, dtype=bool)
     for name in ("m", "s", "lq"):
         if name in layout.slices:
@@ -442,6 +493,12 @@ def fit_seds(
     theta, cost, it2 = _minimize_subset(problem, theta1, np.ones(layout.size, dtype=bool), max_iter, bounds)
     if not (np.all(np.isfinite(theta)) and cost <= j0):
         theta, cost = theta0, j0
+    return theta, j0, cost, int(it1 + it2)
+
+
+def _model(problem: _Problem, theta: np.ndarray, eps: float, reg_covar: float, scale: float, att) -> StableDS:
+    """The :class:`StableDS` of parameters ``theta``, back in the data's units."""
+    Y, W = problem.X, problem.V
     a, mu, Lsig, M, S, Lq = problem.unpack(theta)
     A = _gain(M, S, eps)
     priors = np.exp(a - logsumexp(a))
@@ -450,7 +507,7 @@ def fit_seds(
         noise = Lq @ np.swapaxes(Lq, 1, 2)
     else:
         noise = _residual_covariances(Y, W, priors, mu, Lsig, A)
-    model = StableDS(
+    return StableDS(
         priors=priors,
         means=mu * scale + att,
         covariances=covs * scale**2,
@@ -458,26 +515,6 @@ def fit_seds(
         attractor=att,
         noise=noise * scale**2,
     )
-    report = model.stability()
-    if not report.stable:
-        raise StabilityError(
-            f"SEDS produced a model that fails the stability check: max eigenvalues "
-            f"{report.max_eigenvalues.tolist()}, attractor residual {report.attractor_residual}",
-            report.max_eigenvalues,
-        )
-    model.fit_info.update(
-        objective=objective,
-        n_components=k,
-        bic=bics,
-        initial_cost=float(j0),
-        final_cost=float(cost),
-        n_iter=int(it1 + it2),
-        seconds=time.perf_counter() - t0,
-        stability=report.as_dict(),
-        stability_margin=eps,
-        max_gain=float(np.linalg.norm(A, ord=2, axis=(1, 2)).max()),
-    )
-    return model
 
 
 _HUGE = 1e300

@@ -9,10 +9,10 @@ import time
 from ..cds.grasp_set import GraspSet
 from ..config import Config
 from ..errors import CDSError
-from .loop import ControlLoop
-from .node import ServiceNode
+from .control.loop import ControlLoop
 from .protocol import Keys, decode_reply, encode_json
-from .transport import open_session, peer_of, wait_for_subscriber
+from .session import open_session, peer_of, wait_for_subscriber
+from .transport.node import ServiceNode
 
 __all__ = ["serve", "send_target", "send_grasp", "monitor", "health", "record", "replay", "view"]
 
@@ -188,7 +188,7 @@ def health(config: Config, timeout_s: float = 3.0, out=print) -> int:
 
 def record(config: Config, path, duration_s: float | None = None, out=print) -> int:
     """Record the robot's traffic to ``path`` (MCAP) for ``duration_s`` seconds, or until Ctrl-C."""
-    from .recording import Recorder
+    from .bridges.recording import Recorder
 
     session = open_session(peer_of(config.zenoh))
     try:
@@ -220,7 +220,7 @@ def record(config: Config, path, duration_s: float | None = None, out=print) -> 
 
 def replay(config: Config, path, speed: float = 1.0, out=print) -> int:
     """Send a recording's targets, grasps and resets to the service, spaced as recorded."""
-    from .recording import replay as replay_events
+    from .bridges.recording import replay as replay_events
 
     session = open_session(peer_of(config.zenoh))
     try:
@@ -234,8 +234,8 @@ def replay(config: Config, path, speed: float = 1.0, out=print) -> int:
 
 
 def view(config: Config, host: str = "127.0.0.1", port: int = 8080, duration_s: float | None = None, out=print) -> int:
-    """Serve the live view (``cds_service.service.view``) until ``duration_s`` or Ctrl-C."""
-    from .view import LiveView, check_view_extras
+    """Serve the live view (``cds_service.service.bridges.view``) until ``duration_s`` or Ctrl-C."""
+    from .bridges.view import LiveView, check_view_extras
 
     check_view_extras()
     session = open_session(peer_of(config.zenoh))

@@ -13,9 +13,9 @@ import time
 
 from ..config import Config
 from ..errors import CDSError, ProtocolError
-from ..service.kinematic_robot import KinematicRobot
 from ..service.protocol import decode_joint_command, encode_json
-from ..service.transport import peer_of
+from ..service.session import peer_of
+from .kinematic_robot import KinematicRobot
 from .world import SimWorld
 
 __all__ = ["SimClient"]

@@ -16,7 +16,7 @@ import numpy as np
 
 from cds_service.config import load_config
 from cds_service.service.protocol import Keys, decode_joint_state
-from cds_service.service.transport import open_session
+from cds_service.service.session import open_session
 
 OPERATOR = Path("docker/config/operator.toml")
 TARGET = ("-0.36", "0.10", "-0.03")  # on the table in front of the right hand (world frame, m)

@@ -1,4 +1,4 @@
-"""The service's two clocks, each a runner of a :class:`~cds_service.service.node.ServiceNode`.
+"""The service's two clocks, each a runner of a :class:`~cds_service.service.transport.node.ServiceNode`.
 
 - :class:`LockstepRunner`: one tick per accepted joint-state message, answered by one
   joint command carrying that message's ``seq`` (simulation time drives everything,
@@ -9,7 +9,7 @@
   whatever arrives; a target or grasp between ticks is answered at once by
   recomputing the last tick, or, when that would not end in time, by running the
   next tick early in place of its slot (the policy:
-  :class:`~cds_service.service.scheduling.AnswerPolicy`). ``service.cpu_affinity``
+  :class:`~cds_service.service.control.scheduling.AnswerPolicy`). ``service.cpu_affinity``
   pins its thread to CPUs of its own.
 
 The node moves the messages (in and out); a runner decides when the loop ticks.
@@ -28,9 +28,9 @@ import time
 from dataclasses import dataclass
 from typing import Any, Protocol
 
-from ..config import Config
-from .loop import ControlLoop, TickOutput
-from .scheduling import Answer, AnswerPolicy
+from ...config import Config
+from ..control.loop import ControlLoop, TickOutput
+from ..control.scheduling import Answer, AnswerPolicy
 
 __all__ = ["LockstepRunner", "NodeIO", "RealtimeRunner", "RunStats", "runner_for"]
 
@@ -38,7 +38,7 @@ log = logging.getLogger("cds_service.service")
 
 
 class NodeIO(Protocol):
-    """What a runner needs of the node that moves the messages (:class:`~cds_service.service.node.ServiceNode`)."""
+    """What a runner needs of the node that moves the messages (:class:`~cds_service.service.transport.node.ServiceNode`)."""
 
     loop: ControlLoop
     config: Config
@@ -250,7 +250,7 @@ class RealtimeRunner(_Runner):
         A message accepted between two ticks is then answered within about one compute
         time instead of at the next tick. The last tick is recomputed with it when that
         ends before the next tick (see :meth:`ControlLoop.recompute
-        <cds_service.service.loop.ControlLoop.recompute>`); otherwise the next tick runs
+        <cds_service.service.control.loop.ControlLoop.recompute>`); otherwise the next tick runs
         now, in place of its slot on the grid, unless that slot is due within a tenth of
         a period. Failing both, it is applied as usual and the next tick answers. The
         acceptance is published after the command.

@@ -44,9 +44,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..config import Ros2Section
-from ..errors import ProtocolError
-from .protocol import encode_json
+from ...config import Ros2Section
+from ...errors import ProtocolError
+from ..protocol import encode_json
 
 __all__ = [
     "JOINT_STATE",

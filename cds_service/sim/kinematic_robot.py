@@ -17,7 +17,7 @@ import numpy as np
 
 from ..config import ZenohSection
 from ..errors import CDSError
-from .protocol import (
+from ..service.protocol import (
     SEQ_MODULUS,
     Keys,
     decode_joint_command,
@@ -26,7 +26,7 @@ from .protocol import (
     encode_json,
     seq_after,
 )
-from .transport import open_session, wait_for_subscriber
+from ..service.session import open_session, wait_for_subscriber
 
 __all__ = ["KinematicRobot"]
 

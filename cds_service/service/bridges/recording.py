@@ -36,10 +36,10 @@ import threading
 import time
 from pathlib import Path
 
-from ..errors import CDSError, ProtocolError
-from .protocol import Keys, decode_joint_command, decode_joint_state, decode_reply, encode_json
+from ...errors import CDSError, ProtocolError
+from ..protocol import Keys, decode_joint_command, decode_joint_state, decode_reply, encode_json
+from ..session import wait_for_subscriber
 from .ros2 import JOINT_STATE, POSE_STAMPED, STRING, Ros2Codec, Ros2Topics
-from .transport import wait_for_subscriber
 
 __all__ = ["Recorder", "replay", "read_events"]
 

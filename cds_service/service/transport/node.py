@@ -16,11 +16,11 @@ do with their state publishers: the JSON encoding and publication of the telemet
 stay out of the control tick.
 
 No message stops the service: the loop rejects bad input and turns a failed tick
-into a held posture (see :mod:`cds_service.service.loop`), and the node fences
+into a held posture (see :mod:`cds_service.service.control.loop`), and the node fences
 each message and each tick besides, so that anything that still goes wrong is
 logged and reported on the errors key while the service goes on serving.
 
-When the loop ticks is the runner's business (:mod:`cds_service.service.runners`:
+When the loop ticks is the runner's business (:mod:`cds_service.service.transport.runners`:
 lockstep, one tick per joint state; real time, a tick every period with messages
 between ticks answered at once); the node only moves messages. It is a context
 manager: ``with ServiceNode(loop) as node: node.run()`` undeclares everything on exit.
@@ -36,10 +36,10 @@ import threading
 import time
 from collections.abc import Callable
 
-from ..config import Config
-from ..errors import ConfigError, ProtocolError
-from .loop import ControlLoop, TickOutput
-from .protocol import (
+from ...config import Config
+from ...errors import ConfigError, ProtocolError
+from ..control.loop import ControlLoop, TickOutput
+from ..protocol import (
     Keys,
     decode_grasp,
     decode_joint_state,
@@ -49,8 +49,8 @@ from .protocol import (
     encode_json,
     plain,
 )
+from ..session import open_session
 from .runners import RealtimeRunner, runner_for
-from .transport import open_session
 
 __all__ = ["ServiceNode", "Telemetry"]
 
@@ -143,12 +143,12 @@ class ServiceNode:
         self._status_every = max(1, round(svc.rate_hz / svc.status_rate_hz))
         self._lockstep = svc.clock == "lockstep"
         self._telemetry: Telemetry | None = None  # real time: statuses go through it
-        #: What decides when the loop ticks (:func:`~cds_service.service.runners.runner_for` the clock).
+        #: What decides when the loop ticks (:func:`~cds_service.service.transport.runners.runner_for` the clock).
         self.runner = runner_for(self)
         self._declare()
         self._ros2 = None
         if self.config.ros2.enabled:
-            from .ros2 import Ros2Bridge
+            from ..bridges.ros2 import Ros2Bridge
 
             try:  # the bridge loads rosbags before it declares anything
                 self._ros2 = Ros2Bridge(
@@ -205,7 +205,7 @@ class ServiceNode:
 
     @property
     def timing(self) -> list | None:
-        """The real-time runner's tick timing records (see :class:`~cds_service.service.runners.RealtimeRunner`)."""
+        """The real-time runner's tick timing records (see :class:`~cds_service.service.transport.runners.RealtimeRunner`)."""
         return getattr(self.runner, "timing", None)
 
     @timing.setter
@@ -383,7 +383,7 @@ class ServiceNode:
     def take_message(self, item, early: bool = True) -> tuple[dict | None, dict | None]:
         """Give a target, grasp or reset to the loop: (its acknowledgement to publish, or None; its error, published).
 
-        ``early`` as in :meth:`ControlLoop.on_target <cds_service.service.loop.ControlLoop.on_target>`.
+        ``early`` as in :meth:`ControlLoop.on_target <cds_service.service.control.loop.ControlLoop.on_target>`.
         """
         kind, payload, arrival = item
         msg = self._decoded(kind, payload)

@@ -1,7 +1,7 @@
 """When the real-time service answers a message between two ticks, and how (pure: no clock, no Zenoh).
 
 A target or grasp that arrives between ticks can be answered at once instead of at the
-next tick (by :class:`~cds_service.service.runners.RealtimeRunner`):
+next tick (by :class:`~cds_service.service.transport.runners.RealtimeRunner`):
 
 - **recompute** the last tick with it, when that ends before the next tick is due:
   its cost is estimated as the larger of the recent recomputations (a maximum that

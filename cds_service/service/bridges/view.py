@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import CDSError, ProtocolError
-from ..kinematics.icub import FINGERTIP_OFFSET_M
-from ..kinematics.ik import nominal_posture
-from ..kinematics.robot_model import load_description, resolved_urdf_text
-from .protocol import Keys, decode_joint_command, decode_reply
+from ...errors import CDSError, ProtocolError
+from ...kinematics.icub import FINGERTIP_OFFSET_M
+from ...kinematics.ik import nominal_posture
+from ...kinematics.robot_model import load_description, resolved_urdf_text
+from ..protocol import Keys, decode_joint_command, decode_reply
 
 __all__ = ["LiveView", "CAMERA_POSITION", "CAMERA_LOOK_AT"]
 

@@ -1,6 +1,6 @@
 """The control loop of the service, without transport: messages in, one tick, command and status out.
 
-:class:`ControlLoop` is driven by the Zenoh node (:mod:`cds_service.service.node`)
+:class:`ControlLoop` is driven by the Zenoh node (:mod:`cds_service.service.transport.node`)
 and, in tests, directly. Per tick:
 
 1. the latest measured joint state gives the hand frame by forward kinematics
@@ -61,16 +61,16 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from .._numeric import all_finite
-from ..cds.coupling import norm_with_tolerance
-from ..cds.grasp_set import CDSController, GraspSet
-from ..cds.rotations import quat_to_matrix
-from ..config import Config
-from ..errors import CDSError, ProtocolError
-from ..kinematics.hand_coupling import MOTOR_RANGES_RAD, joints_to_motors
-from ..kinematics.icub import finger_joints
-from ..kinematics.robot_model import RobotDescription
-from .protocol import (
+from ..._numeric import all_finite
+from ...cds.coupling import norm_with_tolerance
+from ...cds.grasp_set import CDSController, GraspSet
+from ...cds.rotations import quat_to_matrix
+from ...config import Config
+from ...errors import CDSError, ProtocolError
+from ...kinematics.hand_coupling import MOTOR_RANGES_RAD, joints_to_motors
+from ...kinematics.icub import finger_joints
+from ...kinematics.robot_model import RobotDescription
+from ..protocol import (
     GraspMsg,
     JointState,
     Keys,
@@ -253,7 +253,7 @@ def _with_arrival_tolerance(grasp_set: GraspSet, tol: float) -> GraspSet:
 
 
 def _default_ik(config: Config, dt: float) -> HandIK:
-    from ..kinematics.ik import IKSettings, WholeBodyIK  # placo: only when no IK is given
+    from ...kinematics.ik import IKSettings, WholeBodyIK  # placo: only when no IK is given
 
     ik = config.ik
     return WholeBodyIK(
