@@ -275,9 +275,12 @@ def _cmd_bench_cluster(args) -> int:
 
 
 def _cmd_bench_loop(args) -> int:
-    from .bench.loop import run
+    from .bench.loop import markdown, run
 
-    run(seconds=args.seconds)
+    figures = run(seconds=args.seconds)
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(markdown(figures, args.seconds))
     return 0
 
 
@@ -635,6 +638,7 @@ def _add_bench_speed(bsub) -> None:
     ik.set_defaults(func=_cmd_bench_ik)
     bloop = bsub.add_parser("loop", help="service tick time at 200 Hz and 1 kHz, reaction latency over Zenoh")
     bloop.add_argument("--seconds", type=float, default=6.0, help="duration of each rate (default: 6 s)")
+    bloop.add_argument("--markdown", default=None, metavar="FILE", help="also write the runs as a markdown table")
     bloop.set_defaults(func=_cmd_bench_loop)
     fuzz = bsub.add_parser("fuzz", help="hostile messages on every input key of a `cds serve` process")
     fuzz.add_argument("--messages", type=int, default=12_000, help="messages in all (default: 12000)")

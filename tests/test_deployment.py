@@ -145,11 +145,11 @@ def test_only_the_operator_may_move_the_target_through_the_router(tmp_path, smal
         # The sim identity is authenticated but not allowed to publish targets.
         sim = open_session(_client_config(port, "sim"))
         sim_pub = sim.declare_publisher(keys.target)
-        before = loop.last_accepted
+        rejected = loop.rejected
         for seq in range(2, 6):
             sim_pub.put(encode_json({"position": [-0.3, 0.1, 0.0], "seq": seq}))
         time.sleep(0.5)
-        assert loop.last_accepted == before and len(accepted) == 1
+        assert len(accepted) == 1 and loop.rejected == rejected  # dropped by the router, never seen by the service
 
         # Without credentials, the router refuses the session.
         with pytest.raises(ConfigError, match="cannot open a zenoh session"):
@@ -316,7 +316,7 @@ def test_the_router_acl_covers_the_ros2_topics_as_it_covers_the_native_keys(tmp_
         RosPeer(sim_ros, codec).pose(target)
         for _ in range(20):
             robot.step()
-        assert loop.phase == "idle" and loop.last_accepted is None
+        assert loop.phase == "idle" and loop.state.target_world is None
         # The operator may, and sees the service's ROS graph through the router.
         operator = open_session(_client_config(port, "operator"))
         sessions.append(operator)
@@ -328,7 +328,7 @@ def test_the_router_acl_covers_the_ros2_topics_as_it_covers_the_native_keys(tmp_
             time.sleep(0.01)
         peer.pose(target)
         deadline = time.monotonic() + 5.0
-        while loop.last_accepted is None and time.monotonic() < deadline:
+        while loop.state.target_world is None and time.monotonic() < deadline:
             robot.step()
         q0 = robot.q.copy()
         for _ in range(30):

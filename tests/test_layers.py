@@ -134,3 +134,14 @@ def test_the_benchmarks_sit_apart_from_the_library():
     users = {a for a, b in _imports() if b.split(".")[0] == "bench" and a.split(".")[0] != "bench"}
     assert users <= {"cli", "experiments.showcase"}, users
     assert not [b for a, b in _imports() if a.startswith("bench") and b.startswith("experiments")]
+
+
+def test_the_control_loop_is_a_small_driver_around_the_pure_step():
+    """``ControlLoop`` holds the state and the inputs; intake, tick and status are functions of their own."""
+    path = ROOT / "service" / "control" / "loop.py"
+    (cls,) = [
+        n for n in ast.walk(ast.parse(path.read_text())) if isinstance(n, ast.ClassDef) and n.name == "ControlLoop"
+    ]
+    assert cls.end_lineno - cls.lineno + 1 <= 150
+    control = {b for a, b in _imports() if a == "service.control.tick"}
+    assert not any(b.startswith("service.control.loop") for b in control)  # the step knows no driver

@@ -217,9 +217,10 @@ def test_the_senders_remembered_are_bounded(loops):
     loop = loops()
     for i in range(3 * MAX_SENDERS):
         assert loop.on_grasp(encode_json({"grasp": "pinch", "seq": 10, "sender": f"s{i}"}), 0.0) is None
-    assert len(loop._inbox.seqs) == MAX_SENDERS
+    assert len(loop.state.seqs) == MAX_SENDERS  # the order table is part of the state
     error = loop.on_grasp(encode_json({"grasp": "pinch", "seq": 9, "sender": f"s{3 * MAX_SENDERS - 1}"}), 0.0)
     assert error is not None  # the most recent senders are the ones remembered
+    assert loop.on_grasp(encode_json({"grasp": "pinch", "seq": 9, "sender": "s0"}), 0.0) is None  # the oldest forgotten
 
 
 # -- a failing tick is a fault: held posture, an error, the loop goes on -------------------------------------------

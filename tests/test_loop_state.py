@@ -8,10 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 from point_ik import BASE, PointIK
 
 from cds_service.config import load_config
 from cds_service.service.control.loop import ControlLoop, LoopState
+from cds_service.service.control.tick import step
 from cds_service.service.protocol import encode_joint_state, encode_json
 
 DT = 0.01
@@ -41,11 +44,13 @@ def _reaching(loop: ControlLoop, ticks: int = 20):
 
 
 def _arrays(state: LoopState) -> dict:
-    """Every array a state holds (its controller's included), copied."""
+    """Every array a state holds and its controller shows (its CDS state, its hand speed), copied."""
     ctrl = state.controller
-    out = {"last_command": state.last_command, "xi_m": ctrl.state.xi_m, "hand": ctrl._last_hand}
-    out |= {f"xi_s{i}": x for i, x in enumerate(ctrl.state.xi_s)}
-    return {k: np.array(v) for k, v in out.items()}
+    out = {"last_command": state.last_command, "controller": [ctrl.alpha, ctrl.beta, ctrl.n_perturbations]}
+    if ctrl.started:
+        out |= {"xi_m": ctrl.state.xi_m, "t": ctrl.state.t, "hand_speed": ctrl.mean_hand_speed}
+        out |= {f"xi_s{i}": x for i, x in enumerate(ctrl.state.xi_s)}
+    return {k: np.array(v, dtype=float) for k, v in out.items()}
 
 
 def _frozen(state: LoopState):
@@ -84,17 +89,87 @@ def test_a_tick_and_a_perturbation_leave_the_state_they_started_from_as_it_was(s
         loop.state.last_command[0] = 0.0
 
 
-def test_step_is_a_function_of_the_state(small_grasp_set):
-    loop = _loop(small_grasp_set)
-    q, k = _reaching(loop)
-    _feed(loop, q, k)
+def _drawn_state(grasp_set, ticks: int, offset, jump_at: int | None) -> tuple[ControlLoop, float]:
+    """A state a loop reaches: a reach to TARGET + ``offset`` for ``ticks`` ticks, a jump at ``jump_at``."""
+    loop = _loop(grasp_set)
+    q = loop.ik.nominal.copy()
+    target = TARGET + np.asarray(offset)
+    for k in range(1, ticks + 1):
+        _feed(loop, q, k)
+        if k == 2:
+            assert loop.on_target(encode_json({"position": target.tolist()}), k * DT) is None
+        if k == jump_at:
+            assert loop.on_target(encode_json({"position": (target + [0.0, 0.04, 0.0]).tolist()}), k * DT) is None
+        q = loop.tick(k * DT).command
+    _feed(loop, q, ticks + 1)
+    return loop, (ticks + 1) * DT
+
+
+def _inputs(draws, loop: ControlLoop) -> tuple:
+    """Typed inputs as intake makes them, from (kind, offset) draws."""
+    from cds_service.service.control.state import GraspIn, TargetIn
+
+    out = []
+    for kind, dx, dy in draws:
+        if kind == "grasp":
+            out.append(GraspIn("pinch" if dx > 0 else "power_palm_down", None))
+        else:
+            out.append(TargetIn(TARGET + [dx, dy, 0.0], np.eye(3), kind == "hold"))
+    return tuple(out)
+
+
+def _same(a, b) -> None:
+    """Two (state, output) results of a step, compared field by field (arrays by value)."""
+    (sa, oa), (sb, ob) = a, b
+    assert (oa.command is None) == (ob.command is None)
+    if oa.command is not None:
+        np.testing.assert_array_equal(oa.command, ob.command)
+    assert encode_json(oa.status) == encode_json(ob.status)
+    assert (oa.state_seq, oa.applied, oa.recomputed, oa.advanced, oa.error) == (
+        ob.state_seq, ob.applied, ob.recomputed, ob.advanced, ob.error,
+    )  # fmt: skip
+    for f in dataclasses.fields(LoopState):
+        if f.name == "controller":
+            continue
+        x, y = getattr(sa, f.name), getattr(sb, f.name)
+        if isinstance(x, np.ndarray) or isinstance(y, np.ndarray):
+            np.testing.assert_array_equal(x, y, err_msg=f.name)
+        elif f.name not in ("last_ik", "pending", "stream_ref", "carry"):
+            assert x == y, f.name
+    for name, value in _arrays(sa).items():
+        np.testing.assert_array_equal(value, _arrays(sb)[name], err_msg=name)
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(
+    ticks=st.integers(0, 40),
+    offset=st.tuples(*[st.floats(-0.03, 0.03)] * 3),
+    jump_at=st.one_of(st.none(), st.integers(3, 40)),
+    draws=st.lists(
+        st.tuples(st.sampled_from(["target", "grasp", "hold"]), st.floats(-0.03, 0.03), st.floats(-0.03, 0.03)),
+        max_size=3,
+    ),  # fmt: skip
+    late=st.floats(0.0, 0.2),
+    compute_ms=st.floats(0.0, 5.0),
+)
+def test_step_is_a_function_of_its_arguments(small_grasp_set, ticks, offset, jump_at, draws, late, compute_ms):
+    """The same (state, inputs, now) gives the same state and output, from this loop or a fresh one.
+
+    ``late`` beyond the watchdog's timeout makes the state stale (a held posture); a fresh loop
+    object shares nothing with the first but its arguments: no field of the loop, no clock,
+    no earlier tick can change what the step returns.
+    """
+    loop, now = _drawn_state(small_grasp_set, ticks, offset, jump_at)
+    loop.unix_clock = lambda: 1.0e9
+    inputs, at = _inputs(draws, loop), now + late
     s = loop.state
-    a_state, a = loop.step(s, k * DT)
-    b_state, b = loop.step(s, k * DT)
-    np.testing.assert_array_equal(a.command, b.command)
-    np.testing.assert_array_equal(a_state.controller.state.xi_m, b_state.controller.state.xi_m)
-    assert encode_json(a.status) == encode_json(b.status)
-    assert loop.state is s  # step does not keep its result: tick does
+    first = step(loop.setup, loop.ik, s, inputs, at, unix_now=1.0e9, compute_ms=compute_ms)
+    other, _ = _drawn_state(small_grasp_set, 15, (0.05, -0.05, 0.03), 6)  # a loop with a history of its own
+    again = step(loop.setup, loop.ik, s, inputs, at, unix_now=1.0e9, compute_ms=compute_ms)
+    elsewhere = step(other.setup, other.ik, s, inputs, at, unix_now=1.0e9, compute_ms=compute_ms)
+    _same(first, again)
+    _same(first, elsewhere)
+    assert loop.state is s  # a step changes no loop: the driver keeps what it returns
 
 
 def test_a_reset_gives_the_state_a_new_loop_starts_with(small_grasp_set):

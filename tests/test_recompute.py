@@ -24,11 +24,11 @@ def _target(loop):
     return p + np.array([-0.15, -0.08, -0.05])
 
 
-def _message(loop, kind, now, target, **kwargs):
+def _message(loop, kind, now, target):
     """A target jump from ``target``, or a switch to the pinch grasp."""
     if kind == "target":
-        return loop.on_target(encode_json({"position": (target + JUMP).tolist()}), now, **kwargs)
-    return loop.on_grasp(encode_json({"grasp": "pinch"}), now, **kwargs)
+        return loop.on_target(encode_json({"position": (target + JUMP).tolist()}), now)
+    return loop.on_grasp(encode_json({"grasp": "pinch"}), now)
 
 
 def _reach(grasp_set, kind=None, at=25, late=None, ticks=30):
@@ -48,7 +48,7 @@ def _reach(grasp_set, kind=None, at=25, late=None, ticks=30):
         out = loop.tick(now)
         if k == at and kind is not None and late is not None:
             assert not loop.can_recompute
-            assert _message(loop, kind, now + 0.5 * late * DT, target, early=False) is None
+            assert _message(loop, kind, now + 0.5 * late * DT, target) is None
             assert loop.can_recompute
             commands.append(out.command)
             out = loop.recompute(now + late * DT)
@@ -102,9 +102,9 @@ def test_two_messages_in_one_period_recompute_as_if_both_came_first(small_grasp_
     ref = ref_loop.tick(10 * DT)
     ref_status = ref.status
     loop.tick(10 * DT)
-    _message(loop, "target", 10.2 * DT, target, early=False)
+    _message(loop, "target", 10.2 * DT, target)
     assert loop.recompute(10.3 * DT) is not None
-    _message(loop, "grasp", 10.5 * DT, target, early=False)
+    _message(loop, "grasp", 10.5 * DT, target)
     out = loop.recompute(10.9 * DT)
     status = out.status
     for field in ("tick", "grasp", "perturbations", "alpha", "beta", "xi_m", "xi_s", "target"):
@@ -118,12 +118,12 @@ def test_nothing_is_recomputed_without_a_message_a_fresh_state_or_a_tick_to_redo
     assert loop.recompute(0.0) is None  # no tick yet
     target = _target(loop)
     loop.tick(0.0)  # waiting: no joint state
-    _message(loop, "grasp", 0.001, target, early=False)
+    _message(loop, "grasp", 0.001, target)
     assert not loop.can_recompute and loop.recompute(0.002) is None
     loop.on_joint_state(encode_joint_state(1, DT, q), DT)
     loop.tick(DT)
     assert not loop.can_recompute and loop.recompute(1.5 * DT) is None  # nothing arrived since
-    _message(loop, "target", 1.5 * DT, target, early=False)
+    _message(loop, "target", 1.5 * DT, target)
     before = (loop.tick_count, loop.phase, loop.last_command)
     timeout = loop.config.service.watchdog_timeout_s
     assert loop.recompute(DT + 2 * timeout) is None  # the joint state went stale: the next tick holds
@@ -131,24 +131,23 @@ def test_nothing_is_recomputed_without_a_message_a_fresh_state_or_a_tick_to_redo
     np.testing.assert_array_equal(loop.last_command, before[2])
     assert loop.recompute(1.6 * DT) is not None
     assert loop.on_reset(encode_json({}), 1.7 * DT) is None
-    _message(loop, "target", 1.8 * DT, target, early=False)
+    _message(loop, "target", 1.8 * DT, target)
     assert loop.recompute(1.9 * DT) is None  # a reset forgets the tick
 
     lockstep = ControlLoop(small_grasp_set, load_config(overrides={"service.clock": "lockstep"}, environ={}))
     lockstep.on_joint_state(encode_joint_state(1, 0.0, q), 0.0)
     lockstep.tick(0.0)
-    _message(lockstep, "target", 0.001, target, early=False)
+    _message(lockstep, "target", 0.001, target)
     assert not lockstep.recomputable and lockstep.recompute(0.002) is None  # lockstep: the next tick applies it
 
 
-def test_applying_early_with_nothing_pending_changes_nothing(small_grasp_set):
+def test_a_message_applied_by_a_tick_is_not_applied_again(small_grasp_set):
     loop = _loop(small_grasp_set)
     q = loop.ik.nominal.copy()
     loop.on_joint_state(encode_joint_state(1, 0.0, q), 0.0)
     assert loop.on_target(encode_json({"position": _target(loop).tolist()}), 0.0) is None
     assert loop.tick(0.0).applied and loop.phase == "reaching"
     loop.on_joint_state(encode_joint_state(2, DT, q), DT)
-    assert loop.apply_early() is None  # the service does this when a recomputation does not fit
     out = loop.tick(DT)
     assert not out.applied and out.status["perturbations"] == 0
 
@@ -273,7 +272,7 @@ def test_an_advanced_tick_applies_the_message_and_moves_only_as_far_as_the_time_
     # Tick 25 (the 26th) runs 0.3 periods after tick 24, with the message that has just come.
     now = 24.3 * DT
     loop.on_joint_state(encode_joint_state(26, now, q), now)
-    assert _message(loop, "target", now, target, early=False) is None
+    assert _message(loop, "target", now, target) is None
     out = loop.tick(now, advanced=True)
     s, s_ref = out.status, ref_out[25]
     assert out.advanced and s["advanced"] and not s["recomputed"] and not s_ref["advanced"]
@@ -302,9 +301,9 @@ def test_recomputing_an_advanced_tick_keeps_both_commands_before_it_within_the_t
         q = loop.tick(k * DT).command
     first = q  # tick 19's command, at 19 DT
     loop.on_joint_state(encode_joint_state(21, 19.2 * DT, q), 19.2 * DT)
-    assert _message(loop, "target", 19.2 * DT, target, early=False) is None
+    assert _message(loop, "target", 19.2 * DT, target) is None
     advanced = loop.tick(19.2 * DT, advanced=True).command
-    assert _message(loop, "grasp", 19.4 * DT, target, early=False) is None
+    assert _message(loop, "grasp", 19.4 * DT, target) is None
     out = loop.recompute(19.5 * DT)
     assert out is not None and out.recomputed and out.status["grasp"] == "pinch"
     v = loop.desc.velocity

@@ -320,43 +320,6 @@ def test_the_tick_that_applies_a_target_publishes_its_status_naming_its_command(
         r.close()
 
 
-def _loop_stream(grasp_set, early: bool):
-    """Commands of a reach with a target jump and a grasp switch mid-reach, fed to a ControlLoop directly."""
-    config = load_config(overrides={"service.rate_hz": 100.0}, environ={})
-    loop = ControlLoop(grasp_set, config)
-    if not early:  # the plain path: everything waits for the next tick's start
-        loop.apply_early = lambda: None
-    q = loop.ik.nominal.copy()
-    p, _ = loop.ik.frame_pose(loop.ik.frame_name("power"))
-    target = p + np.array([-0.15, -0.08, -0.05])
-    out, perturbations_before_tick = [], []
-    for k in range(60):
-        loop.on_joint_state(encode_joint_state(k + 1, k * loop.dt, q), now=k * loop.dt)
-        if k == 2:
-            assert loop.on_target(encode_json({"position": target.tolist()}), now=k * loop.dt) is None
-        if k == 25:
-            assert (
-                loop.on_target(encode_json({"position": (target + [0.0, 0.07, 0.0]).tolist()}), now=k * loop.dt) is None
-            )
-            perturbations_before_tick.append(loop.controller.n_perturbations)
-        if k == 40:
-            assert loop.on_grasp(encode_json({"grasp": "pinch"}), now=k * loop.dt) is None
-            perturbations_before_tick.append(loop.controller.n_perturbations)
-        tick = loop.tick(now=k * loop.dt)
-        assert tick.applied == (k in (2, 25, 40)), k
-        q = tick.command
-        out.append(q.copy())
-    return np.array(out), perturbations_before_tick
-
-
-def test_a_perturbation_applied_on_arrival_gives_the_commands_of_one_applied_at_the_next_tick(small_grasp_set):
-    early, seen_early = _loop_stream(small_grasp_set, early=True)
-    plain, seen_plain = _loop_stream(small_grasp_set, early=False)
-    assert seen_early == [1, 2] and seen_plain == [0, 1]  # applied on arrival vs. waiting for the tick
-    np.testing.assert_allclose(early, plain, rtol=0, atol=1e-12)
-    assert np.abs(np.diff(early[24:28], axis=0)).max() > 0  # the reach was moving when the target jumped
-
-
 class _Publisher:
     """A stand-in zenoh publisher: records what is put, and from which thread; can be held."""
 
@@ -471,10 +434,14 @@ def test_a_message_whose_handling_fails_is_rejected_and_the_service_goes_on(rig,
     for _ in range(5):
         rig.robot.step()
 
-    def broken(payload, now, early=True):
+    take = rig.loop.take
+
+    def broken(kind, payload, now):
+        if kind == "joint_state":
+            return take(kind, payload, now)
         raise MemoryError("no room")
 
-    monkeypatch.setattr(rig.loop, "on_grasp", broken)
+    monkeypatch.setattr(rig.loop, "take", broken)
     rig.robot.send_grasp("pinch", wait=False)
     errors = rig.errors()
     assert errors and errors[0]["key"] == "cds/icub/grasp" and "MemoryError: no room" in errors[0]["reason"]

@@ -25,7 +25,10 @@ with two CPUs or more): the control thread on a CPU of its own
 real-time deployment places them (zenoh's threads keep every CPU).
 
 The baseline printed beside them is the Zenoh round trip measured in the same
-run: a ping from one session, answered by another (outside the callback).
+run: a ping from one session, answered by another (outside the callback). A last
+200 Hz run with ``service.recompute_on_message`` off (every target waits for the next
+tick) is the baseline of the answers between ticks: they are kept only while they make
+the reaction's p99 at least 20 % better than it (issue 31's bar).
 """
 
 from __future__ import annotations
@@ -46,7 +49,7 @@ from ..service.session import free_loopback_port, open_session, peer_of, wait_fo
 from ..service.transport.node import ServiceNode
 from ..sim.kinematic_robot import KinematicRobot
 
-__all__ = ["run", "zenoh_round_trip"]
+__all__ = ["run", "zenoh_round_trip", "markdown"]
 
 
 def zenoh_round_trip(n: int = 300) -> np.ndarray:
@@ -335,3 +338,33 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
         "zenoh_rtt_p99_ms": float(np.percentile(rtt, 99) * 1e3),
         "rates": results,
     }
+
+
+def markdown(figures: dict, seconds: float) -> str:
+    """The runs of :func:`run` as a markdown table, and the verdict on answering between ticks."""
+
+    def name(r: dict) -> str:
+        how = "pinned" if r["pinned"] else "answering" if r["answering"] else "next tick only"
+        return f"{r['rate_hz']:.0f} Hz, {how}"
+
+    lines = [
+        f"`cds bench loop --seconds {seconds:g}`; Zenoh round trip p50 {figures['zenoh_rtt_p50_ms']:.3f} ms,"
+        f" p99 {figures['zenoh_rtt_p99_ms']:.3f} ms in the same run.",
+        "",
+        "| run | tick p50 | tick p99 | overruns | recomputed / advanced | reaction p50 | reaction p99 | within one tick + 0.5 ms |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in figures["rates"]:
+        lines.append(
+            f"| {name(r)} | {r['compute_p50_ms']:.3f} ms | {r['compute_p99_ms']:.3f} ms | {r['overruns']}/{r['ticks']}"
+            f" | {r['recomputes']} / {r['advances']} | {r['latency_p50_ms']:.2f} ms | {r['latency_p99_ms']:.2f} ms"
+            f" | {r['within_bound']:.0%} |"
+        )
+    gain = figures["answering_gain_p99"]
+    verdict = "they stay" if gain >= 0.2 else "they do not earn their code"
+    lines += [
+        "",
+        f"Answering a target between ticks (a recomputed or an advanced tick) against the next tick only, at"
+        f" 200 Hz: reaction p99 {gain:.0%} better; the bar is 20 %: {verdict}.",
+    ]
+    return "\n".join(lines) + "\n"

@@ -380,24 +380,15 @@ class ServiceNode:
                 return
             self.handle(item)
 
-    def take_message(self, item, early: bool = True) -> tuple[dict | None, dict | None]:
-        """Give a target, grasp or reset to the loop: (its acknowledgement to publish, or None; its error, published).
-
-        ``early`` as in :meth:`ControlLoop.on_target <cds_service.service.control.loop.ControlLoop.on_target>`.
-        """
+    def take_message(self, item) -> tuple[dict | None, dict | None]:
+        """Give a target, grasp or reset to the loop: (its acknowledgement to publish, or None; its error, published)."""
         kind, payload, arrival = item
         msg = self._decoded(kind, payload)
         if msg is None:
             return None, self.loop.last_error
-        loop = self.loop
-        if kind == "target":
-            error = loop.on_target(msg, arrival, early=early)
-        elif kind == "grasp":
-            error = loop.on_grasp(msg, arrival, early=early)
-        else:
-            error = loop.on_reset(msg, arrival)
-        self.publish_error(error)
-        return (loop.last_accepted if error is None else None), error
+        got = self.loop.take(kind, msg, arrival)
+        self.publish_error(got.error)
+        return got.accepted, got.error
 
     def publish_accepted(self, record: dict | None) -> None:
         """Publish an acknowledgement (None: nothing)."""

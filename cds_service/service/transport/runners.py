@@ -61,7 +61,7 @@ class NodeIO(Protocol):
         """Handle every message already queued."""
         ...
 
-    def take_message(self, item, early: bool = True) -> tuple[dict | None, dict | None]:
+    def take_message(self, item) -> tuple[dict | None, dict | None]:
         """Give a target or grasp to the loop: (acknowledgement, error)."""
         ...
 
@@ -252,11 +252,11 @@ class RealtimeRunner(_Runner):
         ends before the next tick (see :meth:`ControlLoop.recompute
         <cds_service.service.control.loop.ControlLoop.recompute>`); otherwise the next tick runs
         now, in place of its slot on the grid, unless that slot is due within a tenth of
-        a period. Failing both, it is applied as usual and the next tick answers. The
+        a period. Failing both, it waits for the next tick. The
         acceptance is published after the command.
         """
         node, loop = self.node, self.node.loop
-        accepted, error = node.take_message(item, early=False)
+        accepted, error = node.take_message(item)
         if error is not None:
             return Answer.NEXT_TICK
         node.drain()  # what else has arrived by now goes into the answer as well
@@ -266,8 +266,7 @@ class RealtimeRunner(_Runner):
             out, answer = loop.recompute(t_start), Answer.RECOMPUTED
         if out is None and self.policy.may_advance(t_start, next_tick):
             out, answer = loop.tick(t_start, advanced=True), Answer.ADVANCED
-        if out is None:
-            node.publish_error(loop.apply_early())
+        if out is None:  # it waits for the next tick
             answer = Answer.NEXT_TICK
         else:
             node.emit(out)

@@ -1,0 +1,56 @@
+"""The status record of a state: what a monitor, a client or a recording reads of the loop."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from .state import LoopState
+
+__all__ = ["status_record"]
+
+
+def status_record(s: LoopState, compute_ms: float, recomputed: bool = False, advanced: bool = False) -> dict:
+    """The status record of state ``s``; ``compute_ms`` is the previous tick's compute time, as documented."""
+    ctrl = s.controller
+    robot = s.robot
+    status: dict[str, Any] = {
+        "tick": s.tick_count,
+        "time": robot.time if robot else None,
+        "phase": s.phase,
+        "grasp": ctrl.grasp,
+        "coupled": ctrl.mode == "coupled",
+        "mode": ctrl.mode,
+        "alpha": s.alpha_beta[0],
+        "beta": s.alpha_beta[1],
+        "explicit_step": ctrl.explicit if ctrl.mode == "coupled" else None,
+        "perturbations": ctrl.n_perturbations,
+        "watchdog": s.phase == "holding",
+        "rejected": s.rejected,
+        "compute_ms": compute_ms,
+        "recomputed": recomputed,
+        "advanced": advanced,
+        "target": s.target_world,
+        "target_seq": s.applied_seqs[0],
+        "grasp_seq": s.applied_seqs[1],
+        "state_seq": robot.seq if robot else None,
+        "state_epoch": robot.epoch if robot else None,
+        "restarts": s.restarts,
+        "faults": s.faults,
+    }
+    if ctrl.started:
+        cds = ctrl.state
+        status.update(
+            xi_m=cds.xi_m,
+            xi_s={"fingers": cds.xi_s[0], "orientation": cds.xi_s[1]},
+            converged=cds.converged,
+            hand_speed=ctrl.mean_hand_speed,
+        )
+    if s.last_ik is not None:
+        ik = s.last_ik
+        status["ik"] = {
+            "ok": ik.ok,
+            "position_error_m": ik.position_error,
+            "orientation_error_rad": ik.orientation_error,
+            "message": ik.message,
+        }
+    return status

@@ -1,0 +1,289 @@
+"""The tick as a function: ``step(setup, ik, state, inputs, now) -> (state, output)``.
+
+Per tick:
+
+1. the latest measured joint state gives the hand frame by forward kinematics
+   (the master state is closed on the real hand);
+2. the targets and grasps accepted since the tick before (``inputs``) are applied, as a
+   perturbation of the running CDS (alpha and beta predicted from the hand speed so
+   far), with no re-planning; then the CDS of the active grasp takes one step
+   (Algorithm 1);
+3. the whole-body IK turns the desired hand position, orientation and finger motors
+   into joint positions;
+4. a last filter makes every command finite, inside the position limits and within
+   velocity limit x dt of the previous command.
+
+The grasp models live in a *task frame* (the frame the demonstrations were recorded
+in), rotated by ``task_frame_yaw_deg`` about the world's z axis; targets and commands
+are in the world frame and converted here (``p_world_target``, ``R_world_task``).
+
+A step reads nothing but its arguments: the clocks (``now``, ``unix_now``) and the last
+compute time are inputs, and the IK is a tool, reset from the measured state on every
+tick (it may keep a warm start inside; the result is the IK's answer for this start and
+goal). It never raises: a failure inside a tick is a *fault*, the tick commands the
+held posture, the reach is dropped, and the output's error record says why.
+
+A tick run again with messages that came after it (``recomputed``) or before its time
+(``advanced``) is given the command it follows as ``state.stream_ref``: its command
+stays within velocity limit x dt of the command before the tick, and within velocity
+limit x (the time since) of that one, so the published stream never asks for more than
+the velocity limits.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Sequence
+from typing import Any, Protocol
+
+import numpy as np
+
+from ..._numeric import all_finite
+from ...errors import CDSError
+from ...kinematics.hand_coupling import MOTOR_RANGES_RAD, joints_to_motors
+from ..protocol import JointState, excerpt
+from .intake import error_record
+from .state import GraspIn, Input, LoopSetup, LoopState, TargetIn, TickOutput, without_reach
+from .status import status_record
+
+__all__ = ["HandIK", "step"]
+
+
+class HandIK(Protocol):
+    """What the loop needs of an IK (:class:`~cds_service.kinematics.ik.WholeBodyIK` is one).
+
+    ``reset`` sets the posture the next ``frame_pose``/``frame_position`` (forward
+    kinematics) and ``tick`` start from; ``tick`` returns the joint positions and a status
+    with ``ok``, ``position_error``, ``orientation_error`` and ``message``.
+    """
+
+    description: Any
+
+    def frame_name(self, kind: str) -> str:
+        """The frame a hand of ``kind`` ("power" or "pinch") is controlled by."""
+        ...
+
+    def reset(self, q) -> None:
+        """Start from joint positions ``q`` [rad] (canonical order)."""
+        ...
+
+    def frame_pose(self, frame: str) -> tuple[np.ndarray, np.ndarray]:
+        """World position [m] and rotation of ``frame`` at the posture last reset to."""
+        ...
+
+    def frame_position(self, frame: str) -> np.ndarray:
+        """World position [m] of ``frame`` at the posture last reset to."""
+        ...
+
+    def tick(self, position, rotation=None, fingers=None, frame: str = "palm") -> tuple[np.ndarray, Any]:
+        """One step towards the hand ``position`` and ``rotation`` (world) and the finger motors; (q, status)."""
+        ...
+
+
+def step(
+    setup: LoopSetup,
+    ik: HandIK,
+    s: LoopState,
+    inputs: Sequence[Input],
+    now: float,
+    *,
+    unix_now: float,
+    compute_ms: float = 0.0,
+    recomputed: bool = False,
+    advanced: bool = False,
+) -> tuple[LoopState, TickOutput]:
+    """One tick on state ``s`` at ``now`` [s, monotonic], with ``inputs`` applied first; ``(state after, output)``.
+
+    ``unix_now`` is Unix time (the error records' ``unix_time``), ``compute_ms`` the last
+    tick's compute time (the status reports it); ``recomputed`` and ``advanced`` mark the
+    tick in its status (see the module docstring). Never raises.
+    """
+    try:
+        return _tick(setup, ik, s, inputs, now, unix_now, compute_ms, recomputed, advanced)
+    except Exception as exc:  # noqa: BLE001 - whatever fails in a tick, the robot gets a safe command
+        return _fault(setup, s, now, unix_now, compute_ms, exc)
+
+
+def _joints(s: LoopState) -> JointState:
+    """The state's latest joint state (a tick that has none raises: a fault, never a crash)."""
+    if s.robot is None:
+        raise CDSError("no joint state yet")
+    return s.robot
+
+
+def _fresh_state(setup: LoopSetup, s: LoopState, now: float) -> bool:
+    return s.robot is not None and now - s.robot_arrival <= setup.config.service.watchdog_timeout_s
+
+
+def is_fresh(setup: LoopSetup, s: LoopState, now: float) -> bool:
+    """True while the latest joint state is younger than the watchdog's timeout."""
+    return _fresh_state(setup, s, now)
+
+
+def _tick(setup, ik, s, inputs, now, unix_now, compute_ms, recomputed, advanced) -> tuple[LoopState, TickOutput]:
+    inputs = (*s.pending, *inputs)
+    if s.robot is None:  # the inputs wait for a joint state
+        s = s.replace(tick_count=s.tick_count + 1, phase="waiting", pending=inputs)
+        return s, TickOutput(None, -1, status_record(s, compute_ms))
+    if not _fresh_state(setup, s, now):  # the watchdog: hold; the inputs wait for a fresh joint state
+        resume = s.phase if s.phase != "holding" else s.resume_phase
+        hold = _held(setup, s)
+        s = s.replace(tick_count=s.tick_count + 1, resume_phase=resume, phase="holding", pending=inputs)
+        s = s.with_command(hold, now)
+        return s, TickOutput(np.array(hold), _joints(s).seq, status_record(s, compute_ms))
+    phase = s.resume_phase if s.phase == "holding" else s.phase
+    s = s.replace(tick_count=s.tick_count + 1, phase="idle" if phase == "waiting" else phase, pending=())
+    q_start = _measured_start(setup, s)
+    ik.reset(q_start)
+    s, applied, error = _apply_inputs(setup, ik, s, inputs, q_start, unix_now)
+    q, s = _command(setup, ik, s)
+    q = _safe(setup, s, q, now)
+    s = s.with_command(q, now)
+    status = status_record(s, compute_ms, recomputed, advanced)
+    return s, TickOutput(np.array(q), _joints(s).seq, status, applied, recomputed, advanced, error)
+
+
+def _apply_inputs(setup, ik, s: LoopState, inputs: Sequence[Input], q_start, unix_now: float):
+    """``s`` with the latest target and grasp of ``inputs`` applied: (state, applied, error record or None)."""
+    target = next((i for i in reversed(inputs) if isinstance(i, TargetIn)), None)
+    grasp = next((i for i in reversed(inputs) if isinstance(i, GraspIn)), None)
+    if target is None and grasp is None:
+        return s, False, None
+    try:
+        s, changed = _apply(setup, ik, s, target, grasp, q_start)
+    except CDSError as exc:  # a perturbation the controller refused (should not happen after validation)
+        key = setup.keys.target if target is not None else setup.keys.grasp
+        record = error_record(key, f"could not apply: {exc}", None, s.time, unix_now)
+        return s.replace(rejected=s.rejected + 1), True, record
+    return s, changed, None
+
+
+def _apply(setup, ik, s: LoopState, target: TargetIn | None, grasp: GraspIn | None, q_start: np.ndarray):
+    """``s`` with a grasp and/or target applied; also True when something changed.
+
+    False: the same target again, with only the object moved.
+    """
+    ctrl = copy.copy(s.controller)
+    target_seq, grasp_seq = s.applied_seqs
+    if grasp is not None:
+        grasp_seq = grasp.seq
+        if s.phase == "reaching":
+            ctrl.set_grasp(grasp.grasp)
+        else:
+            ctrl.grasp = grasp.grasp
+    if target is None:
+        return s.replace(controller=ctrl, applied_seqs=(target_seq, grasp_seq)), True
+    s = s.replace(controller=ctrl, applied_seqs=(target.seq, grasp_seq), target_world=target.position)
+    R_world_task = setup.R_world_task
+    R_task_world = R_world_task.T
+    if target.hold:
+        _, R_task_hand = _hand_task(setup, ik, setup.frame_kind(ctrl.grasp))
+        held = s.last_command if s.last_command is not None else q_start
+        carry = (R_task_world @ target.position, R_task_hand, np.array(held[setup.fingers_idx]))
+        return s.replace(phase="carrying", carry=carry), True
+    # The object's orientation relative to its canonical pose (identity in the world), in the task frame.
+    goal = (R_task_world @ target.position, R_task_world @ target.rotation @ R_world_task)
+    p_task_object = None if target.object is None else R_task_world @ target.object
+    started = s.phase != "reaching"
+    if started:
+        p_task_hand, R_task_hand = _hand_task(setup, ik, setup.frame_kind(ctrl.grasp))
+        ctrl.reset(p_task_hand, R_task_hand, _fingers_motors(setup, q_start), *goal)
+        s = s.replace(phase="reaching")
+    moved = ctrl.set_target(*goal, object_pos=p_task_object)  # after a reset: the same target, only the object
+    return s, started or moved or grasp is not None
+
+
+def _measured_start(setup: LoopSetup, s: LoopState) -> np.ndarray:
+    """Measured joints, with the fingers taken from the last command (so a grip keeps squeezing)."""
+    q = _joints(s).positions.copy()
+    if s.last_command is not None:
+        q[setup.fingers_idx] = s.last_command[setup.fingers_idx]
+    return q
+
+
+def _hand_task(setup: LoopSetup, ik: HandIK, kind: str) -> tuple[np.ndarray, np.ndarray]:
+    """(p_task_hand, R_task_hand) of the IK's posture."""
+    p_world_hand, R_world_hand = ik.frame_pose(setup.hand_frames[kind])
+    R_task_world = setup.R_world_task.T
+    return R_task_world @ p_world_hand, R_task_world @ R_world_hand
+
+
+def _fingers_motors(setup: LoopSetup, q: np.ndarray) -> np.ndarray:
+    m = joints_to_motors(q[setup.fingers_idx])
+    return np.clip(m, MOTOR_RANGES_RAD[:, 0], MOTOR_RANGES_RAD[:, 1])
+
+
+def _command(setup: LoopSetup, ik: HandIK, s: LoopState) -> tuple[np.ndarray, LoopState]:
+    """The phase's joint positions before the safety filter, and the state with the CDS stepped."""
+    kind = setup.frame_kind(s.controller.grasp)
+    frame = setup.hand_frames[kind]
+    R_world_task = setup.R_world_task
+    if s.phase in ("reaching", "converged"):
+        ctrl = copy.copy(s.controller)
+        cmd = ctrl.tick(R_world_task.T @ ik.frame_position(frame))  # the CDS runs in the task frame
+        q, report = ik.tick(R_world_task @ cmd.hand_pos, R_world_task @ cmd.hand_rotation, cmd.fingers, kind)
+        phase = "converged" if cmd.converged else "reaching"
+        return q, s.replace(controller=ctrl, phase=phase, last_ik=report, alpha_beta=(cmd.alpha, cmd.beta))
+    if s.phase == "carrying":
+        # Carrying is not a CDS reach: a straight move at a gentle capped speed, so that
+        # the grasp is not shaken loose (the learned reach peaks near 0.5 m/s).
+        if s.carry is None:
+            raise CDSError("carrying without a carry goal")
+        p_task_goal, R_task_hold, fingers_q = s.carry
+        p_task_hand = R_world_task.T @ ik.frame_position(frame)
+        to_goal = p_task_goal - p_task_hand
+        dist = float(np.linalg.norm(to_goal))
+        v = to_goal * min(4.0, setup.config.service.carry_speed_m_s / max(dist, 1e-9))
+        p_world_next = R_world_task @ (p_task_hand + v * setup.dt)
+        q, report = ik.tick(p_world_next, R_world_task @ R_task_hold, None, kind)
+        q[setup.fingers_idx] = fingers_q
+        return q, s.replace(last_ik=report)
+    return _held(setup, s), s  # idle: hold the posture
+
+
+def _held(setup: LoopSetup, s: LoopState) -> np.ndarray:
+    """The posture to hold: the last command, or the measured one inside the limits."""
+    if s.last_command is not None:
+        return s.last_command
+    return setup.desc.clip(_joints(s).positions)
+
+
+def _safe(setup: LoopSetup, s: LoopState, q: np.ndarray, now: float) -> np.ndarray:
+    """Finite, inside the position limits, within v_max dt of the previous command.
+
+    Next to a recomputed or advanced tick also within v_max x the time since the command
+    it follows (``s.stream_ref``), so that two commands close in time stay close in space.
+    """
+    desc = setup.desc
+    ref = s.last_command if s.last_command is not None else desc.clip(_joints(s).positions)
+    if not all_finite(q):
+        q = ref.copy()
+    q = np.minimum(np.maximum(q, ref - setup.step), ref + setup.step)
+    if s.stream_ref is not None:
+        prev, t_prev = s.stream_ref
+        step_ = desc.velocity * min(setup.dt, max(0.0, now - t_prev))
+        q = np.minimum(np.maximum(q, prev - step_), prev + step_)
+    return np.minimum(np.maximum(q, desc.lower), desc.upper)
+
+
+def _fault(setup, s: LoopState, now: float, unix_now: float, compute_ms: float, exc: BaseException):
+    """A tick that failed: hold the posture, drop the reach, report it; the loop goes on."""
+    hold = None
+    if s.robot is not None:
+        held = _held(setup, s)
+        hold = held if all_finite(held) else setup.desc.clip(_joints(s).positions)
+    after = without_reach(setup, s.replace(faults=s.faults + 1))
+    if hold is not None:  # the next tick keeps to the velocity limits from the held posture
+        after = after.with_command(hold, now)
+    error = error_record(
+        setup.keys.joint_command,
+        f"tick {s.tick_count} failed ({type(exc).__name__}: {excerpt(str(exc), 120)}): holding the posture;"
+        " the reach is dropped (send a target to start again)",
+        None,
+        s.time,
+        unix_now,
+        fault=True,
+    )
+    state_seq = s.robot.seq if s.robot is not None else -1
+    command = None if hold is None else np.array(hold)
+    return after, TickOutput(command, state_seq, status_record(after, compute_ms), error=error)
