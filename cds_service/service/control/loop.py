@@ -139,9 +139,8 @@ class ControlLoop:
 
     def reject_unhandled(self, key: str, exc: BaseException) -> dict:
         """The error record for a message whose handling failed unexpectedly (counted as a rejection)."""
-        return self.reject_invalid(
-            key, f"could not handle the message ({type(exc).__name__}: {excerpt(str(exc), 120)})"
-        )
+        reason = f"could not handle the message ({type(exc).__name__}: {excerpt(str(exc), 120)})"
+        return self.reject_invalid(key, reason)
 
     # -- ticks ---------------------------------------------------------------------------------------
     @property
@@ -185,13 +184,10 @@ class ControlLoop:
         self._compute_ms = (time.perf_counter() - t0) * 1e3
         return out
 
-    def step(
-        self, s: LoopState, inputs: Sequence[Input] = (), now: float = 0.0, **flags
-    ) -> tuple[LoopState, TickOutput]:
+    def step(self, s: LoopState, inputs: Sequence[Input] = (), now: float = 0.0, **flags):
         """:func:`.tick.step` with this loop's setup and IK, the Unix clock and the last compute time."""
-        return tick_step(
-            self.setup, self.ik, s, inputs, now, unix_now=self.unix_clock(), compute_ms=self._compute_ms, **flags
-        )
+        unix_now = self.unix_clock()
+        return tick_step(self.setup, self.ik, s, inputs, now, unix_now=unix_now, compute_ms=self._compute_ms, **flags)
 
     def _run(self, s: LoopState, inputs: tuple[Input, ...], now: float, **flags) -> TickOutput:
         self._inbox = []
