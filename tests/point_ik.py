@@ -41,3 +41,11 @@ class PointIK:
         q = self._q.copy()
         q[self._idx] = self._mid + (np.asarray(position) - BASE) / _M_PER_RAD
         return self.description.clip(q), SimpleNamespace(ok=True, position_error=0.0, orientation_error=0.0, message="")
+
+    def pose(self, q, frame: str):
+        self.reset(q)
+        return self.frame_pose(frame)
+
+    def solve(self, q_start, goal):
+        self.reset(q_start)
+        return self.tick(goal.position, goal.rotation, goal.fingers, goal.frame)

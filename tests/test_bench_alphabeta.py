@@ -46,10 +46,10 @@ def test_the_trials_are_made_with_the_explicit_step_of_the_slave_they_run_on():
     """Algorithm 1's explicit step, c dt L <= 0.5, as the service runs it: a truth above it is clipped, and said so."""
     import numpy as np
 
-    from cds_service.bench.alphabeta import _learn, make_trial
+    from cds_service.bench.alphabeta import learn_models, make_trial
     from cds_service.cds.model import EXPLICIT_STEP_LIMIT
 
-    gm = _learn(7, "power_palm_down")["power_palm_down"]
+    gm = learn_models(7, "power_palm_down")["power_palm_down"]
     limit = EXPLICIT_STEP_LIMIT / (0.01 * gm.cds.slave("fingers").lipschitz)
     for k in range(6):
         _, truth = make_trial(gm, np.random.default_rng(100 + k), related=k % 2 == 0, name=f"t{k}")
@@ -79,13 +79,13 @@ def test_the_intervals_cover_a_zero_slope_about_95_percent_of_the_time():
     """
     import numpy as np
 
-    from cds_service.bench.alphabeta import _bootstrap
+    from cds_service.bench.alphabeta import bootstrap_ci
 
     rng = np.random.default_rng(2024)
     covered = 0
     for _ in range(300):
         speed, gain = rng.uniform(0.25, 0.65, 40), rng.uniform(0.4, 2.6, 40)
-        lo, hi = _bootstrap(speed, gain, rng, n=500)["slope"]
+        lo, hi = bootstrap_ci(speed, gain, rng, n=500)["slope"]
         covered += lo <= 0.0 <= hi
     assert 0.91 <= covered / 300 <= 0.99
 
@@ -93,12 +93,12 @@ def test_the_intervals_cover_a_zero_slope_about_95_percent_of_the_time():
 def test_an_exact_line_gives_a_point_interval_and_too_few_trials_an_error():
     import numpy as np
 
-    from cds_service.bench.alphabeta import _bootstrap
+    from cds_service.bench.alphabeta import bootstrap_ci
     from cds_service.errors import ParameterError
 
     rng = np.random.default_rng(0)
     x = np.linspace(0.2, 0.6, 10)
-    ci = _bootstrap(x, 3.0 - 3.0 * x, rng)
+    ci = bootstrap_ci(x, 3.0 - 3.0 * x, rng)
     assert np.allclose(ci["slope"], [-3.0, -3.0]) and np.allclose(ci["intercept"], [3.0, 3.0])
     with pytest.raises(ParameterError, match="at least 3 trials"):
-        _bootstrap([0.3, 0.3, 0.3], [1.0, 2.0, 3.0], rng)
+        bootstrap_ci([0.3, 0.3, 0.3], [1.0, 2.0, 3.0], rng)

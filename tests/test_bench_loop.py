@@ -7,14 +7,14 @@ import pytest
 pytest.importorskip("zenoh")
 pytest.importorskip("placo")
 
-from cds_service.bench.loop import _one_rate, pinning  # noqa: E402
+from cds_service.bench.loop import one_rate, pinning  # noqa: E402
 
 
 @pytest.mark.parametrize("pinned", [False, True])
 def test_one_rate_times_real_ticks_and_matches_every_target_to_its_command(small_grasp_set, pinned):
     if pinned and pinning() is None:
         pytest.skip("the pinned run needs two CPUs and thread affinity")
-    r = _one_rate(small_grasp_set, 200.0, seconds=1.5, pinned=pinned)
+    r = one_rate(small_grasp_set, 200.0, seconds=1.5, pinned=pinned)
     assert (r["pinned"] is not None) == pinned
     assert r["ticks"] >= 200  # the node ticked on its own clock for the whole run
     assert r["targets"] >= 10 and r["targets_unanswered"] == 0  # each target's applying command was found by seq

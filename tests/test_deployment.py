@@ -285,7 +285,7 @@ def test_the_router_acl_covers_the_ros2_topics_as_it_covers_the_native_keys(tmp_
     pytest.importorskip("placo")
     pytest.importorskip("rosbags")
     from conftest import free_port
-    from test_ros2 import RosPeer
+    from rigs import RosPeer
 
     from cds_service.service.bridges.ros2 import Ros2Codec
     from cds_service.service.control.loop import ControlLoop

@@ -182,7 +182,7 @@ def _four_targets_mid_reach(r):
 
 @pytest.mark.parametrize("enabled", [True, False])
 def test_the_real_time_service_answers_a_target_between_ticks_with_a_recomputed_tick(small_grasp_set, enabled):
-    from test_service import Rig
+    from rigs import Rig
 
     # 20 Hz: the 50 ms between ticks leave room for a recomputation whenever a target comes.
     r = Rig(
@@ -207,7 +207,7 @@ def test_the_real_time_service_answers_a_target_between_ticks_with_a_recomputed_
 def test_real_time_commands_stay_safe_under_a_storm_of_targets_and_grasps(small_grasp_set):
     import threading
 
-    from test_service import Rig
+    from rigs import Rig
 
     from cds_service.service.protocol import decode_joint_command
 
@@ -312,7 +312,7 @@ def test_recomputing_an_advanced_tick_keeps_both_commands_before_it_within_the_t
 
 
 def test_the_real_time_service_runs_the_next_tick_early_when_a_recomputation_would_not_fit(small_grasp_set):
-    from test_service import Rig
+    from rigs import Rig
 
     r = Rig(small_grasp_set, clock="realtime", **{"service.rate_hz": 20.0, "service.status_rate_hz": 20.0})
     r.node.runner.policy.should_recompute = lambda *_: False  # a recomputation never fits: advance instead

@@ -9,7 +9,7 @@ import pytest
 pytest.importorskip("mcap_ros2")
 pytest.importorskip("placo")
 
-from test_service import Rig  # noqa: E402
+from rigs import Rig  # noqa: E402
 
 from cds_service.service.bridges.recording import Recorder, read_events, replay  # noqa: E402
 from cds_service.service.session import open_session, peer_of  # noqa: E402

@@ -1,7 +1,6 @@
 """ROS 2 over Zenoh as rmw_zenoh speaks it: golden keys, CDR round trips, and a loopback run."""
 
 import json
-import queue
 import time
 
 import numpy as np
@@ -95,37 +94,10 @@ def test_a_ros_namespace_ros_would_refuse_is_refused_by_name():
         load_config(overrides={"ros2.domain_id": 300}, environ={})
 
 
-class RosPeer:
-    """What a ROS 2 node on rmw_zenoh puts on the wire: CDR on the typed keys, with the attachment."""
-
-    def __init__(self, session, codec, domain=0):
-        self.session, self.codec, self.domain = session, codec, domain
-        self.gid, self.seq = bytes(range(100, 116)), 0
-        self.commands: queue.SimpleQueue = queue.SimpleQueue()
-        key = topic_key(domain, "/icub/joint_commands", JOINT_STATE, codec.type_hash(JOINT_STATE))
-        self._sub = session.declare_subscriber(key, lambda s: self.commands.put(s.payload.to_bytes()))
-        self.pub_target = session.declare_publisher(
-            topic_key(domain, "/icub/cds/target", POSE_STAMPED, codec.type_hash(POSE_STAMPED))
-        )
-        self.pub_grasp = session.declare_publisher(
-            topic_key(domain, "/icub/cds/grasp", STRING, codec.type_hash(STRING))
-        )
-
-    def _put(self, pub, payload):
-        self.seq += 1
-        pub.put(payload, attachment=encode_attachment(self.seq, time.time_ns(), self.gid))
-
-    def pose(self, position, frame_id="world", quat=(0.0, 0.0, 0.0, 1.0)):
-        self._put(self.pub_target, self.codec.pose_stamped(0.0, frame_id, position, quat))
-
-    def grasp(self, name):
-        self._put(self.pub_grasp, self.codec.string(name))
-
-
 @pytest.fixture
 def ros_rig(small_grasp_set):
     pytest.importorskip("placo")
-    from test_service import Rig
+    from rigs import Rig, RosPeer
 
     from cds_service.service.session import open_session, peer_of
 

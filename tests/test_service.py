@@ -14,66 +14,13 @@ from conftest import free_port  # noqa: E402
 from hostile import hostile_targets  # noqa: E402
 from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
+from rigs import Rig, check_command  # noqa: E402
 
 from cds_service.config import load_config  # noqa: E402
 from cds_service.service.control.loop import ControlLoop  # noqa: E402
 from cds_service.service.protocol import decode_json, encode_joint_state, encode_json  # noqa: E402
 from cds_service.service.session import open_session, peer_of  # noqa: E402
 from cds_service.service.transport.node import ServiceNode  # noqa: E402
-from cds_service.sim.kinematic_robot import KinematicRobot  # noqa: E402
-
-
-class Rig:
-    """A running service node (thread) and a kinematic robot connected to it."""
-
-    def __init__(self, grasp_set, clock="lockstep", **overrides):
-        port = free_port()
-        self.config = load_config(
-            overrides={
-                "service.clock": clock,
-                "service.rate_hz": 100.0,
-                "zenoh.listen": [f"tcp/127.0.0.1:{port}"],
-                **overrides,
-            },
-            environ={},
-        )
-        self.loop = ControlLoop(grasp_set, self.config)
-        self.node = ServiceNode(self.loop, self.config)
-        self.thread = self.node.start()
-        self.robot = KinematicRobot(
-            peer_of(self.config.zenoh), self.config.service.robot_id, self.loop.ik.nominal, self.loop.dt
-        )
-        self.robot.wait_for_service()
-
-    def target_near_hand(self, offset=(-0.15, -0.08, -0.05)):
-        p, _ = self.loop.ik.frame_pose(self.loop.ik.frame_name("power"))
-        return p + np.array(offset)
-
-    def status(self, timeout=1.0):
-        """The status of the tick that answered the robot's latest state."""
-        deadline = time.monotonic() + timeout
-        found = None
-        while time.monotonic() < deadline:
-            for s in self.robot.drain(self.robot.statuses):
-                if s.get("state_seq") == self.robot.seq:
-                    found = s
-            if found is not None:
-                return found
-            time.sleep(0.001)
-        raise AssertionError(f"no status for state {self.robot.seq}")
-
-    def errors(self, timeout=1.0, n=1):
-        """At least ``n`` error records (waits up to ``timeout``)."""
-        out, deadline = [], time.monotonic() + timeout
-        while len(out) < n and time.monotonic() < deadline:
-            out += self.robot.drain(self.robot.errors)
-            time.sleep(0.002)
-        return out
-
-    def close(self):
-        ended = self.node.shutdown()
-        self.robot.close()
-        return not ended
 
 
 @pytest.fixture
@@ -81,15 +28,6 @@ def rig(small_grasp_set):
     r = Rig(small_grasp_set)
     yield r
     r.close()
-
-
-def check_command(rig, previous, cmd):
-    d = rig.loop.desc
-    q = cmd.positions
-    assert np.all(np.isfinite(q))
-    assert np.all(q >= d.lower - 1e-12) and np.all(q <= d.upper + 1e-12)
-    if previous is not None:
-        assert np.all(np.abs(q - previous) <= d.velocity * rig.loop.dt + 1e-9)
 
 
 def test_a_reach_runs_over_zenoh_and_answers_every_state(rig):
@@ -375,7 +313,7 @@ def test_real_time_statuses_arrive_in_tick_order_after_their_commands(small_gras
         commands = r.robot.drain(r.robot.commands, decode=False)
         from cds_service.service.protocol import decode_joint_command
 
-        assert r.node._telemetry is not None and r.node._telemetry.dropped == 0
+        assert r.node.telemetry is not None and r.node.telemetry.dropped == 0
         ticks = [(s["tick"], s["recomputed"]) for s in statuses]  # a recomputed tick follows its first computation
         assert len(ticks) >= 20 and ticks == sorted(set(ticks))  # every status once, in order
         seen = {decode_joint_command(p).seq for _, p in commands}
@@ -395,11 +333,11 @@ def test_the_control_thread_runs_on_its_configured_cpu_and_nothing_else_moves(sm
     r = Rig(small_grasp_set, clock="realtime", **{"service.cpu_affinity": [cpu]})
     try:
         deadline = time.monotonic() + 5.0
-        while r.node._telemetry is None and time.monotonic() < deadline:
+        while r.node.telemetry is None and time.monotonic() < deadline:
             time.sleep(0.01)
         time.sleep(0.05)
         control = os.sched_getaffinity(r.thread.native_id)
-        telemetry = os.sched_getaffinity(r.node._telemetry._thread.native_id)
+        telemetry = os.sched_getaffinity(r.node.telemetry.native_id)
     finally:
         r.close()
     assert control == {cpu}

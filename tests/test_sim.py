@@ -58,8 +58,18 @@ def test_position_control_tracks_a_command(world):
     assert abs(measured[i] - q[i]) < 0.01
 
 
-def test_finger_links_get_the_armature_floor_and_do_not_chatter(world):
+@pytest.fixture
+def fresh_world():
+    """A world of its own: what the module's shared world went through must not change a physics figure."""
+    w = SimWorld(dt=0.01)
+    yield w
+    w.close()
+
+
+def test_finger_links_get_the_armature_floor_and_do_not_chatter(fresh_world):
     import pybullet as pb
+
+    world = fresh_world
 
     floor = world.settings.finger_armature_kgm2
     for name, j in world.links.items():

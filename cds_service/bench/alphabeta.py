@@ -40,7 +40,10 @@ from ..cds.model import EXPLICIT_STEP_LIMIT
 from ..demos.format import Trial
 from ..errors import ParameterError
 
-__all__ = ["TRUTH", "TUNING_SEEDS", "make_trial", "run", "run_seeds", "format_report", "format_seeds"]
+__all__ = [
+    "TRUTH", "TUNING_SEEDS", "make_trial", "learn_models", "bootstrap_ci", "run", "run_seeds", "format_report",
+    "format_seeds",
+]  # fmt: skip
 
 #: The seeds the study's design (ranges, noise, the fit's analysis) was tried on; figures are
 #: reported on others (the CLI's default starts at 50000).
@@ -58,7 +61,8 @@ _RECORD_EVERY = 2  # 50 Hz recordings
 DEFAULT_GRASP = "power_palm_down"
 
 
-def _learn(seed: int, grasp: str):
+def learn_models(seed: int, grasp: str):
+    """The grasp set the study's trials are made with: ``grasp`` learned from 10 synthetic reaches of ``seed``."""
     from ..cds.grasp_set import learn_grasp_set
     from ..demos.generator import generate_trial
 
@@ -154,7 +158,7 @@ def _line_with_se(x: np.ndarray, y: np.ndarray):
     return b, a, np.sqrt(s2 / sxx), np.sqrt(s2 * (1.0 / n + xm[..., 0] ** 2 / sxx))
 
 
-def _bootstrap(x, y, rng, n: int = 2000) -> dict:
+def bootstrap_ci(x, y, rng, n: int = 2000) -> dict:
     """95 % studentised (bootstrap-t) intervals for a line's slope and intercept, trials resampled.
 
     Each resample's estimate is standardised by its own standard error; the interval is
@@ -194,7 +198,7 @@ def run(trials: int = 40, seed: int = 0, map_fn=None, progress=print, grasp: str
 
     if grasp not in GRASP_SPECS:
         raise ParameterError(f"unknown grasp {grasp!r}; choose one of {list(GRASP_SPECS)}")
-    gm = _learn(seed, grasp)[grasp]
+    gm = learn_models(seed, grasp)[grasp]
     work = [(gm, (seed, 0, k), True, f"related{k:03d}") for k in range(trials)]
     work += [(gm, (seed, 1, k), False, f"null{k:03d}") for k in range(trials)]
     progress(f"  fitting {len(work)} CDS-made trials ({trials} related to speed, {trials} null)")
@@ -211,8 +215,8 @@ def run(trials: int = 40, seed: int = 0, map_fn=None, progress=print, grasp: str
             recovered[key], ci95[key] = None, None
             continue
         recovered[key] = {"slope": f.slope, "intercept": f.intercept, "r2": f.r2, "p_value": f.p_value, "n": f.n}
-        ci95[key] = _bootstrap([r["mean_speed"] for r in use], [r[key] for r in use], rng)
-    null_gain = _bootstrap([r["mean_speed"] for r in null], [r["gain"] for r in null], rng)
+        ci95[key] = bootstrap_ci([r["mean_speed"] for r in use], [r[key] for r in use], rng)
+    null_gain = bootstrap_ci([r["mean_speed"] for r in null], [r["gain"] for r in null], rng)
     gain_err = [abs(math.log(r["gain"] / r["truth"]["gain"])) for r in related]
     return {
         "grasp": grasp,

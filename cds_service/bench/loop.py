@@ -49,7 +49,7 @@ from ..service.session import free_loopback_port, open_session, peer_of, wait_fo
 from ..service.transport.node import ServiceNode
 from ..sim.kinematic_robot import KinematicRobot
 
-__all__ = ["run", "zenoh_round_trip", "markdown"]
+__all__ = ["run", "one_rate", "zenoh_round_trip", "markdown"]
 
 
 def zenoh_round_trip(n: int = 300) -> np.ndarray:
@@ -189,7 +189,7 @@ def pinning() -> tuple[list[int], list[int]] | None:
     return ([cpus[-1]], cpus[:-1]) if len(cpus) >= 2 else None
 
 
-def _one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False, answering: bool = True) -> dict:
+def one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False, answering: bool = True) -> dict:
     """One run at ``rate``: the service on a thread here, the kinematic robot in a process; its figures.
 
     ``answering=False`` turns off answering a target between ticks (``service.recompute_on_message``:
@@ -213,7 +213,7 @@ def _one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False, a
     loop = ControlLoop(gs, config)
     node = ServiceNode(loop, config)
     node.timing = []
-    p0, _ = loop.ik.frame_pose(loop.ik.frame_name("power"))
+    p0, _ = loop.ik.pose(nominal_posture(loop.desc), loop.ik.frame_name("power"))
     ctx = mp.get_context("spawn")
     results = ctx.Queue()
     robot = (dataclasses.asdict(peer_of(config.zenoh)), config.service.robot_id, nominal_posture(loop.desc), p0)
@@ -284,11 +284,11 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
     """Measure both rates and the Zenoh round trip; print and return the figures."""
     gs = _grasp_set(model)
     rtt = zenoh_round_trip()
-    results = [_one_rate(gs, rate, seconds) for rate in (200.0, 1000.0)]
+    results = [one_rate(gs, rate, seconds) for rate in (200.0, 1000.0)]
     if pinning() is not None:
-        results.append(_one_rate(gs, 1000.0, seconds, pinned=True))
+        results.append(one_rate(gs, 1000.0, seconds, pinned=True))
     # The baseline of the answers between ticks: 200 Hz with every target answered by the next tick.
-    results.append(_one_rate(gs, 200.0, seconds, answering=False))
+    results.append(one_rate(gs, 200.0, seconds, answering=False))
     print_fn(f"Service loop over Zenoh loopback (real-time clock, kinematic robot, {seconds:g} s per run)")
     print_fn(
         f"  baseline: Zenoh round trip  p50 {np.median(rtt) * 1e3:.3f} ms   p99 {np.percentile(rtt, 99) * 1e3:.3f} ms"

@@ -38,6 +38,7 @@ import numpy as np
 
 from .._numeric import all_finite
 from ..errors import ParameterError, ShapeError
+from .goal import HandGoal
 from .hand_coupling import motors_to_joints
 from .icub import SHOULDER_A, SHOULDER_B_RAD, arm_joints, hand_frames
 from .robot_model import RobotDescription, chain_urdf_text, load_description, resolved_urdf_file, robot_urdf_path
@@ -167,6 +168,7 @@ class WholeBodyIK:
         self._orientation_on = True
         self._stale = False  # robot state written, kinematics not updated yet
         self._unwritten = False  # the last command not written to the robot yet
+        self._reset_to: np.ndarray | None = None  # the start the robot stands at (see _start_at), None: moved since
         self.reset(self.nominal if q0 is None else q0)
 
     # -- setup -------------------------------------------------------------------------------------
@@ -238,6 +240,7 @@ class WholeBodyIK:
             raise ParameterError("q holds NaN or inf")
         self._q = self.description.clip(q)
         self._write(self._q)
+        self._reset_to = None
 
     def _write(self, q: np.ndarray, update: bool = True) -> None:
         """Set the robot's joints; ``update=False`` defers the forward kinematics to :meth:`_fresh`."""
@@ -273,6 +276,28 @@ class WholeBodyIK:
         if kind not in self._frames:
             raise ParameterError(f"unknown frame kind {kind!r}; choose one of {list(self._frames)}")
         return self._frames[kind]
+
+    # -- as a function of the start ----------------------------------------------------------------
+    def pose(self, q, frame: str) -> tuple[np.ndarray, np.ndarray]:
+        """Forward kinematics: the world position [m] and rotation of ``frame`` at joint positions ``q``."""
+        self._start_at(q)
+        return self.frame_pose(frame)
+
+    def solve(self, q_start, goal: HandGoal) -> tuple[np.ndarray, IKStatus]:
+        """One control step from ``q_start`` towards ``goal``: (joint command [rad], status).
+
+        The answer depends on ``q_start`` and ``goal`` and on the solver's warm start (the
+        tasks it keeps between steps; a new :class:`WholeBodyIK` has none).
+        """
+        self._start_at(q_start)
+        return self.tick(goal.position, goal.rotation, goal.fingers, goal.frame)
+
+    def _start_at(self, q) -> None:
+        """:meth:`reset` to ``q``, unless the robot stands there already since the last reset."""
+        q = np.asarray(q, dtype=float)
+        if self._reset_to is None or q.shape != self._reset_to.shape or not np.array_equal(q, self._reset_to):
+            self.reset(q)
+            self._reset_to = q.copy()
 
     # -- one tick ----------------------------------------------------------------------------------
     def tick(self, position, rotation=None, fingers=None, frame: str = "palm") -> tuple[np.ndarray, IKStatus]:
@@ -331,6 +356,7 @@ class WholeBodyIK:
         q_new[self._qp_idx] = solved if ok else q_prev[self._qp_idx]
         q_cmd = self._guard(q_prev, q_new)
         self._q = q_cmd
+        self._reset_to = None
         # Written to the robot when something asks for it: the next tick usually starts from a measured state.
         self._unwritten = self._stale = True
         return q_cmd.copy(), self._status(ok, name, message)

@@ -18,9 +18,9 @@ in), rotated by ``task_frame_yaw_deg`` about the world's z axis; targets and com
 are in the world frame and converted here (``p_world_target``, ``R_world_task``).
 
 A step reads nothing but its arguments: the clocks (``now``, ``unix_now``) and the last
-compute time are inputs, and the IK is a tool, reset from the measured state on every
-tick (it may keep a warm start inside; the result is the IK's answer for this start and
-goal). It never raises: a failure inside a tick is a *fault*, the tick commands the
+compute time are inputs, and the IK is two functions of the measured start, its forward
+kinematics (``pose``) and one step towards the hand's goal (``solve``; it may keep a warm
+start inside). It never raises: a failure inside a tick is a *fault*, the tick commands the
 held posture, the reach is dropped, and the output's error record says why.
 
 A tick run again with messages that came after it (``recomputed``) or before its time
@@ -40,6 +40,7 @@ import numpy as np
 
 from ..._numeric import all_finite
 from ...errors import CDSError
+from ...kinematics.goal import HandGoal
 from ...kinematics.hand_coupling import MOTOR_RANGES_RAD, joints_to_motors
 from ..protocol import JointState, excerpt
 from .intake import error_record
@@ -52,9 +53,10 @@ __all__ = ["HandIK", "step"]
 class HandIK(Protocol):
     """What the loop needs of an IK (:class:`~cds_service.kinematics.ik.WholeBodyIK` is one).
 
-    ``reset`` sets the posture the next ``frame_pose``/``frame_position`` (forward
-    kinematics) and ``tick`` start from; ``tick`` returns the joint positions and a status
-    with ``ok``, ``position_error``, ``orientation_error`` and ``message``.
+    Two functions of the start: ``pose(q, frame)``, the forward kinematics, and
+    ``solve(q_start, goal)``, one step towards a :class:`~cds_service.kinematics.goal.HandGoal`
+    returning the joint positions and a status with ``ok``, ``position_error``,
+    ``orientation_error`` and ``message``. An IK may keep a warm start between steps.
     """
 
     description: Any
@@ -63,20 +65,12 @@ class HandIK(Protocol):
         """The frame a hand of ``kind`` ("power" or "pinch") is controlled by."""
         ...
 
-    def reset(self, q) -> None:
-        """Start from joint positions ``q`` [rad] (canonical order)."""
+    def pose(self, q, frame: str) -> tuple[np.ndarray, np.ndarray]:
+        """World position [m] and rotation of ``frame`` at joint positions ``q`` [rad] (canonical order)."""
         ...
 
-    def frame_pose(self, frame: str) -> tuple[np.ndarray, np.ndarray]:
-        """World position [m] and rotation of ``frame`` at the posture last reset to."""
-        ...
-
-    def frame_position(self, frame: str) -> np.ndarray:
-        """World position [m] of ``frame`` at the posture last reset to."""
-        ...
-
-    def tick(self, position, rotation=None, fingers=None, frame: str = "palm") -> tuple[np.ndarray, Any]:
-        """One step towards the hand ``position`` and ``rotation`` (world) and the finger motors; (q, status)."""
+    def solve(self, q_start, goal: HandGoal) -> tuple[np.ndarray, Any]:
+        """One step from ``q_start`` towards ``goal``: (q, status)."""
         ...
 
 
@@ -134,9 +128,8 @@ def _tick(setup, ik, s, inputs, now, unix_now, compute_ms, recomputed, advanced)
     phase = s.resume_phase if s.phase == "holding" else s.phase
     s = s.replace(tick_count=s.tick_count + 1, phase="idle" if phase == "waiting" else phase, pending=())
     q_start = _measured_start(setup, s)
-    ik.reset(q_start)
     s, applied, error = _apply_inputs(setup, ik, s, inputs, q_start, unix_now)
-    q, s = _command(setup, ik, s)
+    q, s = _command(setup, ik, s, q_start)
     q = _safe(setup, s, q, now)
     s = s.with_command(q, now)
     status = status_record(s, compute_ms, recomputed, advanced)
@@ -177,7 +170,7 @@ def _apply(setup, ik, s: LoopState, target: TargetIn | None, grasp: GraspIn | No
     R_world_task = setup.R_world_task
     R_task_world = R_world_task.T
     if target.hold:
-        _, R_task_hand = _hand_task(setup, ik, setup.frame_kind(ctrl.grasp))
+        _, R_task_hand = _hand_task(setup, ik, q_start, setup.frame_kind(ctrl.grasp))
         held = s.last_command if s.last_command is not None else q_start
         carry = (R_task_world @ target.position, R_task_hand, np.array(held[setup.fingers_idx]))
         return s.replace(phase="carrying", carry=carry), True
@@ -186,7 +179,7 @@ def _apply(setup, ik, s: LoopState, target: TargetIn | None, grasp: GraspIn | No
     p_task_object = None if target.object is None else R_task_world @ target.object
     started = s.phase != "reaching"
     if started:
-        p_task_hand, R_task_hand = _hand_task(setup, ik, setup.frame_kind(ctrl.grasp))
+        p_task_hand, R_task_hand = _hand_task(setup, ik, q_start, setup.frame_kind(ctrl.grasp))
         ctrl.reset(p_task_hand, R_task_hand, _fingers_motors(setup, q_start), *goal)
         s = s.replace(phase="reaching")
     moved = ctrl.set_target(*goal, object_pos=p_task_object)  # after a reset: the same target, only the object
@@ -201,9 +194,9 @@ def _measured_start(setup: LoopSetup, s: LoopState) -> np.ndarray:
     return q
 
 
-def _hand_task(setup: LoopSetup, ik: HandIK, kind: str) -> tuple[np.ndarray, np.ndarray]:
-    """(p_task_hand, R_task_hand) of the IK's posture."""
-    p_world_hand, R_world_hand = ik.frame_pose(setup.hand_frames[kind])
+def _hand_task(setup: LoopSetup, ik: HandIK, q: np.ndarray, kind: str) -> tuple[np.ndarray, np.ndarray]:
+    """(p_task_hand, R_task_hand) of the hand of ``kind`` at joint positions ``q``."""
+    p_world_hand, R_world_hand = ik.pose(q, setup.hand_frames[kind])
     R_task_world = setup.R_world_task.T
     return R_task_world @ p_world_hand, R_task_world @ R_world_hand
 
@@ -213,15 +206,15 @@ def _fingers_motors(setup: LoopSetup, q: np.ndarray) -> np.ndarray:
     return np.clip(m, MOTOR_RANGES_RAD[:, 0], MOTOR_RANGES_RAD[:, 1])
 
 
-def _command(setup: LoopSetup, ik: HandIK, s: LoopState) -> tuple[np.ndarray, LoopState]:
+def _command(setup: LoopSetup, ik: HandIK, s: LoopState, q_start: np.ndarray) -> tuple[np.ndarray, LoopState]:
     """The phase's joint positions before the safety filter, and the state with the CDS stepped."""
     kind = setup.frame_kind(s.controller.grasp)
-    frame = setup.hand_frames[kind]
     R_world_task = setup.R_world_task
     if s.phase in ("reaching", "converged"):
         ctrl = copy.copy(s.controller)
-        cmd = ctrl.tick(R_world_task.T @ ik.frame_position(frame))  # the CDS runs in the task frame
-        q, report = ik.tick(R_world_task @ cmd.hand_pos, R_world_task @ cmd.hand_rotation, cmd.fingers, kind)
+        cmd = ctrl.tick(_hand_task(setup, ik, q_start, kind)[0])  # the CDS runs in the task frame
+        goal = HandGoal(kind, R_world_task @ cmd.hand_pos, R_world_task @ cmd.hand_rotation, cmd.fingers)
+        q, report = ik.solve(q_start, goal)
         phase = "converged" if cmd.converged else "reaching"
         return q, s.replace(controller=ctrl, phase=phase, last_ik=report, alpha_beta=(cmd.alpha, cmd.beta))
     if s.phase == "carrying":
@@ -230,12 +223,12 @@ def _command(setup: LoopSetup, ik: HandIK, s: LoopState) -> tuple[np.ndarray, Lo
         if s.carry is None:
             raise CDSError("carrying without a carry goal")
         p_task_goal, R_task_hold, fingers_q = s.carry
-        p_task_hand = R_world_task.T @ ik.frame_position(frame)
+        p_task_hand = _hand_task(setup, ik, q_start, kind)[0]
         to_goal = p_task_goal - p_task_hand
         dist = float(np.linalg.norm(to_goal))
         v = to_goal * min(4.0, setup.config.service.carry_speed_m_s / max(dist, 1e-9))
         p_world_next = R_world_task @ (p_task_hand + v * setup.dt)
-        q, report = ik.tick(p_world_next, R_world_task @ R_task_hold, None, kind)
+        q, report = ik.solve(q_start, HandGoal(kind, p_world_next, R_world_task @ R_task_hold))
         q[setup.fingers_idx] = fingers_q
         return q, s.replace(last_ik=report)
     return _held(setup, s), s  # idle: hold the posture

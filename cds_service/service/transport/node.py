@@ -79,6 +79,11 @@ class Telemetry:
         self._thread = threading.Thread(target=self._run, daemon=True, name="cds-telemetry")
         self._thread.start()
 
+    @property
+    def native_id(self) -> int | None:
+        """The publishing thread's id in the operating system (its CPU affinity is read by it)."""
+        return self._thread.native_id
+
     def put(self, record: dict) -> None:
         """Queue a status record for publication (dropped, and counted, when the backlog is full)."""
         if self._queue.qsize() >= self._max_backlog:
@@ -200,6 +205,7 @@ class ServiceNode:
         return self._stop.is_set()
 
     overruns = property(lambda self: self.runner.stats.overruns, doc="Ticks late by more than a period.")
+    telemetry = property(lambda self: self._telemetry, doc="The telemetry thread while one runs (real time), or None.")
     recomputes = property(lambda self: self.runner.stats.recomputes, doc="Messages answered by a recomputed tick.")
     advances = property(lambda self: self.runner.stats.advances, doc="Messages answered by an advanced tick.")
 

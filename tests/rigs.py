@@ -1,0 +1,103 @@
+"""The tests' shared rigs: a service node with a kinematic robot over Zenoh, and a ROS 2 peer on rmw_zenoh's wire."""
+
+import queue
+import time
+
+import numpy as np
+from conftest import free_port
+
+from cds_service.config import load_config
+from cds_service.service.bridges.ros2 import JOINT_STATE, POSE_STAMPED, STRING, encode_attachment, topic_key
+from cds_service.service.control.loop import ControlLoop
+from cds_service.service.session import peer_of
+from cds_service.service.transport.node import ServiceNode
+from cds_service.sim.kinematic_robot import KinematicRobot
+
+
+class Rig:
+    """A running service node (thread) and a kinematic robot connected to it."""
+
+    def __init__(self, grasp_set, clock="lockstep", **overrides):
+        port = free_port()
+        self.config = load_config(
+            overrides={
+                "service.clock": clock,
+                "service.rate_hz": 100.0,
+                "zenoh.listen": [f"tcp/127.0.0.1:{port}"],
+                **overrides,
+            },
+            environ={},
+        )
+        self.loop = ControlLoop(grasp_set, self.config)
+        self.node = ServiceNode(self.loop, self.config)
+        self.thread = self.node.start()
+        self.robot = KinematicRobot(
+            peer_of(self.config.zenoh), self.config.service.robot_id, self.loop.ik.nominal, self.loop.dt
+        )
+        self.robot.wait_for_service()
+
+    def target_near_hand(self, offset=(-0.15, -0.08, -0.05)):
+        p, _ = self.loop.ik.frame_pose(self.loop.ik.frame_name("power"))
+        return p + np.array(offset)
+
+    def status(self, timeout=1.0):
+        """The status of the tick that answered the robot's latest state."""
+        deadline = time.monotonic() + timeout
+        found = None
+        while time.monotonic() < deadline:
+            for s in self.robot.drain(self.robot.statuses):
+                if s.get("state_seq") == self.robot.seq:
+                    found = s
+            if found is not None:
+                return found
+            time.sleep(0.001)
+        raise AssertionError(f"no status for state {self.robot.seq}")
+
+    def errors(self, timeout=1.0, n=1):
+        """At least ``n`` error records (waits up to ``timeout``)."""
+        out, deadline = [], time.monotonic() + timeout
+        while len(out) < n and time.monotonic() < deadline:
+            out += self.robot.drain(self.robot.errors)
+            time.sleep(0.002)
+        return out
+
+    def close(self):
+        ended = self.node.shutdown()
+        self.robot.close()
+        return not ended
+
+
+def check_command(rig, previous, cmd):
+    d = rig.loop.desc
+    q = cmd.positions
+    assert np.all(np.isfinite(q))
+    assert np.all(q >= d.lower - 1e-12) and np.all(q <= d.upper + 1e-12)
+    if previous is not None:
+        assert np.all(np.abs(q - previous) <= d.velocity * rig.loop.dt + 1e-9)
+
+
+class RosPeer:
+    """What a ROS 2 node on rmw_zenoh puts on the wire: CDR on the typed keys, with the attachment."""
+
+    def __init__(self, session, codec, domain=0):
+        self.session, self.codec, self.domain = session, codec, domain
+        self.gid, self.seq = bytes(range(100, 116)), 0
+        self.commands: queue.SimpleQueue = queue.SimpleQueue()
+        key = topic_key(domain, "/icub/joint_commands", JOINT_STATE, codec.type_hash(JOINT_STATE))
+        self._sub = session.declare_subscriber(key, lambda s: self.commands.put(s.payload.to_bytes()))
+        self.pub_target = session.declare_publisher(
+            topic_key(domain, "/icub/cds/target", POSE_STAMPED, codec.type_hash(POSE_STAMPED))
+        )
+        self.pub_grasp = session.declare_publisher(
+            topic_key(domain, "/icub/cds/grasp", STRING, codec.type_hash(STRING))
+        )
+
+    def _put(self, pub, payload):
+        self.seq += 1
+        pub.put(payload, attachment=encode_attachment(self.seq, time.time_ns(), self.gid))
+
+    def pose(self, position, frame_id="world", quat=(0.0, 0.0, 0.0, 1.0)):
+        self._put(self.pub_target, self.codec.pose_stamped(0.0, frame_id, position, quat))
+
+    def grasp(self, name):
+        self._put(self.pub_grasp, self.codec.string(name))
