@@ -9,6 +9,7 @@ from conftest import free_port
 from cds_service.config import load_config
 from cds_service.service.bridges.ros2 import JOINT_STATE, POSE_STAMPED, STRING, encode_attachment, topic_key
 from cds_service.service.control.loop import ControlLoop
+from cds_service.service.protocol import decode_reply
 from cds_service.service.session import peer_of
 from cds_service.service.transport.node import ServiceNode
 from cds_service.sim.kinematic_robot import KinematicRobot
@@ -41,25 +42,29 @@ class Rig:
         return p + np.array(offset)
 
     def status(self, timeout=1.0):
-        """The status of the tick that answered the robot's latest state."""
-        deadline = time.monotonic() + timeout
-        found = None
-        while time.monotonic() < deadline:
-            for s in self.robot.drain(self.robot.statuses):
-                if s.get("state_seq") == self.robot.seq:
-                    found = s
-            if found is not None:
-                return found
-            time.sleep(0.001)
-        raise AssertionError(f"no status for state {self.robot.seq}")
+        """The status of the tick that answered the robot's latest state (waits on the queue, up to ``timeout``)."""
+        deadline, found = time.monotonic() + timeout, None
+        while found is None:
+            try:
+                s = decode_reply(self.robot.statuses.get(timeout=max(0.0, deadline - time.monotonic())))
+            except queue.Empty:
+                raise AssertionError(f"no status for state {self.robot.seq}") from None
+            if s.get("state_seq") == self.robot.seq:
+                found = s
+        for s in self.robot.drain(self.robot.statuses):  # a later status of the same state is the one to read
+            if s.get("state_seq") == self.robot.seq:
+                found = s
+        return found
 
     def errors(self, timeout=1.0, n=1):
-        """At least ``n`` error records (waits up to ``timeout``)."""
-        out, deadline = [], time.monotonic() + timeout
-        while len(out) < n and time.monotonic() < deadline:
-            out += self.robot.drain(self.robot.errors)
-            time.sleep(0.002)
-        return out
+        """At least ``n`` error records, if they come within ``timeout`` (waits on the queue)."""
+        out, deadline = self.robot.drain(self.robot.errors), time.monotonic() + timeout
+        while len(out) < n and (left := deadline - time.monotonic()) > 0:
+            try:
+                out.append(decode_reply(self.robot.errors.get(timeout=left)))
+            except queue.Empty:
+                break
+        return out + self.robot.drain(self.robot.errors)
 
     def close(self):
         ended = self.node.shutdown()
