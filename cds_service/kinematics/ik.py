@@ -295,7 +295,7 @@ class WholeBodyIK:
     def _start_at(self, q) -> None:
         """:meth:`reset` to ``q``, unless the robot stands there already since the last reset."""
         q = np.asarray(q, dtype=float)
-        if self._reset_to is None or q.shape != self._reset_to.shape or not np.array_equal(q, self._reset_to):
+        if self._reset_to is None or not np.array_equal(q, self._reset_to):
             self.reset(q)
             self._reset_to = q.copy()
 

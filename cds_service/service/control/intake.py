@@ -1,6 +1,7 @@
 """Messages in: each wire message checked and turned into a typed input, or rejected with a reason.
 
-Every function here is pure: ``(setup, state, message, clocks) -> (state, Intake)``. The
+Every function here is pure: ``(setup, state, message, now, unix_now) -> (state, Intake)``,
+``now`` the message's arrival [s, monotonic] and ``unix_now`` Unix time [s]. The
 state they return carries what taking a message changes: the per-sender order
 (``LoopState.seqs``), the rejection count, and for a joint state or a reset the robot's
 state itself. A target or grasp is not applied here: it comes back as the
@@ -139,7 +140,9 @@ def _is_restart(setup: LoopSetup, s: LoopState, robot: JointState, now: float) -
     raise ProtocolError(f"out of order: time {robot.time:.6f} s before {last.time:.6f} s", key, robot.seq)
 
 
-def target(setup: LoopSetup, s: LoopState, message: TargetMsg | bytes, unix_now: float) -> tuple[LoopState, Intake]:
+def target(
+    setup: LoopSetup, s: LoopState, message: TargetMsg | bytes, now: float, unix_now: float
+) -> tuple[LoopState, Intake]:
     """Take a target (decoded, or its wire bytes): inside the workspace, in order, not stale."""
     key = setup.keys.target
     try:
@@ -162,7 +165,9 @@ def target(setup: LoopSetup, s: LoopState, message: TargetMsg | bytes, unix_now:
     return s, Intake(input=taken, accepted=_acknowledgement(s, key, msg.seq, msg.sender))
 
 
-def grasp(setup: LoopSetup, s: LoopState, message: GraspMsg | bytes, unix_now: float) -> tuple[LoopState, Intake]:
+def grasp(
+    setup: LoopSetup, s: LoopState, message: GraspMsg | bytes, now: float, unix_now: float
+) -> tuple[LoopState, Intake]:
     """Take a grasp selection (decoded, or its wire bytes): a grasp of the model, in order, not stale."""
     key = setup.keys.grasp
     try:
@@ -179,7 +184,9 @@ def grasp(setup: LoopSetup, s: LoopState, message: GraspMsg | bytes, unix_now: f
     return s, Intake(input=GraspIn(msg.grasp, msg.seq), accepted=_acknowledgement(s, key, msg.seq, msg.sender))
 
 
-def reset(setup: LoopSetup, s: LoopState, message: ResetMsg | bytes, unix_now: float) -> tuple[LoopState, Intake]:
+def reset(
+    setup: LoopSetup, s: LoopState, message: ResetMsg | bytes, now: float, unix_now: float
+) -> tuple[LoopState, Intake]:
     """Start over: the state a new loop starts with, bar the counters and the grasp.
 
     The next joint state is taken as it is (the robot may have been moved by hand or

@@ -111,7 +111,7 @@ class ControlLoop:
         ``now`` is its arrival [s, monotonic]. A target or grasp waits for the next tick;
         the returned :class:`~.state.Intake` holds its acknowledgement or its error record.
         """
-        self.state, got = _TAKE[kind](self.setup, self.state, message, *_clocks(kind, now, self.unix_clock()))
+        self.state, got = _TAKE[kind](self.setup, self.state, message, now, self.unix_clock())
         if got.error is not None:
             self.last_error = got.error
         if got.input is not None:
@@ -198,11 +198,6 @@ class ControlLoop:
             if out.error.get("fault"):
                 self._last = None
         return out
-
-
-def _clocks(kind: str, now: float, unix_now: float) -> tuple[float, ...]:
-    """The clocks an intake function takes: a joint state its arrival too."""
-    return (now, unix_now) if kind == "joint_state" else (unix_now,)
 
 
 def _setup(config: Config, grasp_set: GraspSet, keys: Keys, ik: HandIK, dt: float) -> LoopSetup:

@@ -42,6 +42,7 @@ from ..._numeric import all_finite
 from ...errors import CDSError
 from ...kinematics.goal import HandGoal
 from ...kinematics.hand_coupling import MOTOR_RANGES_RAD, joints_to_motors
+from ...kinematics.robot_model import RobotDescription
 from ..protocol import JointState, excerpt
 from .intake import error_record
 from .state import GraspIn, Input, LoopSetup, LoopState, TargetIn, TickOutput, without_reach
@@ -59,7 +60,7 @@ class HandIK(Protocol):
     ``orientation_error`` and ``message``. An IK may keep a warm start between steps.
     """
 
-    description: Any
+    description: RobotDescription
 
     def frame_name(self, kind: str) -> str:
         """The frame a hand of ``kind`` ("power" or "pinch") is controlled by."""
@@ -105,13 +106,9 @@ def _joints(s: LoopState) -> JointState:
     return s.robot
 
 
-def _fresh_state(setup: LoopSetup, s: LoopState, now: float) -> bool:
-    return s.robot is not None and now - s.robot_arrival <= setup.config.service.watchdog_timeout_s
-
-
 def is_fresh(setup: LoopSetup, s: LoopState, now: float) -> bool:
     """True while the latest joint state is younger than the watchdog's timeout."""
-    return _fresh_state(setup, s, now)
+    return s.robot is not None and now - s.robot_arrival <= setup.config.service.watchdog_timeout_s
 
 
 def _tick(setup, ik, s, inputs, now, unix_now, compute_ms, recomputed, advanced) -> tuple[LoopState, TickOutput]:
@@ -119,7 +116,7 @@ def _tick(setup, ik, s, inputs, now, unix_now, compute_ms, recomputed, advanced)
     if s.robot is None:  # the inputs wait for a joint state
         s = s.replace(tick_count=s.tick_count + 1, phase="waiting", pending=inputs)
         return s, TickOutput(None, -1, status_record(s, compute_ms))
-    if not _fresh_state(setup, s, now):  # the watchdog: hold; the inputs wait for a fresh joint state
+    if not is_fresh(setup, s, now):  # the watchdog: hold; the inputs wait for a fresh joint state
         resume = s.phase if s.phase != "holding" else s.resume_phase
         hold = _held(setup, s)
         s = s.replace(tick_count=s.tick_count + 1, resume_phase=resume, phase="holding", pending=inputs)

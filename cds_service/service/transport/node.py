@@ -37,14 +37,10 @@ import time
 from collections.abc import Callable
 
 from ...config import Config
-from ...errors import ConfigError, ProtocolError
+from ...errors import ConfigError
 from ..control.loop import ControlLoop, TickOutput
 from ..protocol import (
     Keys,
-    decode_grasp,
-    decode_joint_state,
-    decode_reset,
-    decode_target,
     encode_joint_command,
     encode_json,
     plain,
@@ -338,23 +334,6 @@ class ServiceNode:
         except Exception:  # noqa: BLE001 - the errors key itself failed: the log has it
             log.exception("publishing the error failed")
 
-    def _decode(self, kind: str, payload):
-        """The typed message of a wire payload, decoded here at the edge (ProtocolError names what is wrong)."""
-        if kind == "joint_state":
-            return decode_joint_state(payload, self.loop.desc.n_joints, self.keys.joint_state)
-        decode = {"target": decode_target, "grasp": decode_grasp, "reset": decode_reset}[kind]
-        return decode(payload, getattr(self.keys, kind))
-
-    def _decoded(self, kind: str, payload):
-        """The typed message, or None after rejecting the payload on the errors key."""
-        try:
-            return self._decode(kind, payload)
-        except ProtocolError as exc:
-            self.publish_error(
-                self.loop.reject_invalid(exc.key or f"cds/{self.keys.robot_id}/{kind}", str(exc), exc.seq)
-            )
-            return None
-
     def _handle_item(self, item) -> bool:
         kind, payload, extra = item
         if kind == "ros2_rejected":  # a ROS message that could not be translated (see service.ros2)
@@ -369,10 +348,7 @@ class ServiceNode:
         if kind != "joint_state":
             self.publish_accepted(self.take_message(item)[0])
             return False
-        msg = self._decoded(kind, payload)
-        if msg is None:
-            return False
-        error = self.loop.on_joint_state(msg, extra)
+        error = self.loop.on_joint_state(payload, extra)  # decoded and checked by the loop's intake
         self.publish_error(error)
         self._log_restarts()
         return error is None
@@ -389,10 +365,7 @@ class ServiceNode:
     def take_message(self, item) -> tuple[dict | None, dict | None]:
         """Give a target, grasp or reset to the loop: (its acknowledgement to publish, or None; its error, published)."""
         kind, payload, arrival = item
-        msg = self._decoded(kind, payload)
-        if msg is None:
-            return None, self.loop.last_error
-        got = self.loop.take(kind, msg, arrival)
+        got = self.loop.take(kind, payload, arrival)
         self.publish_error(got.error)
         return got.accepted, got.error
 
