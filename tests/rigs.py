@@ -9,16 +9,22 @@ from conftest import free_port
 from cds_service.config import load_config
 from cds_service.service.bridges.ros2 import JOINT_STATE, POSE_STAMPED, STRING, encode_attachment, topic_key
 from cds_service.service.control.loop import ControlLoop
-from cds_service.service.protocol import decode_reply
+from cds_service.service.protocol import decode_joint_command, decode_reply
 from cds_service.service.session import peer_of
+from cds_service.service.transport.clock import ManualClock
 from cds_service.service.transport.node import ServiceNode
 from cds_service.sim.kinematic_robot import KinematicRobot
 
 
 class Rig:
-    """A running service node (thread) and a kinematic robot connected to it."""
+    """A running service node (thread) and a kinematic robot connected to it.
 
-    def __init__(self, grasp_set, clock="lockstep", **overrides):
+    With ``manual_clock``, the node's runner ticks on a :class:`ManualClock` that only the
+    test moves (:meth:`advance`, :meth:`stream`): a real-time runner in lockstep, with its
+    messages still on a real Zenoh session.
+    """
+
+    def __init__(self, grasp_set, clock="lockstep", manual_clock=False, **overrides):
         port = free_port()
         self.config = load_config(
             overrides={
@@ -30,12 +36,62 @@ class Rig:
             environ={},
         )
         self.loop = ControlLoop(grasp_set, self.config)
-        self.node = ServiceNode(self.loop, self.config)
+        self.clock = ManualClock() if manual_clock else None
+        self.node = ServiceNode(self.loop, self.config, clock=self.clock)
         self.thread = self.node.start()
         self.robot = KinematicRobot(
             peer_of(self.config.zenoh), self.config.service.robot_id, self.loop.ik.nominal, self.loop.dt
         )
         self.robot.wait_for_service()
+
+    # -- the manual clock ---------------------------------------------------------------------------
+    def advance(self, seconds):
+        """Move the manual clock on by ``seconds``, at most a period at a time (the runner ticks on each)."""
+        left = seconds
+        while left > 1e-12:
+            dt = min(left, self.loop.dt)
+            self.clock.advance(dt)
+            left -= dt
+
+    def send_state(self):
+        """Send the robot's joint state and wait until the service took it (its runner waits again); its seq."""
+        seq = self.robot.send_state()
+        self.clock.wait_until(lambda: (robot := self.loop.state.robot) is not None and robot.seq == seq)
+        return seq
+
+    def stream(self, n, follow=False):
+        """``n`` ticks of the manual clock (a period each, or two), each after a joint state that it answers.
+
+        Returns every command that arrived, in order (recomputed ones too); each period's
+        is waited for on the queue, no sleep. With ``follow``, the robot takes the posture
+        of each period's command.
+        """
+        seen = []
+        for _ in range(n):
+            seq = self.send_state()
+            ticks = self.node.ticks
+            while self.node.ticks == ticks:  # an advanced tick may have taken this period's slot
+                self.clock.advance(self.loop.dt)
+            while not seen or seen[-1].state_seq != seq:
+                try:
+                    _, payload = self.robot.commands.get(timeout=5.0)
+                except queue.Empty:
+                    raise AssertionError(f"no command answered state {seq}") from None
+                seen.append(decode_joint_command(payload, self.robot.q.size))
+            if follow:
+                self.robot.q = seen[-1].positions.copy()
+        return seen
+
+    def statuses_through(self, tick, timeout=5.0):
+        """Every status up to and including the first of tick ``tick`` or later (waits on the queue)."""
+        out = self.robot.drain(self.robot.statuses)
+        deadline = time.monotonic() + timeout
+        while not any(s["tick"] >= tick for s in out):
+            try:
+                out.append(decode_reply(self.robot.statuses.get(timeout=max(0.0, deadline - time.monotonic()))))
+            except queue.Empty:
+                raise AssertionError(f"no status of tick {tick} within {timeout} s") from None
+        return out
 
     def target_near_hand(self, offset=(-0.15, -0.08, -0.05)):
         p, _ = self.loop.ik.frame_pose(self.loop.ik.frame_name("power"))

@@ -123,17 +123,17 @@ def test_dimension_mismatch_and_nan_state(model):
 
 def _algorithm_1(model, state, params, coupled=True):
     """Algorithm 1 written out from the model's parts, one slave and one query at a time."""
-    xi_m_dot = model.master._gmr.predict(state.xi_m[None])[0]
+    xi_m_dot = model.master.velocity(state.xi_m)[0]
     xi_m = state.xi_m + params.dt * xi_m_dot
     psi = model.coupling(xi_m)
     out = []
     for s, x in zip(model.slaves, state.xi_s, strict=True):
         if coupled:
             tilde = s.inference.predict(psi[None])[0]
-            v = s.dynamics._gmr.predict((params.beta * (x - tilde))[None])[0]
+            v = s.dynamics.velocity(params.beta * (x - tilde))[0]
             out.append(x + params.alpha * params.dt * v)
         else:
-            out.append(x + params.dt * s.dynamics._gmr.predict(x[None])[0])
+            out.append(x + params.dt * s.dynamics.velocity(x)[0])
     return xi_m, out
 
 

@@ -118,6 +118,24 @@ def test_the_service_rooms_point_one_way():
     assert not _in_circles(edges)
 
 
+def test_the_runner_is_given_what_it_needs_and_knows_no_node():
+    """In ``service.transport``: clock <- ports <- runners <- node; nothing points back up."""
+    order = {"clock": 0, "ports": 1, "runners": 2, "node": 3}
+    wrong = []
+    for a, b in _imports():
+        pa, pb = a.split("."), b.split(".")
+        if pa[:2] == pb[:2] == ["service", "transport"] and len(pa) > 2 and len(pb) > 2:
+            if pa[2] in order and pb[2] in order and order[pb[2]] >= order[pa[2]] and pa[2] != pb[2]:
+                wrong.append(f"{a} imports {b}")
+    assert not wrong, "transport modules that point up:\n" + "\n".join(wrong)
+    import inspect
+
+    from cds_service.service.transport.runners import LockstepRunner, RealtimeRunner
+
+    for runner in (LockstepRunner, RealtimeRunner):
+        assert list(inspect.signature(runner).parameters) == ["ports", "config", "stats", "clock"]
+
+
 def test_no_function_of_the_package_is_over_60_lines():
     long = []
     for path in ROOT.rglob("*.py"):

@@ -1,7 +1,5 @@
 """Recomputing a tick when a target or grasp arrives between ticks (real time): what it answers, and its limits."""
 
-import time
-
 import numpy as np
 import pytest
 
@@ -153,9 +151,11 @@ def test_a_message_applied_by_a_tick_is_not_applied_again(small_grasp_set):
 
 
 def _four_targets_mid_reach(r):
-    """Over the rig's Zenoh session (real time): 4 targets 66 ms apart while joint states stream.
+    """On the rig's manual clock (20 Hz), over its Zenoh session: 4 targets 66 ms apart, joint states every 11 ms.
 
-    Returns the targets, every status, the seqs of every command, and the health reply.
+    Each target is acknowledged after it was answered (recomputed, advanced or left to
+    the next tick). Returns the targets, every status, the seqs of every command, and
+    the health reply.
     """
     from cds_service.service.protocol import decode_joint_command, decode_json
 
@@ -164,14 +164,14 @@ def _four_targets_mid_reach(r):
         targets = [first + k * np.array([0.0, 0.02, 0.0]) for k in range(4)]
         for target in targets:
             for _ in range(6):
-                r.robot.send_state()
-                time.sleep(0.011)
-            r.robot.send_target(target.tolist(), wait=False)
+                r.send_state()
+                r.advance(0.011)
+            assert r.robot.send_target(target.tolist())
         for _ in range(6):
-            r.robot.send_state()
-            time.sleep(0.011)
-        time.sleep(0.1)
-        statuses = r.robot.drain(r.robot.statuses)
+            r.send_state()
+            r.advance(0.011)
+        r.advance(0.1)  # two more ticks on time after the last answer
+        statuses = r.statuses_through(r.loop.tick_count)
         seqs = {decode_joint_command(p).seq for _, p in r.robot.drain(r.robot.commands, decode=False)}
         replies = r.robot.session.get(f"cds/{r.config.service.robot_id}/query/health", timeout=5.0)
         health = [decode_json(reply.ok.payload.to_bytes()) for reply in replies][0]
@@ -188,6 +188,7 @@ def test_the_real_time_service_answers_a_target_between_ticks_with_a_recomputed_
     r = Rig(
         small_grasp_set,
         clock="realtime",
+        manual_clock=True,
         **{"service.rate_hz": 20.0, "service.status_rate_hz": 20.0, "service.recompute_on_message": enabled},
     )
     targets, statuses, seqs, health = _four_targets_mid_reach(r)
@@ -196,7 +197,7 @@ def test_the_real_time_service_answers_a_target_between_ticks_with_a_recomputed_
     if not enabled:
         assert recomputed == []
         return
-    assert len(recomputed) >= 2  # of 4 targets, each recomputed unless it came within ~1 ms of a tick
+    assert len(recomputed) >= 2  # of 4 targets (16, 18, 2 and 14 ms before a tick), each recomputed where it fits
     for s in recomputed:
         assert any(np.allclose(s["target"], t) for t in targets)
         assert s["command_seq"] in seqs  # its command was published
@@ -205,41 +206,30 @@ def test_the_real_time_service_answers_a_target_between_ticks_with_a_recomputed_
 
 
 def test_real_time_commands_stay_safe_under_a_storm_of_targets_and_grasps(small_grasp_set):
-    import threading
-
     from rigs import Rig
 
     from cds_service.service.protocol import decode_joint_command
 
-    r = Rig(small_grasp_set, clock="realtime")  # 100 Hz
+    # 100 Hz on a manual clock. Most messages are acknowledged before the clock moves on
+    # (answered between ticks); every fourth is not waited for and reaches the runner
+    # wherever it is (waiting, ticking or answering another), as a storm from outside would.
+    r = Rig(small_grasp_set, clock="realtime", manual_clock=True)
     rng = np.random.default_rng(7)
     lo, hi = np.array(r.config.service.workspace_min), np.array(r.config.service.workspace_max)
-    stop = threading.Event()
-    commands = []
-
-    def robot():  # a kinematic robot: streams its state, follows the latest command
-        while not stop.is_set():
-            for _, payload in r.robot.drain(r.robot.commands, decode=False):
-                cmd = decode_joint_command(payload)
-                commands.append(cmd)
-                r.robot.q = cmd.positions
-            r.robot.send_state()
-            time.sleep(0.004)
-
-    th = threading.Thread(target=robot, daemon=True)
-    th.start()
     try:
+        commands = r.stream(1, follow=True)
         r.robot.send_target(r.target_near_hand().tolist(), wait=False)
         for k in range(60):
-            time.sleep(rng.uniform(0.005, 0.05))
+            commands += r.stream(int(rng.integers(0, 5)), follow=True)  # a kinematic robot follows the commands
+            r.advance(rng.uniform(0.0, r.loop.dt))  # the next message lands anywhere in a period
+            wait = k % 4 != 3
             if k % 3 == 2:
-                r.robot.send_grasp(str(rng.choice(small_grasp_set.names)), wait=False)
+                r.robot.send_grasp(str(rng.choice(small_grasp_set.names)), wait=wait)
             else:
-                r.robot.send_target(rng.uniform(lo, hi).tolist(), wait=False)
-        time.sleep(0.1)
+                r.robot.send_target(rng.uniform(lo, hi).tolist(), wait=wait)
+        commands += r.stream(3, follow=True)
+        commands += [decode_joint_command(p) for _, p in r.robot.drain(r.robot.commands, decode=False)]
     finally:
-        stop.set()
-        th.join(2.0)
         recomputes = r.node.recomputes
         r.close()
     assert recomputes >= 10  # the storm went through the recomputation path
@@ -314,7 +304,12 @@ def test_recomputing_an_advanced_tick_keeps_both_commands_before_it_within_the_t
 def test_the_real_time_service_runs_the_next_tick_early_when_a_recomputation_would_not_fit(small_grasp_set):
     from rigs import Rig
 
-    r = Rig(small_grasp_set, clock="realtime", **{"service.rate_hz": 20.0, "service.status_rate_hz": 20.0})
+    r = Rig(
+        small_grasp_set,
+        clock="realtime",
+        manual_clock=True,
+        **{"service.rate_hz": 20.0, "service.status_rate_hz": 20.0},
+    )
     r.node.runner.policy.should_recompute = lambda *_: False  # a recomputation never fits: advance instead
     r.node.timing = []
     targets, statuses, seqs, health = _four_targets_mid_reach(r)

@@ -18,7 +18,7 @@ from rigs import Rig, check_command  # noqa: E402
 
 from cds_service.config import load_config  # noqa: E402
 from cds_service.service.control.loop import ControlLoop  # noqa: E402
-from cds_service.service.protocol import decode_json, encode_joint_state, encode_json  # noqa: E402
+from cds_service.service.protocol import decode_joint_command, decode_json, encode_joint_state, encode_json  # noqa: E402
 from cds_service.service.session import open_session, peer_of  # noqa: E402
 from cds_service.service.transport.node import ServiceNode  # noqa: E402
 
@@ -139,25 +139,22 @@ def test_liveliness_token_and_clean_shutdown(small_grasp_set):
 
 
 def test_watchdog_holds_the_posture_and_resumes(small_grasp_set):
-    r = Rig(small_grasp_set, clock="realtime", **{"service.watchdog_timeout_s": 0.05})
+    # The watchdog is about silence on the runner's clock: a manual clock makes 0.25 s of it without waiting.
+    r = Rig(small_grasp_set, clock="realtime", manual_clock=True, **{"service.watchdog_timeout_s": 0.05})
     try:
         r.robot.send_target(r.target_near_hand().tolist())
-        for _ in range(10):
-            r.robot.send_state()
-            time.sleep(0.01)
-        time.sleep(0.25)  # the watchdog is about wall-clock silence: we have to be silent for real
-        statuses = r.robot.drain(r.robot.statuses)
+        r.stream(10)
+        streamed = r.loop.tick_count
+        r.advance(0.25)  # 25 periods with no joint state
+        statuses = r.statuses_through(r.loop.tick_count)
         held = [s for s in statuses if s["watchdog"]]
         assert held and held[-1]["phase"] == "holding"
-        commands = r.robot.drain(r.robot.commands, decode=False)
-        from cds_service.service.protocol import decode_joint_command
-
-        last_two = [decode_joint_command(p).positions for _, p in commands[-2:]]
-        np.testing.assert_array_equal(last_two[0], last_two[1])  # holding: the same posture
-        for _ in range(5):
-            r.robot.send_state()
-            time.sleep(0.01)
-        statuses = r.robot.drain(r.robot.statuses)
+        assert all(s["tick"] > streamed + 4 for s in held)  # not before 0.05 s of silence (5 periods)
+        silent = [decode_joint_command(p).positions for _, p in r.robot.drain(r.robot.commands, decode=False)]
+        assert len(silent) >= 20
+        np.testing.assert_array_equal(silent[-2], silent[-1])  # holding: the same posture
+        r.stream(5)
+        statuses = r.statuses_through(r.loop.tick_count)
         resumed = [s for s in statuses if not s["watchdog"]]
         assert resumed and resumed[-1]["phase"] in ("reaching", "converged")
     finally:
@@ -302,21 +299,15 @@ def test_telemetry_publishes_in_order_off_the_calling_thread_and_drops_when_behi
 
 
 def test_real_time_statuses_arrive_in_tick_order_after_their_commands(small_grasp_set):
-    r = Rig(small_grasp_set, clock="realtime")
+    r = Rig(small_grasp_set, clock="realtime", manual_clock=True)
     try:
         r.robot.send_target(r.target_near_hand().tolist())
-        for _ in range(30):
-            r.robot.send_state()
-            time.sleep(0.01)
-        time.sleep(0.05)
-        statuses = r.robot.drain(r.robot.statuses)
-        commands = r.robot.drain(r.robot.commands, decode=False)
-        from cds_service.service.protocol import decode_joint_command
-
+        commands = r.stream(30)
+        statuses = r.statuses_through(r.loop.tick_count)
         assert r.node.telemetry is not None and r.node.telemetry.dropped == 0
         ticks = [(s["tick"], s["recomputed"]) for s in statuses]  # a recomputed tick follows its first computation
         assert len(ticks) >= 20 and ticks == sorted(set(ticks))  # every status once, in order
-        seen = {decode_joint_command(p).seq for _, p in commands}
+        seen = {c.seq for c in commands}
         named = [s["command_seq"] for s in statuses if s["command_seq"] is not None]
         assert named and set(named) <= seen  # each status names a command that was published
         assert any(s["phase"] == "reaching" for s in statuses)
@@ -330,12 +321,9 @@ def test_the_control_thread_runs_on_its_configured_cpu_and_nothing_else_moves(sm
 
     before = os.sched_getaffinity(0)
     cpu = max(before)
-    r = Rig(small_grasp_set, clock="realtime", **{"service.cpu_affinity": [cpu]})
+    r = Rig(small_grasp_set, clock="realtime", manual_clock=True, **{"service.cpu_affinity": [cpu]})
     try:
-        deadline = time.monotonic() + 5.0
-        while r.node.telemetry is None and time.monotonic() < deadline:
-            time.sleep(0.01)
-        time.sleep(0.05)
+        r.clock.settle()  # the runner waits: its telemetry thread started, its own thread pinned
         control = os.sched_getaffinity(r.thread.native_id)
         telemetry = os.sched_getaffinity(r.node.telemetry.native_id)
     finally:
@@ -361,8 +349,8 @@ def test_a_service_run_on_the_callers_thread_gives_its_cpus_back(small_grasp_set
     )
     seen = []
     with ServiceNode(ControlLoop(small_grasp_set, config), config) as node:
-        next_message = node.next_message  # the runner waits for messages on its (the control) thread
-        node.next_message = lambda timeout: seen.append(os.sched_getaffinity(0)) or next_message(timeout)
+        next_message = node.ports.next_message  # the runner waits for messages on its (the control) thread
+        node.ports.next_message = lambda timeout: seen.append(os.sched_getaffinity(0)) or next_message(timeout)
         node.run(duration_s=0.05)
     assert seen and all(cpus == {min(before)} for cpus in seen) and os.sched_getaffinity(0) == before
 

@@ -83,7 +83,9 @@ def test_finger_links_get_the_armature_floor_and_do_not_chatter(fresh_world):
     world.reset_robot(world.command)
     q0 = world.command.copy()
     moving = d.index(["torso_yaw", "torso_pitch", "r_shoulder_pitch", "r_elbow"])
-    fingers = np.concatenate([world._finger_idx["l"], world._finger_idx["r"]])
+    from cds_service.kinematics.icub import finger_joints
+
+    fingers = np.concatenate([d.index(finger_joints("l")), d.index(finger_joints("r"))])
     worst = 0.0
     for k in range(100):
         q = q0.copy()
@@ -128,7 +130,10 @@ def _rest_and_held(runner, scenario):
     """Where the scenario's object rested (its centre height [m]), and whether it is now off table and stand."""
     name = {"falling_object": "ball"}.get(scenario, "cylinder")  # pinch_to_power ends on the cylinder
     rest_z = TABLE_TOP_Z + STAND_HEIGHT + OBJECTS[name].size / 2
-    return name, rest_z, runner._held(name)
+    w = runner.world  # off the table and every stand, read from the world, not from the runner's own judgement
+    body = w.objects[name]
+    held = not w.in_contact(body, w.table) and not any(w.in_contact(body, stand) for stand in w.stands)
+    return name, rest_z, held
 
 
 @pytest.mark.parametrize("scenario", SCENARIOS)
@@ -208,10 +213,13 @@ def test_welded_joints_hold_the_nominal_posture_where_the_full_robot_would(world
         for link in ("l_hand", "l_index_3_link", "r_hand", "r_power_grasp", "r_pinch", "head"):
             for a, b in zip(world.link_pose(link), free.link_pose(link), strict=True):
                 np.testing.assert_allclose(a, b, atol=1e-6, err_msg=link)  # PyBullet composes in float32
+        from cds_service.kinematics.ik import nominal_posture
+
+        welded_at = nominal_posture(world.description)[~world.moving]  # welded joints keep the nominal posture
         measured, _ = world.joint_state()
-        np.testing.assert_allclose(measured[~world.moving], world._welded_q[~world.moving])
+        np.testing.assert_allclose(measured[~world.moving], welded_at)
         bad = world.description.clip(q + 0.3 * ~world.moving)
         world.apply_command(bad)  # a command to a welded joint is checked, and has no effect
-        np.testing.assert_allclose(world.command[~world.moving], world._welded_q[~world.moving])
+        np.testing.assert_allclose(world.command[~world.moving], welded_at)
     finally:
         free.close()

@@ -239,12 +239,22 @@ class Ros2Bridge:
         enqueue: Called from zenoh's threads with ``(kind, payload, arrival)``: kind
             ``target`` or ``grasp`` with the translated native JSON, or ``ros2_rejected``
             with ``(ros key, reason, seq)``.
+        now: The clock that stamps arrivals (the runner's).
     """
 
     node_name = "cds_service"
 
-    def __init__(self, session, section: Ros2Section, robot_id: str, joint_names, enqueue: Callable):
+    def __init__(
+        self,
+        session,
+        section: Ros2Section,
+        robot_id: str,
+        joint_names,
+        enqueue: Callable,
+        now: Callable[[], float] = time.monotonic,
+    ):
         self.codec = Ros2Codec()
+        self._now = now
         self.section = section
         self.topics = Ros2Topics(robot_id, section.namespace)
         self.joint_names = tuple(joint_names)
@@ -306,7 +316,7 @@ class Ros2Bridge:
 
     # -- in (zenoh's threads: translate and queue, publish nothing) ----------------------------------
     def _on_sample(self, kind: str, sample) -> None:
-        arrival = time.monotonic()
+        arrival = self._now()
         key = str(sample.key_expr)
         seq = None
         try:

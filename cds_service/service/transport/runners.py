@@ -1,4 +1,4 @@
-"""The service's two clocks, each a runner of a :class:`~cds_service.service.transport.node.ServiceNode`.
+"""The service's two schedules, each a runner over the service's :class:`~cds_service.service.transport.ports.Ports`.
 
 - :class:`LockstepRunner`: one tick per accepted joint-state message, answered by one
   joint command carrying that message's ``seq`` (simulation time drives everything,
@@ -12,7 +12,12 @@
   :class:`~cds_service.service.control.scheduling.AnswerPolicy`). ``service.cpu_affinity``
   pins its thread to CPUs of its own.
 
-The node moves the messages (in and out); a runner decides when the loop ticks.
+The ports move the messages (in and out); a runner decides when the loop ticks. A
+runner is given the ports, the configuration, the counts to keep and a clock
+(:mod:`~cds_service.service.transport.clock`), and knows nothing else: it reads the
+time and waits for messages only through its clock, so a
+:class:`~cds_service.service.transport.clock.ManualClock` drives either runner in
+lockstep.
 """
 
 from __future__ import annotations
@@ -24,104 +29,56 @@ import os
 import queue
 import signal
 import threading
-import time
-from dataclasses import dataclass
-from typing import Any, Protocol
 
 from ...config import Config
-from ..control.loop import ControlLoop, TickOutput
 from ..control.scheduling import Answer, AnswerPolicy
+from .clock import Clock
+from .ports import Ports, RunStats
 
-__all__ = ["LockstepRunner", "NodeIO", "RealtimeRunner", "RunStats", "runner_for"]
+__all__ = ["LockstepRunner", "RealtimeRunner", "runner_for"]
 
 log = logging.getLogger("cds_service.service")
 
 
-class NodeIO(Protocol):
-    """What a runner needs of the node that moves the messages (:class:`~cds_service.service.transport.node.ServiceNode`)."""
-
-    loop: ControlLoop
-    config: Config
-    ticks: int
-
-    @property
-    def stopping(self) -> bool:
-        """True once the node was asked to stop."""
-        ...
-
-    def next_message(self, timeout_s: float) -> Any:
-        """The next queued message, waiting up to ``timeout_s``; raises queue.Empty."""
-        ...
-
-    def handle(self, item) -> bool:
-        """Give a message to the loop; True for an accepted joint state."""
-        ...
-
-    def drain(self) -> None:
-        """Handle every message already queued."""
-        ...
-
-    def take_message(self, item) -> tuple[dict | None, dict | None]:
-        """Give a target or grasp to the loop: (acknowledgement, error)."""
-        ...
-
-    def emit(self, out: TickOutput) -> None:
-        """Publish a tick's command and status."""
-        ...
-
-    def emit_waiting(self, out: TickOutput) -> None:
-        """Publish a watchdog tick's status (lockstep, no joint state)."""
-        ...
-
-    def publish_error(self, error: dict | None) -> None:
-        """Publish an error record."""
-        ...
-
-    def publish_accepted(self, record: dict | None) -> None:
-        """Publish an acknowledgement."""
-        ...
-
-    def reject_failed(self, item, exc: BaseException) -> None:
-        """Reject a message whose handling failed."""
-        ...
-
-    def stop(self) -> None:
-        """Ask the run to end."""
-        ...
-
-    def telemetry_thread(self) -> Any:
-        """A context in which statuses are published by a telemetry thread."""
-        ...
-
-
-@dataclass
-class RunStats:
-    """What a run counts: overruns (ticks late by more than a period), recomputed and advanced answers."""
-
-    overruns: int = 0
-    recomputes: int = 0
-    advances: int = 0
-
-
-def runner_for(node: NodeIO) -> LockstepRunner | RealtimeRunner:
-    """The runner of the node's clock (``service.clock``)."""
-    return LockstepRunner(node) if node.config.service.clock == "lockstep" else RealtimeRunner(node)
+def runner_for(ports: Ports, config: Config, stats: RunStats, clock: Clock) -> LockstepRunner | RealtimeRunner:
+    """The runner of ``service.clock`` over ``ports``."""
+    cls = LockstepRunner if config.service.clock == "lockstep" else RealtimeRunner
+    return cls(ports, config, stats, clock)
 
 
 class _Runner:
-    def __init__(self, node: NodeIO):
-        self.node = node
-        self.stats = RunStats()
+    """Takes the ports' messages, ticks the loop and gives the ports its outputs.
+
+    Args:
+        ports: Where the messages come from and the outputs go (and the loop they are for).
+        config: Configuration (the service section: rate, watchdog, CPU affinity).
+        stats: Where the run's counts go (the ports' health reply reads them).
+        clock: What the runner waits on and stamps ticks with.
+    """
+
+    def __init__(self, ports: Ports, config: Config, stats: RunStats, clock: Clock):
+        self.ports, self.loop, self.config, self.stats, self.clock = ports, ports.loop, config, stats, clock
+        self._stop = threading.Event()
+
+    @property
+    def stopping(self) -> bool:
+        """True once :meth:`stop` was called."""
+        return self._stop.is_set()
+
+    def stop(self) -> None:
+        """Ask the run to end (thread-safe; also what SIGINT and SIGTERM do)."""
+        self._stop.set()
+        self.ports.wake()
 
     def run(self, max_ticks: int | None = None, duration_s: float | None = None) -> None:
-        """Run until the node's :meth:`~NodeIO.stop`, SIGINT/SIGTERM, ``max_ticks`` ticks or ``duration_s`` s."""
+        """Run until :meth:`stop`, SIGINT/SIGTERM, ``max_ticks`` ticks or ``duration_s`` s of its clock."""
         restore = self._install_signals()
         # Everything built so far (models, IK, session) lives as long as the service: move it out of
         # the cyclic collector's sight, so that a full collection (about 15 ms here) never lands in a tick.
         gc.collect()
         gc.freeze()
         try:
-            deadline = time.monotonic() + (math.inf if duration_s is None else duration_s)
+            deadline = self.clock.now() + (math.inf if duration_s is None else duration_s)
             self._run(max_ticks, deadline)
         finally:
             gc.unfreeze()
@@ -137,12 +94,16 @@ class _Runner:
         restore = []
         for sig in (signal.SIGINT, signal.SIGTERM):
             restore.append((sig, signal.getsignal(sig)))
-            signal.signal(sig, lambda *_: self.node.stop())
+            signal.signal(sig, lambda *_: self.stop())
         return restore
 
     def _done(self, max_ticks, deadline) -> bool:
-        node = self.node
-        return node.stopping or (max_ticks is not None and node.ticks >= max_ticks) or time.monotonic() >= deadline
+        ticked_out = max_ticks is not None and self.stats.ticks >= max_ticks
+        return self.stopping or ticked_out or self.clock.now() >= deadline
+
+    def _next(self, until: float):
+        """The next message if one comes before ``until`` on the clock; raises queue.Empty."""
+        return self.clock.wait(self.ports.next_message, until)
 
     def _pinned(self):
         """Run this (the control) thread on ``service.cpu_affinity``; returns the CPUs to restore, or None.
@@ -150,7 +111,7 @@ class _Runner:
         Only the calling thread moves (Linux applies affinity per thread): zenoh's threads
         and the telemetry thread, started before, keep every CPU.
         """
-        cpus = self.node.config.service.cpu_affinity
+        cpus = self.config.service.cpu_affinity
         if not cpus:
             return None
         allowed = os.sched_getaffinity(0)
@@ -163,18 +124,18 @@ class LockstepRunner(_Runner):
     """One tick per accepted joint state (see the module docstring)."""
 
     def _run(self, max_ticks, deadline) -> None:
-        node, loop = self.node, self.node.loop
-        wait = node.config.service.watchdog_timeout_s
+        ports, loop, clock = self.ports, self.loop, self.clock
+        wait = self.config.service.watchdog_timeout_s
         unpin = self._pinned()
         try:
             while not self._done(max_ticks, deadline):
                 try:
-                    item = node.next_message(wait)
+                    item = self._next(clock.now() + wait)
                 except queue.Empty:
-                    node.emit_waiting(loop.tick(time.monotonic()))
+                    ports.emit_waiting(loop.tick(clock.now()))
                     continue
-                if node.handle(item):
-                    node.emit(loop.tick(time.monotonic()))
+                if ports.handle(item):
+                    ports.emit(loop.tick(clock.now()))
         finally:
             if unpin is not None:
                 os.sched_setaffinity(0, unpin)
@@ -190,14 +151,15 @@ class RealtimeRunner(_Runner):
             the grid time the tick stands for (NaN for a recomputation).
     """
 
-    def __init__(self, node: NodeIO):
-        super().__init__(node)
-        self.policy = AnswerPolicy(node.config.service.rate_hz)
+    def __init__(self, ports: Ports, config: Config, stats: RunStats, clock: Clock):
+        super().__init__(ports, config, stats, clock)
+        self.policy = AnswerPolicy(config.service.rate_hz)
         self.timing: list | None = None
-        self._answering = node.loop.recomputable
+        self._answering = self.loop.recomputable
+        self._tick_s = 0.0  # the last tick's compute [s, on the clock]
 
     def _run(self, max_ticks, deadline) -> None:
-        with self.node.telemetry_thread():  # started before pinning: its thread stays unpinned
+        with self.ports.telemetry_thread():  # started before pinning: its thread stays unpinned
             unpin = self._pinned()
             try:
                 self._ticks(max_ticks, deadline)
@@ -206,15 +168,14 @@ class RealtimeRunner(_Runner):
                     os.sched_setaffinity(0, unpin)
 
     def _ticks(self, max_ticks, deadline) -> None:
-        node, loop = self.node, self.node.loop
-        period = 1.0 / node.config.service.rate_hz
-        next_tick = time.monotonic()
+        ports, loop, clock = self.ports, self.loop, self.clock
+        period = 1.0 / self.config.service.rate_hz
+        next_tick = clock.now()
         answered = False  # at most one recomputed or advanced tick between two ticks on time
         while not self._done(max_ticks, deadline):
-            now = time.monotonic()
-            if now < next_tick:
+            if clock.now() < next_tick:
                 try:
-                    item = node.next_message(next_tick - now)
+                    item = self._next(next_tick)
                 except queue.Empty:
                     continue
                 if self._answering and not answered and item[0] in ("target", "grasp"):
@@ -223,17 +184,19 @@ class RealtimeRunner(_Runner):
                     if answer == Answer.ADVANCED:  # the advanced tick took the next slot
                         next_tick += period
                 else:
-                    node.handle(item)
+                    ports.handle(item)
                 continue
             answered = False
             self.policy.tick()
-            node.drain()  # everything that arrived before this tick applies to it
-            t_start = time.monotonic()
-            node.emit(loop.tick(t_start))
+            ports.drain()  # everything that arrived before this tick applies to it
+            t_start = clock.now()
+            out = loop.tick(t_start)
+            self._tick_s = clock.now() - t_start  # what a recomputation is judged by, on the runner's clock
+            ports.emit(out)
             if self.timing is not None:
-                self.timing.append((t_start, time.monotonic() - t_start, 0, next_tick))
+                self.timing.append((t_start, clock.now() - t_start, 0, next_tick))
             next_tick += period
-            if time.monotonic() > next_tick + period:  # fell behind by more than a tick: skip, do not burst
+            if clock.now() > next_tick + period:  # fell behind by more than a tick: skip, do not burst
                 self.stats.overruns += 1
 
     def _answer_now_fenced(self, item, next_tick: float) -> Answer:
@@ -241,7 +204,7 @@ class RealtimeRunner(_Runner):
         try:
             return self._answer_now(item, next_tick)
         except Exception as exc:  # noqa: BLE001 - no message may stop the service
-            self.node.reject_failed(item, exc)
+            self.ports.reject_failed(item, exc)
             return Answer.NEXT_TICK
 
     def _answer_now(self, item, next_tick: float) -> Answer:
@@ -255,22 +218,22 @@ class RealtimeRunner(_Runner):
         a period. Failing both, it waits for the next tick. The
         acceptance is published after the command.
         """
-        node, loop = self.node, self.node.loop
-        accepted, error = node.take_message(item)
+        ports, loop, clock = self.ports, self.loop, self.clock
+        accepted, error = ports.take_message(item)
         if error is not None:
             return Answer.NEXT_TICK
-        node.drain()  # what else has arrived by now goes into the answer as well
-        t_start = time.monotonic()
+        ports.drain()  # what else has arrived by now goes into the answer as well
+        t_start = clock.now()
         out, answer = None, Answer.NEXT_TICK
-        if self.policy.should_recompute(t_start, next_tick, loop.last_compute_s):
+        if self.policy.should_recompute(t_start, next_tick, self._tick_s):
             out, answer = loop.recompute(t_start), Answer.RECOMPUTED
         if out is None and self.policy.may_advance(t_start, next_tick):
             out, answer = loop.tick(t_start, advanced=True), Answer.ADVANCED
         if out is None:  # it waits for the next tick
             answer = Answer.NEXT_TICK
         else:
-            node.emit(out)
-            took = time.monotonic() - t_start
+            ports.emit(out)
+            took = clock.now() - t_start
             if answer == Answer.RECOMPUTED:
                 self.stats.recomputes += 1
                 self.policy.recomputed(took)
@@ -278,5 +241,5 @@ class RealtimeRunner(_Runner):
                 self.stats.advances += 1
             if self.timing is not None:
                 self.timing.append((t_start, took, int(answer), next_tick if answer == Answer.ADVANCED else math.nan))
-        node.publish_accepted(accepted)
+        ports.publish_accepted(accepted)
         return answer
