@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out/demo
 
-.PHONY: demo experiments test lint bench deploy-check clean
+.PHONY: demo experiments test lint bench deploy-check interop clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 is required, found " + sys.version.split()[0]'
@@ -29,7 +29,7 @@ test: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto --dist loadgroup
 
 lint: $(STAMP)
-	$(BIN)/ruff check cds_service tests robots clients docker
+	$(BIN)/ruff check cds_service tests robots clients docker interop
 	$(BIN)/mypy
 	$(BIN)/hadolint docker/Dockerfile docker/check/router/Dockerfile
 	$(BIN)/check-jsonschema --builtin-schema vendor.compose-spec docker/compose.yaml docker/check/compose.check.yaml
@@ -47,5 +47,18 @@ bench: $(STAMP)
 deploy-check: $(STAMP)
 	PATH="$(CURDIR)/$(BIN):$$PATH" bash docker/check/deploy-check.sh
 
+# ROS 2 peers on other eclipse-zenoh releases (a virtualenv each, docs/ros2.md#versions)
+# drive the service: the oldest 1.x whose Python binding has liveliness, the one rmw_zenoh shipped for Jazzy before 1.8.0
+# (1.8.0 itself has no Linux x86_64 wheel for Python 3.9+), and the next newer.
+ZENOH_INTEROP ?= 1.1.0 1.7.1 1.9.0
+interop: $(STAMP)
+	@for v in $(ZENOH_INTEROP); do \
+	  venv=.venv-zenoh-$$v; \
+	  [ -x $$venv/bin/python ] || { $(PYTHON) -m venv $$venv && \
+	    $$venv/bin/python -m pip install --quiet --disable-pip-version-check "eclipse-zenoh==$$v" rosbags xxhash; } || exit 1; \
+	  echo "== eclipse-zenoh $$v"; \
+	  CDS_INTEROP_PYTHON=$(CURDIR)/$$venv/bin/python $(BIN)/python -m pytest -q -s tests/test_interop.py || exit 1; \
+	done
+
 clean:
-	rm -rf $(VENV) out .pytest_cache
+	rm -rf $(VENV) .venv-zenoh-* out .pytest_cache

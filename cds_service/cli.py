@@ -13,6 +13,7 @@ Sub-commands:
     cds bench cds                              one CDS step beside a naive step
     cds bench ik                               one IK tick beside damped least squares
     cds bench loop                             the service's tick and reaction latency over Zenoh
+    cds bench ros2 [--starts N]                ticks to a fresh service's first target, over ROS 2 and native
     cds bench fuzz [--messages N] [--json F]   hostile messages on every input key of a `cds serve` process
     cds bench alphabeta [--trials N] [--seeds K] [--json F]   recovery study of the alpha/beta fit (Fig. 9)
     cds bench turn [--placements N] [--json F]  the palm's fastest half turn at the joint velocity limits
@@ -282,6 +283,17 @@ def _cmd_bench_loop(args) -> int:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
         Path(args.markdown).write_text(markdown(figures, args.seconds))
     return 0
+
+
+def _cmd_bench_ros2(args) -> int:
+    from .bench.ros2 import markdown, run
+
+    print(f"cds bench ros2: {args.starts} fresh services per way in, 200 Hz, the first target each", flush=True)
+    rows = run(starts=args.starts, model=args.model)
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(markdown(rows))
+    return 0 if all(r["missed"] == 0 for r in rows.values()) else 1
 
 
 def _zenoh_flags(parser) -> None:
@@ -640,6 +652,11 @@ def _add_bench_speed(bsub) -> None:
     bloop.add_argument("--seconds", type=float, default=6.0, help="duration of each rate (default: 6 s)")
     bloop.add_argument("--markdown", default=None, metavar="FILE", help="also write the runs as a markdown table")
     bloop.set_defaults(func=_cmd_bench_loop)
+    bros = bsub.add_parser("ros2", help="ticks to a fresh service's first target, over ROS 2 beside native")
+    bros.add_argument("--starts", type=int, default=20, help="fresh services per way in (default: 20)")
+    bros.add_argument("--model", default=None, help="grasp set file (default: a small one learned first)")
+    bros.add_argument("--markdown", default=None, metavar="FILE", help="also write the table to this file")
+    bros.set_defaults(func=_cmd_bench_ros2)
     fuzz = bsub.add_parser("fuzz", help="hostile messages on every input key of a `cds serve` process")
     fuzz.add_argument("--messages", type=int, default=12_000, help="messages in all (default: 12000)")
     fuzz.add_argument("--realtime-share", type=float, default=0.3, help="share sent in real time (default: 0.3)")

@@ -195,6 +195,12 @@ class Ros2Section:
     enabled: bool = _opt(False, "also publish and subscribe the ROS 2 topics (needs the ros2 extra: rosbags)")
     domain_id: int = _opt(0, "ROS_DOMAIN_ID of the ROS 2 graph", range=(0, 232))
     namespace: str = _opt("", "the topics' namespace (empty: /<robot_id>)")
+    clock: str = _opt(
+        "auto",
+        "publish the robot's clock on /clock (ROS nodes then run with use_sim_time): auto = in lockstep,"
+        " where the simulation's clock drives the service",
+        choices=("auto", "on", "off"),
+    )
 
     def check(self) -> None:
         """Refuse a namespace ROS 2 would refuse (ConfigError naming it)."""

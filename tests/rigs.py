@@ -7,7 +7,7 @@ import numpy as np
 from conftest import free_port
 
 from cds_service.config import load_config
-from cds_service.service.bridges.ros2 import JOINT_STATE, POSE_STAMPED, STRING, encode_attachment, topic_key
+from cds_service.service.bridges.ros2 import EMPTY, JOINT_STATE, POSE_STAMPED, STRING, encode_attachment, topic_key
 from cds_service.service.control.loop import ControlLoop
 from cds_service.service.protocol import decode_joint_command, decode_reply
 from cds_service.service.session import peer_of
@@ -144,14 +144,21 @@ class RosPeer:
         self.session, self.codec, self.domain = session, codec, domain
         self.gid, self.seq = bytes(range(100, 116)), 0
         self.commands: queue.SimpleQueue = queue.SimpleQueue()
+        self.attachments: queue.SimpleQueue = queue.SimpleQueue()  # of the commands, in order (None: none came)
         key = topic_key(domain, "/icub/joint_commands", JOINT_STATE, codec.type_hash(JOINT_STATE))
-        self._sub = session.declare_subscriber(key, lambda s: self.commands.put(s.payload.to_bytes()))
+
+        def take(sample):
+            self.attachments.put(sample.attachment.to_bytes() if sample.attachment is not None else None)
+            self.commands.put(sample.payload.to_bytes())
+
+        self._sub = session.declare_subscriber(key, take)
         self.pub_target = session.declare_publisher(
             topic_key(domain, "/icub/cds/target", POSE_STAMPED, codec.type_hash(POSE_STAMPED))
         )
         self.pub_grasp = session.declare_publisher(
             topic_key(domain, "/icub/cds/grasp", STRING, codec.type_hash(STRING))
         )
+        self.pub_reset = session.declare_publisher(topic_key(domain, "/icub/cds/reset", EMPTY, codec.type_hash(EMPTY)))
 
     def _put(self, pub, payload):
         self.seq += 1
@@ -162,3 +169,6 @@ class RosPeer:
 
     def grasp(self, name):
         self._put(self.pub_grasp, self.codec.string(name))
+
+    def reset(self):
+        self._put(self.pub_reset, self.codec.empty())

@@ -321,7 +321,14 @@ def test_the_router_acl_covers_the_ros2_topics_as_it_covers_the_native_keys(tmp_
         operator = open_session(_client_config(port, "operator"))
         sessions.append(operator)
         tokens = [r.ok for r in operator.liveliness().get("@ros2_lv/0/**", timeout=2.0) if r.ok]
-        assert len(tokens) == 5
+        assert len(tokens) == 8  # the node, 4 publishers, 3 subscriptions
+        from cds_service.service.bridges.ros2 import CLOCK, LOG, topic_key
+
+        clocks, logs = [], []
+        watch = [
+            operator.declare_subscriber(topic_key(0, "/clock", CLOCK, codec.type_hash(CLOCK)), clocks.append),
+            operator.declare_subscriber(topic_key(0, "/rosout", LOG, codec.type_hash(LOG)), logs.append),
+        ]
         peer = RosPeer(operator, codec)
         deadline = time.monotonic() + 5.0
         while not peer.pub_target.matching_status.matching and time.monotonic() < deadline:
@@ -335,6 +342,19 @@ def test_the_router_acl_covers_the_ros2_topics_as_it_covers_the_native_keys(tmp_
             robot.step()
         assert loop.phase == "reaching" and np.abs(robot.q - q0).max() > 0.01
         assert peer.commands.qsize() > 0  # the operator receives the ROS joint commands
+        assert clocks  # and the robot's clock
+        peer.grasp("no_such_grasp")  # a rejection: on /rosout through the router
+        deadline = time.monotonic() + 5.0
+        while not logs and time.monotonic() < deadline:
+            robot.step()
+        assert logs
+        for sub in watch:
+            sub.undeclare()
+        peer.reset()  # the operator may reset over ROS too
+        deadline = time.monotonic() + 5.0
+        while loop.phase == "reaching" and time.monotonic() < deadline:
+            robot.step()
+        assert loop.phase != "reaching"
     finally:
         for s in sessions:
             s.close()

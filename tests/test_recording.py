@@ -117,3 +117,60 @@ def test_cds_record_through_a_service_in_router_mode_gets_both_sides(small_grasp
         rig.close()
     counts = dict(item.split(" ") for item in lines[-1].split(": ", 1)[1].split(", "))
     assert int(counts["joint_state"]) == 20 and int(counts["joint_command"]) == 20 and counts["target"] == "1"
+
+
+def _acks(robot, n, timeout=3.0):
+    """At least ``n`` acknowledgements, waited for on the robot's queue."""
+    import queue
+
+    from cds_service.service.protocol import decode_reply
+
+    out, deadline = robot.drain(robot.accepted), time.monotonic() + timeout
+    while len(out) < n and (left := deadline - time.monotonic()) > 0:
+        try:
+            out.append(decode_reply(robot.accepted.get(timeout=left)))
+        except queue.Empty:
+            break
+    return out
+
+
+def test_a_session_driven_over_ros_is_recorded_and_replays_to_the_same_commands(small_grasp_set, tmp_path):
+    from rigs import RosPeer
+
+    from cds_service.service.bridges.ros2 import Ros2Codec
+
+    path = tmp_path / "ros.mcap"
+    driven = Rig(small_grasp_set, **{"ros2.enabled": True})
+    session = open_session(peer_of(driven.config.zenoh))
+    try:
+        peer = RosPeer(session, Ros2Codec())
+        with Recorder(session, "icub", path, ros2=driven.config.ros2):
+            for _ in range(3):
+                driven.robot.step()
+            peer.reset()
+            assert len(_acks(driven.robot, 1)) == 1  # a new episode: the reset first
+            peer.grasp("pinch")
+            peer.pose(driven.target_near_hand())
+            assert len(_acks(driven.robot, 2)) == 2
+            recorded = [driven.robot.step().positions for _ in range(30)]
+    finally:
+        session.close()
+        driven.close()
+    events = read_events(path)
+    assert [key for _, key, _ in events] == ["reset", "grasp", "target"]
+    assert all(message["sender"].startswith("ros2-") for _, _, message in events)
+    assert len(_read(path)["/icub/cds/target"]) == 1  # the PoseStamped as sent, on its channel
+
+    again = Rig(small_grasp_set)  # a fresh service, no ROS: the replay speaks the native keys
+    session = open_session(peer_of(again.config.zenoh))
+    try:
+        for _ in range(3):
+            again.robot.step()
+        assert replay(session, "icub", path, speed=1.0, out=lambda *_: None) == 3  # spaced as recorded
+        assert len(_acks(again.robot, 3)) == 3
+        replayed = [again.robot.step().positions for _ in range(30)]
+    finally:
+        session.close()
+        again.close()
+    assert np.abs(recorded[-1] - recorded[0]).max() > 0.01  # the reach moved the robot
+    np.testing.assert_array_equal(np.array(replayed), np.array(recorded))

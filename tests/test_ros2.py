@@ -84,6 +84,27 @@ def test_the_attachment_is_sequence_timestamp_and_gid():
         decode_attachment(raw[:-1], "k")
 
 
+def test_the_gid_is_the_xxh3_128_hash_of_the_token_as_rmw_zenoh_computes_it():
+    from cds_service.service.bridges.ros2 import rmw_gid
+
+    # A node token as rmw_zenoh declares it (ros2 topic echo's CLI node). Golden value from the
+    # reference XXH3-128 (Cyan4973's C library): canonical digest 92817a37c15351cd831b1f610638dc74,
+    # i.e. high64 92817a37c15351cd, low64 831b1f610638dc74; rmw_zenoh copies low64 then high64, each
+    # little-endian (liveliness_utils.cpp, Entity constructor).
+    token = "@ros2_lv/0/22363ddafe5dc19901b95b42cce0393b/0/0/NN/%/%/_ros2cli_1106"
+    assert rmw_gid(token) == bytes.fromhex("74dc3806611f1b83cd5153c1377a8192")
+    assert rmw_gid(token + "x") != rmw_gid(token)
+
+
+def test_the_decoders_are_built_before_the_first_message():
+    from cds_service.service.bridges.ros2 import POSE_STAMPED, STRING
+
+    codec = Ros2Codec()
+    assert POSE_STAMPED not in codec.store.cache  # rosbags builds a type's code on first use (about 50 ms)
+    codec.warm()
+    assert {POSE_STAMPED, STRING, JOINT_STATE} <= set(codec.store.cache)
+
+
 def test_a_ros_namespace_ros_would_refuse_is_refused_by_name():
     from cds_service.config import load_config
 
@@ -123,9 +144,13 @@ def test_a_ros_node_sees_the_topics_drives_the_robot_and_gets_every_command(ros_
     # The graph a ROS 2 node builds from the liveliness tokens: the node, two publishers, two subscriptions.
     tokens = [str(r.ok.key_expr) for r in session.liveliness().get("@ros2_lv/0/**", timeout=2.0) if r.ok]
     kinds = sorted(t.split("/")[5] for t in tokens)
-    assert kinds == ["MP", "MP", "MS", "MS", "NN"], tokens
+    assert kinds == ["MP", "MP", "MP", "MP", "MS", "MS", "MS", "NN"], tokens  # + /rosout, /clock; target, grasp, reset
     assert any("/MS/%/%icub/cds_service/%icub%cds%target/geometry_msgs::msg::dds_::PoseStamped_/" in t for t in tokens)
     assert _wait(lambda: peer.pub_target.matching_status.matching)
+    # The bridge was built warm: the first ROS message meets ready decoders.
+    from cds_service.service.bridges.ros2 import POSE_STAMPED, STRING
+
+    assert {POSE_STAMPED, STRING} <= set(rig.node.ports.ros2.codec.store.cache)
 
     for _ in range(3):
         rig.robot.step()
@@ -152,16 +177,33 @@ def test_a_ros_node_sees_the_topics_drives_the_robot_and_gets_every_command(ros_
     np.testing.assert_array_equal(cmds[-1].position, rig.robot.q)
     stamps = [c.header.stamp.sec + 1e-9 * c.header.stamp.nanosec for c in cmds]
     assert np.all(np.diff(stamps) > 0)
+    # Each command's attachment: seq from 1, and the GID rmw_zenoh derives from the publisher's token.
+    import xxhash
+
+    publisher = next(t for t in tokens if "/MP/" in t and "%joint_commands/" in t)
+    gid = xxhash.xxh3_128_intdigest(publisher.encode()).to_bytes(16, "little")
+    attachments = [decode_attachment(peer.attachments.get_nowait()) for _ in range(peer.attachments.qsize())]
+    assert [a[0] for a in attachments] == list(range(1, len(cmds) + 1))
+    assert {a[2] for a in attachments} == {gid}
 
 
 def test_ros_messages_meet_the_native_validation_and_bad_ones_are_rejected_by_name(ros_rig):
-    rig, peer, _ = ros_rig
+    from cds_service.service.bridges.ros2 import CLOCK, LOG
+
+    rig, peer, session = ros_rig
+    logs, clocks = [], []
+    codec = peer.codec
+    subs = [
+        session.declare_subscriber(topic_key(0, "/rosout", LOG, codec.type_hash(LOG)), lambda s: logs.append(s)),
+        session.declare_subscriber(topic_key(0, "/clock", CLOCK, codec.type_hash(CLOCK)), lambda s: clocks.append(s)),
+    ]
+    assert _wait(lambda: peer.pub_target.matching_status.matching)
     rig.robot.step()
     peer.pose(rig.target_near_hand(), frame_id="base_link")
     peer.pose([5.0, 0.0, 0.0])  # outside the workspace: the native check
     peer.grasp("no_such_grasp")
     peer.pose([float("nan"), 0.0, 0.0])
-    peer.pub_target.put(b"\x00\x01\x00\x00garbage")  # a ROS key, but not a PoseStamped (and no attachment)
+    peer._put(peer.pub_target, b"\x00\x01\x00\x00garbage")  # a ROS key, but not a PoseStamped
     errors = []
     assert _wait(lambda: errors.extend(rig.robot.drain(rig.robot.errors)) or len(errors) >= 5)
     reasons = {e["reason"]: e for e in errors}
@@ -169,10 +211,39 @@ def test_ros_messages_meet_the_native_validation_and_bad_ones_are_rejected_by_na
     assert "frame_id 'base_link'" in text and "unknown grasp 'no_such_grasp'" in text
     assert "not a CDR-encoded geometry_msgs/msg/PoseStamped" in text and "workspace" in text
     assert "pose must be finite, got position [nan, 0.0, 0.0]" in text
+    # Every error names the ROS topic the message came on (the translated ones also the native key).
+    assert {e["key"] for e in errors} == {"/icub/cds/target", "/icub/cds/grasp"}, errors
     frame = next(e for r, e in reasons.items() if "frame_id" in r)
-    assert frame["key"].startswith("0/icub/cds/target/geometry_msgs::msg::dds_::PoseStamped_/") and frame["seq"] == 1
+    assert frame["key"] == "/icub/cds/target" and frame["seq"] == 1
+    workspace = next(e for r, e in reasons.items() if "workspace" in r)
+    assert workspace["native_key"] == "cds/icub/target" and workspace["seq"] == 2
     cmd = rig.robot.step()  # the service goes on, holding the posture
     assert np.all(np.isfinite(cmd.positions)) and rig.loop.phase != "reaching"
+    # Each rejection is a warning on /rosout from the node; the lockstep robot's clock is on /clock.
+    assert _wait(lambda: len(logs) >= 5)
+    lines = [codec.decode(s.payload.to_bytes(), LOG) for s in logs]
+    assert {m.level for m in lines} == {30} and {m.name for m in lines} == {"cds_service"}
+    assert any("rejected /icub/cds/grasp: unknown grasp 'no_such_grasp'" in m.msg for m in lines)
+    assert _wait(lambda: len(clocks) >= 2)
+    ticks = [codec.decode(s.payload.to_bytes(), CLOCK).clock for s in clocks]
+    assert ticks[-1].sec + 1e-9 * ticks[-1].nanosec == pytest.approx(rig.robot.t - rig.loop.dt, abs=1e-9)
+    assert all(s.attachment is not None for s in logs + clocks)
+    for sub in subs:
+        sub.undeclare()
+
+
+def test_a_ros_sample_without_an_attachment_is_refused_and_never_applied(ros_rig):
+    rig, peer, _ = ros_rig
+    rig.robot.step()
+    peer.pub_grasp.put(peer.codec.string("pinch"))  # well-formed CDR, but no attachment: rmw_zenoh drops it
+    peer.pub_target.put(peer.codec.pose_stamped(0.0, "world", rig.target_near_hand()))
+    errors = rig.errors(timeout=3.0, n=2)
+    assert sorted(e["key"] for e in errors) == ["/icub/cds/grasp", "/icub/cds/target"]
+    assert all("without an attachment" in e["reason"] and e["seq"] is None for e in errors)
+    for _ in range(3):
+        rig.robot.step()
+    assert rig.robot.drain(rig.robot.accepted) == []  # nothing acknowledged
+    assert rig.loop.phase != "reaching" and rig.loop.controller.grasp != "pinch"
 
 
 def test_without_the_ros2_extra_the_service_and_the_recorder_say_what_to_install(
@@ -199,3 +270,13 @@ def test_without_the_ros2_extra_the_service_and_the_recorder_say_what_to_install
     monkeypatch.setitem(sys.modules, "mcap.reader", None)
     with pytest.raises(CDSError, match="cds replay needs the ros2 extra"):
         replay(config, tmp_path / "x.mcap")
+
+
+def test_cds_bench_ros2_counts_the_ticks_to_a_fresh_services_first_target(small_grasp_set_path):
+    pytest.importorskip("placo")
+    from cds_service.bench.ros2 import markdown, run
+
+    rows = run(starts=1, model=str(small_grasp_set_path), out=lambda *_: None)
+    assert set(rows) == {"native", "ros2", "ros2 (cold decoders)"}
+    assert all(r["missed"] == 0 and r["ticks"][0] >= 1 for r in rows.values())  # each first target moved the robot
+    assert markdown(rows).count("\n| ") == 4  # the header row and one per way in

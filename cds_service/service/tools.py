@@ -193,7 +193,7 @@ def record(config: Config, path, duration_s: float | None = None, out=print) -> 
     session = open_session(peer_of(config.zenoh))
     try:
         try:
-            rec = Recorder(session, config.service.robot_id, path)
+            rec = Recorder(session, config.service.robot_id, path, ros2=config.ros2 if config.ros2.enabled else None)
         except ImportError as exc:
             raise CDSError(f"cds record needs the ros2 extra: pip install 'cds_service[ros2]' ({exc})") from None
         with rec:

@@ -16,7 +16,13 @@ channel                        type                             from
 ``<ns>/cds/events``            ``std_msgs/msg/String``          ``target``, ``grasp``, ``reset``: the message as sent
 =============================  ===============================  ==========================
 
-``<ns>`` is ``/<robot_id>``. Messages are stamped with their arrival (log and
+``<ns>`` is ``/<robot_id>``. Given the ``[ros2]`` section (``cds record`` does so when
+``[ros2] enabled = true``), the recorder also takes the targets and grasps that ROS 2
+nodes publish on the service's ROS topics (``<ns>/cds/target``, ``<ns>/cds/grasp``,
+``<ns>/cds/reset``): the PoseStamped or String as sent on its channel, and on
+``<ns>/cds/events`` the native
+message the service made of it (``"via"`` names the topic), so :func:`replay` sends a
+ROS-driven session again as native messages. Messages are stamped with their arrival (log and
 publish time, ns since the epoch); the joint streams' headers carry the robot's
 clock (simulation time in lockstep). ``<ns>/cds/events`` holds each target, grasp
 and reset exactly as it was sent, ``{"key": "target", "message": {...}}``: what
@@ -36,10 +42,21 @@ import threading
 import time
 from pathlib import Path
 
+from ...config import Ros2Section
 from ...errors import CDSError, ProtocolError
 from ..protocol import Keys, decode_joint_command, decode_joint_state, decode_reply, encode_json
 from ..session import wait_for_subscriber
-from .ros2 import JOINT_STATE, POSE_STAMPED, STRING, Ros2Codec, Ros2Topics
+from .ros2 import (
+    INCOMING,
+    JOINT_STATE,
+    POSE_STAMPED,
+    STRING,
+    Ros2Codec,
+    Ros2Topics,
+    decode_attachment,
+    topic_key,
+    translate,
+)
 
 __all__ = ["Recorder", "replay", "read_events"]
 
@@ -72,11 +89,13 @@ class Recorder:
         path: The MCAP file to write.
         joint_names: The joints' names in the streams' order (default: asked of the
             service's ``models`` query, else ``joint_0``, ``joint_1``, ...).
+        ros2: The service's ``[ros2]`` section, to record what ROS 2 nodes send it too
+            (None: the native keys only).
     """
 
-    def __init__(self, session, robot_id: str, path: str | Path, joint_names=None):
+    def __init__(self, session, robot_id: str, path: str | Path, joint_names=None, ros2: Ros2Section | None = None):
         self.keys = Keys(robot_id)
-        self.topics = Ros2Topics(robot_id)
+        self.topics = Ros2Topics(robot_id, ros2.namespace if ros2 is not None else "")
         self.path = Path(path)
         self.codec = Ros2Codec()  # both extras first: a missing one leaves no empty file behind
         writer_cls = _writer_cls()
@@ -102,6 +121,18 @@ class Recorder:
                 self.keys.reset, lambda s: self._queue.put(("reset", time.time_ns(), s.payload.to_bytes()))
             )
         ]
+        if ros2 is not None:
+            self._subs += [self._ros_subscriber(session, ros2, kind) for kind in INCOMING]
+
+    def _ros_subscriber(self, session, ros2: Ros2Section, kind: str):
+        type_name = INCOMING[kind]
+        key = topic_key(ros2.domain_id, getattr(self.topics, kind), type_name, self.codec.type_hash(type_name))
+
+        def queue_it(sample):
+            attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
+            self._queue.put((f"ros2_{kind}", time.time_ns(), (sample.payload.to_bytes(), attachment)))
+
+        return session.declare_subscriber(key, queue_it)
 
     def _ask_joint_names(self, session) -> list[str]:
         try:
@@ -149,6 +180,8 @@ class Recorder:
             return [(name, c.joint_state(msg.time, names, msg.positions, getattr(msg, "velocities", None)))]
         if name in ("status", "errors"):
             return [(name, c.string(payload.decode()))]
+        if name.startswith("ros2_"):
+            return self._convert_ros(name.removeprefix("ros2_"), *payload)
         out = []
         if name in _EVENTS:
             body = json.loads(payload)
@@ -161,6 +194,16 @@ class Recorder:
             elif name == "grasp":
                 out.append(("grasp", c.string(str(body.get("grasp", "")))))
         return out
+
+    def _convert_ros(self, kind: str, cdr: bytes, attachment: bytes | None):
+        """A ROS target or grasp: as sent on its channel, and as the service's message on the events channel."""
+        topic = getattr(self.topics, kind)
+        if attachment is None:  # the service refuses it too: not an event it applied
+            raise ProtocolError("a ROS 2 sample without an attachment", topic)
+        seq, _, gid = decode_attachment(attachment, topic)
+        body = json.loads(translate(self.codec, kind, cdr, topic, seq, f"ros2-{gid.hex()}"))
+        event = self.codec.string(json.dumps({"key": kind, "message": body, "via": topic}))
+        return [("events", event)] + ([(kind, cdr)] if kind in self._channels else [])
 
     def close(self, grace_s: float = 0.1) -> dict[str, int]:
         """Stop subscribing (after ``grace_s`` for samples still in flight), finish the file; the counts."""

@@ -36,12 +36,14 @@ from ..control.loop import ControlLoop, TickOutput
 from ..protocol import Keys, encode_joint_command, encode_json, plain
 from .clock import Clock
 
-__all__ = ["Item", "Ports", "RunStats", "Telemetry"]
+__all__ = ["EVENTS", "Item", "Ports", "RunStats", "Telemetry"]
 
 log = logging.getLogger("cds_service.service")
 
 #: A queued message: (kind, payload, arrival [s, the clock's] or, for a query, the query).
 Item = tuple[str, Any, Any]
+#: The kinds of queued targets and grasps, native or translated from ROS 2 (``ros2_<kind>``).
+EVENTS = ("target", "grasp", "ros2_target", "ros2_grasp")
 
 
 @dataclass
@@ -131,14 +133,22 @@ class Ports:
             from ..bridges.ros2 import Ros2Bridge
 
             try:  # the bridge loads rosbags before it declares anything
+                ros = config.ros2
                 self._ros2 = Ros2Bridge(
-                    session, config.ros2, self.keys.robot_id, loop.desc.joint_names, self._enqueue, now=clock.now
+                    session,
+                    ros,
+                    self.keys.robot_id,
+                    loop.desc.joint_names,
+                    self._enqueue,
+                    now=clock.now,
+                    publish_clock=ros.clock == "on" or (ros.clock == "auto" and self._lockstep),
                 )
             except ImportError as exc:
                 self.close()
                 raise ConfigError(f"[ros2] enabled = true, but {exc}") from None
 
     telemetry = property(lambda self: self._telemetry, doc="The telemetry thread while one runs (real time), or None.")
+    ros2 = property(lambda self: self._ros2, doc="The ROS 2 bridge (``[ros2] enabled``), or None.")
 
     def _enqueue(self, kind: str, payload: Any, extra: Any) -> None:
         self._queue.put((kind, payload, extra))
@@ -192,19 +202,29 @@ class Ports:
     def publish_error(self, error: dict | None) -> None:
         """Log and publish an error record (None: nothing)."""
         if error is not None:
-            log.warning("%s %s: %s", "fault on" if error.get("fault") else "rejected", error["key"], error["reason"])
+            line = f"{'fault on' if error.get('fault') else 'rejected'} {error['key']}: {error['reason']}"
+            log.warning("%s", line)
             self._pub_errors.put(encode_json(error))
+            self._rosout(40 if error.get("fault") else 30, line, "publish_error")
+
+    def _rosout(self, level: int, line: str, function: str) -> None:
+        """The line on ROS 2's /rosout too, when the bridge runs (a failure there is only logged)."""
+        if self._ros2 is not None:
+            try:
+                self._ros2.publish_log(level, line, function)
+            except Exception:  # noqa: BLE001 - /rosout is a copy of the log: losing a line never stops the service
+                log.exception("publishing on /rosout failed")
 
     def _log_restarts(self) -> None:
         if self.loop.restarts != self._restarts_seen:
             self._restarts_seen = self.loop.restarts
             robot = self.loop.state.robot
-            log.warning(
-                "the robot restarted (joint-state epoch %s, seq %s): commands start again from its posture,"
-                " the reach is dropped",
-                robot.epoch if robot else None,
-                robot.seq if robot else None,
+            line = (
+                f"the robot restarted (joint-state epoch {robot.epoch if robot else None}, seq"
+                f" {robot.seq if robot else None}): commands start again from its posture, the reach is dropped"
             )
+            log.warning("%s", line)
+            self._rosout(30, line, "restart")
 
     def _answer(self, name: str, query) -> None:
         loop = self.loop
@@ -274,7 +294,7 @@ class Ports:
         if kind == "query":
             self._answer(payload, extra)
             return False
-        if kind not in ("joint_state", "target", "grasp", "reset"):
+        if kind not in ("joint_state", "reset", "ros2_reset", *EVENTS):
             return False  # a wake-up
         if kind != "joint_state":
             self.publish_accepted(self.take_message(item)[0])
@@ -296,9 +316,13 @@ class Ports:
     def take_message(self, item) -> tuple[dict | None, dict | None]:
         """Give a target, grasp or reset to the loop: (its acknowledgement to publish, or None; its error, published)."""
         kind, payload, arrival = item
-        got = self.loop.take(kind, payload, arrival)
-        self.publish_error(got.error)
-        return got.accepted, got.error
+        via_ros = kind.startswith("ros2_")
+        got = self.loop.take(kind.removeprefix("ros2_"), payload, arrival)
+        error = got.error
+        if via_ros and error is not None and self._ros2 is not None:  # named by the topic it came on
+            error = error | {"key": self._ros2.topic_of(kind.removeprefix("ros2_")), "native_key": error["key"]}
+        self.publish_error(error)
+        return got.accepted, error
 
     def publish_accepted(self, record: dict | None) -> None:
         """Publish an acknowledgement (None: nothing)."""
@@ -333,6 +357,7 @@ class Ports:
             self._pub_command.put(command)
             if self._ros2 is not None:
                 self._ros2.publish_command(out.command, self.loop.state_time)
+                self._ros2.publish_clock(self.loop.state_time)
         if status and not self._lockstep:
             self._publish_status(out, command)
 

@@ -33,7 +33,7 @@ import threading
 from ...config import Config
 from ..control.scheduling import Answer, AnswerPolicy
 from .clock import Clock
-from .ports import Ports, RunStats
+from .ports import EVENTS, Ports, RunStats
 
 __all__ = ["LockstepRunner", "RealtimeRunner", "runner_for"]
 
@@ -178,7 +178,7 @@ class RealtimeRunner(_Runner):
                     item = self._next(next_tick)
                 except queue.Empty:
                     continue
-                if self._answering and not answered and item[0] in ("target", "grasp"):
+                if self._answering and not answered and item[0] in EVENTS:
                     answer = self._answer_now_fenced(item, next_tick)
                     answered = answer != Answer.NEXT_TICK
                     if answer == Answer.ADVANCED:  # the advanced tick took the next slot
