@@ -14,6 +14,7 @@ Sub-commands:
     cds bench ik                               one IK tick beside damped least squares
     cds bench loop                             the service's tick and reaction latency over Zenoh
     cds bench ros2 [--starts N]                ticks to a fresh service's first target, over ROS 2 and native
+    cds bench soak [--minutes N]               the service and its clients left running: memory, rate, reaction
     cds bench fuzz [--messages N] [--json F]   hostile messages on every input key of a `cds serve` process
     cds bench alphabeta [--trials N] [--seeds K] [--json F]   recovery study of the alpha/beta fit (Fig. 9)
     cds bench turn [--placements N] [--json F]  the palm's fastest half turn at the joint velocity limits
@@ -36,6 +37,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import threading
 from pathlib import Path
 
 from .errors import CDSError, ParameterError
@@ -296,6 +298,39 @@ def _cmd_bench_ros2(args) -> int:
     return 0 if all(r["missed"] == 0 for r in rows.values()) else 1
 
 
+def _cmd_bench_soak(args) -> int:
+    import json
+
+    from .bench.soak import markdown, run
+
+    extra = [name for name in ("ros2", "record", "view") if getattr(args, name)]
+    print(
+        f"cds bench soak: {args.minutes:g} min, 200 Hz, service + sim" + "".join(f" + {e}" for e in extra), flush=True
+    )
+    rep = run(
+        minutes=args.minutes,
+        model=args.model,
+        ros2=args.ros2,
+        record=args.record,
+        view=args.view,
+        rate=args.rate,
+        sample_s=args.sample_s,
+    )
+    flags = [f"--minutes {args.minutes:g}", *(f"--{e}" for e in extra)]
+    flags += [f"--rate {args.rate:g}"] if args.rate != 200.0 else []
+    flags += [f"--sample-s {args.sample_s:g}"] if args.sample_s != 10.0 else []
+    command = "cds bench soak " + " ".join(flags)
+    text = markdown(rep, command + (f" --markdown {args.markdown}" if args.markdown else ""))
+    print(text)
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(text)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(rep, indent=1, default=float) + "\n")
+    return 0
+
+
 def _zenoh_flags(parser) -> None:
     parser.add_argument("--config", default=None, help="TOML configuration file (see `cds config --defaults`)")
     parser.add_argument("--robot-id", default=None, help="robot id (keys cds/<id>/...)")
@@ -334,10 +369,17 @@ def _cmd_learn(args) -> int:
     import time
 
     from .cds.grasp_set import learn_grasp_set
-    from .demos import load_demonstrations
+    from .demos import DemonstrationError, load_demonstrations, scan_demonstrations
 
     t0 = time.perf_counter()
-    trials = load_demonstrations(args.demos)
+    if args.skip_bad:
+        trials, bad = scan_demonstrations(args.demos)
+        for name, problems in bad.items():
+            print(f"skipped {name}: " + "; ".join(p.split(": ", 1)[-1] for p in problems), flush=True)
+        if not trials:
+            raise DemonstrationError([f"{args.demos}: no good trial left after skipping {len(bad)} bad file(s)"])
+    else:
+        trials = load_demonstrations(args.demos)
     n_p = sum(t.perturbed for t in trials)
     print(
         f"loaded {len(trials)} trial(s) from {args.demos}: {len(trials) - n_p} unperturbed, {n_p} perturbed", flush=True
@@ -489,31 +531,53 @@ def _cmd_sim(args) -> int:
         if value is not None:
             config.set(key, value)
     client = SimClient(config)
+    restore = _sigterm_as_interrupt()
     try:
-        client.wait_for_service(timeout_s=args.timeout)
-        if args.realtime or config.sim.clock == "realtime":
-            print(
-                f"cds sim: streaming at {config.service.rate_hz:g} Hz for {args.duration:g} s (real time)", flush=True
-            )
-            client.run_realtime(args.duration)
-            return 0
-        from .sim.scenarios import ScenarioRunner
-
-        runner = ScenarioRunner(client, coupled=config.service.coupled)
-        ok = 0
-        for k in range(args.trials):
-            res = runner.run(args.scenario, seed=args.seed + k)
-            ok += res.success
-            print(
-                f"{args.scenario} seed {res.seed}: {'grasped' if res.success else 'failed'}"
-                f"{' (premature closure)' if res.premature_closure else ''}"
-                f", time to grasp {res.time_to_grasp_s if res.time_to_grasp_s is None else round(res.time_to_grasp_s, 2)} s",
-                flush=True,
-            )
-        print(f"{ok}/{args.trials} grasped; {client.rejected} command(s) refused by the simulator")
+        return _run_sim(client, config, args)
+    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: a clean stop, the session closed below
+        print("cds sim: stopped", flush=True)
         return 0
     finally:
         client.close()
+        restore()
+
+
+def _sigterm_as_interrupt():
+    """SIGTERM raises KeyboardInterrupt in the main thread (as Ctrl-C does); returns what restores it."""
+    import signal
+
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+
+    def interrupt(*_):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    return lambda: signal.signal(signal.SIGTERM, previous)
+
+
+def _run_sim(client, config, args) -> int:
+    """``cds sim``'s run: real-time streaming, or lockstep scenario trials."""
+    client.wait_for_service(timeout_s=args.timeout)
+    if args.realtime or config.sim.clock == "realtime":
+        print(f"cds sim: streaming at {config.service.rate_hz:g} Hz for {args.duration:g} s (real time)", flush=True)
+        client.run_realtime(args.duration)
+        return 0
+    from .sim.scenarios import ScenarioRunner
+
+    runner = ScenarioRunner(client, coupled=config.service.coupled)
+    ok = 0
+    for k in range(args.trials):
+        res = runner.run(args.scenario, seed=args.seed + k)
+        ok += res.success
+        print(
+            f"{args.scenario} seed {res.seed}: {'grasped' if res.success else 'failed'}"
+            f"{' (premature closure)' if res.premature_closure else ''}"
+            f", time to grasp {res.time_to_grasp_s if res.time_to_grasp_s is None else round(res.time_to_grasp_s, 2)} s",
+            flush=True,
+        )
+    print(f"{ok}/{args.trials} grasped; {client.rejected} command(s) refused by the simulator")
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -599,6 +663,9 @@ def _add_offline(sub) -> None:
     learn.add_argument("--k-inference", type=int, default=5, help="K of each inference model (default 5)")
     learn.add_argument("--no-alpha-beta", action="store_true", help="skip fitting alpha/beta to perturbed trials")
     learn.add_argument(
+        "--skip-bad", action="store_true", help="learn from the good files, naming each bad one skipped and why"
+    )
+    learn.add_argument(
         "--jobs", type=int, default=2, help="CPUs fitting alpha/beta (default: 2, on a local Ray; 1: in this process)"
     )
     learn.add_argument("--address", default=None, help="fit on a running Ray cluster")
@@ -657,6 +724,23 @@ def _add_bench_speed(bsub) -> None:
     bros.add_argument("--model", default=None, help="grasp set file (default: a small one learned first)")
     bros.add_argument("--markdown", default=None, metavar="FILE", help="also write the table to this file")
     bros.set_defaults(func=_cmd_bench_ros2)
+    soak = bsub.add_parser(
+        "soak", help="the service and its clients at 200 Hz for minutes: memory slope, rate, reaction"
+    )
+    soak.add_argument("--minutes", type=float, default=30.0, help="how long (default: 30)")
+    soak.add_argument(
+        "--model", default=None, help="grasp set file (default: the demo's, else a small one learned first)"
+    )
+    soak.add_argument(
+        "--rate", type=float, default=200.0, help="control rate of the service and the sim (default: 200)"
+    )
+    soak.add_argument("--sample-s", type=float, default=10.0, help="seconds between samples (default: 10)")
+    soak.add_argument("--ros2", action="store_true", help="with the service's ROS 2 bridge")
+    soak.add_argument("--record", action="store_true", help="with `cds record` running")
+    soak.add_argument("--view", action="store_true", help="with `cds view` running")
+    soak.add_argument("--markdown", default=None, metavar="FILE", help="also write the report as markdown")
+    soak.add_argument("--json", default=None, metavar="FILE", help="also write the report as JSON")
+    soak.set_defaults(func=_cmd_bench_soak)
     fuzz = bsub.add_parser("fuzz", help="hostile messages on every input key of a `cds serve` process")
     fuzz.add_argument("--messages", type=int, default=12_000, help="messages in all (default: 12000)")
     fuzz.add_argument("--realtime-share", type=float, default=0.3, help="share sent in real time (default: 0.3)")

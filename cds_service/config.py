@@ -128,6 +128,12 @@ class ZenohSection:
     tls_root_ca: str = _opt("", "CA certificate (PEM) that tls/ endpoints are verified against")
     tls_certificate: str = _opt("", "certificate (PEM) this session presents on its tls/ listen endpoints")
     tls_private_key: str = _opt("", "private key (PEM) of tls_certificate")
+    tls_enable_mtls: bool = _opt(
+        False,
+        "mutual TLS: a listener asks every client for a certificate signed by tls_root_ca; a client presents its own",
+    )
+    tls_client_certificate: str = _opt("", "mutual TLS: the certificate (PEM) this session presents when it connects")
+    tls_client_private_key: str = _opt("", "mutual TLS: the private key (PEM) of tls_client_certificate")
 
     def check_tls(self) -> None:
         """Refuse by name the TLS settings zenoh would refuse obscurely, or only at the first connection.
@@ -138,14 +144,106 @@ class ZenohSection:
         """
         if bool(self.tls_certificate) != bool(self.tls_private_key):
             raise ConfigError("[zenoh] tls_certificate and tls_private_key go together: set both or neither")
+        if bool(self.tls_client_certificate) != bool(self.tls_client_private_key):
+            raise ConfigError(
+                "[zenoh] tls_client_certificate and tls_client_private_key go together: set both or neither"
+            )
+        if self.tls_enable_mtls and not self.tls_root_ca:
+            raise ConfigError(
+                "[zenoh] tls_enable_mtls = true needs tls_root_ca: the CA the certificates are checked against"
+            )
+        if self.tls_enable_mtls and self.connect and not self.tls_client_certificate:
+            raise ConfigError(
+                "[zenoh] tls_enable_mtls = true with connect endpoints needs tls_client_certificate and"
+                " tls_client_private_key (docker/tls/make-client-cert.sh makes them)"
+            )
         if self.mode != "client" and any(e.startswith("tls/") for e in self.listen) and not self.tls_certificate:
             raise ConfigError(
                 f"[zenoh] listen = {self.listen}: a tls/ endpoint needs tls_certificate and tls_private_key"
             )
-        for key in ("tls_root_ca", "tls_certificate", "tls_private_key"):
-            path = getattr(self, key)
-            if path and not Path(path).is_file():
-                raise ConfigError(f"[zenoh] {key} = {path!r}: no such file")
+        for key, holds in (
+            ("tls_root_ca", "CA certificate"),
+            ("tls_certificate", "certificate"),
+            ("tls_private_key", "private key"),
+            ("tls_client_certificate", "certificate"),
+            ("tls_client_private_key", "private key"),
+        ):
+            if getattr(self, key):
+                _check_pem(key, getattr(self, key), holds)
+        for cert, key in (("tls_certificate", "tls_private_key"), ("tls_client_certificate", "tls_client_private_key")):
+            if getattr(self, cert) and getattr(self, key):
+                _check_key_matches(getattr(self, cert), getattr(self, key), cert, key)
+        if self.tls_root_ca:
+            _check_is_ca(self.tls_root_ca)
+
+
+def _pem_labels(path: Path) -> list[str]:
+    """The labels of a PEM file's blocks (``CERTIFICATE``, ``PRIVATE KEY``, ...), in order."""
+    text = path.read_bytes().decode("ascii", errors="replace")
+    return re.findall(r"-----BEGIN ([A-Z0-9 ]+)-----", text)
+
+
+def _check_pem(key: str, path: str, holds: str) -> None:
+    """Refuse a TLS file that is missing, a directory, not PEM, or not what ``key`` needs."""
+    p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"[zenoh] {key} = {path!r}: a directory, not a {holds} file (PEM)")
+    if not p.is_file():
+        raise ConfigError(f"[zenoh] {key} = {path!r}: no such file")
+    labels = _pem_labels(p)
+    if not labels:
+        raise ConfigError(f"[zenoh] {key} = {path!r}: not a PEM file (no -----BEGIN ...----- block); a {holds} is")
+    keys = [label for label in labels if label.endswith("PRIVATE KEY")]
+    certs = [label for label in labels if label == "CERTIFICATE"]
+    if holds == "private key" and not keys:
+        swapped = " (the certificate and its key swapped?)" if certs else ""
+        raise ConfigError(f"[zenoh] {key} = {path!r}: holds {', '.join(labels)}, not a private key{swapped}")
+    if holds != "private key" and not certs:
+        what = "a private key" if keys else ", ".join(labels)
+        swapped = " (the certificate and its key swapped?)" if keys and key != "tls_root_ca" else ""
+        raise ConfigError(f"[zenoh] {key} = {path!r}: holds {what}, not a {holds}{swapped}")
+    if key == "tls_root_ca" and keys:
+        raise ConfigError(
+            f"[zenoh] {key} = {path!r}: holds a private key besides the certificate: a CA file for clients holds"
+            " certificates only (keep the CA's key apart)"
+        )
+
+
+def _openssl(*args: str) -> str | None:
+    """What ``openssl`` prints for ``args``, or None when it is not installed or fails."""
+    import shutil
+    import subprocess
+
+    exe = shutil.which("openssl")
+    if exe is None:
+        return None
+    r = subprocess.run([exe, *args], capture_output=True, text=True, timeout=10)
+    return r.stdout if r.returncode == 0 else None
+
+
+def _check_key_matches(
+    certificate: str, private_key: str, cert_key="tls_certificate", key_key="tls_private_key"
+) -> None:
+    """Refuse a private key that is not the certificate's (checked with openssl where it is installed)."""
+    cert_pub = _openssl("x509", "-in", certificate, "-noout", "-pubkey")
+    key_pub = _openssl("pkey", "-in", private_key, "-pubout")
+    if cert_pub is None or key_pub is None:
+        return  # no openssl here, or a file it cannot read: zenoh judges at start
+    if cert_pub.strip() != key_pub.strip():
+        raise ConfigError(
+            f"[zenoh] {key_key} = {private_key!r} is not the key of {cert_key} = {certificate!r}"
+            " (their public keys differ)"
+        )
+
+
+def _check_is_ca(root_ca: str) -> None:
+    """Refuse a root CA file whose first certificate may not sign others (checked with openssl)."""
+    text = _openssl("x509", "-in", root_ca, "-noout", "-ext", "basicConstraints")
+    if text is not None and "CA:TRUE" not in text:
+        raise ConfigError(
+            f"[zenoh] tls_root_ca = {root_ca!r}: a certificate that is not a CA (no basicConstraints CA:TRUE):"
+            " give the CA that signed the router's certificate"
+        )
 
 
 @dataclass

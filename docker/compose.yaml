@@ -2,15 +2,15 @@
 # service and the PyBullet client, both in client mode through the router.
 #   docker compose -f docker/compose.yaml up
 # Ports: 7447/tcp is the Zenoh protocol (operators connect here with their
-# credentials, e.g. `cds send target ... --config docker/config/operator.toml`);
-# 8000/tcp is the router's REST API.
+# credentials, e.g. `cds send target ... --config docker/config/operator.toml`), the
+# only one published: the router loads no REST plugin (an HTTP entry point without
+# the router's authentication), so nothing would listen on 8000.
 services:
   zenoh:
     image: eclipse/zenoh:1.10.2
     command: ["-c", "/etc/zenoh/router.json5"]
     ports:
       - "7447:7447"
-      - "8000:8000"
     volumes:
       - ./config/router.json5:/etc/zenoh/router.json5:ro
       - ./config/credentials.txt:/etc/zenoh/credentials.txt:ro

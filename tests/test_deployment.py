@@ -1,5 +1,6 @@
 """The Docker deployment without Docker: its files agree, its install script works, its access control holds."""
 
+import dataclasses
 import json
 import re
 import subprocess
@@ -24,6 +25,33 @@ def _json5(path: Path) -> dict:
     return json.loads(text)
 
 
+def acl_table(router: dict) -> str:
+    """The table of docs/deployment.md ("Who may send what"), written from the router's rules."""
+    acl = router["access_control"]
+    who = {}
+    for policy in acl["policies"]:
+        for rule in policy["rules"]:
+            who.setdefault(rule, set()).update(policy["subjects"])
+    lines = ["| keys | messages in | identities |", "|---|---|---|"]
+    for rule in acl["rules"]:
+        if rule["permission"] != "allow" or "ingress" not in rule["flows"]:
+            continue
+        keys = ", ".join(f"`{k}`" for k in rule["key_exprs"])
+        lines.append(f"| {keys} | {', '.join(rule['messages'])} | {', '.join(sorted(who.get(rule['id'], ())))} |")
+    return "\n".join(lines) + "\n"
+
+
+def test_the_deployment_page_names_the_senders_the_router_allows():
+    page = (ROOT / "docs" / "deployment.md").read_text()
+    assert acl_table(_json5(DOCKER / "config" / "router.json5")) in page
+    protocol = (ROOT / "docs" / "protocol.md").read_text()
+    assert "| `cds/<id>/reset` | in (operator) |" in protocol  # the router lets no other identity reset
+    # One way to turn TLS on, in both texts: replace the tcp endpoint, never add a tls one beside it.
+    header = (DOCKER / "config" / "router.json5").read_text().split("{", 1)[0]
+    assert "REPLACE the tcp endpoint" in header and "**replace**" in page
+    assert not re.search(r"\badd\b[^.]*tls/0\.0\.0\.0:7447[^.]*to listen", header + page)
+
+
 def test_compose_file_services_ports_and_config_paths_agree_with_the_shipped_files():
     compose = yaml.safe_load((DOCKER / "compose.yaml").read_text())
     every = compose["services"]
@@ -40,7 +68,8 @@ def test_compose_file_services_ports_and_config_paths_agree_with_the_shipped_fil
         (DOCKER / v.split(":")[0]).resolve().is_dir() or v.startswith("../out") for v in sweep["sweep"]["volumes"]
     )
     assert services["zenoh"]["image"].startswith("eclipse/zenoh:")
-    assert "7447:7447" in services["zenoh"]["ports"]
+    assert services["zenoh"]["ports"] == ["7447:7447"]  # no port without a listener (no REST plugin is loaded)
+    assert "plugins" not in _json5(DOCKER / "config" / "router.json5")
     for name, svc in services.items():
         for volume in svc["volumes"]:
             if isinstance(volume, dict):  # the learned model, made by `make demo`: never created if missing
@@ -110,6 +139,34 @@ def _client_config(port: int, who: str | None):
     )
 
 
+def _close(sessions, node, router) -> None:
+    """Close the clients' sessions, then the service, then the router."""
+    for s in sessions:
+        s.close()
+    node.shutdown()
+    router.close()
+
+
+def _routed_service(tmp_path, grasp_set, **overrides):
+    """A router-mode session with ``router.json5`` on a free loopback port, and the service behind it (started).
+
+    Returns (router, node, port); the caller shuts the node down and closes the router.
+    """
+    import zenoh
+    from conftest import free_port
+
+    from cds_service.service.control.loop import ControlLoop
+    from cds_service.service.transport.node import ServiceNode
+
+    port = free_port()
+    router = zenoh.open(_router_config(port, tmp_path))
+    config = load_config(overrides=overrides, environ={})
+    config.zenoh = _client_config(port, "service")
+    node = ServiceNode(ControlLoop(grasp_set, config), config)
+    node.start()
+    return router, node, port
+
+
 def test_only_the_operator_may_move_the_target_through_the_router(tmp_path, small_grasp_set):
     zenoh = pytest.importorskip("zenoh")
     pytest.importorskip("placo")
@@ -151,9 +208,15 @@ def test_only_the_operator_may_move_the_target_through_the_router(tmp_path, smal
         time.sleep(0.5)
         assert len(accepted) == 1 and loop.rejected == rejected  # dropped by the router, never seen by the service
 
-        # Without credentials, the router refuses the session.
-        with pytest.raises(ConfigError, match="cannot open a zenoh session"):
+        # Without credentials, or with a wrong password, the router refuses the session; the hints tell which.
+        with pytest.raises(ConfigError, match="cannot open a zenoh session.*may require credentials"):
             open_session(_client_config(port, None))
+        wrong = tmp_path / "wrong-password.json5"
+        wrong.write_text('{ transport: { auth: { usrpwd: { user: "operator", password: "not-it" } } } }')
+        with pytest.raises(ConfigError, match="refused the session: a wrong user or password"):
+            open_session(dataclasses.replace(_client_config(port, None), config_file=str(wrong)))
+        with pytest.raises(ConfigError, match="Nothing accepts connections at .*: is the router"):
+            open_session(_client_config(free_port(), "operator"))
         assert thread.is_alive()  # the service keeps running
         replies = list(operator.get(keys.query("health"), timeout=3.0))
         assert replies and replies[0].ok is not None
@@ -244,12 +307,12 @@ def test_tls_credentials_and_access_control_together_let_only_the_operator_move_
         assert loop.phase in ("reaching", "converged") and moved > 0.05, (loop.phase, moved)
 
         # Each missing piece alone keeps a client out: the CA, the credentials, TLS itself.
-        for section in (
-            _tls_client(port, "operator", None),
-            _tls_client(port, None, ca),
-            _tls_client(port, "operator", ca, scheme="tcp"),
+        for section, hint in (
+            (_tls_client(port, "operator", None), "is TLS but no tls_root_ca is set"),
+            (_tls_client(port, None, ca), "may require credentials"),
+            (_tls_client(port, "operator", ca, scheme="tcp"), "refused the session"),
         ):
-            with pytest.raises(ConfigError, match="cannot open a zenoh session"):
+            with pytest.raises(ConfigError, match=f"cannot open a zenoh session.*{hint}"):
                 open_session(section)
         assert thread.is_alive()
     finally:
@@ -278,6 +341,33 @@ def test_tls_settings_zenoh_would_refuse_late_are_refused_by_name(tmp_path, cert
         environ={},
     )
     assert config.zenoh.tls_certificate.endswith("router.pem")
+
+
+def test_each_tls_file_is_opened_and_checked_for_what_it_must_be(tmp_path, certs):
+    from cds_service.errors import ConfigError
+
+    def check(**tls):
+        return load_config(overrides={f"zenoh.{k}": str(v) for k, v in tls.items()}, environ={})
+
+    assert check(tls_root_ca=certs / "ca.pem").zenoh.tls_root_ca.endswith("ca.pem")
+    with pytest.raises(ConfigError, match=r"tls_root_ca = .*: a directory, not a CA certificate file"):
+        check(tls_root_ca=certs)
+    with pytest.raises(ConfigError, match=r"tls_root_ca = .*router.key.*: holds a private key, not a CA certificate"):
+        check(tls_root_ca=certs / "router.key")
+    with pytest.raises(ConfigError, match=r"tls_root_ca = .*router.pem.*: a certificate that is not a CA"):
+        check(tls_root_ca=certs / "router.pem")
+    (tmp_path / "notes.pem").write_text("not a certificate\n")
+    with pytest.raises(ConfigError, match=r"tls_root_ca = .*: not a PEM file"):
+        check(tls_root_ca=tmp_path / "notes.pem")
+    with pytest.raises(ConfigError, match=r"tls_certificate = .*: holds a private key, not a certificate .*swapped"):
+        check(tls_certificate=certs / "router.key", tls_private_key=certs / "router.pem")
+    other = tmp_path / "other"  # a second CA and router key pair, made the same way
+    r = subprocess.run(
+        ["bash", str(DOCKER / "tls" / "make-certs.sh"), str(other), "localhost"], capture_output=True, text=True
+    )
+    assert r.returncode == 0, r.stderr
+    with pytest.raises(ConfigError, match=r"tls_private_key = .* is not the key of tls_certificate"):
+        check(tls_certificate=certs / "router.pem", tls_private_key=other / "router.key")
 
 
 def test_the_router_acl_covers_the_ros2_topics_as_it_covers_the_native_keys(tmp_path, small_grasp_set):
@@ -356,7 +446,104 @@ def test_the_router_acl_covers_the_ros2_topics_as_it_covers_the_native_keys(tmp_
             robot.step()
         assert loop.phase != "reaching"
     finally:
-        for s in sessions:
-            s.close()
-        node.shutdown()
+        _close(sessions, node, router)
+
+
+def test_only_the_service_answers_queries_and_speaks_on_its_keys_through_the_router(tmp_path, small_grasp_set):
+    pytest.importorskip("zenoh")
+    pytest.importorskip("placo")
+    from cds_service.service.protocol import decode_json, encode_json
+    from cds_service.service.session import open_session
+
+    router, node, port = _routed_service(
+        tmp_path, small_grasp_set, **{"service.clock": "lockstep", "service.watchdog_timeout_s": 0.05}
+    )
+    sessions = []
+    try:
+        sim = open_session(_client_config(port, "sim"))
+        sessions.append(sim)
+
+        def spoof(query):  # a hostile answer, from an identity that may not answer
+            query.reply(query.key_expr, encode_json({"alive": True, "phase": "SPOOFED-BY-SIM"}))
+
+        spoofers = [sim.declare_queryable(f"cds/icub/query/{name}", spoof) for name in ("health", "models")]
+        fake_token = sim.liveliness().declare_token("cds/icub/alive/service")
+        operator = open_session(_client_config(port, "operator"))
+        sessions.append(operator)
+        import queue
+
+        statuses: queue.SimpleQueue = queue.SimpleQueue()
+        watch = operator.declare_subscriber("cds/icub/status", lambda s: statuses.put(s.payload.to_bytes()))
+        time.sleep(0.3)  # the sim's declarations reach the router (where the denied ones stop): no event tells
+        for _ in range(3):
+            sim.put("cds/icub/status", encode_json({"phase": "SPOOFED-BY-SIM"}))  # only the service may
+        replies = [decode_json(r.ok.payload.to_bytes()) for r in operator.get("cds/icub/query/health", timeout=3.0)]
+        assert len(replies) == 1 and replies[0]["phase"] != "SPOOFED-BY-SIM" and replies[0]["clock"] == "lockstep"
+        models = [decode_json(r.ok.payload.to_bytes()) for r in operator.get("cds/icub/query/models", timeout=3.0)]
+        assert len(models) == 1 and "joints" in models[0]
+        tokens = [str(r.ok.key_expr) for r in operator.liveliness().get("cds/icub/alive/**", timeout=2.0) if r.ok]
+        assert tokens == ["cds/icub/alive/service"]  # the service's own, once: the sim's copy never got through
+        seen = [statuses.get(timeout=3.0) for _ in range(5)]  # the service's watchdog statuses do arrive
+        while not statuses.empty():
+            seen.append(statuses.get_nowait())
+        assert not any(b"SPOOFED" in s for s in seen)
+        watch.undeclare()
+        fake_token.undeclare()
+        for q in spoofers:
+            q.undeclare()
+    finally:
+        _close(sessions, node, router)
+
+
+def test_mutual_tls_lets_in_only_clients_with_a_certificate_of_the_ca(tmp_path, certs):
+    pytest.importorskip("zenoh")
+    from conftest import free_port
+
+    from cds_service.config import ZenohSection
+    from cds_service.errors import ConfigError
+    from cds_service.service.session import open_session
+
+    ours, theirs = tmp_path / "ours", tmp_path / "theirs"
+    for folder in (ours, theirs):  # two CAs, each with a client certificate for "operator"
+        for script, args in (
+            ("make-certs.sh", [str(folder), "localhost"]),
+            ("make-client-cert.sh", [str(folder), "operator"]),
+        ):
+            r = subprocess.run(["bash", str(DOCKER / "tls" / script), *args], capture_output=True, text=True)
+            assert r.returncode == 0, r.stderr
+    port = free_port()
+    router = open_session(
+        ZenohSection(
+            mode="router",
+            listen=[f"tls/127.0.0.1:{port}"],
+            connect=[],
+            tls_root_ca=str(ours / "ca.pem"),
+            tls_certificate=str(ours / "router.pem"),
+            tls_private_key=str(ours / "router.key"),
+            tls_enable_mtls=True,
+        )
+    )
+
+    def client(folder=None, mtls=True):
+        return ZenohSection(
+            mode="client",
+            listen=[],
+            connect=[f"tls/localhost:{port}"],
+            tls_root_ca=str(ours / "ca.pem"),
+            tls_enable_mtls=mtls,
+            tls_client_certificate=str(folder / "operator.pem") if folder else "",
+            tls_client_private_key=str(folder / "operator.key") if folder else "",
+        )
+
+    try:
+        open_session(client(ours)).close()  # a certificate of our CA: in
+        with pytest.raises(ConfigError, match="cannot open a zenoh session"):
+            open_session(client(theirs))  # a certificate of another CA: refused
+        with pytest.raises(ConfigError, match="cannot open a zenoh session"):
+            open_session(client(mtls=False))  # no certificate at all: refused
+        with pytest.raises(
+            ConfigError, match="tls_enable_mtls = true with connect endpoints needs tls_client_certificate"
+        ):
+            open_session(client())
+    finally:
         router.close()

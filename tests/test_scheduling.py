@@ -40,3 +40,21 @@ def test_a_rate_that_is_not_one_is_refused():
     for bad in (0.0, -5.0, float("nan"), float("inf")):
         with pytest.raises(ValueError, match="rate_hz must be a positive number"):
             AnswerPolicy(bad)
+
+
+def test_a_rate_that_cannot_be_held_is_called_degraded_with_the_rate_it_holds():
+    from cds_service.service.control.scheduling import DEGRADED_SHARE, RateWatch
+
+    w = RateWatch(1000.0, window_s=1.0)
+    changes = [w.tick(k * 0.00125, overran=True) for k in range(801)]  # 800 Hz, every tick late
+    assert changes.count(True) == 1 and changes[-1] and w.degraded and w.degraded_windows == 1
+    assert w.held_hz == pytest.approx(0.0) and w.late_share == pytest.approx(1.0)  # 800 ticks a second, none on time
+    held = RateWatch(200.0)
+    share = int(DEGRADED_SHARE * 400)  # 400 ticks in the 2 s window: at the share exactly, still held
+    assert not any(held.tick(k * 0.005, overran=k < share) for k in range(401)) and not held.degraded
+    assert held.held_hz == pytest.approx(200.0 * (1 - share / 401))  # the ticks on time
+    # Degraded, then held again: the verdict changes back at the next window's end.
+    assert not any(w.tick(1.0 + 0.001 * (k + 1), overran=False) for k in range(998))
+    assert w.tick(2.0, overran=False) and not w.degraded and w.held_hz == pytest.approx(999.0)
+    with pytest.raises(ValueError, match="window_s must be a positive number"):
+        RateWatch(100.0, window_s=0.0)

@@ -402,3 +402,27 @@ def test_a_restarted_robot_process_gets_its_first_command_at_once(rig):
     assert cmd.state_seq == 1
     assert rig.status()["restarts"] == 1
     assert rig.errors(timeout=0.05, n=0) == []
+
+
+def test_a_rate_the_runner_cannot_hold_is_reported_as_degraded_in_the_health_reply(small_grasp_set, caplog):
+    import logging
+
+    r = Rig(small_grasp_set, clock="realtime", manual_clock=True)  # 100 Hz on a clock the test moves
+
+    def health():
+        replies = r.robot.session.get("cds/icub/query/health", timeout=5.0)
+        return [decode_json(reply.ok.payload.to_bytes()) for reply in replies][0]
+
+    try:
+        r.stream(250)  # 2.5 s, a tick each period: held
+        ok = health()
+        assert ok["degraded"] is False and ok["held_rate_hz"] == pytest.approx(100.0, rel=0.02)
+        with caplog.at_level(logging.WARNING, logger="cds_service.service"):
+            for _ in range(30):  # 3 s in steps of 10 periods: each tick ends far behind its slot
+                r.clock.advance(0.1)
+        late = health()
+    finally:
+        r.close()
+    assert late["degraded"] is True and late["overruns"] > 0
+    warnings = [m for m in caplog.messages if "is not held" in m]
+    assert len(warnings) == 1 and "rate_hz = 100 is not held" in warnings[0]

@@ -76,7 +76,8 @@ def test_send_without_a_service_says_so():
     assert (
         r.returncode == 2
         and "cannot open a zenoh session" in r.stderr
-        and "Is `cds serve` (or the router) running" in r.stderr
+        and "Nothing accepts connections at" in r.stderr
+        and "is the router (or `cds serve`) running there?" in r.stderr
     )
 
 
@@ -185,3 +186,56 @@ def test_send_names_the_first_command_that_reflects_the_message(driven_service):
 def test_send_target_help():
     r = _cds("send", "target", "--help")
     assert r.returncode == 0 and "X Y Z" in r.stdout and "position z [m]" in r.stdout
+
+
+@pytest.mark.parametrize("sig", ["SIGTERM", "SIGINT"])
+def test_cds_sim_stops_cleanly_on_sigterm_and_sigint(small_grasp_set_path, sig):
+    pytest.importorskip("pybullet")
+    import signal
+
+    from cds_service.config import ZenohSection
+    from cds_service.service.session import open_session
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    service = _serve(small_grasp_set_path, endpoint, "--mode", "router")  # a router: the watcher sees the sim
+    watcher = open_session(ZenohSection(mode="peer", connect=[endpoint], listen=[]))
+    sim = None
+    try:
+        deadline = time.monotonic() + 60  # the service loads placo and the model first
+        while not list(watcher.liveliness().get("cds/icub/alive/service", timeout=1.0)):
+            assert time.monotonic() < deadline, "the service did not come up"
+        sim = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "cds_service",
+                "sim",
+                "--realtime",
+                "--duration",
+                "60",
+                "--connect",
+                endpoint,
+                "--listen",
+                f"tcp/127.0.0.1:{free_port()}",
+                "--timeout",
+                "30",
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        deadline = time.monotonic() + 60  # the sim streams once its token is up: it is running
+        while not list(watcher.liveliness().get("cds/icub/alive/sim", timeout=1.0)):
+            assert sim.poll() is None, sim.stderr.read()
+            assert time.monotonic() < deadline, "the sim did not come up"
+        sim.send_signal(getattr(signal, sig))
+        assert sim.wait(20) == 0
+        out, err = sim.communicate()
+        assert "cds sim: stopped" in out and "Traceback" not in err
+        # It closed its session: its liveliness token is gone.
+        assert list(watcher.liveliness().get("cds/icub/alive/sim", timeout=1.0)) == []
+    finally:
+        watcher.close()
+        for proc in (sim, service):
+            if proc is not None and proc.poll() is None:
+                proc.kill()

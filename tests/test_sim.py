@@ -223,3 +223,38 @@ def test_welded_joints_hold_the_nominal_posture_where_the_full_robot_would(world
         np.testing.assert_allclose(world.command[~world.moving], welded_at)
     finally:
         free.close()
+
+
+def test_a_real_time_client_stays_the_same_size_however_long_it_runs(small_grasp_set):
+    """The client's messaging path (states out, commands in, statuses it never reads) holds no growing backlog.
+
+    The client runs on a fake clock as fast as its physics steps; the service answers
+    every state with a command and a status. The allocations of the client's own code
+    (``cds_service/sim/``) are traced: after the first 1,500 ticks its mailboxes are full,
+    and the next 1,500 must add no more (a status is about 800 bytes: a kept backlog
+    would add about 1.2 MB).
+    """
+    import tracemalloc
+
+    rig = SimRig(small_grasp_set)
+    t = [0.0]
+
+    def sleep(s):
+        t[0] += s
+
+    def traced() -> int:
+        snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(True, "*cds_service/sim/*")])
+        return sum(stat.size for stat in snap.statistics("filename"))
+
+    tracemalloc.start()
+    try:
+        rig.client.run_realtime(1500 * rig.client.dt, clock=lambda: t[0], sleep=sleep)
+        first = traced()
+        rig.client.run_realtime(1500 * rig.client.dt, clock=lambda: t[0], sleep=sleep)
+        second = traced()
+        statuses = rig.client.statuses.qsize() + rig.client.statuses.dropped
+    finally:
+        tracemalloc.stop()
+        rig.close()
+    assert statuses > 1500  # the service's statuses did come (and were not read)
+    assert second - first < 150_000, (first, second)

@@ -158,7 +158,7 @@ def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, secon
     results.put((latencies, kinds, missed))
 
 
-def _arrival_of(commands: queue.SimpleQueue, seq: int | None, timeout_s: float = 0.5) -> float | None:
+def _arrival_of(commands: queue.Queue, seq: int | None, timeout_s: float = 0.5) -> float | None:
     """Arrival time of the command numbered ``seq`` (earlier ones are dropped; None: not seen)."""
     if seq is None:
         return None

@@ -201,6 +201,11 @@ class AlphaBetaModel:
     def describe(self) -> list[str]:
         """The fit in a few lines of text (for ``cds learn`` and the demo)."""
         rows = self.trials
+        if not rows or self.gain_vs_speed.n == 0:
+            return [
+                "alpha/beta: not fitted, no perturbed trial to fit them on: the default gains alpha = beta = 1"
+                " are used (the relation to the hand's speed, Fig. 9, needs perturbed demonstrations)"
+            ]
         ident = sum(bool(r.get("beta_identified")) for r in rows)
         at_bound = sum(bool(r.get("gain_at_bound")) for r in rows)
         rate = "" if self.dt is None else f", fitted at {1 / self.dt:g} Hz"

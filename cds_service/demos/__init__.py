@@ -9,6 +9,7 @@ from .format import (
     load_demonstrations,
     load_trial,
     save_trial,
+    scan_demonstrations,
 )
 
 __all__ = [
@@ -18,6 +19,7 @@ __all__ = [
     "DemonstrationError",
     "Trial",
     "load_demonstrations",
+    "scan_demonstrations",
     "load_trial",
     "save_trial",
 ]

@@ -19,6 +19,8 @@ Arrays per trial (T samples at a fixed rate, 50 Hz in the paper):
 from __future__ import annotations
 
 import math
+import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -36,6 +38,9 @@ __all__ = [
     "save_trial",
     "load_trial",
     "load_demonstrations",
+    "scan_demonstrations",
+    "LIMITS",
+    "Limits",
 ]
 
 #: The default grasp set.
@@ -50,6 +55,28 @@ _ARRAYS = {
     "target_quat": (2, 4),
 }
 _SCALARS = ("grasp", "object_size", "perturbed", "onset_time", "new_grasp", "synthetic")
+
+
+@dataclass(frozen=True)
+class Limits:
+    """What a trial of a hand may hold (docs/demonstrations.md, "Limits"); beyond them it is refused."""
+
+    position_m: float = 2.0  # |coordinate| of the hand and the target: no arm reaches 2 m from the origin
+    finger_margin_rad: float = 0.5  # a finger angle at most this far outside its motor's range
+    duration_s: float = 600.0  # a reach lasts seconds, not more than ten minutes
+    step_s: tuple[float, float] = (1e-4, 1.0)  # sampled at 1 Hz to 10 kHz
+    object_size_m: float = 0.5  # an object a hand can grasp
+    moves_m: float = 0.005  # the hand travels at least 5 mm, or a finger turns at least moves_rad
+    moves_rad: float = 0.01
+    end_at_target_m: float = 0.10  # the hand ends within 10 cm of the target's last position
+
+
+#: The limits the loader applies.
+LIMITS = Limits()
+#: Array dtypes a trial's series may have: integers or floats (no complex, bool, text or objects).
+_REAL_KINDS = "iuf"
+#: What reading a damaged archive raises (truncated, not a zip, a damaged member).
+_READ_ERRORS = (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, KeyError)
 
 
 class DemonstrationError(DataError):
@@ -120,11 +147,12 @@ def _checked_arrays(data, where: str, problems: list[str]) -> dict[str, np.ndarr
         if key not in data:
             problems.append(f"{where}: {key}: missing field")
             continue
-        try:
-            arr = np.asarray(data[key], dtype=float)
-        except (TypeError, ValueError):
-            problems.append(f"{where}: {key}: not numeric")
+        raw = np.asarray(data[key])
+        if raw.dtype.kind not in _REAL_KINDS:
+            what = "complex" if raw.dtype.kind == "c" else "not real numbers"
+            problems.append(f"{where}: {key}: dtype {raw.dtype} ({what}); expected integers or floats")
             continue
+        arr = raw.astype(float)
         if arr.ndim != len(shape) or (len(shape) == 2 and arr.shape[1] != shape[1]):
             want = "(T,)" if len(shape) == 1 else f"(T, {shape[1]})"
             problems.append(f"{where}: {key}: wrong shape {arr.shape}, expected {want}")
@@ -135,8 +163,68 @@ def _checked_arrays(data, where: str, problems: list[str]) -> dict[str, np.ndarr
                 f"{where}: {key}: {int(bad.sum())} NaN/inf value(s), first at sample {int(np.argwhere(bad)[0][0])}"
             )
             continue
+        if _out_of_reach(key, arr, where, problems):
+            continue
         arrays[key] = arr
     return arrays
+
+
+def _out_of_reach(key: str, arr: np.ndarray, where: str, problems: list[str]) -> bool:
+    """True (with the problem appended) when a series holds magnitudes no hand reaches (``LIMITS``)."""
+    if key in ("hand_pos", "target_pos") and arr.size and np.abs(arr).max() > LIMITS.position_m:
+        i = int(np.argwhere(np.abs(arr) > LIMITS.position_m)[0][0])
+        problems.append(
+            f"{where}: {key}: {np.abs(arr).max():.3g} m at sample {i}, beyond the {LIMITS.position_m:g} m a hand"
+            " reaches (positions are in metres)"
+        )
+        return True
+    if key == "fingers" and arr.size:
+        lo, hi = (
+            FINGER_RANGES_RAD[:, 0] - LIMITS.finger_margin_rad,
+            FINGER_RANGES_RAD[:, 1] + LIMITS.finger_margin_rad,
+        )
+        outside = (arr < lo) | (arr > hi)
+        if outside.any():
+            i, j = (int(v) for v in np.argwhere(outside)[0])
+            problems.append(
+                f"{where}: fingers: motor {FINGER_MOTORS[j]} at {arr[i, j]:.3g} rad (sample {i}), outside its range"
+                f" {FINGER_RANGES_RAD[j, 0]:g}..{FINGER_RANGES_RAD[j, 1]:.3g} rad (angles are in radians)"
+            )
+            return True
+    return False
+
+
+def _check_motion(arrays: dict[str, np.ndarray], where: str, problems: list[str]) -> None:
+    """The hand moves, and ends at its target (a constant or a reversed trial is not a reach)."""
+    if not {"hand_pos", "fingers", "target_pos"} <= set(arrays) or len(arrays["hand_pos"]) < 2:
+        return
+    hand, fingers, target = arrays["hand_pos"], arrays["fingers"], arrays["target_pos"]
+    travel = float(np.linalg.norm(np.diff(hand, axis=0), axis=1).sum())
+    turn = float(np.ptp(fingers, axis=0).max())
+    if travel < LIMITS.moves_m and turn < LIMITS.moves_rad:
+        problems.append(
+            f"{where}: nothing moves (the hand travels {1000 * travel:.2g} mm, the fingers turn {turn:.2g} rad):"
+            " not a reach"
+        )
+        return
+    miss = float(np.linalg.norm(hand[-1] - target[-1]))
+    if miss > LIMITS.end_at_target_m:
+        problems.append(
+            f"{where}: the hand ends {100 * miss:.1f} cm from the target's last position (at most"
+            f" {100 * LIMITS.end_at_target_m:g} cm): not a reach to it (reversed, or another frame?)"
+        )
+
+
+def _scalar(data, key: str, where: str, problems: list[str]):
+    """A 0-d field's value, or None with a problem (an array where one value belongs)."""
+    value = np.asarray(data[key])
+    if value.size != 1:
+        problems.append(f"{where}: {key}: one value expected, got an array of shape {value.shape}")
+        return None
+    if value.dtype.kind in "cO":
+        problems.append(f"{where}: {key}: dtype {value.dtype} is not a label, number or flag")
+        return None
+    return value.reshape(()).item()
 
 
 def _check_times(arrays: dict[str, np.ndarray], where: str, problems: list[str]) -> None:
@@ -146,10 +234,16 @@ def _check_times(arrays: dict[str, np.ndarray], where: str, problems: list[str])
         problems.append(f"{where}: t: needs at least 2 samples, got {len(t)}")
     else:
         dt = np.diff(t)
+        lo, hi = LIMITS.step_s
         if np.any(dt <= 0):
             problems.append(f"{where}: t: not strictly increasing (first at sample {int(np.argmax(dt <= 0)) + 1})")
         elif np.abs(dt - dt.mean()).max() > 1e-6 + 1e-3 * dt.mean():
             problems.append(f"{where}: t: not sampled at a fixed rate (steps {dt.min():.5g}..{dt.max():.5g} s)")
+        elif not lo <= dt.mean() <= hi or t[-1] - t[0] > LIMITS.duration_s:
+            problems.append(
+                f"{where}: t: {len(t)} samples over {t[-1] - t[0]:.3g} s, steps of {dt.mean():.3g} s: a trial lasts"
+                f" at most {LIMITS.duration_s:g} s, sampled every {lo:g} to {hi:g} s (times are in seconds)"
+            )
     for key, arr in arrays.items():
         if key != "t" and len(arr) != len(t):
             problems.append(f"{where}: {key}: {len(arr)} samples but t has {len(t)}")
@@ -161,8 +255,11 @@ def _check_labels(scalars: dict, arrays: dict[str, np.ndarray], grasps, where: s
         problems.append(f"{where}: grasp: unknown grasp label {scalars['grasp']!r}; known: {list(grasps)}")
     if scalars.get("new_grasp") and str(scalars["new_grasp"]) not in grasps:
         problems.append(f"{where}: new_grasp: unknown grasp label {scalars['new_grasp']!r}; known: {list(grasps)}")
-    if "object_size" in scalars and not (isinstance(scalars["object_size"], float) and scalars["object_size"] > 0):
-        problems.append(f"{where}: object_size: must be a positive number [m], got {scalars['object_size']!r}")
+    size = scalars.get("object_size")
+    if "object_size" in scalars and not (isinstance(size, float) and 0 < size <= LIMITS.object_size_m):
+        problems.append(
+            f"{where}: object_size: must be a positive number [m] up to {LIMITS.object_size_m:g}, got {size!r}"
+        )
     if scalars.get("perturbed") and "t" in arrays:
         onset = scalars.get("onset_time", math.nan)
         if not (isinstance(onset, float) and arrays["t"][0] < onset < arrays["t"][-1]):
@@ -181,9 +278,12 @@ def _check_trial(name: str, data, grasps, problems: list[str]) -> Trial | None:
         if key not in data:
             problems.append(f"{where}: {key}: missing field")
             continue
-        scalars[key] = np.asarray(data[key]).item()
+        value = _scalar(data, key, where, problems)
+        if value is not None:
+            scalars[key] = value
     if "t" in arrays:
         _check_times(arrays, where, problems)
+    _check_motion(arrays, where, problems)
     for key in ("hand_quat", "target_quat"):
         if key in arrays and np.abs(np.linalg.norm(arrays[key], axis=1) - 1.0).max() > 1e-3:
             problems.append(f"{where}: {key}: quaternions are not unit norm")
@@ -207,25 +307,43 @@ def _check_trial(name: str, data, grasps, problems: list[str]) -> Trial | None:
     )
 
 
+def _read(path: Path, grasps, problems: list[str]) -> Trial | None:
+    """One file's trial, or None with its problems appended (a damaged archive is one problem)."""
+    start = len(problems)
+    try:
+        with path.open("rb") as f:  # ours to close, whatever np.load makes of the bytes
+            data = np.load(f, allow_pickle=False)
+            if not isinstance(data, np.lib.npyio.NpzFile):
+                problems.append(
+                    f"{path.name}: one array ({type(data).__name__}), not an .npz archive of a trial's fields"
+                )
+                return None
+            with data:
+                return _check_trial(path.name, data, grasps, problems)
+    except _READ_ERRORS as exc:
+        del problems[start:]  # what was read of a damaged archive says nothing more
+        problems.append(
+            f"{path.name}: cannot be read as an NPZ trial (truncated, damaged or not an .npz):"
+            f" {type(exc).__name__}: {str(exc)[:120]}"
+        )
+        return None
+
+
 def load_trial(path, grasps=DEFAULT_GRASPS) -> Trial:
     """Load and validate one trial file; raises :class:`DemonstrationError` listing every problem."""
     problems: list[str] = []
     path = Path(path)
-    try:
-        with np.load(path, allow_pickle=False) as data:
-            trial = _check_trial(path.name, data, grasps, problems)
-    except (OSError, ValueError) as exc:
-        raise DemonstrationError([f"{path.name}: cannot be read as NPZ: {exc}"]) from None
+    trial = _read(path, grasps, problems)
     if problems or trial is None:
         raise DemonstrationError(problems or [f"{path.name}: no trial"])
     return trial
 
 
-def load_demonstrations(directory, grasps=DEFAULT_GRASPS) -> list[Trial]:
-    """Load every ``*.npz`` trial in ``directory``, sorted by name.
+def scan_demonstrations(directory, grasps=DEFAULT_GRASPS) -> tuple[list[Trial], dict[str, list[str]]]:
+    """Every ``*.npz`` trial in ``directory`` that passes, sorted by name, and each other file's problems.
 
-    Every file is checked; when any has problems a single
-    :class:`DemonstrationError` lists all of them (file, trial, field).
+    Raises :class:`DemonstrationError` only when the folder itself is wrong (missing,
+    or no ``*.npz`` in it).
     """
     directory = Path(directory)
     if not directory.is_dir():
@@ -233,17 +351,25 @@ def load_demonstrations(directory, grasps=DEFAULT_GRASPS) -> list[Trial]:
     files = sorted(directory.glob("*.npz"))
     if not files:
         raise DemonstrationError([f"{directory}: no *.npz trial files"])
-    problems: list[str] = []
-    trials = []
+    trials, bad = [], {}
     for f in files:
-        try:
-            with np.load(f, allow_pickle=False) as data:
-                trial = _check_trial(f.name, data, grasps, problems)
-        except (OSError, ValueError) as exc:
-            problems.append(f"{f.name}: cannot be read as NPZ: {exc}")
-            continue
-        if trial is not None:
+        problems: list[str] = []
+        trial = _read(f, grasps, problems)
+        if problems or trial is None:
+            bad[f.name] = problems or [f"{f.name}: no trial"]
+        else:
             trials.append(trial)
-    if problems:
-        raise DemonstrationError(problems)
+    return trials, bad
+
+
+def load_demonstrations(directory, grasps=DEFAULT_GRASPS) -> list[Trial]:
+    """Load every ``*.npz`` trial in ``directory``, sorted by name.
+
+    Every file is checked; when any has problems a single
+    :class:`DemonstrationError` lists all of them (file, trial, field), and nothing is
+    learned. :func:`scan_demonstrations` returns the good ones and the problems instead.
+    """
+    trials, bad = scan_demonstrations(directory, grasps)
+    if bad:
+        raise DemonstrationError([p for problems in bad.values() for p in problems])
     return trials

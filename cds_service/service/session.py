@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from pathlib import Path
 
 from ..config import ZenohSection
 from ..errors import ConfigError
@@ -50,9 +51,13 @@ def zenoh_config(section: ZenohSection):
         ("tls_root_ca", "root_ca_certificate"),
         ("tls_certificate", "listen_certificate"),
         ("tls_private_key", "listen_private_key"),
+        ("tls_client_certificate", "connect_certificate"),
+        ("tls_client_private_key", "connect_private_key"),
     ):
         if getattr(section, key):
             config.insert_json5(f"transport/link/tls/{zenoh_key}", json.dumps(getattr(section, key)))
+    if section.tls_enable_mtls:
+        config.insert_json5("transport/link/tls/enable_mtls", "true")
     return config
 
 
@@ -64,11 +69,54 @@ def open_session(section: ZenohSection):
     except ConfigError:
         raise
     except Exception as exc:
-        hint = f" Is `cds serve` (or the router) running at {section.connect}?" if section.connect else ""
+        hint = refusal_hint(section)
         raise ConfigError(
             f"cannot open a zenoh session (mode {section.mode}, listen {section.listen}, connect {section.connect}): "
-            f"{str(exc).splitlines()[0]}.{hint}"
+            f"{str(exc).splitlines()[0]}.{' ' + hint if hint else ''}"
         ) from None
+
+
+def _listens(endpoint: str, timeout_s: float = 1.0) -> bool | None:
+    """Whether something accepts TCP connections at a ``tcp/`` or ``tls/`` endpoint (None: another kind)."""
+    import socket
+
+    scheme, _, address = endpoint.partition("/")
+    if scheme not in ("tcp", "tls") or ":" not in address:
+        return None
+    host, _, port = address.split("#", 1)[0].rpartition(":")
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
+            return True
+    except (OSError, ValueError):
+        return False
+
+
+def refusal_hint(section: ZenohSection) -> str:
+    """Why a client's session could not open, as far as one can tell from outside zenoh.
+
+    zenoh says only "Unable to connect" whatever the cause; a TCP probe of each connect
+    endpoint tells an absent router from one that refused the session, and the
+    settings tell a TLS endpoint without its CA. A wrong password and an unknown user
+    look the same from here (the router closes the session without saying why).
+    """
+    if not section.connect:
+        return ""
+    listening = [e for e in section.connect if _listens(e)]
+    if not listening:
+        return f"Nothing accepts connections at {section.connect}: is the router (or `cds serve`) running there?"
+    tls = [e for e in listening if e.startswith("tls/")]
+    if tls and not section.tls_root_ca:
+        return f"{tls[0]} is TLS but no tls_root_ca is set: the router's certificate cannot be verified."
+    text = Path(section.config_file).read_text(errors="replace") if section.config_file else ""
+    if "usrpwd" not in text:
+        return (
+            f"Something listens at {listening[0]} but refused the session: the router may require credentials"
+            " (a config_file with transport.auth.usrpwd), TLS, or another CA."
+        )
+    return (
+        f"The router at {listening[0]} refused the session: a wrong user or password, an identity it does not know,"
+        " or (for tls/) a certificate it does not trust; zenoh does not say which."
+    )
 
 
 def peer_of(section: ZenohSection) -> ZenohSection:

@@ -25,15 +25,16 @@ def serve(config: Config, max_ticks: int | None = None, duration_s: float | None
     loop = ControlLoop(grasp_set, config)
     node = ServiceNode(loop, config)
     z = config.zenoh
+    listens = f" listen={z.listen}" if z.mode != "client" and z.listen else ""  # a client opens no listener
     log.info(
-        "serving %s (%s) on cds/%s/* at %g Hz, %s clock; zenoh %s listen=%s connect=%s",
+        "serving %s (%s) on cds/%s/* at %g Hz, %s clock; zenoh %s%s connect=%s",
         config.service.model,
         ", ".join(grasp_set.names),
         config.service.robot_id,
         config.service.rate_hz,
         config.service.clock,
         z.mode,
-        z.listen,
+        listens,
         z.connect,
     )
     try:

@@ -89,11 +89,14 @@ class SimClient(KinematicRobot):
             encode_json({"time": self.t, "objects": {n: self.world.object_position(n) for n in self.world.objects}})
         )
 
-    def run_realtime(self, duration_s: float) -> None:
-        """Stream states and apply the latest command at the control rate, on the wall clock."""
-        deadline = time.monotonic() + duration_s
-        next_tick = time.monotonic()
-        while time.monotonic() < deadline:
+    def run_realtime(self, duration_s: float, *, clock=time.monotonic, sleep=time.sleep) -> None:
+        """Stream states and apply the latest command at the control rate, on the wall clock.
+
+        ``clock`` and ``sleep`` are the clock it keeps the rate on (a test gives a fake one).
+        """
+        deadline = clock() + duration_s
+        next_tick = clock()
+        while clock() < deadline:
             q, v = self.world.joint_state()
             self.q = q
             self.send_state(v)
@@ -109,7 +112,7 @@ class SimClient(KinematicRobot):
             self.world.step()
             self.t += self.dt
             next_tick += self.dt
-            time.sleep(max(0.0, next_tick - time.monotonic()))
+            sleep(max(0.0, next_tick - clock()))
 
     def close(self) -> None:
         """Undeclare, close the session and the physics client."""

@@ -5,6 +5,10 @@ service, and handy to try the service without PyBullet. In lockstep it sends
 state ``seq``, waits for the command answering it, applies it and advances time
 by ``dt``; :meth:`step` does one such exchange. Like the service, it never
 publishes from a zenoh callback: callbacks only fill queues.
+
+Each queue is a :class:`Mailbox` that keeps the latest ``MAILBOX_SIZE`` messages and
+drops the oldest beyond: a client that never reads its statuses (a real-time
+simulation, say) stays the same size however long it runs.
 """
 
 from __future__ import annotations
@@ -28,7 +32,37 @@ from ..service.protocol import (
 )
 from ..service.session import open_session, wait_for_subscriber
 
-__all__ = ["KinematicRobot"]
+__all__ = ["MAILBOX_SIZE", "KinematicRobot", "Mailbox"]
+
+#: Messages a robot keeps per queue before it drops the oldest (5 s of statuses at 200 Hz).
+MAILBOX_SIZE = 1024
+
+
+class Mailbox(queue.Queue):
+    """A queue of the latest ``maxsize`` messages: a put on a full one drops the oldest (counted).
+
+    It never blocks the putting thread (zenoh's), and reads as a ``queue.Queue`` does.
+    """
+
+    def __init__(self, maxsize: int = MAILBOX_SIZE):
+        if maxsize < 1:
+            raise ValueError(f"a mailbox holds at least one message, not {maxsize}")
+        super().__init__(maxsize)
+        #: Messages dropped to make room for newer ones.
+        self.dropped = 0
+
+    def put(self, item, block: bool = True, timeout: float | None = None) -> None:
+        """Add ``item``, dropping the oldest message when full (``block`` and ``timeout`` are ignored)."""
+        while True:
+            try:
+                super().put(item, block=False)
+                return
+            except queue.Full:
+                try:
+                    self.get_nowait()
+                    self.dropped += 1
+                except queue.Empty:
+                    pass
 
 
 class KinematicRobot:
@@ -50,10 +84,10 @@ class KinematicRobot:
         self.seq = 0
         #: This process's session in its joint states (a new one on :meth:`restart`); its events name it as sender.
         self.epoch = secrets.randbits(32) or 1
-        self.commands: queue.SimpleQueue = queue.SimpleQueue()
-        self.errors: queue.SimpleQueue = queue.SimpleQueue()
-        self.statuses: queue.SimpleQueue = queue.SimpleQueue()
-        self.accepted: queue.SimpleQueue = queue.SimpleQueue()
+        self.commands = Mailbox()
+        self.errors = Mailbox()
+        self.statuses = Mailbox()
+        self.accepted = Mailbox()
         self.event_seq = 0
         self._subs = [
             self.session.declare_subscriber(
@@ -155,7 +189,7 @@ class KinematicRobot:
         """Ask the service to start a new episode; by default wait until it did."""
         return self._event(self.pub_reset, {}, wait, timeout_s)
 
-    def drain(self, q: queue.SimpleQueue, decode=True) -> list:
+    def drain(self, q: queue.Queue, decode=True) -> list:
         """Everything received so far on one of the queues."""
         out: list = []
         while True:

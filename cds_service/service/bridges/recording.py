@@ -70,6 +70,8 @@ _CHANNELS = {  # native key suffix -> (channel suffix under the namespace, ROS t
 }
 _EVENTS = ("target", "grasp", "reset")
 EVENTS_CHANNEL = "cds/events"
+#: The MCAP chunk size: a recorder's memory grows by one chunk index per chunk written.
+CHUNK_BYTES = 8 * 1024 * 1024
 
 
 def _writer_cls():
@@ -104,7 +106,9 @@ class Recorder:
         self._joint_names = list(joint_names) if joint_names is not None else self._ask_joint_names(session)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = self.path.open("wb")
-        self._writer = writer_cls(self._file)
+        # Chunks of 8 MiB: the writer keeps one index per chunk for the file's summary, so a
+        # long recording grows by the chunks' count (1 MiB chunks: about 60 KB a minute here).
+        self._writer = writer_cls(self._file, chunk_size=CHUNK_BYTES)
         self._writer.start(profile="ros2", library="cds_service")
         self._channels = self._register()
         self._queue: queue.SimpleQueue = queue.SimpleQueue()

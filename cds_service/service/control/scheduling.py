@@ -18,7 +18,12 @@ from __future__ import annotations
 import math
 from enum import IntEnum
 
-__all__ = ["Answer", "AnswerPolicy"]
+__all__ = ["DEGRADED_SHARE", "DEGRADED_WINDOW_S", "Answer", "AnswerPolicy", "RateWatch"]
+
+#: A real-time service whose overruns pass this share of its ticks over a window is degraded.
+DEGRADED_SHARE = 0.05
+#: The window the share is judged over [s of the service's clock].
+DEGRADED_WINDOW_S = 2.0
 
 
 class Answer(IntEnum):
@@ -54,3 +59,45 @@ class AnswerPolicy:
     def tick(self) -> None:
         """A tick on time passed: the estimate decays."""
         self.recompute_s *= self._decay
+
+
+class RateWatch:
+    """Whether a real-time service holds its rate, judged over windows of ``window_s`` of its clock.
+
+    At each window's end the share of its ticks that overran (ended more than a period
+    late) is compared with ``share``: above it, the service is **degraded** and
+    :attr:`held_hz` is the rate of its ticks on time over the window; at or below it, it
+    holds its rate again. Pure: the caller gives the times.
+    """
+
+    def __init__(self, rate_hz: float, window_s: float = DEGRADED_WINDOW_S, share: float = DEGRADED_SHARE):
+        if not (math.isfinite(window_s) and window_s > 0):
+            raise ValueError(f"window_s must be a positive number, got {window_s!r}")
+        self.rate_hz, self.window_s, self.share = rate_hz, window_s, share
+        self.degraded = False
+        #: Windows judged degraded so far.
+        self.degraded_windows = 0
+        #: The rate of ticks on time over the last window [Hz] (None before the first window ends): a
+        #: runner that falls behind runs its late ticks back to back, so its tick count alone keeps the rate.
+        self.held_hz: float | None = None
+        #: The share of the last window's ticks that overran.
+        self.late_share: float | None = None
+        self._start: float | None = None
+        self._ticks = self._overruns = 0
+
+    def tick(self, now: float, overran: bool) -> bool:
+        """Count a tick that started at ``now``; True when the verdict changed at a window's end."""
+        if self._start is None:
+            self._start = now
+        self._ticks += 1
+        self._overruns += bool(overran)
+        elapsed = now - self._start
+        if elapsed < self.window_s:
+            return False
+        self.late_share = self._overruns / self._ticks
+        self.held_hz = (1.0 - self.late_share) * (self._ticks - 1) / elapsed  # the ticks that kept their slot
+        degraded = self._overruns > self.share * self._ticks
+        changed, self.degraded = degraded != self.degraded, degraded
+        self.degraded_windows += degraded
+        self._start, self._ticks, self._overruns = now, 1, 0
+        return changed

@@ -54,6 +54,12 @@ class RunStats:
     overruns: int = 0
     recomputes: int = 0
     advances: int = 0
+    #: Real time: the overruns passed their share over the last window (see ``RateWatch``).
+    degraded: bool = False
+    #: Real time: the rate of ticks on time over the last window [Hz] (None before one ended, or in lockstep).
+    held_rate_hz: float | None = None
+    #: Real time: the windows judged degraded so far.
+    degraded_windows: int = 0
 
 
 class Telemetry:
@@ -238,6 +244,9 @@ class Ports:
                 "clock": self.config.service.clock,
                 "rate_hz": self.config.service.rate_hz,
                 "overruns": self.stats.overruns,
+                "degraded": self.stats.degraded,
+                "held_rate_hz": self.stats.held_rate_hz,
+                "degraded_windows": self.stats.degraded_windows,
                 "recomputes": self.stats.recomputes,
                 "advances": self.stats.advances,
                 "restarts": loop.restarts,

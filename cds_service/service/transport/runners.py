@@ -31,7 +31,7 @@ import signal
 import threading
 
 from ...config import Config
-from ..control.scheduling import Answer, AnswerPolicy
+from ..control.scheduling import Answer, AnswerPolicy, RateWatch
 from .clock import Clock
 from .ports import EVENTS, Ports, RunStats
 
@@ -154,6 +154,8 @@ class RealtimeRunner(_Runner):
     def __init__(self, ports: Ports, config: Config, stats: RunStats, clock: Clock):
         super().__init__(ports, config, stats, clock)
         self.policy = AnswerPolicy(config.service.rate_hz)
+        #: Whether the rate is held (the health reply's ``degraded`` and ``held_rate_hz``).
+        self.watch = RateWatch(config.service.rate_hz)
         self.timing: list | None = None
         self._answering = self.loop.recomputable
         self._tick_s = 0.0  # the last tick's compute [s, on the clock]
@@ -196,8 +198,29 @@ class RealtimeRunner(_Runner):
             if self.timing is not None:
                 self.timing.append((t_start, clock.now() - t_start, 0, next_tick))
             next_tick += period
-            if clock.now() > next_tick + period:  # fell behind by more than a tick: skip, do not burst
-                self.stats.overruns += 1
+            overran = clock.now() > next_tick + period  # fell behind by more than a tick
+            self.stats.overruns += overran
+            self._watch(t_start, overran)
+
+    def _watch(self, t_start: float, overran: bool) -> None:
+        """Say loudly, once a run, when the rate cannot be held; later changes go to the info log and the health."""
+        w = self.watch
+        if w.tick(t_start, overran):
+            late = f"{100 * (w.late_share or 0.0):.0f}% of the ticks over the last {w.window_s:g} s"
+            if w.degraded and w.degraded_windows == 1:
+                log.warning(
+                    "[service] rate_hz = %g is not held: %s ran more than a period late (on time: %.0f Hz); lower"
+                    " the rate, or see docs/configuration.md for what this machine holds",
+                    w.rate_hz,
+                    late,
+                    w.held_hz,
+                )
+            elif w.degraded:
+                log.info("[service] rate_hz = %g not held again: %s late", w.rate_hz, late)
+            else:
+                log.info("[service] rate_hz = %g is held again (%.0f Hz on time)", w.rate_hz, w.held_hz)
+        self.stats.degraded, self.stats.held_rate_hz = w.degraded, w.held_hz
+        self.stats.degraded_windows = w.degraded_windows
 
     def _answer_now_fenced(self, item, next_tick: float) -> Answer:
         """:meth:`_answer_now`, with a failure turned into a rejection of the message."""
