@@ -305,7 +305,8 @@ def _cmd_bench_soak(args) -> int:
 
     extra = [name for name in ("ros2", "record", "view") if getattr(args, name)]
     print(
-        f"cds bench soak: {args.minutes:g} min, 200 Hz, service + sim" + "".join(f" + {e}" for e in extra), flush=True
+        f"cds bench soak: {args.minutes:g} min, {args.rate:g} Hz, service + sim" + "".join(f" + {e}" for e in extra),
+        flush=True,
     )
     rep = run(
         minutes=args.minutes,

@@ -221,9 +221,7 @@ def _openssl(*args: str) -> str | None:
     return r.stdout if r.returncode == 0 else None
 
 
-def _check_key_matches(
-    certificate: str, private_key: str, cert_key="tls_certificate", key_key="tls_private_key"
-) -> None:
+def _check_key_matches(certificate: str, private_key: str, cert_key: str, key_key: str) -> None:
     """Refuse a private key that is not the certificate's (checked with openssl where it is installed)."""
     cert_pub = _openssl("x509", "-in", certificate, "-noout", "-pubkey")
     key_pub = _openssl("pkey", "-in", private_key, "-pubout")

@@ -49,7 +49,7 @@ from ..service.session import free_loopback_port, open_session, peer_of, wait_fo
 from ..service.transport.node import ServiceNode
 from ..sim.kinematic_robot import KinematicRobot
 
-__all__ = ["run", "one_rate", "zenoh_round_trip", "markdown"]
+__all__ = ["run", "one_rate", "zenoh_round_trip", "markdown", "bench_grasp_set"]
 
 
 def zenoh_round_trip(n: int = 300) -> np.ndarray:
@@ -91,7 +91,8 @@ def zenoh_round_trip(n: int = 300) -> np.ndarray:
     return np.array(out)
 
 
-def _grasp_set(path: str | None) -> GraspSet:
+def bench_grasp_set(path: str | None) -> GraspSet:
+    """The grasp set at ``path``, or a small one (power_palm_down, 6 trials) learned now."""
     if path:
         return GraspSet.load(path)
     trials = [generate_trial("power_palm_down", random_state=300 + i) for i in range(6)]
@@ -282,7 +283,7 @@ def _reaction_figures(latencies: list, kinds: list, missed: int, rate: float) ->
 
 def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
     """Measure both rates and the Zenoh round trip; print and return the figures."""
-    gs = _grasp_set(model)
+    gs = bench_grasp_set(model)
     rtt = zenoh_round_trip()
     results = [one_rate(gs, rate, seconds) for rate in (200.0, 1000.0)]
     if pinning() is not None:

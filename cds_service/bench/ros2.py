@@ -31,7 +31,7 @@ from ..service.protocol import decode_joint_command
 from ..service.session import free_loopback_port, peer_of, wait_for_subscriber
 from ..service.transport.node import ServiceNode
 from ..sim.kinematic_robot import KinematicRobot
-from .loop import _grasp_set
+from .loop import bench_grasp_set
 
 __all__ = ["first_target", "markdown", "run"]
 
@@ -117,7 +117,7 @@ def first_target(gs, via: str, rate: float = 200.0, cold: bool = False) -> int |
 
 def run(starts: int = 20, model: str | None = None, out=print) -> dict:
     """``starts`` fresh services for each way in (and the cold baseline); the ticks' p50, p99 and worst per way."""
-    gs = _grasp_set(model)
+    gs = bench_grasp_set(model)
     ways = {"native": ("native", False), "ros2": ("ros2", False), "ros2 (cold decoders)": ("ros2", True)}
     ticks: dict[str, list] = {name: [] for name in ways}
     for k in range(starts):

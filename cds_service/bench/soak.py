@@ -222,10 +222,10 @@ def run(
     if model is None and Path("out/demo/grasp_set.json").is_file():  # the demo's three grasps, when made
         model = "out/demo/grasp_set.json"
     if model is None:
-        from .loop import _grasp_set
+        from .loop import bench_grasp_set
 
         model = str(folder / "grasp_set.json")
-        _grasp_set(None).save(model)
+        bench_grasp_set(None).save(model)
     port = free_loopback_port()
     procs = _processes(model, minutes, port, folder, ros2, record, view, rate)
     session = open_session(

@@ -53,9 +53,8 @@ from .ros2 import (
     STRING,
     Ros2Codec,
     Ros2Topics,
-    decode_attachment,
+    from_sample,
     topic_key,
-    translate,
 )
 
 __all__ = ["Recorder", "replay", "read_events"]
@@ -200,12 +199,13 @@ class Recorder:
         return out
 
     def _convert_ros(self, kind: str, cdr: bytes, attachment: bytes | None):
-        """A ROS target or grasp: as sent on its channel, and as the service's message on the events channel."""
+        """A ROS target, grasp or reset: as sent on its channel, and as the service's message on the events one.
+
+        One the service refuses before translation (no attachment, bad CDR) is not an event
+        it applied: ProtocolError, counted as undecodable.
+        """
         topic = getattr(self.topics, kind)
-        if attachment is None:  # the service refuses it too: not an event it applied
-            raise ProtocolError("a ROS 2 sample without an attachment", topic)
-        seq, _, gid = decode_attachment(attachment, topic)
-        body = json.loads(translate(self.codec, kind, cdr, topic, seq, f"ros2-{gid.hex()}"))
+        body = json.loads(from_sample(self.codec, kind, cdr, attachment, topic))
         event = self.codec.string(json.dumps({"key": kind, "message": body, "via": topic}))
         return [("events", event)] + ([(kind, cdr)] if kind in self._channels else [])
 

@@ -78,6 +78,7 @@ __all__ = [
     "decode_attachment",
     "rmw_gid",
     "translate",
+    "from_sample",
 ]
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
@@ -287,6 +288,23 @@ def translate(codec: Ros2Codec, kind: str, payload: bytes, key: str, seq: int | 
     return encode_json(body)  # NaN or inf become null: the native check refuses them by name
 
 
+def from_sample(codec: Ros2Codec, kind: str, payload: bytes, attachment: bytes | None, topic: str) -> bytes:
+    """A ROS sample (its CDR and its attachment) as the service's own JSON message.
+
+    Raises ProtocolError naming ``topic`` (and the attachment's ``seq`` once it was read)
+    when there is no attachment (rmw_zenoh drops such a sample, "Unable to obtain
+    attachment"), a malformed one, or a payload :func:`translate` refuses.
+    """
+    if attachment is None:
+        raise ProtocolError("a ROS 2 sample without an attachment (rmw_zenoh sends one with every sample)", topic)
+    seq, _, gid = decode_attachment(attachment, topic)
+    try:
+        return translate(codec, kind, payload, topic, seq, f"ros2-{gid.hex()}")
+    except ProtocolError as exc:
+        exc.seq = seq
+        raise
+
+
 @dataclass(frozen=True)
 class Ros2Topics:
     """The ROS 2 names of one robot's topics (``namespace`` empty: ``/<robot_id>``)."""
@@ -446,21 +464,13 @@ class Ros2Bridge:
     def _on_sample(self, kind: str, sample) -> None:
         arrival = self._now()
         topic = self.topic_of(kind)
-        seq = None
+        attachment = sample.attachment.to_bytes() if sample.attachment is not None else None
         try:
-            raw = sample.attachment
-            if raw is None:  # rmw_zenoh drops it: "Unable to obtain attachment"
-                raise ProtocolError("a ROS 2 sample without an attachment (rmw_zenoh sends one with every sample)")
-            seq, _, gid = decode_attachment(raw.to_bytes(), topic)
-            native = self.translate(kind, sample.payload.to_bytes(), topic, seq, f"ros2-{gid.hex()}")
+            native = from_sample(self.codec, kind, sample.payload.to_bytes(), attachment, topic)
         except ProtocolError as exc:
-            self._enqueue("ros2_rejected", (topic, str(exc), seq), arrival)
+            self._enqueue("ros2_rejected", (topic, str(exc), exc.seq), arrival)
             return
         self._enqueue(f"ros2_{kind}", native, arrival)
-
-    def translate(self, kind: str, payload: bytes, key: str, seq: int | None, sender: str | None) -> bytes:
-        """A ROS message as the service's own JSON message (ProtocolError naming ``key`` when it cannot be one)."""
-        return translate(self.codec, kind, payload, key, seq, sender)
 
     def close(self) -> None:
         """Undeclare the publishers, subscriptions and liveliness tokens."""

@@ -33,6 +33,7 @@ from typing import Any
 from ...config import Config
 from ...errors import ConfigError
 from ..control.loop import ControlLoop, TickOutput
+from ..control.scheduling import RateWatch
 from ..protocol import Keys, encode_joint_command, encode_json, plain
 from .clock import Clock
 
@@ -54,12 +55,8 @@ class RunStats:
     overruns: int = 0
     recomputes: int = 0
     advances: int = 0
-    #: Real time: the overruns passed their share over the last window (see ``RateWatch``).
-    degraded: bool = False
-    #: Real time: the rate of ticks on time over the last window [Hz] (None before one ended, or in lockstep).
-    held_rate_hz: float | None = None
-    #: Real time: the windows judged degraded so far.
-    degraded_windows: int = 0
+    #: Real time: whether the rate is held (the real-time runner's ``RateWatch``; None in lockstep).
+    watch: RateWatch | None = None
 
 
 class Telemetry:
@@ -235,6 +232,7 @@ class Ports:
     def _answer(self, name: str, query) -> None:
         loop = self.loop
         if name == "health":
+            watch = self.stats.watch
             body = {
                 "alive": True,
                 "phase": loop.phase,
@@ -244,9 +242,9 @@ class Ports:
                 "clock": self.config.service.clock,
                 "rate_hz": self.config.service.rate_hz,
                 "overruns": self.stats.overruns,
-                "degraded": self.stats.degraded,
-                "held_rate_hz": self.stats.held_rate_hz,
-                "degraded_windows": self.stats.degraded_windows,
+                "degraded": bool(watch and watch.degraded),
+                "held_rate_hz": watch.held_hz if watch else None,
+                "degraded_windows": watch.degraded_windows if watch else 0,
                 "recomputes": self.stats.recomputes,
                 "advances": self.stats.advances,
                 "restarts": loop.restarts,

@@ -154,8 +154,8 @@ class RealtimeRunner(_Runner):
     def __init__(self, ports: Ports, config: Config, stats: RunStats, clock: Clock):
         super().__init__(ports, config, stats, clock)
         self.policy = AnswerPolicy(config.service.rate_hz)
-        #: Whether the rate is held (the health reply's ``degraded`` and ``held_rate_hz``).
-        self.watch = RateWatch(config.service.rate_hz)
+        #: Whether the rate is held (in the stats: the health reply's ``degraded`` and ``held_rate_hz``).
+        self.watch = stats.watch = RateWatch(config.service.rate_hz)
         self.timing: list | None = None
         self._answering = self.loop.recomputable
         self._tick_s = 0.0  # the last tick's compute [s, on the clock]
@@ -219,8 +219,6 @@ class RealtimeRunner(_Runner):
                 log.info("[service] rate_hz = %g not held again: %s late", w.rate_hz, late)
             else:
                 log.info("[service] rate_hz = %g is held again (%.0f Hz on time)", w.rate_hz, w.held_hz)
-        self.stats.degraded, self.stats.held_rate_hz = w.degraded, w.held_hz
-        self.stats.degraded_windows = w.degraded_windows
 
     def _answer_now_fenced(self, item, next_tick: float) -> Answer:
         """:meth:`_answer_now`, with a failure turned into a rejection of the message."""
