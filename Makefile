@@ -32,7 +32,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check cds_service tests robots clients docker interop
 	$(BIN)/mypy
 	$(BIN)/hadolint docker/Dockerfile docker/check/router/Dockerfile
-	$(BIN)/check-jsonschema --builtin-schema vendor.compose-spec docker/compose.yaml docker/check/compose.check.yaml
+	$(BIN)/check-jsonschema --builtin-schema vendor.compose-spec docker/compose.yaml docker/compose.tls.yaml docker/check/compose.check.yaml
 	$(BIN)/python robots/build_icub_cds.py --check
 
 bench: $(STAMP)

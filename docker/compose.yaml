@@ -1,6 +1,7 @@
 # The deployment: a Zenoh router with authentication and access control, the CDS
 # service and the PyBullet client, both in client mode through the router.
 #   docker compose -f docker/compose.yaml up
+# Over TLS: add `-f docker/compose.tls.yaml` (docs/deployment.md, "TLS").
 # Ports: 7447/tcp is the Zenoh protocol (operators connect here with their
 # credentials, e.g. `cds send target ... --config docker/config/operator.toml`), the
 # only one published: the router loads no REST plugin (an HTTP entry point without

@@ -46,10 +46,12 @@ def test_the_deployment_page_names_the_senders_the_router_allows():
     assert acl_table(_json5(DOCKER / "config" / "router.json5")) in page
     protocol = (ROOT / "docs" / "protocol.md").read_text()
     assert "| `cds/<id>/reset` | in (operator) |" in protocol  # the router lets no other identity reset
-    # One way to turn TLS on, in both texts: replace the tcp endpoint, never add a tls one beside it.
+    # One way to turn TLS on, in the three texts: replace the tcp endpoint, never add a tls one beside it.
     header = (DOCKER / "config" / "router.json5").read_text().split("{", 1)[0]
-    assert "REPLACE the tcp endpoint" in header and "**replace**" in page
-    assert not re.search(r"\badd\b[^.]*tls/0\.0\.0\.0:7447[^.]*to listen", header + page)
+    override = (DOCKER / "compose.tls.yaml").read_text().split("services:", 1)[0]
+    assert "REPLACE the tcp endpoint" in header and "tcp endpoint is REPLACED by tls/0.0.0.0:7447" in override
+    assert "`tcp/0.0.0.0:7447` is **replaced** by\n`tls/0.0.0.0:7447`" in page
+    assert not re.search(r"\badd\b[^.]*tls/0\.0\.0\.0:7447[^.]*to listen", header + override + page)
 
 
 def test_compose_file_services_ports_and_config_paths_agree_with_the_shipped_files():
@@ -115,6 +117,19 @@ def test_install_script_installs_into_a_fresh_virtual_environment(tmp_path):
         text=True,
     )
     assert r.returncode == 0 and "valid" in r.stdout
+
+
+def test_a_session_is_described_by_the_listeners_it_opens():
+    from cds_service.config import ZenohSection
+    from cds_service.service.session import endpoints_text
+
+    listen, connect = ["tcp/127.0.0.1:7447"], ["tcp/zenoh:7447"]
+    assert endpoints_text(ZenohSection(mode="client", listen=listen, connect=connect)) == (
+        "mode client, connect ['tcp/zenoh:7447']"  # the service's log in the deployment: no listener named
+    )
+    assert endpoints_text(ZenohSection(mode="peer", listen=listen, connect=[])) == (
+        "mode peer, listen ['tcp/127.0.0.1:7447'], connect []"
+    )
 
 
 def _router_config(port: int, tmp_path: Path):
@@ -215,8 +230,13 @@ def test_only_the_operator_may_move_the_target_through_the_router(tmp_path, smal
         wrong.write_text('{ transport: { auth: { usrpwd: { user: "operator", password: "not-it" } } } }')
         with pytest.raises(ConfigError, match="refused the session: a wrong user or password"):
             open_session(dataclasses.replace(_client_config(port, None), config_file=str(wrong)))
-        with pytest.raises(ConfigError, match="Nothing accepts connections at .*: is the router"):
-            open_session(_client_config(free_port(), "operator"))
+        absent = free_port()  # a client names no listener: it opens none
+        with pytest.raises(
+            ConfigError,
+            match=rf"\(mode client, connect \['tcp/127.0.0.1:{absent}'\]\): .*"
+            "Nothing accepts connections at .*: is the router",
+        ):
+            open_session(_client_config(absent, "operator"))
         assert thread.is_alive()  # the service keeps running
         replies = list(operator.get(keys.query("health"), timeout=3.0))
         assert replies and replies[0].ok is not None
@@ -239,6 +259,64 @@ def certs(tmp_path_factory):
     )
     assert r.returncode == 0, r.stderr
     return out
+
+
+def _set(conf: dict, path: str, value) -> None:
+    *parents, leaf = path.split("/")
+    for key in parents:
+        conf = conf.setdefault(key, {})
+    conf[leaf] = value
+
+
+def _router_over_tls(certs: Path | None = None, port: int | None = None) -> dict:
+    """router.json5 with docker/compose.tls.yaml's zenohd ``--cfg`` overrides applied, as the router applies them.
+
+    With ``certs`` and ``port``: the container's /etc/zenoh/tls is ``certs`` and the endpoint a loopback port.
+    """
+    zenoh = yaml.safe_load((DOCKER / "compose.tls.yaml").read_text())["services"]["zenoh"]
+    command = zenoh["command"]
+    assert command[:2] == ["-c", "/etc/zenoh/router.json5"]  # the shipped file, then the overrides
+    conf = _json5(DOCKER / "config" / "router.json5")
+    for flag, item in zip(command[2::2], command[3::2], strict=True):
+        assert flag == "--cfg"
+        key, _, value = item.partition(":")
+        _set(conf, key, json.loads(value))
+    if certs is not None:
+        (mount,) = zenoh["volumes"]
+        for key, path in conf["transport"]["link"]["tls"].items():
+            conf["transport"]["link"]["tls"][key] = path.replace(mount["target"], str(certs))
+        conf["listen"]["endpoints"] = [
+            e.replace("0.0.0.0:7447", f"127.0.0.1:{port}") for e in conf["listen"]["endpoints"]
+        ]
+        conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(DOCKER / "config" / "credentials.txt")
+    return conf
+
+
+def test_the_tls_override_replaces_the_plain_listener_and_sets_what_the_docs_say(certs):
+    conf = _router_over_tls()
+    assert conf["listen"]["endpoints"] == ["tls/0.0.0.0:7447"]  # replaced: no plain tcp listener stays
+    tls = conf["transport"]["link"]["tls"]
+    assert tls == {
+        "root_ca_certificate": "/etc/zenoh/tls/ca.pem",
+        "listen_certificate": "/etc/zenoh/tls/router.pem",
+        "listen_private_key": "/etc/zenoh/tls/router.key",
+    }
+    assert conf["transport"]["auth"]["usrpwd"] and conf["access_control"]["enabled"]  # unchanged under TLS
+    page = (ROOT / "docs" / "deployment.md").read_text()
+    for key, path in tls.items():  # the docs' block names the same keys and files
+        assert re.search(rf'{key}: "{re.escape(path)}"', page), key
+    assert "docker/compose.tls.yaml" in page and "compose.tls.yaml" in (DOCKER / "config" / "router.json5").read_text()
+    services = yaml.safe_load((DOCKER / "compose.tls.yaml").read_text())["services"]
+    (mount,) = services["zenoh"]["volumes"]
+    assert mount["type"] == "bind" and mount["read_only"] and mount["source"] == "${CDS_TLS_DIR:-./tls/out}"
+    assert {p.rsplit("/", 1)[1] for p in tls.values()} <= {f.name for f in certs.iterdir()}  # what make-certs.sh writes
+    plain = yaml.safe_load((DOCKER / "compose.yaml").read_text())["services"]
+    for name in ("service", "sim"):
+        env, (ca,) = services[name]["environment"], services[name]["volumes"]
+        assert ca["source"] == "${CDS_TLS_DIR:-./tls/out}/ca.pem" and ca["target"] == env["CDS_ZENOH_TLS_ROOT_CA"]
+        toml = next(v.split(":")[0] for v in plain[name]["volumes"] if isinstance(v, str) and v.endswith("cds.toml:ro"))
+        config = load_config(DOCKER / toml, environ={**env, "CDS_ZENOH_TLS_ROOT_CA": str(certs / "ca.pem")})
+        assert config.zenoh.connect == ["tls/zenoh:7447"] and config.zenoh.tls_root_ca.endswith("ca.pem")
 
 
 def _tls_client(port: int, who: str | None, ca: Path | None, scheme: str = "tls"):
@@ -269,16 +347,8 @@ def test_tls_credentials_and_access_control_together_let_only_the_operator_move_
     from cds_service.sim.kinematic_robot import KinematicRobot
 
     port = free_port()
-    conf = _json5(DOCKER / "config" / "router.json5")
-    conf["listen"]["endpoints"] = [f"tls/127.0.0.1:{port}"]  # TLS only: no plain tcp endpoint
-    conf["transport"]["auth"]["usrpwd"]["dictionary_file"] = str(DOCKER / "config" / "credentials.txt")
-    conf["transport"]["link"] = {
-        "tls": {
-            "root_ca_certificate": str(certs / "ca.pem"),
-            "listen_certificate": str(certs / "router.pem"),
-            "listen_private_key": str(certs / "router.key"),
-        }
-    }
+    conf = _router_over_tls(certs, port)  # as docker/compose.tls.yaml runs it: TLS only, no plain tcp endpoint
+    assert conf["listen"]["endpoints"] == [f"tls/127.0.0.1:{port}"]
     (tmp_path / "router.json").write_text(json.dumps(conf))
     router = zenoh.open(zenoh.Config.from_file(str(tmp_path / "router.json")))
     ca = certs / "ca.pem"

@@ -10,7 +10,7 @@ from pathlib import Path
 from ..config import ZenohSection
 from ..errors import ConfigError
 
-__all__ = ["zenoh_config", "open_session", "peer_of", "wait_for_subscriber", "free_loopback_port"]
+__all__ = ["zenoh_config", "endpoints_text", "open_session", "peer_of", "wait_for_subscriber", "free_loopback_port"]
 
 
 def _zenoh():
@@ -61,6 +61,12 @@ def zenoh_config(section: ZenohSection):
     return config
 
 
+def endpoints_text(section: ZenohSection) -> str:
+    """``mode M[, listen [...]], connect [...]``: the listeners named only where the session opens them (not in client mode)."""
+    listens = f", listen {section.listen}" if section.mode != "client" and section.listen else ""
+    return f"mode {section.mode}{listens}, connect {section.connect}"
+
+
 def open_session(section: ZenohSection):
     """Open a zenoh session; a clear :class:`ConfigError` when an endpoint cannot be used."""
     zenoh = _zenoh()
@@ -71,7 +77,7 @@ def open_session(section: ZenohSection):
     except Exception as exc:
         hint = refusal_hint(section)
         raise ConfigError(
-            f"cannot open a zenoh session (mode {section.mode}, listen {section.listen}, connect {section.connect}): "
+            f"cannot open a zenoh session ({endpoints_text(section)}): "
             f"{str(exc).splitlines()[0]}.{' ' + hint if hint else ''}"
         ) from None
 

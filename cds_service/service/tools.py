@@ -11,7 +11,7 @@ from ..config import Config
 from ..errors import CDSError
 from .control.loop import ControlLoop
 from .protocol import Keys, decode_reply, encode_json
-from .session import open_session, peer_of, wait_for_subscriber
+from .session import endpoints_text, open_session, peer_of, wait_for_subscriber
 from .transport.node import ServiceNode
 
 __all__ = ["serve", "send_target", "send_grasp", "monitor", "health", "record", "replay", "view"]
@@ -24,18 +24,14 @@ def serve(config: Config, max_ticks: int | None = None, duration_s: float | None
     grasp_set = GraspSet.load(config.service.model)
     loop = ControlLoop(grasp_set, config)
     node = ServiceNode(loop, config)
-    z = config.zenoh
-    listens = f" listen={z.listen}" if z.mode != "client" and z.listen else ""  # a client opens no listener
     log.info(
-        "serving %s (%s) on cds/%s/* at %g Hz, %s clock; zenoh %s%s connect=%s",
+        "serving %s (%s) on cds/%s/* at %g Hz, %s clock; zenoh %s",
         config.service.model,
         ", ".join(grasp_set.names),
         config.service.robot_id,
         config.service.rate_hz,
         config.service.clock,
-        z.mode,
-        listens,
-        z.connect,
+        endpoints_text(config.zenoh),
     )
     try:
         node.run(max_ticks=max_ticks, duration_s=duration_s)

@@ -1,12 +1,17 @@
 """`make deploy-check`'s operator: drive the running stack from the host, through the router.
 
-With the operator's credentials (docker/config/operator.toml): wait for the sim's joint
+With the operator's credentials (docker/config/operator.toml, and the ``CDS_ZENOH_*``
+variables of the environment, e.g. the TLS endpoint and CA): wait for the sim's joint
 states, ask the service's health queryable, send a grasp and a target with `cds send`,
-and check that the robot moves. Exit 0 when it does; otherwise a message naming the step.
+and check that the robot moves. ``--refused ENDPOINT`` (repeatable): the operator, with
+its credentials, must fail to open a session there (a plain tcp listener left beside
+TLS). Exit 0 when all holds; otherwise a message naming the step.
 """
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
 import subprocess
 import sys
 import time
@@ -15,6 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from cds_service.config import load_config
+from cds_service.errors import ConfigError
 from cds_service.service.protocol import Keys, decode_joint_state
 from cds_service.service.session import open_session
 
@@ -29,9 +35,25 @@ def _cds(*args: str) -> None:
     print(f"  cds {' '.join(args)}: {r.stdout.strip().splitlines()[-1] if r.stdout.strip() else 'ok'}")
 
 
+def _refused(config, endpoint: str) -> None:
+    try:
+        session = open_session(dataclasses.replace(config.zenoh, connect=[endpoint]))
+    except ConfigError as exc:
+        print(f"  {endpoint}: no session ({str(exc).splitlines()[0][:100]})")
+        return
+    session.close()
+    sys.exit(f"deploy-check: the operator opened a session on {endpoint}, which must not accept one")
+
+
 def main() -> None:
     """Drive the stack; exit non-zero with a reason when a step fails."""
-    config = load_config(OPERATOR, environ={})
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--refused", action="append", default=[], metavar="ENDPOINT")
+    args = parser.parse_args()
+    config = load_config(OPERATOR)
+    print(f"  the operator connects to {config.zenoh.connect}")
+    for endpoint in args.refused:
+        _refused(config, endpoint)
     keys = Keys(config.service.robot_id)
     states: list[np.ndarray] = []
     with open_session(config.zenoh) as session:
