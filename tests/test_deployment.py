@@ -617,3 +617,71 @@ def test_mutual_tls_lets_in_only_clients_with_a_certificate_of_the_ca(tmp_path, 
             open_session(client())
     finally:
         router.close()
+
+
+def test_certificates_can_be_the_identities_of_the_access_control(tmp_path):
+    """Mutual TLS with router.json5's rules, its subjects matched by certificate common name instead of user name."""
+    zenoh = pytest.importorskip("zenoh")
+    from conftest import free_port
+
+    from cds_service.config import ZenohSection
+    from cds_service.service.protocol import Keys, encode_json
+    from cds_service.service.session import open_session, wait_for_subscriber
+
+    for script, args in (("make-certs.sh", [str(tmp_path), "localhost"]),) + tuple(
+        ("make-client-cert.sh", [str(tmp_path), who]) for who in ("sim", "operator")
+    ):
+        r = subprocess.run(["bash", str(DOCKER / "tls" / script), *args], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+    port = free_port()
+    conf = _json5(DOCKER / "config" / "router.json5")
+    del conf["transport"]["auth"]  # no passwords: the certificate is the identity
+    for subject in conf["access_control"]["subjects"]:
+        subject["cert_common_names"] = subject.pop("usernames")
+    conf["listen"]["endpoints"] = [f"tls/127.0.0.1:{port}"]
+    conf["transport"]["link"] = {
+        "tls": {
+            "root_ca_certificate": str(tmp_path / "ca.pem"),
+            "listen_certificate": str(tmp_path / "router.pem"),
+            "listen_private_key": str(tmp_path / "router.key"),
+            "enable_mtls": True,
+        }
+    }
+    (tmp_path / "router.json").write_text(json.dumps(conf))
+    router = zenoh.open(zenoh.Config.from_file(str(tmp_path / "router.json")))
+
+    def client(who: str) -> ZenohSection:
+        return ZenohSection(
+            mode="client",
+            listen=[],
+            connect=[f"tls/localhost:{port}"],
+            tls_root_ca=str(tmp_path / "ca.pem"),
+            tls_enable_mtls=True,
+            tls_client_certificate=str(tmp_path / f"{who}.pem"),
+            tls_client_private_key=str(tmp_path / f"{who}.key"),
+        )
+
+    keys, sessions = Keys("icub"), []
+    try:
+        operator, sim = (open_session(client(who)) for who in ("operator", "sim"))
+        sessions += [operator, sim]
+        heard = {"operator": [], "sim": []}
+        for who, session in (("operator", operator), ("sim", sim)):
+            session.declare_subscriber(keys.target, lambda s, w=who: heard[w].append(s.payload.to_bytes()))
+        by_sim, by_operator = sim.declare_publisher(keys.target), operator.declare_publisher(keys.target)
+        assert wait_for_subscriber(by_operator, 10.0)
+        for seq in range(1, 6):
+            by_sim.put(encode_json({"position": [-0.3, 0.1, 0.0], "seq": seq}))  # CN=sim: denied
+        by_operator.put(encode_json({"position": [-0.3, 0.1, 0.0], "seq": 99}))  # CN=operator: allowed
+        deadline = time.monotonic() + 5.0
+        while 99 not in [json.loads(m)["seq"] for m in heard["sim"]] and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.3)  # the sim's puts, sent first, would have reached the operator by now
+        # Each session hears its own puts locally (the router is not asked); through the router the
+        # operator's target reached the sim, and none of the sim's reached the operator.
+        assert sorted(json.loads(m)["seq"] for m in heard["sim"]) == [1, 2, 3, 4, 5, 99]
+        assert [json.loads(m)["seq"] for m in heard["operator"]] == [99]
+    finally:
+        for s in sessions:
+            s.close()
+        router.close()

@@ -100,7 +100,7 @@ if [ -n "$report" ]; then
     echo "Build times and sizes depend on the machine and its build cache."
     echo
     echo '```'
-    grep -E '^== |built|^refused: |Up \(healthy\)|^service user|^wrote |router stand-in|^  ' "$transcript" | sed -E 's/\x1b\[[0-9;]*m//g'
+    grep -E '^== |built|^refused: |Up \(healthy\)|^service user|^wrote |router stand-in|^  [^ ]' "$transcript" | sed -E 's/\x1b\[[0-9;]*m//g'
     echo '```'
   } > "$report"
   echo "wrote $report"

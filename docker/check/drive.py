@@ -39,7 +39,7 @@ def _refused(config, endpoint: str) -> None:
     try:
         session = open_session(dataclasses.replace(config.zenoh, connect=[endpoint]))
     except ConfigError as exc:
-        print(f"  {endpoint}: no session ({str(exc).splitlines()[0][:100]})")
+        print(f"  {endpoint}: no session: {str(exc).splitlines()[0]}")
         return
     session.close()
     sys.exit(f"deploy-check: the operator opened a session on {endpoint}, which must not accept one")
