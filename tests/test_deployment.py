@@ -380,7 +380,7 @@ def test_tls_credentials_and_access_control_together_let_only_the_operator_move_
         for section, hint in (
             (_tls_client(port, "operator", None), "is TLS but no tls_root_ca is set"),
             (_tls_client(port, None, ca), "may require credentials"),
-            (_tls_client(port, "operator", ca, scheme="tcp"), "refused the session"),
+            (_tls_client(port, "operator", ca, scheme="tcp"), rf"tcp/127.0.0.1:{port} answers in TLS: connect to tls/"),
         ):
             with pytest.raises(ConfigError, match=f"cannot open a zenoh session.*{hint}"):
                 open_session(section)

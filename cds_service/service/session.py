@@ -97,12 +97,29 @@ def _listens(endpoint: str, timeout_s: float = 1.0) -> bool | None:
         return False
 
 
+def _speaks_tls(endpoint: str, timeout_s: float = 1.0) -> bool:
+    """Whether the listener at a ``tcp/`` endpoint completes a TLS handshake (it is a ``tls/`` one)."""
+    import socket
+    import ssl
+
+    host, _, port = endpoint.partition("/")[2].split("#", 1)[0].rpartition(":")
+    probe = ssl.create_default_context()
+    probe.check_hostname, probe.verify_mode = False, ssl.CERT_NONE  # only asks what it speaks, sends nothing
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s) as raw:
+            with probe.wrap_socket(raw, server_hostname=host.strip("[]") or None):
+                return True
+    except (OSError, ValueError):  # ssl.SSLError is an OSError: a plain listener does not answer a ClientHello
+        return False
+
+
 def refusal_hint(section: ZenohSection) -> str:
     """Why a client's session could not open, as far as one can tell from outside zenoh.
 
     zenoh says only "Unable to connect" whatever the cause; a TCP probe of each connect
-    endpoint tells an absent router from one that refused the session, and the
-    settings tell a TLS endpoint without its CA. A wrong password and an unknown user
+    endpoint tells an absent router from one that refused the session, a TLS handshake
+    tells a ``tcp/`` endpoint that is really TLS, and the settings tell a TLS endpoint
+    without its CA. A wrong password and an unknown user
     look the same from here (the router closes the session without saying why).
     """
     if not section.connect:
@@ -113,6 +130,12 @@ def refusal_hint(section: ZenohSection) -> str:
     tls = [e for e in listening if e.startswith("tls/")]
     if tls and not section.tls_root_ca:
         return f"{tls[0]} is TLS but no tls_root_ca is set: the router's certificate cannot be verified."
+    plain_to_tls = [e for e in listening if e.startswith("tcp/") and _speaks_tls(e)]
+    if plain_to_tls:
+        return (
+            f"{plain_to_tls[0]} answers in TLS: connect to tls/{plain_to_tls[0].partition('/')[2]}"
+            " with tls_root_ca (a plain tcp/ session cannot open there)."
+        )
     text = Path(section.config_file).read_text(errors="replace") if section.config_file else ""
     if "usrpwd" not in text:
         return (

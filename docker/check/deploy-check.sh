@@ -92,11 +92,13 @@ CDS_ZENOH_CONNECT=tls/localhost:7447 CDS_ZENOH_TLS_ROOT_CA="$CDS_TLS_DIR/ca.pem"
 
 step "deploy-check passed"
 if [ -n "$report" ]; then
+  commit="$(git rev-parse --short HEAD 2>/dev/null || echo unknown)"
+  git diff --quiet HEAD -- . ":(exclude)$report" 2>/dev/null || commit+=" with local changes"
   {
     echo "# \`make deploy-check\`: the last run that passed"
     echo
     echo "Written by \`docker/check/deploy-check.sh\` (docs/deployment.md); $(date -u +%Y-%m-%d), commit"
-    echo "$(git rev-parse --short HEAD 2>/dev/null || echo unknown)$(git diff --quiet 2>/dev/null || echo ' with local changes'), $(nproc) cores."
+    echo "$commit, $(nproc) cores."
     echo "Build times and sizes depend on the machine and its build cache."
     echo
     echo '```'
