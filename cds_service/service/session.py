@@ -78,7 +78,7 @@ def open_session(section: ZenohSection):
         hint = refusal_hint(section)
         raise ConfigError(
             f"cannot open a zenoh session ({endpoints_text(section)}): "
-            f"{str(exc).splitlines()[0]}.{' ' + hint if hint else ''}"
+            f"{str(exc).splitlines()[0].rstrip('.')}.{' ' + hint if hint else ''}"
         ) from None
 
 
