@@ -236,10 +236,12 @@ def _plots(out: Path, logs: dict) -> list[Path]:
     plt.close(fig)
     written.append(path)
 
+    jumps = {m: e for m in ("coupled", "uncoupled") if (e := logs.get(("target_jump", m))) and e["log"].get("t")}
+    if not jumps:  # a run without the target jump (e.g. `--scenarios reach`) has no path to draw
+        return written
     fig, ax = plt.subplots(figsize=(5, 4.5))
     for mode, style in (("coupled", "-"), ("uncoupled", "--")):
-        entry = logs.get(("target_jump", mode))
-        if not entry or not entry["log"].get("t"):
+        if (entry := jumps.get(mode)) is None:
             continue
         hand, obj = np.array(entry["log"]["hand"]), np.array(entry["log"]["object"])
         ax.plot(hand[:, 1], hand[:, 0], style, label=f"hand, {mode}")

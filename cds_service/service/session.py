@@ -104,7 +104,7 @@ def _speaks_tls(endpoint: str, timeout_s: float = 1.0) -> bool:
 
     host, _, port = endpoint.partition("/")[2].split("#", 1)[0].rpartition(":")
     probe = ssl.create_default_context()
-    probe.check_hostname, probe.verify_mode = False, ssl.CERT_NONE  # only asks what it speaks, sends nothing
+    probe.check_hostname, probe.verify_mode = False, ssl.CERT_NONE  # a ClientHello, no data; trusts nothing
     try:
         with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s) as raw:
             with probe.wrap_socket(raw, server_hostname=host.strip("[]") or None):
@@ -119,8 +119,8 @@ def refusal_hint(section: ZenohSection) -> str:
     zenoh says only "Unable to connect" whatever the cause; a TCP probe of each connect
     endpoint tells an absent router from one that refused the session, a TLS handshake
     tells a ``tcp/`` endpoint that is really TLS, and the settings tell a TLS endpoint
-    without its CA. A wrong password and an unknown user
-    look the same from here (the router closes the session without saying why).
+    without its CA. A wrong password and an unknown user look the same from here (the
+    router closes the session without saying why).
     """
     if not section.connect:
         return ""
