@@ -247,18 +247,34 @@ def test_only_the_operator_may_move_the_target_through_the_router(tmp_path, smal
         router.close()
 
 
+def _make_certs(folder: Path, names=("localhost",), clients=()) -> Path:
+    """A CA and a router certificate for ``names``, and a client certificate per name of ``clients``, by the shipped scripts."""
+    runs = [("make-certs.sh", [str(folder), *names])] + [("make-client-cert.sh", [str(folder), c]) for c in clients]
+    for script, args in runs:
+        r = subprocess.run(["bash", str(DOCKER / "tls" / script), *args], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+    return folder
+
+
+def _mtls_client(port: int, ca: Path, cert: Path | None = None, mtls: bool = True):
+    """A client of the loopback router on ``port`` over TLS; ``cert``: the stem of its certificate and key."""
+    from cds_service.config import ZenohSection
+
+    return ZenohSection(
+        mode="client",
+        listen=[],
+        connect=[f"tls/localhost:{port}"],
+        tls_root_ca=str(ca),
+        tls_enable_mtls=mtls,
+        tls_client_certificate=f"{cert}.pem" if cert else "",
+        tls_client_private_key=f"{cert}.key" if cert else "",
+    )
+
+
 @pytest.fixture(scope="module")
 def certs(tmp_path_factory):
     """A CA and a router certificate for localhost, made by the shipped script (as docs/deployment.md says)."""
-    out = tmp_path_factory.mktemp("certs")
-    r = subprocess.run(
-        ["bash", str(DOCKER / "tls" / "make-certs.sh"), str(out), "localhost", "127.0.0.1"],
-        capture_output=True,
-        text=True,
-        timeout=120,
-    )
-    assert r.returncode == 0, r.stderr
-    return out
+    return _make_certs(tmp_path_factory.mktemp("certs"), ("localhost", "127.0.0.1"))
 
 
 def _set(conf: dict, path: str, value) -> None:
@@ -431,11 +447,7 @@ def test_each_tls_file_is_opened_and_checked_for_what_it_must_be(tmp_path, certs
         check(tls_root_ca=tmp_path / "notes.pem")
     with pytest.raises(ConfigError, match=r"tls_certificate = .*: holds a private key, not a certificate .*swapped"):
         check(tls_certificate=certs / "router.key", tls_private_key=certs / "router.pem")
-    other = tmp_path / "other"  # a second CA and router key pair, made the same way
-    r = subprocess.run(
-        ["bash", str(DOCKER / "tls" / "make-certs.sh"), str(other), "localhost"], capture_output=True, text=True
-    )
-    assert r.returncode == 0, r.stderr
+    other = _make_certs(tmp_path / "other")  # a second CA and router key pair, made the same way
     with pytest.raises(ConfigError, match=r"tls_private_key = .* is not the key of tls_certificate"):
         check(tls_certificate=certs / "router.pem", tls_private_key=other / "router.key")
 
@@ -573,14 +585,8 @@ def test_mutual_tls_lets_in_only_clients_with_a_certificate_of_the_ca(tmp_path, 
     from cds_service.errors import ConfigError
     from cds_service.service.session import open_session
 
-    ours, theirs = tmp_path / "ours", tmp_path / "theirs"
-    for folder in (ours, theirs):  # two CAs, each with a client certificate for "operator"
-        for script, args in (
-            ("make-certs.sh", [str(folder), "localhost"]),
-            ("make-client-cert.sh", [str(folder), "operator"]),
-        ):
-            r = subprocess.run(["bash", str(DOCKER / "tls" / script), *args], capture_output=True, text=True)
-            assert r.returncode == 0, r.stderr
+    # two CAs, each with a client certificate for "operator"
+    ours, theirs = (_make_certs(tmp_path / n, clients=("operator",)) for n in ("ours", "theirs"))
     port = free_port()
     router = open_session(
         ZenohSection(
@@ -594,27 +600,17 @@ def test_mutual_tls_lets_in_only_clients_with_a_certificate_of_the_ca(tmp_path, 
         )
     )
 
-    def client(folder=None, mtls=True):
-        return ZenohSection(
-            mode="client",
-            listen=[],
-            connect=[f"tls/localhost:{port}"],
-            tls_root_ca=str(ours / "ca.pem"),
-            tls_enable_mtls=mtls,
-            tls_client_certificate=str(folder / "operator.pem") if folder else "",
-            tls_client_private_key=str(folder / "operator.key") if folder else "",
-        )
-
+    ca = ours / "ca.pem"
     try:
-        open_session(client(ours)).close()  # a certificate of our CA: in
+        open_session(_mtls_client(port, ca, ours / "operator")).close()  # a certificate of our CA: in
         with pytest.raises(ConfigError, match="cannot open a zenoh session"):
-            open_session(client(theirs))  # a certificate of another CA: refused
+            open_session(_mtls_client(port, ca, theirs / "operator"))  # a certificate of another CA: refused
         with pytest.raises(ConfigError, match="cannot open a zenoh session"):
-            open_session(client(mtls=False))  # no certificate at all: refused
+            open_session(_mtls_client(port, ca, mtls=False))  # no certificate at all: refused
         with pytest.raises(
             ConfigError, match="tls_enable_mtls = true with connect endpoints needs tls_client_certificate"
         ):
-            open_session(client())
+            open_session(_mtls_client(port, ca))
     finally:
         router.close()
 
@@ -624,15 +620,10 @@ def test_certificates_can_be_the_identities_of_the_access_control(tmp_path):
     zenoh = pytest.importorskip("zenoh")
     from conftest import free_port
 
-    from cds_service.config import ZenohSection
     from cds_service.service.protocol import Keys, encode_json
     from cds_service.service.session import open_session, wait_for_subscriber
 
-    for script, args in (("make-certs.sh", [str(tmp_path), "localhost"]),) + tuple(
-        ("make-client-cert.sh", [str(tmp_path), who]) for who in ("sim", "operator")
-    ):
-        r = subprocess.run(["bash", str(DOCKER / "tls" / script), *args], capture_output=True, text=True)
-        assert r.returncode == 0, r.stderr
+    _make_certs(tmp_path, clients=("sim", "operator"))
     port = free_port()
     conf = _json5(DOCKER / "config" / "router.json5")
     del conf["transport"]["auth"]  # no passwords: the certificate is the identity
@@ -650,20 +641,11 @@ def test_certificates_can_be_the_identities_of_the_access_control(tmp_path):
     (tmp_path / "router.json").write_text(json.dumps(conf))
     router = zenoh.open(zenoh.Config.from_file(str(tmp_path / "router.json")))
 
-    def client(who: str) -> ZenohSection:
-        return ZenohSection(
-            mode="client",
-            listen=[],
-            connect=[f"tls/localhost:{port}"],
-            tls_root_ca=str(tmp_path / "ca.pem"),
-            tls_enable_mtls=True,
-            tls_client_certificate=str(tmp_path / f"{who}.pem"),
-            tls_client_private_key=str(tmp_path / f"{who}.key"),
-        )
-
     keys, sessions = Keys("icub"), []
     try:
-        operator, sim = (open_session(client(who)) for who in ("operator", "sim"))
+        operator, sim = (
+            open_session(_mtls_client(port, tmp_path / "ca.pem", tmp_path / who)) for who in ("operator", "sim")
+        )
         sessions += [operator, sim]
         heard = {"operator": [], "sim": []}
         for who, session in (("operator", operator), ("sim", sim)):

@@ -82,35 +82,30 @@ def open_session(section: ZenohSection):
         ) from None
 
 
-def _listens(endpoint: str, timeout_s: float = 1.0) -> bool | None:
-    """Whether something accepts TCP connections at a ``tcp/`` or ``tls/`` endpoint (None: another kind)."""
-    import socket
-
-    scheme, _, address = endpoint.partition("/")
-    if scheme not in ("tcp", "tls") or ":" not in address:
-        return None
-    host, _, port = address.split("#", 1)[0].rpartition(":")
-    try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
-            return True
-    except (OSError, ValueError):
-        return False
-
-
-def _speaks_tls(endpoint: str, timeout_s: float = 1.0) -> bool:
-    """Whether the listener at a ``tcp/`` endpoint completes a TLS handshake (it is a ``tls/`` one)."""
+def _answers(endpoint: str, timeout_s: float = 1.0, *, tls: bool = False) -> bool:
+    """Whether the listener at a ``tcp/`` or ``tls/`` endpoint accepts a connection (``tls``: and completes a TLS handshake)."""
     import socket
     import ssl
 
     host, _, port = endpoint.partition("/")[2].split("#", 1)[0].rpartition(":")
-    probe = ssl.create_default_context()
-    probe.check_hostname, probe.verify_mode = False, ssl.CERT_NONE  # a ClientHello, no data; trusts nothing
+    host = host.strip("[]")
     try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s) as raw:
-            with probe.wrap_socket(raw, server_hostname=host.strip("[]") or None):
-                return True
+        with socket.create_connection((host, int(port)), timeout=timeout_s) as raw:
+            if tls:
+                probe = ssl.create_default_context()
+                probe.check_hostname, probe.verify_mode = False, ssl.CERT_NONE  # a ClientHello, no data; trusts nothing
+                probe.wrap_socket(raw, server_hostname=host or None).close()
+            return True
     except (OSError, ValueError):  # ssl.SSLError is an OSError: a plain listener does not answer a ClientHello
         return False
+
+
+def _listens(endpoint: str) -> bool | None:
+    """Whether something accepts TCP connections at a ``tcp/`` or ``tls/`` endpoint (None: another kind)."""
+    scheme, _, address = endpoint.partition("/")
+    if scheme not in ("tcp", "tls") or ":" not in address:
+        return None
+    return _answers(endpoint)
 
 
 def refusal_hint(section: ZenohSection) -> str:
@@ -130,7 +125,7 @@ def refusal_hint(section: ZenohSection) -> str:
     tls = [e for e in listening if e.startswith("tls/")]
     if tls and not section.tls_root_ca:
         return f"{tls[0]} is TLS but no tls_root_ca is set: the router's certificate cannot be verified."
-    plain_to_tls = [e for e in listening if e.startswith("tcp/") and _speaks_tls(e)]
+    plain_to_tls = [e for e in listening if e.startswith("tcp/") and _answers(e, tls=True)]
     if plain_to_tls:
         return (
             f"{plain_to_tls[0]} answers in TLS: connect to tls/{plain_to_tls[0].partition('/')[2]}"
