@@ -5,7 +5,8 @@ Sub-commands:
     cds sim [--gui] [--realtime] [--scenario S --trials N]   the PyBullet client
     cds generate-demos -o DIR [--seed N]       synthetic reach-and-grasp demonstrations
     cds learn DEMOS_DIR -o MODEL.json          learn the grasp set (one CDS per grasp) and alpha/beta
-    cds robot [--urdf-out FILE]                the robot's URDF; exported with absolute mesh paths
+    cds robot [--robot P] [--urdf-out FILE]    the robot's URDF; exported with absolute mesh paths
+    cds robot --list | --check PROFILE         the shipped robot profiles; check a profile
     cds figures --out DIR [--model M --demos D]   the paper's 2D example (Figs. 3-7); with a grasp set,
                                                Figs. 5, 8 and 9 on the robot's grasp and the fit's profile
     cds bench lasa [--shapes A,B] [--json F] [--models-out DIR] [--jobs N]
@@ -195,17 +196,32 @@ def _cmd_bench_fuzz(args) -> int:
 
 
 def _cmd_robot(args) -> int:
+    from .kinematics.profile import load_profile, shipped_profiles
     from .kinematics.robot_model import load_description, resolved_urdf_text, robot_urdf_path
 
-    desc = load_description()
+    if args.list:
+        for name, path in shipped_profiles().items():
+            print(f"{name:10s} {load_profile(path).summary}")
+        return 0
+    if args.check:
+        from .sim.robot_check import check_profile
+
+        checks = check_profile(args.check)
+        for c in checks:
+            print(f"{'ok  ' if c.ok else 'FAIL'} {c.name:10s} {c.detail}", flush=True)
+        ok = all(c.ok for c in checks)
+        print(f"{args.check}: {'every check passed' if ok else 'a check failed'}")
+        return 0 if ok else 1
+    desc = load_description(args.robot)
     if args.urdf_out:
         out = Path(args.urdf_out)
         out.parent.mkdir(parents=True, exist_ok=True)
-        out.write_text(resolved_urdf_text())
-        print(f"wrote {out}: {robot_urdf_path().name} with absolute mesh paths ({desc.n_joints} joints)")
+        out.write_text(resolved_urdf_text(args.robot))
+        print(f"wrote {out}: {robot_urdf_path(args.robot).name} with absolute mesh paths ({desc.n_joints} joints)")
     else:
         print(
-            f"{robot_urdf_path()}: {desc.n_joints} joints (meshes as package:// references; --urdf-out FILE resolves them)"
+            f"{robot_urdf_path(args.robot)}: {desc.n_joints} joints"
+            " (meshes as package:// references; --urdf-out FILE resolves them)"
         )
     return 0
 
@@ -445,17 +461,19 @@ def _cmd_demo(args) -> int:
 
     from .experiments.demo import format_table, run_demo
     from .experiments.showcase import run_cds_showcase, run_learning_showcase
+    from .kinematics.profile import load_profile
 
     t0 = time.perf_counter()
     out = Path(args.out)
     model = out / "grasp_set.json"
+    profile = load_profile(args.robot)  # a bad profile is refused before anything runs
     if args.lasa:
         run_learning_showcase(args.out, shapes=args.shapes.split(","), map_fn=_map_fn(args))
     if not model.is_file() or args.relearn:
-        run_cds_showcase(args.out, n_unperturbed=args.cds_trials, n_perturbed=args.cds_perturbed)
+        run_cds_showcase(args.out, n_unperturbed=args.cds_trials, n_perturbed=args.cds_perturbed, profile=profile)
     else:
         print(f"cds demo: using the grasp set {model} (--relearn to learn it again)", flush=True)
-    scenarios = [s for s in args.scenarios.split(",") if s]
+    scenarios = list(profile.scenarios) if args.scenarios is None else [s for s in args.scenarios.split(",") if s]
     print(
         f"\ncds demo: {args.trials} trial(s) x {len(scenarios)} scenario(s) x {args.modes} in PyBullet, service and sim in"
         " lockstep over Zenoh (loopback)",
@@ -467,12 +485,21 @@ def _cmd_demo(args) -> int:
     modes = [m for m in args.modes.split(",") if m]
     summary = run_demo(
         model, out, trials=args.trials, scenarios=scenarios, seed_base=seed_base, modes=modes,
-        fig13_trials=args.fig13_trials, address=args.address,
+        fig13_trials=args.fig13_trials, address=args.address, overrides=_robot_overrides(args.robot),
     )  # fmt: skip
     print()
     print(format_table(summary))
     print(f"\nwrote {out / 'results.json'}, plots and snapshots to {out} ({time.perf_counter() - t0:.0f} s in all)")
     return 0
+
+
+def _robot_overrides(robot: str) -> dict:
+    """The service's configuration for a robot other than the default (its profile; a path made absolute for workers)."""
+    from .kinematics.profile import DEFAULT_PROFILE, shipped_profiles
+
+    if robot == DEFAULT_PROFILE:
+        return {}
+    return {"robot.profile": robot if robot in shipped_profiles() else str(Path(robot).resolve())}
 
 
 def _cmd_sweep(args) -> int:
@@ -605,9 +632,15 @@ def _add_demo(sub) -> None:
         help=f"trials per scenario and mode (default: {DEMO_TRIALS}: a few minutes; the full tables: make experiments)",
     )
     demo.add_argument(
+        "--robot",
+        default="icub",
+        metavar="PROFILE",
+        help="the robot: a shipped profile (cds robot --list) or a profile file (default: icub)",
+    )
+    demo.add_argument(
         "--scenarios",
-        default="reach,target_jump,falling_object,pinch_to_power,held_hand",
-        help="comma-separated scenarios",
+        default=None,
+        help="comma-separated scenarios (default: every scenario the robot's profile runs)",
     )
     demo.add_argument("--modes", default="coupled,uncoupled,clocked", help="comma-separated modes")
     demo.add_argument(
@@ -633,6 +666,25 @@ def _add_demo(sub) -> None:
     demo.add_argument("--cds-trials", type=int, default=12, help="synthetic unperturbed trials per grasp (default 12)")
     demo.add_argument("--cds-perturbed", type=int, default=12, help="synthetic perturbed trials per grasp (default 12)")
     demo.set_defaults(func=_cmd_demo)
+
+
+def _add_robot(sub) -> None:
+    """``robot``: the profiles, a profile's check, a robot's URDF."""
+    robot = sub.add_parser(
+        "robot", help="the robot profiles: list the shipped ones, check one, or export a robot's URDF (docs/robots.md)"
+    )
+    what = robot.add_mutually_exclusive_group()
+    what.add_argument("--list", action="store_true", help="name the shipped robot profiles")
+    what.add_argument(
+        "--check",
+        default=None,
+        metavar="PROFILE",
+        help="load a profile (a shipped name or a file) in Pinocchio, placo and PyBullet; check its frames, motors,"
+        " reach and aperture",
+    )
+    robot.add_argument("--robot", default=None, metavar="PROFILE", help="the robot profile (default: icub)")
+    robot.add_argument("--urdf-out", default=None, metavar="FILE", help="write the URDF with absolute mesh paths here")
+    robot.set_defaults(func=_cmd_robot)
 
 
 def _add_offline(sub) -> None:
@@ -679,9 +731,7 @@ def _add_offline(sub) -> None:
     )
     learn.set_defaults(func=_cmd_learn)
 
-    robot = sub.add_parser("robot", help="where the robot's URDF is; export it with absolute mesh paths")
-    robot.add_argument("--urdf-out", default=None, metavar="FILE", help="write the URDF with absolute mesh paths here")
-    robot.set_defaults(func=_cmd_robot)
+    _add_robot(sub)
 
     figs = sub.add_parser("figures", help="the paper's figures as PNG: the 2D example (Figs. 3-7), the robot's")
     figs.add_argument("--out", default="out/figures")

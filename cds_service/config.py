@@ -1,8 +1,9 @@
 """One configuration for the service and the simulation client: TOML file, environment, flags.
 
-Precedence: defaults < TOML file (``--config``) < environment variables
-``CDS_<SECTION>_<KEY>`` (for example ``CDS_SERVICE_RATE_HZ=1000``) < command-line
-flags. Every option, its default and its meaning is listed by ``cds config
+Precedence: defaults < the robot profile's ``[config]`` table (the options its robot
+and scene need, for example the Panda's task frame and workspace) < TOML file
+(``--config``) < environment variables ``CDS_<SECTION>_<KEY>`` (for example
+``CDS_SERVICE_RATE_HZ=1000``) < command-line flags. Every option, its default and its meaning is listed by ``cds config
 --defaults`` and in ``docs/configuration.md``; an invalid value is refused with the
 offending key and the valid range (:class:`~cds_service.errors.ConfigError`).
 """
@@ -26,6 +27,7 @@ __all__ = [
     "ZenohSection",
     "SimSection",
     "IKSection",
+    "RobotSection",
     "Ros2Section",
     "LoggingSection",
     "Config",
@@ -56,7 +58,9 @@ class ServiceSection:
         "hold the posture when the joint state is older than this [s]; also the silence after which a sender that names no epoch may restart",
         range=(0.001, 10.0),
     )
-    side: str = _opt("r", "the hand the CDS drives", choices=("r", "l"))
+    side: str = _opt(
+        "", "the arm whose hand the CDS drives, by its name in the robot profile (empty: the profile's first)"
+    )
     initial_grasp: str = _opt("", "grasp at start (empty: the first of the model file)")
     coupled: bool = _opt(True, "false runs the uncoupled baseline (each DS on its own)")
     clocked: bool = _opt(
@@ -309,6 +313,13 @@ class Ros2Section:
 
 
 @dataclass
+class RobotSection:
+    """``[robot]``: the robot, as one profile (``docs/robots.md``)."""
+
+    profile: str = _opt("icub", "robot profile: a shipped name (cds robot --list) or a profile file's path")
+
+
+@dataclass
 class LoggingSection:
     """``[logging]``."""
 
@@ -316,6 +327,7 @@ class LoggingSection:
 
 
 _SECTIONS = {
+    "robot": RobotSection,
     "service": ServiceSection,
     "zenoh": ZenohSection,
     "sim": SimSection,
@@ -329,6 +341,7 @@ _SECTIONS = {
 class Config:
     """Every option of the service and the simulation client."""
 
+    robot: RobotSection = field(default_factory=RobotSection)
     service: ServiceSection = field(default_factory=ServiceSection)
     zenoh: ZenohSection = field(default_factory=ZenohSection)
     sim: SimSection = field(default_factory=SimSection)
@@ -420,26 +433,71 @@ def _parse_env(raw: str, f: dataclasses.Field):
         return raw
 
 
+#: Where the shipped robot profiles are (package data of :mod:`cds_service.kinematics`, which reads them).
+_PROFILES = Path(__file__).resolve().parent / "kinematics" / "profiles"
+
+
+def profile_config(profile: str) -> dict[str, Any]:
+    """The ``[config]`` table of a robot profile (a shipped name or a file): ``"section.key" = value`` defaults.
+
+    Raises:
+        ConfigError: the profile cannot be read (naming it), or a key of the table is not ``section.key``.
+    """
+    path = _PROFILES / f"{profile}.toml" if (_PROFILES / f"{profile}.toml").is_file() else Path(profile)
+    try:
+        table = tomllib.loads(path.read_text()).get("config", {})
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise ConfigError(f"[robot] profile = {profile!r}: cannot read {path}: {exc}") from None
+    if not isinstance(table, dict):
+        raise ConfigError(f'{path}: config: must be a table of "section.key" = value')
+    for dotted in table:
+        section, _, key = dotted.partition(".")
+        if section not in _SECTIONS or section == "robot" or not key:
+            raise ConfigError(
+                f'{path}: config.{dotted}: not a "section.key" of {[s for s in _SECTIONS if s != "robot"]}'
+            )
+    return table
+
+
+def _read_toml(path: str | Path) -> dict:
+    try:
+        return tomllib.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise ConfigError(f"config file {path} does not exist") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
+
+
+def _chosen_profile(data: dict, env, overrides: dict) -> str:
+    """The robot profile the file, the environment and the overrides choose (later ones win)."""
+    profile = RobotSection().profile
+    robot = data.get("robot")
+    if isinstance(robot, dict) and isinstance(robot.get("profile"), str):
+        profile = robot["profile"]
+    profile = env.get("CDS_ROBOT_PROFILE", profile)
+    value = overrides.get("robot.profile")
+    return value if isinstance(value, str) and value else profile
+
+
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None, environ=None) -> Config:
-    """Defaults, then the TOML file, then ``CDS_<SECTION>_<KEY>`` variables, then ``overrides`` ("section.key": value).
+    """Defaults, the robot profile's ``[config]``, the TOML file, ``CDS_<SECTION>_<KEY>`` variables, then ``overrides``.
+
+    ``overrides`` maps "section.key" to a value (None: not given).
 
     Raises:
         ConfigError: an unreadable file, an unknown section or key, or a value out of range.
     """
     config = Config()
+    data = _read_toml(path) if path is not None else {}
+    env = os.environ if environ is None else environ
+    for dotted, value in profile_config(_chosen_profile(data, env, overrides or {})).items():
+        config.set(dotted, value)
     if path is not None:
-        try:
-            data = tomllib.loads(Path(path).read_text())
-        except FileNotFoundError:
-            raise ConfigError(f"config file {path} does not exist") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"config file {path} is not valid TOML: {exc}") from None
         for section, values in data.items():
             if not isinstance(values, dict):
                 raise ConfigError(f"{path}: top-level {section!r} must be a [section]; sections: {list(_SECTIONS)}")
             for key, value in values.items():
                 config.set(f"{section}.{key}", value)
-    env = os.environ if environ is None else environ
     for section, cls in _SECTIONS.items():
         for f in dataclasses.fields(cls):
             var = f"CDS_{section.upper()}_{f.name.upper()}"

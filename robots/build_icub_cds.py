@@ -10,14 +10,14 @@ What the script changes, in order:
 1. Drops the legs (everything below ``l_hip_pitch`` and ``r_hip_pitch``) and the
    Gazebo and sensor blocks; the root stays ``base_link`` (fixed base at the waist).
 2. Sets every movable joint's position limits to iCub v2.5 and its velocity
-   limit to the figures in :mod:`cds_service.kinematics.icub` (which say where each
+   limit to the figures below (:data:`POSITION_LIMITS_DEG`, :data:`VELOCITY_LIMITS_DEG_S`, which say where each
    comes from), replacing example-robot-data's DH v1 limits and 100 rad/s placeholders.
 3. Replaces each rigid hand's collision mesh by a box of the same size (a clean
    contact surface for grasping).
 4. Adds, per hand, the 20 physical finger joints ``<side>_{thumb,index,middle,ring,
    little}_{0..3}`` with box phalanges (collision and visual), link lengths from the
-   iCub DH tables (anchors.md section 3) and joint ranges equal to the image of the
-   motor ranges through the coupling (:mod:`cds_service.kinematics.hand_coupling`).
+   iCub DH tables (icub-tech-iit documentation) and joint ranges equal to the image of the
+   motor ranges through the hand map of the iCub profile (``kinematics/profiles/icub.toml``).
 5. Adds named frames per hand: ``<side>_palm`` (centre of the palm surface),
    ``<side>_power_grasp`` (axis of a 3 cm cylinder held in a power grasp) and
    ``<side>_pinch`` (midpoint of the thumb and index tips in the nominal pinch).
@@ -36,15 +36,94 @@ the committed file is up to date (the test suite does this).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import numpy as np
 
-from cds_service.kinematics.hand_coupling import FINGER_JOINTS, motors_to_joints
-from cds_service.kinematics.icub import SIDES, position_limits_rad, velocity_limit_rad_s
-from cds_service.kinematics.robot_files import icub_urdf_path
+from cds_service.kinematics.profile import load_profile
+from cds_service.kinematics.robot_files import example_robot_data_share
+
+#: The iCub profile (``cds_service/kinematics/profiles/icub.toml``): its hand map and pinch posture.
+PROFILE = load_profile("icub")
+SIDES = tuple(PROFILE.arms)
+_HAND = PROFILE.arm("r").hand
+#: The 20 physical finger joints of a hand, without the side's prefix, in the hand map's order.
+FINGER_JOINTS = tuple(j.partition("_")[2] for j in _HAND.joints)
+motors_to_joints = _HAND.to_joints
+
+#: Position limits [deg] per joint name suffix (arms, both sides) or full name (torso, neck): iCub v2.5
+#: software limits (icub-tech-iit documentation, "iCub joints limits"), not example-robot-data's DH v1 values.
+POSITION_LIMITS_DEG: dict[str, tuple[float, float]] = {
+    "torso_yaw": (-50.0, 50.0),
+    "torso_roll": (-30.0, 30.0),
+    "torso_pitch": (-20.0, 70.0),
+    "shoulder_pitch": (-95.5, 8.0),
+    "shoulder_roll": (0.0, 160.0),
+    "shoulder_yaw": (-32.0, 80.0),
+    "elbow": (15.0, 106.0),
+    "wrist_prosup": (-60.0, 60.0),
+    "wrist_pitch": (-80.0, 25.0),
+    "wrist_yaw": (-20.0, 25.0),
+    # The neck keeps example-robot-data's limits (no v2.5 figure in our sources).
+    "neck_pitch": (-40.0, 30.0),
+    "neck_roll": (-70.0, 60.0),
+    "neck_yaw": (-55.0, 55.0),
+}
+
+#: Velocity limits [deg/s] per joint group, with the reason for each figure (example-robot-data
+#: ships 100 rad/s placeholders). They are hard constraints of the IK and of the service's command
+#: filter, so a lower figure only slows the robot down.
+VELOCITY_LIMITS_DEG_S: dict[str, tuple[float, str]] = {
+    "torso": (50.0, "ours: half the arm figure, the torso carries the upper body"),
+    "arm": (100.0, "the iCub simulator's joint velocity bound (100 deg/s)"),
+    "neck": (100.0, "the iCub simulator's head velocity bound (100 deg/s)"),
+    "finger": (
+        180.0,
+        "ours: a full distal closure (180 deg of motor travel) in 1 s, as the grasp closes in under 1 s",
+    ),
+}
+
+
+def _group(name: str) -> str:
+    if name.startswith("torso_"):
+        return "torso"
+    if name.startswith("neck_"):
+        return "neck"
+    if name[2:] in FINGER_JOINTS:
+        return "finger"
+    return "arm"
+
+
+def position_limits_rad(name: str) -> tuple[float, float]:
+    """Position limits [rad] of a movable joint (arm, torso, neck, or finger: the image of the motor ranges)."""
+    if name in POSITION_LIMITS_DEG:
+        lo, hi = POSITION_LIMITS_DEG[name]
+        return math.radians(lo), math.radians(hi)
+    side, _, suffix = name.partition("_")
+    if side in SIDES and suffix in POSITION_LIMITS_DEG:
+        lo, hi = POSITION_LIMITS_DEG[suffix]
+        return math.radians(lo), math.radians(hi)
+    if side in SIDES and suffix in FINGER_JOINTS:
+        lo, hi = _HAND.joint_ranges[FINGER_JOINTS.index(suffix)]
+        return float(lo), float(hi)
+    raise KeyError(f"no limits for joint {name!r}")
+
+
+def velocity_limit_rad_s(name: str) -> float:
+    """Velocity limit [rad/s] of a movable joint (see :data:`VELOCITY_LIMITS_DEG_S`)."""
+    return math.radians(VELOCITY_LIMITS_DEG_S[_group(name)][0])
+
+
+def icub_urdf_path() -> Path:
+    """example-robot-data's iCub URDF (meshes still as package:// references)."""
+    path = example_robot_data_share() / "example-robot-data" / "robots" / "icub_description" / "robots" / "icub.urdf"
+    if not path.is_file():
+        raise SystemExit(f"example-robot-data has no iCub URDF at {path}")
+    return path
+
 
 OUTPUT = Path(__file__).resolve().parents[1] / "cds_service" / "kinematics" / "data" / "icub_cds.urdf"  # package data
 
@@ -54,7 +133,7 @@ PALM_HALF_THICKNESS = 0.012
 PHALANX_WIDTH = 0.013
 PHALANX_THICKNESS = 0.012
 PHALANX_DENSITY = 1100.0  # [kg/m^3], plastic-like
-#: Finger link lengths [m] (anchors.md section 3): spread offset (or thumb offset), then phalanges.
+#: Finger link lengths [m] (icub-tech-iit documentation, "iCub hand"): spread offset (or thumb offset), then phalanges.
 LENGTHS = {
     "thumb": (0.0210, 0.0260, 0.0220, 0.0168),
     "index": (0.0148, 0.0259, 0.0220, 0.0168),
@@ -72,8 +151,8 @@ POWER_GAP = 0.006
 #: point down (index proximal 1.45 rad, further than the power grasp's 1.35: the pinch has the smaller
 #: aperture, paper Fig. 13), the opposed thumb's tip 2.2 cm behind the index tip at the same depth
 #: (a 2.2 cm cube between the pads is held with 1.2 cm of squeeze). The demonstrations' pinch
-#: (``cds_service.demos.generator.GRASP_SPECS``) closes to the same posture.
-PINCH_MOTORS = np.array([0.55, 1.23, 0.43, 0.37, 1.45, 0.30, 1.35, 2.10, 3.60])
+#: (the profile's ``[grasps.pinch]``) closes to the same posture.
+PINCH_MOTORS = PROFILE.grasps["pinch"].closed
 
 _MIRROR = np.diag([1.0, 1.0, -1.0])
 

@@ -36,7 +36,7 @@ class PointIK:
     def frame_pose(self, frame: str):
         return self.frame_position(frame), np.eye(3)
 
-    def tick(self, position, rotation=None, fingers=None, frame: str = "palm"):
+    def tick(self, position, rotation=None, frame: str = "palm"):
         self.ticks += 1
         q = self._q.copy()
         q[self._idx] = self._mid + (np.asarray(position) - BASE) / _M_PER_RAD
@@ -48,4 +48,4 @@ class PointIK:
 
     def solve(self, q_start, goal):
         self.reset(q_start)
-        return self.tick(goal.position, goal.rotation, goal.fingers, goal.frame)
+        return self.tick(goal.position, goal.rotation, goal.frame)

@@ -43,13 +43,11 @@ def test_grip_aperture_peaks_at_60_to_75_percent_and_scales_with_size():
         assert 0.55 < tr.t[np.argmin(index)] / t_end < 0.85
     # A larger object, a wider peak aperture (Marteniuk et al. 1990): the hand's widest opening, as the
     # mean over the motors of the fraction of the way from closed to open, grows with the object.
-    from cds_service.demos.generator import GRASP_SPECS
+    from cds_service.demos.generator import grasp_specs
 
-    spec = GRASP_SPECS["power_palm_down"]
+    spec = grasp_specs()["power_palm_down"]
     trs = [generate_trial("power_palm_down", random_state=seed) for seed in range(30)]
-    opening = [
-        ((spec.final_fingers - tr.fingers) / (spec.final_fingers - spec.open_fingers)).mean(axis=1).max() for tr in trs
-    ]
+    opening = [((spec.closed - tr.fingers) / (spec.closed - spec.open)).mean(axis=1).max() for tr in trs]
     assert np.corrcoef([tr.object_size for tr in trs], opening)[0, 1] > 0.5
 
 
@@ -130,9 +128,9 @@ def test_single_trial_round_trip(tmp_path):
 
 def test_palm_up_demonstrations_start_palm_down_and_turn_over_early():
     from cds_service.cds.rotations import log_so3, quat_to_matrix
-    from cds_service.demos.generator import GRASP_SPECS
+    from cds_service.demos.generator import grasp_specs
 
-    goal = GRASP_SPECS["power_palm_up"].palm_rotation
+    goal = grasp_specs()["power_palm_up"].palm
     for seed in range(5):
         tr = generate_trial("power_palm_up", random_state=seed)
         angle = [np.linalg.norm(log_so3(goal.T @ R)) for R in quat_to_matrix(tr.hand_quat)]

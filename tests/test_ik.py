@@ -5,11 +5,13 @@ pytest.importorskip("placo")
 
 from cds_service.bench.ik import reachable_targets  # noqa: E402
 from cds_service.errors import CDSError, ParameterError, ShapeError  # noqa: E402
-from cds_service.kinematics.hand_coupling import motors_to_joints  # noqa: E402
-from cds_service.kinematics.icub import SHOULDER_A, SHOULDER_B_RAD, arm_joints, finger_joints  # noqa: E402
 from cds_service.kinematics.ik import IKSettings, WholeBodyIK  # noqa: E402
+from cds_service.kinematics.profile import ProfileError, load_profile  # noqa: E402
 
 TOL = 1e-9
+ICUB = load_profile("icub")
+#: The right shoulder's tendon constraints as the profile gives them: G q <= h.
+TENDONS = ICUB.arm("r").constraints[0]
 
 
 @pytest.fixture(scope="module")
@@ -40,7 +42,7 @@ def test_reachable_targets_are_tracked_to_a_millimetre(ik):
 def test_random_targets_reachable_or_not_from_starts_at_the_limits(ik):
     d = ik.description
     rng = np.random.default_rng(0)
-    shoulder = d.index(arm_joints("r")[:3])
+    shoulder = d.index(TENDONS.joints)
     for trial in range(12):
         start = np.where(rng.uniform(size=d.n_joints) < 0.5, d.lower, d.upper)
         ik.reset(start)
@@ -48,17 +50,16 @@ def test_random_targets_reachable_or_not_from_starts_at_the_limits(ik):
         target = centre + rng.normal(size=3) * (0.15 if trial % 2 else 1.5)  # odd: near; even: mostly out of reach
         R = np.linalg.qr(rng.normal(size=(3, 3)))[0]
         R *= np.sign(np.linalg.det(R))
-        fingers = rng.uniform(0, 3, 9)
-        violation = np.maximum(0.0, -(SHOULDER_A @ ik.q[shoulder] + SHOULDER_B_RAD))
+        violation = np.maximum(0.0, TENDONS.G @ ik.q[shoulder] - TENDONS.h)
         for _ in range(150):
             q_prev = ik.q
-            q, status = ik.tick(target, R, fingers)
+            q, status = ik.tick(target, R)
             _check_command(ik, q_prev, q)
             assert status.ok and np.isfinite(status.position_error) and status.position_error >= 0
             # Shoulder tendon constraints: a start that breaks them (box limits allow it) recovers
             # row by row, and a satisfied row stays satisfied.
-            now = np.maximum(0.0, -(SHOULDER_A @ q[shoulder] + SHOULDER_B_RAD))
-            assert np.all(now <= np.maximum(0.0, violation - 0.9 * ik.shoulder_recovery) + 1e-6)
+            now = np.maximum(0.0, TENDONS.G @ q[shoulder] - TENDONS.h)
+            assert np.all(now <= np.maximum(0.0, violation - 0.9 * ik.constraint_recovery(TENDONS.name)) + 1e-6)
             violation = now
         palm, _ = ik.frame_pose(ik.frame_name("palm"))
         assert status.position_error == pytest.approx(np.linalg.norm(palm - target))
@@ -80,19 +81,20 @@ def test_unreachable_target_gives_the_closest_pose_and_reports_the_residual(ik):
     assert status.position_error == pytest.approx(before, abs=1e-4)
 
 
-def test_fingers_follow_the_coupling_at_the_velocity_limit(ik):
-    ik.reset(ik.nominal)
-    idx = ik.description.index(finger_joints("r"))
-    motors = np.array([0.3, 1.4, 0.8, 1.2, 1.1, 1.7, 1.2, 1.8, 2.8])
+def test_the_joints_outside_the_qp_go_home_at_the_velocity_limit(ik):
+    """The fingers are the caller's (the tick maps the motors); the IK drives every joint outside its QP home."""
+    d = ik.description
+    idx = d.index(ICUB.finger_joints)
+    start = ik.nominal.copy()
+    start[idx] = d.upper[idx]
+    ik.reset(start)
     p, _ = ik.frame_pose(ik.frame_name("palm"))
-    q, _ = ik.tick(p, fingers=motors)
-    step = ik.description.velocity[idx] * ik.settings.dt
-    assert np.all(np.abs(q[idx] - ik.nominal[idx]) <= step + TOL)
+    q, _ = ik.tick(p)
+    step = d.velocity[idx] * ik.settings.dt
+    assert np.all(np.abs(q[idx] - start[idx]) <= step + TOL) and np.any(q[idx] < start[idx])
     for _ in range(400):
-        q, _ = ik.tick(p, fingers=motors)
-    np.testing.assert_allclose(q[idx], motors_to_joints(motors), atol=1e-9)
-    other = ik.description.index(finger_joints("l"))
-    np.testing.assert_allclose(q[other], ik.nominal[other])
+        q, _ = ik.tick(p)
+    np.testing.assert_allclose(q[idx], ik.nominal[idx], atol=1e-9)
 
 
 def test_measured_state_reset_is_used_as_the_start(ik):
@@ -113,7 +115,6 @@ def test_bad_targets_hold_the_command_and_say_why(ik):
         (([np.nan, 0, 0],), "position hold NaN"),
         (([0.0, 0.0],), "target rejected"),
         (([0, 0, 0], np.full((3, 3), np.inf)), "rotation hold NaN"),
-        (([0, 0, 0], None, [np.nan] * 9), "fingers hold NaN"),
     ):
         q, status = ik.tick(*args)
         assert not status.ok and reason in status.message
@@ -130,7 +131,9 @@ def test_settings_are_validated():
     with pytest.raises(ParameterError, match="dt must be a positive"):
         IKSettings(dt=0.0)
     with pytest.raises(ParameterError, match="side must be"):
-        IKSettings(side="x")
+        IKSettings(side=3)  # type: ignore[arg-type]
+    with pytest.raises(ProfileError, match=r"icub.toml: robot 'icub' has no arm 'x'; its arms: \['r', 'l'\]"):
+        WholeBodyIK(IKSettings(side="x"))
     with pytest.raises(ParameterError, match="orientation_weight"):
         IKSettings(orientation_weight=-1.0)
 
@@ -153,8 +156,8 @@ def test_a_status_read_late_still_measures_its_own_command():
     target = p + np.array([0.03, -0.02, 0.01])
     late = None
     for _ in range(6):
-        _, late = ik.tick(target, R, None, "power")
-        _, now = twin.tick(target, R, None, "power")
+        _, late = ik.tick(target, R, "power")
+        _, now = twin.tick(target, R, "power")
         expected = (now.position_error, now.orientation_error)  # read at once
     ik.reset(ik.nominal)  # what the loop does at the next tick's start
     assert (late.position_error, late.orientation_error) == pytest.approx(expected, abs=1e-12)
@@ -164,16 +167,15 @@ def test_a_status_read_late_still_measures_its_own_command():
 
 
 def test_the_ik_loads_the_one_arm_chain_whose_hand_frames_match_the_whole_robot():
-    from cds_service.kinematics.icub import TORSO_JOINTS, hand_frames
     from cds_service.kinematics.ik import load_placo_robot
     from cds_service.kinematics.robot_model import chain_urdf_text, load_description
 
     d = load_description()
     full = load_placo_robot(description=d)
     for side in ("r", "l"):
-        frames = list(hand_frames(side).values())
+        frames = list(ICUB.arm(side).frames.values())
         chain = load_placo_robot(description=d, frames=frames)
-        assert set(chain.joint_names()) == set(TORSO_JOINTS) | set(arm_joints(side))  # no fingers, neck, other arm
+        assert set(chain.joint_names()) == set(ICUB.arm(side).joints)  # no fingers, neck, other arm
         rng = np.random.default_rng(1)
         for _ in range(20):  # random postures of every joint: the frames agree to rounding
             q = rng.uniform(d.lower, d.upper)

@@ -3,11 +3,16 @@ from pathlib import Path
 
 import pytest
 
-from cds_service.kinematics.robot_files import example_robot_data_share, icub_urdf_path, resolve_package_uris
+from cds_service.kinematics.robot_files import example_robot_data_share, resolve_package_uris
+
+ICUB_URDF = ("icub_description", "robots", "icub.urdf")
 
 
 def resolved_icub(tmp_path):
-    text = resolve_package_uris(icub_urdf_path().read_text())
+    """example-robot-data's own iCub URDF, the source of the package's, resolved."""
+    text = resolve_package_uris(
+        example_robot_data_share().joinpath("example-robot-data", "robots", *ICUB_URDF).read_text()
+    )
     path = tmp_path / "icub_resolved.urdf"
     path.write_text(text)
     return text, path

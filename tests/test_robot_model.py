@@ -7,18 +7,14 @@ import numpy as np
 import pytest
 
 from cds_service.errors import ShapeError
-from cds_service.kinematics import hand_coupling
-from cds_service.kinematics.icub import (
-    NECK_JOINTS,
-    TORSO_JOINTS,
-    arm_joints,
-    finger_joints,
-    hand_frames,
-    position_limits_rad,
-)
+from cds_service.kinematics.profile import load_profile
 from cds_service.kinematics.robot_model import load_description, resolved_urdf_file, resolved_urdf_text, robot_urdf_path
 
 ROOT = Path(__file__).resolve().parents[1]
+ICUB = load_profile("icub")
+HAND = ICUB.arm("r").hand
+#: The 20 finger joints of a hand without the side's prefix (the builder's names).
+FINGER_JOINTS = tuple(j.partition("_")[2] for j in HAND.joints)
 
 
 def _builder():
@@ -39,13 +35,11 @@ def test_regenerating_the_urdf_gives_the_committed_file():
 
 def test_the_robot_is_a_fixed_base_upper_body_with_articulated_hands(description):
     names = set(description.joint_names)
-    expected = {*TORSO_JOINTS, *NECK_JOINTS}
-    for side in ("r", "l"):
-        expected |= {*arm_joints(side), *finger_joints(side)}
-    assert names == expected
+    assert names == set(ICUB.canonical_order)
+    assert description.joint_names == ICUB.canonical_order  # the profile's groups give the wire order
     assert description.n_joints == 3 + 3 + 2 * (7 + 20)
     assert not any(re.search(r"hip|knee|ankle", n) for n in names)
-    assert description.joint_names[:6] == (*TORSO_JOINTS, *NECK_JOINTS)
+    assert description.joint_names[:6] == (*ICUB.groups["torso"], *ICUB.groups["neck"])
 
 
 def test_limits_are_icub_v2_5_and_velocities_are_not_placeholders(description):
@@ -53,9 +47,9 @@ def test_limits_are_icub_v2_5_and_velocities_are_not_placeholders(description):
     np.testing.assert_allclose(np.rad2deg(description.lower[i]), [15.0, -20.0, -80.0, -95.5])
     np.testing.assert_allclose(np.rad2deg(description.upper[i]), [106.0, 70.0, 25.0, 8.0])
     assert np.all(description.velocity < 10.0) and np.all(description.velocity > 0.5)
-    fingers = description.index(finger_joints("r"))
-    np.testing.assert_allclose(description.lower[fingers], hand_coupling.JOINT_RANGES_RAD[:, 0], atol=1e-9)
-    np.testing.assert_allclose(description.upper[fingers], hand_coupling.JOINT_RANGES_RAD[:, 1], atol=1e-9)
+    fingers = description.index(HAND.joints)
+    np.testing.assert_allclose(description.lower[fingers], HAND.joint_ranges[:, 0], atol=1e-9)
+    np.testing.assert_allclose(description.upper[fingers], HAND.joint_ranges[:, 1], atol=1e-9)
 
 
 def test_clip_and_neutral(description):
@@ -68,9 +62,17 @@ def test_clip_and_neutral(description):
 
 
 def test_position_limits_lookup_names_the_unknown_joint():
+    builder = _builder()
     with pytest.raises(KeyError, match="r_knee"):
-        position_limits_rad("r_knee")
-    assert position_limits_rad("l_elbow") == (math.radians(15.0), math.radians(106.0))
+        builder.position_limits_rad("r_knee")
+    assert builder.position_limits_rad("l_elbow") == (math.radians(15.0), math.radians(106.0))
+
+
+def test_the_home_posture_is_the_profiles(description):
+    home = description.home()
+    for name, value in ICUB.home.items():
+        assert home[description.index([name])[0]] == value
+    assert np.all((home >= description.lower) & (home <= description.upper))
 
 
 def test_mesh_paths_resolve_without_environment_variables():
@@ -126,7 +128,7 @@ def test_hand_frames_agree_between_pinocchio_and_pybullet_over_50_configurations
     path = str(resolved_urdf_file())
     model = pin.buildModelFromUrdf(path)
     data = model.createData()
-    frames = [f for side in ("r", "l") for f in hand_frames(side).values()] + ["r_index_3_link", "l_thumb_3_link"]
+    frames = [f for side in ("r", "l") for f in ICUB.arm(side).frames.values()] + ["r_index_3_link", "l_thumb_3_link"]
     rng = np.random.default_rng(0)
     client = pybullet.connect(pybullet.DIRECT)
     worst = 0.0
@@ -153,19 +155,13 @@ def test_hand_frames_agree_between_pinocchio_and_pybullet_over_50_configurations
 
 def test_fingers_close_over_the_palm_and_the_pinch_frame_sits_between_thumb_and_index():
     builder = _builder()
-    open_q = dict(zip(hand_coupling.FINGER_JOINTS, hand_coupling.motors_to_joints(np.zeros(9)), strict=True))
-    closed = dict(
-        zip(
-            hand_coupling.FINGER_JOINTS,
-            hand_coupling.motors_to_joints(hand_coupling.MOTOR_RANGES_RAD[:, 1] * 0.6),
-            strict=True,
-        )
-    )
+    open_q = dict(zip(FINGER_JOINTS, HAND.to_joints(np.zeros(9)), strict=True))
+    closed = dict(zip(FINGER_JOINTS, HAND.to_joints(HAND.ranges[:, 1] * 0.6), strict=True))
     for finger in ("index", "middle", "ring", "little"):
         assert builder.fingertip(finger, open_q)[2] == pytest.approx(0.0, abs=1e-9)  # straight, in the palm plane
         assert builder.fingertip(finger, closed)[2] > 0.02  # flexed towards the palm side (+z of r_hand)
     frames = builder.named_frames_right()
-    pinch = dict(zip(hand_coupling.FINGER_JOINTS, hand_coupling.motors_to_joints(builder.PINCH_MOTORS), strict=True))
+    pinch = dict(zip(FINGER_JOINTS, HAND.to_joints(builder.PINCH_MOTORS), strict=True))
     tips = builder.fingertip("thumb", pinch), builder.fingertip("index", pinch)
     np.testing.assert_allclose(frames["pinch"][0], 0.5 * (tips[0] + tips[1]))
     assert np.linalg.norm(tips[0] - tips[1]) < 0.04

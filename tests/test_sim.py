@@ -9,9 +9,12 @@ pytest.importorskip("zenoh")
 
 from cds_service.errors import ProtocolError  # noqa: E402
 from cds_service.experiments.rig import SimRig  # noqa: E402
+from cds_service.kinematics.profile import load_profile  # noqa: E402
 from cds_service.service.protocol import decode_json, encode_joint_command  # noqa: E402
 from cds_service.sim.scenarios import SCENARIOS, ScenarioRunner  # noqa: E402
-from cds_service.sim.world import OBJECTS, STAND_HEIGHT, TABLE_TOP_Z, SimWorld  # noqa: E402
+from cds_service.sim.world import OBJECTS, SimWorld  # noqa: E402
+
+ICUB = load_profile("icub")
 
 
 @pytest.fixture(scope="module")
@@ -35,16 +38,14 @@ def test_bad_commands_are_refused_and_the_robot_holds(world):
 
 
 def test_finger_commands_are_projected_onto_the_coupling(world):
-    from cds_service.kinematics.hand_coupling import joints_to_motors, motors_to_joints
-    from cds_service.kinematics.icub import finger_joints
-
-    idx = world.description.index(finger_joints("r"))
+    hand = ICUB.arm("r").hand
+    idx = world.description.index(hand.joints)
     q = world.command.copy()
     rng = np.random.default_rng(0)
     lo, hi = world.description.lower[idx], world.description.upper[idx]
     q[idx] = lo + (hi - lo) * rng.uniform(size=idx.size)  # not in the coupling's image
     world.apply_command(q)
-    np.testing.assert_allclose(world.command[idx], np.clip(motors_to_joints(joints_to_motors(q[idx])), lo, hi))
+    np.testing.assert_allclose(world.command[idx], np.clip(hand.to_joints(hand.to_motors(q[idx])), lo, hi))
 
 
 def test_position_control_tracks_a_command(world):
@@ -83,9 +84,7 @@ def test_finger_links_get_the_armature_floor_and_do_not_chatter(fresh_world):
     world.reset_robot(world.command)
     q0 = world.command.copy()
     moving = d.index(["torso_yaw", "torso_pitch", "r_shoulder_pitch", "r_elbow"])
-    from cds_service.kinematics.icub import finger_joints
-
-    fingers = np.concatenate([d.index(finger_joints("l")), d.index(finger_joints("r"))])
+    fingers = d.index(ICUB.finger_joints)
     worst = 0.0
     for k in range(100):
         q = q0.copy()
@@ -129,7 +128,7 @@ def test_the_sim_reports_a_command_it_refuses(rig):
 def _rest_and_held(runner, scenario):
     """Where the scenario's object rested (its centre height [m]), and whether it is now off table and stand."""
     name = {"falling_object": "ball"}.get(scenario, "cylinder")  # pinch_to_power ends on the cylinder
-    rest_z = TABLE_TOP_Z + STAND_HEIGHT + OBJECTS[name].size / 2
+    rest_z = ICUB.scene.table_top_z + ICUB.scene.stand_height + OBJECTS[name].size / 2
     w = runner.world  # off the table and every stand, read from the world, not from the runner's own judgement
     body = w.objects[name]
     held = not w.in_contact(body, w.table) and not any(w.in_contact(body, stand) for stand in w.stands)

@@ -194,10 +194,10 @@ def run(trials: int = 40, seed: int = 0, map_fn=None, progress=print, grasp: str
     """
     if trials < 3:
         raise ParameterError(f"the study needs at least 3 trials per set to fit a line, got {trials}")
-    from ..demos.generator import GRASP_SPECS
+    from ..demos.generator import grasp_specs
 
-    if grasp not in GRASP_SPECS:
-        raise ParameterError(f"unknown grasp {grasp!r}; choose one of {list(GRASP_SPECS)}")
+    if grasp not in grasp_specs():
+        raise ParameterError(f"unknown grasp {grasp!r}; choose one of {list(grasp_specs())}")
     gm = learn_models(seed, grasp)[grasp]
     work = [(gm, (seed, 0, k), True, f"related{k:03d}") for k in range(trials)]
     work += [(gm, (seed, 1, k), False, f"null{k:03d}") for k in range(trials)]

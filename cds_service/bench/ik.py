@@ -1,7 +1,8 @@
 """``cds bench ik``: one whole-body IK tick, beside a damped-least-squares loop on Pinocchio.
 
-Targets are reachable by construction: the palm pose of random torso and arm
-configurations (inside the limits and the shoulder tendon constraints). Each
+Targets are reachable by construction: the palm pose of random configurations of the
+IK's joints (inside the limits and the profile's extra constraints, the iCub's shoulder
+tendons). Each
 target is tracked from the nominal posture for ``ticks`` steps of ``dt``; we time
 every tick (solve + kinematics update) and measure the position error at the end.
 
@@ -9,7 +10,7 @@ The baseline is what a user would otherwise write: per tick, Pinocchio forward
 kinematics and the frame Jacobian (torso and arm columns), a damped
 least-squares step on the 6D error (same orientation weighting), and clipping to
 the velocity and position limits. Same robot, same targets, same period. It
-knows nothing of iCub's shoulder tendon constraints; the table counts the ticks
+knows nothing of the profile's extra constraints; the table counts the ticks
 at which each controller's command breaks them.
 """
 
@@ -19,7 +20,6 @@ import time
 
 import numpy as np
 
-from ..kinematics.icub import SHOULDER_A, SHOULDER_B_RAD, arm_joints
 from ..kinematics.ik import IKSettings, WholeBodyIK
 from ..kinematics.robot_model import resolved_urdf_file
 
@@ -30,20 +30,25 @@ def reachable_targets(ik: WholeBodyIK, n: int, random_state=0) -> list[tuple[np.
     """Palm poses (position [m], rotation) of ``n`` random feasible torso+arm configurations."""
     rng = np.random.default_rng(random_state)
     d = ik.description
-    idx = np.concatenate([d.groups(ik.settings.side)[k] for k in ("torso", "arm")])
-    shoulder = d.index(arm_joints(ik.settings.side)[:3])
+    idx = d.groups(ik.arm)["qp"]
     lo, hi = d.lower[idx], d.upper[idx]
     out: list = []
-    probe = WholeBodyIK(ik.settings)
+    probe = WholeBodyIK(ik.settings, profile=ik.profile)
     while len(out) < n:
         q = ik.nominal.copy()
         # Sample within the inner 80 % of each range, so targets are not at the limits.
         q[idx] = lo + (hi - lo) * rng.uniform(0.1, 0.9, idx.size)
-        if np.any(SHOULDER_A @ q[shoulder] + SHOULDER_B_RAD <= 0.05):
+        if _violations(ik, q, margin=0.05):
             continue
         probe.reset(q)
         out.append(probe.frame_pose(probe.frame_name("palm")))
     return out
+
+
+def _violations(ik: WholeBodyIK, q: np.ndarray, margin: float = -1e-9) -> int:
+    """How many of the arm's extra constraints ``G q <= h`` the canonical posture ``q`` breaks (within ``margin`` [rad])."""
+    d = ik.description
+    return sum(bool(np.any(c.G @ q[d.index(c.joints)] - c.h >= -margin)) for c in ik.arm.constraints)
 
 
 class DLSBaseline:
@@ -53,11 +58,11 @@ class DLSBaseline:
         import pinocchio as pin
 
         self._pin = pin
-        self.model = pin.buildModelFromUrdf(str(resolved_urdf_file()))
+        self.model = pin.buildModelFromUrdf(str(resolved_urdf_file(ik.profile)))
         self.data = self.model.createData()
         d = ik.description
         self.names = d.joint_names
-        self.idx = np.concatenate([d.groups(ik.settings.side)[k] for k in ("torso", "arm")])
+        self.idx = d.groups(ik.arm)["qp"]
         self.q_index = np.array([self.model.joints[self.model.getJointId(n)].idx_q for n in self.names])
         self.v_cols = np.array([self.model.joints[self.model.getJointId(self.names[i])].idx_v for i in self.idx])
         self.frame = self.model.getFrameId(ik.frame_name("palm"))
@@ -70,6 +75,10 @@ class DLSBaseline:
     def reset(self, q_canonical: np.ndarray) -> None:
         """Start from joint positions in the canonical order."""
         self.q[self.q_index] = q_canonical
+
+    def canonical(self) -> np.ndarray:
+        """The current joint positions in the canonical order."""
+        return self.q[self.q_index].copy()
 
     def tick(self, p: np.ndarray, R: np.ndarray) -> np.ndarray:
         """One DLS step; returns the new joint positions (Pinocchio order)."""
@@ -103,18 +112,13 @@ def _figures(key: str, ms: np.ndarray, mm: np.ndarray) -> dict:
     }
 
 
-def run(n_targets: int = 30, ticks: int = 600, dt: float = 0.005, print_fn=print) -> dict:
-    """Track ``n_targets`` reachable palm poses with both controllers; print and return the figures."""
-    ik = WholeBodyIK(IKSettings(dt=dt))
+def run(n_targets: int = 30, ticks: int = 600, dt: float = 0.005, print_fn=print, profile=None) -> dict:
+    """Track ``n_targets`` reachable palm poses of ``profile``'s robot with both controllers; print and return the figures."""
+    ik = WholeBodyIK(IKSettings(dt=dt), profile=profile)
     targets = reachable_targets(ik, n_targets)
     dls = DLSBaseline(ik)
     ours_t, base_t, ours_e, base_e = [], [], [], []
     violations = {"ours": 0, "baseline": 0}
-    shoulder = ik.description.index(arm_joints(ik.settings.side)[:3])
-    base_shoulder = dls.q_index[shoulder]
-
-    def violates(q_sh):
-        return bool(np.any(SHOULDER_A @ q_sh + SHOULDER_B_RAD < -1e-9))
 
     palm = ik.frame_name("palm")
     for p, R in targets:
@@ -125,10 +129,10 @@ def run(n_targets: int = 30, ticks: int = 600, dt: float = 0.005, print_fn=print
             q, status = ik.tick(p, R, frame=palm)
             ours_t.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            qb = dls.tick(p, R)
+            dls.tick(p, R)
             base_t.append(time.perf_counter() - t0)
-            violations["ours"] += violates(q[shoulder])
-            violations["baseline"] += violates(qb[base_shoulder])
+            violations["ours"] += _violations(ik, q) > 0
+            violations["baseline"] += _violations(ik, dls.canonical()) > 0
         ours_e.append(status.position_error)
         base_e.append(dls.position_error(p))
     res = {"targets": n_targets, "ticks_per_target": ticks, "dt_s": dt}
@@ -141,7 +145,7 @@ def run(n_targets: int = 30, ticks: int = 600, dt: float = 0.005, print_fn=print
     )
     header = (
         f"  {'':34s} {'median':>9s} {'p99':>9s} {'final error median':>19s} {'max':>9s} {'<= 1 mm':>8s}"
-        f" {'ticks breaking tendon limits':>29s}"
+        f" {'ticks breaking constraints':>29s}"
     )
     print_fn(header)
     for label, key in (("placo QP, torso + arm (ours)", "ours"), ("damped least squares on Pinocchio", "baseline")):

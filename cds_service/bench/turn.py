@@ -5,7 +5,7 @@ measures what the arm itself allows, with no CDS in the way: at a catch point of
 scenario (the power-grasp frame 3 cm above where the ball rested, randomised as the
 scenario places it), the whole-body IK first settles palm down, then is asked for palm
 up at the same point, one control period at a time under the joint velocity limits
-(:mod:`cds_service.kinematics.icub`), until the orientation error is below 0.02 rad.
+(the robot's URDF, named by its profile), until the orientation error is below 0.02 rad.
 
 Two figures per placement:
 
@@ -26,13 +26,18 @@ import math
 import numpy as np
 
 from ..kinematics.ik import IKSettings, WholeBodyIK
+from ..kinematics.profile import load_profile
 
-__all__ = ["run", "format_report", "PALM_DOWN", "PALM_UP"]
+__all__ = ["run", "format_report", "palm_up"]
 
-#: The power-grasp frame in the world, fingers forward (world -x): palm facing down, and turned over.
-PALM_DOWN = np.diag([-1.0, -1.0, 1.0])
-PALM_UP = np.diag([-1.0, 1.0, -1.0])
-_TABLE_TOP_Z, _STAND_HEIGHT, _BALL_R = -0.10, 0.05, 0.02  # the simulation's scene (cds_service.sim.world)
+_BALL_R = 0.02  # the simulation's ball (cds_service.sim.world.OBJECTS)
+#: Half a turn about the palm frame's x axis (along the fingers): palm down to palm up.
+_TURN_OVER = np.diag([1.0, -1.0, -1.0])
+
+
+def palm_up(palm_down: np.ndarray) -> np.ndarray:
+    """The palm frame turned over about the fingers' axis: palm up where ``palm_down`` faces down."""
+    return palm_down @ _TURN_OVER
 
 
 def _palm_from_up_deg(R: np.ndarray) -> float:
@@ -40,22 +45,26 @@ def _palm_from_up_deg(R: np.ndarray) -> float:
     return math.degrees(math.acos(max(-1.0, min(1.0, float(normal[2])))))
 
 
-def run(placements: int = 10, dt: float = 0.01, random_state: int = 0, max_s: float = 4.0) -> dict:
-    """Turn the palm over at ``placements`` catch points; returns per-placement figures and their range."""
-    ik = WholeBodyIK(IKSettings(dt=dt))
+def run(placements: int = 10, dt: float = 0.01, random_state: int = 0, max_s: float = 4.0, profile=None) -> dict:
+    """Turn the palm over at ``placements`` catch points of ``profile``'s scene; per-placement figures and their range."""
+    prof = load_profile(profile)
+    scene = prof.scene
+    down, up = scene.palm_down, palm_up(scene.palm_down)
+    ik = WholeBodyIK(IKSettings(dt=dt), profile=prof)
     names = ik.description.joint_names
     v_max = ik.description.velocity
     rng = np.random.default_rng(random_state)
     rows = []
     for _ in range(placements):
-        rest = np.array([rng.uniform(-0.40, -0.34), rng.uniform(0.06, 0.14), _TABLE_TOP_Z + _STAND_HEIGHT + _BALL_R])
+        z = scene.table_top_z + scene.stand_height + _BALL_R
+        rest = np.array([rng.uniform(*scene.object_x), rng.uniform(*scene.object_y), z])
         catch = rest + np.array([0.0, rng.uniform(-0.07, 0.07), 0.03])
         ik.reset(ik.nominal)
         for _ in range(400):
-            q, status = ik.tick(catch, PALM_DOWN, np.zeros(9), "power")
+            q, status = ik.tick(catch, down, "power")
         path, up_s = [q], None
         for k in range(int(max_s / dt)):
-            q, status = ik.tick(catch, PALM_UP, np.zeros(9), "power")
+            q, status = ik.tick(catch, up, "power")
             path.append(q)
             if up_s is None and _palm_from_up_deg(ik.frame_pose(ik.frame_name("power"))[1]) <= 30.0:
                 up_s = (k + 1) * dt

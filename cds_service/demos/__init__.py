@@ -2,8 +2,6 @@
 
 from .format import (
     DEFAULT_GRASPS,
-    FINGER_MOTORS,
-    FINGER_RANGES_RAD,
     DemonstrationError,
     Trial,
     load_demonstrations,
@@ -14,8 +12,6 @@ from .format import (
 
 __all__ = [
     "DEFAULT_GRASPS",
-    "FINGER_MOTORS",
-    "FINGER_RANGES_RAD",
     "DemonstrationError",
     "Trial",
     "load_demonstrations",

@@ -5,7 +5,8 @@ Arrays per trial (T samples at a fixed rate, 50 Hz in the paper):
     t            (T,)     time stamps [s], strictly increasing, fixed step
     hand_pos     (T, 3)   hand (palm) position in the world frame [m]
     hand_quat    (T, 4)   hand orientation, unit quaternion (x, y, z, w)
-    fingers      (T, 9)   finger motor angles [rad], iCub axes 7..15 (FINGER_MOTORS)
+    fingers      (T, M)   the hand's M finger motors [rad or m], in the robot profile's order
+                          (the iCub: 9 motors, axes 7..15)
     target_pos   (T, 3)   target (object grasp point) position [m]; jumps at a perturbation
     target_quat  (T, 4)   target orientation (x, y, z, w)
     grasp        ()       grasp label (str), one of the known grasps
@@ -27,12 +28,11 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import DataError
-from ..kinematics.hand_coupling import FINGER_MOTORS, FINGER_RANGES_RAD
+from ..kinematics.profile import HandMap, load_profile
 
 __all__ = [
-    "FINGER_MOTORS",
-    "FINGER_RANGES_RAD",
     "DEFAULT_GRASPS",
+    "default_hand",
     "DemonstrationError",
     "Trial",
     "save_trial",
@@ -50,7 +50,7 @@ _ARRAYS = {
     "t": (1,),
     "hand_pos": (2, 3),
     "hand_quat": (2, 4),
-    "fingers": (2, 9),
+    "fingers": (2, 0),  # (T, the hand's motors)
     "target_pos": (2, 3),
     "target_quat": (2, 4),
 }
@@ -73,6 +73,13 @@ class Limits:
 
 #: The limits the loader applies.
 LIMITS = Limits()
+
+
+def default_hand() -> HandMap:
+    """The hand demonstrations are checked against when none is given: the default profile's first arm's."""
+    return load_profile().arm().hand
+
+
 #: Array dtypes a trial's series may have: integers or floats (no complex, bool, text or objects).
 _REAL_KINDS = "iuf"
 #: What reading a damaged archive raises (truncated, not a zip, a damaged member).
@@ -140,10 +147,12 @@ def save_trial(path, trial: Trial) -> Path:
     return path
 
 
-def _checked_arrays(data, where: str, problems: list[str]) -> dict[str, np.ndarray]:
+def _checked_arrays(data, where: str, problems: list[str], hand: HandMap) -> dict[str, np.ndarray]:
     """The time series present, numeric, of the right shape and finite; a problem for each other one."""
     arrays = {}
     for key, shape in _ARRAYS.items():
+        if key == "fingers":
+            shape = (2, hand.n_motors)
         if key not in data:
             problems.append(f"{where}: {key}: missing field")
             continue
@@ -163,13 +172,13 @@ def _checked_arrays(data, where: str, problems: list[str]) -> dict[str, np.ndarr
                 f"{where}: {key}: {int(bad.sum())} NaN/inf value(s), first at sample {int(np.argwhere(bad)[0][0])}"
             )
             continue
-        if _out_of_reach(key, arr, where, problems):
+        if _out_of_reach(key, arr, where, problems, hand):
             continue
         arrays[key] = arr
     return arrays
 
 
-def _out_of_reach(key: str, arr: np.ndarray, where: str, problems: list[str]) -> bool:
+def _out_of_reach(key: str, arr: np.ndarray, where: str, problems: list[str], hand: HandMap) -> bool:
     """True (with the problem appended) when a series holds magnitudes no hand reaches (``LIMITS``)."""
     if key in ("hand_pos", "target_pos") and arr.size and np.abs(arr).max() > LIMITS.position_m:
         i = int(np.argwhere(np.abs(arr) > LIMITS.position_m)[0][0])
@@ -179,16 +188,14 @@ def _out_of_reach(key: str, arr: np.ndarray, where: str, problems: list[str]) ->
         )
         return True
     if key == "fingers" and arr.size:
-        lo, hi = (
-            FINGER_RANGES_RAD[:, 0] - LIMITS.finger_margin_rad,
-            FINGER_RANGES_RAD[:, 1] + LIMITS.finger_margin_rad,
-        )
+        ranges = hand.ranges
+        lo, hi = ranges[:, 0] - LIMITS.finger_margin_rad, ranges[:, 1] + LIMITS.finger_margin_rad
         outside = (arr < lo) | (arr > hi)
         if outside.any():
             i, j = (int(v) for v in np.argwhere(outside)[0])
             problems.append(
-                f"{where}: fingers: motor {FINGER_MOTORS[j]} at {arr[i, j]:.3g} rad (sample {i}), outside its range"
-                f" {FINGER_RANGES_RAD[j, 0]:g}..{FINGER_RANGES_RAD[j, 1]:.3g} rad (angles are in radians)"
+                f"{where}: fingers: motor {hand.motors[j]} at {arr[i, j]:.3g} (sample {i}), outside its range"
+                f" {ranges[j, 0]:g}..{ranges[j, 1]:.3g} (angles are in radians, lengths in metres)"
             )
             return True
     return False
@@ -268,11 +275,11 @@ def _check_labels(scalars: dict, arrays: dict[str, np.ndarray], grasps, where: s
             )
 
 
-def _check_trial(name: str, data, grasps, problems: list[str]) -> Trial | None:
+def _check_trial(name: str, data, grasps, problems: list[str], hand: HandMap) -> Trial | None:
     """The trial in ``data`` (an npz's fields), or None with every problem appended to ``problems``."""
     start = len(problems)
     where = f"{name}: trial {Path(name).stem}"
-    arrays = _checked_arrays(data, where, problems)
+    arrays = _checked_arrays(data, where, problems, hand)
     scalars = {}
     for key in _SCALARS:
         if key not in data:
@@ -307,7 +314,7 @@ def _check_trial(name: str, data, grasps, problems: list[str]) -> Trial | None:
     )
 
 
-def _read(path: Path, grasps, problems: list[str]) -> Trial | None:
+def _read(path: Path, grasps, problems: list[str], hand: HandMap) -> Trial | None:
     """One file's trial, or None with its problems appended (a damaged archive is one problem)."""
     start = len(problems)
     try:
@@ -319,7 +326,7 @@ def _read(path: Path, grasps, problems: list[str]) -> Trial | None:
                 )
                 return None
             with data:
-                return _check_trial(path.name, data, grasps, problems)
+                return _check_trial(path.name, data, grasps, problems, hand)
     except _READ_ERRORS as exc:
         del problems[start:]  # what was read of a damaged archive says nothing more
         problems.append(
@@ -329,18 +336,22 @@ def _read(path: Path, grasps, problems: list[str]) -> Trial | None:
         return None
 
 
-def load_trial(path, grasps=DEFAULT_GRASPS) -> Trial:
-    """Load and validate one trial file; raises :class:`DemonstrationError` listing every problem."""
+def load_trial(path, grasps=DEFAULT_GRASPS, hand: HandMap | None = None) -> Trial:
+    """Load and validate one trial file (for ``hand``, default :func:`default_hand`); :class:`DemonstrationError` lists every problem."""
     problems: list[str] = []
     path = Path(path)
-    trial = _read(path, grasps, problems)
+    trial = _read(path, grasps, problems, default_hand() if hand is None else hand)
     if problems or trial is None:
         raise DemonstrationError(problems or [f"{path.name}: no trial"])
     return trial
 
 
-def scan_demonstrations(directory, grasps=DEFAULT_GRASPS) -> tuple[list[Trial], dict[str, list[str]]]:
+def scan_demonstrations(
+    directory, grasps=DEFAULT_GRASPS, hand: HandMap | None = None
+) -> tuple[list[Trial], dict[str, list[str]]]:
     """Every ``*.npz`` trial in ``directory`` that passes, sorted by name, and each other file's problems.
+
+    The finger motors are checked against ``hand`` (default :func:`default_hand`).
 
     Raises :class:`DemonstrationError` only when the folder itself is wrong (missing,
     or no ``*.npz`` in it).
@@ -352,9 +363,10 @@ def scan_demonstrations(directory, grasps=DEFAULT_GRASPS) -> tuple[list[Trial], 
     if not files:
         raise DemonstrationError([f"{directory}: no *.npz trial files"])
     trials, bad = [], {}
+    hand = default_hand() if hand is None else hand
     for f in files:
         problems: list[str] = []
-        trial = _read(f, grasps, problems)
+        trial = _read(f, grasps, problems, hand)
         if problems or trial is None:
             bad[f.name] = problems or [f"{f.name}: no trial"]
         else:
@@ -362,14 +374,14 @@ def scan_demonstrations(directory, grasps=DEFAULT_GRASPS) -> tuple[list[Trial], 
     return trials, bad
 
 
-def load_demonstrations(directory, grasps=DEFAULT_GRASPS) -> list[Trial]:
+def load_demonstrations(directory, grasps=DEFAULT_GRASPS, hand: HandMap | None = None) -> list[Trial]:
     """Load every ``*.npz`` trial in ``directory``, sorted by name.
 
     Every file is checked; when any has problems a single
     :class:`DemonstrationError` lists all of them (file, trial, field), and nothing is
     learned. :func:`scan_demonstrations` returns the good ones and the problems instead.
     """
-    trials, bad = scan_demonstrations(directory, grasps)
+    trials, bad = scan_demonstrations(directory, grasps, hand)
     if bad:
         raise DemonstrationError([p for problems in bad.values() for p in problems])
     return trials

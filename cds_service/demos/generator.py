@@ -47,56 +47,23 @@ from __future__ import annotations
 
 import json
 import math
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from ..cds.rotations import exp_so3, log_so3, matrix_to_quat
 from ..errors import ParameterError
-from .format import DEFAULT_GRASPS, FINGER_RANGES_RAD, Trial, save_trial
+from ..kinematics.profile import GraspPosture, HandMap, load_profile
+from .format import DEFAULT_GRASPS, Trial, save_trial
 from .profiles import minimum_jerk
 
-__all__ = ["GraspSpec", "GRASP_SPECS", "generate_trial", "generate_demonstrations"]
+__all__ = ["grasp_specs", "generate_trial", "generate_demonstrations"]
 
 
-@dataclass(frozen=True)
-class GraspSpec:
-    """What a grasp type looks like at the end of the reach.
+def grasp_specs(profile=None) -> dict[str, GraspPosture]:
+    """What each grasp label looks like at the end of the reach: the robot profile's grasp postures."""
+    return load_profile(profile).grasps
 
-    Attributes:
-        open_fingers: Finger motors with the hand fully open [rad], shape (9,).
-        final_fingers: Finger motors closed on the object [rad], shape (9,).
-        palm_rotation: Hand orientation relative to the target frame at the grasp.
-        object_size: Typical object width [m].
-    """
-
-    open_fingers: np.ndarray
-    final_fingers: np.ndarray
-    palm_rotation: np.ndarray
-    object_size: float
-
-
-def _rot_x(a):
-    c, s = math.cos(a), math.sin(a)
-    return np.array([[1, 0, 0], [0, c, -s], [0, s, c]], dtype=float)
-
-
-_OPEN = np.array([0.9, 0.00, 0.10, 0.10, 0.05, 0.10, 0.05, 0.10, 0.20])
-GRASP_SPECS = {
-    # Palm down: the hand's palm normal (its -z axis) points to the floor.
-    "power_palm_down": GraspSpec(
-        _OPEN, np.array([0.35, 1.45, 0.60, 0.80, 1.35, 2.70, 1.35, 2.70, 3.80]), np.eye(3), 0.045
-    ),
-    "power_palm_up": GraspSpec(
-        _OPEN, np.array([0.35, 1.45, 0.60, 0.80, 1.35, 2.70, 1.35, 2.70, 3.80]), _rot_x(math.pi), 0.045
-    ),
-    # Pinch from above: palm down, the index pointing down from its root and the opposed thumb
-    # meet under the palm. Its index proximal joint closes further than the power grasp's (1.45
-    # against 1.35 rad): the pinch has the smaller aperture, so a switch to power re-opens the
-    # hand (paper Fig. 13). The posture that places the robot's pinch frame (robots/build_icub_cds.py).
-    "pinch": GraspSpec(_OPEN, np.array([0.55, 1.23, 0.43, 0.37, 1.45, 0.30, 1.35, 2.10, 3.60]), np.eye(3), 0.02),
-}
 
 _REACTION_S = 0.10
 _MIN_REOPEN_S = 0.15  # the shortest re-opening
@@ -114,14 +81,19 @@ def _aperture_profile(t, t_peak, t_close, a0, a_peak):
 
 
 def generate_trial(
-    grasp: str, *, perturbed: bool = False, rate_hz: float = 50.0, random_state=None, name: str = ""
+    grasp: str, *, perturbed: bool = False, rate_hz: float = 50.0, random_state=None, name: str = "", profile=None
 ) -> Trial:
-    """One synthetic trial of ``grasp`` (see the module docstring for the models)."""
-    if grasp not in GRASP_SPECS:
-        raise ParameterError(f"unknown grasp {grasp!r}; choose one of {list(GRASP_SPECS)}")
+    """One synthetic trial of ``grasp`` in the motor space of ``profile``'s hand (default: the iCub's).
+
+    The grasp's postures (open, closed, the palm) are the profile's (``[grasps.*]``); see
+    the module docstring for the models.
+    """
+    prof = load_profile(profile)
+    if grasp not in prof.grasps:
+        raise ParameterError(f"unknown grasp {grasp!r} for robot {prof.name!r}; choose one of {list(prof.grasps)}")
     rng = np.random.default_rng(random_state)
-    spec = GRASP_SPECS[grasp]
-    size = spec.object_size * rng.uniform(0.85, 1.15)
+    spec = prof.grasps[grasp]
+    size = spec.object_size_m * rng.uniform(0.85, 1.15)
     start = np.array([0.08, -0.18, 0.09]) + rng.uniform(-0.03, 0.03, 3)
     target = np.array([0.30, -0.10, 0.00]) + rng.uniform([-0.04, -0.06, -0.02], [0.04, 0.06, 0.02])
     mt = rng.uniform(0.9, 1.2)  # movement time [s]
@@ -142,7 +114,7 @@ def generate_trial(
     if perturbed:
         hand, aperture = _replanned(rng, t, hand, aperture, onset, mt2, a_peak, new_target - target)
         target_track[t >= onset] = new_target
-    fingers = _finger_motors(rng, t, aperture, spec)
+    fingers = _finger_motors(rng, t, aperture, spec, prof.arm().hand)
     hand_R = _palm(rng, t, grasp, spec, mt)
     hand += rng.normal(0.0, 0.0005, hand.shape)
 
@@ -225,20 +197,27 @@ def _replanned(rng, t, hand, aperture, onset: float, mt2: float, a_peak: float, 
     return hand, np.where(t < t2, aperture, after)
 
 
-def _finger_motors(rng, t: np.ndarray, aperture: np.ndarray, spec: GraspSpec) -> np.ndarray:
-    """The nine motors: each follows the aperture with its own small timing and gain differences."""
-    fingers = np.empty((len(t), 9))
-    for j in range(9):
+def _finger_motors(rng, t: np.ndarray, aperture: np.ndarray, spec: GraspPosture, hand: HandMap) -> np.ndarray:
+    """The hand's motors: each follows the aperture with its own small timing and gain differences."""
+    fingers = np.empty((len(t), hand.n_motors))
+    for j in range(hand.n_motors):
         lag = rng.uniform(-0.03, 0.03)
         a_j = np.interp(t - lag, t, aperture) * rng.uniform(0.95, 1.05)
-        fingers[:, j] = spec.final_fingers[j] + a_j * (spec.open_fingers[j] - spec.final_fingers[j])
-    fingers += rng.normal(0.0, 0.004, fingers.shape)
-    return np.clip(fingers, FINGER_RANGES_RAD[:, 0], FINGER_RANGES_RAD[:, 1])
+        fingers[:, j] = spec.closed[j] + a_j * (spec.open[j] - spec.closed[j])
+    # Noise in proportion to the motor's range (4 mrad on the iCub's 1.57 rad proximal motors).
+    fingers += rng.normal(0.0, 0.004, fingers.shape) * _noise_scale(hand)
+    return hand.clip(fingers)
 
 
-def _palm(rng, t: np.ndarray, grasp: str, spec: GraspSpec, mt: float) -> np.ndarray:
+def _noise_scale(hand: HandMap) -> np.ndarray | float:
+    """1 for motors in radians (ranges above 0.5); a motor's range over pi/2 for a short one (a gripper in metres)."""
+    span = hand.ranges[:, 1] - hand.ranges[:, 0]
+    return np.where(span > 0.5, 1.0, span / (math.pi / 2))
+
+
+def _palm(rng, t: np.ndarray, grasp: str, spec: GraspPosture, mt: float) -> np.ndarray:
     """The palm's orientation: from a random start to the grasp's, minimum jerk over the reach."""
-    R_goal = spec.palm_rotation
+    R_goal = spec.palm
     if grasp == "power_palm_up":
         # A catch starts from the hand's way to something else: palm down. The palm turns over
         # about the forearm (the task frame's -x), 2.5-2.9 rad, during the reach.
@@ -263,8 +242,13 @@ def generate_demonstrations(
     n_perturbed: int = 12,
     rate_hz: float = 50.0,
     random_state: int = 0,
+    profile=None,
 ) -> list[Path]:
-    """Write synthetic trials for each grasp to ``out_dir`` plus a ``session.json``; returns the trial paths."""
+    """Write synthetic trials for each grasp to ``out_dir`` plus a ``session.json``; returns the trial paths.
+
+    The trials are in the motor space of ``profile``'s hand (default: the iCub's).
+    """
+    prof = load_profile(profile)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(random_state)
@@ -274,7 +258,12 @@ def generate_demonstrations(
             for i in range(n):
                 name = f"{g}_{kind}_{i:03d}"
                 trial = generate_trial(
-                    g, perturbed=kind == "perturbed", rate_hz=rate_hz, random_state=rng.integers(2**63), name=name
+                    g,
+                    perturbed=kind == "perturbed",
+                    rate_hz=rate_hz,
+                    random_state=rng.integers(2**63),
+                    name=name,
+                    profile=prof,
                 )
                 paths.append(save_trial(out / f"{name}.npz", trial))
     (out / "session.json").write_text(
@@ -284,6 +273,8 @@ def generate_demonstrations(
                 "generator": "cds_service.demos.generator (minimum-jerk transport, size-scaled grip aperture, "
                 "superimposed corrections after target jumps)",
                 "seed": random_state,
+                "robot": prof.name,
+                "finger_motors": list(prof.arm().hand.motors),
                 "rate_hz": rate_hz,
                 "grasps": list(grasps),
                 "trials_per_grasp": {"unperturbed": n_unperturbed, "perturbed": n_perturbed},

@@ -259,17 +259,23 @@ def _plots(out: Path, logs: dict) -> list[Path]:
     return written
 
 
-def _model_index_joint(grasp_set, grasp: str, distance: np.ndarray) -> np.ndarray:
-    """What ``grasp``'s inference model asks of the index proximal joint [rad] at each hand distance [m]."""
-    from ..kinematics.hand_coupling import FINGER_MOTORS
+def _model_index_joint(grasp_set, grasp: str, distance: np.ndarray, profile=None) -> np.ndarray:
+    """What ``grasp``'s inference model asks of the recorded finger joint at each hand distance [m].
 
+    The joint the trials record (the profile's re-opening joint, signed to grow as the hand
+    closes: the iCub's index proximal [rad]), through the profile's hand map.
+    """
+    from ..kinematics.profile import load_profile
+
+    arm = load_profile(profile).arm()
     g = grasp_set[grasp]
-    j = FINGER_MOTORS.index("index_proximal")
+    j = arm.hand.joints.index(arm.reopen_joint)
     # The fingers are the first slave (GraspModel checks); Psi is the hand's distance.
-    return np.array([g.final_fingers[j] + g.cds.infer(np.array([d, 0.0, 0.0]))[0][j] for d in distance])
+    motors = [g.final_fingers + g.cds.infer(np.array([d, 0.0, 0.0]))[0] for d in distance]
+    return np.array([arm.reopen_sign * arm.hand.to_joints(m)[j] for m in motors])
 
 
-def _plot_fig13(out: Path, logs: dict, model: Path) -> Path | None:
+def _plot_fig13(out: Path, logs: dict, model: Path, profile=None) -> Path | None:
     """Fig. 13 on the robot: the index proximal joint around a pinch-to-power switch at three instants.
 
     Each panel: the joint in every mode, the switch (grey line), and what each grasp's
@@ -300,7 +306,7 @@ def _plot_fig13(out: Path, logs: dict, model: Path) -> Path | None:
                 d = np.linalg.norm(np.array(log["hand"]) - np.array(log["object"]), axis=1)
                 for grasp, style in (("pinch", "--"), ("power_palm_down", ":")):
                     ax.plot(
-                        log["t"], np.rad2deg(_model_index_joint(grasps, grasp, d)), style, color="k", lw=1,
+                        log["t"], np.rad2deg(_model_index_joint(grasps, grasp, d, profile)), style, color="k", lw=1,
                         label=f"{grasp}: the model at the hand's distance",
                     )  # fmt: skip
                 if entry["onset_s"] is not None:
@@ -319,12 +325,13 @@ def _plot_fig13(out: Path, logs: dict, model: Path) -> Path | None:
     return path
 
 
-def cell_tasks(cells, modes, seed_base: int = DEFAULT_SEED_BASE) -> list[dict]:
+def cell_tasks(cells, modes, seed_base: int = DEFAULT_SEED_BASE, overrides: dict | None = None) -> list[dict]:
     """The trials of ``cells`` in every mode, as tasks for :func:`~cds_service.experiments.trial.run_trials`.
 
     Coupled trials first (they run longest: they lift and hold); the first trial of each
     scenario's own cell in each mode keeps its time series, a snapshot and animation
-    frames, and its coupled run is recorded as MCAP.
+    frames, and its coupled run is recorded as MCAP. ``overrides`` is every trial's service
+    configuration (``{"robot.profile": "panda"}``, say).
     """
     tasks = []
     for mode in modes:
@@ -343,16 +350,17 @@ def cell_tasks(cells, modes, seed_base: int = DEFAULT_SEED_BASE) -> list[dict]:
                         "snapshot": main,
                         "frames": main,
                         "recording": main and mode == "coupled",
+                        **({"overrides": dict(overrides)} if overrides else {}),
                     }
                 )
     return tasks
 
 
-def _run_cells_ray(model, out: Path, cells, modes, seed_base: int, progress, address=None):
+def _run_cells_ray(model, out: Path, cells, modes, seed_base: int, progress, address=None, overrides=None):
     from ..cds.grasp_set import GraspSet
     from .trial import run_trials
 
-    tasks = cell_tasks(cells, modes, seed_base)
+    tasks = cell_tasks(cells, modes, seed_base, overrides)
     grasp_set = GraspSet.load(model).to_dict()
     all_trials, logs, errors = [], {}, []
     t0 = time.perf_counter()
@@ -391,6 +399,7 @@ def run_cells(
     seed_base: int = DEFAULT_SEED_BASE,
     progress=print,
     address: str | None = None,
+    overrides: dict | None = None,
 ) -> tuple[list[dict], dict]:
     """Run every cell in every mode on Ray workers; returns the trials and the recorded logs.
 
@@ -409,7 +418,7 @@ def run_cells(
     if set(range(seed_base, seed_base + most)) & set(TUNING_SEEDS):
         progress(f"  note: seeds {seed_base}..{seed_base + most - 1} overlap the tuning seeds: figures are in-sample")
     order = [c.label for c in cells]
-    all_trials, logs, errors = _run_cells_ray(model, out, cells, modes, seed_base, progress, address)
+    all_trials, logs, errors = _run_cells_ray(model, out, cells, modes, seed_base, progress, address, overrides)
     if errors:
         raise RuntimeError("the demo failed: " + "; ".join(errors))
     all_trials.sort(key=lambda t: (order.index(t["cell"]), modes.index(t["mode"]), t["seed"]))
@@ -440,13 +449,15 @@ def run_demo(
     modes=None,
     fig13_trials: int = DEMO_FIG13_TRIALS,
     address: str | None = None,
+    overrides: dict | None = None,
 ) -> dict:
     """Run every scenario in every mode, write ``results.json``, ``results.md``, plots and snapshots; return the summary.
 
     Trial k of every scenario and mode has seed ``seed_base + k``; ``modes`` defaults to
     coupled, uncoupled and clocked (:data:`~cds_service.sim.scenarios.MODES`). With
     ``pinch_to_power`` among the scenarios, ``fig13_trials`` trials per mode run the switch
-    at each of :data:`FIG13_INSTANTS_M` (Fig. 13).
+    at each of :data:`FIG13_INSTANTS_M` (Fig. 13). ``overrides`` configures every trial's
+    service and simulation (``{"robot.profile": "panda"}`` runs the Panda).
     """
     from ..sim.scenarios import MODES
 
@@ -454,7 +465,7 @@ def run_demo(
     cells = demo_cells(trials, scenarios, fig13_trials)
     out = Path(out_dir)
     t0 = time.perf_counter()
-    all_trials, logs = run_cells(model, out, cells, modes, seed_base, progress, address=address)
+    all_trials, logs = run_cells(model, out, cells, modes, seed_base, progress, address=address, overrides=overrides)
     from .rows import read_rows, write_rows
 
     # One row per trial (the sweeps' format); results.json is summarised from the same rows.
@@ -469,7 +480,7 @@ def run_demo(
     (out / "results.md").write_text(results_markdown(summary, run, gains_report(model)))
     _plots(out, logs)
     _plot_reopening(out, all_trials)
-    _plot_fig13(out, logs, Path(model))
+    _plot_fig13(out, logs, Path(model), (overrides or {}).get("robot.profile"))
     for cell in cells:
         if cell.label == cell.scenario:
             _animation(out, cell.label, modes)

@@ -27,12 +27,12 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import ParameterError
-from ..kinematics.icub import FINGERTIP_OFFSET_M
+from ..kinematics.profile import load_profile
 
 __all__ = ["write_robot_figures", "kinematic_jump", "sweep_top", "HandAperture", "INDEX_PROXIMAL"]
 
-#: Index of the index finger's proximal motor in the 9 finger motors (FINGER_MOTORS).
-INDEX_PROXIMAL = 4
+#: The motor the iCub's figures plot (its index proximal: the one driving the profile's re-opening joint).
+INDEX_PROXIMAL = load_profile().arm().reopen_motor
 _GRASP = "power_palm_down"
 #: The grasp of the synthetic set whose finger slave bends at the errors of its recorded
 #: perturbed trials (beta's own effect 537-817 mrad on make demo's, against 0.0 on the other
@@ -41,29 +41,31 @@ _BENDING_GRASP = "power_palm_up"
 
 
 class HandAperture:
-    """Thumb-index tip distance [m] of the right hand from its 9 finger motors (pinocchio forward kinematics)."""
+    """The pinch aperture [m] of one hand from its finger motors (the profile's measure, pinocchio forward kinematics)."""
 
-    def __init__(self, urdf=None, side: str = "r"):
+    def __init__(self, profile=None, side: str = ""):
         import pinocchio as pin
 
-        from ..kinematics.icub import finger_joints
         from ..kinematics.robot_model import resolved_urdf_text
 
         self._pin = pin
-        self.model = pin.buildModelFromXML(resolved_urdf_text(urdf))
+        prof = load_profile(profile)
+        self.arm = prof.arm(side)
+        self.model = pin.buildModelFromXML(resolved_urdf_text(prof))
         self.data = self.model.createData()
-        self._q_idx = [self.model.joints[self.model.getJointId(n)].idx_q for n in finger_joints(side)]
-        self._tips = [self.model.getFrameId(f"{side}_{f}_3_link") for f in ("thumb", "index")]
+        self._q_idx = [self.model.joints[self.model.getJointId(n)].idx_q for n in self.arm.hand.joints]
 
     def __call__(self, motors) -> float:
-        """The distance [m] between the thumb and index tips at finger motors ``motors`` [rad], shape (9,)."""
-        from ..kinematics.hand_coupling import motors_to_joints
-
+        """The aperture [m] at finger motors ``motors``, shape (n_motors,)."""
         q = self._pin.neutral(self.model)
-        q[self._q_idx] = motors_to_joints(np.asarray(motors, float))
+        q[self._q_idx] = self.arm.hand.to_joints(np.asarray(motors, float))
         self._pin.framesForwardKinematics(self.model, self.data, q)
-        tips = [self.data.oMf[f].act(np.array(FINGERTIP_OFFSET_M)) for f in self._tips]
-        return float(np.linalg.norm(tips[0] - tips[1]))
+
+        def pose(link: str):
+            T = self.data.oMf[self.model.getFrameId(link)]
+            return T.translation, T.rotation
+
+        return self.arm.aperture.measure("pinch", pose)
 
 
 def kinematic_jump(
@@ -116,8 +118,8 @@ def _rot(quat):
     return quat_to_matrix(np.asarray(quat, float))
 
 
-def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
-    """Write the four figures (see the module docstring) to ``out_dir``; returns the paths."""
+def write_robot_figures(grasp_set, trials, out_dir, profile=None) -> list[Path]:
+    """Write the four figures (see the module docstring) of ``profile``'s hand (default: the iCub's) to ``out_dir``."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -134,9 +136,9 @@ def write_robot_figures(grasp_set, trials, out_dir) -> list[Path]:
     if perturbed:
         save(_profile_figure(gm, perturbed), "alpha_beta_profile.png")
     if unperturbed:
-        save(_fig5_robot(grasp_set, trials, unperturbed), "fig5_robot.png")
+        save(_fig5_robot(grasp_set, trials, unperturbed, profile), "fig5_robot.png")
     if perturbed:
-        save(_fig8_robot(grasp_set, gm, perturbed), "fig8_robot.png")
+        save(_fig8_robot(grasp_set, gm, perturbed, load_profile(profile).arm().reopen_motor), "fig8_robot.png")
     if grasp_set.alpha_beta.trials:
         save(_fig9_robot(grasp_set), "fig9_robot.png")
     return paths
@@ -165,7 +167,7 @@ def _profile_figure(gm, perturbed):
     return fig
 
 
-def _fig5_robot(grasp_set, trials, unperturbed):
+def _fig5_robot(grasp_set, trials, unperturbed, profile=None):
     """Fig. 5 on the robot: sweep alpha at beta = 1, beta at alpha = 1, and beta at a fixed gain.
 
     At c = alpha beta = 1 (alpha = 1 / beta) the sweep shows beta's own effect, none where only c counts.
@@ -174,7 +176,8 @@ def _fig5_robot(grasp_set, trials, unperturbed):
 
     from ..cds.alpha_beta import ALPHA_BETA_MAX
 
-    aperture = HandAperture()
+    aperture = HandAperture(profile)
+    motor = aperture.arm.reopen_motor
     top = sweep_top(grasp_set)
     values = (top / 8, top / 4, top / 2, top)
     fixed_c = tuple(b for b in (0.3, 0.6, 1.0, 1.6) if 1.0 / b <= ALPHA_BETA_MAX)
@@ -197,7 +200,7 @@ def _fig5_robot(grasp_set, trials, unperturbed):
             keep = (t >= -0.2) & (t <= 1.2)
             ap = np.array([1000 * aperture(q) for q in f[keep]])
             peaks.append(ap[t[keep] >= 0].max())
-            axes[0, col].plot(t[keep], np.degrees(f[keep, INDEX_PROXIMAL]), label=label)
+            axes[0, col].plot(t[keep], np.degrees(f[keep, motor]), label=label)
             axes[1, col].plot(t[keep], ap, label=label)
         axes[0, col].set_title(
             f"{grasp}: sweep {name} ({fixed})\npeak aperture after the jump {min(peaks):.1f}-{max(peaks):.1f} mm",
@@ -213,7 +216,7 @@ def _fig5_robot(grasp_set, trials, unperturbed):
     return fig
 
 
-def _fig8_robot(grasp_set, gm, perturbed):
+def _fig8_robot(grasp_set, gm, perturbed, motor: int = INDEX_PROXIMAL):
     """Fig. 8: the inferred angle against the recorded one through the perturbation."""
     import matplotlib.pyplot as plt
 
@@ -237,10 +240,10 @@ def _fig8_robot(grasp_set, gm, perturbed):
         for i in range(tr.onset_index + 1, len(t)):
             x, _ = slave.increment(x, tilde[i], alpha, beta, dt)
             run[i] = x
-        base = gm.final_fingers[INDEX_PROXIMAL]
-        rec.append(np.interp(span, rel, base + xi_f[:, INDEX_PROXIMAL], left=np.nan, right=np.nan))
-        inf.append(np.interp(span, rel, base + tilde[:, INDEX_PROXIMAL], left=np.nan, right=np.nan))
-        rep.append(np.interp(span, rel, base + run[:, INDEX_PROXIMAL], left=np.nan, right=np.nan))
+        base = gm.final_fingers[motor]
+        rec.append(np.interp(span, rel, base + xi_f[:, motor], left=np.nan, right=np.nan))
+        inf.append(np.interp(span, rel, base + tilde[:, motor], left=np.nan, right=np.nan))
+        rep.append(np.interp(span, rel, base + run[:, motor], left=np.nan, right=np.nan))
     rec, inf, rep = (np.degrees(np.array(v)) for v in (rec, inf, rep))
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
     m, sd = _nanmean(rec), _nanstd(rec)

@@ -155,22 +155,30 @@ def plot_target_jump(
     }
 
 
-def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12) -> dict:
-    """Generate synthetic demonstrations, learn the grasp set, plot a target jump and the 2D figures."""
+def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12, profile=None) -> dict:
+    """Generate synthetic demonstrations for ``profile``'s hand, learn the grasp set, plot a target jump and the figures."""
     import json
     import time
 
     from ..cds.grasp_set import learn_grasp_set
     from ..demos import load_demonstrations
     from ..demos.generator import generate_demonstrations
+    from ..kinematics.profile import load_profile
     from .figures import write_figures
 
+    prof = load_profile(profile)
     out = Path(out_dir)
     demos = out / "demos"
     t0 = time.perf_counter()
-    print(f"\ncds demo: the Coupled Dynamical System on SYNTHETIC reach-and-grasp demonstrations -> {out}", flush=True)
-    generate_demonstrations(demos, n_unperturbed=n_unperturbed, n_perturbed=n_perturbed, random_state=0)
-    trials = load_demonstrations(demos)
+    print(
+        f"\ncds demo: the Coupled Dynamical System on SYNTHETIC reach-and-grasp demonstrations ({prof.name}) -> {out}",
+        flush=True,
+    )
+    grasps = tuple(prof.grasps)
+    generate_demonstrations(
+        demos, grasps, n_unperturbed=n_unperturbed, n_perturbed=n_perturbed, random_state=0, profile=prof
+    )
+    trials = load_demonstrations(demos, grasps, hand=prof.arm().hand)
     from ..parallel import mapper
 
     gs = learn_grasp_set(
@@ -181,7 +189,7 @@ def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12) ->
     figs = write_figures(out / "figures")
     from .robot_figures import write_robot_figures
 
-    figs += write_robot_figures(gs, trials, out / "figures")
+    figs += write_robot_figures(gs, trials, out / "figures", profile=prof)
     ab = gs.alpha_beta
     summary = {
         "grasps": gs.names,

@@ -17,10 +17,11 @@ class HandGoal:
         frame: The hand's frame kind (``palm``, ``power``, ``pinch``) or a frame name.
         position: Where the frame should be [m], shape (3,).
         rotation: Its orientation (3x3), or None to leave it free.
-        fingers: The finger motors [rad], shape (9,), or None to keep the current finger targets.
+
+    The fingers are not the IK's: the control tick maps the finger slave's motors to
+    the finger joints through the robot profile's hand map.
     """
 
     frame: str
     position: np.ndarray
     rotation: np.ndarray | None = None
-    fingers: np.ndarray | None = None

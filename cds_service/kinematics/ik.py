@@ -1,24 +1,23 @@
 """Whole-body (torso-inclusive) QP inverse kinematics with placo.
 
 :class:`WholeBodyIK` holds the one stateful placo solver. Each :meth:`~WholeBodyIK.tick`
-takes the CDS outputs (desired hand position from the master, desired hand
-orientation from the orientation slave, finger motor angles from the finger slave)
-and returns a joint position command for every movable joint of the robot:
+takes the CDS outputs for the hand (desired position from the master, desired
+orientation from the orientation slave) and returns a joint position command for
+every movable joint of the robot:
 
-- The QP runs over the joints that move the controlled hand: torso (3) and that
-  arm (7). Tasks: hand position (weight ``position_weight``, the high one), hand
-  orientation (soft), posture regularisation towards the nominal posture (tiny).
-  Hard constraints: joint position limits, joint velocity limits over ``dt``, and
-  iCub's shoulder tendon constraints A* q + b* > 0 as joint-space half-spaces.
-- Joints that cannot move that hand (fingers of both hands, the other arm, the
-  neck) are left out of the QP and driven straight to their targets (finger
-  joints from the coupling of the 9 motors; the other arm and neck to the nominal
-  posture), rate-limited and clipped. Inside the QP they would decouple from the
-  rest and get the same answer, at several times the cost. placo loads only the
-  chain that carries the hand frames (root, torso, that arm, the hand's frames:
-  :func:`~cds_service.kinematics.robot_model.chain_urdf_text`), so its forward
-  kinematics, Jacobians and QP are those of 10 joints, not 60 (the same
-  commands, to the last bit, in about half the time of update and solve).
+- The QP runs over the joints the robot's profile says move the controlled hand
+  (:attr:`~cds_service.kinematics.profile.ArmProfile.joints`: for the iCub, torso (3)
+  and that arm (7)). Tasks: hand position (weight ``position_weight``, the high one),
+  hand orientation (soft), posture regularisation towards the home posture (tiny).
+  Hard constraints: joint position limits, joint velocity limits over ``dt``, and the
+  profile's extra constraints as joint-space half-spaces (the iCub's shoulder tendons).
+- Joints that cannot move that hand (the other arm, the neck, every finger) are left
+  out of the QP and driven straight to the home posture, rate-limited and clipped; the
+  fingers are the caller's (the control tick maps the finger slave's motors to them
+  through the profile's hand map). Inside the QP they would decouple from the rest and
+  get the same answer, at several times the cost. placo loads only the chain that
+  carries the hand frames (:func:`~cds_service.kinematics.robot_model.chain_urdf_text`),
+  so its forward kinematics, Jacobians and QP are those of 10 joints, not 60.
 - Every command passes a final guard: finite, inside the position limits, and no
   joint moves more than its velocity limit x dt from the previous command. A QP
   failure holds the previous command and says so in the status; the loop never
@@ -39,9 +38,8 @@ import numpy as np
 from .._numeric import all_finite
 from ..errors import ParameterError, ShapeError
 from .goal import HandGoal
-from .hand_coupling import motors_to_joints
-from .icub import SHOULDER_A, SHOULDER_B_RAD, arm_joints, hand_frames
-from .robot_model import RobotDescription, chain_urdf_text, load_description, resolved_urdf_file, robot_urdf_path
+from .profile import JointHalfSpaces, RobotProfile, load_profile
+from .robot_model import RobotDescription, chain_urdf_text, load_description, resolved_urdf_file
 
 try:
     import placo
@@ -51,20 +49,20 @@ except ImportError as exc:  # pragma: no cover - depends on the installed extras
 __all__ = ["IKSettings", "IKStatus", "WholeBodyIK", "load_placo_robot", "nominal_posture"]
 
 
-def load_placo_robot(urdf: str | Path | None = None, description: RobotDescription | None = None, frames=None):
-    """The robot as a ``placo.RobotWrapper``, with the URDF's limits enforced exactly.
+def load_placo_robot(profile=None, description: RobotDescription | None = None, frames=None):
+    """The profile's robot as a ``placo.RobotWrapper``, with the URDF's limits enforced exactly.
 
     With ``frames`` (link names), only the kinematic chain that carries them is loaded
     (:func:`~cds_service.kinematics.robot_model.chain_urdf_text`): what the IK of one
-    hand needs. placo reads a joint whose lower and upper limits are equal
-    (``middle_0``: the middle finger has no spread) as unbounded; its limits are set back here.
+    hand needs. placo reads a joint whose lower and upper limits are equal (the iCub's
+    ``middle_0``: the middle finger has no spread) as unbounded; its limits are set back here.
     """
-    description = load_description(urdf) if description is None else description
+    prof = load_profile(profile)
+    description = load_description(prof) if description is None else description
     if frames is None:
-        robot = placo.RobotWrapper(str(resolved_urdf_file(urdf)), placo.Flags.ignore_collisions)
+        robot = placo.RobotWrapper(str(resolved_urdf_file(prof)), placo.Flags.ignore_collisions)
     else:
-        folder = (robot_urdf_path() if urdf is None else Path(urdf)).parent
-        robot = placo.RobotWrapper(str(folder), placo.Flags.ignore_collisions, chain_urdf_text(frames, urdf))
+        robot = placo.RobotWrapper(str(prof.urdf.parent), placo.Flags.ignore_collisions, chain_urdf_text(frames, prof))
     present = set(robot.joint_names())
     for name, lo, hi in zip(description.joint_names, description.lower, description.upper, strict=True):
         if lo == hi and name in present:
@@ -73,13 +71,8 @@ def load_placo_robot(urdf: str | Path | None = None, description: RobotDescripti
 
 
 def nominal_posture(description: RobotDescription) -> np.ndarray:
-    """A relaxed posture inside all limits: elbows bent, upper arms slightly abducted, torso upright."""
-    q = description.neutral()
-    values = {"shoulder_pitch": -0.5, "shoulder_roll": 0.45, "shoulder_yaw": 0.0, "elbow": 1.0, "wrist_prosup": 0.0}
-    for side in ("r", "l"):
-        for suffix, value in values.items():
-            q[description.index([f"{side}_{suffix}"])[0]] = value
-    return description.clip(q)
+    """The robot's home posture (its profile's ``[home]``), inside all limits."""
+    return description.home()
 
 
 @dataclass(frozen=True)
@@ -91,14 +84,14 @@ class IKSettings:
         position_weight: Weight of the hand position task [1/m^2].
         orientation_weight: Weight of the hand orientation task [1/rad^2]; soft against position.
         posture_weight: Weight pulling torso and arm towards the nominal posture.
-        side: Which hand the CDS drives ("r" or "l").
+        side: The arm the CDS drives, by its name in the robot profile ("": the profile's first).
     """
 
     dt: float = 0.005
     position_weight: float = 1000.0
     orientation_weight: float = 0.1
     posture_weight: float = 1e-5
-    side: str = "r"
+    side: str = ""
 
     def __post_init__(self):
         if not (math.isfinite(self.dt) and self.dt > 0):
@@ -107,8 +100,8 @@ class IKSettings:
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ParameterError(f"{name} must be finite and >= 0, got {value!r}")
-        if self.side not in ("r", "l"):
-            raise ParameterError(f"side must be 'r' or 'l', got {self.side!r}")
+        if not isinstance(self.side, str):
+            raise ParameterError(f"side must be an arm's name in the robot profile, got {self.side!r}")
 
 
 @dataclass(frozen=True)
@@ -131,6 +124,14 @@ class IKStatus:
 
 
 @dataclass
+class _HalfSpaces:
+    spec: JointHalfSpaces
+    task: Any  # placo's half-spaces constraint
+    idx: np.ndarray  # its joints in the description
+    recovery: float  # how much [rad] a step reduces a violation
+
+
+@dataclass
 class _Tasks:
     frame: str
     position: Any  # placo's position task
@@ -138,27 +139,29 @@ class _Tasks:
 
 
 class WholeBodyIK:
-    """Torso-inclusive IK for one hand of the iCub-style robot (see the module docstring).
+    """Torso-inclusive IK for one hand of the profile's robot (see the module docstring).
 
     Args:
         settings: Weights, period and side; defaults to :class:`IKSettings`.
-        urdf: URDF path (default: the package's ``icub_cds.urdf``).
-        q0: Initial joint positions [rad], canonical order, shape (n,) (default: :func:`nominal_posture`).
+        profile: The robot profile (a shipped name, a path, or a loaded one; default: the iCub).
+        q0: Initial joint positions [rad], canonical order, shape (n,) (default: the home posture).
+
+    Raises:
+        ProfileError: the settings' side is not an arm of the profile.
     """
 
-    def __init__(self, settings: IKSettings | None = None, urdf: str | Path | None = None, q0=None):
+    def __init__(self, settings: IKSettings | None = None, profile: str | Path | RobotProfile | None = None, q0=None):
         self.settings = IKSettings() if settings is None else settings
-        self.description = load_description(urdf)
+        self.profile = load_profile(profile)
+        self.arm = self.profile.arm(self.settings.side)
+        self.description = load_description(self.profile)
         self.nominal = nominal_posture(self.description)
-        self._frames = hand_frames(self.settings.side)
+        self._frames = dict(self.arm.frames)
         # The chain root -> torso -> this arm -> hand frames: all the QP moves or looks at.
-        self._robot = load_placo_robot(urdf, self.description, frames=self._frames.values())
+        self._robot = load_placo_robot(self.profile, self.description, frames=self._frames.values())
         self._names = self.description.joint_names
-        groups = self.description.groups(self.settings.side)
-        self._qp_idx = np.concatenate([groups["torso"], groups["arm"]])
+        self._qp_idx = self.description.groups(self.arm)["qp"]
         self._qp_offsets = np.array([self._robot.get_joint_offset(self._names[i]) for i in self._qp_idx])
-        self._fingers_idx = groups["fingers"]
-        self._free_idx = np.setdiff1d(np.arange(self.description.n_joints), self._qp_idx)
         self._step = self.description.velocity * self.settings.dt
         self._frame_names = set(self._robot.frame_names())
         self._last_target: tuple[np.ndarray, np.ndarray | None] | None = None
@@ -178,23 +181,24 @@ class WholeBodyIK:
         solver.enable_joint_limits(True)
         solver.enable_velocity_limits(True)
         solver.dt = self.settings.dt
-        shoulder = self._robot_offsets(arm_joints(self.settings.side)[:3])
-        A = np.zeros((SHOULDER_A.shape[0], self._robot.model.nq))
-        A[:, shoulder] = -SHOULDER_A  # A* q + b* >= 0  <=>  -A* q <= b*
-        self._shoulder_idx = self.description.index(arm_joints(self.settings.side)[:3])
-        self._shoulder_G = -SHOULDER_A
-        self._shoulder = solver.add_joint_space_half_spaces_constraint(A, SHOULDER_B_RAD.copy())
-        self._shoulder.configure("shoulder_tendons", "hard")
-        # From a start that breaks the constraints (a measured state), each step must reduce the
-        # violation by this much [rad] instead of removing it at once (which the velocity limits forbid).
-        self._shoulder_recovery = 0.25 * float(
-            np.min(self._step[self.description.index(arm_joints(self.settings.side)[:3])])
-        )
+        self._constraints = [self._half_spaces(solver, c) for c in self.arm.constraints]
         posture = solver.add_joints_task()
         posture.set_joints({self._names[i]: float(self.nominal[i]) for i in self._qp_idx})
         posture.configure("posture", "soft", self.settings.posture_weight)
         solver.add_regularization_task(1e-6)
         return solver
+
+    def _half_spaces(self, solver, c: JointHalfSpaces) -> _HalfSpaces:
+        """The profile's constraint ``G q <= h`` as a hard constraint of the QP."""
+        G = np.zeros((c.G.shape[0], self._robot.model.nq))
+        G[:, self._robot_offsets(c.joints)] = c.G
+        task = solver.add_joint_space_half_spaces_constraint(G, c.h.copy())
+        task.configure(c.name, "hard")
+        idx = self.description.index(c.joints)
+        # From a start that breaks the constraint (a measured state), each step must reduce the
+        # violation by this much [rad] instead of removing it at once (which the velocity limits forbid).
+        recovery = 0.25 * float(np.min(self._step[idx]))
+        return _HalfSpaces(c, task, idx, recovery)
 
     def _robot_offsets(self, names) -> np.ndarray:
         return np.array([self._robot.get_joint_offset(n) for n in names])
@@ -216,10 +220,12 @@ class WholeBodyIK:
         return self._tasks
 
     # -- state -------------------------------------------------------------------------------------
-    @property
-    def shoulder_recovery(self) -> float:
-        """How much [rad] each tick reduces a broken shoulder tendon constraint (a start outside them)."""
-        return self._shoulder_recovery
+    def constraint_recovery(self, name: str) -> float:
+        """How much [rad] each tick reduces a broken constraint ``name`` of the profile (a start outside it)."""
+        for c in self._constraints:
+            if c.spec.name == name:
+                return c.recovery
+        raise ParameterError(f"no constraint {name!r}; the arm's: {[c.spec.name for c in self._constraints]}")
 
     @property
     def q(self) -> np.ndarray:
@@ -272,7 +278,7 @@ class WholeBodyIK:
         return self._robot.get_T_world_frame(frame)[:3, 3].copy()
 
     def frame_name(self, kind: str) -> str:
-        """Frame of the controlled hand by kind: ``palm``, ``power`` or ``pinch``."""
+        """Frame of the controlled hand by kind: ``palm``, ``power`` or ``pinch`` (the profile's links)."""
         if kind not in self._frames:
             raise ParameterError(f"unknown frame kind {kind!r}; choose one of {list(self._frames)}")
         return self._frames[kind]
@@ -290,7 +296,7 @@ class WholeBodyIK:
         tasks it keeps between steps; a new :class:`WholeBodyIK` has none).
         """
         self._start_at(q_start)
-        return self.tick(goal.position, goal.rotation, goal.fingers, goal.frame)
+        return self.tick(goal.position, goal.rotation, goal.frame)
 
     def _start_at(self, q) -> None:
         """:meth:`reset` to ``q``, unless the robot stands there already since the last reset."""
@@ -300,13 +306,15 @@ class WholeBodyIK:
             self._reset_to = q.copy()
 
     # -- one tick ----------------------------------------------------------------------------------
-    def tick(self, position, rotation=None, fingers=None, frame: str = "palm") -> tuple[np.ndarray, IKStatus]:
+    def tick(self, position, rotation=None, frame: str = "palm") -> tuple[np.ndarray, IKStatus]:
         """One control step towards the targets; returns (joint command [rad], status).
+
+        The joints outside the QP (the fingers among them) go towards the home posture: the
+        caller sets the fingers it wants (:class:`~cds_service.kinematics.profile.HandMap`).
 
         Args:
             position: Desired position of the frame in the world [m], shape (3,).
             rotation: Desired orientation (3x3 rotation matrix), or None to leave orientation free.
-            fingers: Finger motor angles [rad], shape (9,), or None to keep the current finger targets.
             frame: Frame kind of the controlled hand (``palm``, ``power``, ``pinch``) or a frame name.
 
         Bad targets (wrong shape, NaN) are not applied: the previous command is held and the
@@ -320,17 +328,12 @@ class WholeBodyIK:
         try:
             p = np.asarray(position, dtype=float).reshape(3)
             R = None if rotation is None else np.asarray(rotation, dtype=float).reshape(3, 3)
-            m = None if fingers is None else np.asarray(fingers, dtype=float).reshape(9)
-            bad = [
-                k for k, v in (("position", p), ("rotation", R), ("fingers", m)) if v is not None and not all_finite(v)
-            ]
+            bad = [k for k, v in (("position", p), ("rotation", R)) if v is not None and not all_finite(v)]
             if bad:
                 raise ValueError(f"{', '.join(bad)} hold NaN or inf")
             tasks = self._ensure_tasks(name)
         except (ValueError, TypeError, RuntimeError) as exc:
             return self.q, self._status(False, name, f"target rejected: {exc}")
-        if m is not None:
-            self._free_target[self._fingers_idx] = motors_to_joints(m)
         self._last_target = (p, R)
         tasks.position.target_world = p
         if R is not None:
@@ -341,8 +344,8 @@ class WholeBodyIK:
             tasks.orientation.configure(f"{name}_orientation", "soft", weight)
         q_prev = self._q
         message = ""
-        g = self._shoulder_G @ q_prev[self._shoulder_idx]
-        self._shoulder.b = np.maximum(SHOULDER_B_RAD, g - self._shoulder_recovery)
+        for c in self._constraints:
+            c.task.b = np.maximum(c.spec.h, c.spec.G @ q_prev[c.idx] - c.recovery)
         self._fresh()  # the QP linearises at the robot's current kinematics
         q_new = self._free_target.copy()  # the joints outside the QP go straight to their targets
         try:

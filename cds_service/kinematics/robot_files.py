@@ -13,7 +13,7 @@ from pathlib import Path
 
 from ..errors import CDSError
 
-__all__ = ["example_robot_data_share", "resolve_package_uris", "icub_urdf_path"]
+__all__ = ["example_robot_data_share", "resolve_package_uris"]
 
 _PACKAGE = "example-robot-data"
 
@@ -35,11 +35,3 @@ def resolve_package_uris(urdf_text: str, share: Path | None = None) -> str:
     """Replace ``package://example-robot-data/`` mesh references by absolute paths."""
     share = example_robot_data_share() if share is None else Path(share)
     return urdf_text.replace(f"package://{_PACKAGE}/", f"{(share / _PACKAGE).as_posix()}/")
-
-
-def icub_urdf_path() -> Path:
-    """example-robot-data's iCub URDF (meshes still as package:// references)."""
-    path = example_robot_data_share() / _PACKAGE / "robots" / "icub_description" / "robots" / "icub.urdf"
-    if not path.is_file():
-        raise CDSError(f"example-robot-data has no iCub URDF at {path}")
-    return path

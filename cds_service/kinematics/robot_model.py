@@ -1,10 +1,11 @@
-"""The robot this project drives: ``icub_cds.urdf`` (package data, built by ``robots/build_icub_cds.py``), its joints and limits, and resolved copies.
+"""The robot's URDF (named by its profile, :mod:`~cds_service.kinematics.profile`), its joints and limits, and resolved copies.
 
 Reading the URDF here is plain XML parsing (no Pinocchio), so the service can check
-commands against the limits without loading a kinematics library. The generated
-URDF keeps example-robot-data's ``package://`` mesh references (it is portable);
-:func:`resolved_urdf_text` and :func:`resolved_urdf_file` turn them into absolute
-paths of the installed package for loaders that need files (PyBullet).
+commands against the limits without loading a kinematics library. A profile's extra
+frames are added to the text as fixed links. URDFs from example-robot-data keep its
+``package://`` mesh references (portable); :func:`resolved_urdf_text` and
+:func:`resolved_urdf_file` turn them into absolute paths of the installed package for
+loaders that need files (PyBullet).
 """
 
 from __future__ import annotations
@@ -13,17 +14,17 @@ import hashlib
 import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import CDSError, ShapeError
-from .icub import NECK_JOINTS, SIDES, TORSO_JOINTS, arm_joints, finger_joints, hand_frames
+from .profile import RobotProfile, load_profile
 from .robot_files import resolve_package_uris
 
 __all__ = [
     "robot_urdf_path",
+    "urdf_text",
     "resolved_urdf_text",
     "resolved_urdf_file",
     "chain_urdf_text",
@@ -32,42 +33,60 @@ __all__ = [
     "load_description",
 ]
 
-_URDF_NAME = "icub_cds.urdf"
+ProfileLike = str | Path | RobotProfile | None
 
 
-def robot_urdf_path() -> Path:
-    """The generated URDF, shipped in the package (``cds_service/kinematics/data/``).
+def robot_urdf_path(profile: ProfileLike = None) -> Path:
+    """The URDF file the robot's profile names (default: the iCub's ``icub_cds.urdf``, package data).
 
-    Its meshes are ``package://example-robot-data/...`` references: other tools want
+    Its meshes may be ``package://example-robot-data/...`` references: other tools want
     :func:`resolved_urdf_text` (or ``cds robot --urdf-out FILE``), which makes them absolute.
-
-    Raises:
-        CDSError: the file is missing, or the package is not installed as plain files.
     """
-    ref = resources.files("cds_service.kinematics").joinpath("data", _URDF_NAME)
-    path = Path(str(ref))
-    if not path.is_file():
-        raise CDSError(f"robot URDF not found at {path}: the package must be installed as files, with its data")
-    return path
+    return load_profile(profile).urdf
 
 
-def resolved_urdf_text(path: str | Path | None = None) -> str:
-    """URDF text with every ``package://example-robot-data/`` reference made absolute."""
-    path = robot_urdf_path() if path is None else Path(path)
-    return resolve_package_uris(path.read_text())
+def urdf_text(profile: ProfileLike = None) -> str:
+    """The URDF text of the profile's robot, with the profile's extra frames added as fixed links."""
+    prof = load_profile(profile)
+    text = prof.urdf.read_text()
+    if not prof.extra_frames:
+        return text
+    root = ET.fromstring(text)
+    links = {link.get("name") for link in root.findall("link")}
+    for name, (parent, xyz, rpy) in prof.extra_frames.items():
+        if parent not in links:
+            raise CDSError(f"{prof.path}: frames.{name}.parent: {prof.urdf} has no link {parent!r}")
+        if name in links:
+            raise CDSError(f"{prof.path}: frames.{name}: {prof.urdf} has a link {name!r} already")
+        link = ET.SubElement(root, "link", {"name": name})
+        inertial = ET.SubElement(link, "inertial")  # massless: PyBullet gives a link without one 1 kg
+        ET.SubElement(inertial, "mass", {"value": "0"})
+        ET.SubElement(inertial, "inertia", {k: "0" for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")})
+        joint = ET.SubElement(root, "joint", {"name": f"{name}_joint", "type": "fixed"})
+        ET.SubElement(joint, "parent", {"link": parent})
+        ET.SubElement(joint, "child", {"link": name})
+        ET.SubElement(joint, "origin", {"xyz": _floats(xyz), "rpy": _floats(rpy)})
+    return ET.tostring(root, encoding="unicode")
 
 
-def resolved_urdf_file(
-    path: str | Path | None = None, folder: str | Path | None = None, text: str | None = None
-) -> Path:
+def _floats(values) -> str:
+    return " ".join(repr(float(v)) for v in values)
+
+
+def resolved_urdf_text(profile: ProfileLike = None) -> str:
+    """URDF text (:func:`urdf_text`) with every ``package://example-robot-data/`` reference made absolute."""
+    return resolve_package_uris(urdf_text(profile))
+
+
+def resolved_urdf_file(profile: ProfileLike = None, folder: str | Path | None = None, text: str | None = None) -> Path:
     """Write the resolved URDF (or ``text``, a URDF made from it) to ``folder`` (default: the system temp folder).
 
     Returns its path. The file name carries a hash of the content, so concurrent processes share one copy.
     """
-    text = resolved_urdf_text(path) if text is None else text
+    text = resolved_urdf_text(profile) if text is None else text
     digest = hashlib.sha256(text.encode()).hexdigest()[:16]
     folder = Path(tempfile.gettempdir()) if folder is None else Path(folder)
-    out = folder / f"icub_cds-{digest}.urdf"
+    out = folder / f"{load_profile(profile).name}-{digest}.urdf"
     if not out.is_file() or out.read_text() != text:
         tmp = out.with_suffix(f".{np.random.default_rng().integers(1 << 30)}.tmp")
         tmp.write_text(text)
@@ -84,7 +103,7 @@ def _child_attr(element, tag: str, attr: str) -> str:
     return value
 
 
-def chain_urdf_text(frames, path: str | Path | None = None) -> str:
+def chain_urdf_text(frames, profile: ProfileLike = None) -> str:
     """The URDF cut down to the kinematic chain that carries ``frames`` (link names).
 
     Kept: the links from the root to each frame, the joints between them, and the
@@ -96,8 +115,8 @@ def chain_urdf_text(frames, path: str | Path | None = None) -> str:
     Raises:
         CDSError: a frame is not a link of the URDF.
     """
-    path = robot_urdf_path() if path is None else Path(path)
-    root = ET.fromstring(path.read_text())
+    path = robot_urdf_path(profile)
+    root = ET.fromstring(urdf_text(profile))
     joints = root.findall("joint")
     by_child = {_child_attr(j, "child", "link"): j for j in joints}
     links = {link.get("name") for link in root.findall("link")}
@@ -129,7 +148,7 @@ def chain_urdf_text(frames, path: str | Path | None = None) -> str:
     return ET.tostring(root, encoding="unicode")
 
 
-def welded_urdf_text(angles: dict, path: str | Path | None = None) -> str:
+def welded_urdf_text(angles: dict, profile: ProfileLike = None) -> str:
     """The resolved URDF with the joints of ``angles`` (name -> [rad]) welded: fixed at those angles.
 
     Each welded joint becomes ``fixed`` with its rotation at that angle folded into its
@@ -138,24 +157,30 @@ def welded_urdf_text(angles: dict, path: str | Path | None = None) -> str:
     drives one arm: the other arm, its hand and the neck).
 
     Raises:
-        CDSError: a name is not a revolute joint of the URDF.
+        CDSError: a name is not a revolute or prismatic joint of the URDF.
     """
     from scipy.spatial.transform import Rotation
 
-    root = ET.fromstring(resolved_urdf_text(path))
+    root = ET.fromstring(resolved_urdf_text(profile))
     by_name = {j.get("name"): j for j in root.findall("joint")}
     for name, angle in angles.items():
         joint = by_name.get(name)
-        if joint is None or joint.get("type") not in ("revolute", "continuous"):
-            raise CDSError(f"cannot weld {name!r}: not a revolute joint of the URDF")
+        if joint is None or joint.get("type") not in ("revolute", "continuous", "prismatic"):
+            raise CDSError(f"cannot weld {name!r}: not a revolute or prismatic joint of the URDF")
         origin = joint.find("origin")
         if origin is None:
             origin = ET.SubElement(joint, "origin", {"xyz": "0 0 0", "rpy": "0 0 0"})
         axis_el = joint.find("axis")
         axis = np.array([float(v) for v in (axis_el.get("xyz", "1 0 0") if axis_el is not None else "1 0 0").split()])
         rpy = [float(v) for v in origin.get("rpy", "0 0 0").split()]
-        R = Rotation.from_euler("xyz", rpy) * Rotation.from_rotvec(axis / np.linalg.norm(axis) * float(angle))
-        origin.set("rpy", " ".join(f"{v:.12g}" for v in R.as_euler("xyz")))
+        unit = axis / np.linalg.norm(axis)
+        if joint.get("type") == "prismatic":  # a slide along the axis, in the joint's frame
+            xyz = np.array([float(v) for v in origin.get("xyz", "0 0 0").split()])
+            xyz += Rotation.from_euler("xyz", rpy).apply(unit * float(angle))
+            origin.set("xyz", " ".join(f"{v:.12g}" for v in xyz))
+        else:
+            R = Rotation.from_euler("xyz", rpy) * Rotation.from_rotvec(unit * float(angle))
+            origin.set("rpy", " ".join(f"{v:.12g}" for v in R.as_euler("xyz")))
         joint.set("type", "fixed")
         for tag in ("axis", "limit", "dynamics", "mimic", "safety_controller"):
             for element in joint.findall(tag):
@@ -167,20 +192,23 @@ def welded_urdf_text(angles: dict, path: str | Path | None = None) -> str:
 class RobotDescription:
     """Movable joints of the robot and their limits.
 
-    The order is canonical: torso, neck, right arm, right fingers, left arm, left
-    fingers (then any other joint, in file order). Joint vectors on the wire use it.
+    The order is canonical: the profile's joint groups in order (for the iCub: torso,
+    neck, right arm, right fingers, left arm, left fingers), then any other joint, in
+    file order. Joint vectors on the wire use it.
 
     Attributes:
         joint_names: Names of the movable joints, shape (n,).
         lower: Lower position limits [rad], shape (n,).
         upper: Upper position limits [rad], shape (n,).
         velocity: Velocity limits [rad/s], shape (n,).
+        home_q: The profile's home posture [rad], shape (n,) (None: :meth:`neutral`).
     """
 
     joint_names: tuple[str, ...]
     lower: np.ndarray
     upper: np.ndarray
     velocity: np.ndarray
+    home_q: np.ndarray | None = None
 
     @property
     def n_joints(self) -> int:
@@ -195,17 +223,14 @@ class RobotDescription:
             raise KeyError(f"unknown joints {missing}; the robot has {list(self.joint_names)}")
         return np.array([lookup[n] for n in names], dtype=int)
 
-    def groups(self, side: str = "r") -> dict[str, np.ndarray]:
-        """Index arrays of the joint groups around one arm: torso, arm, fingers, other arm, other fingers, neck."""
-        other = "l" if side == "r" else "r"
-        return {
-            "torso": self.index(TORSO_JOINTS),
-            "arm": self.index(arm_joints(side)),
-            "fingers": self.index(finger_joints(side)),
-            "other_arm": self.index(arm_joints(other)),
-            "other_fingers": self.index(finger_joints(other)),
-            "neck": self.index(NECK_JOINTS),
-        }
+    def groups(self, arm) -> dict[str, np.ndarray]:
+        """Index arrays of one arm (an :class:`~cds_service.kinematics.profile.ArmProfile`).
+
+        ``qp``: the joints its IK drives (torso or waist, then the arm); ``fingers``: its
+        hand's finger joints; ``rest``: every other joint.
+        """
+        qp, fingers = self.index(arm.joints), self.index(arm.hand.joints)
+        return {"qp": qp, "fingers": fingers, "rest": np.setdiff1d(np.arange(self.n_joints), np.union1d(qp, fingers))}
 
     def clip(self, q) -> np.ndarray:
         """``q`` clipped into the position limits; ``q`` must have one entry per joint."""
@@ -218,27 +243,48 @@ class RobotDescription:
         """A posture inside all limits: 0 where allowed, else the nearest limit."""
         return np.clip(np.zeros(self.n_joints), self.lower, self.upper)
 
+    def home(self) -> np.ndarray:
+        """The robot's home posture (its profile's ``[home]``; other joints as :meth:`neutral`), inside the limits."""
+        return self.neutral() if self.home_q is None else self.home_q.copy()
 
-def load_description(path: str | Path | None = None) -> RobotDescription:
-    """Parse the movable joints (revolute or prismatic) and their limits from the URDF, in canonical order."""
-    path = robot_urdf_path() if path is None else Path(path)
-    root = ET.fromstring(path.read_text())
+
+def load_description(profile: ProfileLike = None) -> RobotDescription:
+    """The movable joints (revolute or prismatic; a mimic joint too, which the hand map drives) and their limits.
+
+    Raises:
+        CDSError: the URDF lacks a joint the profile names or a frame its arms use.
+    """
+    prof = load_profile(profile)
+    text = urdf_text(prof)
+    root = ET.fromstring(text)
     limits: dict[str, tuple[float, float, float]] = {}
     for joint in root.findall("joint"):
         if joint.get("type") not in ("revolute", "prismatic"):
             continue
         name = joint.get("name")
         if name is None:
-            raise CDSError(f"{path}: a {joint.get('type')} joint has no name")
+            raise CDSError(f"{prof.urdf}: a {joint.get('type')} joint has no name")
         lo, hi, vel = (float(_child_attr(joint, "limit", a)) for a in ("lower", "upper", "velocity"))
         limits[name] = (lo, hi, vel)
-    canonical = [*TORSO_JOINTS, *NECK_JOINTS]
-    for side in SIDES:
-        canonical += [*arm_joints(side), *finger_joints(side)]
-    names = [n for n in canonical if n in limits] + [n for n in limits if n not in canonical]
+    canonical = prof.canonical_order
+    unknown = [n for n in canonical if n not in limits]
+    if unknown:
+        raise CDSError(f"{prof.path}: joints: {prof.urdf} has no movable joints {unknown}")
+    names = list(canonical) + [n for n in limits if n not in canonical]
     lower, upper, velocity = (np.array([limits[n][k] for n in names]) for k in range(3))
-    for side in SIDES:
-        for frame in hand_frames(side).values():
-            if root.find(f"link[@name='{frame}']") is None:
-                raise CDSError(f"{path} has no frame {frame!r}: rebuild it with robots/build_icub_cds.py")
-    return RobotDescription(tuple(names), lower, upper, velocity)
+    unknown = [n for n in prof.home if n not in limits]
+    if unknown:
+        raise CDSError(f"{prof.path}: home: {prof.urdf} has no movable joints {unknown}")
+    home = np.clip(np.zeros(len(names)), lower, upper)
+    for i, n in enumerate(names):
+        home[i] = prof.home.get(n, home[i])
+    home = np.minimum(np.maximum(home, lower), upper)
+    links = {el.get("name") for el in root.findall("link")}
+    for arm in prof.arms.values():
+        for kind, frame in arm.frames.items():
+            if frame not in links:
+                raise CDSError(f"{prof.path}: arms.{arm.name}.frames.{kind}: {prof.urdf} has no link {frame!r}")
+        for name in (*arm.joints, *arm.hand.joints):
+            if name not in limits:
+                raise CDSError(f"{prof.path}: arms.{arm.name}: {prof.urdf} has no movable joint {name!r}")
+    return RobotDescription(tuple(names), lower, upper, velocity, home)

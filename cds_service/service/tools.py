@@ -238,7 +238,14 @@ def view(config: Config, host: str = "127.0.0.1", port: int = 8080, duration_s: 
     session = open_session(peer_of(config.zenoh))
     live = None
     try:
-        live = LiveView(session, config.service.robot_id, host=host, port=port, side=config.service.side)
+        live = LiveView(
+            session,
+            config.service.robot_id,
+            host=host,
+            port=port,
+            side=config.service.side,
+            profile=config.robot.profile,
+        )
         out(f"cds view: open {live.url} (robot cds/{config.service.robot_id}; Ctrl-C to stop)")
         live.run(duration_s)
     finally:

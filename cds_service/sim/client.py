@@ -33,7 +33,7 @@ class SimClient(KinematicRobot):
     def __init__(self, config: Config, world: SimWorld | None = None):
         dt = 1.0 / config.service.rate_hz
         self._owns_world = world is None
-        self.world = world or SimWorld(config.sim, dt=dt, side=config.service.side)
+        self.world = world or SimWorld(config.sim, dt=dt, profile=config.robot.profile, side=config.service.side)
         q, _ = self.world.joint_state()
         super().__init__(peer_of(config.zenoh), config.service.robot_id, q, dt)
         self.config = config
@@ -69,7 +69,9 @@ class SimClient(KinematicRobot):
         """
         if self._owns_world and self.world.stepped:
             old = self.world
-            self.world = SimWorld(self.config.sim, dt=old.dt, side=self.config.service.side)
+            self.world = SimWorld(
+                self.config.sim, dt=old.dt, profile=self.config.robot.profile, side=self.config.service.side
+            )
             old.close()
         return self.world
 

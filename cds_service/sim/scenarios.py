@@ -83,7 +83,7 @@ from ..kinematics.ik import IKSettings, WholeBodyIK
 from ..service.protocol import decode_reply
 from .client import SimClient
 from .interception import GRAVITY_M_S2, BallisticPredictor, toss_velocity
-from .world import OBJECTS, STAND_HEIGHT, TABLE_TOP_Z
+from .world import OBJECTS
 
 try:
     import pybullet as pb
@@ -207,9 +207,6 @@ _REAIM_M = 0.005
 #: ball's own distance would not do: at 5 m/s it crosses the demonstrated range (the last
 #: 0.3 m) in 60 ms, too late for the palm's 0.8 s half turn (``cds bench turn``).
 APPROACH_M_S = 0.25
-#: The fingertip distance [m] less this is the hand's aperture (a phalanx's thickness).
-_PHALANX_M = 0.012
-_PALM_DOWN = np.diag([-1.0, -1.0, 1.0])  # palm frame in the world: fingers forward (-x), palm facing down
 _REACH_TIMEOUT_S = 5.0
 #: A reach whose hand moved less than _STALL_M in _STALL_S, short of the object, has stalled (it ends there).
 _STALL_S = 0.5
@@ -354,19 +351,28 @@ class ScenarioRunner:
         self.world = client.world
         self.mode = as_mode(coupled)
         self.coupled = self.mode == "coupled"
-        self.ik = WholeBodyIK(IKSettings(dt=0.01))
         self._status: dict = {}
-        self._index_1 = self.world.description.index(["r_index_1"])[0]
+        self._bind_world()
+
+    def _bind_world(self) -> None:
+        """The robot facts of the world's profile: the arm, the scene, the recorded finger joint."""
+        w = self.world
+        self.arm, self.scene = w.arm, w.scene
+        self._index_1 = w.description.index([self.arm.reopen_joint])[0]
 
     # -- helpers -------------------------------------------------------------------------------------
     def _home(self, obj_pos: np.ndarray, rng, frame: str) -> np.ndarray:
-        """A posture with the grasp's frame behind, beside and above the object (as the demos start)."""
-        goal = obj_pos + np.array([0.20, 0.08, 0.09]) + rng.uniform(-0.02, 0.02, 3)
-        self.ik = WholeBodyIK(IKSettings(dt=0.01))  # no warm start from the last trial's home
-        self.ik.reset(self.ik.nominal)
+        """A posture with the grasp's frame behind, beside and above the object (as the demos start), the hand open."""
+        scene = self.scene
+        goal = obj_pos + scene.start_offset + rng.uniform(-scene.start_jitter, scene.start_jitter, 3)
+        # A fresh IK per trial: no warm start from the last trial's home.
+        ik = WholeBodyIK(IKSettings(dt=0.01, side=self.arm.name), profile=self.world.profile)
+        ik.reset(ik.nominal)
         for _ in range(400):
-            q, _ = self.ik.tick(goal, _PALM_DOWN, np.zeros(9), frame)
-        return q
+            q, _ = ik.tick(goal, scene.palm_down, frame)
+        hand = self.arm.hand
+        q[self.world.description.index(hand.joints)] = hand.to_joints(np.zeros(hand.n_motors))
+        return self.world.description.clip(q)
 
     def _latest_status(self) -> dict:
         for raw in self.client.drain(self.client.statuses, decode=False):
@@ -376,24 +382,18 @@ class ScenarioRunner:
     def _aperture(self, frame: str) -> float:
         """The hand's opening [m] across the grasp of ``frame``, from the fingers alone.
 
-        Pinch: the thumb-index tip distance less a phalanx thickness. Power: twice the
-        distance, across the finger plane, from the grasp axis to the index tip, less a
-        phalanx thickness (the thumb lies along the palm until it closes). Open, it is many
-        centimetres; wrapped on the object, about the object's size. Both are fixed in the
-        hand, so they change only when the finger joints move; a trial measures with one of
-        them throughout: across the grasp it ends with (the power grasp, after a switch to it),
-        the one premature closure is judged against.
+        The profile's measure (:class:`~cds_service.kinematics.profile.Aperture`): for the
+        iCub, the thumb-index tip distance for a pinch, and for a power grasp twice the
+        distance, across the finger plane, from the grasp axis to the index tip, each less a
+        phalanx thickness. Open, it is many centimetres; wrapped on the object, about the
+        object's size. Both are fixed in the hand, so they change only when the finger joints
+        move; a trial measures with one of them throughout: across the grasp it ends with
+        (the power grasp, after a switch to it), the one premature closure is judged against.
         """
-        w = self.world
-        if frame.endswith("pinch"):
-            return float(np.linalg.norm(w.fingertip("r", "thumb") - w.fingertip("r", "index")) - _PHALANX_M)
-        pos, R = w.link_pose(frame)
-        axis = R[:, 1]  # the grasp axis (across the palm)
-        d = w.fingertip("r", "index") - pos
-        return 2.0 * float(np.linalg.norm(d - (d @ axis) * axis)) - _PHALANX_M
+        return self.world.aperture("pinch" if frame == self.arm.frame("pinch") else "power")
 
     def _frame(self, grasp: str) -> str:
-        return "r_pinch" if grasp == "pinch" else "r_power_grasp"
+        return self.arm.frame("pinch" if grasp == "pinch" else "power")
 
     def _held(self, name: str) -> bool:
         body = self.world.objects[name]
@@ -448,10 +448,11 @@ class ScenarioRunner:
         # A trial's outcome is a function of its seed, not of the trials before: a fresh world,
         # and the robot's clock from 0 as a restarted robot's (a new epoch the service answers).
         self.world = w = c.fresh_world()
+        self._bind_world()
         c.restart()
         w.park_all()
         obj = np.array(
-            [rng.uniform(-0.40, -0.34), rng.uniform(0.06, 0.14), TABLE_TOP_Z + STAND_HEIGHT + spec.size / 2 + 5e-4]
+            [rng.uniform(*self.scene.object_x), rng.uniform(*self.scene.object_y), w.resting_height(spec.size)]
         )
         w.set_stands(name, obj)
         w.place(name, obj)
@@ -464,8 +465,8 @@ class ScenarioRunner:
         self._status = {}  # the last trial's last status says nothing about this one
         onset_dist = rng.uniform(*params.onset_m)
         jump = rng.uniform(*params.jump_m) * rng.choice([-1.0, 1.0])
-        if scenario == "target_jump":  # away from the side the hand comes from (+y), as in the demonstrations
-            jump = -abs(jump)
+        if scenario == "target_jump":  # away from the side the hand comes from, as in the demonstrations
+            jump = self.scene.jump_sign * abs(jump)
         hold_s, flight_s = rng.uniform(*params.hold_s), rng.uniform(*params.flight_s)
         return _Trial(
             res=TrialResult(
@@ -500,7 +501,7 @@ class ScenarioRunner:
         for k, v in (
             ("t", t),
             ("aperture", aperture),
-            ("index_1", q[self._index_1]),
+            ("index_1", self.arm.reopen_sign * q[self._index_1]),  # grows as the hand closes
             ("hand", hand),
             ("object", obj_now),
             ("phase", status.get("phase", "")),
@@ -519,7 +520,9 @@ class ScenarioRunner:
             w.place(tr.name, tr.target)
             c.send_target(tr.target.tolist())
         elif scenario == "falling_object":
-            w.set_stands(tr.name, np.array([0.0, 0.0, TABLE_TOP_Z]))  # no stand: it falls onto the table if missed
+            w.set_stands(
+                tr.name, np.array([0.0, 0.0, self.scene.table_top_z])
+            )  # no stand: it falls onto the table if missed
             # Tossed from in front of the robot to come down aside of where it rested, at full gravity.
             tr.catch_z = float(tr.rest[2]) + 0.03
             land = np.array([tr.rest[0] + tr.rng.uniform(-0.02, 0.02), tr.rest[1] + tr.jump, tr.catch_z])
@@ -534,7 +537,7 @@ class ScenarioRunner:
             # The target object changes in place: the small cube gives way to the larger cylinder.
             w.park(tr.name)
             tr.name, tr.size = "cylinder", OBJECTS["cylinder"].size
-            centre = np.array([tr.rest[0], tr.rest[1], TABLE_TOP_Z + STAND_HEIGHT + tr.size / 2 + 5e-4])
+            centre = np.array([tr.rest[0], tr.rest[1], w.resting_height(tr.size)])
             w.set_stands(tr.name, centre)
             w.place(tr.name, centre)
             tr.rest = tr.target = centre
@@ -542,7 +545,7 @@ class ScenarioRunner:
             c.send_grasp(tr.grasp)
             c.send_target(tr.target.tolist())
         elif scenario == "held_hand":
-            link = w.links["r_hand"]
+            link = w.links[self.arm.held_link]
             pos, orn = pb.getLinkState(w.robot, link, physicsClientId=w.client)[4:6]
             tr.constraint = pb.createConstraint(
                 w.robot, link, -1, -1, pb.JOINT_FIXED, (0, 0, 0), (0, 0, 0), pos, (0, 0, 0, 1), orn,
@@ -656,7 +659,7 @@ class ScenarioRunner:
 
     def _palm_from_up_deg(self) -> float:
         """Angle [deg] between the direction the palm faces (the power-grasp frame's -z) and straight up."""
-        normal = -self.world.link_pose("r_power_grasp")[1][:, 2]
+        normal = -self.world.link_pose(self.arm.frame("power"))[1][:, 2]
         return float(np.degrees(np.arccos(np.clip(normal[2], -1.0, 1.0))))
 
     @staticmethod

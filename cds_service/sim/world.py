@@ -1,12 +1,13 @@
-"""The PyBullet world: the package's robot (``icub_cds.urdf``), a table and graspable objects (no transport here).
+"""The PyBullet world: the profile's robot, its table and graspable objects (no transport here).
 
-Joint commands are applied with position control (per-joint force limits and
-gains from ``[sim]``). A control tick takes ``substeps`` physics steps when an
-object is within ``contact_margin_m`` of the robot (grasp contacts need them)
-and ``free_substeps`` otherwise (free motion: nothing to touch). The 20 finger
-joints of each hand are driven through the
-iCub coupling: a command is projected onto the motor space and back, so the
-simulated hand can only take postures its 9 motors can make. Bad commands
+The robot and the scene's placement come from the robot profile
+(:mod:`~cds_service.kinematics.profile`). Joint commands are applied with position
+control (per-joint force limits and gains from ``[sim]``). A control tick takes
+``substeps`` physics steps when an object is within ``contact_margin_m`` of the robot
+(grasp contacts need them) and ``free_substeps`` otherwise (free motion: nothing to
+touch). The finger joints of each hand are driven through the profile's hand map: a
+command is projected onto the motor space and back, so the simulated hand can only take
+postures its motors can make (the iCub's 9 motors for 20 joints). Bad commands
 (wrong length, NaN/inf, outside the position limits) are refused with a reason
 and the robot holds its last accepted command.
 """
@@ -25,9 +26,7 @@ import numpy as np
 from .._numeric import all_finite
 from ..config import SimSection
 from ..errors import ProtocolError
-from ..kinematics.hand_coupling import joints_to_motors, motors_to_joints
-from ..kinematics.icub import FINGERTIP_OFFSET_M, TORSO_JOINTS, arm_joints, finger_joints
-from ..kinematics.ik import nominal_posture
+from ..kinematics.profile import ArmProfile, RobotProfile, load_profile
 from ..kinematics.robot_model import RobotDescription, load_description, resolved_urdf_file, welded_urdf_text
 from .interception import GRAVITY_M_S2
 
@@ -36,12 +35,7 @@ try:
 except ImportError as exc:  # pragma: no cover - depends on the installed extras
     raise ImportError("the simulation needs pybullet: pip install 'cds_service[robot]'") from exc
 
-__all__ = ["ObjectSpec", "OBJECTS", "SimWorld", "TABLE_TOP_Z", "STAND_HEIGHT"]
-
-#: Height of the table top in the world (robot root) frame [m].
-TABLE_TOP_Z = -0.10
-#: Objects rest on stands this tall [m], so fingers closing under them stay clear of the table.
-STAND_HEIGHT = 0.05
+__all__ = ["ObjectSpec", "OBJECTS", "SimWorld"]
 
 
 @dataclass(frozen=True)
@@ -78,19 +72,19 @@ class SimWorld:
     Args:
         settings: The ``[sim]`` section (GUI, substeps, forces, gains).
         dt: Control period [s]; physics runs at dt / substeps (dt / free_substeps away from objects).
-        urdf: Robot URDF (default: the package's ``icub_cds.urdf``).
-        side: The arm the service drives ("r" or "l"); with ``weld_idle_joints`` every joint but
-            the torso's, that arm's and its hand's is welded at the nominal posture (its state
-            reads the nominal posture, commands to it are checked and then have no effect).
-            None simulates every joint.
+        profile: The robot profile (a shipped name, a path or a loaded one; default: the iCub).
+        side: The arm the service drives (its name in the profile; "": the first); with
+            ``weld_idle_joints`` every joint but that arm's IK joints and its hand's is welded at
+            the home posture (its state reads the home posture, commands to it are checked and
+            then have no effect). None simulates every joint.
     """
 
     def __init__(
         self,
         settings: SimSection | None = None,
         dt: float = 0.01,
-        urdf: str | Path | None = None,
-        side: str | None = "r",
+        profile: str | Path | RobotProfile | None = None,
+        side: str | None = "",
     ):
         self.settings = SimSection() if settings is None else settings
         self.dt = dt
@@ -100,14 +94,19 @@ class SimWorld:
         pb.setTimeStep(dt / self.settings.substeps, physicsClientId=c)
         self._substeps_now = self.settings.substeps
         pb.setPhysicsEngineParameter(numSolverIterations=self.settings.solver_iterations, physicsClientId=c)
-        self.description: RobotDescription = load_description(urdf)
+        self.profile = load_profile(profile)
+        #: The arm the service drives (the profile's first when ``side`` is None: every joint is simulated).
+        self.arm: ArmProfile = self.profile.arm(side)
+        self.scene = self.profile.scene
+        self.description: RobotDescription = load_description(self.profile)
         names = self.description.joint_names
-        nominal = nominal_posture(self.description)
+        nominal = self.description.home()
         welded = {}
         if self.settings.weld_idle_joints and side is not None:
-            moved = {*TORSO_JOINTS, *arm_joints(side), *finger_joints(side)}
+            moved = {*self.arm.joints, *self.arm.hand.joints}
             welded = {n: float(nominal[i]) for i, n in enumerate(names) if n not in moved}
-        file = resolved_urdf_file(urdf, text=welded_urdf_text(welded, urdf) if welded else None)
+        text = welded_urdf_text(welded, self.profile) if welded else None
+        file = resolved_urdf_file(self.profile, text=text)
         self.robot, self._frames = _load_merged(file, c)
         by_name, self.links = {}, {}
         for j in range(pb.getNumJoints(self.robot, physicsClientId=c)):
@@ -118,9 +117,9 @@ class SimWorld:
         self.moving = np.array([n not in welded for n in names])
         self._welded_q = nominal
         self.joint_ids = [by_name[n] for n, m in zip(names, self.moving, strict=True) if m]
-        self._finger_idx = {side: self.description.index(finger_joints(side)) for side in ("r", "l")}
+        self._hands = [(arm.hand, self.description.index(arm.hand.joints)) for arm in self.profile.arms.values()]
         finger = np.zeros(self.description.n_joints, dtype=bool)
-        for idx in self._finger_idx.values():
+        for _, idx in self._hands:
             finger[idx] = True
         self.forces = np.where(finger, self.settings.finger_force_nm, self.settings.arm_force_nm)[self.moving]
         self._dress_links()
@@ -141,8 +140,15 @@ class SimWorld:
         for j in range(-1, pb.getNumJoints(self.robot, physicsClientId=c)):
             pb.changeVisualShape(self.robot, j, rgbaColor=(0.78, 0.78, 0.8, 1.0), physicsClientId=c)
         armature = self.settings.finger_armature_kgm2
+        finger_joints = {j for arm in self.profile.arms.values() for j in arm.hand.joints}
+        fingers = {
+            pb.getJointInfo(self.robot, j, physicsClientId=c)[12].decode()
+            for j in range(pb.getNumJoints(self.robot, physicsClientId=c))
+            if pb.getJointInfo(self.robot, j, physicsClientId=c)[1].decode() in finger_joints
+        }
+        palms = {arm.held_link for arm in self.profile.arms.values()}
         for name, j in self.links.items():
-            if armature > 0 and any(f in name for f in ("thumb", "index", "middle", "ring", "little")):
+            if armature > 0 and name in fingers:
                 # PyBullet has no joint armature. A phalanx of a few grams has ~1e-7 kg m^2 of
                 # inertia, and at full motor torque it chatters (measured up to 100 rad/s on idle
                 # fingers) and throws held objects out; the geared, tendon-driven iCub finger
@@ -152,17 +158,17 @@ class SimWorld:
                 pb.changeDynamics(
                     self.robot, j, localInertiaDiagonal=[max(v, armature) for v in inertia], physicsClientId=c
                 )
-            if any(f in name for f in ("thumb", "index", "middle", "ring", "little")) or name.endswith("_hand"):
+            if name in fingers or name in palms:
                 pb.changeDynamics(self.robot, j, lateralFriction=2.0, spinningFriction=0.005, physicsClientId=c)
                 pb.changeVisualShape(self.robot, j, rgbaColor=(0.93, 0.8, 0.65, 1.0), physicsClientId=c)
 
     def _table(self) -> None:
-        c = self.client
-        # In front of the right arm only, so the left hand hanging by the body stays clear of it.
-        half = (0.22, 0.24, 0.02)
+        c, scene = self.client, self.scene
+        half = scene.table_half
         col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
         vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=(0.55, 0.42, 0.3, 1.0), physicsClientId=c)
-        self.table = pb.createMultiBody(0, col, vis, (-0.42, 0.18, TABLE_TOP_Z - half[2]), physicsClientId=c)
+        centre = (*scene.table_centre, scene.table_top_z - half[2])
+        self.table = pb.createMultiBody(0, col, vis, centre, physicsClientId=c)
         pb.changeDynamics(self.table, -1, lateralFriction=0.6, physicsClientId=c)
 
     def _object(self, spec: ObjectSpec) -> int:
@@ -206,7 +212,8 @@ class SimWorld:
         self.stands = []
         spec = OBJECTS[name]
         top = float(centre[2]) - spec.size / 2
-        height = top - TABLE_TOP_Z
+        table_top = self.scene.table_top_z
+        height = top - table_top
         if height <= 0.002:
             return
         if spec.shape == "cylinder":
@@ -219,7 +226,7 @@ class SimWorld:
             pb.GEOM_BOX, halfExtents=half, rgbaColor=(0.4, 0.4, 0.45, 1.0), physicsClientId=self.client
         )
         for dx, dy in offsets:
-            pos = (float(centre[0]) + dx, float(centre[1]) + dy, TABLE_TOP_Z + height / 2)
+            pos = (float(centre[0]) + dx, float(centre[1]) + dy, table_top + height / 2)
             body = pb.createMultiBody(0, col, vis, pos, physicsClientId=self.client)
             pb.changeDynamics(body, -1, lateralFriction=0.6, physicsClientId=self.client)
             # A fixture for the object only: the robot's links pass through it, so a stand that
@@ -300,10 +307,15 @@ class SimWorld:
         kw = {} if link_a is None else {"linkIndexA": link_a}
         return len(pb.getContactPoints(a, b, physicsClientId=self.client, **kw)) > 0
 
-    def fingertip(self, side: str, finger: str) -> np.ndarray:
-        """World position [m] of the tip of a finger (end of its distal phalanx)."""
-        pos, R = self.link_pose(f"{side}_{finger}_3_link")
-        return pos + R @ np.array(FINGERTIP_OFFSET_M)
+    def resting_height(self, size: float) -> float:
+        """The height [m] of the centre of an object ``size`` wide resting on a stand (the scene's)."""
+        return self.scene.table_top_z + self.scene.stand_height + size / 2 + 5e-4
+
+    def aperture(self, kind: str) -> float:
+        """The driven hand's opening [m] across a grasp of ``kind`` (the profile's measure, on the physics' links)."""
+        a = self.arm.aperture
+        frame = None if kind == "pinch" else self.link_pose(self.arm.frame("power"))
+        return a.measure(kind, self.link_pose, frame)
 
     # -- commands and stepping -----------------------------------------------------------------------
     def check_command(self, q) -> np.ndarray:
@@ -323,8 +335,8 @@ class SimWorld:
     def apply_command(self, q) -> None:
         """Validate, couple the fingers, and set the position targets (raises ProtocolError; then the robot holds)."""
         q = self.check_command(q).copy()
-        for idx in self._finger_idx.values():
-            q[idx] = motors_to_joints(joints_to_motors(q[idx]))
+        for hand, idx in self._hands:
+            q[idx] = hand.to_joints(hand.to_motors(q[idx]))
         q = self.description.clip(q)
         q[~self.moving] = self._welded_q[~self.moving]  # welded: a command cannot move them
         # Velocity feed-forward for the next period only, bounded by the joint velocity limits.
@@ -362,8 +374,17 @@ class SimWorld:
             pb.getClosestPoints(self.robot, body, margin, physicsClientId=self.client) for body in self.objects.values()
         )
 
-    def render(self, size=(480, 360), target=(-0.36, 0.12, -0.05), distance=0.38, yaw=125.0, pitch=-30.0) -> np.ndarray:
-        """Offscreen RGB image of the scene (tiny renderer, works headless), shape (height, width, 3), uint8."""
+    def render(self, size=(480, 360), target=None, distance=None, yaw=None, pitch=None) -> np.ndarray:
+        """Offscreen RGB image of the scene (tiny renderer, works headless), shape (height, width, 3), uint8.
+
+        The camera's defaults are the profile's (``[scene] camera``): ``target`` [m], ``distance`` [m],
+        ``yaw`` and ``pitch`` [deg].
+        """
+        cam = self.scene.camera
+        target = cam["target"] if target is None else target
+        distance = cam["distance"] if distance is None else distance
+        yaw = cam["yaw"] if yaw is None else yaw
+        pitch = cam["pitch"] if pitch is None else pitch
         view = pb.computeViewMatrixFromYawPitchRoll(
             list(target), distance, yaw, pitch, 0.0, 2, physicsClientId=self.client
         )

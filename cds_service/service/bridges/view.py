@@ -23,8 +23,7 @@ from pathlib import Path
 import numpy as np
 
 from ...errors import CDSError, ProtocolError
-from ...kinematics.icub import FINGERTIP_OFFSET_M
-from ...kinematics.ik import nominal_posture
+from ...kinematics.profile import load_profile
 from ...kinematics.robot_model import load_description, resolved_urdf_text
 from ..protocol import Keys, decode_joint_command, decode_reply
 
@@ -54,28 +53,37 @@ class LiveView:
         session: A zenoh session on the robot's network.
         robot_id: The robot.
         host, port: Where the page is served (``http://host:port``).
-        side: The hand whose aperture is plotted ("r" or "l").
+        side: The arm whose hand's aperture is plotted (its name in the profile; "": the first).
         history_s: The plot's time window [s].
+        profile: The robot profile (a shipped name, a path or a loaded one; default: the iCub).
     """
 
     def __init__(
-        self, session, robot_id: str, host: str = "127.0.0.1", port: int = 8080, side: str = "r", history_s=10.0
+        self,
+        session,
+        robot_id: str,
+        host: str = "127.0.0.1",
+        port: int = 8080,
+        side: str = "",
+        history_s=10.0,
+        profile=None,
     ):
         viser, yourdfpy, ViserUrdf = _viser()
         self.keys = Keys(robot_id)
-        self.desc = load_description()
+        self.profile = load_profile(profile)
+        self.arm = self.profile.arm(side)
+        self.desc = load_description(self.profile)
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.url = f"http://{host}:{self.server.get_port()}"
         cam = self.server.initial_camera
         cam.position, cam.look_at, cam.up = CAMERA_POSITION, CAMERA_LOOK_AT, (0.0, 0.0, 1.0)
         with tempfile.TemporaryDirectory() as tmp:  # yourdfpy wants files: the URDF with absolute mesh paths
             path = Path(tmp) / "robot.urdf"
-            path.write_text(resolved_urdf_text())
+            path.write_text(resolved_urdf_text(self.profile))
             self.urdf = yourdfpy.URDF.load(str(path), load_meshes=True, build_scene_graph=True)
         self.robot = ViserUrdf(self.server, self.urdf, root_node_name="/robot")
         self._urdf_names = list(self.robot.get_actuated_joint_names())
         self._index = {n: i for i, n in enumerate(self._urdf_names)}
-        self._tips = (f"{side}_thumb_3_link", f"{side}_index_3_link")
         self.server.scene.add_grid("/ground", width=2.0, height=2.0, position=(0.0, 0.0, -0.1))
         self.target = self.server.scene.add_icosphere("/target", radius=0.012, color=_TARGET_COLOR, visible=False)
         self.objects: dict = {}
@@ -100,7 +108,7 @@ class LiveView:
             session.declare_subscriber(getattr(self.keys, name), lambda s, name=name: self._keep(name, s))
             for name in ("joint_command", "target", "status", "objects")
         ]
-        self.show_command(nominal_posture(self.desc))  # until the first command
+        self.show_command(self.desc.home())  # until the first command
 
     def _keep(self, name: str, sample) -> None:
         with self._lock:
@@ -119,12 +127,13 @@ class LiveView:
         self.urdf.update_cfg(cfg)
 
     def aperture_m(self) -> float:
-        """The thumb-index distance of the pose last shown [m]."""
-        tips = []
-        for link in self._tips:
+        """The pinch aperture of the pose last shown [m] (the profile's measure)."""
+
+        def pose(link: str):
             T = self.urdf.get_transform(link, self.urdf.base_link)
-            tips.append(T[:3, :3] @ np.asarray(FINGERTIP_OFFSET_M) + T[:3, 3])
-        return float(np.linalg.norm(tips[0] - tips[1]))
+            return T[:3, 3], T[:3, :3]
+
+        return self.arm.aperture.measure("pinch", pose)
 
     def update(self) -> None:
         """Apply the latest command, target, objects and status to the page."""

@@ -25,7 +25,8 @@ import numpy as np
 from ...cds.coupling import norm_with_tolerance
 from ...cds.grasp_set import GraspSet
 from ...config import Config
-from ...kinematics.icub import finger_joints
+from ...errors import ConfigError
+from ...kinematics.profile import ArmProfile, RobotProfile, load_profile
 from ..protocol import Keys, excerpt
 from . import intake
 from .state import MAX_SENDERS, PHASES, Input, Intake, LoopSetup, LoopState, TickOutput
@@ -53,8 +54,8 @@ def _on(kind: str) -> Callable[[ControlLoop, object, float], dict | None]:
 class ControlLoop:
     """CDS + IK + safety filter for one robot (see the module docstring).
 
-    ``grasp_set`` is the learned grasp set, ``config`` the service's configuration, ``ik``
-    any :class:`~.tick.HandIK` (default: a placo
+    ``grasp_set`` is the learned grasp set, ``config`` the service's configuration (its
+    ``[robot] profile`` names the robot), ``ik`` any :class:`~.tick.HandIK` (default: a placo
     :class:`~cds_service.kinematics.ik.WholeBodyIK` built from ``config``, built anew at a
     reset: its solver keeps a warm start). :attr:`state` is the state after the last
     message or tick, :attr:`setup` what the configuration and the robot fix,
@@ -67,12 +68,13 @@ class ControlLoop:
         svc = self.config.service
         self.keys = Keys(svc.robot_id)
         dt = 1.0 / svc.rate_hz
+        self.profile, self.arm = _robot(self.config, grasp_set)
         self.ik = ik or _default_ik(self.config, dt)
         self._ik_factory = None if ik is not None else (lambda: _default_ik(self.config, dt))
         if svc.arrival_tolerance_m > 0:
             grasp_set = _with_arrival_tolerance(grasp_set, svc.arrival_tolerance_m)
         self.grasp_set = grasp_set
-        self.setup = _setup(self.config, grasp_set, self.keys, self.ik, dt)
+        self.setup = _setup(self.config, grasp_set, self.keys, self.ik, dt, self.arm)
         grasp = svc.initial_grasp or grasp_set.names[0]
         grasp_set[grasp]  # raises on an unknown grasp
         self.state = LoopState.fresh(self.setup.new_controller(grasp))
@@ -200,7 +202,22 @@ class ControlLoop:
         return out
 
 
-def _setup(config: Config, grasp_set: GraspSet, keys: Keys, ik: HandIK, dt: float) -> LoopSetup:
+def _robot(config: Config, grasp_set: GraspSet) -> tuple[RobotProfile, ArmProfile]:
+    """The configured robot profile and arm; ConfigError for a grasp set learned for another hand (both motor counts)."""
+    profile = load_profile(config.robot.profile)
+    arm = profile.arm(config.service.side)
+    robot = profile.name
+    for name in grasp_set.names:
+        n = len(grasp_set[name].final_fingers)
+        if n != arm.hand.n_motors:
+            raise ConfigError(
+                f"grasp {name!r} of the grasp set has {n} finger motors; robot {robot!r} (arm {arm.name!r})"
+                f" has {arm.hand.n_motors} ({', '.join(arm.hand.motors)}): learn the grasp set from its demonstrations"
+            )
+    return profile, arm
+
+
+def _setup(config: Config, grasp_set: GraspSet, keys: Keys, ik: HandIK, dt: float, arm: ArmProfile) -> LoopSetup:
     svc = config.service
     desc = ik.description
     return LoopSetup(
@@ -209,7 +226,8 @@ def _setup(config: Config, grasp_set: GraspSet, keys: Keys, ik: HandIK, dt: floa
         keys=keys,
         desc=desc,
         dt=dt,
-        fingers_idx=desc.index(finger_joints(svc.side)),
+        hand=arm.hand,
+        fingers_idx=desc.index(arm.hand.joints),
         step=desc.velocity * dt,
         R_world_task=_rot_z(svc.task_frame_yaw_deg),
         hand_frames={kind: ik.frame_name(kind) for kind in ("power", "pinch")},
@@ -247,5 +265,6 @@ def _default_ik(config: Config, dt: float) -> HandIK:
             orientation_weight=ik.orientation_weight,
             posture_weight=ik.posture_weight,
             side=config.service.side,
-        )
+        ),
+        profile=config.robot.profile,
     )

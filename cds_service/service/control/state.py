@@ -16,6 +16,7 @@ import numpy as np
 
 from ...cds.grasp_set import CDSController, GraspSet
 from ...config import Config
+from ...kinematics.profile import HandMap
 from ...kinematics.robot_model import RobotDescription
 from ..protocol import JointState, Keys
 
@@ -60,7 +61,8 @@ class LoopSetup:
         keys: The robot's Zenoh keys (the error records name them).
         desc: The robot description (joint order, limits, velocity limits).
         dt: The control period [s].
-        fingers_idx: The controlled hand's finger joints in ``desc``'s order.
+        hand: The controlled hand's motors and how they drive its finger joints (the robot profile's).
+        fingers_idx: The controlled hand's finger joints in ``desc``'s order (``hand.joints``).
         step: Velocity limit x dt per joint [rad].
         R_world_task: The task frame's axes in the world.
         hand_frames: The IK frame of each hand kind ("power", "pinch").
@@ -72,6 +74,7 @@ class LoopSetup:
     keys: Keys
     desc: RobotDescription
     dt: float
+    hand: HandMap
     fingers_idx: np.ndarray
     step: np.ndarray
     R_world_task: np.ndarray

@@ -8,8 +8,9 @@ Per tick:
    perturbation of the running CDS (alpha and beta predicted from the hand speed so
    far), with no re-planning; then the CDS of the active grasp takes one step
    (Algorithm 1);
-3. the whole-body IK turns the desired hand position, orientation and finger motors
-   into joint positions;
+3. the whole-body IK turns the desired hand position and orientation into joint
+   positions, and the robot profile's hand map turns the finger motors into the finger
+   joints;
 4. a last filter makes every command finite, inside the position limits and within
    velocity limit x dt of the previous command.
 
@@ -41,7 +42,6 @@ import numpy as np
 from ..._numeric import all_finite
 from ...errors import CDSError
 from ...kinematics.goal import HandGoal
-from ...kinematics.hand_coupling import MOTOR_RANGES_RAD, joints_to_motors
 from ...kinematics.robot_model import RobotDescription
 from ..protocol import JointState, excerpt
 from .intake import error_record
@@ -63,7 +63,7 @@ class HandIK(Protocol):
     description: RobotDescription
 
     def frame_name(self, kind: str) -> str:
-        """The frame a hand of ``kind`` ("power" or "pinch") is controlled by."""
+        """The frame a hand of ``kind`` ("palm", "power" or "pinch") is controlled by."""
         ...
 
     def pose(self, q, frame: str) -> tuple[np.ndarray, np.ndarray]:
@@ -199,8 +199,7 @@ def _hand_task(setup: LoopSetup, ik: HandIK, q: np.ndarray, kind: str) -> tuple[
 
 
 def _fingers_motors(setup: LoopSetup, q: np.ndarray) -> np.ndarray:
-    m = joints_to_motors(q[setup.fingers_idx])
-    return np.clip(m, MOTOR_RANGES_RAD[:, 0], MOTOR_RANGES_RAD[:, 1])
+    return setup.hand.clip(setup.hand.to_motors(q[setup.fingers_idx]))
 
 
 def _command(setup: LoopSetup, ik: HandIK, s: LoopState, q_start: np.ndarray) -> tuple[np.ndarray, LoopState]:
@@ -210,8 +209,10 @@ def _command(setup: LoopSetup, ik: HandIK, s: LoopState, q_start: np.ndarray) ->
     if s.phase in ("reaching", "converged"):
         ctrl = copy.copy(s.controller)
         cmd = ctrl.tick(_hand_task(setup, ik, q_start, kind)[0])  # the CDS runs in the task frame
-        goal = HandGoal(kind, R_world_task @ cmd.hand_pos, R_world_task @ cmd.hand_rotation, cmd.fingers)
+        goal = HandGoal(kind, R_world_task @ cmd.hand_pos, R_world_task @ cmd.hand_rotation)
         q, report = ik.solve(q_start, goal)
+        q = q.copy()
+        q[setup.fingers_idx] = setup.hand.to_joints(cmd.fingers)  # the finger slave, through the hand map
         phase = "converged" if cmd.converged else "reaching"
         return q, s.replace(controller=ctrl, phase=phase, last_ik=report, alpha_beta=(cmd.alpha, cmd.beta))
     if s.phase == "carrying":

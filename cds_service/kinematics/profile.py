@@ -1,0 +1,618 @@
+"""Robot profiles: everything robot-specific, as data, in one TOML file per robot.
+
+A profile names the robot's URDF and says what the rest of the package needs to know
+about it and cannot read from the URDF: which joints the IK drives for each arm, the
+hand's frames per grasp kind, the finger motors and how they drive the URDF's finger
+joints, how the hand's opening (the aperture) is measured, the grasp postures per
+grasp label, extra IK constraints, the home posture, and where the scene (table,
+stand, objects, the hand's start) sits in the robot's frame. Nothing else in the
+package holds a joint name, a link name or a motor count. ``docs/robots.md`` describes
+every key; the shipped profiles are package data (``kinematics/profiles/*.toml``,
+listed by :func:`shipped_profiles`), a user's is a path.
+
+The hand map is linear, ``q_fingers = C m + d`` (``C`` shape (n_joints, n_motors)):
+one motor to one joint, a mimic joint (a second row on the same motor) and a
+tendon coupling (the iCub's 9 motors to 20 joints) are all rows of it.
+
+Reading a profile is plain TOML and numpy: no kinematics library is loaded.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._numeric import all_finite
+from ..errors import ConfigError, DataError, ShapeError
+
+__all__ = [
+    "ProfileError",
+    "HandMap",
+    "Aperture",
+    "JointHalfSpaces",
+    "ArmProfile",
+    "GraspPosture",
+    "Scene",
+    "RobotProfile",
+    "load_profile",
+    "shipped_profiles",
+    "DEFAULT_PROFILE",
+]
+
+DEFAULT_PROFILE = "icub"
+_FRAME_KINDS = ("palm", "power", "pinch")
+#: The experiments' scenarios (:data:`cds_service.sim.scenarios.SCENARIOS`): a profile runs all unless it says.
+_SCENARIOS = ("reach", "target_jump", "falling_object", "pinch_to_power", "held_hand")
+
+
+class ProfileError(ConfigError):
+    """A robot profile that cannot be used: the message names the file and the key."""
+
+
+# -- the parts ---------------------------------------------------------------------------------------
+@dataclass(frozen=True, eq=False)
+class HandMap:
+    """The hand's motors and the URDF finger joints they drive: ``q = C m + d``.
+
+    Attributes:
+        motors: Motor names, shape (n_motors,).
+        ranges: Motor ranges [rad or m], shape (n_motors, 2).
+        joints: The URDF finger joints driven, shape (n_joints,).
+        matrix: ``C``, shape (n_joints, n_motors).
+        offset: ``d`` [rad or m], shape (n_joints,).
+    """
+
+    motors: tuple[str, ...]
+    ranges: np.ndarray
+    joints: tuple[str, ...]
+    matrix: np.ndarray
+    offset: np.ndarray
+    _pinv: np.ndarray = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "_pinv", np.linalg.pinv(self.matrix))
+
+    @property
+    def n_motors(self) -> int:
+        """Number of finger motors (the finger slave's dimension)."""
+        return len(self.motors)
+
+    @property
+    def joint_ranges(self) -> np.ndarray:
+        """The joints' ranges, the image of the motor ranges, shape (n_joints, 2)."""
+        lo, hi = self.to_joints(self.ranges[:, 0]), self.to_joints(self.ranges[:, 1])
+        return np.sort(np.stack([lo, hi], axis=1), axis=1)
+
+    def _check(self, x, n: int, name: str) -> np.ndarray:
+        arr = np.asarray(x, dtype=float)
+        if arr.shape[-1:] != (n,):
+            raise ShapeError(f"{name} must have {n} entries in its last axis, got shape {arr.shape}")
+        if not all_finite(arr):
+            raise DataError(f"{name} holds NaN or inf")
+        return arr
+
+    def to_joints(self, motors) -> np.ndarray:
+        """The finger joints from the motors; batched over leading axes."""
+        return self._check(motors, self.n_motors, "motors") @ self.matrix.T + self.offset
+
+    def to_motors(self, joints) -> np.ndarray:
+        """The motors that best explain the finger joints (least squares; exact in the map's image)."""
+        return (self._check(joints, len(self.joints), "joints") - self.offset) @ self._pinv.T
+
+    def clip(self, motors) -> np.ndarray:
+        """``motors`` clipped into their ranges."""
+        return np.clip(np.asarray(motors, dtype=float), self.ranges[:, 0], self.ranges[:, 1])
+
+
+@dataclass(frozen=True, eq=False)
+class Aperture:
+    """How the hand's opening is measured, from the fingers alone (one formula per frame kind).
+
+    ``pinch``: the distance between two fingertips, less ``less_m``. ``power``: twice the
+    distance of one fingertip from the power frame's grasp axis (its y axis), less
+    ``less_m``. Both are fixed in the hand, so they change only when the fingers move.
+
+    Attributes:
+        tips: Fingertip name -> (link, the tip's offset in the link [m], shape (3,)).
+        pinch: The two fingertips of the pinch measure.
+        power: The fingertip of the power measure.
+        less_m: Subtracted from both (a phalanx's thickness) [m].
+    """
+
+    tips: dict[str, tuple[str, np.ndarray]]
+    pinch: tuple[str, str]
+    power: str
+    less_m: float
+
+    def tip_links(self) -> tuple[str, ...]:
+        """The links the measure needs the poses of."""
+        return tuple(dict.fromkeys(link for link, _ in self.tips.values()))
+
+    def measure(self, kind: str, link_pose, frame_pose: tuple[np.ndarray, np.ndarray] | None = None) -> float:
+        """The aperture [m] across a hand of ``kind`` ("pinch", else the power measure).
+
+        Args:
+            kind: "pinch" for the tip-to-tip distance, anything else for the power measure.
+            link_pose: ``link -> (position [m], rotation)`` in one frame (any kinematics library's).
+            frame_pose: The power frame's (position, rotation) in that frame (the power measure).
+        """
+
+        def tip(name: str) -> np.ndarray:
+            link, offset = self.tips[name]
+            p, R = link_pose(link)
+            return np.asarray(p, dtype=float) + np.asarray(R, dtype=float) @ offset
+
+        if kind == "pinch":
+            a, b = self.pinch
+            return float(np.linalg.norm(tip(a) - tip(b))) - self.less_m
+        if frame_pose is None:
+            raise ValueError("the power aperture needs the power frame's pose")
+        pos, R = frame_pose
+        axis = np.asarray(R, dtype=float)[:, 1]
+        d = tip(self.power) - np.asarray(pos, dtype=float)
+        return 2.0 * float(np.linalg.norm(d - (d @ axis) * axis)) - self.less_m
+
+
+@dataclass(frozen=True, eq=False)
+class JointHalfSpaces:
+    """An extra IK constraint by name: ``G q <= h`` on ``joints`` (a hard constraint of the QP).
+
+    Attributes:
+        name: The constraint's name (the profile's key).
+        joints: The joints it bounds, shape (n,).
+        G: shape (k, n).
+        h: shape (k,) [rad].
+    """
+
+    name: str
+    joints: tuple[str, ...]
+    G: np.ndarray
+    h: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class ArmProfile:
+    """One arm the CDS can drive, and its hand.
+
+    Attributes:
+        name: The arm's key in the profile (the service's ``side``).
+        joints: The joints the IK drives for it (torso or waist, then the arm), in QP order.
+        frames: Frame kind (``palm``, ``power``, ``pinch``) -> URDF link.
+        hand: Its finger motors and how they drive the finger joints.
+        aperture: How its opening is measured.
+        reopen_joint: The finger joint whose motion the trials record (the paper's index joint).
+        reopen_sign: +1 when that joint's angle grows as the hand closes, -1 when it shrinks.
+        held_link: The link a held-hand perturbation holds.
+        constraints: Extra IK constraints (half-spaces on joints).
+    """
+
+    name: str
+    joints: tuple[str, ...]
+    frames: dict[str, str]
+    hand: HandMap
+    aperture: Aperture
+    reopen_joint: str
+    reopen_sign: float
+    held_link: str
+    constraints: tuple[JointHalfSpaces, ...] = ()
+
+    @property
+    def reopen_motor(self) -> int:
+        """The index of the motor that drives :attr:`reopen_joint` the most (the iCub's index proximal)."""
+        row = self.hand.matrix[self.hand.joints.index(self.reopen_joint)]
+        return int(np.argmax(np.abs(row)))
+
+    def frame(self, kind: str) -> str:
+        """The link of a frame kind; KeyError naming the kinds."""
+        if kind not in self.frames:
+            raise KeyError(f"unknown frame kind {kind!r}; choose one of {list(self.frames)}")
+        return self.frames[kind]
+
+
+@dataclass(frozen=True, eq=False)
+class GraspPosture:
+    """A grasp label's hand: motors open and closed on the object, the palm relative to the object.
+
+    Attributes:
+        open: Motors with the hand open [rad or m], shape (n_motors,).
+        closed: Motors closed on the object, shape (n_motors,).
+        palm: The hand's orientation relative to the object's (task) frame, shape (3, 3).
+        object_size_m: The typical object's width [m].
+    """
+
+    open: np.ndarray
+    closed: np.ndarray
+    palm: np.ndarray
+    object_size_m: float
+
+
+@dataclass(frozen=True, eq=False)
+class Scene:
+    """Where the experiments' scene sits in the robot's root frame (all [m]).
+
+    Attributes:
+        table_top_z: Height of the table top.
+        table_centre: The table's centre (x, y).
+        table_half: The table's half extents (x, y, z).
+        stand_height: Objects rest on stands this tall.
+        object_x: The range an object's x is drawn from.
+        object_y: The range an object's y is drawn from.
+        start_offset: The hand's start, from the object, shape (3,).
+        start_jitter: Half the range of the start's random offset per axis.
+        jump_sign: The side a target jump goes (+1 or -1 along y): away from where the hand comes from.
+        palm_down: The palm frame's rotation in the world for a palm-down grasp, shape (3, 3).
+        camera: The offscreen camera's ``target`` (3,), ``distance``, ``yaw``, ``pitch`` [deg].
+    """
+
+    table_top_z: float
+    table_centre: tuple[float, float]
+    table_half: tuple[float, float, float]
+    stand_height: float
+    object_x: tuple[float, float]
+    object_y: tuple[float, float]
+    start_offset: np.ndarray
+    start_jitter: float
+    jump_sign: float
+    palm_down: np.ndarray
+    camera: dict[str, Any]
+
+
+@dataclass(frozen=True, eq=False)
+class RobotProfile:
+    """A robot, as the package needs it (see the module docstring).
+
+    Attributes:
+        name: The profile's name.
+        path: The file it was read from.
+        summary: One line on the robot.
+        urdf: The URDF file, resolved (package data, example-robot-data, or a path).
+        root_frame: The robot's root link (the world frame of the service).
+        extra_frames: Fixed frames added to the URDF: name -> (parent link, xyz [m], rpy [rad]).
+        groups: Ordered joint groups; the canonical joint order is theirs, then any other joint in file order.
+        arms: Arm name -> :class:`ArmProfile` (the first is the default).
+        home: The home posture: joint -> [rad or m] (other joints: 0, clipped into the limits).
+        grasps: Grasp label -> :class:`GraspPosture`.
+        scene: Where the scene sits.
+        scenarios: The experiments' scenarios this robot runs (the others need what it has not, and
+            the profile says why in a comment).
+    """
+
+    name: str
+    path: Path
+    summary: str
+    urdf: Path
+    root_frame: str
+    extra_frames: dict[str, tuple[str, tuple[float, ...], tuple[float, ...]]]
+    groups: dict[str, tuple[str, ...]]
+    arms: dict[str, ArmProfile]
+    home: dict[str, float]
+    grasps: dict[str, GraspPosture]
+    scene: Scene
+    scenarios: tuple[str, ...] = ()
+
+    def arm(self, side: str | None = None) -> ArmProfile:
+        """The arm named ``side`` (None or "": the profile's first); ProfileError naming the arms."""
+        if not side:
+            return next(iter(self.arms.values()))
+        if side not in self.arms:
+            raise ProfileError(f"{self.path}: robot {self.name!r} has no arm {side!r}; its arms: {list(self.arms)}")
+        return self.arms[side]
+
+    @property
+    def canonical_order(self) -> tuple[str, ...]:
+        """The joints of :attr:`groups`, in order."""
+        return tuple(j for names in self.groups.values() for j in names)
+
+    @property
+    def finger_joints(self) -> tuple[str, ...]:
+        """Every finger joint of every arm's hand."""
+        return tuple(j for arm in self.arms.values() for j in arm.hand.joints)
+
+
+# -- reading -----------------------------------------------------------------------------------------
+def _profiles_folder() -> Path:
+    return Path(str(resources.files("cds_service.kinematics").joinpath("profiles")))
+
+
+def shipped_profiles() -> dict[str, Path]:
+    """The profiles shipped with the package: name -> file."""
+    return {p.stem: p for p in sorted(_profiles_folder().glob("*.toml"))}
+
+
+class _Reader:
+    """Typed access to a profile's TOML with errors that name the file and the key."""
+
+    def __init__(self, path: Path, data: dict):
+        self.path = path
+        self.data = data
+
+    def fail(self, key: str, problem: str) -> ProfileError:
+        return ProfileError(f"{self.path}: {key}: {problem}")
+
+    def get(self, key: str, default: Any = ..., table: dict | None = None, prefix: str = "") -> Any:
+        node: Any = self.data if table is None else table
+        full = f"{prefix}{key}"
+        for part in key.split("."):
+            if not isinstance(node, dict) or part not in node:
+                if default is ...:
+                    raise self.fail(full, "missing")
+                return default
+            node = node[part]
+        return node
+
+    def number(self, key: str, value: Any) -> float:
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+            raise self.fail(key, f"must be a finite number, got {value!r}")
+        return float(value)
+
+    def numbers(self, key: str, value: Any, n: int | None = None) -> np.ndarray:
+        if not isinstance(value, list):
+            raise self.fail(key, f"must be a list of numbers, got {value!r}")
+        arr = np.array([self.number(key, v) for v in value], dtype=float)
+        if n is not None and arr.shape != (n,):
+            raise self.fail(key, f"must have {n} numbers, got {len(value)}")
+        return arr
+
+    def matrix(self, key: str, value: Any, shape: tuple[int, int] | None = None) -> np.ndarray:
+        if not isinstance(value, list) or not value or not all(isinstance(r, list) for r in value):
+            raise self.fail(key, "must be a list of rows of numbers")
+        rows = [self.numbers(key, r) for r in value]
+        if len({len(r) for r in rows}) != 1:
+            raise self.fail(key, "rows of different lengths")
+        arr = np.array(rows)
+        if shape is not None and arr.shape != shape:
+            raise self.fail(key, f"must have shape {shape}, got {arr.shape}")
+        return arr
+
+    def names(self, key: str, value: Any) -> tuple[str, ...]:
+        if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
+            raise self.fail(key, f"must be a list of names, got {value!r}")
+        if len(set(value)) != len(value):
+            raise self.fail(key, f"names a joint twice: {value}")
+        return tuple(value)
+
+    def text(self, key: str, value: Any) -> str:
+        if not isinstance(value, str) or not value:
+            raise self.fail(key, f"must be a non-empty string, got {value!r}")
+        return value
+
+    def rotation(self, key: str, value: Any) -> np.ndarray:
+        R = self.matrix(key, value, (3, 3))
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+            raise self.fail(key, "must be a rotation matrix (orthonormal rows, determinant +1)")
+        return R
+
+
+def load_profile(profile: str | Path | RobotProfile | None = None) -> RobotProfile:
+    """A robot profile by shipped name (``"icub"``, ``"panda"``), by path, or passed through.
+
+    Raises:
+        ProfileError: no such profile, not TOML, or a key missing or invalid (named with the file).
+    """
+    if isinstance(profile, RobotProfile):
+        return profile
+    profile = DEFAULT_PROFILE if profile is None or profile == "" else profile
+    shipped = shipped_profiles()
+    path = shipped.get(str(profile)) if isinstance(profile, str) else None
+    if path is None:
+        path = Path(profile)
+        if not path.is_file():
+            raise ProfileError(f"no robot profile {str(profile)!r}: not a file, nor a shipped profile {list(shipped)}")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ProfileError(f"{path}: not valid TOML: {exc}") from None
+    return _parse(_Reader(path, data))
+
+
+def _urdf(r: _Reader) -> Path:
+    table = r.get("urdf")
+    kinds = [k for k in ("package", "example_robot_data", "file") if k in table]
+    if len(kinds) != 1:
+        raise r.fail("urdf", "give exactly one of package, example_robot_data or file")
+    kind = kinds[0]
+    ref = r.text(f"urdf.{kind}", table[kind])
+    if kind == "package":
+        path = Path(str(resources.files("cds_service.kinematics").joinpath("data", ref)))
+    elif kind == "example_robot_data":
+        from .robot_files import example_robot_data_share
+
+        path = example_robot_data_share() / "example-robot-data" / "robots" / ref
+    else:
+        path = (r.path.parent / ref).resolve()
+    if not path.is_file():
+        raise r.fail(f"urdf.{kind}", f"no URDF at {path}")
+    return path
+
+
+def _hand(r: _Reader, key: str, table: dict) -> HandMap:
+    motors = r.get("motors", table=table, prefix=f"{key}.")
+    if not isinstance(motors, list) or not motors:
+        raise r.fail(f"{key}.motors", "must be a list of {name, lower, upper} tables")
+    names, ranges = [], []
+    for i, m in enumerate(motors):
+        k = f"{key}.motors[{i}]"
+        names.append(r.text(f"{k}.name", r.get("name", table=m, prefix=f"{k}.")))
+        lo = r.number(f"{k}.lower", r.get("lower", table=m, prefix=f"{k}."))
+        hi = r.number(f"{k}.upper", r.get("upper", table=m, prefix=f"{k}."))
+        if lo > hi:
+            raise r.fail(k, f"lower {lo} above upper {hi}")
+        ranges.append((lo, hi))
+    if len(set(names)) != len(names):
+        raise r.fail(f"{key}.motors", f"a motor is named twice: {names}")
+    rows = r.get("joints", table=table, prefix=f"{key}.")
+    if not isinstance(rows, list) or not rows:
+        raise r.fail(f"{key}.joints", "must be a list of {joint, motors, offset} tables")
+    joints, C, d = [], np.zeros((len(rows), len(names))), np.zeros(len(rows))
+    for i, row in enumerate(rows):
+        k = f"{key}.joints[{i}]"
+        joints.append(r.text(f"{k}.joint", r.get("joint", table=row, prefix=f"{k}.")))
+        d[i] = r.number(f"{k}.offset", r.get("offset", 0.0, table=row))
+        gains = r.get("motors", {}, table=row)
+        if not isinstance(gains, dict):
+            raise r.fail(f"{k}.motors", "must be a table motor = gain")
+        for motor, gain in gains.items():
+            if motor not in names:
+                raise r.fail(f"{k}.motors.{motor}", f"unknown motor; the hand's motors: {names}")
+            C[i, names.index(motor)] = r.number(f"{k}.motors.{motor}", gain)
+    if len(set(joints)) != len(joints):
+        raise r.fail(f"{key}.joints", "a joint is listed twice")
+    return HandMap(tuple(names), np.array(ranges, dtype=float), tuple(joints), C, d)
+
+
+def _aperture(r: _Reader, key: str, table: dict) -> Aperture:
+    tips_t = r.get("tips", table=table, prefix=f"{key}.")
+    if not isinstance(tips_t, dict) or not tips_t:
+        raise r.fail(f"{key}.tips", "must be a table name = {link, offset}")
+    tips = {}
+    for name, t in tips_t.items():
+        k = f"{key}.tips.{name}"
+        link = r.text(f"{k}.link", r.get("link", table=t, prefix=f"{k}."))
+        tips[name] = (link, r.numbers(f"{k}.offset", r.get("offset", [0.0, 0.0, 0.0], table=t), 3))
+    pinch = r.names(f"{key}.pinch", r.get("pinch", table=table, prefix=f"{key}."))
+    power = r.text(f"{key}.power", r.get("power", table=table, prefix=f"{key}."))
+    for k, name in [(f"{key}.pinch", n) for n in pinch] + [(f"{key}.power", power)]:
+        if name not in tips:
+            raise r.fail(k, f"unknown fingertip {name!r}; tips: {list(tips)}")
+    if len(pinch) != 2:
+        raise r.fail(f"{key}.pinch", "must name two fingertips")
+    less = r.number(f"{key}.less_m", r.get("less_m", 0.0, table=table))
+    return Aperture(tips, (pinch[0], pinch[1]), power, less)
+
+
+def _constraint(r: _Reader, name: str) -> JointHalfSpaces:
+    key = f"constraints.{name}"
+    t = r.get(key)
+    kind = r.get("kind", table=t, prefix=f"{key}.")
+    if kind != "joint_half_spaces":
+        raise r.fail(f"{key}.kind", f"unknown kind {kind!r}; kinds: ['joint_half_spaces']")
+    joints = r.names(f"{key}.joints", r.get("joints", table=t, prefix=f"{key}."))
+    G = r.matrix(f"{key}.G", r.get("G", table=t, prefix=f"{key}."))
+    if G.shape[1] != len(joints):
+        raise r.fail(f"{key}.G", f"has {G.shape[1]} columns for {len(joints)} joints")
+    h = r.numbers(f"{key}.h", r.get("h", table=t, prefix=f"{key}."), G.shape[0])
+    return JointHalfSpaces(name, joints, G, h)
+
+
+def _arm(r: _Reader, name: str) -> ArmProfile:
+    key = f"arms.{name}"
+    t = r.get(key)
+    frames_t = r.get("frames", table=t, prefix=f"{key}.")
+    missing = [k for k in _FRAME_KINDS if k not in frames_t]
+    if missing:
+        raise r.fail(f"{key}.frames", f"missing the frame kinds {missing} (kinds: {list(_FRAME_KINDS)})")
+    frames = {k: r.text(f"{key}.frames.{k}", frames_t[k]) for k in _FRAME_KINDS}
+    hand = _hand(r, f"{key}.hand", r.get("hand", table=t, prefix=f"{key}."))
+    reopen = r.get("reopen", table=t, prefix=f"{key}.")
+    reopen_joint = r.text(f"{key}.reopen.joint", r.get("joint", table=reopen, prefix=f"{key}.reopen."))
+    if reopen_joint not in hand.joints:
+        raise r.fail(f"{key}.reopen.joint", f"{reopen_joint!r} is not a joint of the hand {list(hand.joints)}")
+    closes = r.get("closes", table=reopen, prefix=f"{key}.reopen.")
+    if closes not in ("up", "down"):
+        raise r.fail(
+            f"{key}.reopen.closes", f"must be 'up' or 'down' (the joint's angle as the hand closes), got {closes!r}"
+        )
+    constraints = tuple(_constraint(r, c) for c in r.names(f"{key}.constraints", r.get("constraints", [], table=t)))
+    return ArmProfile(
+        name=name,
+        joints=r.names(f"{key}.joints", r.get("joints", table=t, prefix=f"{key}.")),
+        frames=frames,
+        hand=hand,
+        aperture=_aperture(r, f"{key}.aperture", r.get("aperture", table=t, prefix=f"{key}.")),
+        reopen_joint=reopen_joint,
+        reopen_sign=1.0 if closes == "up" else -1.0,
+        held_link=r.text(f"{key}.held_link", r.get("held_link", table=t, prefix=f"{key}.")),
+        constraints=constraints,
+    )
+
+
+def _grasps(r: _Reader, n_motors: int) -> dict[str, GraspPosture]:
+    out = {}
+    for label, t in r.get("grasps").items():
+        key = f"grasps.{label}"
+        out[label] = GraspPosture(
+            open=r.numbers(f"{key}.open", r.get("open", table=t, prefix=f"{key}."), n_motors),
+            closed=r.numbers(f"{key}.closed", r.get("closed", table=t, prefix=f"{key}."), n_motors),
+            palm=r.rotation(f"{key}.palm", r.get("palm", table=t, prefix=f"{key}.")),
+            object_size_m=r.number(f"{key}.object_size_m", r.get("object_size_m", table=t, prefix=f"{key}.")),
+        )
+    if not out:
+        raise r.fail("grasps", "no grasp labels")
+    return out
+
+
+def _pair(r: _Reader, key: str) -> tuple[float, float]:
+    a, b = r.numbers(key, r.get(key), 2)
+    if a > b:
+        raise r.fail(key, f"low {a} above high {b}")
+    return float(a), float(b)
+
+
+def _scene(r: _Reader) -> Scene:
+    cam = r.get("scene.camera")
+    camera = {
+        "target": tuple(r.numbers("scene.camera.target", r.get("target", table=cam, prefix="scene.camera."), 3)),
+        **{
+            k: r.number(f"scene.camera.{k}", r.get(k, table=cam, prefix="scene.camera."))
+            for k in ("distance", "yaw", "pitch")
+        },
+    }
+    sign = r.number("scene.jump_sign", r.get("scene.jump_sign"))
+    if sign not in (-1.0, 1.0):
+        raise r.fail("scene.jump_sign", f"must be 1 or -1, got {sign:g}")
+    return Scene(
+        table_top_z=r.number("scene.table_top_z", r.get("scene.table_top_z")),
+        table_centre=tuple(r.numbers("scene.table_centre", r.get("scene.table_centre"), 2)),
+        table_half=tuple(r.numbers("scene.table_half", r.get("scene.table_half"), 3)),
+        stand_height=r.number("scene.stand_height", r.get("scene.stand_height")),
+        object_x=_pair(r, "scene.object_x"),
+        object_y=_pair(r, "scene.object_y"),
+        start_offset=r.numbers("scene.start_offset", r.get("scene.start_offset"), 3),
+        start_jitter=r.number("scene.start_jitter", r.get("scene.start_jitter")),
+        jump_sign=sign,
+        palm_down=r.rotation("scene.palm_down", r.get("scene.palm_down")),
+        camera=camera,
+    )
+
+
+def _parse(r: _Reader) -> RobotProfile:
+    groups_t = r.get("joints")
+    if not isinstance(groups_t, dict) or not groups_t:
+        raise r.fail("joints", "must be a table of joint groups (group = [names])")
+    groups = {g: r.names(f"joints.{g}", v) for g, v in groups_t.items()}
+    arms_t = r.get("arms")
+    if not isinstance(arms_t, dict) or not arms_t:
+        raise r.fail("arms", "must hold at least one arm table")
+    arms = {name: _arm(r, name) for name in arms_t}
+    n_motors = {a.hand.n_motors for a in arms.values()}
+    if len(n_motors) != 1:
+        raise r.fail("arms", "every arm's hand must have the same number of motors")
+    extra = {}
+    for name, t in r.get("frames", {}).items():
+        key = f"frames.{name}"
+        extra[name] = (
+            r.text(f"{key}.parent", r.get("parent", table=t, prefix=f"{key}.")),
+            tuple(r.numbers(f"{key}.xyz", r.get("xyz", [0.0, 0.0, 0.0], table=t), 3)),
+            tuple(r.numbers(f"{key}.rpy", r.get("rpy", [0.0, 0.0, 0.0], table=t), 3)),
+        )
+    home = {j: r.number(f"home.{j}", v) for j, v in r.get("home", {}).items()}
+    return RobotProfile(
+        name=r.text("name", r.get("name")),
+        path=r.path,
+        summary=str(r.get("summary", "")),
+        urdf=_urdf(r),
+        root_frame=r.text("urdf.root", r.get("urdf.root")),
+        extra_frames=extra,
+        groups=groups,
+        arms=arms,
+        home=home,
+        grasps=_grasps(r, n_motors.pop()),
+        scene=_scene(r),
+        scenarios=r.names("scenarios", r.get("scenarios", list(_SCENARIOS))),
+    )
