@@ -102,7 +102,7 @@ def _cmd_bench_cds(args) -> int:
 def _cmd_bench_ik(args) -> int:
     from .bench.ik import run
 
-    run(n_targets=args.targets, ticks=args.ticks)
+    run(n_targets=args.targets, ticks=args.ticks, profile=args.robot)
     return 0
 
 
@@ -253,8 +253,11 @@ def _cmd_bench_turn(args) -> int:
 
     from .bench.turn import format_report, run
 
-    print(f"cds bench turn: palm down -> palm up at {args.placements} catch point(s), whole-body IK", flush=True)
-    result = run(placements=args.placements, random_state=args.seed)
+    print(
+        f"cds bench turn ({args.robot}): palm down -> palm up at {args.placements} catch point(s), whole-body IK",
+        flush=True,
+    )
+    result = run(placements=args.placements, random_state=args.seed, profile=args.robot)
     print(format_report(result))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -362,9 +365,13 @@ def _zenoh_flags(parser) -> None:
 
 def _cmd_generate(args) -> int:
     from .demos.generator import generate_demonstrations
+    from .kinematics.profile import load_profile
 
-    grasps = [g.strip() for g in args.grasps.split(",") if g.strip()]
-    paths = generate_demonstrations(args.out, grasps, args.unperturbed, args.perturbed, args.rate, args.seed)
+    profile = load_profile(args.robot)
+    grasps = list(profile.grasps) if args.grasps is None else [g.strip() for g in args.grasps.split(",") if g.strip()]
+    paths = generate_demonstrations(
+        args.out, grasps, args.unperturbed, args.perturbed, args.rate, args.seed, profile=profile
+    )
     print(f"wrote {len(paths)} SYNTHETIC trial file(s) ({', '.join(grasps)}) and session.json to {args.out}")
     return 0
 
@@ -387,16 +394,19 @@ def _cmd_learn(args) -> int:
 
     from .cds.grasp_set import learn_grasp_set
     from .demos import DemonstrationError, load_demonstrations, scan_demonstrations
+    from .kinematics.profile import load_profile
 
     t0 = time.perf_counter()
+    profile = load_profile(args.robot)  # the finger motors and grasp labels the trials are checked against
+    grasps, hand = tuple(profile.grasps), profile.arm().hand
     if args.skip_bad:
-        trials, bad = scan_demonstrations(args.demos)
+        trials, bad = scan_demonstrations(args.demos, grasps, hand)
         for name, problems in bad.items():
             print(f"skipped {name}: " + "; ".join(p.split(": ", 1)[-1] for p in problems), flush=True)
         if not trials:
             raise DemonstrationError([f"{args.demos}: no good trial left after skipping {len(bad)} bad file(s)"])
     else:
-        trials = load_demonstrations(args.demos)
+        trials = load_demonstrations(args.demos, grasps, hand)
     n_p = sum(t.perturbed for t in trials)
     print(
         f"loaded {len(trials)} trial(s) from {args.demos}: {len(trials) - n_p} unperturbed, {n_p} perturbed", flush=True
@@ -703,7 +713,8 @@ def _add_offline(sub) -> None:
 
     gen = sub.add_parser("generate-demos", help="write SYNTHETIC human-like reach-and-grasp demonstrations")
     gen.add_argument("-o", "--out", required=True, help="output folder")
-    gen.add_argument("--grasps", default="power_palm_down,power_palm_up,pinch")
+    gen.add_argument("--robot", default="icub", metavar="PROFILE", help="the robot whose hand the trials are for")
+    gen.add_argument("--grasps", default=None, help="comma-separated grasp labels (default: the robot profile's)")
     gen.add_argument("--unperturbed", type=int, default=12, help="unperturbed trials per grasp (default 12)")
     gen.add_argument("--perturbed", type=int, default=12, help="perturbed trials per grasp (default 12)")
     gen.add_argument("--rate", type=float, default=50.0, help="sampling rate [Hz] (default 50, as the paper)")
@@ -712,6 +723,9 @@ def _add_offline(sub) -> None:
 
     learn = sub.add_parser("learn", help="learn a grasp set (one CDS per grasp) from demonstrations")
     learn.add_argument("demos", help="folder of *.npz trials (docs/demonstrations.md)")
+    learn.add_argument(
+        "--robot", default="icub", metavar="PROFILE", help="the robot the trials are for: their motors and grasp labels"
+    )
     learn.add_argument("-o", "--out", required=True, help="grasp-set file to write (JSON)")
     learn.add_argument("--k-inference", type=int, default=5, help="K of each inference model (default 5)")
     learn.add_argument("--no-alpha-beta", action="store_true", help="skip fitting alpha/beta to perturbed trials")
@@ -765,6 +779,7 @@ def _add_bench_speed(bsub) -> None:
     ik = bsub.add_parser("ik", help="one whole-body IK tick beside a damped-least-squares loop")
     ik.add_argument("--targets", type=int, default=30, help="reachable palm poses to track (default: 30)")
     ik.add_argument("--ticks", type=int, default=600, help="ticks per target (default: 600, 3 s at 200 Hz)")
+    ik.add_argument("--robot", default="icub", metavar="PROFILE", help="the robot profile (default: icub)")
     ik.set_defaults(func=_cmd_bench_ik)
     bloop = bsub.add_parser("loop", help="service tick time at 200 Hz and 1 kHz, reaction latency over Zenoh")
     bloop.add_argument("--seconds", type=float, default=6.0, help="duration of each rate (default: 6 s)")
@@ -816,6 +831,7 @@ def _add_bench_studies(bsub) -> None:
     turn.add_argument("--placements", type=int, default=10, help="catch points (default 10)")
     turn.add_argument("--seed", type=int, default=0, help="seed of the catch points")
     turn.add_argument("--json", default=None, help="also write the figures as JSON")
+    turn.add_argument("--robot", default="icub", metavar="PROFILE", help="the robot profile (default: icub)")
     turn.set_defaults(func=_cmd_bench_turn)
     catch = bsub.add_parser("catch", help="the tossed-ball catch at real gravity against the flight time")
     catch.add_argument("--model", default="out/demo/grasp_set.json", help="grasp set (default: the demo's)")

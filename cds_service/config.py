@@ -281,8 +281,14 @@ class SimSection:
 
 @dataclass
 class IKSection:
-    """``[ik]``: weights of the whole-body IK."""
+    """``[ik]``: the IK and the weights of the whole-body IK."""
 
+    solver: str = _opt(
+        "placo",
+        "placo: the torso-inclusive QP (the profile's constraints, velocity limits); dls: damped least squares"
+        " on Pinocchio (the baseline of cds bench ik)",
+        choices=("placo", "dls"),
+    )
     position_weight: float = _opt(1000.0, "hand position task weight", range=(0.0, 1e6))
     orientation_weight: float = _opt(0.1, "hand orientation task weight (soft)", range=(0.0, 1e6))
     posture_weight: float = _opt(1e-5, "posture regularisation weight", range=(0.0, 1e6))

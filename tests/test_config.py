@@ -77,3 +77,30 @@ def test_the_configuration_page_lists_the_current_defaults():
 
     page = (Path(__file__).resolve().parents[1] / "docs" / "configuration.md").read_text()
     assert defaults_toml() in page
+
+
+def test_a_robot_profile_gives_its_options_under_the_file_the_environment_and_the_flags(tmp_path):
+    assert load_config(environ={}).service.task_frame_yaw_deg == 180.0  # the iCub's default
+    panda = load_config(overrides={"robot.profile": "panda"}, environ={})
+    assert (panda.service.task_frame_yaw_deg, panda.service.robot_id, panda.sim.position_gain) == (0.0, "panda", 0.15)
+    assert load_config(environ={"CDS_ROBOT_PROFILE": "panda"}).service.robot_id == "panda"
+    path = tmp_path / "c.toml"
+    path.write_text('[robot]\nprofile = "panda"\n[service]\ntask_frame_yaw_deg = 90.0\n')
+    assert load_config(path, environ={}).service.task_frame_yaw_deg == 90.0  # the file over the profile
+    assert load_config(path, environ={}).service.robot_id == "panda"  # the profile over the defaults
+    flags = load_config(path, overrides={"service.robot_id": "arm2"}, environ={"CDS_SERVICE_TASK_FRAME_YAW_DEG": "45"})
+    assert (flags.service.robot_id, flags.service.task_frame_yaw_deg) == ("arm2", 45.0)
+
+
+def test_a_profile_config_key_that_is_not_an_option_is_refused_naming_it(tmp_path):
+    from cds_service.kinematics.profile import load_profile
+
+    bad = tmp_path / "robot.toml"
+    bad.write_text(load_profile("panda").path.read_text().replace('"sim.position_gain"', '"sim.positon_gain"'))
+    with pytest.raises(ConfigError, match="unknown key 'positon_gain' in \\[sim\\]"):
+        load_config(overrides={"robot.profile": str(bad)}, environ={})
+    bad.write_text('[config]\n"robot.profile" = "icub"\n')
+    with pytest.raises(ConfigError, match=r'config.robot.profile: not a "section.key"'):
+        load_config(overrides={"robot.profile": str(bad)}, environ={})
+    with pytest.raises(ConfigError, match=r"\[robot\] profile = 'nao': cannot read"):
+        load_config(overrides={"robot.profile": "nao"}, environ={})

@@ -5,6 +5,7 @@ pytest.importorskip("placo")
 
 from cds_service.bench.ik import reachable_targets  # noqa: E402
 from cds_service.errors import CDSError, ParameterError, ShapeError  # noqa: E402
+from cds_service.kinematics.goal import HandGoal  # noqa: E402
 from cds_service.kinematics.ik import IKSettings, WholeBodyIK  # noqa: E402
 from cds_service.kinematics.profile import ProfileError, load_profile  # noqa: E402
 
@@ -26,14 +27,19 @@ def _check_command(ik, q_prev, q):
     assert np.all(np.abs(q - q_prev) <= d.velocity * ik.settings.dt + TOL)
 
 
+def _tracked(ik, p, R, ticks=600):
+    """``ticks`` steps of ``ik`` (either IK) from its home towards the palm pose (p, R), each command checked."""
+    ik.reset(ik.nominal)
+    for _ in range(ticks):
+        q_prev = ik.q
+        q, status = ik.tick(p, R, frame=ik.frame_name("palm"))
+        _check_command(ik, q_prev, q)
+    return status
+
+
 def test_reachable_targets_are_tracked_to_a_millimetre(ik):
-    palm = ik.frame_name("palm")
     for p, R in reachable_targets(ik, 5, random_state=3):
-        ik.reset(ik.nominal)
-        for _ in range(600):
-            q_prev = ik.q
-            q, status = ik.tick(p, R, frame=palm)
-            _check_command(ik, q_prev, q)
+        status = _tracked(ik, p, R)
         assert status.ok and status.message == ""
         assert status.position_error <= 1e-3
         assert status.orientation_error <= 0.02
@@ -188,3 +194,17 @@ def test_the_ik_loads_the_one_arm_chain_whose_hand_frames_match_the_whole_robot(
                 np.testing.assert_allclose(chain.get_T_world_frame(f), full.get_T_world_frame(f), atol=1e-12)
     with pytest.raises(CDSError, match="has no link 'r_nose'"):
         chain_urdf_text(["r_nose"])
+
+
+def test_the_dls_ik_tracks_reachable_targets_within_the_limits(ik):
+    from cds_service.kinematics.dls import DLSIK
+
+    dls = DLSIK(ik.settings)
+    for p, R in reachable_targets(ik, 3, random_state=5):
+        status = _tracked(dls, p, R)
+        assert status.ok and status.position_error <= 1e-3
+    # the loop's shape: solve is one step from the given start, pose its forward kinematics
+    q, status = dls.solve(dls.nominal, HandGoal("power", p, R))
+    assert np.allclose(dls.pose(q, "power")[0], dls.frame_pose(dls.frame_name("power"))[0])
+    _, bad = dls.tick([np.nan, 0, 0])
+    assert not bad.ok and "NaN" in bad.message

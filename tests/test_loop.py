@@ -334,3 +334,34 @@ def fuzz_loop(loops):
     robot = Robot(loop)
     robot.reach()
     return loop, robot
+
+
+def test_the_ik_is_chosen_by_the_configuration_and_an_ik_made_by_a_function_is_made_anew_at_a_reset(
+    loops, small_grasp_set
+):
+    from cds_service.kinematics.dls import DLSIK
+    from cds_service.kinematics.ik import WholeBodyIK
+
+    assert isinstance(loops().ik, WholeBodyIK)
+    loop = loops(**{"ik.solver": "dls"})
+    assert isinstance(loop.ik, DLSIK)
+    robot = Robot(loop)
+    start, _ = loop.ik.pose(robot.q, loop.ik.frame_name("power"))
+    target = start + [-0.15, -0.08, -0.05]  # where Robot.reach sends it
+    robot.reach(ticks=150)  # the DLS IK drives a coupled reach like the QP
+    p, _ = loop.ik.pose(robot.q, loop.ik.frame_name("power"))
+    assert np.linalg.norm(p - target) < 0.3 * np.linalg.norm(start - target)
+    made = []
+
+    def make():
+        made.append(DLSIK(loop.ik.settings))
+        return made[-1]
+
+    config = load_config(overrides={"service.rate_hz": 1.0 / DT, "service.clock": "lockstep"}, environ={})
+    factory_loop = ControlLoop(small_grasp_set, config, ik=make)
+    assert factory_loop.ik is made[0]
+    assert factory_loop.on_reset(encode_json({}), 0.0) is None
+    assert len(made) == 2 and factory_loop.ik is made[1]  # a fresh IK for the new episode
+    given = DLSIK(loop.ik.settings)
+    kept_loop = ControlLoop(small_grasp_set, config, ik=given)
+    assert kept_loop.on_reset(encode_json({}), 0.0) is None and kept_loop.ik is given

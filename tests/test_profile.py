@@ -80,7 +80,10 @@ def _icub_text() -> str:
         (('held_link = "r_hand"', ""), r"arms.r.held_link: missing"),
         (('closes = "up" }', 'closes = "sideways" }'), r"arms.r.reopen.closes: must be 'up' or 'down'"),
         (("jump_sign = -1", "jump_sign = 2"), r"scene.jump_sign: must be 1 or -1, got 2"),
-        (("{ thumb_oppose = 1.0 }", "{ thumb_opose = 1.0 }"), r"arms.r.hand.joints\[0\].motors.thumb_opose: unknown motor"),
+        (
+            ("{ thumb_oppose = 1.0 }", "{ thumb_opose = 1.0 }"),
+            r"arms.r.hand.joints\[0\].motors.thumb_opose: unknown motor",
+        ),
         (('power = "index"', 'power = "pinky"'), r"arms.r.aperture.power: unknown fingertip 'pinky'"),
     ],
 )
@@ -103,3 +106,14 @@ def test_a_profile_naming_what_its_urdf_lacks_is_refused(tmp_path):
         load_profile("nao")
     with pytest.raises(ProfileError, match="not valid TOML"):
         load_profile(_write(tmp_path, "name = "))
+
+
+def test_a_profile_replaces_placeholder_velocity_limits(tmp_path):
+    text = load_profile("panda").path.read_text().replace("[home]", "[velocity_limits]\npanda_joint7 = 1.0\n\n[home]", 1)
+    path = _write(tmp_path, text)
+    desc, stock = load_description(path), load_description("panda")
+    i = desc.index(["panda_joint7"])[0]
+    assert desc.velocity[i] == 1.0 and stock.velocity[i] == pytest.approx(2.61)
+    assert np.array_equal(np.delete(desc.velocity, i), np.delete(stock.velocity, i))
+    with pytest.raises(Exception, match=r"velocity_limits: .* has no movable joints \['panda_joint9'\]"):
+        load_description(_write(tmp_path, text.replace("panda_joint7 = 1.0", "panda_joint9 = 1.0")))

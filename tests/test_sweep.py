@@ -54,6 +54,19 @@ def test_the_service_keys_become_service_overrides():
     assert all(o["service.gains"] == [2.0, 1.0] for o in over)
 
 
+def test_a_spec_names_its_robot_and_every_trial_runs_it():
+    spec = parse_spec(_spec(sweep={"robot": "panda"}, grid=[{"scenario": "reach"}]))
+    assert all(t["overrides"] == {"robot.profile": "panda"} for t in spec.tasks())
+    default = parse_spec(_spec(grid=[{"scenario": "reach"}])).tasks()[0]
+    panda = spec.tasks()[0]
+    assert "robot.profile" not in default["overrides"]
+    assert panda["key"] != default["key"]  # a robot's rows never stand for another's in a resumed file
+    # the default robot's keys are the ones written before robots were named: resumed files still match
+    assert default["key"] == trial_key({k: v for k, v in panda.items() if k != "robot"})
+    with pytest.raises(SweepError, match=r"\[sweep\] robot = 'nao': no robot profile 'nao'"):
+        parse_spec(_spec(sweep={"robot": "nao"}, grid=[{"scenario": "reach"}]))
+
+
 def test_a_trial_key_depends_on_its_settings_and_seed_only():
     t = {"scenario": "reach", "mode": "coupled", "seed": 3, "settings": {"onset_m": 0.1}, "label": "a"}
     assert trial_key(t) == trial_key(t | {"label": "b"})

@@ -115,3 +115,30 @@ def test_the_page_draws_the_robot_where_it_stands(view, tmp_path):
             break
     assert robot_region.mean() > 0.10, robot_region.mean()  # the robot fills the view where it stands
     assert floor_region.mean() < 0.02, floor_region.mean()
+
+
+def test_the_view_draws_the_robot_of_its_profile():
+    """The Panda from its profile: its joints, and its gripper's opening from the hand map's joints."""
+    import zenoh
+
+    from cds_service.config import ZenohSection
+    from cds_service.kinematics.profile import load_profile
+    from cds_service.service.bridges.view import LiveView
+    from cds_service.service.session import zenoh_config
+
+    hand = load_profile("panda").arm().hand
+    session = zenoh.open(zenoh_config(ZenohSection(listen=[f"tcp/127.0.0.1:{free_loopback_port()}"])))
+    v = LiveView(session, "panda", port=free_loopback_port(), profile="panda")
+    try:
+        assert v.desc.joint_names[:7] == tuple(f"panda_joint{i}" for i in range(1, 8))
+        idx = v.desc.index(hand.joints)
+        widths = []
+        for width in (0.08, 0.02):
+            q = v.desc.home()
+            q[idx] = hand.to_joints([width])
+            v.show_command(q)
+            widths.append(v.aperture_m())
+        np.testing.assert_allclose(widths, [0.08, 0.02], atol=1e-6)  # pad to pad, as the profile measures it
+    finally:
+        v.close()
+        session.close()

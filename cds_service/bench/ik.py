@@ -6,8 +6,9 @@ tendons). Each
 target is tracked from the nominal posture for ``ticks`` steps of ``dt``; we time
 every tick (solve + kinematics update) and measure the position error at the end.
 
-The baseline is what a user would otherwise write: per tick, Pinocchio forward
-kinematics and the frame Jacobian (torso and arm columns), a damped
+The baseline is what a user would otherwise write,
+:class:`~cds_service.kinematics.dls.DLSIK` (also ``[ik] solver = "dls"``): per tick,
+Pinocchio forward kinematics and the frame Jacobian (torso and arm columns), a damped
 least-squares step on the 6D error (same orientation weighting), and clipping to
 the velocity and position limits. Same robot, same targets, same period. It
 knows nothing of the profile's extra constraints; the table counts the ticks
@@ -20,10 +21,10 @@ import time
 
 import numpy as np
 
+from ..kinematics.dls import DLSIK
 from ..kinematics.ik import IKSettings, WholeBodyIK
-from ..kinematics.robot_model import resolved_urdf_file
 
-__all__ = ["reachable_targets", "DLSBaseline", "run"]
+__all__ = ["reachable_targets", "run"]
 
 
 def reachable_targets(ik: WholeBodyIK, n: int, random_state=0) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -51,56 +52,6 @@ def _violations(ik: WholeBodyIK, q: np.ndarray, margin: float = -1e-9) -> int:
     return sum(bool(np.any(c.G @ q[d.index(c.joints)] - c.h >= -margin)) for c in ik.arm.constraints)
 
 
-class DLSBaseline:
-    """Damped least squares on Pinocchio over torso + arm joints (see the module docstring)."""
-
-    def __init__(self, ik: WholeBodyIK, damping: float = 1e-2, orientation_weight: float = 0.1):
-        import pinocchio as pin
-
-        self._pin = pin
-        self.model = pin.buildModelFromUrdf(str(resolved_urdf_file(ik.profile)))
-        self.data = self.model.createData()
-        d = ik.description
-        self.names = d.joint_names
-        self.idx = d.groups(ik.arm)["qp"]
-        self.q_index = np.array([self.model.joints[self.model.getJointId(n)].idx_q for n in self.names])
-        self.v_cols = np.array([self.model.joints[self.model.getJointId(self.names[i])].idx_v for i in self.idx])
-        self.frame = self.model.getFrameId(ik.frame_name("palm"))
-        self.lower, self.upper = d.lower, d.upper
-        self.step = d.velocity * ik.settings.dt
-        self.damping = damping
-        self.w = np.array([1.0, 1.0, 1.0, orientation_weight, orientation_weight, orientation_weight])
-        self.q = np.zeros(self.model.nq)
-
-    def reset(self, q_canonical: np.ndarray) -> None:
-        """Start from joint positions in the canonical order."""
-        self.q[self.q_index] = q_canonical
-
-    def canonical(self) -> np.ndarray:
-        """The current joint positions in the canonical order."""
-        return self.q[self.q_index].copy()
-
-    def tick(self, p: np.ndarray, R: np.ndarray) -> np.ndarray:
-        """One DLS step; returns the new joint positions (Pinocchio order)."""
-        pin = self._pin
-        pin.forwardKinematics(self.model, self.data, self.q)
-        pin.updateFramePlacement(self.model, self.data, self.frame)
-        oMf = self.data.oMf[self.frame]
-        err = np.concatenate([p - oMf.translation, oMf.rotation @ pin.log3(oMf.rotation.T @ R)])
-        J = pin.computeFrameJacobian(self.model, self.data, self.q, self.frame, pin.LOCAL_WORLD_ALIGNED)[:, self.v_cols]
-        Jw = J * self.w[:, None]
-        dq = Jw.T @ np.linalg.solve(Jw @ Jw.T + self.damping**2 * np.eye(6), err * self.w)
-        qi = self.q_index[self.idx]
-        step = self.step[self.idx]
-        self.q[qi] = np.clip(self.q[qi] + np.clip(dq, -step, step), self.lower[self.idx], self.upper[self.idx])
-        return self.q
-
-    def position_error(self, p: np.ndarray) -> float:
-        """Distance [m] of the palm to ``p`` at the current configuration."""
-        self._pin.framesForwardKinematics(self.model, self.data, self.q)
-        return float(np.linalg.norm(self.data.oMf[self.frame].translation - p))
-
-
 def _figures(key: str, ms: np.ndarray, mm: np.ndarray) -> dict:
     """One controller's tick times [ms] and final errors [mm], keyed ``{key}_...``."""
     return {
@@ -116,7 +67,7 @@ def run(n_targets: int = 30, ticks: int = 600, dt: float = 0.005, print_fn=print
     """Track ``n_targets`` reachable palm poses of ``profile``'s robot with both controllers; print and return the figures."""
     ik = WholeBodyIK(IKSettings(dt=dt), profile=profile)
     targets = reachable_targets(ik, n_targets)
-    dls = DLSBaseline(ik)
+    dls = DLSIK(ik.settings, profile=ik.profile)
     ours_t, base_t, ours_e, base_e = [], [], [], []
     violations = {"ours": 0, "baseline": 0}
 
@@ -129,12 +80,12 @@ def run(n_targets: int = 30, ticks: int = 600, dt: float = 0.005, print_fn=print
             q, status = ik.tick(p, R, frame=palm)
             ours_t.append(time.perf_counter() - t0)
             t0 = time.perf_counter()
-            dls.tick(p, R)
+            qb, base_status = dls.tick(p, R, frame=palm)
             base_t.append(time.perf_counter() - t0)
             violations["ours"] += _violations(ik, q) > 0
-            violations["baseline"] += _violations(ik, dls.canonical()) > 0
+            violations["baseline"] += _violations(ik, qb) > 0
         ours_e.append(status.position_error)
-        base_e.append(dls.position_error(p))
+        base_e.append(base_status.position_error)
     res = {"targets": n_targets, "ticks_per_target": ticks, "dt_s": dt}
     for key, times, errors in (("ours", ours_t, ours_e), ("baseline", base_t, base_e)):
         res |= _figures(key, np.array(times) * 1e3, np.array(errors) * 1e3)

@@ -62,7 +62,7 @@ class HandAperture:
         self._pin.framesForwardKinematics(self.model, self.data, q)
 
         def pose(link: str):
-            T = self.data.oMf[self.model.getFrameId(link)]
+            T = self.data.oMf[self.model.getFrameId(link, self._pin.BODY)]  # a joint may share a link's name
             return T.translation, T.rotation
 
         return self.arm.aperture.measure("pinch", pose)

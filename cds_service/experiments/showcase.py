@@ -7,6 +7,7 @@ streamline plots (PNG) of every learned system to the output folder.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -98,20 +99,27 @@ def run_learning_showcase(out_dir, shapes=("Angle", "CShape", "Sine", "GShape"),
     return written
 
 
-def plot_target_jump(
-    grasp_set, out_path, grasp="power_palm_down", jump=(0.0, 0.12, 0.0), onset_s=0.45, dt=0.01, random_state=7
-):
-    """Reproduce a reach whose target jumps sideways at ``onset_s``, coupled and uncoupled; plot and return metrics."""
-    import matplotlib
+def _finger_axis(prof, grasp: str) -> tuple[int, float, float, str]:
+    """The plotted motor (the profile's re-opening one), its sign, display scale and unit.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    The sign makes the value grow as the hand closes; the unit is [deg] for radians, [mm] for metres.
+    """
+    arm = prof.arm()
+    j = arm.reopen_motor
+    posture = prof.grasps[grasp]
+    sign = 1.0 if posture.closed[j] >= posture.open[j] else -1.0
+    radians = float(arm.hand.ranges[j, 1] - arm.hand.ranges[j, 0]) > 0.5
+    scale, unit = (math.degrees(1.0), "deg") if radians else (1000.0, "mm")
+    return j, sign, scale, unit
 
+
+def _jump_runs(grasp_set, grasp, jump, onset_s, dt, random_state, prof, j, sign) -> dict:
+    """The CDS alone (no robot), coupled and uncoupled, from a demonstration's start, the target jumping at onset."""
     from ..cds.grasp_set import CDSController
     from ..cds.rotations import quat_to_matrix
     from ..demos.generator import generate_trial
 
-    tr = generate_trial(grasp, random_state=random_state)
+    tr = generate_trial(grasp, random_state=random_state, profile=prof)
     start = (tr.hand_pos[0], quat_to_matrix(tr.hand_quat[0]), tr.fingers[0], tr.target_pos[0])
     new_target = tr.target_pos[0] + np.asarray(jump)
     runs = {}
@@ -125,20 +133,50 @@ def plot_target_jump(
                 target = new_target
             cmd = ctrl.tick()
             t.append((i + 1) * dt)
-            index.append(cmd.fingers[4])
+            index.append(sign * cmd.fingers[j])
             dist.append(np.linalg.norm(cmd.hand_pos - target))
         runs[coupled] = (np.array(t), np.array(index), np.array(dist), ctrl.params)
+    return runs
+
+
+def plot_target_jump(
+    grasp_set,
+    out_path,
+    grasp="power_palm_down",
+    jump=(0.0, 0.12, 0.0),
+    onset_s=0.45,
+    dt=0.01,
+    random_state=7,
+    profile=None,
+):
+    """Reproduce a reach whose target jumps sideways at ``onset_s``, coupled and uncoupled; plot and return metrics.
+
+    The finger plotted is ``profile``'s re-opening motor (the iCub's index proximal), signed to grow
+    as the hand closes; ``reopening`` is how far it re-opens after the jump ([deg] for a motor in
+    radians, [mm] for one in metres).
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..kinematics.profile import load_profile
+
+    prof = load_profile(profile)
+    arm = prof.arm()
+    j, sign, scale, unit = _finger_axis(prof, grasp)
+    runs = _jump_runs(grasp_set, grasp, jump, onset_s, dt, random_state, prof, j, sign)
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
     for coupled, style in ((True, "-"), (False, "--")):
         t, index, dist, params = runs[coupled]
         label = f"coupled (alpha={params.alpha:.2f}, beta={params.beta:.2f})" if coupled else "uncoupled"
-        ax[0].plot(t, np.degrees(index), style, label=label)
+        ax[0].plot(t, scale * index, style, label=label)
         ax[1].plot(t, 100 * dist, style, label=label)
     for a in ax:
         a.axvline(onset_s, color="r", lw=1)
         a.set_xlabel("t [s]")
         a.legend(fontsize=8)
-    ax[0].set(ylabel="index proximal [deg]", title="finger joint: re-opening after the jump (coupled)")
+    ax[0].set(ylabel=f"{arm.hand.motors[j]} [{unit}]", title="finger: re-opening after the jump (coupled)")
     ax[1].set(
         ylabel="hand to target [cm]", title=f"target jumps {100 * np.linalg.norm(jump):.0f} cm sideways at {onset_s} s"
     )
@@ -148,7 +186,7 @@ def plot_target_jump(
     k = int(round(onset_s / dt))
     return {
         coupled_name: {
-            "reopening_deg": float(np.degrees(runs[c][1][k] - runs[c][1][k:].min())),
+            f"reopening_{unit}": float(scale * (runs[c][1][k] - runs[c][1][k:].min())),
             "final_distance_m": float(runs[c][2][-1]),
         }
         for c, coupled_name in ((True, "coupled"), (False, "uncoupled"))
@@ -185,7 +223,7 @@ def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12, pr
         trials, progress=lambda m: print(f"  [{time.perf_counter() - t0:5.1f} s] {m}", flush=True), map_fn=mapper()
     )
     gs.save(out / "grasp_set.json")
-    jump = plot_target_jump(gs, out / "target_jump.png")
+    jump = plot_target_jump(gs, out / "target_jump.png", profile=prof)
     figs = write_figures(out / "figures")
     from .robot_figures import write_robot_figures
 
@@ -199,8 +237,10 @@ def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12, pr
     (out / "cds_summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     print(f"\n  grasp set ({', '.join(gs.names)}) -> {out / 'grasp_set.json'}")
     for name, r in jump.items():
+        key, value = next((k, v) for k, v in r.items() if k.startswith("reopening_"))
+        unit = key.removeprefix("reopening_")
         print(
-            f"  target jump, {name:<9}: fingers re-open {r['reopening_deg']:5.1f} deg, "
+            f"  target jump, {name:<9}: fingers re-open {value:5.1f} {unit}, "
             f"final hand-target distance {1000 * r['final_distance_m']:.1f} mm"
         )
     print("\n".join("  " + line for line in ab.describe()))

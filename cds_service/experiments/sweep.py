@@ -7,6 +7,7 @@ A spec (TOML) names the seeds, the modes and blocks of cells::
     seeds = 20              # seeds seed_base .. seed_base + 19 (or a list of seeds)
     seed_base = 50000       # held out from tuning (1000-29999)
     modes = ["coupled", "uncoupled", "clocked"]
+    robot = "panda"         # optional: a robot profile (a shipped name or a file; default: the iCub)
 
     [[grid]]                # every combination of the listed values
     scenario = "target_jump"
@@ -90,6 +91,7 @@ class SweepSpec:
     model: str = ""
     cpus_per_trial: float = 1.0
     source: dict = field(default_factory=dict)
+    robot: str = ""
 
     def tasks(self) -> list[dict]:
         """Every trial: each cell in each of its modes, at each seed."""
@@ -97,14 +99,14 @@ class SweepSpec:
         for cell in self.cells:
             for mode in cell["modes"]:
                 for seed in self.seeds:
-                    out.append(_task(cell, mode, seed))
+                    out.append(_task(cell, mode, seed, self.robot))
         return out
 
 
-def _task(cell: dict, mode: str, seed: int) -> dict:
+def _task(cell: dict, mode: str, seed: int, robot: str = "") -> dict:
     settings = cell["settings"]
     params = {k: v for k, v in settings.items() if k not in SERVICE_KEYS}
-    overrides: dict[str, object] = {}
+    overrides: dict[str, object] = {"robot.profile": robot} if robot else {}
     if "speed_scale" in settings:
         overrides["service.speed_scale"] = float(settings["speed_scale"])
     if "alpha" in settings:
@@ -118,6 +120,8 @@ def _task(cell: dict, mode: str, seed: int) -> dict:
         "settings": settings,
         "overrides": overrides,
     }
+    if robot:
+        task["robot"] = robot
     task["key"] = trial_key(task)
     return task
 
@@ -130,6 +134,8 @@ def trial_key(task: dict) -> str:
         "seed": int(task["seed"]),
         "settings": task["settings"],
     }
+    if task.get("robot"):  # the default robot's keys are those of specs written before robots were named
+        ident["robot"] = task["robot"]
     return hashlib.sha1(json.dumps(ident, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -275,7 +281,7 @@ def parse_spec(data: dict, where: str = "spec") -> SweepSpec:
     if unknown_tables:
         raise SweepError(f"{where}: unknown table(s) {unknown_tables}; a spec has [sweep], [[grid]] and [[random]]")
     head = data.get("sweep", {})
-    known_head = {"name", "seeds", "seed_base", "modes", "model", "cpus_per_trial", "random_seed"}
+    known_head = {"name", "seeds", "seed_base", "modes", "model", "cpus_per_trial", "random_seed", "robot"}
     bad = sorted(set(head) - known_head)
     if bad:
         raise SweepError(f"{where} [sweep]: unknown key(s) {bad}; keys: {sorted(known_head)}")
@@ -296,7 +302,21 @@ def parse_spec(data: dict, where: str = "spec") -> SweepSpec:
     model = head.get("model", "")
     if not isinstance(model, str):
         raise SweepError(f"[sweep] model = {model!r}: a path")
-    return SweepSpec(str(name), seeds, modes, tuple(cells), model, float(cpus), data)
+    robot = _robot(head.get("robot", ""))
+    return SweepSpec(str(name), seeds, modes, tuple(cells), model, float(cpus), data, robot)
+
+
+def _robot(robot) -> str:
+    """The spec's robot profile ("" for the default); SweepError naming a profile that does not read."""
+    if robot == "":
+        return ""
+    from ..kinematics.profile import ProfileError, load_profile
+
+    try:
+        load_profile(robot)
+    except ProfileError as exc:
+        raise SweepError(f"[sweep] robot = {robot!r}: {exc}") from None
+    return str(robot)
 
 
 def expand(spec: SweepSpec) -> list[dict]:

@@ -31,6 +31,7 @@ __all__ = [
     "DEFAULT_PROFILE",
     "Aperture",
     "ArmProfile",
+    "DLSIK",
     "GraspPosture",
     "HandMap",
     "IKSettings",
@@ -52,12 +53,12 @@ __all__ = [
     "urdf_text",
 ]
 
-_LAZY = {"WholeBodyIK", "IKSettings", "IKStatus"}
+_LAZY = {"WholeBodyIK": "ik", "DLSIK": "dls", "IKSettings": "goal", "IKStatus": "goal"}
 
 
 def __getattr__(name):
     if name in _LAZY:
-        from . import ik
+        import importlib
 
-        return getattr(ik, name)
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

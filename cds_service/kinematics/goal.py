@@ -1,12 +1,15 @@
-"""What a control tick asks of the whole-body IK: a hand frame's goal (no placo here)."""
+"""What a control tick asks of an IK and what it gets back: a hand frame's goal, the settings, the status (no placo here)."""
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["HandGoal"]
+from ..errors import ParameterError
+
+__all__ = ["HandGoal", "IKSettings", "IKStatus"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -25,3 +28,51 @@ class HandGoal:
     frame: str
     position: np.ndarray
     rotation: np.ndarray | None = None
+
+
+@dataclass(frozen=True)
+class IKSettings:
+    """Weights and timing of the IK.
+
+    Attributes:
+        dt: Control period [s]; velocity limits bound each step to v_max * dt.
+        position_weight: Weight of the hand position task [1/m^2].
+        orientation_weight: Weight of the hand orientation task [1/rad^2]; soft against position.
+        posture_weight: Weight pulling torso and arm towards the nominal posture.
+        side: The arm the CDS drives, by its name in the robot profile ("": the profile's first).
+    """
+
+    dt: float = 0.005
+    position_weight: float = 1000.0
+    orientation_weight: float = 0.1
+    posture_weight: float = 1e-5
+    side: str = ""
+
+    def __post_init__(self):
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise ParameterError(f"dt must be a positive number of seconds, got {self.dt!r}")
+        for name in ("position_weight", "orientation_weight", "posture_weight"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise ParameterError(f"{name} must be finite and >= 0, got {value!r}")
+        if not isinstance(self.side, str):
+            raise ParameterError(f"side must be an arm's name in the robot profile, got {self.side!r}")
+
+
+@dataclass(frozen=True)
+class IKStatus:
+    """Outcome of one IK tick.
+
+    Attributes:
+        ok: The QP solved (False: the previous command was held).
+        frame: The controlled frame.
+        message: Empty, or why the command was held or adjusted.
+        position_error: Distance [m] from the controlled frame to its target after the step.
+        orientation_error: Angle [rad] between the frame's orientation and its target (0 if none).
+    """
+
+    ok: bool
+    frame: str
+    message: str = ""
+    position_error: float = 0.0
+    orientation_error: float = 0.0

@@ -36,8 +36,8 @@ from typing import Any
 import numpy as np
 
 from .._numeric import all_finite
-from ..errors import ParameterError, ShapeError
-from .goal import HandGoal
+from ..errors import ParameterError
+from .goal import HandGoal, IKSettings, IKStatus
 from .profile import JointHalfSpaces, RobotProfile, load_profile
 from .robot_model import RobotDescription, chain_urdf_text, load_description, resolved_urdf_file
 
@@ -73,54 +73,6 @@ def load_placo_robot(profile=None, description: RobotDescription | None = None, 
 def nominal_posture(description: RobotDescription) -> np.ndarray:
     """The robot's home posture (its profile's ``[home]``), inside all limits."""
     return description.home()
-
-
-@dataclass(frozen=True)
-class IKSettings:
-    """Weights and timing of the IK.
-
-    Attributes:
-        dt: Control period [s]; velocity limits bound each step to v_max * dt.
-        position_weight: Weight of the hand position task [1/m^2].
-        orientation_weight: Weight of the hand orientation task [1/rad^2]; soft against position.
-        posture_weight: Weight pulling torso and arm towards the nominal posture.
-        side: The arm the CDS drives, by its name in the robot profile ("": the profile's first).
-    """
-
-    dt: float = 0.005
-    position_weight: float = 1000.0
-    orientation_weight: float = 0.1
-    posture_weight: float = 1e-5
-    side: str = ""
-
-    def __post_init__(self):
-        if not (math.isfinite(self.dt) and self.dt > 0):
-            raise ParameterError(f"dt must be a positive number of seconds, got {self.dt!r}")
-        for name in ("position_weight", "orientation_weight", "posture_weight"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0):
-                raise ParameterError(f"{name} must be finite and >= 0, got {value!r}")
-        if not isinstance(self.side, str):
-            raise ParameterError(f"side must be an arm's name in the robot profile, got {self.side!r}")
-
-
-@dataclass(frozen=True)
-class IKStatus:
-    """Outcome of one IK tick.
-
-    Attributes:
-        ok: The QP solved (False: the previous command was held).
-        frame: The controlled frame.
-        message: Empty, or why the command was held or adjusted.
-        position_error: Distance [m] from the controlled frame to its target after the step.
-        orientation_error: Angle [rad] between the frame's orientation and its target (0 if none).
-    """
-
-    ok: bool
-    frame: str
-    message: str = ""
-    position_error: float = 0.0
-    orientation_error: float = 0.0
 
 
 @dataclass
@@ -239,12 +191,7 @@ class WholeBodyIK:
             ShapeError: ``q`` has the wrong length.
             ParameterError: ``q`` holds NaN or inf.
         """
-        q = np.asarray(q, dtype=float)
-        if q.shape != (self.description.n_joints,):
-            raise ShapeError(f"q must have shape ({self.description.n_joints},), got {q.shape}")
-        if not all_finite(q):
-            raise ParameterError("q holds NaN or inf")
-        self._q = self.description.clip(q)
+        self._q = self.description.checked(q)
         self._write(self._q)
         self._reset_to = None
 
@@ -366,8 +313,7 @@ class WholeBodyIK:
 
     def _guard(self, q_prev: np.ndarray, q_new: np.ndarray) -> np.ndarray:
         """Rate-limit to v_max * dt from the previous command, then clip into the position limits."""
-        q = np.minimum(np.maximum(q_new, q_prev - self._step), q_prev + self._step)
-        return np.minimum(np.maximum(q, self.description.lower), self.description.upper)
+        return self.description.limited(q_new, (q_prev, self._step))
 
     def _status(self, ok: bool, frame: str, message: str) -> IKStatus:
         """The step's errors against the last accepted target (0 before the first one)."""

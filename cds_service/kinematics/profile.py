@@ -66,6 +66,7 @@ class HandMap:
         joints: The URDF finger joints driven, shape (n_joints,).
         matrix: ``C``, shape (n_joints, n_motors).
         offset: ``d`` [rad or m], shape (n_joints,).
+        start: The motors of the relaxed, open hand a trial starts with, shape (n_motors,).
     """
 
     motors: tuple[str, ...]
@@ -73,6 +74,7 @@ class HandMap:
     joints: tuple[str, ...]
     matrix: np.ndarray
     offset: np.ndarray
+    start: np.ndarray
     _pinv: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -277,6 +279,8 @@ class RobotProfile:
         groups: Ordered joint groups; the canonical joint order is theirs, then any other joint in file order.
         arms: Arm name -> :class:`ArmProfile` (the first is the default).
         home: The home posture: joint -> [rad or m] (other joints: 0, clipped into the limits).
+        velocity_limits: Joint -> velocity limit [rad/s or m/s] replacing the URDF's (where its are
+            placeholders), with the source in the file's comments.
         grasps: Grasp label -> :class:`GraspPosture`.
         scene: Where the scene sits.
         scenarios: The experiments' scenarios this robot runs (the others need what it has not, and
@@ -292,6 +296,7 @@ class RobotProfile:
     groups: dict[str, tuple[str, ...]]
     arms: dict[str, ArmProfile]
     home: dict[str, float]
+    velocity_limits: dict[str, float]
     grasps: dict[str, GraspPosture]
     scene: Scene
     scenarios: tuple[str, ...] = ()
@@ -463,7 +468,12 @@ def _hand(r: _Reader, key: str, table: dict) -> HandMap:
             C[i, names.index(motor)] = r.number(f"{k}.motors.{motor}", gain)
     if len(set(joints)) != len(joints):
         raise r.fail(f"{key}.joints", "a joint is listed twice")
-    return HandMap(tuple(names), np.array(ranges, dtype=float), tuple(joints), C, d)
+    rng = np.array(ranges, dtype=float)
+    start = r.numbers(f"{key}.start", r.get("start", table=table, prefix=f"{key}."), len(names))
+    outside = [names[i] for i in np.flatnonzero((start < rng[:, 0]) | (start > rng[:, 1]))]
+    if outside:
+        raise r.fail(f"{key}.start", f"motors {outside} outside their ranges")
+    return HandMap(tuple(names), rng, tuple(joints), C, d, start)
 
 
 def _aperture(r: _Reader, key: str, table: dict) -> Aperture:
@@ -602,6 +612,10 @@ def _parse(r: _Reader) -> RobotProfile:
             tuple(r.numbers(f"{key}.rpy", r.get("rpy", [0.0, 0.0, 0.0], table=t), 3)),
         )
     home = {j: r.number(f"home.{j}", v) for j, v in r.get("home", {}).items()}
+    velocity = {j: r.number(f"velocity_limits.{j}", v) for j, v in r.get("velocity_limits", {}).items()}
+    bad = [j for j, v in velocity.items() if v <= 0]
+    if bad:
+        raise r.fail(f"velocity_limits.{bad[0]}", "must be > 0")
     return RobotProfile(
         name=r.text("name", r.get("name")),
         path=r.path,
@@ -612,6 +626,7 @@ def _parse(r: _Reader) -> RobotProfile:
         groups=groups,
         arms=arms,
         home=home,
+        velocity_limits=velocity,
         grasps=_grasps(r, n_motors.pop()),
         scene=_scene(r),
         scenarios=r.names("scenarios", r.get("scenarios", list(_SCENARIOS))),

@@ -18,7 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import CDSError, ShapeError
+from .._numeric import all_finite
+from ..errors import CDSError, ParameterError, ShapeError
 from .profile import RobotProfile, load_profile
 from .robot_files import resolve_package_uris
 
@@ -239,6 +240,31 @@ class RobotDescription:
             raise ShapeError(f"joint vector must have shape ({self.n_joints},), got {q.shape}")
         return np.minimum(np.maximum(q, self.lower), self.upper)
 
+    def checked(self, q, name: str = "q") -> np.ndarray:
+        """``q`` as a joint vector clipped into the limits (an IK's start, say).
+
+        Raises:
+            ShapeError: ``q`` has the wrong length.
+            ParameterError: ``q`` holds NaN or inf.
+        """
+        q = np.asarray(q, dtype=float)
+        if q.shape != (self.n_joints,):
+            raise ShapeError(f"{name} must have shape ({self.n_joints},), got {q.shape}")
+        if not all_finite(q):
+            raise ParameterError(f"{name} holds NaN or inf")
+        return self.clip(q)
+
+    def limited(self, q, *bounds) -> np.ndarray:
+        """``q`` kept within each ``(ref, step)`` of ``bounds`` in turn (``ref - step .. ref + step``), then inside the limits.
+
+        The one rate limit and clip of a command: the IK's guard and the control tick's safety
+        filter (``step``: velocity limit x the time [rad or m], shape (n,)).
+        """
+        q = np.asarray(q, dtype=float)
+        for ref, step in bounds:
+            q = np.minimum(np.maximum(q, ref - step), ref + step)
+        return np.minimum(np.maximum(q, self.lower), self.upper)
+
     def neutral(self) -> np.ndarray:
         """A posture inside all limits: 0 where allowed, else the nearest limit."""
         return np.clip(np.zeros(self.n_joints), self.lower, self.upper)
@@ -271,6 +297,11 @@ def load_description(profile: ProfileLike = None) -> RobotDescription:
     if unknown:
         raise CDSError(f"{prof.path}: joints: {prof.urdf} has no movable joints {unknown}")
     names = list(canonical) + [n for n in limits if n not in canonical]
+    unknown = [n for n in prof.velocity_limits if n not in limits]
+    if unknown:
+        raise CDSError(f"{prof.path}: velocity_limits: {prof.urdf} has no movable joints {unknown}")
+    for n, v in prof.velocity_limits.items():  # the profile's figures where the URDF's are placeholders
+        limits[n] = (limits[n][0], limits[n][1], v)
     lower, upper, velocity = (np.array([limits[n][k] for n in names]) for k in range(3))
     unknown = [n for n in prof.home if n not in limits]
     if unknown:

@@ -58,8 +58,11 @@ def check_profile(profile: str | Path | RobotProfile) -> list[Check]:
         except Exception as exc:  # noqa: BLE001 - a library's failure on a user's robot is the check's finding
             out.append(Check(name, False, f"{type(exc).__name__}: {exc}"))
             return out
-    out += _reaches(prof)
-    out += _apertures(prof)
+    for name, checks in (("reach", _reaches), ("aperture", _apertures)):
+        try:
+            out += checks(prof)
+        except Exception as exc:  # noqa: BLE001 - as above
+            out.append(Check(name, False, f"{type(exc).__name__}: {exc}"))
     return out
 
 
@@ -133,7 +136,7 @@ def _aperture_at(model, data, arm, motors, kind: str) -> float:
     pin.framesForwardKinematics(model, data, q)
 
     def pose(link: str):
-        T = data.oMf[model.getFrameId(link)]
+        T = data.oMf[model.getFrameId(link, pin.BODY)]  # a joint may share a link's name
         return T.translation.copy(), T.rotation.copy()
 
     return arm.aperture.measure(kind, pose, pose(arm.frame("power")))

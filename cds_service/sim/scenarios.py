@@ -371,7 +371,7 @@ class ScenarioRunner:
         for _ in range(400):
             q, _ = ik.tick(goal, scene.palm_down, frame)
         hand = self.arm.hand
-        q[self.world.description.index(hand.joints)] = hand.to_joints(np.zeros(hand.n_motors))
+        q[self.world.description.index(hand.joints)] = hand.to_joints(hand.start)
         return self.world.description.clip(q)
 
     def _latest_status(self) -> dict:
@@ -545,13 +545,7 @@ class ScenarioRunner:
             c.send_grasp(tr.grasp)
             c.send_target(tr.target.tolist())
         elif scenario == "held_hand":
-            link = w.links[self.arm.held_link]
-            pos, orn = pb.getLinkState(w.robot, link, physicsClientId=w.client)[4:6]
-            tr.constraint = pb.createConstraint(
-                w.robot, link, -1, -1, pb.JOINT_FIXED, (0, 0, 0), (0, 0, 0), pos, (0, 0, 0, 1), orn,
-                physicsClientId=w.client,
-            )  # fmt: skip
-            pb.changeConstraint(tr.constraint, maxForce=500.0, physicsClientId=w.client)
+            tr.constraint = w.hold(self.arm.held_link)
 
     def _reach(self, tr: _Trial) -> None:
         """Tick until the judged reach converges, stalls or loses its object (or times out)."""

@@ -302,6 +302,26 @@ class SimWorld:
         """World position [m] of a link frame (:meth:`link_pose` without the rotation)."""
         return self.link_pose(link)[0]
 
+    def hold(self, link: str, max_force_n: float = 500.0) -> int:
+        """Fix the robot's ``link`` (merged ones included) where it is, as a hand held in place; returns the constraint.
+
+        ``pybullet.removeConstraint`` lets it go.
+        """
+        if link not in self._frames:
+            raise KeyError(f"unknown link {link!r}")
+        j, offset, turn = self._frames[link]
+        c = self.client
+        pos, orn = pb.getLinkState(self.robot, j, physicsClientId=c)[4:6]
+        parent_pos, parent_orn = (0, 0, 0), (0, 0, 0, 1)
+        if offset is not None:  # a fixed frame merged into link j: hold it at its own pose
+            pos, orn = pb.multiplyTransforms(pos, orn, offset, turn)
+            parent_pos, parent_orn = offset, turn
+        constraint = pb.createConstraint(
+            self.robot, j, -1, -1, pb.JOINT_FIXED, (0, 0, 0), parent_pos, pos, parent_orn, orn, physicsClientId=c
+        )
+        pb.changeConstraint(constraint, maxForce=max_force_n, physicsClientId=c)
+        return constraint
+
     def in_contact(self, a: int, b: int, link_a: int | None = None) -> bool:
         """True when bodies ``a`` and ``b`` touch (optionally only link ``link_a`` of ``a``)."""
         kw = {} if link_a is None else {"linkIndexA": link_a}

@@ -51,26 +51,31 @@ def _on(kind: str) -> Callable[[ControlLoop, object, float], dict | None]:
     return on
 
 
+#: An IK, or a function of no arguments that makes one (made anew at every reset).
+IKLike = HandIK | Callable[[], HandIK]
+
+
 class ControlLoop:
     """CDS + IK + safety filter for one robot (see the module docstring).
 
     ``grasp_set`` is the learned grasp set, ``config`` the service's configuration (its
-    ``[robot] profile`` names the robot), ``ik`` any :class:`~.tick.HandIK` (default: a placo
-    :class:`~cds_service.kinematics.ik.WholeBodyIK` built from ``config``, built anew at a
-    reset: its solver keeps a warm start). :attr:`state` is the state after the last
+    ``[robot] profile`` names the robot), ``ik`` any :class:`~.tick.HandIK`, or a function of
+    no arguments that makes one (default: the ``[ik] solver`` built from ``config``). An IK
+    made by a function, the default's included, is made anew at a reset (a solver may keep a
+    warm start); an IK given as itself is kept. :attr:`state` is the state after the last
     message or tick, :attr:`setup` what the configuration and the robot fix,
     :attr:`unix_clock` the clock stamps are judged against in real time, and
     :attr:`last_error` the last error record (a rejection or a fault).
     """
 
-    def __init__(self, grasp_set: GraspSet, config: Config | None = None, ik: HandIK | None = None):
+    def __init__(self, grasp_set: GraspSet, config: Config | None = None, ik: IKLike | None = None):
         self.config = Config() if config is None else config
         svc = self.config.service
         self.keys = Keys(svc.robot_id)
         dt = 1.0 / svc.rate_hz
         self.profile, self.arm = _robot(self.config, grasp_set)
-        self.ik = ik or _default_ik(self.config, dt)
-        self._ik_factory = None if ik is not None else (lambda: _default_ik(self.config, dt))
+        self._ik_factory = _ik_factory(ik, self.config, dt)
+        self.ik: HandIK = ik if self._ik_factory is None else self._ik_factory()  # type: ignore[assignment]
         if svc.arrival_tolerance_m > 0:
             grasp_set = _with_arrival_tolerance(grasp_set, svc.arrival_tolerance_m)
         self.grasp_set = grasp_set
@@ -254,17 +259,31 @@ def _with_arrival_tolerance(grasp_set: GraspSet, tol: float) -> GraspSet:
     )
 
 
+def _ik_factory(ik, config: Config, dt: float) -> Callable[[], HandIK] | None:
+    """What makes the loop's IK (at the start and at a reset); None for an IK given as itself."""
+    if ik is None:
+        return lambda: _default_ik(config, dt)
+    if callable(ik) and not hasattr(ik, "solve"):
+        return ik
+    return None
+
+
 def _default_ik(config: Config, dt: float) -> HandIK:
-    from ...kinematics.ik import IKSettings, WholeBodyIK  # placo: only when no IK is given
+    """The configured ``[ik] solver`` for the configured robot and arm."""
+    from ...kinematics.goal import IKSettings
 
     ik = config.ik
-    return WholeBodyIK(
-        IKSettings(
-            dt=dt,
-            position_weight=ik.position_weight,
-            orientation_weight=ik.orientation_weight,
-            posture_weight=ik.posture_weight,
-            side=config.service.side,
-        ),
-        profile=config.robot.profile,
+    settings = IKSettings(
+        dt=dt,
+        position_weight=ik.position_weight,
+        orientation_weight=ik.orientation_weight,
+        posture_weight=ik.posture_weight,
+        side=config.service.side,
     )
+    if ik.solver == "dls":
+        from ...kinematics.dls import DLSIK  # pinocchio: only when it is chosen
+
+        return DLSIK(settings, profile=config.robot.profile)
+    from ...kinematics.ik import WholeBodyIK  # placo: only when it is chosen
+
+    return WholeBodyIK(settings, profile=config.robot.profile)

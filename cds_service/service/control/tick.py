@@ -249,12 +249,10 @@ def _safe(setup: LoopSetup, s: LoopState, q: np.ndarray, now: float) -> np.ndarr
     ref = s.last_command if s.last_command is not None else desc.clip(_joints(s).positions)
     if not all_finite(q):
         q = ref.copy()
-    q = np.minimum(np.maximum(q, ref - setup.step), ref + setup.step)
-    if s.stream_ref is not None:
-        prev, t_prev = s.stream_ref
-        step_ = desc.velocity * min(setup.dt, max(0.0, now - t_prev))
-        q = np.minimum(np.maximum(q, prev - step_), prev + step_)
-    return np.minimum(np.maximum(q, desc.lower), desc.upper)
+    if s.stream_ref is None:
+        return desc.limited(q, (ref, setup.step))
+    prev, t_prev = s.stream_ref
+    return desc.limited(q, (ref, setup.step), (prev, desc.velocity * min(setup.dt, max(0.0, now - t_prev))))
 
 
 def _fault(setup, s: LoopState, now: float, unix_now: float, compute_ms: float, exc: BaseException):

@@ -257,6 +257,10 @@ class Ports:
             body = {
                 "grasps": loop.grasp_set.names,
                 "active": loop.controller.grasp,
+                "robot": loop.profile.name,
+                "arm": loop.arm.name,
+                "finger_motors": list(loop.arm.hand.motors),
+                "finger_joints": list(loop.arm.hand.joints),
                 "joints": list(loop.desc.joint_names),
                 "position_limits": {"lower": loop.desc.lower.tolist(), "upper": loop.desc.upper.tolist()},
                 "velocity_limits": loop.desc.velocity.tolist(),

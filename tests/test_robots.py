@@ -1,0 +1,74 @@
+"""Robots other than the iCub, end to end through the service: the Panda, and a Z1 written from docs/robots.md alone."""
+
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("placo")
+pytest.importorskip("pybullet")
+pytest.importorskip("zenoh")
+
+from cds_service.cds.grasp_set import learn_grasp_set  # noqa: E402
+from cds_service.demos.generator import generate_trial  # noqa: E402
+from cds_service.experiments.rig import SimRig  # noqa: E402
+from cds_service.kinematics.profile import load_profile  # noqa: E402
+from cds_service.kinematics.robot_model import load_description  # noqa: E402
+from cds_service.service.protocol import decode_reply  # noqa: E402
+from cds_service.sim.robot_check import check_profile  # noqa: E402
+from cds_service.sim.scenarios import ScenarioRunner  # noqa: E402
+
+DOCS = Path(__file__).resolve().parents[1] / "docs" / "robots.md"
+
+
+def _z1_profile(folder: Path) -> Path:
+    """The one TOML block of docs/robots.md, saved as the page says."""
+    (block,) = re.findall(r"```toml\n(.*?)```", DOCS.read_text(), re.S)
+    path = folder / "z1.toml"
+    path.write_text(block)
+    return path
+
+
+def _grasp_set(profile, grasp: str = "power_palm_down", n: int = 6):
+    """A grasp set of one grasp learned from ``n`` synthetic trials in the profile's motor space (no alpha/beta)."""
+    trials = [generate_trial(grasp, random_state=100 + i, name=f"u{i}", profile=profile) for i in range(n)]
+    return learn_grasp_set(trials, fit_alpha_beta=False)
+
+
+def _reach(grasp_set, profile_ref: str, seed: int = 1000):
+    """One coupled reach in the simulation through the service; (result, the service's models reply)."""
+    rig = SimRig(grasp_set, "coupled", overrides={"robot.profile": profile_ref})
+    try:
+        robot_id = rig.config.service.robot_id
+        models = [decode_reply(r.ok.payload.to_bytes()) for r in rig.client.session.get(f"cds/{robot_id}/query/models")]
+        return ScenarioRunner(rig.client, "coupled").run("reach", seed, record=True), models[0]
+    finally:
+        rig.close()
+
+
+def test_a_profile_written_from_the_docs_reaches_through_the_service(tmp_path):
+    path = _z1_profile(tmp_path)
+    checks = check_profile(path)
+    assert [c.name for c in checks if not c.ok] == [], [c.detail for c in checks if not c.ok]
+    profile = load_profile(path)
+    res, models = _reach(_grasp_set(profile), str(path))
+    assert models["robot"] == "z1" and models["finger_motors"] == ["gripper"]
+    assert models["joints"] == list(load_description(profile).joint_names)
+    log = res.log
+    distance = np.linalg.norm(log["hand"] - log["object"], axis=1)
+    assert distance[0] > 0.15 and distance.min() < 0.01  # the hand came from its start to the object
+    # The coupled gripper opened on the way and closed as the hand arrived, as its demonstrations did.
+    arrived = int(np.argmax(distance < 0.01))
+    assert log["aperture"][:arrived].max() - log["aperture"][arrived:].min() > 0.03
+
+
+def test_the_panda_grasps_through_the_service_and_its_gripper_is_driven_by_the_hand_map():
+    profile = load_profile("panda")
+    res, models = _reach(_grasp_set(profile), "panda")
+    assert models["robot"] == "panda" and models["joints"][:7] == [f"panda_joint{i}" for i in range(1, 8)]
+    assert res.success, res.note
+    log = res.log
+    # Both fingers of the gripper move as one (the mimic row of the hand map): the aperture is their
+    # distance, open at the start and closed on the 3 cm cylinder at the end.
+    assert log["aperture"][0] > 0.07 and 0.02 < log["aperture"][-1] < 0.035
