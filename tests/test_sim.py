@@ -257,3 +257,19 @@ def test_a_real_time_client_stays_the_same_size_however_long_it_runs(small_grasp
         rig.close()
     assert statuses > 1500  # the service's statuses did come (and were not read)
     assert second - first < 150_000, (first, second)
+
+
+def test_a_held_link_stays_where_it_was_held_merged_into_its_parent_or_not():
+    """PyBullet places a constraint in the link's centre-of-mass frame; the hold puts it at the link's own frame."""
+    for profile in ("icub", "panda"):
+        w = SimWorld(dt=0.01, profile=profile)
+        try:
+            link = w.arm.held_link
+            before = w.link_position(link)
+            w.hold(link)
+            for _ in range(30):
+                w.apply_command(w.command)
+                w.step()
+            assert np.linalg.norm(w.link_position(link) - before) < 1e-3, profile
+        finally:
+            w.close()

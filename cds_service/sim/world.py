@@ -312,10 +312,14 @@ class SimWorld:
         j, offset, turn = self._frames[link]
         c = self.client
         pos, orn = pb.getLinkState(self.robot, j, physicsClientId=c)[4:6]
-        parent_pos, parent_orn = (0, 0, 0), (0, 0, 0, 1)
+        in_link = ((0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
         if offset is not None:  # a fixed frame merged into link j: hold it at its own pose
             pos, orn = pb.multiplyTransforms(pos, orn, offset, turn)
-            parent_pos, parent_orn = offset, turn
+            in_link = (offset, turn)
+        # PyBullet places a constraint's parent frame in the link's centre-of-mass frame, not its
+        # URDF frame: a merged link's centre of mass moves (the Panda's hand shifts link 7's by 5 cm).
+        com = pb.getDynamicsInfo(self.robot, j, physicsClientId=c)[3:5]
+        parent_pos, parent_orn = pb.multiplyTransforms(*pb.invertTransform(*com), *in_link)
         constraint = pb.createConstraint(
             self.robot, j, -1, -1, pb.JOINT_FIXED, (0, 0, 0), parent_pos, pos, parent_orn, orn, physicsClientId=c
         )
