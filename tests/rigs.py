@@ -140,12 +140,12 @@ def check_command(rig, previous, cmd):
 class RosPeer:
     """What a ROS 2 node on rmw_zenoh puts on the wire: CDR on the typed keys, with the attachment."""
 
-    def __init__(self, session, codec, domain=0):
+    def __init__(self, session, codec, domain=0, namespace="/icub"):
         self.session, self.codec, self.domain = session, codec, domain
         self.gid, self.seq = bytes(range(100, 116)), 0
         self.commands: queue.SimpleQueue = queue.SimpleQueue()
         self.attachments: queue.SimpleQueue = queue.SimpleQueue()  # of the commands, in order (None: none came)
-        key = topic_key(domain, "/icub/joint_commands", JOINT_STATE, codec.type_hash(JOINT_STATE))
+        key = topic_key(domain, f"{namespace}/joint_commands", JOINT_STATE, codec.type_hash(JOINT_STATE))
 
         def take(sample):
             self.attachments.put(sample.attachment.to_bytes() if sample.attachment is not None else None)
@@ -153,12 +153,14 @@ class RosPeer:
 
         self._sub = session.declare_subscriber(key, take)
         self.pub_target = session.declare_publisher(
-            topic_key(domain, "/icub/cds/target", POSE_STAMPED, codec.type_hash(POSE_STAMPED))
+            topic_key(domain, f"{namespace}/cds/target", POSE_STAMPED, codec.type_hash(POSE_STAMPED))
         )
         self.pub_grasp = session.declare_publisher(
-            topic_key(domain, "/icub/cds/grasp", STRING, codec.type_hash(STRING))
+            topic_key(domain, f"{namespace}/cds/grasp", STRING, codec.type_hash(STRING))
         )
-        self.pub_reset = session.declare_publisher(topic_key(domain, "/icub/cds/reset", EMPTY, codec.type_hash(EMPTY)))
+        self.pub_reset = session.declare_publisher(
+            topic_key(domain, f"{namespace}/cds/reset", EMPTY, codec.type_hash(EMPTY))
+        )
 
     def _put(self, pub, payload):
         self.seq += 1

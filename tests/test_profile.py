@@ -109,7 +109,9 @@ def test_a_profile_naming_what_its_urdf_lacks_is_refused(tmp_path):
 
 
 def test_a_profile_replaces_placeholder_velocity_limits(tmp_path):
-    text = load_profile("panda").path.read_text().replace("[home]", "[velocity_limits]\npanda_joint7 = 1.0\n\n[home]", 1)
+    text = (
+        load_profile("panda").path.read_text().replace("[home]", "[velocity_limits]\npanda_joint7 = 1.0\n\n[home]", 1)
+    )
     path = _write(tmp_path, text)
     desc, stock = load_description(path), load_description("panda")
     i = desc.index(["panda_joint7"])[0]

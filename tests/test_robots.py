@@ -72,3 +72,28 @@ def test_the_panda_grasps_through_the_service_and_its_gripper_is_driven_by_the_h
     # Both fingers of the gripper move as one (the mimic row of the hand map): the aperture is their
     # distance, open at the start and closed on the 3 cm cylinder at the end.
     assert log["aperture"][0] > 0.07 and 0.02 < log["aperture"][-1] < 0.035
+
+
+def test_a_ros_node_drives_the_panda_and_its_joint_states_name_the_pandas_joints():
+    pytest.importorskip("rosbags")
+    from rigs import Rig, RosPeer
+
+    from cds_service.service.bridges.ros2 import JOINT_STATE, Ros2Codec
+    from cds_service.service.session import open_session, peer_of
+
+    rig = Rig(_grasp_set(load_profile("panda")), **{"robot.profile": "panda", "ros2.enabled": True})
+    session = open_session(peer_of(rig.config.zenoh))
+    try:
+        peer = RosPeer(session, Ros2Codec(), namespace="/panda")  # the namespace is the robot's id
+        for _ in range(3):
+            rig.robot.step()
+        peer.pose(rig.target_near_hand((0.1, 0.05, -0.1)).tolist())
+        for _ in range(30):
+            rig.robot.step()
+        assert rig.status()["phase"] == "reaching"
+        cmds = [peer.codec.decode(peer.commands.get(timeout=3.0), JOINT_STATE) for _ in range(5)]
+        assert list(cmds[-1].name) == list(load_description("panda").joint_names)
+        assert list(cmds[-1].name[:7]) == [f"panda_joint{i}" for i in range(1, 8)]
+    finally:
+        session.close()
+        rig.close()
