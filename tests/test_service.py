@@ -2,6 +2,7 @@
 
 import json
 import os
+import queue
 import time
 
 import numpy as np
@@ -150,7 +151,16 @@ def test_watchdog_holds_the_posture_and_resumes(small_grasp_set):
         held = [s for s in statuses if s["watchdog"]]
         assert held and held[-1]["phase"] == "holding"
         assert all(s["tick"] > streamed + 4 for s in held)  # not before 0.05 s of silence (5 periods)
-        silent = [decode_joint_command(p).positions for _, p in r.robot.drain(r.robot.commands, decode=False)]
+        # The silence's commands were sent; wait for them on the queue (Zenoh delivers on its own thread).
+        raw = r.robot.drain(r.robot.commands, decode=False)
+        deadline = time.monotonic() + 3.0
+        while len(raw) < 20 and time.monotonic() < deadline:
+            try:
+                raw.append(r.robot.commands.get(timeout=max(0.0, deadline - time.monotonic())))
+            except queue.Empty:
+                break
+        raw += r.robot.drain(r.robot.commands, decode=False)
+        silent = [decode_joint_command(p).positions for _, p in raw]
         assert len(silent) >= 20
         np.testing.assert_array_equal(silent[-2], silent[-1])  # holding: the same posture
         r.stream(5)
