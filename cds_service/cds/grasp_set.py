@@ -3,7 +3,7 @@
 Goal frames of grasp g for a target at (p_T, R_T):
 
     xi_m = p_hand - p_T                                   [m]
-    xi_f = q_fingers - q_final(g)                         [rad] (9 iCub hand motors)
+    xi_f = q_fingers - q_final(g)                         [rad or m] (the hand's motors: the iCub's 9)
     xi_o = log(R_goal^T R_hand),  R_goal = R_T R_rel(g)    [rad] (axis-angle)
 
 so all three converge to 0 at the grasp. Switching grasp keeps the physical
@@ -45,7 +45,7 @@ class GraspModel:
     Attributes:
         name: Grasp label.
         cds: Master plus slaves ``fingers`` (9) and ``orientation`` (3).
-        final_fingers: q_final(g) [rad], shape (9,).
+        final_fingers: q_final(g) [rad or m], shape (n_motors,) (the robot profile's hand).
         palm_rotation: R_rel(g), the hand orientation in the target frame at the grasp.
         object_size: Typical object width [m] (from the demonstrations).
         clock: The demonstrations' mean finger trajectory against normalised time, for the

@@ -48,7 +48,7 @@ def fit_stable_ds(
     stability margin is 30 % of the data's own rate (``fit_seds`` uses 1 % for the
     LASA benchmark): far from the demonstrations a robot must still come back in
     seconds, not minutes, and that is what the margin bounds. Slaves in many
-    dimensions (9 finger motors) are only constrained along the demonstrated
+    dimensions (the iCub's 9 finger motors) are only constrained along the demonstrated
     manifold; without a firm floor their other directions settle in tens of seconds,
     and without the small ridge on the gains (``gain_penalty``) they grow stiff
     (hundreds of 1/s, seen on the 9-D finger slaves) beyond what a 200 Hz loop integrates.
