@@ -51,10 +51,10 @@ def test_fingers_that_do_not_move_reopen_by_zero():
 
 def test_a_reopening_is_what_the_fingers_did_after_the_onset():
     t = np.arange(0.0, 2.0, 0.01)
-    index_1 = np.where(t < 1.1, 0.9, 0.9 - 0.2 * np.clip((t - 1.1) / 0.2, 0.0, 1.0))  # opens 0.2 rad
+    closure = np.where(t < 1.1, 0.9, 0.9 - 0.2 * np.clip((t - 1.1) / 0.2, 0.0, 1.0))  # opens 0.2 rad
     aperture = np.where(t < 1.1, 0.03, 0.03 + 0.015 * np.clip((t - 1.1) / 0.2, 0.0, 1.0))  # 15 mm wider
-    mm, rad, delay = reopening(t, aperture, index_1, onset_s=1.0)
+    mm, rad, delay = reopening(t, aperture, closure, onset_s=1.0)
     assert mm == pytest.approx(15.0) and rad == pytest.approx(0.2)
     assert 0.1 < delay < 0.13  # 1 mm above the aperture at the onset, 13 ms into the rise
     # Before the onset the fingers may do anything: only what follows it counts.
-    assert reopening(t, aperture[::-1], index_1[::-1], onset_s=1.5)[:2] == (0.0, 0.0)
+    assert reopening(t, aperture[::-1], closure[::-1], onset_s=1.5)[:2] == (0.0, 0.0)

@@ -1,5 +1,7 @@
 """The PyBullet client: its command checks, and short lockstep runs of every scenario over Zenoh."""
 
+import time
+
 import numpy as np
 import pytest
 
@@ -251,7 +253,14 @@ def test_a_real_time_client_stays_the_same_size_however_long_it_runs(small_grasp
         first = traced()
         rig.client.run_realtime(1500 * rig.client.dt, clock=lambda: t[0], sleep=sleep)
         second = traced()
-        statuses = rig.client.statuses.qsize() + rig.client.statuses.dropped
+
+        def statuses_so_far():
+            return rig.client.statuses.qsize() + rig.client.statuses.dropped
+
+        deadline = time.monotonic() + 5.0  # the last ones are still on their way on Zenoh's thread
+        while statuses_so_far() <= 1500 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        statuses = statuses_so_far()
     finally:
         tracemalloc.stop()
         rig.close()

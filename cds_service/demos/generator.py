@@ -209,7 +209,7 @@ def _finger_motors(rng, t: np.ndarray, aperture: np.ndarray, spec: GraspPosture,
     return hand.clip(fingers)
 
 
-def _noise_scale(hand: HandMap) -> np.ndarray | float:
+def _noise_scale(hand: HandMap) -> np.ndarray:
     """1 for motors in radians (ranges above 0.5); a motor's range over pi/2 for a short one (a gripper in metres)."""
     span = hand.ranges[:, 1] - hand.ranges[:, 0]
     return np.where(span > 0.5, 1.0, span / (math.pi / 2))

@@ -223,7 +223,7 @@ def _plots(out: Path, logs: dict) -> list[Path]:
             if not entry or not entry["log"].get("t"):
                 continue
             log = entry["log"]
-            ax.plot(log["t"], np.rad2deg(log["index_1"]), style, label=f"{mode}: index proximal joint")
+            ax.plot(log["t"], np.rad2deg(log["closure"]), style, label=f"{mode}: index proximal joint")
             if entry["onset_s"] is not None:
                 ax.axvline(entry["onset_s"], color="gray" if mode == "coupled" else "silver", lw=1)
         ax.set_title(f"{scenario} (grey line: perturbation onset)", fontsize=9)
@@ -301,7 +301,7 @@ def _plot_fig13(out: Path, logs: dict, model: Path, profile=None) -> Path | None
             if not entry or not entry["log"].get("t"):
                 continue
             log = entry["log"]
-            ax.plot(log["t"], np.rad2deg(log["index_1"]), color=colour, lw=1.5, label=mode)
+            ax.plot(log["t"], np.rad2deg(log["closure"]), color=colour, lw=1.5, label=mode)
             if mode == "coupled":
                 d = np.linalg.norm(np.array(log["hand"]) - np.array(log["object"]), axis=1)
                 for grasp, style in (("pinch", "--"), ("power_palm_down", ":")):

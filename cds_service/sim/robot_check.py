@@ -80,12 +80,11 @@ def _pinocchio(prof: RobotProfile) -> str:
 def _placo(prof: RobotProfile) -> str:
     from ..kinematics.ik import IKSettings, WholeBodyIK
 
-    parts = []
     for arm in prof.arms.values():
-        ik = WholeBodyIK(IKSettings(side=arm.name), profile=prof)
-        parts.append(f"arm {arm.name!r}: {len(arm.joints)} joints, {len(arm.constraints)} extra constraint(s)")
-        del ik
-    return "; ".join(parts)
+        WholeBodyIK(IKSettings(side=arm.name), profile=prof)  # raises on a chain placo cannot load
+    return "; ".join(
+        f"arm {a.name!r}: {len(a.joints)} joints, {len(a.constraints)} extra constraint(s)" for a in prof.arms.values()
+    )
 
 
 def _pybullet(prof: RobotProfile) -> str:
@@ -112,9 +111,10 @@ def _reaches(prof: RobotProfile) -> list[Check]:
     out = []
     for arm in prof.arms.values():
         worst, where = 0.0, None
+        ik = WholeBodyIK(IKSettings(dt=0.01, side=arm.name), profile=prof)
         for p in points:
             for goal in (np.array(p) + scene.start_offset, np.array(p)):
-                ik = WholeBodyIK(IKSettings(dt=0.01, side=arm.name), profile=prof)
+                ik.reset(ik.nominal)  # each target from the home posture
                 for _ in range(_REACH_TICKS):
                     _, status = ik.tick(goal, scene.palm_down, "power")
                 if status.position_error > worst:

@@ -47,7 +47,7 @@ with the values above as defaults.
 Recorded every tick: the hand's aperture (from the fingers alone, across the grasp
 the trial ends with and by that one formula all trial, so a switch of grasp cannot
 move it: the thumb-index tip distance for a pinch, the opening across the grasp axis
-for a power grasp; see ``ScenarioRunner._aperture``), the index proximal joint, the
+for a power grasp; see ``_kind``), the profile's re-opening joint (the iCub's index proximal), the
 palm's angle from facing up, and whether the service's last slave step was Algorithm
 1's explicit one. After an onset: the re-opening (the largest rise of the aperture
 [mm] and the largest drop of the index proximal joint [rad] within 0.5 s, and the
@@ -262,13 +262,14 @@ class TrialResult:
         return {k: v for k, v in self.__dict__.items() if k != "log"}
 
 
-def reopening(t, aperture, index_1, onset_s: float, window_s: float = _REOPEN_WINDOW_S):
+def reopening(t, aperture, closure, onset_s: float, window_s: float = _REOPEN_WINDOW_S):
     """The fingers' re-opening after a perturbation at ``onset_s`` [s], from the fingers' own records.
 
     Args:
         t: Times [s], shape (n,), increasing.
         aperture: The hand's aperture [m] at each time (one formula for the whole trial).
-        index_1: The index proximal joint [rad] at each time.
+        closure: The profile's re-opening joint at each time, signed to grow as the hand closes
+            (the iCub's index proximal joint [rad]).
         onset_s: The perturbation's instant [s].
         window_s: How long after the onset the re-opening is looked for [s].
 
@@ -277,7 +278,7 @@ def reopening(t, aperture, index_1, onset_s: float, window_s: float = _REOPEN_WI
         to the first tick 1 mm above the aperture at the onset, or None): both figures are 0
         for fingers that do not move.
     """
-    t, aperture, index_1 = (np.asarray(v, dtype=float) for v in (t, aperture, index_1))
+    t, aperture, closure = (np.asarray(v, dtype=float) for v in (t, aperture, closure))
     after = t >= onset_s
     if not after.any():
         return 0.0, 0.0, None
@@ -286,7 +287,7 @@ def reopening(t, aperture, index_1, onset_s: float, window_s: float = _REOPEN_WI
     rise = aperture[window] - aperture[i0]
     started = np.flatnonzero(rise > _REOPEN_START_M)
     delay = float(t[window][started[0]] - onset_s) if started.size else None
-    return float(1000.0 * max(0.0, rise.max())), float(max(0.0, index_1[i0] - index_1[window].min())), delay
+    return float(1000.0 * max(0.0, rise.max())), float(max(0.0, closure[i0] - closure[window].min())), delay
 
 
 def _stalled(log: dict, t: float, free_since: float) -> bool:
@@ -305,6 +306,22 @@ def _arrays(log: dict) -> dict:
 #: The object each scenario starts on (a pinch takes the small cube, the power grasps the cylinder).
 _OBJECT_OF = {"falling_object": "ball", "pinch_to_power": "cube"}
 _OBJECT_OF_GRASP = {"pinch": "cube"}
+
+
+def _kind(grasp: str) -> str:
+    """The hand's frame kind, and its aperture's, for a grasp: ``pinch`` for the pinch, else ``power``.
+
+    The aperture is the profile's measure (:class:`~cds_service.kinematics.profile.Aperture`):
+    for the iCub, the thumb-index tip distance for a pinch, and for a power grasp twice the
+    distance, across the finger plane, from the grasp axis to the index tip, each less a
+    phalanx thickness. Open, it is many centimetres; wrapped on the object, about the object's
+    size. Both are fixed in the hand, so they change only when the fingers move; a trial
+    measures with one of them throughout: across the grasp it ends with (the power grasp,
+    after a switch to it), the one premature closure is judged against.
+    """
+    return "pinch" if grasp == "pinch" else "power"
+
+
 #: The grasp a scenario ends with, where it switches: its aperture is measured across that grasp all trial.
 _FINAL_GRASP = {"pinch_to_power": "power_palm_down", "falling_object": "power_palm_up"}
 
@@ -325,13 +342,13 @@ class _Trial:
     flight_s: float  # the tossed ball's flight to the catch height [s]
     t0: float  # the client's clock at the start [s]
     target: np.ndarray  # the target last sent [m]
-    aperture_frame: str  # the aperture is measured across the final grasp all trial (see _aperture)
+    aperture_kind: str  # "pinch" or "power": measured across the final grasp all trial (see _aperture)
     record: bool
     snapshot: str | Path | None
     frames: list | None
     log: dict = field(
         default_factory=lambda: {
-            k: [] for k in ("t", "aperture", "index_1", "hand", "object", "phase", "palm_deg", "explicit", "ik_ori")
+            k: [] for k in ("t", "aperture", "closure", "hand", "object", "phase", "palm_deg", "explicit", "ik_ori")
         }
     )
     onset: float | None = None
@@ -358,7 +375,7 @@ class ScenarioRunner:
         """The robot facts of the world's profile: the arm, the scene, the recorded finger joint."""
         w = self.world
         self.arm, self.scene = w.arm, w.scene
-        self._index_1 = w.description.index([self.arm.reopen_joint])[0]
+        self._reopen_idx = w.description.index([self.arm.reopen_joint])[0]
 
     # -- helpers -------------------------------------------------------------------------------------
     def _home(self, obj_pos: np.ndarray, rng, frame: str) -> np.ndarray:
@@ -379,21 +396,8 @@ class ScenarioRunner:
             self._status = decode_reply(raw)
         return self._status
 
-    def _aperture(self, frame: str) -> float:
-        """The hand's opening [m] across the grasp of ``frame``, from the fingers alone.
-
-        The profile's measure (:class:`~cds_service.kinematics.profile.Aperture`): for the
-        iCub, the thumb-index tip distance for a pinch, and for a power grasp twice the
-        distance, across the finger plane, from the grasp axis to the index tip, each less a
-        phalanx thickness. Open, it is many centimetres; wrapped on the object, about the
-        object's size. Both are fixed in the hand, so they change only when the finger joints
-        move; a trial measures with one of them throughout: across the grasp it ends with
-        (the power grasp, after a switch to it), the one premature closure is judged against.
-        """
-        return self.world.aperture("pinch" if frame == self.arm.frame("pinch") else "power")
-
     def _frame(self, grasp: str) -> str:
-        return self.arm.frame("pinch" if grasp == "pinch" else "power")
+        return self.arm.frame(_kind(grasp))
 
     def _held(self, name: str) -> bool:
         body = self.world.objects[name]
@@ -489,7 +493,7 @@ class ScenarioRunner:
             flight_s=flight_s,
             t0=c.t,
             target=rest.copy(),
-            aperture_frame=self._frame(_FINAL_GRASP.get(scenario, grasp)),
+            aperture_kind=_kind(_FINAL_GRASP.get(scenario, grasp)),
             record=record,
             snapshot=snapshot,
             frames=frames,
@@ -501,7 +505,7 @@ class ScenarioRunner:
         for k, v in (
             ("t", t),
             ("aperture", aperture),
-            ("index_1", self.arm.reopen_sign * q[self._index_1]),  # grows as the hand closes
+            ("closure", self.arm.reopen_sign * q[self._reopen_idx]),  # grows as the hand closes
             ("hand", hand),
             ("object", obj_now),
             ("phase", status.get("phase", "")),
@@ -558,7 +562,7 @@ class ScenarioRunner:
             frame = self._frame(tr.grasp)
             hand, obj_now = w.link_position(frame), w.object_position(tr.name)
             dist = float(np.linalg.norm(hand - obj_now))
-            aperture = self._aperture(tr.aperture_frame)
+            aperture = self.world.aperture(tr.aperture_kind)
             self._log_tick(tr, t, status, hand, obj_now, aperture)
             if res.first_contact_s is None and tr.onset is not None and w.in_contact(w.objects[tr.name], w.robot):
                 res.first_contact_s = t
@@ -665,7 +669,7 @@ class ScenarioRunner:
         after = t >= res.onset_s
         i0 = int(np.argmax(after))
         aperture = np.array(log["aperture"])
-        res.reopen_mm, res.reopen_rad, res.reopen_delay_s = reopening(t, aperture, log["index_1"], res.onset_s)
+        res.reopen_mm, res.reopen_rad, res.reopen_delay_s = reopening(t, aperture, log["closure"], res.onset_s)
         if i0 > 0:  # the grasp frame's path before the onset (one frame until then)
             path = float(np.linalg.norm(np.diff(np.array(log["hand"][: i0 + 1]), axis=0), axis=1).sum())
             res.speed_before_m_s = path / max(float(t[i0] - t[0]), 1e-9)

@@ -141,11 +141,11 @@ class SimWorld:
             pb.changeVisualShape(self.robot, j, rgbaColor=(0.78, 0.78, 0.8, 1.0), physicsClientId=c)
         armature = self.settings.finger_armature_kgm2
         finger_joints = {j for arm in self.profile.arms.values() for j in arm.hand.joints}
-        fingers = {
-            pb.getJointInfo(self.robot, j, physicsClientId=c)[12].decode()
+        infos = [
+            pb.getJointInfo(self.robot, j, physicsClientId=c)
             for j in range(pb.getNumJoints(self.robot, physicsClientId=c))
-            if pb.getJointInfo(self.robot, j, physicsClientId=c)[1].decode() in finger_joints
-        }
+        ]
+        fingers = {info[12].decode() for info in infos if info[1].decode() in finger_joints}  # their child links
         palms = {arm.held_link for arm in self.profile.arms.values()}
         for name, j in self.links.items():
             if armature > 0 and name in fingers:
