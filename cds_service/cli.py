@@ -21,7 +21,7 @@ Sub-commands:
     cds bench turn [--placements N] [--json F]  the palm's fastest half turn at the joint velocity limits
     cds bench catch [--flights F,..] [--trials N]   the catch at real gravity against the ball's flight time
     cds sweep SPEC.toml [--out DIR] [--resume] [--address A]   perturbation sweeps on Ray (Parquet rows, report)
-    cds sweep report RESULTS.parquet [--out DIR]   success rates with Wilson intervals, plots, heat maps
+    cds sweep report RESULTS.parquet [--out DIR] [--against REPORT_MD]   success rates with Wilson intervals, plots, heat maps
     cds serve --model M.json [--config F] [--lockstep]   the control service (Zenoh)
     cds send target X Y Z [--quat X Y Z W] [--hold] [--object X Y Z]   move the target (world frame)
     cds send grasp NAME                                  switch the grasp
@@ -523,9 +523,11 @@ def _cmd_sweep(args) -> int:
             raise SweepError("cds sweep report RESULTS.parquet: name the results file")
         results = Path(args.results)
         out = Path(args.out) if args.out else results.parent / "report"
-        for path in report(results, out, model=args.model):
+        for path in report(results, out, model=args.model, earlier=args.against):
             print(f"wrote {path}")
         return 0
+    if args.against:
+        raise SweepError("--against is for cds sweep report RESULTS.parquet")
     if args.results:
         raise SweepError(f"cds sweep SPEC: one spec, got also {args.results!r} (cds sweep report RESULTS for a report)")
     spec = load_spec(args.spec)  # refused here, before anything runs
@@ -872,6 +874,12 @@ def _add_sweep(sub) -> None:
         default=None,
         help="grasp set when the spec names none (default out/demo/grasp_set.json, learned if absent); "
         "report: the sweep's grasp set, for the gains' relation",
+    )
+    sweep.add_argument(
+        "--against",
+        default=None,
+        metavar="REPORT_MD",
+        help="report: an earlier run's report.md; its success counts beside this run's, cell by cell",
     )
     sweep.set_defaults(func=_cmd_sweep)
 

@@ -137,6 +137,37 @@ def _rest_and_held(runner, scenario):
     return name, rest_z, held
 
 
+def test_a_new_scenario_is_one_class(rig, monkeypatch):
+    """A scenario written outside the package, registered by name, runs through the runner unchanged."""
+    from cds_service.sim.perturbations import SCENARIO_TYPES, Scenario
+    from cds_service.sim.scenarios import scenario_params
+
+    class Nudge(Scenario):
+        """The object slides 1.5 cm towards the robot as the hand comes within 6 cm; the target follows."""
+
+        name = "nudge"
+        defaults = {"onset_m": (0.06, 0.06)}
+
+        def __init__(self, params, draws, jump_sign=1.0):
+            super().__init__(params, draws, jump_sign)
+            self.slide = float(draws.uniform("slide_m", 0.015, 0.015))
+
+        def perturb(self, run, tr):
+            tr.target = tr.rest + np.array([self.slide, 0.0, 0.0])
+            run.world.set_stands(tr.name, tr.target)
+            run.world.place(tr.name, tr.target)
+            run.client.send_target(tr.target.tolist())
+
+    monkeypatch.setitem(SCENARIO_TYPES, "nudge", Nudge)
+    runner = ScenarioRunner(rig.client, coupled=True)
+    res = runner.run("nudge", seed=1, record=True, params=scenario_params("nudge"))
+    assert res.scenario == "nudge" and res.onset_m == pytest.approx(0.06)
+    i = int(np.searchsorted(res.log["t"], res.onset_s))
+    moved = res.log["object"][i + 1] - res.log["object"][i - 1]  # where the world's object went at the onset
+    assert moved[0] == pytest.approx(0.015, abs=2e-3) and abs(moved[1]) < 2e-3
+    assert res.success and res.converged, res.note
+
+
 @pytest.mark.parametrize("scenario", SCENARIOS)
 def test_short_lockstep_run_of_each_scenario(rig, scenario):
     runner = ScenarioRunner(rig.client, coupled=True)

@@ -241,6 +241,30 @@ def test_the_report_plots_each_axis_and_a_heat_map_for_two(tmp_path):
     assert "| 0.02 | 0.04 | 4/4 [51-100 %]; re-opened 4 | 1/4 [5-70 %]; re-opened 0 |" in text
 
 
+def test_a_report_sets_each_cell_beside_an_earlier_report_of_its_own(tmp_path):
+    """``--against``: the earlier run's counts are read back from its report.md, cell by cell."""
+
+    def rows(wins: dict) -> list[dict]:
+        return [
+            {"label": "jump", "scenario": "target_jump", "mode": m, "seed": s, "sweep": "t", "key": f"{m}{o}{s}",
+             "settings": json.dumps({"onset_m": o}), "success": s < wins[(m, o)], "reopen_rad": 0.0, "error": None}
+            for m in ("coupled", "clocked") for o in (0.02, 0.1) for s in range(20)
+        ]  # fmt: skip
+
+    before = {("coupled", 0.02): 18, ("coupled", 0.1): 20, ("clocked", 0.02): 10, ("clocked", 0.1): 12}
+    write_rows(tmp_path / "a.parquet", rows(before))
+    report(tmp_path / "a.parquet", tmp_path / "a")
+    now = before | {("coupled", 0.02): 17, ("clocked", 0.1): 2}  # one cell moved far, one within its interval
+    write_rows(tmp_path / "b.parquet", rows(now))
+    report(tmp_path / "b.parquet", tmp_path / "b", earlier=tmp_path / "a" / "report.md")
+    text = (tmp_path / "b" / "report.md").read_text()
+    assert "of 4 cells both runs have, the present rate lies inside the earlier Wilson interval in 3" in text
+    assert "| jump | onset_m=0.02 | coupled | 18/20 [70-97 %] | 17/20 [64-95 %] | yes | yes |" in text
+    assert "| jump | onset_m=0.1 | clocked | 12/20 [39-78 %] | 2/20 [3-30 %] | **no** | **no** |" in text
+    with pytest.raises(SweepError, match="not a sweep report"):
+        report(tmp_path / "b.parquet", tmp_path / "c", earlier=tmp_path / "a.parquet")
+
+
 def _cds(*args) -> list[str]:
     return [sys.executable, "-m", "cds_service", *args]
 

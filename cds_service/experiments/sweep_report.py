@@ -15,7 +15,7 @@ import json
 import math
 from pathlib import Path
 
-__all__ = ["wilson", "cells", "report", "format_markdown", "figures", "failures"]
+__all__ = ["wilson", "cells", "report", "format_markdown", "figures", "failures", "read_report", "against"]
 
 _MODES = ("coupled", "uncoupled", "clocked")
 #: Axes first in tables and on a heat map's x: the scenario, then the perturbation's instant.
@@ -132,6 +132,99 @@ def failures(rows: list[dict]) -> str:
             lines.append(f"| {cell} | {mode} | {g['n']} | {why} | {g['premature']} |")
         parts.append("\n".join(lines))
     return "\n\n".join(parts) + "\n"
+
+
+def _success_table(rows: list[dict]) -> dict:
+    """{(label, mode, cell): (successes, trials)}, the cell as the report's table prints its axes' values."""
+    out = {}
+    for label in dict.fromkeys(r["label"] for r in rows):
+        lrows = [r for r in rows if r["label"] == label]
+        axes = _axes(lrows)
+        for (_, mode, point), c in cells(lrows, tuple(axes)).items():
+            key = (label, mode, " ".join(f"{a}={json.loads(x)}" for a, x in zip(axes, point, strict=True)))
+            out[key] = (c["successes"], c["n"])
+    return out
+
+
+def read_report(path) -> dict:
+    """The success tables of a report this module wrote: {(label, mode, cell): (successes, trials)}.
+
+    Any earlier ``report.md`` will do (``git show REV:docs/sweeps-paper/report.md``), for
+    :func:`against`. ``SweepError`` when the file has no success table.
+    """
+    from .sweep import SweepError
+
+    try:
+        text = Path(path).read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise SweepError(f"no earlier report at {path}") from None
+    except (UnicodeDecodeError, IsADirectoryError):
+        raise SweepError(f"{path}: not a sweep report (not a text file)") from None
+    if "## Success" not in text:
+        raise SweepError(f"{path}: not a sweep report (no '## Success' section)")
+    body = text.split("## Success", 1)[1].split("\n## ", 1)[0]
+    out: dict = {}
+    for block in body.split("### ")[1:]:
+        lines = [ln for ln in block.splitlines() if ln.startswith("|")]
+        if len(lines) < 3:
+            continue
+        label = block.splitlines()[0].strip()
+        head = [h.strip() for h in lines[0].strip("|").split("|")]
+        modes = [h for h in head if h in _MODES]
+        axes = head[: len(head) - len(modes)]
+        for ln in lines[2:]:
+            cols = [c.strip() for c in ln.strip("|").split("|")]
+            cell = " ".join(f"{a}={v}" for a, v in zip(axes, cols[: len(axes)], strict=True))
+            for mode, col in zip(modes, cols[len(axes) :], strict=True):
+                if "/" in col:
+                    k, n = col.split(" ", 1)[0].split("/")
+                    out[(label, mode, cell)] = (int(k), int(n))
+    if not out:
+        raise SweepError(f"{path}: no success counts in its tables")
+    return out
+
+
+def against(rows: list[dict], earlier: dict, source: str) -> str:
+    """The success counts now beside an earlier run's (:func:`read_report`), cell by cell.
+
+    For each cell both runs have: the earlier and the present counts with their Wilson
+    intervals, whether the present rate lies inside the earlier interval, and whether the
+    two intervals overlap. Two runs of the same code with 20 trials a cell miss the first test
+    by chance alone in 16-27 % of the cells whose rate lies in 0.5-0.95, the second in under
+    1 % (the binomial's spread, computed exactly): a cell that fails the second has changed.
+    """
+    now = _success_table(rows)
+    labels = list(dict.fromkeys(k[0] for k in now))
+    common = sorted((k for k in now if k in earlier), key=lambda k: (labels.index(k[0]), k[2], _MODES.index(k[1])))
+    if not common:
+        return f"No cell of this run is in {source}.\n"
+
+    def fmt(c: tuple[int, int]) -> str:
+        lo, hi = wilson(*c)
+        return f"{c[0]}/{c[1]} [{100 * lo:.0f}-{100 * hi:.0f} %]"
+
+    inside = overlap = 0
+    lines = [
+        "| label | cell | mode | earlier | now | now inside earlier | intervals overlap |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for key in common:
+        (k0, n0), (k1, n1) = earlier[key], now[key]
+        lo0, hi0 = wilson(k0, n0)
+        lo1, hi1 = wilson(k1, n1)
+        rate_in = lo0 <= k1 / max(n1, 1) <= hi0
+        overlaps = lo1 <= hi0 and lo0 <= hi1
+        inside, overlap = inside + rate_in, overlap + overlaps
+        label, mode, cell = key
+        lines.append(
+            f"| {label} | {cell} | {mode} | {fmt((k0, n0))} | {fmt((k1, n1))} | "
+            f"{'yes' if rate_in else '**no**'} | {'yes' if overlaps else '**no**'} |"
+        )
+    head = (
+        f"Against {source}: of {len(common)} cells both runs have, the present rate lies inside the earlier "
+        f"Wilson interval in {inside}, and the two intervals overlap in {overlap}.\n\n"
+    )
+    return head + "\n".join(lines) + "\n"
 
 
 def _cell_name(row: dict, axes: list[str]) -> str:
@@ -262,11 +355,12 @@ def _safe(label: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in label)
 
 
-def report(results, out_dir, model=None) -> list[Path]:
+def report(results, out_dir, model=None, earlier=None) -> list[Path]:
     """Write ``report.md`` and the plots for the rows in ``results`` (Parquet) to ``out_dir``; return the files.
 
     With ``model`` (the grasp set the sweep ran), the report also gives the relation the
-    gains were predicted by.
+    gains were predicted by; with ``earlier`` (an earlier ``report.md``), the success counts
+    beside that run's (:func:`against`).
     """
     from .demo import gains_report
     from .rows import read_rows
@@ -277,6 +371,7 @@ def report(results, out_dir, model=None) -> list[Path]:
     rows = read_rows(results)
     if not rows:
         raise SweepError(f"no trials in {results}")
+    before = read_report(earlier) if earlier is not None else None  # read first: it may be the file written below
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -300,6 +395,8 @@ def report(results, out_dir, model=None) -> list[Path]:
             + gains_report(model).strip("\n")
             + "\n```\n"
         )
+    if before is not None:
+        text += "\n## Against an earlier run\n\n" + against(rows, before, f"`{earlier}`")
     path = out / "report.md"
     path.write_text(text)
     written.append(path)

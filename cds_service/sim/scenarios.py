@@ -42,7 +42,9 @@ Scenarios (Shukla & Billard 2011, Sec. V), each with the sentence of the paper i
   then released; the fingers have to wait for it.
 
 Every perturbation's instant and size are parameters (:class:`ScenarioParams`),
-with the values above as defaults.
+with the values above as defaults. Each scenario is a class of
+:mod:`cds_service.sim.perturbations` (its start, draws, perturbation and own measures);
+:class:`ScenarioRunner` runs what every trial shares.
 
 Recorded every tick: the hand's aperture (from the fingers alone, across the grasp
 the trial ends with and by that one formula all trial, so a switch of grasp cannot
@@ -82,13 +84,8 @@ from ..errors import CDSError
 from ..kinematics.ik import IKSettings, WholeBodyIK
 from ..service.protocol import decode_reply
 from .client import SimClient
-from .interception import GRAVITY_M_S2, BallisticPredictor, toss_velocity
+from .perturbations import APPROACH_M_S, CATCH_BEHIND_AXIS_M, SCENARIO_TYPES, Draws, Scenario
 from .world import OBJECTS
-
-try:
-    import pybullet as pb
-except ImportError as exc:  # pragma: no cover
-    raise ImportError("the simulation needs pybullet: pip install 'cds_service[robot]'") from exc
 
 __all__ = [
     "SCENARIOS",
@@ -100,6 +97,7 @@ __all__ = [
     "reopening",
     "APPROACH_M_S",
     "CATCH_BEHIND_AXIS_M",
+    "Draws",
     "TrialResult",
     "ScenarioRunner",
 ]
@@ -117,7 +115,8 @@ def as_mode(mode: str | bool) -> str:
     return mode
 
 
-SCENARIOS = ("reach", "target_jump", "falling_object", "pinch_to_power", "held_hand")
+#: The scenarios' names (each one a class of :mod:`cds_service.sim.perturbations`).
+SCENARIOS = tuple(SCENARIO_TYPES)
 
 
 def _span(name: str, value, lo: float, hi: float) -> tuple[float, float]:
@@ -168,45 +167,27 @@ class ScenarioParams:
             raise CDSError(f"grasp must be one of ['power_palm_down', 'power_palm_up', 'pinch'], got {self.grasp!r}")
 
 
-#: Each scenario's defaults (the others keep :class:`ScenarioParams`' own).
-_DEFAULTS: dict[str, dict] = {
-    "target_jump": {"onset_m": (0.02, 0.035), "jump_m": (0.07, 0.09)},
-    "falling_object": {"onset_m": (0.10, 0.14)},
-    "pinch_to_power": {"grasp": "pinch"},
-}
 PARAMETERS = tuple(f.name for f in fields(ScenarioParams))
 
 
 def scenario_params(scenario: str, **overrides) -> ScenarioParams:
     """``scenario``'s parameters: its defaults with ``overrides`` (names of :class:`ScenarioParams`' fields)."""
-    if scenario not in SCENARIOS:
-        raise CDSError(f"unknown scenario {scenario!r}; choose one of {list(SCENARIOS)}")
+    if scenario not in SCENARIO_TYPES:
+        raise CDSError(f"unknown scenario {scenario!r}; choose one of {list(SCENARIO_TYPES)}")
     unknown = sorted(set(overrides) - set(PARAMETERS))
     if unknown:
         raise CDSError(f"unknown scenario parameter(s) {unknown}; choose from {list(PARAMETERS)}")
-    params = replace(ScenarioParams(), **_DEFAULTS.get(scenario, {}))
+    params = replace(ScenarioParams(), **SCENARIO_TYPES[scenario].defaults)
     return replace(params, **overrides)
 
 
 _REOPEN_WINDOW_S = 0.5
 _REOPEN_START_M = 0.001
-_PALM_UP_DEG = 30.0
 #: Animation frames: their size [px] and the time between them [s] (``ScenarioRunner.run(frames=...)``).
 FRAME_SIZE = (240, 180)
 FRAME_EVERY_S = 0.1
 #: The aperture is kept from this long before the onset to this long after it [s] (the Fig. 11 plot).
 APERTURE_WINDOW_S = (0.3, 0.8)
-#: The ball is tossed from this far in front of where it lands (world -x) [m], released this far above the catch height [m].
-_TOSS_FROM_M = 0.30
-_TOSS_ABOVE_M = 0.05
-#: The interception point is sent again when its prediction moves by more than this [m].
-_REAIM_M = 0.005
-#: A thrown ball is handed to the coupling by its time to arrival: the target message's
-#: ``object`` is put this many metres per second of flight left above the interception
-#: point [m/s], the demonstrations' mean approach speed (a 0.25 m reach in about 1 s). The
-#: ball's own distance would not do: at 5 m/s it crosses the demonstrated range (the last
-#: 0.3 m) in 60 ms, too late for the palm's 0.8 s half turn (``cds bench turn``).
-APPROACH_M_S = 0.25
 _REACH_TIMEOUT_S = 5.0
 #: A reach whose hand moved less than _STALL_M in _STALL_S, short of the object, has stalled (it ends there).
 _STALL_S = 0.5
@@ -215,9 +196,6 @@ _LIFT_S = 0.9  # then the hold: the hand goes on rising towards the 10 cm goal
 _HOLD_S = 1.0
 _ARRIVED_M = 0.02
 _FELL_M = 0.02  # an object this far below where it rested has fallen off its stand
-#: The catch receives the ball this far behind the power-grasp axis, towards the wrist [m].
-CATCH_BEHIND_AXIS_M = 0.015
-_FINGERS_AXIS = np.array([-1.0, 0.0, 0.0])  # the palm frame's x axis (along the fingers), palm down or up
 
 
 @dataclass
@@ -303,11 +281,6 @@ def _arrays(log: dict) -> dict:
     return {k: np.array(v) if k not in ("phase", "explicit", "ik_ori") else v for k, v in log.items()}
 
 
-#: The object each scenario starts on (a pinch takes the small cube, the power grasps the cylinder).
-_OBJECT_OF = {"falling_object": "ball", "pinch_to_power": "cube"}
-_OBJECT_OF_GRASP = {"pinch": "cube"}
-
-
 def _kind(grasp: str) -> str:
     """The hand's frame kind, and its aperture's, for a grasp: ``pinch`` for the pinch, else ``power``.
 
@@ -322,24 +295,16 @@ def _kind(grasp: str) -> str:
     return "pinch" if grasp == "pinch" else "power"
 
 
-#: The grasp a scenario ends with, where it switches: its aperture is measured across that grasp all trial.
-_FINAL_GRASP = {"pinch_to_power": "power_palm_down", "falling_object": "power_palm_up"}
-
-
 @dataclass
 class _Trial:
     """One trial in progress: what it drew at the start and where it has got to."""
 
     res: TrialResult
-    rng: np.random.Generator
+    scenario: Scenario  # the scenario's own start, perturbation and measures, with what it drew
     name: str  # the object
     grasp: str  # the grasp last sent (the hand's frame follows what was sent, not a status that may lag)
     size: float  # the object's width [m]
     rest: np.ndarray  # where the object rested on its stand [m]
-    onset_dist: float  # the hand's distance from the object at the perturbation [m]
-    jump: float  # the target's sideways jump [m]
-    hold_s: float  # how long the held hand is held [s]
-    flight_s: float  # the tossed ball's flight to the catch height [s]
     t0: float  # the client's clock at the start [s]
     target: np.ndarray  # the target last sent [m]
     aperture_kind: str  # "pinch" or "power": measured across the final grasp all trial (see _aperture)
@@ -352,12 +317,7 @@ class _Trial:
         }
     )
     onset: float | None = None
-    constraint: int | None = None  # the held hand's constraint while it holds
-    tracker: BallisticPredictor | None = None  # a thrown object's flight, observed every tick
-    catch_z: float = 0.0  # the height [m] at which the hand receives a thrown object
-    aimed: bool = False  # an interception point has been predicted and sent
     arrived: bool = False  # the hand has reached the object since the onset: closing later is not premature
-    free_since: float = 0.0  # since when the hand has been free to move (the end of a held-hand hold)
 
 
 class ScenarioRunner:
@@ -378,10 +338,10 @@ class ScenarioRunner:
         self._reopen_idx = w.description.index([self.arm.reopen_joint])[0]
 
     # -- helpers -------------------------------------------------------------------------------------
-    def _home(self, obj_pos: np.ndarray, rng, frame: str) -> np.ndarray:
+    def _home(self, obj_pos: np.ndarray, draws: Draws, frame: str) -> np.ndarray:
         """A posture with the grasp's frame behind, beside and above the object (as the demos start), the hand open."""
         scene = self.scene
-        goal = obj_pos + scene.start_offset + rng.uniform(-scene.start_jitter, scene.start_jitter, 3)
+        goal = obj_pos + scene.start_offset + draws.uniform("start", -scene.start_jitter, scene.start_jitter, 3)
         # A fresh IK per trial: no warm start from the last trial's home.
         ik = WholeBodyIK(IKSettings(dt=0.01, side=self.arm.name), profile=self.world.profile)
         ik.reset(ik.nominal)
@@ -430,12 +390,13 @@ class ScenarioRunner:
         params = scenario_params(scenario) if params is None else params
         tr = self._start(scenario, seed, record, snapshot, frames, params)
         self._reach(tr)
-        if tr.constraint is not None:
-            pb.removeConstraint(tr.constraint, physicsClientId=self.world.client)
+        tr.scenario.release(self)
         res = tr.res
-        if tr.onset is None and not res.note and scenario != "reach":
+        if tr.onset is None and not res.note and tr.scenario.perturbed:
             res.note = "the hand never came close enough for the perturbation"
         self._measure(res, tr.log)
+        if res.onset_s is not None:
+            tr.scenario.measure(res, tr.log)
         self._lift_and_hold(tr)
         if record:
             res.log = _arrays(tr.log)
@@ -444,9 +405,12 @@ class ScenarioRunner:
     # -- the phases of a trial -----------------------------------------------------------------------
     def _start(self, scenario: str, seed: int, record: bool, snapshot, frames, params: ScenarioParams) -> _Trial:
         """Place the object on its stand and the hand behind it; start the service's reach; draw the perturbation."""
-        rng = np.random.default_rng(seed)
-        grasp = "pinch" if scenario == "pinch_to_power" else params.grasp
-        name = _OBJECT_OF.get(scenario, _OBJECT_OF_GRASP.get(grasp, "cylinder"))
+        if scenario not in SCENARIO_TYPES:
+            raise CDSError(f"unknown scenario {scenario!r}; choose one of {list(SCENARIOS)}")
+        draws = Draws(seed)
+        unit = SCENARIO_TYPES[scenario](params, draws, self.scene.jump_sign)
+        grasp = unit.first_grasp()
+        name = unit.object_name()
         spec = OBJECTS[name]
         c = self.client
         # A trial's outcome is a function of its seed, not of the trials before: a fresh world,
@@ -455,45 +419,36 @@ class ScenarioRunner:
         self._bind_world()
         c.restart()
         w.park_all()
-        obj = np.array(
-            [rng.uniform(*self.scene.object_x), rng.uniform(*self.scene.object_y), w.resting_height(spec.size)]
-        )
+        x, y = draws.uniform("object_x", *self.scene.object_x), draws.uniform("object_y", *self.scene.object_y)
+        obj = np.array([x, y, w.resting_height(spec.size)])
         w.set_stands(name, obj)
         w.place(name, obj)
-        w.reset_robot(self._home(obj, rng, self._frame(grasp)))
+        w.reset_robot(self._home(obj, draws, self._frame(grasp)))
         for _ in range(5):  # let the object settle on its stand
             w.step()
         rest = w.object_position(name)
         if not (c.send_reset() and c.send_grasp(grasp) and c.send_target(rest.tolist())):
             raise CDSError("the service did not acknowledge the start of the trial")
         self._status = {}  # the last trial's last status says nothing about this one
-        onset_dist = rng.uniform(*params.onset_m)
-        jump = rng.uniform(*params.jump_m) * rng.choice([-1.0, 1.0])
-        if scenario == "target_jump":  # away from the side the hand comes from, as in the demonstrations
-            jump = self.scene.jump_sign * abs(jump)
-        hold_s, flight_s = rng.uniform(*params.hold_s), rng.uniform(*params.flight_s)
+        drawn = unit.recorded()
         return _Trial(
             res=TrialResult(
                 scenario,
                 self.coupled,
                 seed,
                 self.mode,
-                onset_m=None if scenario == "reach" else float(onset_dist),
-                jump_m=float(jump) if scenario in ("target_jump", "falling_object") else None,
-                flight_s=float(flight_s) if scenario == "falling_object" else None,
+                onset_m=drawn["onset_m"],
+                jump_m=drawn["jump_m"],
+                flight_s=drawn["flight_s"],
             ),
-            rng=rng,
+            scenario=unit,
             name=name,
             grasp=grasp,
             size=spec.size,
             rest=rest,
-            onset_dist=onset_dist,
-            jump=jump,
-            hold_s=hold_s,
-            flight_s=flight_s,
             t0=c.t,
             target=rest.copy(),
-            aperture_kind=_kind(_FINAL_GRASP.get(scenario, grasp)),
+            aperture_kind=_kind(unit.final_grasp()),
             record=record,
             snapshot=snapshot,
             frames=frames,
@@ -501,7 +456,6 @@ class ScenarioRunner:
 
     def _log_tick(self, tr: _Trial, t: float, status: dict, hand, obj_now, aperture: float) -> None:
         q, _ = self.world.joint_state()
-        falling = tr.res.scenario == "falling_object"
         for k, v in (
             ("t", t),
             ("aperture", aperture),
@@ -509,52 +463,16 @@ class ScenarioRunner:
             ("hand", hand),
             ("object", obj_now),
             ("phase", status.get("phase", "")),
-            ("palm_deg", self._palm_from_up_deg() if falling or tr.record else None),
+            ("palm_deg", self._palm_from_up_deg() if tr.scenario.watches_palm or tr.record else None),
             ("explicit", status.get("explicit_step")),
             ("ik_ori", (status.get("ik") or {}).get("orientation_error_rad")),
         ):
             tr.log[k].append(v)
 
-    def _perturb(self, tr: _Trial) -> None:
-        """The scenario's perturbation, at the onset."""
-        w, c, scenario = self.world, self.client, tr.res.scenario
-        if scenario == "target_jump":
-            tr.target = tr.rest + np.array([0.0, tr.jump, 0.0])
-            w.set_stands(tr.name, tr.target)
-            w.place(tr.name, tr.target)
-            c.send_target(tr.target.tolist())
-        elif scenario == "falling_object":
-            w.set_stands(
-                tr.name, np.array([0.0, 0.0, self.scene.table_top_z])
-            )  # no stand: it falls onto the table if missed
-            # Tossed from in front of the robot to come down aside of where it rested, at full gravity.
-            tr.catch_z = float(tr.rest[2]) + 0.03
-            land = np.array([tr.rest[0] + tr.rng.uniform(-0.02, 0.02), tr.rest[1] + tr.jump, tr.catch_z])
-            release = land + np.array([-_TOSS_FROM_M, 0.0, _TOSS_ABOVE_M])
-            w.place(tr.name, release)
-            w.throw(tr.name, toss_velocity(release, land, tr.flight_s, GRAVITY_M_S2))
-            tr.tracker = BallisticPredictor(GRAVITY_M_S2)
-            tr.tracker.observe(0.0, release)
-            tr.grasp = "power_palm_up"
-            c.send_grasp(tr.grasp)  # the target follows with the first prediction (see _follow)
-        elif scenario == "pinch_to_power":
-            # The target object changes in place: the small cube gives way to the larger cylinder.
-            w.park(tr.name)
-            tr.name, tr.size = "cylinder", OBJECTS["cylinder"].size
-            centre = np.array([tr.rest[0], tr.rest[1], w.resting_height(tr.size)])
-            w.set_stands(tr.name, centre)
-            w.place(tr.name, centre)
-            tr.rest = tr.target = centre
-            tr.grasp = "power_palm_down"
-            c.send_grasp(tr.grasp)
-            c.send_target(tr.target.tolist())
-        elif scenario == "held_hand":
-            tr.constraint = w.hold(self.arm.held_link)
-
     def _reach(self, tr: _Trial) -> None:
         """Tick until the judged reach converges, stalls or loses its object (or times out)."""
         w, c, res = self.world, self.client, tr.res
-        scenario, arrived_m = res.scenario, _ARRIVED_M + tr.size / 2
+        arrived_m = _ARRIVED_M + tr.size / 2
         for _ in range(int(_REACH_TIMEOUT_S / c.dt)):
             c.exchange()
             t = c.t - tr.t0
@@ -566,14 +484,17 @@ class ScenarioRunner:
             self._log_tick(tr, t, status, hand, obj_now, aperture)
             if res.first_contact_s is None and tr.onset is not None and w.in_contact(w.objects[tr.name], w.robot):
                 res.first_contact_s = t
-            if scenario != "reach" and tr.onset is None and dist < tr.onset_dist:
+            unit = tr.scenario
+            if unit.perturbed and tr.onset is None and dist < unit.onset_dist:
                 tr.onset = res.onset_s = t
-                self._perturb(tr)
-            self._follow(tr, t, obj_now)
+                unit.perturb(self, tr)
+            if tr.onset is not None:
+                unit.follow(self, tr, t, obj_now)
+            self._snapshots(tr, t, obj_now)
             if tr.onset is not None and res.c_predicted is None and t - tr.onset >= 3 * c.dt - 1e-9:
                 if status.get("alpha") is not None and status.get("beta") is not None:
                     res.c_predicted = float(status["alpha"]) * float(status["beta"])
-            watched = tr.onset is not None or scenario in ("falling_object", "reach")  # closing too early counts
+            watched = tr.onset is not None or unit.watched_from_start  # closing too early counts
             if dist <= arrived_m:
                 tr.arrived = tr.arrived or watched
             elif watched and not tr.arrived:
@@ -582,29 +503,11 @@ class ScenarioRunner:
             if self._ended(tr, t, status, dist > arrived_m, obj_now):
                 return
 
-    def _follow(self, tr: _Trial, t: float, obj_now) -> None:
-        """After the onset: the ball tracked, the snapshot and frames taken, the held hand let go."""
-        w, c = self.world, self.client
-        if tr.tracker is not None and tr.onset is not None and t > tr.onset:
-            # The ball's flight as observed, refined every tick: the hand goes to where it
-            # will cross the catch height, the fingers follow its distance from the ball.
-            tr.tracker.observe(t - tr.onset, obj_now)
-            crossing = tr.tracker.crossing(tr.catch_z)
-            if crossing is not None:
-                # The grasp axis 1.5 cm beyond the ball's line of fall (see CATCH_BEHIND_AXIS_M).
-                aim = crossing[1] + CATCH_BEHIND_AXIS_M * _FINGERS_AXIS
-                if not tr.aimed or float(np.linalg.norm(aim - tr.target)) > _REAIM_M:
-                    tr.target, tr.aimed = aim, True  # a new interception point: the target moves
-                # The fingers and the palm follow the ball's time to arrival (see APPROACH_M_S).
-                ahead = tr.target + np.array([0.0, 0.0, APPROACH_M_S * max(0.0, crossing[0] - tr.tracker.elapsed)])
-                c.send_target(tr.target.tolist(), object=ahead.tolist())  # else only the object moved
-        if tr.snapshot is not None and tr.onset is not None and abs(t - tr.onset - 0.35) < c.dt / 2:
-            w.snapshot(tr.snapshot, target=tuple(obj_now))
+    def _snapshots(self, tr: _Trial, t: float, obj_now) -> None:
+        """The snapshot 0.35 s after the onset, and the animation's frames."""
+        if tr.snapshot is not None and tr.onset is not None and abs(t - tr.onset - 0.35) < self.client.dt / 2:
+            self.world.snapshot(tr.snapshot, target=tuple(obj_now))
         self._frame_if_due(tr.frames, t, tr.rest)
-        if tr.constraint is not None and tr.onset is not None and t - tr.onset >= tr.hold_s:
-            pb.removeConstraint(tr.constraint, physicsClientId=w.client)
-            tr.constraint = None
-            tr.free_since = t  # the stall rule looks at the hand's motion from here on
 
     def _ended(self, tr: _Trial, t: float, status: dict, short: bool, obj_now) -> bool:
         """True when the reach is over: the object fell, the hand stalled, or the judged reach converged."""
@@ -613,12 +516,12 @@ class ScenarioRunner:
             # Off its stand and out of the hand: where the hand is going, there is nothing left to grasp.
             res.note = "the object fell off its stand"
             return True
-        # The reach that is judged: after the onset (all of it in `reach`), with the hand free to move.
-        judged = tr.constraint is None and (tr.onset is not None or res.scenario == "reach")
+        # The reach that is judged: after the onset (all of it without a perturbation), with the hand free to move.
+        unit = tr.scenario
+        judged = not unit.holding and (tr.onset is not None or not unit.perturbed)
         converged = status.get("phase") == "converged"
-        # The hand waits for the ball on purpose: only the other reaches can stall.
-        waits = res.scenario == "falling_object"
-        if judged and short and not converged and not waits and _stalled(tr.log, t, tr.free_since):
+        # A hand that waits for its object on purpose (the ball) does not stall.
+        if judged and short and not converged and not unit.waits and _stalled(tr.log, t, unit.free_since):
             res.note = "the hand stalled short of the object"  # pushing on it: nothing more will happen
             return True
         if judged and converged:
@@ -681,8 +584,3 @@ class ScenarioRunner:
         before, behind = (round(s / dt) for s in APERTURE_WINDOW_S)
         window_mm = (1000.0 * aperture[max(0, i0 - before) : i0 + behind + 1]).round(2).tolist()
         res.aperture_around_onset = [None] * max(0, before - i0) + window_mm  # aligned: the onset at index `before`
-        if res.scenario == "falling_object":
-            up = np.flatnonzero(after & (np.array(log["palm_deg"]) <= _PALM_UP_DEG))
-            res.palm_up_s = float(t[up[0]] - res.onset_s) if up.size else None
-            contact = res.first_contact_s
-            res.palm_up_before_contact = bool(up.size and (contact is None or t[up[0]] <= contact))

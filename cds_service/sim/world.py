@@ -305,7 +305,7 @@ class SimWorld:
     def hold(self, link: str, max_force_n: float = 500.0) -> int:
         """Fix the robot's ``link`` (merged ones included) where it is, as a hand held in place; returns the constraint.
 
-        ``pybullet.removeConstraint`` lets it go.
+        :meth:`release` lets it go.
         """
         if link not in self._frames:
             raise KeyError(f"unknown link {link!r}")
@@ -325,6 +325,10 @@ class SimWorld:
         )
         pb.changeConstraint(constraint, maxForce=max_force_n, physicsClientId=c)
         return constraint
+
+    def release(self, constraint: int) -> None:
+        """Let go of what :meth:`hold` holds (its constraint)."""
+        pb.removeConstraint(constraint, physicsClientId=self.client)
 
     def in_contact(self, a: int, b: int, link_a: int | None = None) -> bool:
         """True when bodies ``a`` and ``b`` touch (optionally only link ``link_a`` of ``a``)."""

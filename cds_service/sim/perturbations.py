@@ -1,0 +1,335 @@
+"""The scenarios, one class each: what a trial starts with, what it draws, its perturbation and its own measures.
+
+:class:`~cds_service.sim.scenarios.ScenarioRunner` runs the part every trial shares (the
+fresh world, the reach ticked in lockstep, the judged end, the lift and hold); a
+:class:`Scenario` is the rest. A new scenario is a subclass here, registered in
+:data:`SCENARIO_TYPES`. What each one follows in the paper is in
+:mod:`cds_service.sim.scenarios`' docstring.
+
+Every random draw of a trial is named after what it draws (:class:`Draws`).
+"""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any, ClassVar
+
+import numpy as np
+
+from .interception import GRAVITY_M_S2, BallisticPredictor, toss_velocity
+from .world import OBJECTS
+
+if TYPE_CHECKING:  # pragma: no cover
+    from .scenarios import ScenarioParams
+
+__all__ = [
+    "Draws",
+    "Scenario",
+    "Reach",
+    "TargetJump",
+    "FallingObject",
+    "PinchToPower",
+    "HeldHand",
+    "SCENARIO_TYPES",
+    "APPROACH_M_S",
+    "CATCH_BEHIND_AXIS_M",
+]
+
+#: The ball is tossed from this far in front of where it lands (world -x) [m], released this far above the catch height [m].
+_TOSS_FROM_M = 0.30
+_TOSS_ABOVE_M = 0.05
+#: The ball lands within this of where it rested along x [m].
+_LAND_X_M = 0.02
+#: The ball is caught this far above the centre it rested at [m].
+_CATCH_ABOVE_M = 0.03
+#: The interception point is sent again when its prediction moves by more than this [m].
+_REAIM_M = 0.005
+#: A thrown ball is handed to the coupling by its time to arrival: the target message's
+#: ``object`` is put this many metres per second of flight left above the interception
+#: point [m/s], the demonstrations' mean approach speed (a 0.25 m reach in about 1 s). The
+#: ball's own distance would not do: at 5 m/s it crosses the demonstrated range (the last
+#: 0.3 m) in 60 ms, too late for the palm's 0.8 s half turn (``cds bench turn``).
+APPROACH_M_S = 0.25
+#: The catch receives the ball this far behind the power-grasp axis, towards the wrist [m].
+CATCH_BEHIND_AXIS_M = 0.015
+_FINGERS_AXIS = np.array([-1.0, 0.0, 0.0])  # the palm frame's x axis (along the fingers), palm down or up
+
+
+class Draws:
+    """A trial's random draws by name, in the order the runner drew them on one generator before the scenarios were classes.
+
+    Every draw is taken at the start, in that order (the object's x and y, the hand's start
+    offset, the onset, the jump, its side, the hold, the flight, the ball's landing x), so
+    each name gives the value it gave then; any other name draws next on the same generator.
+
+    Args:
+        seed: The trial's seed.
+    """
+
+    def __init__(self, seed: int):
+        rng = np.random.default_rng(seed)
+        self._u: dict[str, Any] = {name: rng.uniform(0.0, 1.0) for name in ("object_x", "object_y")}
+        self._u["start"] = rng.uniform(0.0, 1.0, 3)
+        self._u |= {name: rng.uniform(0.0, 1.0) for name in ("onset_m", "jump_m")}
+        self._sign = float(rng.choice([-1.0, 1.0]))
+        self._u |= {name: rng.uniform(0.0, 1.0) for name in ("hold_s", "flight_s", "land_x")}
+        self._rng = rng  # a draw by any other name comes next on it
+
+    def uniform(self, name: str, low: float, high: float, size=None):
+        """The draw named ``name``, uniform in [low, high)."""
+        if name not in self._u:
+            self._u[name] = self._rng.uniform(0.0, 1.0, size)
+        return low + (high - low) * self._u[name]
+
+    def sign(self, name: str) -> float:
+        """-1.0 or 1.0: the jump's side."""
+        return self._sign
+
+
+class Scenario:
+    """One scenario of one trial: its start, what it draws, its perturbation, what it follows and measures.
+
+    Made per trial from the trial's parameters and draws (the constructor draws what the
+    scenario uses). The runner calls :meth:`perturb` once, when the hand first comes
+    within :attr:`onset_dist` of the object, and :meth:`follow` every tick after the
+    perturbation; :meth:`release` at the end of the reach; :meth:`measure` on the result.
+
+    Args:
+        params: The perturbation's instant and size (ranges, drawn here).
+        draws: The trial's named random streams.
+        jump_sign: The scene's side away from the hand's approach (+1 or -1 along y).
+    """
+
+    #: The scenario's name (:data:`~cds_service.sim.scenarios.SCENARIOS`).
+    name: ClassVar[str] = ""
+    #: Its defaults over :class:`~cds_service.sim.scenarios.ScenarioParams`' own.
+    defaults: ClassVar[dict[str, Any]] = {}
+    #: Whether a perturbation comes at all (the trial's onset).
+    perturbed: ClassVar[bool] = True
+    #: Premature closure is watched from the start of the reach, not only from the onset.
+    watched_from_start: ClassVar[bool] = False
+    #: The hand waits for the object on purpose (the stall rule does not apply).
+    waits: ClassVar[bool] = False
+    #: The palm's angle from facing up is logged every tick (for :meth:`measure`).
+    watches_palm: ClassVar[bool] = False
+
+    def __init__(self, params: ScenarioParams, draws: Draws, jump_sign: float = 1.0):
+        self.params = params
+        self.onset_dist = float(draws.uniform("onset_m", *params.onset_m))
+
+    # -- what the trial starts with ---------------------------------------------------------------
+    def first_grasp(self) -> str:
+        """The grasp the reach starts with."""
+        return self.params.grasp
+
+    def final_grasp(self) -> str:
+        """The grasp the trial ends with: its aperture is measured across this grasp all trial."""
+        return self.first_grasp()
+
+    def object_name(self) -> str:
+        """The object the trial starts on: the small cube for a pinch, the cylinder for a power grasp."""
+        return "cube" if self.first_grasp() == "pinch" else "cylinder"
+
+    def recorded(self) -> dict[str, float | None]:
+        """The drawn perturbation as the trial's result records it (``onset_m``, ``jump_m``, ``flight_s``)."""
+        return {"onset_m": self.onset_dist if self.perturbed else None, "jump_m": None, "flight_s": None}
+
+    # -- the trial ----------------------------------------------------------------------------------
+    def perturb(self, run, tr) -> None:
+        """The perturbation, at the onset (``run``: the runner; ``tr``: the trial in progress)."""
+
+    def follow(self, run, tr, t: float, obj_now) -> None:
+        """Every tick from the onset on [``t`` s into the trial; the object at ``obj_now``]."""
+
+    @property
+    def holding(self) -> bool:
+        """True while the hand is held in place (the reach is not judged meanwhile)."""
+        return False
+
+    @property
+    def free_since(self) -> float:
+        """Since when the hand has been free to move [s into the trial] (the stall rule's start)."""
+        return 0.0
+
+    def release(self, run) -> None:
+        """The end of the reach: let go of whatever the scenario holds."""
+
+    def measure(self, res, log: dict) -> None:
+        """The scenario's own measures, on the result ``res`` from the trial's ``log``."""
+
+
+class Reach(Scenario):
+    """The same reach with no perturbation: what a perturbation costs each mode."""
+
+    name = "reach"
+    perturbed = False
+    watched_from_start = True
+
+
+class TargetJump(Scenario):
+    """Figs. 10-11: the target jumps sideways late in the reach, away from the side the hand comes from."""
+
+    name = "target_jump"
+    defaults = {"onset_m": (0.02, 0.035), "jump_m": (0.07, 0.09)}
+
+    def __init__(self, params: ScenarioParams, draws: Draws, jump_sign: float = 1.0):
+        super().__init__(params, draws, jump_sign)
+        self.jump = jump_sign * float(draws.uniform("jump_m", *params.jump_m))
+
+    def recorded(self) -> dict[str, float | None]:
+        """The drawn perturbation as the result records it."""
+        return super().recorded() | {"jump_m": self.jump}
+
+    def perturb(self, run, tr) -> None:
+        """The perturbation, at the onset."""
+        tr.target = tr.rest + np.array([0.0, self.jump, 0.0])
+        run.world.set_stands(tr.name, tr.target)
+        run.world.place(tr.name, tr.target)
+        run.client.send_target(tr.target.tolist())
+
+
+class FallingObject(Scenario):
+    """Fig. 12: the ball is tossed to come down aside of where it rested; the palm turns up to catch it."""
+
+    name = "falling_object"
+    defaults = {"onset_m": (0.10, 0.14)}
+    watched_from_start = True
+    waits = True
+    watches_palm = True
+
+    def __init__(self, params: ScenarioParams, draws: Draws, jump_sign: float = 1.0):
+        super().__init__(params, draws, jump_sign)
+        self.jump = draws.sign("jump_side") * float(draws.uniform("jump_m", *params.jump_m))
+        self.flight_s = float(draws.uniform("flight_s", *params.flight_s))
+        self.land_dx = float(draws.uniform("land_x", -_LAND_X_M, _LAND_X_M))
+        self.tracker: BallisticPredictor | None = None
+        self.catch_z = 0.0
+        self.aimed = False
+
+    def final_grasp(self) -> str:
+        """The grasp the trial ends with."""
+        return "power_palm_up"
+
+    def object_name(self) -> str:
+        """The object the trial starts on."""
+        return "ball"
+
+    def recorded(self) -> dict[str, float | None]:
+        """The drawn perturbation as the result records it."""
+        return super().recorded() | {"jump_m": self.jump, "flight_s": self.flight_s}
+
+    def perturb(self, run, tr) -> None:
+        """The perturbation, at the onset."""
+        w = run.world
+        w.set_stands(
+            tr.name, np.array([0.0, 0.0, run.scene.table_top_z])
+        )  # no stand: it falls onto the table if missed
+        # Tossed from in front of the robot to come down aside of where it rested, at full gravity.
+        self.catch_z = float(tr.rest[2]) + _CATCH_ABOVE_M
+        land = np.array([tr.rest[0] + self.land_dx, tr.rest[1] + self.jump, self.catch_z])
+        release = land + np.array([-_TOSS_FROM_M, 0.0, _TOSS_ABOVE_M])
+        w.place(tr.name, release)
+        w.throw(tr.name, toss_velocity(release, land, self.flight_s, GRAVITY_M_S2))
+        self.tracker = BallisticPredictor(GRAVITY_M_S2)
+        self.tracker.observe(0.0, release)
+        tr.grasp = "power_palm_up"
+        run.client.send_grasp(tr.grasp)  # the target follows with the first prediction (see follow)
+
+    def follow(self, run, tr, t: float, obj_now) -> None:
+        """Every tick from the onset on."""
+        # The ball's flight as observed, refined every tick: the hand goes to where it will
+        # cross the catch height, the fingers follow its time to arrival.
+        if self.tracker is None or t <= tr.onset:
+            return
+        self.tracker.observe(t - tr.onset, obj_now)
+        crossing = self.tracker.crossing(self.catch_z)
+        if crossing is None:
+            return
+        aim = crossing[1] + CATCH_BEHIND_AXIS_M * _FINGERS_AXIS  # the grasp axis beyond the ball's line of fall
+        if not self.aimed or float(np.linalg.norm(aim - tr.target)) > _REAIM_M:
+            tr.target, self.aimed = aim, True  # a new interception point: the target moves
+        ahead = tr.target + np.array([0.0, 0.0, APPROACH_M_S * max(0.0, crossing[0] - self.tracker.elapsed)])
+        run.client.send_target(tr.target.tolist(), object=ahead.tolist())  # else only the object moved
+
+    def measure(self, res, log: dict) -> None:
+        """When the palm came within 30 deg of facing up, against the ball's first contact with the hand."""
+        t = np.array(log["t"])
+        after = t >= res.onset_s
+        up = np.flatnonzero(after & (np.array(log["palm_deg"]) <= _PALM_UP_DEG))
+        res.palm_up_s = float(t[up[0]] - res.onset_s) if up.size else None
+        contact = res.first_contact_s
+        res.palm_up_before_contact = bool(up.size and (contact is None or t[up[0]] <= contact))
+
+
+_PALM_UP_DEG = 30.0
+
+
+class PinchToPower(Scenario):
+    """Fig. 13: the pinch's small cube gives way, in place, to the larger cylinder and a power grasp."""
+
+    name = "pinch_to_power"
+    defaults = {"grasp": "pinch"}
+
+    def first_grasp(self) -> str:
+        """The grasp the reach starts with."""
+        return "pinch"
+
+    def final_grasp(self) -> str:
+        """The grasp the trial ends with."""
+        return "power_palm_down"
+
+    def perturb(self, run, tr) -> None:
+        """The perturbation, at the onset."""
+        w = run.world
+        w.park(tr.name)
+        tr.name, tr.size = "cylinder", OBJECTS["cylinder"].size
+        centre = np.array([tr.rest[0], tr.rest[1], w.resting_height(tr.size)])
+        w.set_stands(tr.name, centre)
+        w.place(tr.name, centre)
+        tr.rest = tr.target = centre
+        tr.grasp = "power_palm_down"
+        run.client.send_grasp(tr.grasp)
+        run.client.send_target(tr.target.tolist())
+
+
+class HeldHand(Scenario):
+    """A temporal perturbation: the hand is held in place for a while, then let go; the fingers wait for it."""
+
+    name = "held_hand"
+
+    def __init__(self, params: ScenarioParams, draws: Draws, jump_sign: float = 1.0):
+        super().__init__(params, draws, jump_sign)
+        self.hold_s = float(draws.uniform("hold_s", *params.hold_s))
+        self._constraint: int | None = None
+        self._free_since = 0.0
+
+    def perturb(self, run, tr) -> None:
+        """The perturbation, at the onset."""
+        self._constraint = run.world.hold(run.arm.held_link)
+
+    def follow(self, run, tr, t: float, obj_now) -> None:
+        """Every tick from the onset on."""
+        if self._constraint is not None and t - tr.onset >= self.hold_s:
+            self.release(run)
+            self._free_since = t  # the stall rule looks at the hand's motion from here on
+
+    @property
+    def holding(self) -> bool:
+        """True while the hand is held in place."""
+        return self._constraint is not None
+
+    @property
+    def free_since(self) -> float:
+        """Since when the hand has been free to move [s into the trial]."""
+        return self._free_since
+
+    def release(self, run) -> None:
+        """Let go of the hand, if it is still held."""
+        if self._constraint is not None:
+            run.world.release(self._constraint)
+            self._constraint = None
+
+
+#: Every scenario by name, in the order the docs and the reports list them.
+SCENARIO_TYPES: dict[str, type[Scenario]] = {
+    cls.name: cls for cls in (Reach, TargetJump, FallingObject, PinchToPower, HeldHand)
+}
