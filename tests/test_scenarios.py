@@ -58,3 +58,18 @@ def test_a_reopening_is_what_the_fingers_did_after_the_onset():
     assert 0.1 < delay < 0.13  # 1 mm above the aperture at the onset, 13 ms into the rise
     # Before the onset the fingers may do anything: only what follows it counts.
     assert reopening(t, aperture[::-1], closure[::-1], onset_s=1.5)[:2] == (0.0, 0.0)
+
+
+def test_each_draw_depends_on_the_seed_and_its_name_only():
+    from cds_service.sim.perturbations import Draws
+
+    a, b = Draws(50000), Draws(50000)
+    first = a.uniform("onset_m", 0.02, 0.035)
+    b.uniform("a_draw_added_later", 0.0, 1.0, 3)  # another draw before it, on its own stream
+    b.sign("jump_side")
+    assert b.uniform("onset_m", 0.02, 0.035) == first
+    assert 0.02 <= first < 0.035
+    assert Draws(50001).uniform("onset_m", 0.02, 0.035) != first
+    assert Draws(50000).uniform("hold_s", 0.02, 0.035) != first  # same range, another name: another value
+    signs = {Draws(s).sign("jump_side") for s in range(40)}
+    assert signs == {-1.0, 1.0}

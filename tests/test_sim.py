@@ -13,7 +13,7 @@ from cds_service.errors import ProtocolError  # noqa: E402
 from cds_service.experiments.rig import SimRig  # noqa: E402
 from cds_service.kinematics.profile import load_profile  # noqa: E402
 from cds_service.service.protocol import decode_json, encode_joint_command  # noqa: E402
-from cds_service.sim.scenarios import SCENARIOS, ScenarioRunner  # noqa: E402
+from cds_service.sim.scenarios import SCENARIOS, ScenarioRunner, scenario_params  # noqa: E402
 from cds_service.sim.world import OBJECTS, SimWorld  # noqa: E402
 
 ICUB = load_profile("icub")
@@ -140,7 +140,6 @@ def _rest_and_held(runner, scenario):
 def test_a_new_scenario_is_one_class(rig, monkeypatch):
     """A scenario written outside the package, registered by name, runs through the runner unchanged."""
     from cds_service.sim.perturbations import SCENARIO_TYPES, Scenario
-    from cds_service.sim.scenarios import scenario_params
 
     class Nudge(Scenario):
         """The object slides 1.5 cm towards the robot as the hand comes within 6 cm; the target follows."""
@@ -218,7 +217,11 @@ def test_uncoupled_fingers_close_on_their_own_clock_and_do_not_reopen(rig, uncou
     runs = {}
     for mode, r in (("coupled", rig), ("uncoupled", uncoupled_rig)):
         runner = ScenarioRunner(r.client, mode)
-        runs[mode] = {s: runner.run(s, seed=2, record=True) for s in ("reach", "target_jump", "pinch_to_power")}
+        runs[mode] = {s: runner.run(s, seed=2, record=True) for s in ("reach", "pinch_to_power")}
+        # The uncoupled jump comes 6 cm out: on most seeds its fingers, closed early, knock the
+        # object off before the hand is 2-3.5 cm from it, and the jump never comes.
+        jump = scenario_params("target_jump", onset_m=0.06) if mode == "uncoupled" else None
+        runs[mode]["target_jump"] = runner.run("target_jump", seed=2, record=True, params=jump)
     for mode, by in runs.items():
         log = by["reach"].log
         d = np.linalg.norm(np.array(log["hand"]) - np.array(log["object"]), axis=1)
@@ -227,7 +230,9 @@ def test_uncoupled_fingers_close_on_their_own_clock_and_do_not_reopen(rig, uncou
     assert runs["uncoupled"]["aperture_at_10cm"] < runs["coupled"]["aperture_at_10cm"] - 0.01
     assert runs["uncoupled"]["reach"].premature_closure and not runs["coupled"]["reach"].premature_closure
     # After the jump the coupled fingers open again; the uncoupled ones keep closing.
-    assert runs["coupled"]["target_jump"].reopen_rad > runs["uncoupled"]["target_jump"].reopen_rad + 0.02
+    jumped = {mode: by["target_jump"] for mode, by in runs.items()}
+    assert all(r.onset_s is not None for r in jumped.values()), {m: r.note for m, r in jumped.items()}
+    assert jumped["coupled"].reopen_rad > 0.05 and jumped["uncoupled"].reopen_rad < 0.01
     # At the switch to power the coupled fingers follow the new grasp's more open posture; the
     # uncoupled ones, on their own clock, do not (what their joints did: about nothing).
     p2p = {mode: by["pinch_to_power"] for mode, by in runs.items()}

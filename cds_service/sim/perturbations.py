@@ -6,11 +6,14 @@ fresh world, the reach ticked in lockstep, the judged end, the lift and hold); a
 :data:`SCENARIO_TYPES`. What each one follows in the paper is in
 :mod:`cds_service.sim.scenarios`' docstring.
 
-Every random draw of a trial is named after what it draws (:class:`Draws`).
+Every random draw of a trial is taken on a stream of its own, named after what it draws
+(:class:`Draws`): adding a draw, or a scenario drawing less, changes no other draw of
+any trial.
 """
 
 from __future__ import annotations
 
+import zlib
 from typing import TYPE_CHECKING, Any, ClassVar
 
 import numpy as np
@@ -55,34 +58,34 @@ _FINGERS_AXIS = np.array([-1.0, 0.0, 0.0])  # the palm frame's x axis (along the
 
 
 class Draws:
-    """A trial's random draws by name, in the order the runner drew them on one generator before the scenarios were classes.
+    """A trial's random draws, each on a stream of its own named after what it draws.
 
-    Every draw is taken at the start, in that order (the object's x and y, the hand's start
-    offset, the onset, the jump, its side, the hold, the flight, the ball's landing x), so
-    each name gives the value it gave then; any other name draws next on the same generator.
+    The stream named ``name`` is seeded by the trial's seed and a checksum of ``name``
+    (``numpy.random.SeedSequence([seed, crc32(name)])``), so a draw depends on the seed and
+    its name only: not on which draws come before it, or how many.
 
     Args:
         seed: The trial's seed.
     """
 
     def __init__(self, seed: int):
-        rng = np.random.default_rng(seed)
-        self._u: dict[str, Any] = {name: rng.uniform(0.0, 1.0) for name in ("object_x", "object_y")}
-        self._u["start"] = rng.uniform(0.0, 1.0, 3)
-        self._u |= {name: rng.uniform(0.0, 1.0) for name in ("onset_m", "jump_m")}
-        self._sign = float(rng.choice([-1.0, 1.0]))
-        self._u |= {name: rng.uniform(0.0, 1.0) for name in ("hold_s", "flight_s", "land_x")}
-        self._rng = rng  # a draw by any other name comes next on it
+        self.seed = int(seed)
+        self._streams: dict[str, np.random.Generator] = {}
+
+    def stream(self, name: str) -> np.random.Generator:
+        """The generator of the draws named ``name`` (made at its first use, then reused)."""
+        if name not in self._streams:
+            entropy = [self.seed, zlib.crc32(name.encode())]
+            self._streams[name] = np.random.default_rng(np.random.SeedSequence(entropy))
+        return self._streams[name]
 
     def uniform(self, name: str, low: float, high: float, size=None):
-        """The draw named ``name``, uniform in [low, high)."""
-        if name not in self._u:
-            self._u[name] = self._rng.uniform(0.0, 1.0, size)
-        return low + (high - low) * self._u[name]
+        """A uniform draw in [low, high) on the stream ``name`` (``size`` as numpy's)."""
+        return self.stream(name).uniform(low, high, size)
 
     def sign(self, name: str) -> float:
-        """-1.0 or 1.0: the jump's side."""
-        return self._sign
+        """-1.0 or 1.0, evenly, on the stream ``name``."""
+        return float(self.stream(name).choice([-1.0, 1.0]))
 
 
 class Scenario:
