@@ -420,6 +420,7 @@ def _cmd_learn(args) -> int:
         k_inference=args.k_inference,
         random_state=args.seed,
         fit_alpha_beta=not args.no_alpha_beta,
+        finger_stability_margin=profile.finger_stability_margin,
         progress=progress,
         map_fn=_map_fn(args),
         fit_dt=1.0 / args.rate_hz,

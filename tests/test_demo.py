@@ -54,8 +54,15 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path, small_grasp_set_p
             assert cell["successes"] == int(t["success"]) and cell["premature_closures"] == int(t["premature_closure"])
             assert cell["mean_time_to_grasp_s"] == t["time_to_grasp_s"]
             assert cell["reopen_mm_mean"] == t["reopen_mm"] and cell["reopen_rad_median"] == t["reopen_rad"]
+            if t["onset_s"] is None:  # the perturbation never came (the object knocked off before it): said so
+                assert t["note"] and t["reopen_rad"] is None and cell["reopened"] == cell["reopened_untouched"] == 0
+                continue
+            assert t["reopen_at_least"] == 0.05  # the iCub profile's threshold on its index proximal joint [rad]
+            assert (
+                cell["reopened_untouched"] == int(t["reopen_free_mm"] >= 5.0) and t["reopen_free_mm"] <= t["reopen_mm"]
+            )
             assert cell["reopened"] == int(t["reopen_rad"] >= 0.05)
-            assert cell["reopened_0_1_rad"] == int(t["reopen_rad"] >= 0.1)
+            assert cell["reopened_twice"] == int(t["reopen_rad"] >= 2 * t["reopen_at_least"])
             speed = t["speed_before_m_s"]
             assert cell["speed_before_m_s"] == [speed, speed] and 0.05 < speed < 2.0
             explicit = t["explicit_ticks"] / t["ticks_after_onset"] if mode == "coupled" else None

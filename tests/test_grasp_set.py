@@ -427,3 +427,25 @@ def test_a_hand_past_a_half_turn_from_the_goal_turns_the_way_the_demonstrations_
         else:  # far from a half turn there is one sensible chart: the principal one
             assert np.sign(xi_o[0]) == sign and np.linalg.norm(xi_o) == pytest.approx(angle)
     np.testing.assert_allclose(xi_m, hand - target)
+
+
+def test_a_finger_margin_of_its_own_makes_only_the_finger_slave_faster():
+    """``finger_stability_margin`` (a profile's ``[learning]``): the finger slave contracts faster, the rest as before."""
+    from cds_service.kinematics.profile import load_profile
+
+    panda = load_profile("panda")
+    trs = [generate_trial("pinch", random_state=100 + i, name=f"u{i}", profile=panda) for i in range(6)]
+    base, fast = (
+        learn_grasp_set(trs, fit_alpha_beta=False, finger_stability_margin=m)["pinch"].cds for m in (None, 6.0)
+    )
+
+    def rate(ds):  # the slowest contraction of any component: -max eigenvalue of (A + A^T) / 2
+        return -np.linalg.eigvalsh((ds.A + np.swapaxes(ds.A, 1, 2)) / 2).max()
+
+    assert rate(fast.slave("fingers").dynamics) > 3.0 * rate(base.slave("fingers").dynamics)
+    np.testing.assert_array_equal(fast.master.A, base.master.A)
+    np.testing.assert_array_equal(fast.slave("orientation").dynamics.A, base.slave("orientation").dynamics.A)
+    from cds_service.cds.learn import learn_cds
+
+    with pytest.raises(ShapeError, match="slave_margins names no slave of this model: \\['thumb'\\]"):
+        learn_cds([trs[0].t], [trs[0].hand_pos], {"fingers": [trs[0].fingers]}, slave_margins={"thumb": 2.0})

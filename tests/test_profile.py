@@ -78,13 +78,16 @@ def _icub_text() -> str:
     [
         (("[urdf]\npackage", "[urdf]\nfile"), r"urdf.file: no URDF at .*icub_cds.urdf"),
         (('held_link = "r_hand"', ""), r"arms.r.held_link: missing"),
-        (('closes = "up" }', 'closes = "sideways" }'), r"arms.r.reopen.closes: must be 'up' or 'down'"),
+        (('closes = "up",', 'closes = "sideways",'), r"arms.r.reopen.closes: must be 'up' or 'down'"),
         (("jump_sign = -1", "jump_sign = 2"), r"scene.jump_sign: must be 1 or -1, got 2"),
         (
             ("{ thumb_oppose = 1.0 }", "{ thumb_opose = 1.0 }"),
             r"arms.r.hand.joints\[0\].motors.thumb_opose: unknown motor",
         ),
         (('power = "index"', 'power = "pinky"'), r"arms.r.aperture.power: unknown fingertip 'pinky'"),
+        (("at_least = 0.05 }", "at_least = -0.05 }"), r"arms.r.reopen.at_least: must be > 0"),
+        (("[urdf]\n", "[learning]\nfinger_margin = 3.0\n\n[urdf]\n"), r"learning.finger_margin: unknown key"),
+        (("[urdf]\n", "[learning]\nfinger_stability_margin = 0\n\n[urdf]\n"), r"finger_stability_margin: must lie in"),
     ],
 )
 def test_a_bad_profile_is_refused_naming_the_file_and_the_key(tmp_path, edit, message):

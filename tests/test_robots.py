@@ -33,16 +33,18 @@ def _z1_profile(folder: Path) -> Path:
 def _grasp_set(profile, grasp: str = "power_palm_down", n: int = 6):
     """A grasp set of one grasp learned from ``n`` synthetic trials in the profile's motor space (no alpha/beta)."""
     trials = [generate_trial(grasp, random_state=100 + i, name=f"u{i}", profile=profile) for i in range(n)]
-    return learn_grasp_set(trials, fit_alpha_beta=False)
+    return learn_grasp_set(trials, fit_alpha_beta=False, finger_stability_margin=profile.finger_stability_margin)
 
 
-def _reach(grasp_set, profile_ref: str, seed: int = 1000):
-    """One coupled reach in the simulation through the service; (result, the service's models reply)."""
+def _reach(grasp_set, profile_ref: str, seed: int = 1000, scenarios=("reach",)):
+    """Coupled trials in the simulation through the service; (the first result, the service's models reply, all)."""
     rig = SimRig(grasp_set, "coupled", overrides={"robot.profile": profile_ref})
     try:
         robot_id = rig.config.service.robot_id
         models = [decode_reply(r.ok.payload.to_bytes()) for r in rig.client.session.get(f"cds/{robot_id}/query/models")]
-        return ScenarioRunner(rig.client, "coupled").run("reach", seed, record=True), models[0]
+        runner = ScenarioRunner(rig.client, "coupled")
+        results = [runner.run(s, seed, record=True) for s in scenarios]
+        return results[0], models[0], results
     finally:
         rig.close()
 
@@ -52,7 +54,7 @@ def test_a_profile_written_from_the_docs_reaches_through_the_service(tmp_path):
     checks = check_profile(path)
     assert [c.name for c in checks if not c.ok] == [], [c.detail for c in checks if not c.ok]
     profile = load_profile(path)
-    res, models = _reach(_grasp_set(profile), str(path))
+    res, models, _ = _reach(_grasp_set(profile), str(path))
     assert models["robot"] == "z1" and models["finger_motors"] == ["gripper"]
     assert models["joints"] == list(load_description(profile).joint_names)
     log = res.log
@@ -65,13 +67,14 @@ def test_a_profile_written_from_the_docs_reaches_through_the_service(tmp_path):
 
 def test_the_panda_grasps_through_the_service_and_its_gripper_is_driven_by_the_hand_map():
     profile = load_profile("panda")
-    res, models = _reach(_grasp_set(profile), "panda")
+    res, models, _ = _reach(_grasp_set(profile), "panda")
     assert models["robot"] == "panda" and models["joints"][:7] == [f"panda_joint{i}" for i in range(1, 8)]
     assert res.success, res.note
     log = res.log
     # Both fingers of the gripper move as one (the mimic row of the hand map): the aperture is their
-    # distance, open at the start and closed on the 3 cm cylinder at the end.
-    assert log["aperture"][0] > 0.07 and 0.02 < log["aperture"][-1] < 0.035
+    # distance, half open at the start (the profile's start), wider on the way, closed on the cylinder.
+    assert abs(log["aperture"][0] - 0.05) < 0.003 and log["aperture"].max() > 0.06
+    assert 0.02 < log["aperture"][-1] < 0.035
 
 
 def test_a_ros_node_drives_the_panda_and_its_joint_states_name_the_pandas_joints():

@@ -298,6 +298,7 @@ def learn_grasp_set(
     random_state=0,
     fit_alpha_beta: bool = True,
     stability_margin: float = 1.0,
+    finger_stability_margin: float | None = None,
     progress=None,
     map_fn=None,
     fit_dt: float = DEFAULT_FIT_DT,
@@ -314,7 +315,8 @@ def learn_grasp_set(
     1.0, is for the robot: with 0.3 the learned reaches crept over their last
     millimetres and the fingers took 8-10 s to settle on the iCub model (measured with
     a kinematic robot at 200 Hz); with 1.0 they settle in about 5 s, at the price of
-    about twice the velocity RMSE on the demonstrations.
+    about twice the velocity RMSE on the demonstrations. ``finger_stability_margin``, when
+    given, is the finger slave's own (a robot profile's ``[learning]``, see docs/robots.md).
     """
     say = progress or (lambda _m: None)
     by_grasp: dict[str, list] = {}
@@ -326,7 +328,7 @@ def learn_grasp_set(
     grasps, report = {}, {}
     for name, trs in by_grasp.items():
         grasps[name], report[name] = _learn_grasp(
-            name, trs, k_master, k_inference, k_slave, random_state, stability_margin,
+            name, trs, k_master, k_inference, k_slave, random_state, stability_margin, finger_stability_margin,
             lambda m, name=name: say(f"{name}: {m}"),
         )  # fmt: skip
     gs = GraspSet(grasps, report={"grasps": report})
@@ -339,7 +341,7 @@ def learn_grasp_set(
     return gs
 
 
-def _learn_grasp(name, trs, k_master, k_inference, k_slave, random_state, stability_margin, say):
+def _learn_grasp(name, trs, k_master, k_inference, k_slave, random_state, stability_margin, finger_margin, say):
     """One grasp's model from its unperturbed trials, in its goal frame; (model, report)."""
     t0 = time.perf_counter()
     final = np.mean([tr.fingers[-5:].mean(axis=0) for tr in trs], axis=0)
@@ -355,6 +357,7 @@ def _learn_grasp(name, trs, k_master, k_inference, k_slave, random_state, stabil
         k_slave=k_slave,
         random_state=random_state,
         stability_margin=stability_margin,
+        slave_margins=None if finger_margin is None else {"fingers": finger_margin},
         progress=say,
     )
     rep["seconds"] = time.perf_counter() - t0

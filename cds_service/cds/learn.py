@@ -97,6 +97,7 @@ def learn_cds(
     random_state=0,
     max_iter: int = 300,
     stability_margin: float = 0.3,
+    slave_margins: dict[str, float] | None = None,
     progress=None,
 ) -> tuple[CDSModel, dict]:
     """Learn a CDS from N goal-frame demonstrations.
@@ -114,6 +115,8 @@ def learn_cds(
         max_iter: L-BFGS-B iterations per SEDS stage.
         stability_margin: Floor on every DS's contraction rate, relative to the data's own
             rate (see :func:`fit_stable_ds`); larger converges faster and fits less closely.
+        slave_margins: Slave name -> its own margin in place of ``stability_margin`` (a robot
+            profile's ``[learning]``: a gripper's one-motor slave, say).
         progress: Optional ``progress(message)`` for the long steps.
 
     Returns:
@@ -127,7 +130,10 @@ def learn_cds(
     say = progress or (lambda _msg: None)
     report: dict = {"trials": n}
 
-    fit = _Fit(times, k_max, random_state, max_iter, stability_margin)
+    fit = _Fit(times, k_max, random_state, max_iter, stability_margin, dict(slave_margins or {}))
+    unknown = sorted(set(fit.slave_margins) - set(slaves))
+    if unknown:
+        raise ShapeError(f"slave_margins names no slave of this model: {unknown}; the slaves are {sorted(slaves)}")
     t0 = time.perf_counter()
     say("master DS (SEDS)")
     m_model = fit.stable_ds(master, k_master)
@@ -152,11 +158,12 @@ class _Fit:
     random_state: object
     max_iter: int
     stability_margin: float
+    slave_margins: dict[str, float]
 
-    def stable_ds(self, trials: Sequence[np.ndarray], k: int | None) -> StableDS:
+    def stable_ds(self, trials: Sequence[np.ndarray], k: int | None, margin: float | None = None) -> StableDS:
         return fit_stable_ds(
             list(zip(self.times, trials, strict=True)), k, self.k_max, self.random_state, self.max_iter,
-            self.stability_margin,
+            self.stability_margin if margin is None else margin,
         )  # fmt: skip
 
     def slave(self, name: str, trials, psi: np.ndarray, k_inference: int, k_slave: int | None, say):
@@ -169,7 +176,7 @@ class _Fit:
         inf = fit_origin_gmm(psi, xs, k_inference, random_state=self.random_state)
         gmr = GMR(inf.gmm, inf.input_dims, inf.output_dims)
         say(f"{name}: slave DS (SEDS)")
-        model = self.stable_ds(trials, k_slave)
+        model = self.stable_ds(trials, k_slave, self.slave_margins.get(name))
         report = {
             "K_inference": k_inference,
             "inference_rmse": float(np.sqrt(np.mean((gmr.predict(psi) - xs) ** 2))),

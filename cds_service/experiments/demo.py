@@ -39,6 +39,7 @@ __all__ = [
     "DEMO_TRIALS",
     "DEMO_FIG13_TRIALS",
     "REOPENED_RAD",
+    "REOPENED_MM",
     "FIG13_INSTANTS_M",
 ]
 
@@ -48,8 +49,12 @@ __all__ = [
 DEMO_TRIALS = 6
 DEMO_FIG13_TRIALS = 2
 #: A trial re-opened when its index proximal joint opened by at least this much after the onset [rad]
-#: (about 3 deg; the paper's Figs. 8, 11 and 13 show this joint).
+#: (about 3 deg; the paper's Figs. 8, 11 and 13 show this joint): the iCub profile's ``reopen.at_least``,
+#: and the threshold of rows written before the profile gave one.
 REOPENED_RAD = 0.05
+#: A trial's aperture re-opened "untouched" when it rose by at least this much [mm] within 0.5 s of
+#: the onset, before the hand first touched the object (a gripper pushed open by the object does not count).
+REOPENED_MM = 5.0
 #: Fig. 13's three instants of the grasp switch: the hand's distance from the object [m] early,
 #: in the middle and late in the reach (which starts about 0.24 m out).
 FIG13_INSTANTS_M = {"early": 0.17, "middle": 0.11, "late": 0.06}
@@ -92,9 +97,13 @@ def _params(value) -> dict:
 def summarise(trials: list[dict]) -> dict:
     """Per cell (a scenario and its parameters) and mode: successes, closures, times, re-openings, gains.
 
-    ``reopen_rad_mean``/``_median`` are the index proximal joint's re-opening after the
-    onset and ``reopened`` counts the trials whose joint opened by at least
-    :data:`REOPENED_RAD` (``reopened_0_1_rad``: by 0.1 rad); ``reopen_mm_mean`` is the
+    ``reopen_rad_mean``/``_median`` are the re-opening of the profile's recorded finger
+    joint after the onset, in its units (the iCub's index proximal joint [rad]), and
+    ``reopened`` counts the trials whose joint opened by at least the profile's threshold
+    (the row's ``reopen_at_least``; :data:`REOPENED_RAD` in rows without one),
+    ``reopened_twice`` by twice it; ``reopened_untouched`` counts the trials whose aperture
+    rose by at least :data:`REOPENED_MM` before the hand first touched the object after the
+    onset (fingers the object pushed open do not count); ``reopen_mm_mean`` is the
     aperture's rise (the measure of the grasp the trial started with, the same all trial).
     ``explicit_step_share`` is the share of the ticks after the onset whose slave step was
     Algorithm 1's explicit one (None when the mode has no coupled step); ``c_predicted``
@@ -114,6 +123,7 @@ def summarise(trials: list[dict]) -> dict:
             times = [t["time_to_grasp_s"] for t in ts if t.get("time_to_grasp_s") is not None]
             ticks = sum(t.get("ticks_after_onset", 0) for t in ts)
             rads = [t.get("reopen_rad") for t in ts]
+            floors = [t.get("reopen_at_least") or REOPENED_RAD for t in ts]
             gains = [t["c_predicted"] for t in ts if t.get("c_predicted") is not None]
             speeds = [t["speed_before_m_s"] for t in ts if t.get("speed_before_m_s") is not None]
             cell = {
@@ -125,10 +135,11 @@ def summarise(trials: list[dict]) -> dict:
                 "mean_time_to_grasp_s": _mean(times),
                 "converged": len(times),
                 "reopen_mm_mean": _mean([t.get("reopen_mm") for t in ts]),
+                "reopened_untouched": sum(int((t.get("reopen_free_mm") or 0.0) >= REOPENED_MM) for t in ts),
                 "reopen_rad_mean": _mean(rads),
                 "reopen_rad_median": _median(rads),
-                "reopened": sum(int((r or 0.0) >= REOPENED_RAD) for r in rads),
-                "reopened_0_1_rad": sum(int((r or 0.0) >= 0.1) for r in rads),
+                "reopened": sum(int((r or 0.0) >= f) for r, f in zip(rads, floors, strict=True)),
+                "reopened_twice": sum(int((r or 0.0) >= 2 * f) for r, f in zip(rads, floors, strict=True)),
                 "reopen_delay_s_mean": _mean([t.get("reopen_delay_s") for t in ts]),
                 "explicit_step_share": sum(t.get("explicit_ticks", 0) for t in ts) / ticks if ticks else None,
                 "c_predicted": [min(gains), max(gains)] if gains else None,
@@ -151,7 +162,8 @@ def format_table(summary: dict) -> str:
     w = max([24, *(len(label) + 2 for label in summary)])
     lines = [
         f"{'cell':<{w}}{'mode':<11}{'success':>9}{'premature':>11}{'time to grasp':>15}"
-        f"{'re-opened':>11}{'>=0.1 rad':>10}{'idx rad':>9}{'re-open mm':>12}{'explicit':>10}{'palm up':>9}"
+        f"{'re-opened':>11}{'twice':>10}{'joint':>9}{'re-open mm':>12}{'untouched':>11}{'explicit':>10}"
+        f"{'palm up':>9}"
     ]
     for label, modes in summary.items():
         for mode in ("coupled", "uncoupled", "clocked"):
@@ -166,10 +178,11 @@ def format_table(summary: dict) -> str:
             palm = f"{c['palm_up_before_contact']}/{c['trials']}" if "palm_up_before_contact" in c else "-"
             perturbed = c["scenario"] != "reach"
             reopened = f"{c['reopened']}/{c['trials']}" if perturbed else "-"
-            tenth = f"{c['reopened_0_1_rad']}/{c['trials']}" if perturbed else "-"
+            tenth = f"{c['reopened_twice']}/{c['trials']}" if perturbed else "-"
+            free = f"{c['reopened_untouched']}/{c['trials']}" if perturbed else "-"
             lines.append(
                 f"{label:<{w}}{mode:<11}{rate:>9}{c['premature_closures']:>11}{t:>15}{reopened:>11}{tenth:>10}"
-                f"{rad:>9}{mm:>12}{share:>10}{palm:>9}"
+                f"{rad:>9}{mm:>12}{free:>11}{share:>10}{palm:>9}"
             )
     return "\n".join(lines)
 
@@ -516,10 +529,12 @@ def results_markdown(summary: dict, run: dict, gains: str = "") -> str:
 
 #: What each column of :func:`format_table` counts.
 COLUMNS = (
-    "Columns: success; premature closures; mean time to grasp; trials whose index proximal joint\n"
-    f"re-opened by >= {REOPENED_RAD} rad and by >= 0.1 rad after the onset; the median re-opening\n"
-    "of that joint [rad]; the aperture's mean rise [mm]; the share of Algorithm 1's explicit slave\n"
-    "steps after the onset; palm up before the ball's first contact.\n"
+    "Columns: success; premature closures; mean time to grasp; trials whose recorded finger joint\n"
+    "(the robot profile's: the iCub's index proximal) re-opened after the onset by at least the\n"
+    f"profile's threshold (the iCub's: {REOPENED_RAD} rad) and by twice it; the median re-opening of that\n"
+    "joint [rad, or m for a prismatic one]; the aperture's mean rise [mm]; trials whose aperture rose\n"
+    f"by >= {REOPENED_MM:g} mm before the hand touched the object; the share of Algorithm 1's\n"
+    "explicit slave steps after the onset; palm up before the ball's first contact.\n"
 )
 
 

@@ -220,7 +220,10 @@ def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12, pr
     from ..parallel import mapper
 
     gs = learn_grasp_set(
-        trials, progress=lambda m: print(f"  [{time.perf_counter() - t0:5.1f} s] {m}", flush=True), map_fn=mapper()
+        trials,
+        finger_stability_margin=prof.finger_stability_margin,
+        progress=lambda m: print(f"  [{time.perf_counter() - t0:5.1f} s] {m}", flush=True),
+        map_fn=mapper(),
     )
     gs.save(out / "grasp_set.json")
     jump = plot_target_jump(gs, out / "target_jump.png", profile=prof)

@@ -6,7 +6,7 @@ successes, the rate and its interval, the trials that raised), one plot per labe
 axis (success against the parameter, one line per mode, the others pooled) and, for a
 label with two axes, a heat map per mode. Rows whose trial raised count as trials that
 did not succeed, and are also counted apart. A cell of a perturbed scenario also counts
-the trials whose fingers re-opened (the index proximal joint, as the demo counts them).
+the trials whose fingers re-opened (the profile's recorded finger joint, as the demo counts them).
 """
 
 from __future__ import annotations
@@ -60,7 +60,7 @@ def cells(rows: list[dict], by: tuple[str, ...]) -> dict:
         c["n"] += 1
         c["successes"] += int(bool(r.get("success")) and not r.get("error"))
         c["errors"] += int(bool(r.get("error")))
-        c["reopened"] += int((r.get("reopen_rad") or 0.0) >= REOPENED_RAD)
+        c["reopened"] += int((r.get("reopen_rad") or 0.0) >= (r.get("reopen_at_least") or REOPENED_RAD))
         c["perturbed"] |= r["scenario"] != "reach"
     return out
 
@@ -69,8 +69,9 @@ def format_markdown(rows: list[dict]) -> str:
     """The report's tables: per label, every cell of its axes in every mode.
 
     A cell: successes/trials [Wilson 95 % interval]; for a perturbed scenario, the trials
-    whose index proximal joint re-opened by at least :data:`~cds_service.experiments.demo.REOPENED_RAD`
-    after the onset; the trials that raised, if any.
+    whose recorded finger joint re-opened by at least the robot profile's threshold (the row's
+    ``reopen_at_least``, :data:`~cds_service.experiments.demo.REOPENED_RAD` without one) after the
+    onset; the trials that raised, if any.
     """
     labels = list(dict.fromkeys(r["label"] for r in rows))
     parts = []

@@ -66,7 +66,7 @@ class HandMap:
         joints: The URDF finger joints driven, shape (n_joints,).
         matrix: ``C``, shape (n_joints, n_motors).
         offset: ``d`` [rad or m], shape (n_joints,).
-        start: The motors of the relaxed, open hand a trial starts with, shape (n_motors,).
+        start: The motors of the relaxed hand a trial starts with, shape (n_motors,).
     """
 
     motors: tuple[str, ...]
@@ -190,6 +190,8 @@ class ArmProfile:
         aperture: How its opening is measured.
         reopen_joint: The finger joint whose motion the trials record (the paper's index joint).
         reopen_sign: +1 when that joint's angle grows as the hand closes, -1 when it shrinks.
+        reopened_at_least: How far that joint must move back open after a perturbation for the
+            trial to count as re-opened [rad or m] (the iCub: 0.05 rad).
         held_link: The link a held-hand perturbation holds.
         constraints: Extra IK constraints (half-spaces on joints).
     """
@@ -201,6 +203,7 @@ class ArmProfile:
     aperture: Aperture
     reopen_joint: str
     reopen_sign: float
+    reopened_at_least: float
     held_link: str
     constraints: tuple[JointHalfSpaces, ...] = ()
 
@@ -285,6 +288,8 @@ class RobotProfile:
         scene: Where the scene sits.
         scenarios: The experiments' scenarios this robot runs (the others need what it has not, and
             the profile says why in a comment).
+        finger_stability_margin: ``[learning]``: the finger slave's contraction floor, relative to
+            its demonstrations' rate, when it is not the master's (``cds learn``; None: the same).
     """
 
     name: str
@@ -300,6 +305,7 @@ class RobotProfile:
     grasps: dict[str, GraspPosture]
     scene: Scene
     scenarios: tuple[str, ...] = ()
+    finger_stability_margin: float | None = None
 
     def arm(self, side: str | None = None) -> ArmProfile:
         """The arm named ``side`` (None or "": the profile's first); ProfileError naming the arms."""
@@ -528,6 +534,9 @@ def _arm(r: _Reader, name: str) -> ArmProfile:
         raise r.fail(
             f"{key}.reopen.closes", f"must be 'up' or 'down' (the joint's angle as the hand closes), got {closes!r}"
         )
+    at_least = r.number(f"{key}.reopen.at_least", r.get("at_least", table=reopen, prefix=f"{key}.reopen."))
+    if not at_least > 0:
+        raise r.fail(f"{key}.reopen.at_least", f"must be > 0 (in the joint's units), got {at_least:g}")
     constraints = tuple(_constraint(r, c) for c in r.names(f"{key}.constraints", r.get("constraints", [], table=t)))
     return ArmProfile(
         name=name,
@@ -537,6 +546,7 @@ def _arm(r: _Reader, name: str) -> ArmProfile:
         aperture=_aperture(r, f"{key}.aperture", r.get("aperture", table=t, prefix=f"{key}.")),
         reopen_joint=reopen_joint,
         reopen_sign=1.0 if closes == "up" else -1.0,
+        reopened_at_least=at_least,
         held_link=r.text(f"{key}.held_link", r.get("held_link", table=t, prefix=f"{key}.")),
         constraints=constraints,
     )
@@ -630,4 +640,21 @@ def _parse(r: _Reader) -> RobotProfile:
         grasps=_grasps(r, n_motors.pop()),
         scene=_scene(r),
         scenarios=r.names("scenarios", r.get("scenarios", list(_SCENARIOS))),
+        finger_stability_margin=_margin(r),
     )
+
+
+def _margin(r: _Reader) -> float | None:
+    table = r.get("learning", {})
+    if not isinstance(table, dict):
+        raise r.fail("learning", "must be a table")
+    unknown = sorted(set(table) - {"finger_stability_margin"})
+    if unknown:
+        raise r.fail(f"learning.{unknown[0]}", "unknown key; [learning] holds finger_stability_margin")
+    value = r.get("learning.finger_stability_margin", None)
+    if value is None:
+        return None
+    margin = r.number("learning.finger_stability_margin", value)
+    if not 0.0 < margin <= 50.0:
+        raise r.fail("learning.finger_stability_margin", f"must lie in (0, 50], got {margin:g}")
+    return margin

@@ -224,6 +224,11 @@ class TrialResult:
     reopen_mm: float | None = None
     reopen_rad: float | None = None
     reopen_delay_s: float | None = None
+    #: The profile's threshold on ``reopen_rad`` for a re-opening, in the joint's units (the iCub: 0.05 rad).
+    reopen_at_least: float | None = None
+    #: The aperture's largest rise [mm] in the same window, but only until the hand first touches the
+    #: object after the onset: what the fingers did before the object could push them open.
+    reopen_free_mm: float | None = None
     ticks_after_onset: int = 0
     explicit_ticks: int = 0
     palm_up_s: float | None = None
@@ -563,8 +568,7 @@ class ScenarioRunner:
         normal = -self.world.link_pose(self.arm.frame("power"))[1][:, 2]
         return float(np.degrees(np.arccos(np.clip(normal[2], -1.0, 1.0))))
 
-    @staticmethod
-    def _measure(res: TrialResult, log: dict) -> None:
+    def _measure(self, res: TrialResult, log: dict) -> None:
         """The re-opening, the explicit-step share and the palm's turn after the onset (see the module docstring)."""
         if res.onset_s is None:
             return
@@ -573,6 +577,10 @@ class ScenarioRunner:
         i0 = int(np.argmax(after))
         aperture = np.array(log["aperture"])
         res.reopen_mm, res.reopen_rad, res.reopen_delay_s = reopening(t, aperture, log["closure"], res.onset_s)
+        res.reopen_at_least = self.arm.reopened_at_least
+        touched = res.first_contact_s if res.first_contact_s is not None else math.inf
+        free = min(_REOPEN_WINDOW_S, touched - res.onset_s)
+        res.reopen_free_mm = reopening(t, aperture, log["closure"], res.onset_s, free)[0] if free > 0 else 0.0
         if i0 > 0:  # the grasp frame's path before the onset (one frame until then)
             path = float(np.linalg.norm(np.diff(np.array(log["hand"][: i0 + 1]), axis=0), axis=1).sum())
             res.speed_before_m_s = path / max(float(t[i0] - t[0]), 1e-9)
