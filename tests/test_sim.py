@@ -185,6 +185,9 @@ def test_short_lockstep_run_of_each_scenario(rig, scenario):
     assert res.success == (held and rig.client.world.object_position(name)[2] > rest_z + 0.05)
     if scenario in ("reach", "held_hand"):  # coupled, these grasp and lift on this seed
         assert res.success and res.converged, res.note
+    if scenario == "held_hand":  # held is held: the hand stays where it was while the arm pushes on
+        held = (log["t"] >= res.onset_s) & (log["t"] < res.onset_s + res.hold_s)
+        assert held.sum() > 50 and np.ptp(log["hand"][held], axis=0).max() < 0.003
     # The aperture is one formula all trial: no tick moves it further than the fingers can (a
     # switch of grasp that changed the formula made it jump by 9-12 cm in one tick).
     assert np.abs(np.diff(log["aperture"])).max() < 0.02

@@ -193,6 +193,8 @@ class ArmProfile:
         reopened_at_least: How far that joint must move back open after a perturbation for the
             trial to count as re-opened [rad or m] (the iCub: 0.05 rad).
         held_link: The link a held-hand perturbation holds.
+        held_force_n: The most force [N] the hold exerts on it (``held_force_n``, default 5000):
+            more than the arm can push with, so that the hand stays where it is held.
         constraints: Extra IK constraints (half-spaces on joints).
     """
 
@@ -205,6 +207,7 @@ class ArmProfile:
     reopen_sign: float
     reopened_at_least: float
     held_link: str
+    held_force_n: float = 5000.0
     constraints: tuple[JointHalfSpaces, ...] = ()
 
     @property
@@ -548,6 +551,7 @@ def _arm(r: _Reader, name: str) -> ArmProfile:
         reopen_sign=1.0 if closes == "up" else -1.0,
         reopened_at_least=at_least,
         held_link=r.text(f"{key}.held_link", r.get("held_link", table=t, prefix=f"{key}.")),
+        held_force_n=_positive(r, f"{key}.held_force_n", r.get("held_force_n", 5000.0, table=t)),
         constraints=constraints,
     )
 
@@ -642,6 +646,13 @@ def _parse(r: _Reader) -> RobotProfile:
         scenarios=r.names("scenarios", r.get("scenarios", list(_SCENARIOS))),
         finger_stability_margin=_margin(r),
     )
+
+
+def _positive(r: _Reader, key: str, value: Any) -> float:
+    number = r.number(key, value)
+    if not number > 0:
+        raise r.fail(key, f"must be > 0, got {number:g}")
+    return number
 
 
 def _margin(r: _Reader) -> float | None:

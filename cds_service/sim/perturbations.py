@@ -133,8 +133,13 @@ class Scenario:
         return "cube" if self.first_grasp() == "pinch" else "cylinder"
 
     def recorded(self) -> dict[str, float | None]:
-        """The drawn perturbation as the trial's result records it (``onset_m``, ``jump_m``, ``flight_s``)."""
-        return {"onset_m": self.onset_dist if self.perturbed else None, "jump_m": None, "flight_s": None}
+        """The drawn perturbation as the trial's result records it (``onset_m``, ``jump_m``, ``flight_s``, ``hold_s``)."""
+        return {
+            "onset_m": self.onset_dist if self.perturbed else None,
+            "jump_m": None,
+            "flight_s": None,
+            "hold_s": None,
+        }
 
     # -- the trial ----------------------------------------------------------------------------------
     def perturb(self, run, tr) -> None:
@@ -305,9 +310,13 @@ class HeldHand(Scenario):
         self._constraint: int | None = None
         self._free_since = 0.0
 
+    def recorded(self) -> dict[str, float | None]:
+        """The drawn perturbation as the result records it."""
+        return super().recorded() | {"hold_s": self.hold_s}
+
     def perturb(self, run, tr) -> None:
         """The perturbation, at the onset."""
-        self._constraint = run.world.hold(run.arm.held_link)
+        self._constraint = run.world.hold(run.arm.held_link, max_force_n=run.arm.held_force_n)
 
     def follow(self, run, tr, t: float, obj_now) -> None:
         """Every tick from the onset on."""

@@ -38,8 +38,10 @@ Scenarios (Shukla & Billard 2011, Sec. V), each with the sentence of the paper i
   aperture (the smaller index proximal joint), so the coupled fingers re-open.
 - ``held_hand``: a temporal perturbation ("this order needs to be maintained under
   spatial, temporal and grasp-type perturbations", Sec. III-B). When the hand is
-  within 8-12 cm, the hand is held in place for 0.6-1.0 s (a fixed constraint),
-  then released; the fingers have to wait for it.
+  within 8-12 cm, the hand is held in place for 0.6-1.0 s (a fixed constraint,
+  stronger than the arm: the profile's ``held_force_n``, 5 kN by default; at 500 N
+  the iCub's arm dragged its held hand 5-6 cm on towards the object and the Panda's
+  10 cm), then released; the fingers have to wait for it.
 
 Every perturbation's instant and size are parameters (:class:`ScenarioParams`),
 with the values above as defaults. Each scenario is a class of
@@ -211,10 +213,12 @@ class TrialResult:
     converged: bool = False
     time_to_grasp_s: float | None = None
     onset_s: float | None = None
-    #: The drawn perturbation: the hand's distance at the onset [m], the jump [m], the ball's flight [s].
+    #: The drawn perturbation: the hand's distance at the onset [m], the jump [m], the ball's flight [s],
+    #: how long the held hand was held [s].
     onset_m: float | None = None
     jump_m: float | None = None
     flight_s: float | None = None
+    hold_s: float | None = None
     #: The gain c = alpha beta the service used after the perturbation (its status, 3 ticks on).
     c_predicted: float | None = None
     #: The hand's measured mean speed from the start of the reach to the onset [m/s] (what c is predicted from).
@@ -445,6 +449,7 @@ class ScenarioRunner:
                 onset_m=drawn["onset_m"],
                 jump_m=drawn["jump_m"],
                 flight_s=drawn["flight_s"],
+                hold_s=drawn["hold_s"],
             ),
             scenario=unit,
             name=name,
