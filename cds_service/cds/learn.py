@@ -130,10 +130,7 @@ def learn_cds(
     say = progress or (lambda _msg: None)
     report: dict = {"trials": n}
 
-    fit = _Fit(times, k_max, random_state, max_iter, stability_margin, dict(slave_margins or {}))
-    unknown = sorted(set(fit.slave_margins) - set(slaves))
-    if unknown:
-        raise ShapeError(f"slave_margins names no slave of this model: {unknown}; the slaves are {sorted(slaves)}")
+    fit = _Fit(times, k_max, random_state, max_iter, stability_margin, _margins(slave_margins, slaves))
     t0 = time.perf_counter()
     say("master DS (SEDS)")
     m_model = fit.stable_ds(master, k_master)
@@ -147,6 +144,15 @@ def learn_cds(
     psi_max = float(np.linalg.norm(psi, axis=1).max())
     report["psi_max"] = psi_max
     return CDSModel(m_model, tuple(built), coupling, psi_max), report
+
+
+def _margins(slave_margins: dict[str, float] | None, slaves: dict) -> dict[str, float]:
+    """The slaves' own stability margins, each naming a slave of the model (ShapeError otherwise)."""
+    margins = dict(slave_margins or {})
+    unknown = sorted(set(margins) - set(slaves))
+    if unknown:
+        raise ShapeError(f"slave_margins names no slave of this model: {unknown}; the slaves are {sorted(slaves)}")
+    return margins
 
 
 @dataclass(frozen=True)

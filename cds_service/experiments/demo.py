@@ -122,8 +122,7 @@ def summarise(trials: list[dict]) -> dict:
         for mode, ts in modes.items():
             times = [t["time_to_grasp_s"] for t in ts if t.get("time_to_grasp_s") is not None]
             ticks = sum(t.get("ticks_after_onset", 0) for t in ts)
-            rads = [t.get("reopen_rad") for t in ts]
-            floors = [t.get("reopen_at_least") or REOPENED_RAD for t in ts]
+            rads = [(t.get("reopen_rad"), t.get("reopen_at_least") or REOPENED_RAD) for t in ts]
             gains = [t["c_predicted"] for t in ts if t.get("c_predicted") is not None]
             speeds = [t["speed_before_m_s"] for t in ts if t.get("speed_before_m_s") is not None]
             cell = {
@@ -136,10 +135,10 @@ def summarise(trials: list[dict]) -> dict:
                 "converged": len(times),
                 "reopen_mm_mean": _mean([t.get("reopen_mm") for t in ts]),
                 "reopened_untouched": sum(int((t.get("reopen_free_mm") or 0.0) >= REOPENED_MM) for t in ts),
-                "reopen_rad_mean": _mean(rads),
-                "reopen_rad_median": _median(rads),
-                "reopened": sum(int((r or 0.0) >= f) for r, f in zip(rads, floors, strict=True)),
-                "reopened_twice": sum(int((r or 0.0) >= 2 * f) for r, f in zip(rads, floors, strict=True)),
+                "reopen_rad_mean": _mean([r for r, _ in rads]),
+                "reopen_rad_median": _median([r for r, _ in rads]),
+                "reopened": sum(int((r or 0.0) >= f) for r, f in rads),
+                "reopened_twice": sum(int((r or 0.0) >= 2 * f) for r, f in rads),
                 "reopen_delay_s_mean": _mean([t.get("reopen_delay_s") for t in ts]),
                 "explicit_step_share": sum(t.get("explicit_ticks", 0) for t in ts) / ticks if ticks else None,
                 "c_predicted": [min(gains), max(gains)] if gains else None,

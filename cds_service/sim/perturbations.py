@@ -13,18 +13,20 @@ any trial.
 
 from __future__ import annotations
 
+import math
 import zlib
-from typing import TYPE_CHECKING, Any, ClassVar
+from dataclasses import dataclass, fields
+from typing import Any, ClassVar
 
 import numpy as np
 
+from ..errors import CDSError
 from .interception import GRAVITY_M_S2, BallisticPredictor, toss_velocity
 from .world import OBJECTS
 
-if TYPE_CHECKING:  # pragma: no cover
-    from .scenarios import ScenarioParams
-
 __all__ = [
+    "ScenarioParams",
+    "PARAMETERS",
     "Draws",
     "Scenario",
     "Reach",
@@ -55,6 +57,57 @@ APPROACH_M_S = 0.25
 #: The catch receives the ball this far behind the power-grasp axis, towards the wrist [m].
 CATCH_BEHIND_AXIS_M = 0.015
 _FINGERS_AXIS = np.array([-1.0, 0.0, 0.0])  # the palm frame's x axis (along the fingers), palm down or up
+
+
+def _span(name: str, value, lo: float, hi: float) -> tuple[float, float]:
+    """A (low, high) range from a number or a pair, inside [lo, hi]; CDSError naming ``name`` otherwise."""
+    pair = (value, value) if isinstance(value, int | float) and not isinstance(value, bool) else value
+    try:
+        a, b = (float(v) for v in pair)
+    except (TypeError, ValueError):
+        raise CDSError(f"{name} must be a number or a (low, high) pair, got {value!r}") from None
+    if not (math.isfinite(a) and math.isfinite(b)) or a > b or a < lo or b > hi:
+        raise CDSError(f"{name} must lie in [{lo:g}, {hi:g}] with low <= high, got {value!r}")
+    return a, b
+
+
+@dataclass(frozen=True)
+class ScenarioParams:
+    """When a perturbation comes and how large it is; each range is drawn uniformly per trial.
+
+    A field given as one number is that value in every trial. :func:`~cds_service.sim.scenarios.scenario_params`
+    gives each scenario's defaults (the module docstring's values).
+
+    Attributes:
+        onset_m: The hand's distance from the object at the perturbation [m] (the
+            instant: the reach starts about 0.24 m out).
+        jump_m: The target's sideways jump (``target_jump``), the ball's landing point
+            aside of where it rested (``falling_object``) [m].
+        flight_s: The tossed ball's flight, from its release to the catch height [s].
+        hold_s: How long the held hand is held (``held_hand``) [s].
+        grasp: The grasp the reach starts with (the first grasp of ``pinch_to_power``
+            is always ``pinch``).
+    """
+
+    onset_m: tuple[float, float] = (0.08, 0.12)
+    jump_m: tuple[float, float] = (0.04, 0.07)
+    flight_s: tuple[float, float] = (1.2, 1.2)
+    hold_s: tuple[float, float] = (0.6, 1.0)
+    grasp: str = "power_palm_down"
+
+    def __post_init__(self) -> None:
+        for name, lo, hi in (
+            ("onset_m", 0.005, 0.5),
+            ("jump_m", 0.0, 0.25),
+            ("flight_s", 0.2, 3.0),
+            ("hold_s", 0.0, 3.0),
+        ):
+            object.__setattr__(self, name, _span(name, getattr(self, name), lo, hi))
+        if self.grasp not in ("power_palm_down", "power_palm_up", "pinch"):
+            raise CDSError(f"grasp must be one of ['power_palm_down', 'power_palm_up', 'pinch'], got {self.grasp!r}")
+
+
+PARAMETERS = tuple(f.name for f in fields(ScenarioParams))
 
 
 class Draws:

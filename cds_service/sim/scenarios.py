@@ -41,7 +41,7 @@ Scenarios (Shukla & Billard 2011, Sec. V), each with the sentence of the paper i
   within 8-12 cm, the hand is held in place for 0.6-1.0 s (a fixed constraint,
   stronger than the arm: the profile's ``held_force_n``, 5 kN by default; at 500 N
   the iCub's arm dragged its held hand 5-6 cm on towards the object and the Panda's
-  10 cm), then released; the fingers have to wait for it.
+  11 cm), then released; the fingers have to wait for it.
 
 Every perturbation's instant and size are parameters (:class:`ScenarioParams`),
 with the values above as defaults. Each scenario is a class of
@@ -77,7 +77,7 @@ the hand.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -86,7 +86,15 @@ from ..errors import CDSError
 from ..kinematics.ik import IKSettings, WholeBodyIK
 from ..service.protocol import decode_reply
 from .client import SimClient
-from .perturbations import APPROACH_M_S, CATCH_BEHIND_AXIS_M, SCENARIO_TYPES, Draws, Scenario
+from .perturbations import (
+    APPROACH_M_S,
+    CATCH_BEHIND_AXIS_M,
+    PARAMETERS,
+    SCENARIO_TYPES,
+    Draws,
+    Scenario,
+    ScenarioParams,
+)
 from .world import OBJECTS
 
 __all__ = [
@@ -119,57 +127,6 @@ def as_mode(mode: str | bool) -> str:
 
 #: The scenarios' names (each one a class of :mod:`cds_service.sim.perturbations`).
 SCENARIOS = tuple(SCENARIO_TYPES)
-
-
-def _span(name: str, value, lo: float, hi: float) -> tuple[float, float]:
-    """A (low, high) range from a number or a pair, inside [lo, hi]; CDSError naming ``name`` otherwise."""
-    pair = (value, value) if isinstance(value, int | float) and not isinstance(value, bool) else value
-    try:
-        a, b = (float(v) for v in pair)
-    except (TypeError, ValueError):
-        raise CDSError(f"{name} must be a number or a (low, high) pair, got {value!r}") from None
-    if not (math.isfinite(a) and math.isfinite(b)) or a > b or a < lo or b > hi:
-        raise CDSError(f"{name} must lie in [{lo:g}, {hi:g}] with low <= high, got {value!r}")
-    return a, b
-
-
-@dataclass(frozen=True)
-class ScenarioParams:
-    """When a perturbation comes and how large it is; each range is drawn uniformly per trial.
-
-    A field given as one number is that value in every trial. :func:`scenario_params`
-    gives each scenario's defaults (the module docstring's values).
-
-    Attributes:
-        onset_m: The hand's distance from the object at the perturbation [m] (the
-            instant: the reach starts about 0.24 m out).
-        jump_m: The target's sideways jump (``target_jump``), the ball's landing point
-            aside of where it rested (``falling_object``) [m].
-        flight_s: The tossed ball's flight, from its release to the catch height [s].
-        hold_s: How long the held hand is held (``held_hand``) [s].
-        grasp: The grasp the reach starts with (the first grasp of ``pinch_to_power``
-            is always ``pinch``).
-    """
-
-    onset_m: tuple[float, float] = (0.08, 0.12)
-    jump_m: tuple[float, float] = (0.04, 0.07)
-    flight_s: tuple[float, float] = (1.2, 1.2)
-    hold_s: tuple[float, float] = (0.6, 1.0)
-    grasp: str = "power_palm_down"
-
-    def __post_init__(self) -> None:
-        for name, lo, hi in (
-            ("onset_m", 0.005, 0.5),
-            ("jump_m", 0.0, 0.25),
-            ("flight_s", 0.2, 3.0),
-            ("hold_s", 0.0, 3.0),
-        ):
-            object.__setattr__(self, name, _span(name, getattr(self, name), lo, hi))
-        if self.grasp not in ("power_palm_down", "power_palm_up", "pinch"):
-            raise CDSError(f"grasp must be one of ['power_palm_down', 'power_palm_up', 'pinch'], got {self.grasp!r}")
-
-
-PARAMETERS = tuple(f.name for f in fields(ScenarioParams))
 
 
 def scenario_params(scenario: str, **overrides) -> ScenarioParams:
