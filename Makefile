@@ -5,7 +5,7 @@ BIN    := $(VENV)/bin
 STAMP  := $(VENV)/.installed-stamp
 OUT    ?= out/demo
 
-.PHONY: demo experiments test lint bench deploy-check interop clean
+.PHONY: demo experiments test lint bench kernels deploy-check interop clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; assert sys.version_info >= (3, 11), "Python >= 3.11 is required, found " + sys.version.split()[0]'
@@ -42,6 +42,11 @@ bench: $(STAMP)
 	$(BIN)/cds bench ik
 	$(BIN)/cds bench loop
 	$(BIN)/cds bench alphabeta --json out/bench/alphabeta.json
+
+# The demo's demonstrations learned under each OpenBLAS kernel (Haswell, Prescott, and SkylakeX where
+# the CPU has AVX-512), each in a process of its own, and the learned fields compared (docs/benchmarks.md).
+kernels: $(STAMP)
+	$(BIN)/cds bench kernels --out out/bench/kernels
 
 # The image built and the compose stack run for real (docs/deployment.md); needs dockerd.
 deploy-check: $(STAMP)

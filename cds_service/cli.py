@@ -265,6 +265,17 @@ def _cmd_bench_turn(args) -> int:
     return 0
 
 
+def _cmd_bench_kernels(args) -> int:
+    from .bench.kernels import format_report, run
+
+    kernels = [k for k in args.kernels.split(",") if k]
+    print(f"cds bench kernels ({args.robot}): the same demonstrations learned under {', '.join(kernels)}", flush=True)
+    result = run(args.out, kernels, robot=args.robot, seed=args.seed)
+    print(format_report(result))
+    print(f"wrote {args.out}/kernels.json and kernels.md")
+    return 0
+
+
 def _cmd_bench_catch(args) -> int:
     from .experiments.catch import format_table, run
 
@@ -844,6 +855,14 @@ def _add_bench_studies(bsub) -> None:
     catch.add_argument("--modes", default="coupled,uncoupled,clocked", help="comma-separated modes")
     catch.add_argument("--seed-base", type=int, default=50000, help="trial k has seed BASE + k (default: held out)")
     catch.set_defaults(func=_cmd_bench_catch)
+    kern = bsub.add_parser("kernels", help="the same demonstrations learned under each OpenBLAS kernel, compared")
+    kern.add_argument(
+        "--kernels", default="Haswell,Prescott,SkylakeX", help="OPENBLAS_CORETYPE names, the first the reference"
+    )
+    kern.add_argument("--robot", default="icub", metavar="PROFILE", help="the robot profile (default: icub)")
+    kern.add_argument("--seed", type=int, default=0, help="the demonstrations' and the learning's seed (the demo's: 0)")
+    kern.add_argument("--out", default="out/bench/kernels", help="output folder")
+    kern.set_defaults(func=_cmd_bench_kernels)
     cl = bsub.add_parser(
         "cluster", help="a sweep's throughput on a two-node Ray cluster on this machine against one node"
     )

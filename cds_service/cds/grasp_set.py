@@ -245,8 +245,9 @@ class GraspSet:
         return cls(grasps, AlphaBetaModel.from_dict(data.get("alpha_beta")), data.get("report"))
 
     def save(self, path) -> Path:
-        """Write the grasp set as JSON."""
+        """Write the grasp set as JSON (the folder made if it is not there)."""
         path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(self.to_dict(), indent=1) + "\n")
         return path
 
