@@ -18,6 +18,7 @@ from cds_service.kinematics.robot_model import load_description  # noqa: E402
 from cds_service.service.protocol import decode_reply  # noqa: E402
 from cds_service.sim.robot_check import check_profile  # noqa: E402
 from cds_service.sim.scenarios import ScenarioRunner  # noqa: E402
+from cds_service.sim.world import OBJECTS  # noqa: E402
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "robots.md"
 
@@ -74,7 +75,7 @@ def test_the_panda_grasps_through_the_service_and_its_gripper_is_driven_by_the_h
     # Both fingers of the gripper move as one (the mimic row of the hand map): the aperture is their
     # distance, half open at the start (the profile's start), wider on the way, closed on the cylinder.
     assert abs(log["aperture"][0] - 0.05) < 0.003 and log["aperture"].max() > 0.06
-    assert 0.02 < log["aperture"][-1] < 0.035
+    assert abs(log["aperture"][-1] - OBJECTS["cylinder"].size) < 0.01  # on the 3 cm cylinder, pads above its axis
 
 
 def test_a_ros_node_drives_the_panda_and_its_joint_states_name_the_pandas_joints():

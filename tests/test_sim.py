@@ -39,6 +39,19 @@ def test_bad_commands_are_refused_and_the_robot_holds(world):
         np.testing.assert_array_equal(world.command, held)
 
 
+def test_an_object_off_the_table_comes_to_rest_on_the_floor_and_the_scene_says_so(world):
+    scene = world.scene
+    edge = np.array([scene.table_centre[0], scene.table_centre[1] + scene.table_half[1] + 0.1, scene.table_top_z + 0.2])
+    world.place("cylinder", edge)  # just beside the table, above it
+    for _ in range(300):
+        world.step()
+    rest = world.object_position("cylinder")
+    assert scene.floor_z < rest[2] < scene.floor_z + 0.06  # on the floor (lying or standing), not still falling
+    assert not scene.on_table(rest) and scene.on_table([*scene.table_centre, scene.table_top_z + 0.05])
+    assert not world.in_contact(world.robot, world.floor)
+    world.park_all()
+
+
 def test_finger_commands_are_projected_onto_the_coupling(world):
     hand = ICUB.arm("r").hand
     idx = world.description.index(hand.joints)

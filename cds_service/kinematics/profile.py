@@ -256,6 +256,8 @@ class Scene:
         jump_sign: The side a target jump goes (+1 or -1 along y): away from where the hand comes from.
         palm_down: The palm frame's rotation in the world for a palm-down grasp, shape (3, 3).
         camera: The offscreen camera's ``target`` (3,), ``distance``, ``yaw``, ``pitch`` [deg].
+        floor_z: Height of the floor, where an object that leaves the table comes to rest
+            (``floor_z``; default: a 0.75 m table's foot, ``table_top_z - 0.75``).
     """
 
     table_top_z: float
@@ -269,6 +271,13 @@ class Scene:
     jump_sign: float
     palm_down: np.ndarray
     camera: dict[str, Any]
+    floor_z: float = -0.75
+
+    def on_table(self, position) -> bool:
+        """True while ``position`` [m] (an object's centre) lies over the table and not below its top."""
+        x, y, z = (float(v) for v in position)
+        (cx, cy), (hx, hy, _) = self.table_centre, self.table_half
+        return abs(x - cx) <= hx and abs(y - cy) <= hy and z >= self.table_top_z
 
 
 @dataclass(frozen=True, eq=False)
@@ -602,7 +611,16 @@ def _scene(r: _Reader) -> Scene:
         jump_sign=sign,
         palm_down=r.rotation("scene.palm_down", r.get("scene.palm_down")),
         camera=camera,
+        floor_z=_floor(r),
     )
+
+
+def _floor(r: _Reader) -> float:
+    top = r.number("scene.table_top_z", r.get("scene.table_top_z"))
+    floor = r.number("scene.floor_z", r.get("scene.floor_z", top - 0.75))
+    if floor >= top:
+        raise r.fail("scene.floor_z", f"must lie below the table top ({top:g}), got {floor:g}")
+    return floor
 
 
 def _parse(r: _Reader) -> RobotProfile:

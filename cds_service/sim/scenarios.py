@@ -71,7 +71,8 @@ when the hand stalls short of the object (it moved less than 2 mm in 0.5 s,
 outside a held-hand hold, and not for the ball, which the hand waits for: closed
 fingers pushing on the object). The lift is
 tried after either, as after a convergence, when the object is within 5 cm of
-the hand.
+the hand. A trial whose object ends off the table (knocked off, or dropped; it comes
+to rest on the floor, the scene's ``floor_z``) says so in its note.
 """
 
 from __future__ import annotations
@@ -364,6 +365,8 @@ class ScenarioRunner:
         if res.onset_s is not None:
             tr.scenario.measure(res, tr.log)
         self._lift_and_hold(tr)
+        if not self.scene.on_table(self.world.object_position(tr.name)):  # knocked off, or dropped
+            res.note = f"{res.note}; it left the table" if res.note else "the object left the table"
         if record:
             res.log = _arrays(tr.log)
         return res

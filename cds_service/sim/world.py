@@ -170,6 +170,15 @@ class SimWorld:
         centre = (*scene.table_centre, scene.table_top_z - half[2])
         self.table = pb.createMultiBody(0, col, vis, centre, physicsClientId=c)
         pb.changeDynamics(self.table, -1, lateralFriction=0.6, physicsClientId=c)
+        # The floor: an object that leaves the table comes to rest there, in the camera's view,
+        # instead of falling for as long as the trial lasts. The robot does not touch it.
+        half = (5.0, 5.0, 0.01)
+        col = pb.createCollisionShape(pb.GEOM_BOX, halfExtents=half, physicsClientId=c)
+        vis = pb.createVisualShape(pb.GEOM_BOX, halfExtents=half, rgbaColor=(0.75, 0.75, 0.72, 1.0), physicsClientId=c)
+        self.floor = pb.createMultiBody(0, col, vis, (0.0, 0.0, scene.floor_z - half[2]), physicsClientId=c)
+        pb.changeDynamics(self.floor, -1, lateralFriction=0.8, rollingFriction=0.01, physicsClientId=c)
+        for j in range(-1, pb.getNumJoints(self.robot, physicsClientId=c)):
+            pb.setCollisionFilterPair(self.robot, self.floor, j, -1, 0, physicsClientId=c)
 
     def _object(self, spec: ObjectSpec) -> int:
         c = self.client
