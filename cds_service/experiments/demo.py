@@ -32,6 +32,7 @@ __all__ = [
     "run_cells",
     "run_demo",
     "summarise",
+    "reopened",
     "format_table",
     "figures_markdown",
     "TUNING_SEEDS",
@@ -55,6 +56,17 @@ REOPENED_RAD = 0.05
 #: A trial's aperture re-opened "untouched" when it rose by at least this much [mm] within 0.5 s of
 #: the onset, before the hand first touched the object (a gripper pushed open by the object does not count).
 REOPENED_MM = 5.0
+
+
+def reopened(row: dict, times: float = 1.0) -> bool:
+    """True when a trial's recorded finger joint re-opened by ``times`` its profile's threshold.
+
+    The threshold is the row's ``reopen_at_least`` (the profile's), :data:`REOPENED_RAD` in rows
+    written before the profile gave one; a trial without an onset did not re-open.
+    """
+    return (row.get("reopen_rad") or 0.0) >= times * (row.get("reopen_at_least") or REOPENED_RAD)
+
+
 #: Fig. 13's three instants of the grasp switch: the hand's distance from the object [m] early,
 #: in the middle and late in the reach (which starts about 0.24 m out).
 FIG13_INSTANTS_M = {"early": 0.17, "middle": 0.11, "late": 0.06}
@@ -122,7 +134,7 @@ def summarise(trials: list[dict]) -> dict:
         for mode, ts in modes.items():
             times = [t["time_to_grasp_s"] for t in ts if t.get("time_to_grasp_s") is not None]
             ticks = sum(t.get("ticks_after_onset", 0) for t in ts)
-            rads = [(t.get("reopen_rad"), t.get("reopen_at_least") or REOPENED_RAD) for t in ts]
+            rads = [t.get("reopen_rad") for t in ts]
             gains = [t["c_predicted"] for t in ts if t.get("c_predicted") is not None]
             speeds = [t["speed_before_m_s"] for t in ts if t.get("speed_before_m_s") is not None]
             cell = {
@@ -135,10 +147,10 @@ def summarise(trials: list[dict]) -> dict:
                 "converged": len(times),
                 "reopen_mm_mean": _mean([t.get("reopen_mm") for t in ts]),
                 "reopened_untouched": sum(int((t.get("reopen_free_mm") or 0.0) >= REOPENED_MM) for t in ts),
-                "reopen_rad_mean": _mean([r for r, _ in rads]),
-                "reopen_rad_median": _median([r for r, _ in rads]),
-                "reopened": sum(int((r or 0.0) >= f) for r, f in rads),
-                "reopened_twice": sum(int((r or 0.0) >= 2 * f) for r, f in rads),
+                "reopen_rad_mean": _mean(rads),
+                "reopen_rad_median": _median(rads),
+                "reopened": sum(int(reopened(t)) for t in ts),
+                "reopened_twice": sum(int(reopened(t, 2.0)) for t in ts),
                 "reopen_delay_s_mean": _mean([t.get("reopen_delay_s") for t in ts]),
                 "explicit_step_share": sum(t.get("explicit_ticks", 0) for t in ts) / ticks if ticks else None,
                 "c_predicted": [min(gains), max(gains)] if gains else None,

@@ -51,7 +51,7 @@ def _axes(rows: list[dict]) -> list[str]:
 def cells(rows: list[dict], by: tuple[str, ...]) -> dict:
     """Rows grouped by label, mode and the settings ``by``: {(label, mode, values): counts}."""
     out: dict = {}
-    from .demo import REOPENED_RAD
+    from .demo import reopened
 
     for r in rows:
         s = _settings(r)
@@ -60,7 +60,7 @@ def cells(rows: list[dict], by: tuple[str, ...]) -> dict:
         c["n"] += 1
         c["successes"] += int(bool(r.get("success")) and not r.get("error"))
         c["errors"] += int(bool(r.get("error")))
-        c["reopened"] += int((r.get("reopen_rad") or 0.0) >= (r.get("reopen_at_least") or REOPENED_RAD))
+        c["reopened"] += int(reopened(r))
         c["perturbed"] |= r["scenario"] != "reach"
     return out
 

@@ -54,6 +54,8 @@ _REAIM_M = 0.005
 #: ball's own distance would not do: at 5 m/s it crosses the demonstrated range (the last
 #: 0.3 m) in 60 ms, too late for the palm's 0.8 s half turn (``cds bench turn``).
 APPROACH_M_S = 0.25
+#: The palm counts as turned up within this angle of facing up [deg].
+_PALM_UP_DEG = 30.0
 #: The catch receives the ball this far behind the power-grasp axis, towards the wrist [m].
 CATCH_BEHIND_AXIS_M = 0.015
 _FINGERS_AXIS = np.array([-1.0, 0.0, 0.0])  # the palm frame's x axis (along the fingers), palm down or up
@@ -321,9 +323,6 @@ class FallingObject(Scenario):
         res.palm_up_before_contact = bool(up.size and (contact is None or t[up[0]] <= contact))
 
 
-_PALM_UP_DEG = 30.0
-
-
 class PinchToPower(Scenario):
     """Fig. 13: the pinch's small cube gives way, in place, to the larger cylinder and a power grasp."""
 
@@ -369,7 +368,7 @@ class HeldHand(Scenario):
 
     def perturb(self, run, tr) -> None:
         """The perturbation, at the onset."""
-        self._constraint = run.world.hold(run.arm.held_link, max_force_n=run.arm.held_force_n)
+        self._constraint = run.world.hold(run.arm.held_link)
 
     def follow(self, run, tr, t: float, obj_now) -> None:
         """Every tick from the onset on."""

@@ -375,7 +375,7 @@ class ScenarioRunner:
     def _start(self, scenario: str, seed: int, record: bool, snapshot, frames, params: ScenarioParams) -> _Trial:
         """Place the object on its stand and the hand behind it; start the service's reach; draw the perturbation."""
         if scenario not in SCENARIO_TYPES:
-            raise CDSError(f"unknown scenario {scenario!r}; choose one of {list(SCENARIOS)}")
+            raise CDSError(f"unknown scenario {scenario!r}; choose one of {list(SCENARIO_TYPES)}")
         draws = Draws(seed)
         unit = SCENARIO_TYPES[scenario](params, draws, self.scene.jump_sign)
         grasp = unit.first_grasp()

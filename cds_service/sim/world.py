@@ -311,10 +311,11 @@ class SimWorld:
         """World position [m] of a link frame (:meth:`link_pose` without the rotation)."""
         return self.link_pose(link)[0]
 
-    def hold(self, link: str, max_force_n: float = 500.0) -> int:
+    def hold(self, link: str, max_force_n: float | None = None) -> int:
         """Fix the robot's ``link`` (merged ones included) where it is, as a hand held in place; returns the constraint.
 
-        :meth:`release` lets it go.
+        The hold exerts at most ``max_force_n`` [N] (default: the arm's ``held_force_n``, more than
+        the arm pushes with). :meth:`release` lets it go.
         """
         if link not in self._frames:
             raise KeyError(f"unknown link {link!r}")
@@ -332,7 +333,8 @@ class SimWorld:
         constraint = pb.createConstraint(
             self.robot, j, -1, -1, pb.JOINT_FIXED, (0, 0, 0), parent_pos, pos, parent_orn, orn, physicsClientId=c
         )
-        pb.changeConstraint(constraint, maxForce=max_force_n, physicsClientId=c)
+        force = self.arm.held_force_n if max_force_n is None else max_force_n  # the profile's, by default
+        pb.changeConstraint(constraint, maxForce=force, physicsClientId=c)
         return constraint
 
     def release(self, constraint: int) -> None:
