@@ -302,6 +302,11 @@ def test_a_real_time_client_stays_the_same_size_however_long_it_runs(small_grasp
     tracemalloc.start()
     try:
         rig.client.run_realtime(1500 * rig.client.dt, clock=lambda: t[0], sleep=sleep)
+        # The statuses come on Zenoh's thread: on a loaded machine some of the first 1,500 are still
+        # on their way, and the mailbox would fill (1,024 of them) only in the second half.
+        deadline = time.monotonic() + 5.0
+        while not rig.client.statuses.full() and time.monotonic() < deadline:
+            time.sleep(0.01)
         first = traced()
         rig.client.run_realtime(1500 * rig.client.dt, clock=lambda: t[0], sleep=sleep)
         second = traced()
