@@ -621,7 +621,7 @@ def test_certificates_can_be_the_identities_of_the_access_control(tmp_path):
     from conftest import free_port
 
     from cds_service.service.protocol import Keys, encode_json
-    from cds_service.service.session import open_session, wait_for_subscriber
+    from cds_service.service.session import open_session
 
     _make_certs(tmp_path, clients=("sim", "operator"))
     port = free_port()
@@ -647,22 +647,38 @@ def test_certificates_can_be_the_identities_of_the_access_control(tmp_path):
             open_session(_mtls_client(port, tmp_path / "ca.pem", tmp_path / who)) for who in ("operator", "sim")
         )
         sessions += [operator, sim]
-        heard = {"operator": [], "sim": []}
+        heard = {"operator": [], "sim": [], "state": []}
         for who, session in (("operator", operator), ("sim", sim)):
-            session.declare_subscriber(keys.target, lambda s, w=who: heard[w].append(s.payload.to_bytes()))
+            session.declare_subscriber(keys.target, lambda s, w=who: heard[w].append(json.loads(s.payload.to_bytes())))
+        operator.declare_subscriber(keys.joint_state, lambda s: heard["state"].append(json.loads(s.payload.to_bytes())))
         by_sim, by_operator = sim.declare_publisher(keys.target), operator.declare_publisher(keys.target)
-        assert wait_for_subscriber(by_operator, 10.0)
+        state_by_sim = sim.declare_publisher(keys.joint_state)
+
+        def operators_targets(who):
+            return [m["seq"] for m in heard[who] if m["seq"] >= 100]
+
+        # The routes through the router stand both ways before anything is judged (a publisher matches its own
+        # session's subscriber at once, so matching says nothing about the router): the sim's state reaches the
+        # operator (a key the sim may publish), and the operator's target reaches the sim.
+        deadline, seq = time.monotonic() + 10.0, 100
+        while not (heard["state"] and operators_targets("sim")) and time.monotonic() < deadline:
+            state_by_sim.put(encode_json({"marker": "before"}))
+            by_operator.put(encode_json({"position": [-0.3, 0.1, 0.0], "seq": seq}))  # CN=operator: allowed
+            seq += 1
+            time.sleep(0.05)
+        assert heard["state"] and operators_targets("sim"), "the router never passed the allowed messages"
         for seq in range(1, 6):
             by_sim.put(encode_json({"position": [-0.3, 0.1, 0.0], "seq": seq}))  # CN=sim: denied
-        by_operator.put(encode_json({"position": [-0.3, 0.1, 0.0], "seq": 99}))  # CN=operator: allowed
+        state_by_sim.put(encode_json({"marker": "after"}))  # sent after them, on the same link: allowed
         deadline = time.monotonic() + 5.0
-        while 99 not in [json.loads(m)["seq"] for m in heard["sim"]] and time.monotonic() < deadline:
+        while "after" not in [m.get("marker") for m in heard["state"]] and time.monotonic() < deadline:
             time.sleep(0.01)
-        time.sleep(0.3)  # the sim's puts, sent first, would have reached the operator by now
+        assert "after" in [m.get("marker") for m in heard["state"]]
+        time.sleep(0.3)  # the sim's targets, sent before its last state, would have reached the operator by now
         # Each session hears its own puts locally (the router is not asked); through the router the
-        # operator's target reached the sim, and none of the sim's reached the operator.
-        assert sorted(json.loads(m)["seq"] for m in heard["sim"]) == [1, 2, 3, 4, 5, 99]
-        assert [json.loads(m)["seq"] for m in heard["operator"]] == [99]
+        # operator's targets reached the sim, and none of the sim's reached the operator.
+        assert [m["seq"] for m in heard["sim"] if m["seq"] < 100] == [1, 2, 3, 4, 5]
+        assert [m["seq"] for m in heard["operator"] if m["seq"] < 100] == []
     finally:
         for s in sessions:
             s.close()
