@@ -46,7 +46,7 @@ bench: $(STAMP)
 # The demo's demonstrations learned under each OpenBLAS kernel (Haswell, Prescott, and SkylakeX where
 # the CPU has AVX-512), each in a process of its own, and the learned fields compared (docs/benchmarks.md).
 kernels: $(STAMP)
-	$(BIN)/cds bench kernels --out out/bench/kernels
+	$(BIN)/cds bench kernels --demo-trials 20 --out out/bench/kernels
 
 # The image built and the compose stack run for real (docs/deployment.md); needs dockerd.
 deploy-check: $(STAMP)

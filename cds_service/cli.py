@@ -267,12 +267,22 @@ def _cmd_bench_turn(args) -> int:
 
 def _cmd_bench_kernels(args) -> int:
     from .bench.kernels import format_report, run
+    from .demos.format import DEFAULT_PERTURBED
 
     kernels = [k for k in args.kernels.split(",") if k]
+    perturbed = DEFAULT_PERTURBED if args.perturbed is None else args.perturbed
     print(f"cds bench kernels ({args.robot}): the same demonstrations learned under {', '.join(kernels)}", flush=True)
-    result = run(args.out, kernels, robot=args.robot, seed=args.seed)
+    result = run(
+        args.out, kernels, robot=args.robot, seed=args.seed, perturbed=perturbed,
+        demo_trials=args.demo_trials, seed_base=args.seed_base,
+    )  # fmt: skip
     print(format_report(result))
     print(f"wrote {args.out}/kernels.json and kernels.md")
+    if not result["within_tolerance"]:
+        print(
+            f"cds bench kernels: a learned field differs beyond the tolerance {result['tolerance']:g}", file=sys.stderr
+        )
+        return 1
     return 0
 
 
@@ -643,6 +653,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _add_demo(sub) -> None:
     """``cds demo``: learn, then every scenario in every mode."""
+    from .demos.format import DEFAULT_PERTURBED, DEFAULT_UNPERTURBED
     from .experiments.demo import DEMO_FIG13_TRIALS, DEMO_TRIALS
 
     demo = sub.add_parser(
@@ -687,8 +698,18 @@ def _add_demo(sub) -> None:
     demo.add_argument("--shapes", default="Angle,CShape,Sine,GShape", help="LASA shapes for --lasa")
     demo.add_argument("--jobs", type=int, default=2, help="CPUs for --lasa's fits (default: 2; 1: in this process)")
     demo.add_argument("--address", default=None, help="a running Ray cluster (default: RAY_ADDRESS, else local Ray)")
-    demo.add_argument("--cds-trials", type=int, default=12, help="synthetic unperturbed trials per grasp (default 12)")
-    demo.add_argument("--cds-perturbed", type=int, default=12, help="synthetic perturbed trials per grasp (default 12)")
+    demo.add_argument(
+        "--cds-trials",
+        type=int,
+        default=DEFAULT_UNPERTURBED,
+        help="synthetic unperturbed trials per grasp (default %(default)s)",
+    )
+    demo.add_argument(
+        "--cds-perturbed",
+        type=int,
+        default=DEFAULT_PERTURBED,
+        help="synthetic perturbed trials per grasp (default %(default)s)",
+    )
     demo.set_defaults(func=_cmd_demo)
 
 
@@ -713,6 +734,8 @@ def _add_robot(sub) -> None:
 
 def _add_offline(sub) -> None:
     """``sim``, ``generate-demos``, ``learn``, ``robot`` and ``figures``."""
+    from .demos.format import DEFAULT_PERTURBED, DEFAULT_UNPERTURBED
+
     sim = sub.add_parser("sim", help="the PyBullet simulation client (connects to a running `cds serve`)")
     sim.add_argument("--gui", action="store_true", help="PyBullet GUI instead of headless")
     sim.add_argument("--realtime", action="store_true", help="stream in real time (serve without --lockstep)")
@@ -729,8 +752,8 @@ def _add_offline(sub) -> None:
     gen.add_argument("-o", "--out", required=True, help="output folder")
     gen.add_argument("--robot", default="icub", metavar="PROFILE", help="the robot whose hand the trials are for")
     gen.add_argument("--grasps", default=None, help="comma-separated grasp labels (default: the robot profile's)")
-    gen.add_argument("--unperturbed", type=int, default=12, help="unperturbed trials per grasp (default 12)")
-    gen.add_argument("--perturbed", type=int, default=12, help="perturbed trials per grasp (default 12)")
+    gen.add_argument("--unperturbed", type=int, default=DEFAULT_UNPERTURBED, help="per grasp (default %(default)s)")
+    gen.add_argument("--perturbed", type=int, default=DEFAULT_PERTURBED, help="per grasp (default %(default)s)")
     gen.add_argument("--rate", type=float, default=50.0, help="sampling rate [Hz] (default 50, as the paper)")
     gen.add_argument("--seed", type=int, default=0)
     gen.set_defaults(func=_cmd_generate)
@@ -861,6 +884,16 @@ def _add_bench_studies(bsub) -> None:
     )
     kern.add_argument("--robot", default="icub", metavar="PROFILE", help="the robot profile (default: icub)")
     kern.add_argument("--seed", type=int, default=0, help="the demonstrations' and the learning's seed (the demo's: 0)")
+    kern.add_argument(
+        "--perturbed", type=int, default=None, help="perturbed demonstrations per grasp (default: the demo's count)"
+    )
+    kern.add_argument(
+        "--demo-trials",
+        type=int,
+        default=0,
+        help="also run cds demo under each kernel, this many seeds per scenario and mode (default 0: not)",
+    )
+    kern.add_argument("--seed-base", type=int, default=50000, help="the demo's first seed (default 50000: held out)")
     kern.add_argument("--out", default="out/bench/kernels", help="output folder")
     kern.set_defaults(func=_cmd_bench_kernels)
     cl = bsub.add_parser(

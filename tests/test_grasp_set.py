@@ -449,3 +449,23 @@ def test_a_finger_margin_of_its_own_makes_only_the_finger_slave_faster():
 
     with pytest.raises(ShapeError, match="slave_margins names no slave of this model: \\['thumb'\\]"):
         learn_cds([trs[0].t], [trs[0].hand_pos], {"fingers": [trs[0].fingers]}, slave_margins={"thumb": 2.0})
+
+
+def test_where_beta_is_not_identified_the_gain_is_the_best_at_beta_one():
+    """beta = 1 is what runs then, so the gain is fitted there, to well past the figures' precision."""
+    from cds_service.cds.alpha_beta import ReactionData, fit_reaction
+
+    slave = _bending_slave()
+    dt, n = 0.01, 50
+    tildes = np.full((n, 1), -0.08)  # a small jump: the error stays where the slave is nearly linear
+    x, rec = np.zeros(1), [np.zeros(1)]
+    for tilde in tildes:
+        x, _ = slave.increment(x, tilde, 1.0, 0.7, dt)
+        rec.append(x)
+    data = ReactionData(slave, dt, 1, tildes, np.array(rec), 0.5 / (dt * slave.lipschitz))
+    fit = fit_reaction(data)
+    assert not fit["beta_identified"] and fit["beta"] == 1.0 and fit["alpha"] == fit["gain"]
+    at_fit = data.cost(fit["gain"], 1.0)
+    assert fit["rms_error"] == pytest.approx(at_fit**0.5, rel=1e-12)
+    for factor in (1 - 1e-4, 1 + 1e-4):
+        assert data.cost(fit["gain"] * factor, 1.0) >= at_fit

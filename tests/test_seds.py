@@ -61,7 +61,7 @@ def test_zero_velocity_at_the_attractor(lasa_model):
 def test_likelihood_objective_with_a_shifted_attractor(rng):
     X, V = lasa_train("Sine", step=10)
     att = np.array([5.0, -2.0])
-    model = fit_seds(X + att, V, 3, objective="likelihood", attractor=att, max_iter=100)
+    model = fit_seds(X + att, V, 3, objective="likelihood", attractor=att, max_iter=100, gating="optimised")
     assert model.stability().stable
     np.testing.assert_allclose(model.velocity(att[None]), 0.0, atol=1e-12)
     np.testing.assert_allclose(model.b, -np.einsum("kij,j->ki", model.A, att), atol=0)
@@ -80,15 +80,20 @@ def test_bic_selects_k_when_not_given():
     assert model.n_components == min(bic, key=bic.get)  # the K of the lowest BIC
 
 
-def test_an_unstable_result_is_refused(monkeypatch):
+@pytest.mark.parametrize("gating", ["em", "optimised"])
+def test_an_unstable_result_is_refused(monkeypatch, gating):
     X, V = lasa_train("Line", step=20)
 
     def unstable_gain(M, S, eps):
         return np.abs(M @ np.swapaxes(M, 1, 2)) + np.eye(M.shape[1])
 
+    def unstable_projection(A, eps):
+        return np.abs(A) + np.eye(A.shape[1])
+
     monkeypatch.setattr(seds_module, "_gain", unstable_gain)
+    monkeypatch.setattr(seds_module, "_project_stable", unstable_projection)
     with pytest.raises(StabilityError, match="fails the stability check") as info:
-        fit_seds(X, V, 2, max_iter=5)
+        fit_seds(X, V, 2, max_iter=5, gating=gating)
     assert np.all(info.value.max_eigenvalues > 0)
 
 
@@ -144,3 +149,69 @@ def test_gating_covariances_stay_positive_definite_on_data_in_a_subspace():
     floor = 1e-6 * float(np.mean(np.var(X, axis=0)))
     assert np.linalg.eigvalsh(model.covariances).min() >= 0.99 * floor
     np.linalg.cholesky(model.covariances)  # what loading the model does
+
+
+def _reach_like(rng, n=400):
+    """A 3-D reach toward the origin along curved paths (the master DS's kind of data)."""
+    starts = rng.uniform([-0.4, -0.2, 0.05], [-0.25, 0.2, 0.25], size=(8, 3))
+    X, V = [], []
+    for x0 in starts:
+        t = np.linspace(0.0, 1.0, n // 8)[:, None]
+        bend = np.array([0.0, 0.08, -0.05]) * np.sin(np.pi * t)
+        x = x0 * (1 - t) ** 2 + bend
+        X.append(x)
+        V.append(np.gradient(x, t[:, 0], axis=0))
+    return np.vstack(X), np.vstack(V)
+
+
+def test_the_gains_with_the_gating_fixed_are_the_same_whatever_the_rounding(rng):
+    """Data changed at the last bit (as another BLAS kernel's rounding changes every sum) give the same field.
+
+    The SEDS search over every parameter stops in one of many optima, which one hinging on such
+    bits; with the gating fixed at EM's fit, the gains solve a strictly convex problem.
+    """
+    X, V = _reach_like(rng)
+    bits = 1.0 + 2.0**-52 * rng.choice([-1.0, 1.0], size=X.shape)
+    kw = dict(n_components=4, stability_margin=0.3, gain_penalty=1e-4, random_state=0)
+    a, b = fit_seds(X, V, **kw), fit_seds(X * bits, V, **kw)
+    assert a.fit_info["gating"] == "em" and a.fit_info["converged"] and b.fit_info["converged"]
+    grid = np.stack(
+        np.meshgrid(*[np.linspace(lo, hi, 6) for lo, hi in zip(X.min(0) - 0.1, X.max(0) + 0.1, strict=True)]), -1
+    )
+    grid = grid.reshape(-1, 3)
+    fa, fb = a.velocity(grid), b.velocity(grid)
+    rel = np.linalg.norm(fa - fb, axis=1) / np.maximum(np.linalg.norm(fa, axis=1), 1e-3)
+    assert rel.max() < 1e-6
+
+
+def test_the_convex_gains_are_optimal_among_stable_gains(rng):
+    """No stable gains near the solution do better: the cost rises along every feasible direction tried."""
+    X, V = _reach_like(rng)
+    model = fit_seds(X, V, 3, stability_margin=0.3, gain_penalty=1e-4, random_state=0)
+    Y, W, scale, rate = seds_module._normalised(X, V, model.attractor)
+    h = seds_module.GaussianMixture(model.priors, (model.means - model.attractor) / scale, model.covariances / scale**2)
+    resp = h.responsibilities(Y)
+    lam = seds_module._ridge(1e-4, W, rate, "mse")
+    eps = model.fit_info["stability_margin"]
+
+    def cost(A):
+        f = np.einsum("nk,kij,nj->ni", resp, A, Y)
+        return 0.5 * float(((f - W) ** 2).sum()) / len(Y) + lam * float((A * A).sum())
+
+    best = cost(model.A)
+    assert best == pytest.approx(model.fit_info["final_cost"], rel=1e-9)
+    assert best < model.fit_info["initial_cost"]
+    for _ in range(50):
+        step = seds_module._project_stable(model.A + 1e-3 * rng.normal(size=model.A.shape), eps)
+        assert cost(step) >= best - 1e-12
+
+
+def test_the_gating_fixed_asks_for_the_squared_error_and_a_known_gating():
+    rng = np.random.default_rng(0)
+    X, V = rng.normal(size=(50, 2)), rng.normal(size=(50, 2))
+    with pytest.raises(ParameterError, match="not convex in the gains.*gating='optimised'"):
+        fit_seds(X, V, 1, objective="likelihood")
+    with pytest.raises(ParameterError, match="unknown gating 'fixed'.*'em', 'optimised'"):
+        fit_seds(X, V, 1, gating="fixed")
+    with pytest.raises(ParameterError, match="tol must be in"):
+        fit_seds(X, V, 1, tol=0.0)

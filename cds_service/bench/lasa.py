@@ -132,7 +132,10 @@ def run_shape(name: str, random_state: int = 0, models_out: str | None = None) -
     Vt = np.vstack([v for _, v in test])
 
     t0 = time.perf_counter()
-    model = fit_seds(X, V, objective="mse", max_iter=500, random_state=random_state, bic_stride=BIC_STRIDE)
+    # SEDS as published: every parameter optimised (the robots' learning fixes the gating; fit_seds).
+    model = fit_seds(
+        X, V, objective="mse", max_iter=500, random_state=random_state, bic_stride=BIC_STRIDE, gating="optimised"
+    )
     fit_seconds = time.perf_counter() - t0
     k = model.n_components
     if models_out:

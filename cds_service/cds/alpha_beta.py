@@ -83,6 +83,12 @@ _BETA_GRID = 9
 #: over most reactions, the few trials that identify beta are the ones whose beta reached the
 #: slave's bend) and gives slopes far from the truth (the recovery study, ``cds bench alphabeta``).
 BETA_IDENTIFIED_SHARE = 0.5
+#: The searches' tolerances in log gain and log beta. The per-trial fits feed the relations'
+#: slopes and p-values, so they are solved well past the figures' precision: a looser search
+#: stops wherever rounding tips its comparisons (0.005 in log gain moved the demo's slope
+#: from -1.809 to -1.823 between two OpenBLAS kernels; ``cds bench kernels``).
+_GAIN_XATOL = 1e-6
+_BETA_XATOL = 1e-4
 #: The betas whose reactions at one gain :meth:`ReactionData.beta_effect` compares.
 BETA_EFFECT_RANGE = (0.3, 1.6)
 #: The finest finger-angle difference a recording resolves [rad] (the residual floor of the profile test).
@@ -395,7 +401,7 @@ def cost_profile(data: ReactionData, log_alpha, log_beta) -> np.ndarray:
 def _best_gain(data: ReactionData, beta: float, lo: float, hi: float) -> tuple[float, float]:
     """The log gain in [lo, hi] with the least cost at this beta, and that cost (bounded Brent)."""
     res = minimize_scalar(
-        lambda u: data.cost(math.exp(u) / beta, beta), bounds=(lo, hi), method="bounded", options={"xatol": 0.005}
+        lambda u: data.cost(math.exp(u) / beta, beta), bounds=(lo, hi), method="bounded", options={"xatol": _GAIN_XATOL}
     )
     return float(res.x), float(res.fun)
 
@@ -424,10 +430,10 @@ def fit_reaction(data: ReactionData) -> dict:
     """The gain c = alpha beta and, where the reaction identifies it, beta.
 
     beta's profile is the least cost over the gain at each beta (bounded search in log c),
-    on a grid over [ALPHA_BETA_MIN, ALPHA_BETA_MAX] refined around its minimum. The gain is
-    the profile's minimum: where only alpha beta counts the profile is flat and that gain is
-    the same at every beta; where beta counts too, a gain taken at a beta the data do not
-    want would be biased. Returns ``gain``, ``alpha``, ``beta`` (beta = 1 and alpha = c when
+    on a grid over [ALPHA_BETA_MIN, ALPHA_BETA_MAX] refined around its minimum. Where beta is
+    identified, the gain is the profile's minimum (a gain taken at a beta the data do not
+    want would be biased); where it is not, beta = 1 runs, and the gain is the best one at
+    beta = 1. Returns ``gain``, ``alpha``, ``beta`` (beta = 1 and alpha = c when
     beta is not identified), ``beta_identified``, ``beta_best`` (the profile's minimum,
     identified or not), ``gain_at_bound`` (the gain at the edge of its range: the data
     wanted more, or less), the RMS finger error [rad] at the fitted gain and the samples fitted.
@@ -440,7 +446,7 @@ def fit_reaction(data: ReactionData) -> dict:
     left, right = profile[max(k_best - 1, 0)][1], profile[min(k_best + 1, len(profile) - 1)][1]
     refined = minimize_scalar(
         lambda lb: _profile_cost(data, lb),
-        bounds=(left, right), method="bounded", options={"xatol": 0.02},
+        bounds=(left, right), method="bounded", options={"xatol": _BETA_XATOL},
     )  # fmt: skip
     best = min(profile[k_best], _profile_point(data, float(refined.x)) or profile[k_best])
     n = len(data.recorded) - 1
@@ -459,6 +465,11 @@ def fit_reaction(data: ReactionData) -> dict:
     above = [e for e, p in zip(excluded, profile, strict=True) if p[1] > best[1]]
     identified = any(below) and any(above)
     cost, lb, u = best[0], best[1], best[2]
+    at_one = None if identified else _profile_point(data, 0.0)
+    if at_one is not None:
+        # beta is not identified, so beta = 1 is what runs: the gain is the best one at beta = 1
+        # (the profile's flat minimum lies wherever rounding puts it, and the gain there with it).
+        cost, u = at_one[0], at_one[2]
     gain = math.exp(u)
     beta = math.exp(lb) if identified else 1.0
     return {

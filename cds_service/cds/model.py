@@ -33,8 +33,12 @@ EXPLICIT_STEP_LIMIT = 0.5
 
 
 def is_explicit(alpha: float, beta: float, dt: float, lipschitz: float) -> bool:
-    """True when the slave increment with these gains is Algorithm 1's explicit step (see :meth:`Slave.increment`)."""
-    return alpha * beta * dt * lipschitz <= EXPLICIT_STEP_LIMIT
+    """True when the slave increment with these gains is Algorithm 1's explicit step (see :meth:`Slave.increment`).
+
+    Gains that :func:`explicit_gains` put on the limit are on it: their product may round a few
+    ulps above it (0.5000000000000001), and a relative 1e-12 lets them through.
+    """
+    return alpha * beta * dt * lipschitz <= EXPLICIT_STEP_LIMIT * (1.0 + 1e-12)
 
 
 def explicit_gains(alpha: float, beta: float, dt: float, lipschitz: float, alpha_min: float) -> tuple[float, float]:

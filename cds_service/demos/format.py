@@ -32,6 +32,8 @@ from ..kinematics.profile import HandMap, load_profile
 
 __all__ = [
     "DEFAULT_GRASPS",
+    "DEFAULT_PERTURBED",
+    "DEFAULT_UNPERTURBED",
     "default_hand",
     "DemonstrationError",
     "Trial",
@@ -45,6 +47,14 @@ __all__ = [
 
 #: The default grasp set.
 DEFAULT_GRASPS = ("power_palm_down", "power_palm_up", "pinch")
+
+#: Unperturbed trials per grasp that the demo learns from.
+DEFAULT_UNPERTURBED = 12
+#: Perturbed trials per grasp that the demo learns from: enough for the gains' relation to be
+#: decided the same way on every seed tried (docs/alpha-beta.md). With 12 a grasp, the slope of
+#: c against the hand's speed was -0.9 (p 0.57) on the demo's seed, with 24 -3.4 (p 0.09), with
+#: 48 -4.7 (p 0.0002), and -5.3 and -3.1 (p < 0.02) on seeds 1 and 2 (``cds bench kernels --perturbed``).
+DEFAULT_PERTURBED = 48
 
 _ARRAYS = {
     "t": (1,),

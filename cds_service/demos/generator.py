@@ -54,7 +54,7 @@ import numpy as np
 from ..cds.rotations import exp_so3, log_so3, matrix_to_quat
 from ..errors import ParameterError
 from ..kinematics.profile import GraspPosture, HandMap, load_profile
-from .format import DEFAULT_GRASPS, Trial, save_trial
+from .format import DEFAULT_GRASPS, DEFAULT_PERTURBED, DEFAULT_UNPERTURBED, Trial, save_trial
 from .profiles import minimum_jerk
 
 __all__ = ["grasp_specs", "generate_trial", "generate_demonstrations"]
@@ -238,8 +238,8 @@ def _palm(rng, t: np.ndarray, grasp: str, spec: GraspPosture, mt: float) -> np.n
 def generate_demonstrations(
     out_dir,
     grasps=DEFAULT_GRASPS,
-    n_unperturbed: int = 12,
-    n_perturbed: int = 12,
+    n_unperturbed: int = DEFAULT_UNPERTURBED,
+    n_perturbed: int = DEFAULT_PERTURBED,
     rate_hz: float = 50.0,
     random_state: int = 0,
     profile=None,

@@ -36,7 +36,7 @@ def run(
     (out / "catch.md").write_text(
         "# The catch at real gravity against the flight time\n\n"
         f"Written by `cds bench catch` (seeds {seed_base}-{seed_base + trials - 1}, held out from tuning; one machine: "
-        "counts depend on the learned models' rounding).\n\n" + format_table(summary) + "\n"
+        "another CPU's counts agree within their intervals, not trial for trial).\n\n" + format_table(summary) + "\n"
     )
     return summary
 

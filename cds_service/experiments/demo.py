@@ -169,7 +169,7 @@ def summarise(trials: list[dict]) -> dict:
 
 
 def format_table(summary: dict) -> str:
-    """The results as a text table (one machine's run: the figures depend on its rounding)."""
+    """The results as a text table (one machine's run; another's agrees within the counts' intervals)."""
     w = max([24, *(len(label) + 2 for label in summary)])
     lines = [
         f"{'cell':<{w}}{'mode':<11}{'success':>9}{'premature':>11}{'time to grasp':>15}"
@@ -532,8 +532,9 @@ def results_markdown(summary: dict, run: dict, gains: str = "") -> str:
     head = (
         "# `cds demo` results\n\n"
         f"Written by `cds demo` from its own run: seeds {lo}-{hi} (tuning seeds "
-        f"{run['tuning_seeds'][0]}-{run['tuning_seeds'][1]}), one machine. Success counts hinge on the learned\n"
-        "models, which depend on the BLAS kernel's rounding: another CPU gives other counts.\n\n"
+        f"{run['tuning_seeds'][0]}-{run['tuning_seeds'][1]}), one machine. The learned models are the same\n"
+        "on every OpenBLAS kernel (`cds bench kernels`); a trial's contacts can still tip on the rounding of the run,\n"
+        "so another CPU's counts agree within their Wilson intervals, not trial for trial.\n\n"
     )
     return head + figures_markdown(summary, gains)
 

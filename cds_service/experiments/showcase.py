@@ -14,6 +14,7 @@ import numpy as np
 
 from ..bench.lasa import format_table, run_lasa, write_json
 from ..datasets.lasa import load_lasa_shape
+from ..demos.format import DEFAULT_PERTURBED, DEFAULT_UNPERTURBED
 from ..learning.serialization import load_model
 
 __all__ = ["run_learning_showcase", "plot_streamlines"]
@@ -193,7 +194,7 @@ def plot_target_jump(
     }
 
 
-def run_cds_showcase(out_dir, n_unperturbed: int = 12, n_perturbed: int = 12, profile=None) -> dict:
+def run_cds_showcase(out_dir, n_unperturbed=DEFAULT_UNPERTURBED, n_perturbed=DEFAULT_PERTURBED, profile=None) -> dict:
     """Generate synthetic demonstrations for ``profile``'s hand, learn the grasp set, plot a target jump and the figures."""
     import json
     import time

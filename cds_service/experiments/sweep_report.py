@@ -12,8 +12,9 @@ the trials whose fingers re-opened (the profile's recorded finger joint, as the 
 from __future__ import annotations
 
 import json
-import math
 from pathlib import Path
+
+from .._numeric import wilson
 
 __all__ = ["wilson", "cells", "report", "format_markdown", "figures", "failures", "read_report", "against"]
 
@@ -21,16 +22,6 @@ _MODES = ("coupled", "uncoupled", "clocked")
 #: Axes first in tables and on a heat map's x: the scenario, then the perturbation's instant.
 _AXIS_ORDER = ("scenario", "onset_m", "onset_s", "flight_s")
 _COLOURS = {"coupled": "tab:blue", "uncoupled": "tab:red", "clocked": "tab:green"}
-
-
-def wilson(successes: int, n: int, z: float = 1.959964) -> tuple[float, float]:
-    """The Wilson score interval of a success rate (95 % by default); (0, 1) for no trials."""
-    if n <= 0:
-        return 0.0, 1.0
-    p = successes / n
-    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
-    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
 
 
 def _settings(row: dict) -> dict:
@@ -382,8 +373,9 @@ def report(results, out_dir, model=None, earlier=None) -> list[Path]:
         f"# Sweep report: {', '.join(sorted({r['sweep'] for r in rows}))}\n\n"
         f"Written by `cds sweep report` from {len(rows)} trial(s) in `{Path(results).name}` "
         f"(code {', '.join(commits)}; {len(nodes)} Ray node(s)). Each cell: successes/trials "
-        "[Wilson 95 % interval]. Counts hinge on the learned models, which depend on the BLAS kernel's "
-        "rounding: another CPU gives other counts.\n\n## Success\n\n"
+        "[Wilson 95 % interval]. The learned models are the same on every OpenBLAS kernel (`cds bench "
+        "kernels`); a trial's contacts can still tip on the rounding of the run, so another CPU's counts "
+        "agree within these intervals, not trial for trial.\n\n## Success\n\n"
         + format_markdown(rows)
         + "\n## Every figure\n\nThe trials that ran to their end (not those that raised), as `cds demo` "
         "reports them.\n\n" + figures(rows) + "\n## Why trials failed\n\n" + failures(rows)

@@ -274,10 +274,12 @@ class Scene:
     floor_z: float = -0.75
 
     def on_table(self, position) -> bool:
-        """True while ``position`` [m] (an object's centre) lies over the table and not below its top."""
-        x, y, z = (float(v) for v in position)
-        (cx, cy), (hx, hy, _) = self.table_centre, self.table_half
-        return abs(x - cx) <= hx and abs(y - cy) <= hy and z >= self.table_top_z
+        """False once ``position`` [m] (an object's centre) is below the table's top: the object fell off it.
+
+        An object resting anywhere on the table has its centre above the top; one held in the
+        hand is above it too, over the table or beside it (a jump can take it past the edge).
+        """
+        return float(position[2]) >= self.table_top_z
 
 
 @dataclass(frozen=True, eq=False)

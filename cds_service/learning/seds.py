@@ -20,8 +20,23 @@ Sigma_dot_k = A_k Sigma_k A_k^T + Q_k.
 
 Objectives: ``"mse"`` (mean squared velocity error, the SEDS authors' LASA
 setting) and ``"likelihood"`` (negative log-likelihood of the joint data).
-Both are minimised with L-BFGS-B on analytic gradients, starting from an EM fit
-of the joint data projected onto the stable set.
+
+Two ways to treat the gating (``gating``):
+
+- ``"em"`` (the default): the gating is the EM fit of the joint data P(xi, xi_dot),
+  marginalised on xi, and only the gains are learned. With the gating fixed, the mean
+  squared error is a quadratic in the A_k and the stable set {A_k + A_k^T <= -2 eps I}
+  is convex, so with the ridge (``gain_penalty > 0``) the gains are the *unique*
+  minimiser of a strictly convex problem; it is solved by ADMM to a relative tolerance
+  (``tol``). The result is then the same, to that tolerance, whatever the rounding of
+  the machine's BLAS kernel: EM is a contraction near its fixed point, and the convex
+  problem has one answer. Measured by ``cds bench kernels``.
+- ``"optimised"``: SEDS as published. Every parameter (priors, means, covariances and
+  gains) is optimised by L-BFGS-B on analytic gradients, from the EM fit projected on
+  the stable set. The fit is a little closer (3-10 % lower training error measured on
+  the iCub's demonstrations), but the problem has many equally good optima, and which
+  one the search stops in hinges on rounding: the same data learned under two OpenBLAS
+  kernels gave fields up to 140 % apart away from the demonstrations.
 
 Three choices of :func:`fit_seds` go beyond the paper:
 
@@ -47,6 +62,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.linalg import cho_factor, cho_solve
 from scipy.optimize import minimize
 from scipy.special import logsumexp
 
@@ -55,9 +71,11 @@ from ._checks import as_points, check_enough_points, check_n_components
 from .gmm import GaussianMixture, fit_gmm, select_gmm_bic
 from .gmr import GMR
 
-__all__ = ["StableDS", "StabilityReport", "fit_seds", "OBJECTIVES"]
+__all__ = ["StableDS", "StabilityReport", "fit_seds", "OBJECTIVES", "GATINGS"]
 
 OBJECTIVES = ("mse", "likelihood")
+#: How :func:`fit_seds` treats the gating mixture (module docstring).
+GATINGS = ("em", "optimised")
 _LOG_2PI = float(np.log(2.0 * np.pi))
 
 
@@ -108,18 +126,21 @@ class StableDS:
     _gmr: GMR = field(init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        means = np.asarray(self.means, float)
+        # Contiguous copies: a model predicts the same bits however its arrays were laid out when made
+        # (a strided view goes down another BLAS path, and rounds differently).
+        means = np.ascontiguousarray(self.means, float)
         if means.ndim != 2:
             raise ShapeError(f"means must have shape (K, d), got {means.shape}")
         k, d = means.shape
-        A = np.asarray(self.A, float)
-        att = np.asarray(self.attractor, float).reshape(-1)
+        A = np.ascontiguousarray(self.A, float)
+        att = np.ascontiguousarray(self.attractor, float).reshape(-1)
         if A.shape != (k, d, d):
             raise ShapeError(f"A must have shape ({k}, {d}, {d}), got {A.shape}")
         if att.shape != (d,):
             raise ShapeError(f"attractor must have shape ({d},), got {att.shape}")
         b = -np.einsum("kij,j->ki", A, att)
-        gmr = GMR.from_experts(self.priors, means, self.covariances, A, b, self.noise)
+        covs, noise = (np.ascontiguousarray(v, float) for v in (self.covariances, self.noise))
+        gmr = GMR.from_experts(np.ascontiguousarray(self.priors, float), means, covs, A, b, noise)
         object.__setattr__(self, "_gmr", gmr)
         for name, value in (("A", A), ("attractor", att), ("means", means)):
             object.__setattr__(self, name, value)
@@ -362,6 +383,8 @@ def fit_seds(
     reg_covar: float = 1e-6,
     bic_stride: int = 1,
     gain_penalty: float = 0.0,
+    gating: str = "em",
+    tol: float = 1e-10,
 ) -> StableDS:
     """Learn a globally asymptotically stable DS from states and velocities.
 
@@ -369,43 +392,54 @@ def fit_seds(
         X: States xi, shape (N, d).
         Xdot: Velocities xi_dot at those states, shape (N, d).
         n_components: K; chosen by BIC over ``k_range`` on the joint data when None.
-        objective: ``"mse"`` or ``"likelihood"``.
+        objective: ``"mse"`` or ``"likelihood"`` (the latter with ``gating="optimised"`` only).
         attractor: xi*, shape (d,); the origin when None.
         k_range: Candidate K values for BIC selection.
-        max_iter: L-BFGS-B iteration limit.
+        max_iter: L-BFGS-B iterations per stage (``"optimised"``); ADMM's limit is 100 times it (``"em"``).
         stability_margin: Relative margin m > 0 (module docstring): every eigenvalue of
             (A_k + A_k^T)/2 is <= -eps, eps = m times the data's rate; ``fit_info["stability_margin"]`` is eps.
         random_state: Seed for the EM initialisation.
         reg_covar: Relative covariance regularisation (times the data's mean variance) of EM
             and of the floor under the fitted gating covariances' eigenvalues.
         bic_stride: Select K by BIC on every ``bic_stride``-th point (module docstring).
-        gain_penalty: Relative ridge on the gains, 0 for plain SEDS (module docstring);
-            ``fit_info["max_gain"]`` reports max_k ||A_k||_2.
+        gain_penalty: Relative ridge on the gains, 0 for plain SEDS (module docstring; ``fit_info["max_gain"]``).
+        gating: ``"em"`` (the same result on every machine) or ``"optimised"`` (SEDS as published): module docstring.
+        tol: ``gating="em"``'s relative tolerance (``fit_info["converged"]``: reached within the limit).
 
     Returns:
-        A :class:`StableDS` whose ``fit_info`` records the objective, K, BIC table,
-        iterations, seconds and its stability report.
+        A :class:`StableDS`; ``fit_info`` records the objective, K, BIC table, iterations, seconds, stability.
 
     Raises:
         DataError, ShapeError, ParameterError, ObjectiveError: bad input.
         StabilityError: the optimised model fails its stability check (never returned unstable).
     """
     t0 = time.perf_counter()
-    X, V, att, n_components = _checked(X, Xdot, n_components, objective, attractor, stability_margin)
+    X, V, att, n_components = _checked(X, Xdot, n_components, objective, attractor, stability_margin, gating, tol)
     Y, W, scale, rate = _normalised(X, V, att)
     eps = stability_margin * (rate if rate > 0 else 1.0)
     joint, bics = _joint_gmm(Y, W, n_components, objective, k_range, bic_stride, random_state, reg_covar)
     layout = _Layout(joint.n_components, X.shape[1], with_noise=objective == "likelihood")
     problem = _Problem(Y, W, layout, objective, eps, _ridge(gain_penalty, W, rate, objective))
-    theta, j0, cost, n_iter = _optimise(problem, _initial_theta(joint, layout, eps), max_iter)
-    model = _model(problem, theta, eps, reg_covar, scale, att)
+    theta, A, info = _fit(problem, _initial_theta(joint, layout, eps), gating, max_iter, tol, reg_covar)
+    model = _model(problem, theta, eps, reg_covar, scale, att, A)
     report = _checked_stable(model)
     model.fit_info.update(
-        objective=objective, n_components=joint.n_components, bic=bics, initial_cost=float(j0),
-        final_cost=float(cost), n_iter=n_iter, seconds=time.perf_counter() - t0, stability=report.as_dict(),
-        stability_margin=eps, max_gain=float(np.linalg.norm(model.A, ord=2, axis=(1, 2)).max()),
+        objective=objective, gating=gating, n_components=joint.n_components, bic=bics, **info,
+        seconds=time.perf_counter() - t0, stability=report.as_dict(), stability_margin=eps,
+        max_gain=float(np.linalg.norm(model.A, ord=2, axis=(1, 2)).max()),
     )  # fmt: skip
     return model
+
+
+def _fit(problem: _Problem, theta0: np.ndarray, gating: str, max_iter: int, tol: float, reg_covar: float):
+    """(theta, the gains or None for theta's, the fit's record: costs, iterations, converged) of ``gating``."""
+    if gating == "em":
+        floor = reg_covar * float(np.mean(np.var(problem.X, axis=0)))
+        A, j0, cost, n_iter, converged = _convex_gains(problem, theta0, floor, 100 * max_iter, tol)
+        theta = theta0
+    else:
+        (theta, j0, cost, n_iter), A, converged = _optimise(problem, theta0, max_iter), None, None
+    return theta, A, {"initial_cost": float(j0), "final_cost": float(cost), "n_iter": n_iter, "converged": converged}
 
 
 def _normalised(X: np.ndarray, V: np.ndarray, att: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, float]:
@@ -440,10 +474,19 @@ def _ridge(gain_penalty: float, W: np.ndarray, rate: float, objective: str) -> f
     return lam
 
 
-def _checked(X, Xdot, n_components, objective, attractor, stability_margin):
+def _checked(X, Xdot, n_components, objective, attractor, stability_margin, gating, tol):
     """:func:`fit_seds`'s arguments checked: (X, Xdot, attractor, n_components)."""
     if objective not in OBJECTIVES:
         raise ObjectiveError(f"unknown objective {objective!r}; choose one of {list(OBJECTIVES)}")
+    if gating not in GATINGS:
+        raise ParameterError(f"unknown gating {gating!r}; choose one of {list(GATINGS)}")
+    if gating == "em" and objective != "mse":
+        raise ParameterError(
+            f"objective {objective!r} is not convex in the gains with the gating fixed; use objective='mse' "
+            "or gating='optimised'"
+        )
+    if not 0 < tol < 1:
+        raise ParameterError(f"tol must be in (0, 1), got {tol}")
     X = as_points(X, "X")
     d = X.shape[1]
     V = as_points(Xdot, "Xdot", d)
@@ -496,11 +539,11 @@ def _optimise(problem: _Problem, theta0: np.ndarray, max_iter: int) -> tuple[np.
     return theta, j0, cost, int(it1 + it2)
 
 
-def _model(problem: _Problem, theta: np.ndarray, eps: float, reg_covar: float, scale: float, att) -> StableDS:
-    """The :class:`StableDS` of parameters ``theta``, back in the data's units."""
+def _model(problem: _Problem, theta: np.ndarray, eps: float, reg_covar: float, scale: float, att, A=None) -> StableDS:
+    """The :class:`StableDS` of parameters ``theta`` (gains ``A`` in place of theta's when given), in the data's units."""
     Y, W = problem.X, problem.V
     a, mu, Lsig, M, S, Lq = problem.unpack(theta)
-    A = _gain(M, S, eps)
+    A = _gain(M, S, eps) if A is None else A
     priors = np.exp(a - logsumexp(a))
     covs = _floored(Lsig @ np.swapaxes(Lsig, 1, 2), reg_covar * float(np.mean(np.var(Y, axis=0))))
     if Lq is not None:
@@ -515,6 +558,67 @@ def _model(problem: _Problem, theta: np.ndarray, eps: float, reg_covar: float, s
         attractor=att,
         noise=noise * scale**2,
     )
+
+
+def _convex_gains(problem: _Problem, theta0: np.ndarray, floor: float, max_iter: int, tol: float):
+    """The stable gains minimising the mean squared error with the gating of ``theta0`` fixed.
+
+    With h_k(y_n) fixed, the prediction sum_k h_k(y_n) A_k y_n is linear in the gains:
+    stacking the A_k's rows, it is Phi theta with Phi[n, (k, j)] = h_k(y_n) y_nj, the same
+    design for every output coordinate, so the objective is one ridge regression per
+    coordinate with the shared Hessian G = Phi^T Phi / n + 2 lambda I. The constraint
+    (A_k + A_k^T) / 2 <= -eps I is convex, and its Euclidean projection clips the symmetric
+    part's eigenvalues at -eps. ADMM alternates the regression (one Cholesky factor of
+    G + rho I for every iteration) and the projection, and stops when both residuals are
+    within ``tol`` relative to the iterates' size. The gating is the one the model is built
+    with (its covariances floored at ``floor`` as in :func:`_model`).
+
+    Returns:
+        (A of shape (K, d, d), initial cost, final cost, iterations, converged).
+    """
+    Y, W, lay = problem.X, problem.V, problem.lay
+    n, d, k = len(Y), lay.d, lay.k
+    a, mu, Lsig, M0, S0, _ = problem.unpack(theta0)
+    gate = GaussianMixture(np.exp(a - logsumexp(a)), mu, _floored(Lsig @ np.swapaxes(Lsig, 1, 2), floor))
+    h = gate.responsibilities(Y)
+    phi = (h[:, :, None] * Y[:, None, :]).reshape(n, k * d)
+    G = phi.T @ phi / n + 2.0 * problem.gain_penalty * np.eye(k * d)
+    rhs = phi.T @ W / n
+    rho = float(np.trace(G)) / (k * d)
+    factor = cho_factor(G + rho * np.eye(k * d))
+
+    def as_theta(A):  # theta[(k, j), i] = A_k[i, j]
+        return np.swapaxes(A, 1, 2).reshape(k * d, d)
+
+    def as_gains(t):
+        return np.swapaxes(t.reshape(k, d, d), 1, 2)
+
+    def cost(A):
+        r = phi @ as_theta(A) - W
+        return 0.5 * float((r * r).sum()) / n + problem.gain_penalty * float((A * A).sum())
+
+    A0 = _gain(M0, S0, problem.eps)
+    z, u = as_theta(A0), np.zeros((k * d, d))
+    converged, it = False, 0
+    while not converged and it < max_iter:
+        it += 1
+        x = cho_solve(factor, rhs + rho * (z - u))
+        z_old = z
+        z = as_theta(_project_stable(as_gains(x + u), problem.eps))
+        u = u + x - z
+        size = max(float(np.linalg.norm(x)), float(np.linalg.norm(z)), 1e-300)
+        primal, dual = float(np.linalg.norm(x - z)), rho * float(np.linalg.norm(z - z_old))
+        converged = primal <= tol * size and dual <= tol * max(rho * float(np.linalg.norm(u)), size)
+    A = np.ascontiguousarray(as_gains(z))
+    return A, cost(A0), cost(A), it, converged
+
+
+def _project_stable(A: np.ndarray, eps: float) -> np.ndarray:
+    """The nearest gains (Frobenius) with every eigenvalue of (A_k + A_k^T) / 2 at most -eps."""
+    sym = 0.5 * (A + np.swapaxes(A, 1, 2))
+    w, U = np.linalg.eigh(sym)
+    clipped = (U * np.minimum(w, -eps)[:, None, :]) @ np.swapaxes(U, 1, 2)
+    return 0.5 * (clipped + np.swapaxes(clipped, 1, 2)) + 0.5 * (A - np.swapaxes(A, 1, 2))
 
 
 _HUGE = 1e300
