@@ -1,5 +1,6 @@
 """The PyBullet client: its command checks, and short lockstep runs of every scenario over Zenoh."""
 
+import math
 import time
 
 import numpy as np
@@ -50,6 +51,26 @@ def test_an_object_off_the_table_comes_to_rest_on_the_floor_and_the_scene_says_s
     assert not scene.on_table(rest) and scene.on_table([*scene.table_centre, scene.table_top_z + 0.05])
     assert scene.on_table(edge)  # in the air beside the table (an object held out past its edge): not fallen
     assert not world.in_contact(world.robot, world.floor)
+    world.park_all()
+
+
+def test_the_world_says_which_link_is_nearest_an_object_and_which_touch_it(world):
+    cube = world.objects["cube"]
+    link = world.arm.frame("pinch")
+    at = world.link_position(link)
+    world.place("cube", at + np.array([0.0, 0.0, 0.30]))  # 30 cm above the pinch frame: nothing within 5 cm
+    assert world.nearest_link(cube, world.robot, 0.05) == (math.inf, None)
+    assert world.contacts(cube, world.robot) == {}
+    world.place("cube", at)  # at the pinch frame, between thumb and index: a finger a few cm away
+    near, name = world.nearest_link(cube, world.robot, 0.10)
+    assert name in world.links and 0.0 < near < 0.10
+    world.place("cube", world.link_position(name))  # on that finger's own frame: overlapping it
+    assert world.nearest_link(cube, world.robot, 0.10)[0] < 0.0
+    for _ in range(3):
+        world.step()
+    touching = world.contacts(cube, world.robot)
+    assert touching and set(touching) <= set(world.links) | {world._link_names[-1]}
+    assert all(force >= 0.0 for force in touching.values())
     world.park_all()
 
 
@@ -208,6 +229,17 @@ def test_short_lockstep_run_of_each_scenario(rig, scenario):
     # switch of grasp that changed the formula made it jump by 9-12 cm in one tick).
     assert np.abs(np.diff(log["aperture"])).max() < 0.02
     assert res.converged == (res.time_to_grasp_s is not None)
+    # The first touch after the onset names a link of the robot, with the force of that step's contacts.
+    links = set(rig.client.world.links) | {rig.client.world._link_names[-1]}
+    touched = res.first_contact_s is not None
+    assert touched == (res.first_contact_link is not None) == (res.first_contact_force_n is not None)
+    if touched:
+        assert res.first_contact_link in links and res.first_contact_force_n >= 0.0
+        assert res.first_contact_s >= res.onset_s
+    assert touched or scenario == "reach"  # every perturbed trial's hand reached its object
+    if scenario == "target_jump":  # the jump says how near the robot was to the object's new place
+        assert (res.jump_clearance_m is None) == (res.jump_clearance_link is None)
+        assert res.jump_clearance_link is None or res.jump_clearance_link in links
     if res.onset_s is not None:
         assert not res.converged or res.time_to_grasp_s > res.onset_s
         assert res.explicit_ticks == res.ticks_after_onset > 0  # Algorithm 1's explicit slave step throughout

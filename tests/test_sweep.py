@@ -309,3 +309,23 @@ def test_a_sweep_on_a_two_node_cluster_survives_a_killed_driver_and_resumes(
     assert {r["key"]: r["finished_unix_s"] for r in rows if r["key"] in kept} == kept
     assert len({r["node_id"] for r in rows}) == 2
     assert {r["hostname"] for r in rows} == {socket.gethostname()}  # two nodes, one machine
+
+
+def test_the_failure_table_names_the_link_that_first_touched_a_lost_object():
+    from cds_service.experiments.sweep_report import failures
+
+    def row(seed, note, link, success=False):
+        return {"label": "defaults", "scenario": "target_jump", "mode": "coupled", "seed": seed,
+                "settings": "{}", "success": success, "error": None, "note": note,
+                "first_contact_link": link, "premature_closure": False}  # fmt: skip
+
+    text = failures([
+        row(1, "the object fell off its stand", "r_thumb_2_link"),
+        row(2, "the object fell off its stand", "r_thumb_2_link"),
+        row(3, "the object fell off its stand", "r_hand"),
+        row(4, "the hand stalled short of the object", "r_index_3"),  # not lost: the note alone
+        row(5, "", "r_hand", success=True),
+    ])  # fmt: skip
+    assert "the object fell off its stand (first touched by r_thumb_2_link) 2" in text
+    assert "the object fell off its stand (first touched by r_hand) 1" in text
+    assert "the hand stalled short of the object 1" in text and "r_index_3" not in text

@@ -284,7 +284,8 @@ def format_report(result: dict) -> str:
 def _relation_lines(result: dict) -> list[str]:
     lines = [
         "",
-        "The gains' relation (a slope is used when p < 0.05), and the held-out trials' RMS finger error [rad] with "
+        "The gains' relation (a slope is used when p < 0.05), and the held-out trials' RMS finger error [rad, m for a "
+        "prismatic finger] with "
         "the predicted gains beside the same with the fitted trials' mean gain:",
         "",
         "| kernel | relation | slope | p | used | held out: predicted | mean gain |",

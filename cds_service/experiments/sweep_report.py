@@ -90,12 +90,19 @@ def format_markdown(rows: list[dict]) -> str:
     return "\n\n".join(parts) + "\n"
 
 
+def _lost(note: str) -> bool:
+    """Whether a trial's note says the object was lost (off its stand or the table)."""
+    return "fell off" in note or "left the table" in note
+
+
 def failures(rows: list[dict]) -> str:
     """Why the trials that did not succeed failed: per label, cell and mode, the trial's note counted.
 
     A trial's note is what its runner saw (the object fell off its stand, the hand
     stalled short of it, ...); a failure without one is "not held" (the lift did not
-    raise the object 5 cm and hold it 1 s); a premature closure is counted besides.
+    raise the object 5 cm and hold it 1 s); a premature closure is counted besides. Where
+    the object was lost, the link of the robot that first touched it after the onset is
+    named with the note.
     """
     parts = []
     for label in dict.fromkeys(r["label"] for r in rows):
@@ -106,6 +113,8 @@ def failures(rows: list[dict]) -> str:
             if r.get("success") and not r.get("error"):
                 continue
             reason = "raised" if r.get("error") else (r.get("note") or "not held")
+            if r.get("first_contact_link") and not r.get("error") and _lost(reason):
+                reason += f" (first touched by {r['first_contact_link']})"
             g = groups.setdefault((_cell_name(r, axes), r["mode"]), {"reasons": {}, "premature": 0, "n": 0})
             g["reasons"][reason] = g["reasons"].get(reason, 0) + 1
             g["premature"] += int(bool(r.get("premature_closure")))

@@ -37,6 +37,7 @@ __all__ = [
     "SCENARIO_TYPES",
     "APPROACH_M_S",
     "CATCH_BEHIND_AXIS_M",
+    "JUMP_CLEARANCE_WATCH_M",
 ]
 
 #: The ball is tossed from this far in front of where it lands (world -x) [m], released this far above the catch height [m].
@@ -54,6 +55,8 @@ _REAIM_M = 0.005
 #: ball's own distance would not do: at 5 m/s it crosses the demonstrated range (the last
 #: 0.3 m) in 60 ms, too late for the palm's 0.8 s half turn (``cds bench turn``).
 APPROACH_M_S = 0.25
+#: How far from the object's new place a jump looks for the robot's nearest link [m] (``jump_clearance_m``).
+JUMP_CLEARANCE_WATCH_M = 0.05
 #: The palm counts as turned up within this angle of facing up [deg].
 _PALM_UP_DEG = 30.0
 #: The catch receives the ball this far behind the power-grasp axis, towards the wrist [m].
@@ -244,9 +247,12 @@ class TargetJump(Scenario):
 
     def perturb(self, run, tr) -> None:
         """The perturbation, at the onset."""
+        w = run.world
         tr.target = tr.rest + np.array([0.0, self.jump, 0.0])
-        run.world.set_stands(tr.name, tr.target)
-        run.world.place(tr.name, tr.target)
+        w.set_stands(tr.name, tr.target)
+        w.place(tr.name, tr.target)
+        near, link = w.nearest_link(w.objects[tr.name], w.robot, JUMP_CLEARANCE_WATCH_M)
+        tr.res.jump_clearance_m, tr.res.jump_clearance_link = (None, None) if link is None else (near, link)
         run.client.send_target(tr.target.tolist())
 
 

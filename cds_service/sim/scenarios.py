@@ -195,6 +195,14 @@ class TrialResult:
     explicit_ticks: int = 0
     palm_up_s: float | None = None
     first_contact_s: float | None = None
+    #: The robot's link that touched the object first after the onset (the one pressing hardest, if several
+    #: touched in that step), and the summed normal force of that step's contacts [N].
+    first_contact_link: str | None = None
+    first_contact_force_n: float | None = None
+    #: At a jump of the object: how close the robot came to the object at its new place [m], and which link
+    #: (None beyond :data:`~cds_service.sim.perturbations.JUMP_CLEARANCE_WATCH_M`).
+    jump_clearance_m: float | None = None
+    jump_clearance_link: str | None = None
     palm_up_before_contact: bool | None = None
     #: The largest angle [rad] between the hand's orientation and the commanded one, as the IK left it, after the onset.
     ik_orientation_error_peak_rad: float | None = None
@@ -439,6 +447,13 @@ class ScenarioRunner:
         ):
             tr.log[k].append(v)
 
+    @staticmethod
+    def _first_contact(res: TrialResult, t: float, touching: dict[str, float]) -> None:
+        if touching:
+            res.first_contact_s = t
+            res.first_contact_link = max(touching, key=lambda link: touching[link])
+            res.first_contact_force_n = float(sum(touching.values()))
+
     def _reach(self, tr: _Trial) -> None:
         """Tick until the judged reach converges, stalls or loses its object (or times out)."""
         w, c, res = self.world, self.client, tr.res
@@ -452,8 +467,8 @@ class ScenarioRunner:
             dist = float(np.linalg.norm(hand - obj_now))
             aperture = self.world.aperture(tr.aperture_kind)
             self._log_tick(tr, t, status, hand, obj_now, aperture)
-            if res.first_contact_s is None and tr.onset is not None and w.in_contact(w.objects[tr.name], w.robot):
-                res.first_contact_s = t
+            if res.first_contact_s is None and tr.onset is not None:
+                self._first_contact(res, t, w.contacts(w.objects[tr.name], w.robot))
             unit = tr.scenario
             if unit.perturbed and tr.onset is None and dist < unit.onset_dist:
                 tr.onset = res.onset_s = t

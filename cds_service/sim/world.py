@@ -113,6 +113,8 @@ class SimWorld:
             info = pb.getJointInfo(self.robot, j, physicsClientId=c)
             by_name[info[1].decode()] = j
             self.links[info[12].decode()] = j
+        base = pb.getBodyInfo(self.robot, physicsClientId=c)[0].decode()
+        self._link_names = {-1: base} | {j: name for name, j in self.links.items()}
         #: Which joints of the description the physics moves (the others are welded at ``nominal``).
         self.moving = np.array([n not in welded for n in names])
         self._welded_q = nominal
@@ -340,6 +342,25 @@ class SimWorld:
     def release(self, constraint: int) -> None:
         """Let go of what :meth:`hold` holds (its constraint)."""
         pb.removeConstraint(constraint, physicsClientId=self.client)
+
+    def contacts(self, a: int, b: int) -> dict[str, float]:
+        """The links of body ``b`` that touch body ``a`` now, each with its summed normal force [N]."""
+        out: dict[str, float] = {}
+        for point in pb.getContactPoints(a, b, physicsClientId=self.client):
+            name = self._link_names.get(point[4], str(point[4]))
+            out[name] = out.get(name, 0.0) + float(point[9])
+        return out
+
+    def nearest_link(self, a: int, b: int, within: float) -> tuple[float, str | None]:
+        """How close body ``b``'s nearest link comes to body ``a`` [m] and its name; (inf, None) beyond ``within``.
+
+        The physics' closest points at the bodies' poses now, without a step (negative: they overlap).
+        """
+        points = pb.getClosestPoints(a, b, distance=float(within), physicsClientId=self.client)
+        if not points:
+            return math.inf, None
+        nearest = min(points, key=lambda point: point[8])
+        return float(nearest[8]), self._link_names.get(nearest[4], str(nearest[4]))
 
     def in_contact(self, a: int, b: int, link_a: int | None = None) -> bool:
         """True when bodies ``a`` and ``b`` touch (optionally only link ``link_a`` of ``a``)."""
