@@ -337,11 +337,17 @@ def test_a_real_time_client_stays_the_same_size_however_long_it_runs(small_grasp
     tracemalloc.start()
     try:
         rig.client.run_realtime(1500 * rig.client.dt, clock=lambda: t[0], sleep=sleep)
-        # The statuses come on Zenoh's thread: on a loaded machine some of the first 1,500 are still
-        # on their way, and the mailbox would fill (1,024 of them) only in the second half.
-        deadline = time.monotonic() + 5.0
-        while not rig.client.statuses.full() and time.monotonic() < deadline:
-            time.sleep(0.01)
+        # The statuses come on Zenoh's thread: on a loaded machine the service lags, fewer than the
+        # mailbox's 1,024 have come after 1,500 ticks, and it would fill only in the second half
+        # (CI: 632 KB, then 788 KB). So the client runs on, 300 ticks at a time, until it is full.
+        for _ in range(20):
+            deadline = time.monotonic() + 2.0
+            while not rig.client.statuses.full() and time.monotonic() < deadline:
+                time.sleep(0.01)
+            if rig.client.statuses.full():
+                break
+            rig.client.run_realtime(300 * rig.client.dt, clock=lambda: t[0], sleep=sleep)
+        assert rig.client.statuses.full()  # the measure's premise: every mailbox full before it
         first = traced()
         rig.client.run_realtime(1500 * rig.client.dt, clock=lambda: t[0], sleep=sleep)
         second = traced()
