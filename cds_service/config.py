@@ -274,6 +274,13 @@ class SimSection:
         1e-5, "minimum rotational inertia of each finger link (stands in for motor armature) [kg m^2]", range=(0.0, 1.0)
     )
     velocity_gain: float = _opt(1.0, "PyBullet velocity gain", range=(0.0, 10.0))
+    feed_forward: str = _opt(
+        "command",
+        "the joint velocity fed forward with each command: command (from the command before to this one) or"
+        " measured (from the measured joints to this command: the joint reaches it in one period; a master closed"
+        " on the measured hand makes the command one step ahead of the measured joints already)",
+        choices=("command", "measured"),
+    )
     command_timeout_s: float = _opt(
         2.0, "lockstep: give up waiting for a command after this [s] (wall clock)", range=(0.01, 600.0)
     )

@@ -82,7 +82,7 @@ def test_the_configuration_page_lists_the_current_defaults():
 def test_a_robot_profile_gives_its_options_under_the_file_the_environment_and_the_flags(tmp_path):
     assert load_config(environ={}).service.task_frame_yaw_deg == 180.0  # the iCub's default
     panda = load_config(overrides={"robot.profile": "panda"}, environ={})
-    assert (panda.service.task_frame_yaw_deg, panda.service.robot_id, panda.sim.position_gain) == (0.0, "panda", 0.15)
+    assert (panda.service.task_frame_yaw_deg, panda.service.robot_id, panda.sim.position_gain) == (0.0, "panda", 0.03)
     assert load_config(environ={"CDS_ROBOT_PROFILE": "panda"}).service.robot_id == "panda"
     path = tmp_path / "c.toml"
     path.write_text('[robot]\nprofile = "panda"\n[service]\ntask_frame_yaw_deg = 90.0\n')

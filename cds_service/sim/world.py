@@ -399,9 +399,11 @@ class SimWorld:
             q[idx] = hand.to_joints(hand.to_motors(q[idx]))
         q = self.description.clip(q)
         q[~self.moving] = self._welded_q[~self.moving]  # welded: a command cannot move them
-        # Velocity feed-forward for the next period only, bounded by the joint velocity limits.
+        # Velocity feed-forward for the next period only, bounded by the joint velocity limits: from the
+        # command before (the default) or from where the joints are (sim.feed_forward = "measured").
         v = self.description.velocity
-        self.command_velocity = np.clip((q - self.command) / self.dt, -v, v)
+        start = self.joint_state()[0] if self.settings.feed_forward == "measured" else self.command
+        self.command_velocity = np.clip((q - start) / self.dt, -v, v)
         self.command = q
 
     def step(self) -> None:
