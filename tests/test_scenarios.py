@@ -17,7 +17,7 @@ def test_each_scenario_has_its_defaults_and_takes_overrides():
     assert scenario_params("pinch_to_power").grasp == "pinch"
     p = scenario_params("falling_object", flight_s=0.8, onset_m=(0.05, 0.06))
     assert p.flight_s == (0.8, 0.8) and p.onset_m == (0.05, 0.06)
-    assert set(PARAMETERS) == {"onset_m", "jump_m", "flight_s", "hold_s", "grasp"}
+    assert set(PARAMETERS) == {"onset_m", "jump_m", "flight_s", "hold_s", "grasp", "clearance_m"}
 
 
 @pytest.mark.parametrize(
@@ -29,6 +29,9 @@ def test_each_scenario_has_its_defaults_and_takes_overrides():
         ({"jump_m": "far"}, "jump_m must be a number"),
         ({"hold_s": float("nan")}, "hold_s must lie in"),
         ({"grasp": "fist"}, "grasp must be one of"),
+        ({"clearance_m": (0.0, 0.01)}, "clearance_m must be one number"),
+        ({"clearance_m": -0.01}, "clearance_m must be one number"),
+        ({"clearance_m": float("nan")}, "clearance_m must be one number"),
     ],
 )
 def test_bad_parameters_are_refused_by_name(kwargs, message):

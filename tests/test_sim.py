@@ -202,6 +202,28 @@ def test_a_new_scenario_is_one_class(rig, monkeypatch):
     assert res.success and res.converged, res.note
 
 
+def test_a_jump_into_the_hand_is_refused_and_the_object_stays_where_it_rested(rig):
+    """At 2 cm the jump along the cylinder's axis leaves its body between the open fingers: with a clearance, refused."""
+    runner = ScenarioRunner(rig.client, coupled=True)
+    late = {"onset_m": 0.02, "jump_m": 0.04}
+    made = runner.run("target_jump", seed=1, params=scenario_params("target_jump", **late))
+    assert not made.refused and made.jump_clearance_m is not None  # without a clearance the jump is made
+    clearance = made.jump_clearance_m + 0.005  # the same trial, asked to keep 5 mm more than it had
+    res = runner.run(
+        "target_jump", seed=1, record=True, params=scenario_params("target_jump", clearance_m=clearance, **late)
+    )
+    assert res.refused and not res.success and res.onset_s is not None
+    assert res.jump_clearance_m == pytest.approx(made.jump_clearance_m, abs=1e-4)
+    assert res.jump_clearance_link in res.note and "refused" in res.note
+    assert res.log["t"][-1] == pytest.approx(res.onset_s)  # the trial ended at the onset: nothing was tested
+    w = runner.world  # the object was put back on its stands, where it rested before the onset, and stays
+    assert np.allclose(w.object_position("cylinder"), res.log["object"][-1], atol=1e-3)
+    for _ in range(20):
+        w.step()
+    assert np.allclose(w.object_position("cylinder"), res.log["object"][-1], atol=1e-3)
+    assert all(w.in_contact(w.objects["cylinder"], stand) for stand in w.stands)
+
+
 @pytest.mark.parametrize("scenario", SCENARIOS)
 def test_short_lockstep_run_of_each_scenario(rig, scenario):
     runner = ScenarioRunner(rig.client, coupled=True)

@@ -311,6 +311,27 @@ def test_a_sweep_on_a_two_node_cluster_survives_a_killed_driver_and_resumes(
     assert {r["hostname"] for r in rows} == {socket.gethostname()}  # two nodes, one machine
 
 
+def test_refused_trials_are_counted_apart_from_the_cells_trials_and_failures():
+    from cds_service.experiments.demo import summarise
+    from cds_service.experiments.sweep_report import cells, failures, format_markdown
+
+    def row(seed, success, refused=False):
+        return {"label": "late", "scenario": "target_jump", "mode": "coupled", "seed": seed, "settings": "{}",
+                "success": success, "error": None, "refused": refused, "premature_closure": False,
+                "note": "the jump was refused: r_thumb_2_link within 2.0 mm of the new place" if refused else "",
+                "coupled": True}  # fmt: skip
+
+    rows = [row(1, True), row(2, False), row(3, False, refused=True), row(4, False, refused=True)]
+    (c,) = cells(rows, ()).values()
+    assert (c["successes"], c["n"], c["refused"]) == (1, 2, 2)
+    assert "1/2 [" in format_markdown(rows) and "; 2 refused" in format_markdown(rows)
+    assert "refused" not in failures(rows) and "not held 1" in failures(rows)
+    cell = summarise(rows)["target_jump"]["coupled"]
+    assert (cell["successes"], cell["trials"], cell["refused"]) == (1, 2, 2)
+    only = summarise([row(3, False, refused=True)])["target_jump"]["coupled"]  # every trial refused
+    assert (only["trials"], only["refused"]) == (0, 1)
+
+
 def test_the_failure_table_names_the_link_that_first_touched_a_lost_object():
     from cds_service.experiments.sweep_report import failures
 

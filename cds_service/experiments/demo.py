@@ -124,48 +124,63 @@ def summarise(trials: list[dict]) -> dict:
     ``speed_before_m_s`` (their range); for ``falling_object``, ``palm_up_before_contact``
     counts the trials whose palm came within 30 deg of facing up before the ball first
     touched the hand, and ``flight_s`` is the flight times drawn; ``ik_orientation_error_peak_rad``
-    is the largest orientation error the IK left after the onset in any trial.
+    is the largest orientation error the IK left after the onset in any trial. A trial whose
+    perturbation was refused (``refused``: the robot within the scenario's clearance of the
+    object's new place) is no trial of the hand: it is left out of every figure and counted
+    in the cell's ``refused``.
     """
     out: dict = {}
+    refused: dict = {}
     for t in trials:
         mode = t.get("mode") or ("coupled" if t["coupled"] else "uncoupled")
-        out.setdefault(t.get("cell") or t["scenario"], {}).setdefault(mode, []).append(t)
-    for modes in out.values():
+        label = t.get("cell") or t["scenario"]
+        if t.get("refused"):  # the perturbation could not be made: counted apart, not a trial of the hand
+            refused.setdefault(label, {}).setdefault(mode, []).append(t)
+            continue
+        out.setdefault(label, {}).setdefault(mode, []).append(t)
+    for label, modes in refused.items():
+        for mode in modes:
+            out.setdefault(label, {}).setdefault(mode, [])
+    for label, modes in out.items():
         for mode, ts in modes.items():
-            times = [t["time_to_grasp_s"] for t in ts if t.get("time_to_grasp_s") is not None]
-            ticks = sum(t.get("ticks_after_onset", 0) for t in ts)
-            rads = [t.get("reopen_rad") for t in ts]
-            gains = [t["c_predicted"] for t in ts if t.get("c_predicted") is not None]
-            speeds = [t["speed_before_m_s"] for t in ts if t.get("speed_before_m_s") is not None]
-            cell = {
-                "scenario": ts[0]["scenario"],
-                "params": _params(ts[0].get("params")),
-                "trials": len(ts),
-                "successes": sum(int(bool(t.get("success"))) for t in ts),
-                "premature_closures": sum(int(bool(t.get("premature_closure"))) for t in ts),
-                "mean_time_to_grasp_s": _mean(times),
-                "converged": len(times),
-                "reopen_mm_mean": _mean([t.get("reopen_mm") for t in ts]),
-                "reopened_untouched": sum(int((t.get("reopen_free_mm") or 0.0) >= REOPENED_MM) for t in ts),
-                "reopen_rad_mean": _mean(rads),
-                "reopen_rad_median": _median(rads),
-                "reopened": sum(int(reopened(t)) for t in ts),
-                "reopened_twice": sum(int(reopened(t, 2.0)) for t in ts),
-                "reopen_delay_s_mean": _mean([t.get("reopen_delay_s") for t in ts]),
-                "explicit_step_share": sum(t.get("explicit_ticks", 0) for t in ts) / ticks if ticks else None,
-                "c_predicted": [min(gains), max(gains)] if gains else None,
-                "speed_before_m_s": [min(speeds), max(speeds)] if speeds else None,
-            }
-            if cell["scenario"] == "falling_object":
-                cell["palm_up_before_contact"] = sum(int(bool(t.get("palm_up_before_contact"))) for t in ts)
-                flights = [t["flight_s"] for t in ts if t.get("flight_s") is not None]
-                cell["flight_s"] = [min(flights), max(flights)] if flights else None
-            peaks = [
-                t["ik_orientation_error_peak_rad"] for t in ts if t.get("ik_orientation_error_peak_rad") is not None
-            ]
-            cell["ik_orientation_error_peak_rad"] = max(peaks) if peaks else None
-            modes[mode] = cell
+            apart = refused.get(label, {}).get(mode, [])
+            modes[mode] = _cell(ts, (ts or apart)[0]) | {"refused": len(apart)}
     return out
+
+
+def _cell(ts: list[dict], like: dict) -> dict:
+    """One cell of :func:`summarise` from its trials (none when every trial of it was refused; ``like``: one of them)."""
+    times = [t["time_to_grasp_s"] for t in ts if t.get("time_to_grasp_s") is not None]
+    ticks = sum(t.get("ticks_after_onset", 0) for t in ts)
+    rads = [t.get("reopen_rad") for t in ts]
+    gains = [t["c_predicted"] for t in ts if t.get("c_predicted") is not None]
+    speeds = [t["speed_before_m_s"] for t in ts if t.get("speed_before_m_s") is not None]
+    cell = {
+        "scenario": like["scenario"],
+        "params": _params(like.get("params")),
+        "trials": len(ts),
+        "successes": sum(int(bool(t.get("success"))) for t in ts),
+        "premature_closures": sum(int(bool(t.get("premature_closure"))) for t in ts),
+        "mean_time_to_grasp_s": _mean(times),
+        "converged": len(times),
+        "reopen_mm_mean": _mean([t.get("reopen_mm") for t in ts]),
+        "reopened_untouched": sum(int((t.get("reopen_free_mm") or 0.0) >= REOPENED_MM) for t in ts),
+        "reopen_rad_mean": _mean(rads),
+        "reopen_rad_median": _median(rads),
+        "reopened": sum(int(reopened(t)) for t in ts),
+        "reopened_twice": sum(int(reopened(t, 2.0)) for t in ts),
+        "reopen_delay_s_mean": _mean([t.get("reopen_delay_s") for t in ts]),
+        "explicit_step_share": sum(t.get("explicit_ticks", 0) for t in ts) / ticks if ticks else None,
+        "c_predicted": [min(gains), max(gains)] if gains else None,
+        "speed_before_m_s": [min(speeds), max(speeds)] if speeds else None,
+    }
+    if cell["scenario"] == "falling_object":
+        cell["palm_up_before_contact"] = sum(int(bool(t.get("palm_up_before_contact"))) for t in ts)
+        flights = [t["flight_s"] for t in ts if t.get("flight_s") is not None]
+        cell["flight_s"] = [min(flights), max(flights)] if flights else None
+    peaks = [t["ik_orientation_error_peak_rad"] for t in ts if t.get("ik_orientation_error_peak_rad") is not None]
+    cell["ik_orientation_error_peak_rad"] = max(peaks) if peaks else None
+    return cell
 
 
 def format_table(summary: dict) -> str:
@@ -406,7 +421,7 @@ def _run_cells_ray(model, out: Path, cells, modes, seed_base: int, progress, add
         all_trials.append(summary)
         if log:
             logs[(label, mode)] = {"log": log, "onset_s": summary["onset_s"]}
-        mark = "grasped" if summary["success"] else "failed "
+        mark = "refused" if summary.get("refused") else "grasped" if summary["success"] else "failed "
         extra = " (premature closure)" if summary["premature_closure"] else ""
         progress(
             f"  [{time.perf_counter() - t0:5.0f} s] {len(all_trials):3d}/{len(tasks)} {label:<24} {mode:<9}"
@@ -563,6 +578,13 @@ def figures_markdown(summary: dict, gains: str = "") -> str:
         for mode, c in modes.items()
         if mode == "coupled" and c.get("c_predicted")
     ]
+    apart = [
+        f"- `{label}` {mode}: {c['refused']} trial(s) refused, not counted above (the jump asked for would have"
+        " put the object within the clearance of the robot)"
+        for label, modes in summary.items()
+        for mode, c in modes.items()
+        if c.get("refused")
+    ]
     flights = [
         f"- `{label}`: flight {c['flight_s'][0]:.2f}-{c['flight_s'][1]:.2f} s"
         for label, modes in summary.items()
@@ -577,7 +599,13 @@ def figures_markdown(summary: dict, gains: str = "") -> str:
         else ""
     )
     return (
-        COLUMNS + "\n```\n" + format_table(summary) + "\n```\n\n" + "\n".join(gain_lines + flights) + "\n" + relations
+        COLUMNS
+        + "\n```\n"
+        + format_table(summary)
+        + "\n```\n\n"
+        + "\n".join(gain_lines + apart + flights)
+        + "\n"
+        + relations
     )
 
 

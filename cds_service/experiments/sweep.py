@@ -21,7 +21,7 @@ A spec (TOML) names the seeds, the modes and blocks of cells::
 
 Keys a block may set (:data:`SWEEP_KEYS`): ``scenario``, ``label``, ``modes``, every
 scenario parameter (:data:`~cds_service.sim.scenarios.PARAMETERS`: ``onset_m``, ``jump_m``,
-``flight_s``, ``hold_s``, ``grasp``), the hand speed's scale ``speed_scale`` (the service's
+``flight_s``, ``hold_s``, ``grasp``, ``clearance_m``), the hand speed's scale ``speed_scale`` (the service's
 ``speed_scale``) and a gain override ``alpha`` with ``beta`` (the service's ``gains``). A
 value is a number (every trial), a list (a grid axis), or, for a scenario parameter,
 ``{between = [lo, hi]}``: the scenario's own draw per trial. A spec with an unknown key, a

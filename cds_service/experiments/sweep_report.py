@@ -47,12 +47,15 @@ def cells(rows: list[dict], by: tuple[str, ...]) -> dict:
     for r in rows:
         s = _settings(r)
         key = (r["label"], r["mode"], tuple(json.dumps(s.get(k)) for k in by))
-        c = out.setdefault(key, {"n": 0, "successes": 0, "errors": 0, "reopened": 0, "perturbed": False})
+        c = out.setdefault(key, {"n": 0, "successes": 0, "errors": 0, "reopened": 0, "perturbed": False, "refused": 0})
+        c["perturbed"] |= r["scenario"] != "reach"
+        if r.get("refused") and not r.get("error"):  # no trial of the hand: counted apart
+            c["refused"] += 1
+            continue
         c["n"] += 1
         c["successes"] += int(bool(r.get("success")) and not r.get("error"))
         c["errors"] += int(bool(r.get("error")))
         c["reopened"] += int(reopened(r))
-        c["perturbed"] |= r["scenario"] != "reach"
     return out
 
 
@@ -62,7 +65,9 @@ def format_markdown(rows: list[dict]) -> str:
     A cell: successes/trials [Wilson 95 % interval]; for a perturbed scenario, the trials
     whose recorded finger joint re-opened by at least the robot profile's threshold (the row's
     ``reopen_at_least``, :data:`~cds_service.experiments.demo.REOPENED_RAD` without one) after the
-    onset; the trials that raised, if any.
+    onset; the trials that raised, if any; the trials whose perturbation was refused (the
+    robot within the scenario's ``clearance_m`` of the object's new place), which are not
+    among the cell's trials.
     """
     labels = list(dict.fromkeys(r["label"] for r in rows))
     parts = []
@@ -83,6 +88,7 @@ def format_markdown(rows: list[dict]) -> str:
                     continue
                 lo, hi = wilson(c["successes"], c["n"])
                 err = f", {c['errors']} raised" if c["errors"] else ""
+                err += f"; {c['refused']} refused" if c["refused"] else ""
                 opened = f"; re-opened {c['reopened']}" if c["perturbed"] else ""
                 cols.append(f"{c['successes']}/{c['n']} [{100 * lo:.0f}-{100 * hi:.0f} %]{opened}{err}")
             lines.append("| " + " | ".join(cols) + " |")
@@ -110,7 +116,7 @@ def failures(rows: list[dict]) -> str:
         axes = _axes(lrows)
         groups: dict = {}
         for r in lrows:
-            if r.get("success") and not r.get("error"):
+            if (r.get("success") or r.get("refused")) and not r.get("error"):
                 continue
             reason = "raised" if r.get("error") else (r.get("note") or "not held")
             if r.get("first_contact_link") and not r.get("error") and _lost(reason):
@@ -255,7 +261,7 @@ def _draw_rates(ax, rows: list[dict], axis: str, ms: float) -> None:
     """Success against ``axis`` (the other axes pooled), a line and a Wilson 95 % band per mode."""
     counts = cells(rows, (axis,))
     for mode in _MODES:
-        pts = sorted((json.loads(k[2][0]), c) for k, c in counts.items() if k[1] == mode)
+        pts = sorted((json.loads(k[2][0]), c) for k, c in counts.items() if k[1] == mode and c["n"])
         if not pts:
             continue
         x = [p for p, _ in pts]
@@ -300,7 +306,9 @@ def _plot_heat(out: Path, label: str, rows: list[dict], axes: tuple[str, str]) -
         grid = np.full((len(ys), len(xs)), np.nan)
         for k, c in counts.items():
             if k[1] == mode:
-                grid[ys.index(json.loads(k[2][1])), xs.index(json.loads(k[2][0]))] = c["successes"] / c["n"]
+                grid[ys.index(json.loads(k[2][1])), xs.index(json.loads(k[2][0]))] = (
+                    c["successes"] / c["n"] if c["n"] else np.nan
+                )
         im = ax.imshow(grid, origin="lower", vmin=0, vmax=1, cmap="viridis", aspect="auto")
         for (i, j), v in np.ndenumerate(grid):
             if not np.isnan(v):

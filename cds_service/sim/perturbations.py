@@ -92,6 +92,11 @@ class ScenarioParams:
         hold_s: How long the held hand is held (``held_hand``) [s].
         grasp: The grasp the reach starts with (the first grasp of ``pinch_to_power``
             is always ``pinch``).
+        clearance_m: A target jump is made only where no link of the robot is within this
+            of the object at its new place (the physics' closest points at the instant of the
+            jump) [m]; a jump that cannot be made is refused, and the trial says so
+            (:attr:`~cds_service.sim.scenarios.TrialResult.refused`). 0 makes every jump asked for.
+            One number, not a range.
     """
 
     onset_m: tuple[float, float] = (0.08, 0.12)
@@ -99,8 +104,13 @@ class ScenarioParams:
     flight_s: tuple[float, float] = (1.2, 1.2)
     hold_s: tuple[float, float] = (0.6, 1.0)
     grasp: str = "power_palm_down"
+    clearance_m: float = 0.0
 
     def __post_init__(self) -> None:
+        c = self.clearance_m
+        if isinstance(c, bool) or not isinstance(c, int | float) or not 0.0 <= c <= JUMP_CLEARANCE_WATCH_M:
+            raise CDSError(f"clearance_m must be one number in [0, {JUMP_CLEARANCE_WATCH_M:g}] m, got {c!r}")
+        object.__setattr__(self, "clearance_m", float(c))
         for name, lo, hi in (
             ("onset_m", 0.005, 0.5),
             ("jump_m", 0.0, 0.25),
@@ -246,13 +256,26 @@ class TargetJump(Scenario):
         return super().recorded() | {"jump_m": self.jump}
 
     def perturb(self, run, tr) -> None:
-        """The perturbation, at the onset."""
+        """The perturbation, at the onset: the object to its new place, unless the robot is within the clearance there."""
         w = run.world
-        tr.target = tr.rest + np.array([0.0, self.jump, 0.0])
-        w.set_stands(tr.name, tr.target)
-        w.place(tr.name, tr.target)
+        place = tr.rest + np.array([0.0, self.jump, 0.0])
+        w.set_stands(tr.name, place)
+        w.place(tr.name, place)
         near, link = w.nearest_link(w.objects[tr.name], w.robot, JUMP_CLEARANCE_WATCH_M)
         tr.res.jump_clearance_m, tr.res.jump_clearance_link = (None, None) if link is None else (near, link)
+        clearance = self.params.clearance_m
+        if (
+            clearance > 0.0 and link is not None and near < clearance
+        ):  # not a perturbation but a collision: put it back, refuse
+            w.set_stands(tr.name, tr.rest)
+            w.place(tr.name, tr.rest)
+            tr.res.refused = True
+            tr.res.note = (
+                f"the jump was refused: {link} within {1e3 * near:.1f} mm of the new place"
+                f" (clearance {1e3 * clearance:.0f} mm)"
+            )
+            return
+        tr.target = place
         run.client.send_target(tr.target.tolist())
 
 

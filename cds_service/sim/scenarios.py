@@ -203,6 +203,9 @@ class TrialResult:
     #: (None beyond :data:`~cds_service.sim.perturbations.JUMP_CLEARANCE_WATCH_M`).
     jump_clearance_m: float | None = None
     jump_clearance_link: str | None = None
+    #: The perturbation asked for could not be made without the robot within ``clearance_m`` of the object:
+    #: the trial ended at the onset, not a test of the hand (the reports count it apart, not as a failure).
+    refused: bool = False
     palm_up_before_contact: bool | None = None
     #: The largest angle [rad] between the hand's orientation and the commanded one, as the IK left it, after the onset.
     ik_orientation_error_peak_rad: float | None = None
@@ -367,6 +370,10 @@ class ScenarioRunner:
         self._reach(tr)
         tr.scenario.release(self)
         res = tr.res
+        if res.refused:  # nothing was tested: no measures, no lift
+            if record:
+                res.log = _arrays(tr.log)
+            return res
         if tr.onset is None and not res.note and tr.scenario.perturbed:
             res.note = "the hand never came close enough for the perturbation"
         self._measure(res, tr.log)
@@ -473,6 +480,8 @@ class ScenarioRunner:
             if unit.perturbed and tr.onset is None and dist < unit.onset_dist:
                 tr.onset = res.onset_s = t
                 unit.perturb(self, tr)
+                if res.refused:
+                    return
             if tr.onset is not None:
                 unit.follow(self, tr, t, obj_now)
             self._snapshots(tr, t, obj_now)
