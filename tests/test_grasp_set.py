@@ -46,6 +46,26 @@ def test_every_mixture_of_every_grasp_is_stable(grasp_set):
             assert np.abs(s.inference.predict(np.zeros((1, 1)))).max() < 1e-9
 
 
+@pytest.mark.parametrize("grasp", ["power_palm_down", "pinch"])
+def test_from_a_thousand_random_starts_around_the_object_the_hand_ends_at_the_grasp(grasp_set, grasp):
+    """Global convergence of the learned master: every start in a 0.6 m box around the object, and on a
+    1 m sphere, ends at the grasp (the attractor), and none stops anywhere else on the way."""
+    master = grasp_set[grasp].cds.master
+    rng = np.random.default_rng(42)
+    box = rng.uniform(-0.3, 0.3, (900, 3))
+    sphere = rng.normal(size=(100, 3))
+    x = np.vstack([box, 0.5 * sphere / np.linalg.norm(sphere, axis=1, keepdims=True)])
+    slowest_away = np.inf  # the least speed seen farther than 1 cm from the grasp
+    for _ in range(3000):
+        v = master.velocity(x)
+        away = np.linalg.norm(x - master.attractor, axis=1) > 0.01
+        if away.any():
+            slowest_away = min(slowest_away, float(np.linalg.norm(v[away], axis=1).min()))
+        x = x + 0.01 * v
+    assert np.linalg.norm(x - master.attractor, axis=1).max() < 1e-3
+    assert slowest_away > 1e-3  # no start came to rest short of the grasp
+
+
 def test_reproduction_reaches_the_target_with_the_grasp_posture(grasp_set, trials):
     tr = trials[0]
     ctrl = CDSController(grasp_set, "power_palm_down", dt=0.01)

@@ -330,6 +330,7 @@ def test_refused_trials_are_counted_apart_from_the_cells_trials_and_failures():
     assert (cell["successes"], cell["trials"], cell["refused"]) == (1, 2, 2)
     only = summarise([row(3, False, refused=True)])["target_jump"]["coupled"]  # every trial refused
     assert (only["trials"], only["refused"]) == (0, 1)
+    assert "| - (1 refused) |" in format_markdown([row(3, False, refused=True)])
 
 
 def test_the_failure_table_names_the_link_that_first_touched_a_lost_object():

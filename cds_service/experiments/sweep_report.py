@@ -86,6 +86,9 @@ def format_markdown(rows: list[dict]) -> str:
                 if c is None:
                     cols.append("-")
                     continue
+                if not c["n"]:  # every trial of the cell refused: no rate to give
+                    cols.append(f"- ({c['refused']} refused)")
+                    continue
                 lo, hi = wilson(c["successes"], c["n"])
                 err = f", {c['errors']} raised" if c["errors"] else ""
                 err += f"; {c['refused']} refused" if c["refused"] else ""
