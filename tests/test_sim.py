@@ -341,9 +341,13 @@ def test_a_real_time_client_stays_the_same_size_however_long_it_runs(small_grasp
     The client runs on a fake clock as fast as its physics steps; the service answers
     every state with a command and a status. The allocations of the client's own code
     (``cds_service/sim/``) are traced: after the first 1,500 ticks its mailboxes are full,
-    and the next 1,500 must add no more (a status is about 800 bytes: a kept backlog
-    would add about 1.2 MB).
+    and the next 1,500 must add no more than the messages the mailboxes hold now instead of
+    then (those are bounded by their count, but a status's size varies with what it reports:
+    on a loaded machine the same 1,024 statuses grew by 156 KB), and the mailboxes hold no
+    more than their size. A kept backlog of the 1,500 statuses of 430-800 bytes would add
+    0.6-1.2 MB.
     """
+    import sys
     import tracemalloc
 
     rig = SimRig(small_grasp_set)
@@ -352,9 +356,17 @@ def test_a_real_time_client_stays_the_same_size_however_long_it_runs(small_grasp
     def sleep(s):
         t[0] += s
 
+    boxes = (rig.client.statuses, rig.client.commands, rig.client.errors, rig.client.accepted)
+
+    def held(item) -> int:  # a message as its mailbox keeps it: bytes, or (receipt time, bytes)
+        return sys.getsizeof(item) + (sum(sys.getsizeof(x) for x in item) if isinstance(item, tuple) else 0)
+
     def traced() -> int:
+        """The client's traced allocations, less the messages its mailboxes hold now."""
         snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(True, "*cds_service/sim/*")])
-        return sum(stat.size for stat in snap.statistics("filename"))
+        messages = sum(held(item) for box in boxes for item in list(box.queue))
+        assert all(box.qsize() <= box.maxsize for box in boxes)
+        return sum(stat.size for stat in snap.statistics("filename")) - messages
 
     tracemalloc.start()
     try:
