@@ -79,6 +79,16 @@ class ServiceSection:
         " direction and its stability unchanged)",
         range=(0.2, 5.0),
     )
+    rise_gain: float = _opt(
+        0.0,
+        "lift of the master's velocity low beside the target, as a multiple of its speed: the hand comes round"
+        " over the object instead of straight at it, the field's stability kept (0: the learned field as it is)",
+        range=(0.0, 10.0),
+    )
+    rise_below_m: float = _opt(
+        0.03, "the lift acts while the hand is less than this above the target [m]", range=(0.0, 0.5)
+    )
+    rise_beyond_m: float = _opt(0.02, "and farther than this from the target sideways [m]", range=(0.0, 0.5))
     gains: list = _opt(
         [],
         "[alpha, beta] used at every perturbation instead of the ones predicted from the hand's speed"

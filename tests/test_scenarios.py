@@ -1,5 +1,7 @@
 """The scenarios' parameters and the re-opening measure, without the simulation."""
 
+import math
+
 import numpy as np
 import pytest
 
@@ -17,7 +19,7 @@ def test_each_scenario_has_its_defaults_and_takes_overrides():
     assert scenario_params("pinch_to_power").grasp == "pinch"
     p = scenario_params("falling_object", flight_s=0.8, onset_m=(0.05, 0.06))
     assert p.flight_s == (0.8, 0.8) and p.onset_m == (0.05, 0.06)
-    assert set(PARAMETERS) == {"onset_m", "jump_m", "flight_s", "hold_s", "grasp", "clearance_m"}
+    assert set(PARAMETERS) == {"onset_m", "jump_m", "flight_s", "hold_s", "grasp", "clearance_m", "jump_angle_deg"}
 
 
 @pytest.mark.parametrize(
@@ -30,6 +32,7 @@ def test_each_scenario_has_its_defaults_and_takes_overrides():
         ({"hold_s": float("nan")}, "hold_s must lie in"),
         ({"grasp": "fist"}, "grasp must be one of"),
         ({"clearance_m": (0.0, 0.01)}, "clearance_m must be one number"),
+        ({"jump_angle_deg": 270.0}, "jump_angle_deg must be one number"),
         ({"clearance_m": -0.01}, "clearance_m must be one number"),
         ({"clearance_m": float("nan")}, "clearance_m must be one number"),
     ],
@@ -76,3 +79,55 @@ def test_each_draw_depends_on_the_seed_and_its_name_only():
     assert Draws(50000).uniform("hold_s", 0.02, 0.035) != first  # same range, another name: another value
     signs = {Draws(s).sign("jump_side") for s in range(40)}
     assert signs == {-1.0, 1.0}
+
+
+class _World:
+    """What a target jump asks of the world: the stands, the object's place, the robot's nearest link."""
+
+    def __init__(self, near=math.inf, link=None):
+        self.objects, self.robot, self.placed, self._near = {"cylinder": 3}, 1, [], (near, link)
+
+    def set_stands(self, name, centre):
+        pass
+
+    def place(self, name, position):
+        self.placed.append(np.array(position, dtype=float))
+
+    def nearest_link(self, a, b, within):
+        return self._near
+
+
+def _jump(direction, near=math.inf, link=None, clearance=0.0, angle=0.0):
+    from types import SimpleNamespace
+
+    from cds_service.sim.perturbations import Draws, TargetJump
+    from cds_service.sim.scenarios import TrialResult
+
+    params = scenario_params("target_jump", jump_m=0.07, clearance_m=clearance, jump_angle_deg=angle)
+    unit = TargetJump(params, Draws(1), jump_sign=-1.0)
+    sent = []
+    run = SimpleNamespace(
+        world=_World(near, link), scene=SimpleNamespace(jump_direction=direction),
+        client=SimpleNamespace(send_target=sent.append),
+    )  # fmt: skip
+    rest = np.array([-0.37, 0.1, 0.0])
+    tr = SimpleNamespace(rest=rest, target=rest.copy(), name="cylinder", res=TrialResult("target_jump", True, 1))
+    unit.perturb(run, tr)
+    return run.world.placed, sent, tr
+
+
+def test_a_target_jump_goes_the_scenes_way_and_a_jump_into_the_robot_is_refused():
+    placed, sent, tr = _jump((0.0, -1.0))  # the default: along y, the jump's sign
+    np.testing.assert_allclose(placed[-1] - tr.rest, [0.0, -0.07, 0.0])
+    assert sent == [placed[-1].tolist()] and not tr.res.refused
+    placed, sent, tr = _jump((1.0, 0.0))  # across the cylinder's axis
+    np.testing.assert_allclose(placed[-1] - tr.rest, [0.07, 0.0, 0.0])
+    assert sent and not tr.res.refused
+    placed, sent, tr = _jump((0.0, -1.0), angle=90.0)  # turned a quarter counter-clockwise: -y to +x
+    np.testing.assert_allclose(placed[-1] - tr.rest, [0.07, 0.0, 0.0], atol=1e-12)
+    placed, sent, tr = _jump((1.0, 0.0), near=0.004, link="r_thumb_2_link", clearance=0.01)
+    assert tr.res.refused and not sent  # no target for a jump not made
+    np.testing.assert_allclose(placed[-1], tr.rest)  # the object back where it rested
+    assert "r_thumb_2_link within 4.0 mm" in tr.res.note and "clearance 10 mm" in tr.res.note
+    placed, sent, tr = _jump((1.0, 0.0), near=0.004, link="r_thumb_2_link", clearance=0.0)
+    assert sent and not tr.res.refused  # without a clearance every jump is made

@@ -29,7 +29,7 @@ from .alpha_beta import ALPHA_BETA_MIN, DEFAULT_FIT_DT, AlphaBetaModel, fit_alph
 from .coupling import as_coupling
 from .goal_frame import goal_frame_trial
 from .learn import learn_cds
-from .model import CDSModel, CDSState, CouplingParams, Slave, explicit_gains, is_explicit, step
+from .model import CDSModel, CDSState, CouplingParams, Rise, Slave, explicit_gains, is_explicit, step
 from .rotations import exp_so3, log_so3, project_to_so3, quat_to_matrix
 
 __all__ = ["GraspModel", "GraspSet", "CDSController", "Command", "learn_grasp_set", "FORMAT", "VERSION"]
@@ -434,6 +434,8 @@ class CDSController:
             :meth:`reset`: it keeps time, but does not see the hand. Needs a grasp set
             with clocks.
         speed_scale: The master DS's velocity scale (:class:`~cds_service.cds.model.CouplingParams`).
+        rise: The lift of the master's velocity low beside the target (:class:`~cds_service.cds.model.Rise`;
+            the default is the learned field unchanged).
         gains: (alpha, beta) used at every perturbation instead of the predicted ones
             (None: predicted from the hand's mean speed, paper Fig. 9).
     """
@@ -449,6 +451,7 @@ class CDSController:
     clocked: bool = False
     speed_scale: float = 1.0
     gains: tuple[float, float] | None = None
+    rise: Rise = field(default_factory=Rise)
     _state: CDSState | None = field(default=None, init=False, repr=False)
     _target: tuple = field(default=(), init=False, repr=False)  # (position, rotation) once reset
     _path_length: float = field(default=0.0, init=False, repr=False)
@@ -470,7 +473,7 @@ class CDSController:
                 raise ParameterError(f"gains must be (alpha, beta), got {self.gains!r}")
             CouplingParams(*self.gains)  # raises on a gain that is not a finite number > 0
             self.gains = (float(self.gains[0]), float(self.gains[1]))
-        self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon, self.speed_scale)
+        self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon, self.speed_scale, self.rise)
 
     def __copy__(self) -> CDSController:
         # A shallow copy (the control loop keeps one each tick, to recompute it), without
@@ -529,7 +532,7 @@ class CDSController:
         self._state = CDSState.initial(xi_m, xi_s)
         self._path_length, self._elapsed = 0.0, 0.0
         self._last_hand = hand_pos
-        self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon, self.speed_scale)
+        self.params = CouplingParams(self.alpha, self.beta, self.dt, self.epsilon, self.speed_scale, self.rise)
 
     def physical(self):
         """The current (hand_pos, hand_rotation, fingers) in the world frame."""
@@ -549,7 +552,7 @@ class CDSController:
             alpha, beta = self.gains
         if self.explicit_step:
             alpha, beta = explicit_gains(alpha, beta, self.dt, self.model.cds._lipschitz, ALPHA_BETA_MIN)
-        self.params = CouplingParams(alpha, beta, self.dt, self.epsilon, self.speed_scale)
+        self.params = CouplingParams(alpha, beta, self.dt, self.epsilon, self.speed_scale, self.rise)
         self.n_perturbations += 1
 
     def set_target(self, target_pos, target_rotation=None, object_pos=None) -> bool:

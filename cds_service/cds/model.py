@@ -20,6 +20,7 @@ __all__ = [
     "CDSModel",
     "CDSState",
     "CouplingParams",
+    "Rise",
     "step",
     "rollout",
     "Trajectory",
@@ -209,6 +210,56 @@ class CDSModel:
 
 
 @dataclass(frozen=True)
+class Rise:
+    """A lift of the master's velocity that brings the hand round over the object, the field's stability kept.
+
+    Where the hand is low beside its target (less than ``below_m`` above it and more than
+    ``beyond_m`` from it sideways, in the master's frame, z up), the velocity f(x) gains
+    ``gain * |f(x)| * w(x) * P(x) e_z``: an upward push made orthogonal to x (``P(x) = I - x x^T
+    / |x|^2``), with ``w`` rising linearly from 0 to 1 over ``width_m`` past each threshold. It
+    turns the hand's direction from the target upwards on the sphere it is on, and leaves
+    ``x^T x_dot`` as the learned field has it: the learned master decreases ``V = |x|^2``
+    everywhere but at the target (SEDS), so the lifted one does too, and it keeps the same
+    single attractor. After a late target jump the hand, at the object's height, then goes
+    over the object instead of straight at it. ``gain`` 0 is the learned field unchanged.
+    """
+
+    gain: float = 0.0
+    below_m: float = 0.03
+    beyond_m: float = 0.02
+    width_m: float = 0.01
+
+    def __post_init__(self):
+        for name in ("gain", "below_m", "beyond_m", "width_m"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.floating, np.integer)):
+                raise ParameterError(f"rise {name} must be a number, got {value!r}")
+            if not (math.isfinite(value) and (value > 0 if name == "width_m" else value >= 0)):
+                raise ParameterError(
+                    f"rise {name} must be a finite number {'> 0' if name == 'width_m' else '>= 0'}, got {value}"
+                )
+            object.__setattr__(self, name, float(value))
+
+    def weight(self, x: np.ndarray) -> float:
+        """Where the lift acts: 1 low beside the target, 0 above ``below_m`` or within ``beyond_m`` sideways."""
+        low = min(1.0, max(0.0, (self.below_m - float(x[2])) / self.width_m))
+        side = min(1.0, max(0.0, (math.hypot(float(x[0]), float(x[1])) - self.beyond_m) / self.width_m))
+        return low * side
+
+    def apply(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The lifted velocity at master state ``x`` (3-D, the target at 0) from the learned one ``v``."""
+        if self.gain == 0.0 or x.shape != (3,):
+            return v
+        w = self.weight(x)
+        r2 = float(x.dot(x))
+        if w == 0.0 or r2 == 0.0:
+            return v
+        up = -(float(x[2]) / r2) * x
+        up[2] += 1.0  # e_z with its component along x taken out
+        return v + (self.gain * w * math.sqrt(float(v.dot(v)))) * up
+
+
+@dataclass(frozen=True)
 class CouplingParams:
     """Parameters of a reproduction.
 
@@ -219,6 +270,8 @@ class CouplingParams:
         epsilon: Convergence threshold on ||xi_dot|| (> 0).
         speed_scale: The master DS's velocity is scaled by this (> 0): a faster or slower
             reach along the same learned field, still globally stable.
+        rise: The lift of the master's velocity low beside the target (:class:`Rise`; its
+            default, gain 0, is the learned field unchanged).
     """
 
     alpha: float = 1.0
@@ -226,8 +279,11 @@ class CouplingParams:
     dt: float = 0.01
     epsilon: float = 1e-3
     speed_scale: float = 1.0
+    rise: Rise = field(default_factory=Rise)
 
     def __post_init__(self):
+        if not isinstance(self.rise, Rise):
+            raise ParameterError(f"rise must be a Rise, got {self.rise!r}")
         for name in ("alpha", "beta", "dt", "epsilon", "speed_scale"):
             value = getattr(self, name)
             if type(value) is float and 0.0 < value < math.inf:  # the common case, checked cheaply
@@ -332,6 +388,8 @@ def step(
     dt = params.dt
     # Increment master.
     xi_m_dot = model.master.velocity_one(xi_m)
+    if params.rise.gain:
+        xi_m_dot = params.rise.apply(xi_m, xi_m_dot)
     if params.speed_scale != 1.0:
         xi_m_dot = params.speed_scale * xi_m_dot
     xi_m_next = xi_m + dt * xi_m_dot

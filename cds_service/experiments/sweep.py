@@ -22,7 +22,8 @@ A spec (TOML) names the seeds, the modes and blocks of cells::
 Keys a block may set (:data:`SWEEP_KEYS`): ``scenario``, ``label``, ``modes``, every
 scenario parameter (:data:`~cds_service.sim.scenarios.PARAMETERS`: ``onset_m``, ``jump_m``,
 ``flight_s``, ``hold_s``, ``grasp``, ``clearance_m``), the hand speed's scale ``speed_scale`` (the service's
-``speed_scale``) and a gain override ``alpha`` with ``beta`` (the service's ``gains``). A
+``speed_scale``), the master's lift ``rise_gain`` (the service's) and a gain override ``alpha``
+with ``beta`` (the service's ``gains``). A
 value is a number (every trial), a list (a grid axis), or, for a scenario parameter,
 ``{between = [lo, hi]}``: the scenario's own draw per trial. A spec with an unknown key, a
 value outside its range or an empty grid is refused before anything runs, naming the key.
@@ -68,7 +69,7 @@ __all__ = [
 ]
 
 #: Sweepable keys that set the service rather than the scenario.
-SERVICE_KEYS = ("speed_scale", "alpha", "beta")
+SERVICE_KEYS = ("speed_scale", "alpha", "beta", "rise_gain")
 #: The hand speed's scale may lie in this range (the service's ``speed_scale``).
 _SPEED_SCALE = (0.2, 5.0)
 _BLOCK_KEYS = ("scenario", "label", "modes", "draws")
@@ -111,6 +112,8 @@ def _task(cell: dict, mode: str, seed: int, robot: str = "") -> dict:
         overrides["service.speed_scale"] = float(settings["speed_scale"])
     if "alpha" in settings:
         overrides["service.gains"] = [float(settings["alpha"]), float(settings["beta"])]
+    if "rise_gain" in settings:
+        overrides["service.rise_gain"] = float(settings["rise_gain"])
     task = {
         "label": cell["label"],
         "scenario": cell["scenario"],
@@ -223,6 +226,10 @@ def _check_settings(scenario: str, settings: dict, where: str) -> None:
         s = settings["speed_scale"]
         if isinstance(s, bool) or not isinstance(s, int | float) or not (_SPEED_SCALE[0] <= s <= _SPEED_SCALE[1]):
             raise SweepError(f"{where} speed_scale = {s!r}: must lie in [{_SPEED_SCALE[0]:g}, {_SPEED_SCALE[1]:g}]")
+    if "rise_gain" in settings:
+        g = settings["rise_gain"]
+        if isinstance(g, bool) or not isinstance(g, int | float) or not (0.0 <= g <= 10.0):
+            raise SweepError(f"{where} rise_gain = {g!r}: must lie in [0, 10]")
     if ("alpha" in settings) != ("beta" in settings):
         raise SweepError(f"{where}: the gain override sets alpha and beta together")
     for k in ("alpha", "beta"):

@@ -254,6 +254,8 @@ class Scene:
         start_offset: The hand's start, from the object, shape (3,).
         start_jitter: Half the range of the start's random offset per axis.
         jump_sign: The side a target jump goes (+1 or -1 along y): away from where the hand comes from.
+        jump_direction: The direction a target jump moves the object, (x, y) in the table's plane, of
+            unit length (``scene.jump_direction``; default: along y, ``(0, jump_sign)``).
         palm_down: The palm frame's rotation in the world for a palm-down grasp, shape (3, 3).
         camera: The offscreen camera's ``target`` (3,), ``distance``, ``yaw``, ``pitch`` [deg].
         floor_z: Height of the floor, where an object that leaves the table comes to rest
@@ -272,6 +274,7 @@ class Scene:
     palm_down: np.ndarray
     camera: dict[str, Any]
     floor_z: float = -0.75
+    jump_direction: tuple[float, float] = (0.0, 1.0)
 
     def on_table(self, position) -> bool:
         """False once ``position`` [m] (an object's centre) is below the table's top: the object fell off it.
@@ -614,7 +617,19 @@ def _scene(r: _Reader) -> Scene:
         palm_down=r.rotation("scene.palm_down", r.get("scene.palm_down")),
         camera=camera,
         floor_z=_floor(r),
+        jump_direction=_jump_direction(r, sign),
     )
+
+
+def _jump_direction(r: _Reader, sign: float) -> tuple[float, float]:
+    given = r.get("scene.jump_direction", None)
+    if given is None:
+        return (0.0, sign)
+    x, y = r.numbers("scene.jump_direction", given, 2)
+    n = math.hypot(x, y)
+    if abs(n - 1.0) > 1e-6:
+        raise r.fail("scene.jump_direction", f"must be of unit length, got [{x:g}, {y:g}] (length {n:g})")
+    return (float(x), float(y))
 
 
 def _floor(r: _Reader) -> float:

@@ -97,6 +97,8 @@ class ScenarioParams:
             jump) [m]; a jump that cannot be made is refused, and the trial says so
             (:attr:`~cds_service.sim.scenarios.TrialResult.refused`). 0 makes every jump asked for.
             One number, not a range.
+        jump_angle_deg: A target jump's direction turned by this in the table's plane (counter-clockwise
+            seen from above) from the scene's ``jump_direction`` [deg]; one number, not a range.
     """
 
     onset_m: tuple[float, float] = (0.08, 0.12)
@@ -105,12 +107,14 @@ class ScenarioParams:
     hold_s: tuple[float, float] = (0.6, 1.0)
     grasp: str = "power_palm_down"
     clearance_m: float = 0.0
+    jump_angle_deg: float = 0.0
 
     def __post_init__(self) -> None:
-        c = self.clearance_m
-        if isinstance(c, bool) or not isinstance(c, int | float) or not 0.0 <= c <= JUMP_CLEARANCE_WATCH_M:
-            raise CDSError(f"clearance_m must be one number in [0, {JUMP_CLEARANCE_WATCH_M:g}] m, got {c!r}")
-        object.__setattr__(self, "clearance_m", float(c))
+        for name, hi in (("clearance_m", JUMP_CLEARANCE_WATCH_M), ("jump_angle_deg", 180.0)):
+            c, lo = getattr(self, name), (0.0 if name == "clearance_m" else -180.0)
+            if isinstance(c, bool) or not isinstance(c, int | float) or not lo <= c <= hi:
+                raise CDSError(f"{name} must be one number in [{lo:g}, {hi:g}], got {c!r}")
+            object.__setattr__(self, name, float(c))
         for name, lo, hi in (
             ("onset_m", 0.005, 0.5),
             ("jump_m", 0.0, 0.25),
@@ -258,7 +262,11 @@ class TargetJump(Scenario):
     def perturb(self, run, tr) -> None:
         """The perturbation, at the onset: the object to its new place, unless the robot is within the clearance there."""
         w = run.world
-        place = tr.rest + np.array([0.0, self.jump, 0.0])
+        along = abs(self.jump) * np.asarray(run.scene.jump_direction, dtype=float)
+        if self.params.jump_angle_deg:
+            a = math.radians(self.params.jump_angle_deg)
+            along = np.array([[math.cos(a), -math.sin(a)], [math.sin(a), math.cos(a)]]) @ along
+        place = tr.rest + np.array([along[0], along[1], 0.0])
         w.set_stands(tr.name, place)
         w.place(tr.name, place)
         near, link = w.nearest_link(w.objects[tr.name], w.robot, JUMP_CLEARANCE_WATCH_M)

@@ -15,6 +15,7 @@ from typing import Protocol
 import numpy as np
 
 from ...cds.grasp_set import CDSController, GraspSet
+from ...cds.model import Rise
 from ...config import Config
 from ...kinematics.profile import HandMap
 from ...kinematics.robot_model import RobotDescription
@@ -99,6 +100,7 @@ class LoopSetup:
             clocked=svc.clocked,
             speed_scale=svc.speed_scale,
             gains=tuple(svc.gains) if svc.gains else None,
+            rise=Rise(svc.rise_gain, svc.rise_below_m, svc.rise_beyond_m),
         )
 
 
