@@ -335,21 +335,43 @@ def test_welded_joints_hold_the_nominal_posture_where_the_full_robot_would(world
         free.close()
 
 
+def _containers(root, depth: int = 6) -> dict[int, int]:
+    """The containers reachable from ``root`` (lists, dicts, sets, deques, tuples): {id: items held}.
+
+    Walked through the objects' attributes and containers (not into modules, classes or
+    functions), each object once: a backlog kept anywhere in the client's own state is one of them.
+    """
+    import collections
+    import gc
+    import types
+
+    skip = (type, types.ModuleType, types.FunctionType, types.BuiltinFunctionType, types.MethodType, str, bytes)
+    kinds = (list, dict, set, frozenset, collections.deque, tuple)
+    seen, frontier, sizes = {id(root)}, [root], {}
+    for _ in range(depth):
+        nxt = []
+        for obj in frontier:
+            if isinstance(obj, kinds):
+                sizes[id(obj)] = len(obj)
+            for ref in gc.get_referents(obj):
+                if id(ref) not in seen and not isinstance(ref, skip):
+                    seen.add(id(ref))
+                    nxt.append(ref)
+        frontier = nxt
+    return sizes
+
+
 def test_a_real_time_client_stays_the_same_size_however_long_it_runs(small_grasp_set):
     """The client's messaging path (states out, commands in, statuses it never reads) holds no growing backlog.
 
     The client runs on a fake clock as fast as its physics steps; the service answers
-    every state with a command and a status. The allocations of the client's own code
-    (``cds_service/sim/``) are traced: after the first 1,500 ticks its mailboxes are full,
-    and the next 1,500 must add no more than the messages the mailboxes hold now instead of
-    then (those are bounded by their count, but a status's size varies with what it reports:
-    on a loaded machine the same 1,024 statuses grew by 156 KB), and the mailboxes hold no
-    more than their size. A kept backlog of the 1,500 statuses of 430-800 bytes would add
-    0.6-1.2 MB.
+    every state with a command and a status. Once its mailboxes are full, 1,500 more ticks
+    must leave no container reachable from the client fuller by more than a few items (the
+    mailboxes at their size, nothing else kept per message); a backlog of the statuses
+    that come meanwhile (at least 200) would add one item each to one container. (A measure of the client's traced bytes
+    was tried first: in CI it moved by 156-162 KB between two equal states of a loaded
+    run, as much as a backlog of the few hundred statuses a loaded service sends.)
     """
-    import sys
-    import tracemalloc
-
     rig = SimRig(small_grasp_set)
     t = [0.0]
 
@@ -358,22 +380,13 @@ def test_a_real_time_client_stays_the_same_size_however_long_it_runs(small_grasp
 
     boxes = (rig.client.statuses, rig.client.commands, rig.client.errors, rig.client.accepted)
 
-    def held(item) -> int:  # a message as its mailbox keeps it: bytes, or (receipt time, bytes)
-        return sys.getsizeof(item) + (sum(sys.getsizeof(x) for x in item) if isinstance(item, tuple) else 0)
+    def statuses_so_far():
+        return rig.client.statuses.qsize() + rig.client.statuses.dropped
 
-    def traced() -> int:
-        """The client's traced allocations, less the messages its mailboxes hold now."""
-        snap = tracemalloc.take_snapshot().filter_traces([tracemalloc.Filter(True, "*cds_service/sim/*")])
-        messages = sum(held(item) for box in boxes for item in list(box.queue))
-        assert all(box.qsize() <= box.maxsize for box in boxes)
-        return sum(stat.size for stat in snap.statistics("filename")) - messages
-
-    tracemalloc.start()
     try:
         rig.client.run_realtime(1500 * rig.client.dt, clock=lambda: t[0], sleep=sleep)
-        # The statuses come on Zenoh's thread: on a loaded machine the service lags, fewer than the
-        # mailbox's 1,024 have come after 1,500 ticks, and it would fill only in the second half
-        # (CI: 632 KB, then 788 KB). So the client runs on, 300 ticks at a time, until it is full.
+        # The statuses come on Zenoh's thread: on a loaded machine the service lags and fewer than the
+        # mailbox's 1,024 have come after 1,500 ticks. So the client runs on, 300 ticks at a time, until it is full.
         for _ in range(20):
             deadline = time.monotonic() + 2.0
             while not rig.client.statuses.full() and time.monotonic() < deadline:
@@ -381,23 +394,19 @@ def test_a_real_time_client_stays_the_same_size_however_long_it_runs(small_grasp
             if rig.client.statuses.full():
                 break
             rig.client.run_realtime(300 * rig.client.dt, clock=lambda: t[0], sleep=sleep)
-        assert rig.client.statuses.full()  # the measure's premise: every mailbox full before it
-        first = traced()
+        assert rig.client.statuses.full()  # the measure's premise: every status mailbox full before it
+        first, came = _containers(rig.client), statuses_so_far()
         rig.client.run_realtime(1500 * rig.client.dt, clock=lambda: t[0], sleep=sleep)
-        second = traced()
-
-        def statuses_so_far():
-            return rig.client.statuses.qsize() + rig.client.statuses.dropped
-
         deadline = time.monotonic() + 5.0  # the last ones are still on their way on Zenoh's thread
-        while statuses_so_far() <= 1500 and time.monotonic() < deadline:
+        while statuses_so_far() - came < 200 and time.monotonic() < deadline:
             time.sleep(0.01)
-        statuses = statuses_so_far()
+        second, came = _containers(rig.client), statuses_so_far() - came
+        assert all(box.qsize() <= box.maxsize for box in boxes)
     finally:
-        tracemalloc.stop()
         rig.close()
-    assert statuses > 1500  # the service's statuses did come (and were not read)
-    assert second - first < 150_000, (first, second)
+    assert came >= 200  # statuses did come meanwhile (and were not read)
+    grown = max(n - first.get(k, 0) for k, n in second.items())  # the most any one container gained
+    assert grown < 100, (grown, came)
 
 
 def test_a_held_link_stays_where_it_was_held_merged_into_its_parent_or_not():

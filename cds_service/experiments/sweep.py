@@ -21,9 +21,9 @@ A spec (TOML) names the seeds, the modes and blocks of cells::
 
 Keys a block may set (:data:`SWEEP_KEYS`): ``scenario``, ``label``, ``modes``, every
 scenario parameter (:data:`~cds_service.sim.scenarios.PARAMETERS`: ``onset_m``, ``jump_m``,
-``flight_s``, ``hold_s``, ``grasp``, ``clearance_m``), the hand speed's scale ``speed_scale`` (the service's
-``speed_scale``), the master's lift ``rise_gain`` (the service's) and a gain override ``alpha``
-with ``beta`` (the service's ``gains``). A
+``flight_s``, ``hold_s``, ``grasp``, ``clearance_m``, ``jump_angle_deg``), the hand speed's
+scale ``speed_scale`` (the service's ``speed_scale``), the master's lift ``rise_gain`` (the
+service's) and a gain override ``alpha`` with ``beta`` (the service's ``gains``). A
 value is a number (every trial), a list (a grid axis), or, for a scenario parameter,
 ``{between = [lo, hi]}``: the scenario's own draw per trial. A spec with an unknown key, a
 value outside its range or an empty grid is refused before anything runs, naming the key.
