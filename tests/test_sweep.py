@@ -153,7 +153,7 @@ def test_a_trial_gives_the_same_row_whatever_its_worker_ran_before(grasp_set_dat
     def task(scenario, seed):
         return {"scenario": scenario, "mode": "coupled", "seed": seed, "params": {}, "overrides": {}}
 
-    figures = ("success", "lifted_m", "premature_closure", "first_contact_s", "time_to_grasp_s", "reopen_rad")
+    figures = ("success", "premature_closure", "first_contact_s", "reopen_rad")
     worker = TrialWorker(grasp_set_data)
     try:
         first = worker.run(task("held_hand", 1001))["row"]
@@ -163,6 +163,11 @@ def test_a_trial_gives_the_same_row_whatever_its_worker_ran_before(grasp_set_dat
         worker.close()
     assert first["error"] is None and again["error"] is None
     assert {k: again[k] for k in figures} == {k: first[k] for k in figures}
+    # The end of the reach is read from the service's status, which can arrive over Zenoh a tick
+    # earlier or later on a loaded machine (docs/decisions.md): the grasp's time within that tick,
+    # and the lift that starts from it within a millimetre (CI: 4.76 against 4.77 s, 0.06 mm).
+    assert again["time_to_grasp_s"] == pytest.approx(first["time_to_grasp_s"], abs=0.01 + 1e-9)
+    assert again["lifted_m"] == pytest.approx(first["lifted_m"], abs=1e-3)
 
 
 # -- on Ray ----------------------------------------------------------------------------------------
