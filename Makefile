@@ -18,11 +18,11 @@ demo: $(STAMP)
 	$(BIN)/cds demo --out $(OUT)
 
 # The full tables and the success maps: the shipped spec through `cds sweep` (about an
-# hour on 2 cores; --resume picks up an interrupted run), then docs/sweeps-paper/.
-# RAY_ADDRESS=HOST:PORT runs it on a cluster.
+# hour on 2 cores; --resume picks up an interrupted run), then docs/sweeps-paper/ and the
+# README's caption under the map. RAY_ADDRESS=HOST:PORT runs it on a cluster.
 experiments: $(STAMP)
 	$(BIN)/cds sweep sweeps/paper.toml --out out/sweeps/paper --model $(OUT)/grasp_set.json --resume
-	$(BIN)/cds sweep report out/sweeps/paper/trials.parquet --out docs/sweeps-paper --model $(OUT)/grasp_set.json
+	$(BIN)/cds sweep report out/sweeps/paper/trials.parquet --out docs/sweeps-paper --model $(OUT)/grasp_set.json --caption README.md
 
 # One worker a core (pytest-xdist); the tests on the session's Ray cluster share one worker.
 test: $(STAMP)

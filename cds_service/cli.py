@@ -545,11 +545,11 @@ def _cmd_sweep(args) -> int:
             raise SweepError("cds sweep report RESULTS.parquet: name the results file")
         results = Path(args.results)
         out = Path(args.out) if args.out else results.parent / "report"
-        for path in report(results, out, model=args.model, earlier=args.against):
+        for path in report(results, out, model=args.model, earlier=args.against, caption_file=args.caption):
             print(f"wrote {path}")
         return 0
-    if args.against:
-        raise SweepError("--against is for cds sweep report RESULTS.parquet")
+    if args.against or args.caption:
+        raise SweepError("--against and --caption are for cds sweep report RESULTS.parquet")
     if args.results:
         raise SweepError(f"cds sweep SPEC: one spec, got also {args.results!r} (cds sweep report RESULTS for a report)")
     spec = load_spec(args.spec)  # refused here, before anything runs
@@ -927,6 +927,12 @@ def _add_sweep(sub) -> None:
         default=None,
         help="grasp set when the spec names none (default out/demo/grasp_set.json, learned if absent); "
         "report: the sweep's grasp set, for the gains' relation",
+    )
+    sweep.add_argument(
+        "--caption",
+        default=None,
+        metavar="FILE",
+        help="report: a file (the README) whose caption markers take the overview's figures (docs/sweeps.md)",
     )
     sweep.add_argument(
         "--against",

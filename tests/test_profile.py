@@ -88,7 +88,7 @@ def _icub_text() -> str:
         (("at_least = 0.05 }", "at_least = -0.05 }"), r"arms.r.reopen.at_least: must be > 0"),
         (("jump_sign = -1", "jump_sign = -1\nfloor_z = 0.0"), r"scene.floor_z: must lie below the table top"),
         (
-            ("jump_sign = -1", "jump_sign = -1\njump_direction = [1.0, 1.0]"),
+            ("jump_direction = [1.0, 0.0]", "jump_direction = [1.0, 1.0]"),
             r"scene.jump_direction: must be of unit length, got \[1, 1\]",
         ),
         (("[urdf]\n", "[learning]\nfinger_margin = 3.0\n\n[urdf]\n"), r"learning.finger_margin: unknown key"),

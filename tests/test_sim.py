@@ -206,7 +206,7 @@ def test_a_jump_into_the_hand_is_refused_and_the_object_stays_where_it_rested(ri
     """At 2 cm the jump along the cylinder's axis leaves its body between the open fingers: with a clearance, refused."""
     runner = ScenarioRunner(rig.client, coupled=True)
     late = {"onset_m": 0.02, "jump_m": 0.04}
-    made = runner.run("target_jump", seed=1, params=scenario_params("target_jump", **late))
+    made = runner.run("target_jump", seed=1, params=scenario_params("target_jump", clearance_m=0.0, **late))
     assert not made.refused and made.jump_clearance_m is not None  # without a clearance the jump is made
     clearance = made.jump_clearance_m + 0.005  # the same trial, asked to keep 5 mm more than it had
     res = runner.run(

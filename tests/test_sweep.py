@@ -356,3 +356,58 @@ def test_the_failure_table_names_the_link_that_first_touched_a_lost_object():
     assert "the object fell off its stand (first touched by r_thumb_2_link) 2" in text
     assert "the object fell off its stand (first touched by r_hand) 1" in text
     assert "the hand stalled short of the object 1" in text and "r_index_3" not in text
+
+
+def test_the_caption_gives_the_overviews_figures_and_leaves_the_rest_of_the_file(tmp_path):
+    """``--caption FILE``: the overview's pooled counts go between the file's markers, nothing else changes."""
+    from cds_service.experiments.sweep_report import CAPTION_MARKERS
+
+    rows = [
+        {"label": "jump", "scenario": "target_jump", "mode": m, "seed": s, "sweep": "t", "key": f"{m}{o}{j}{s}",
+         "settings": json.dumps({"onset_m": o, "jump_m": j}), "success": m == "coupled" or (s == 0 and o == 0.1),
+         "refused": m == "coupled" and o == 0.02 and j == 0.04 and s == 3, "reopen_rad": 0.0, "error": None}
+        for m in ("coupled", "clocked") for o in (0.02, 0.1) for j in (0.04, 0.07) for s in range(4)
+    ]  # fmt: skip
+    write_rows(tmp_path / "r.parquet", rows)
+    begin, end = CAPTION_MARKERS
+    readme = tmp_path / "README.md"
+    readme.write_text(f"# Title\n\n![map](overview.png)\n\n{begin}\nold figures\n{end}\n\nMore text.\n")
+    files = report(tmp_path / "r.parquet", tmp_path / "rep", caption_file=readme)
+    assert readme in files
+    text = readme.read_text()
+    assert text.startswith("# Title\n\n![map](overview.png)\n\n" + begin + "\n") and text.endswith(
+        end + "\n\nMore text.\n"
+    )
+    assert "old figures" not in text
+    line = "- **jump**, at onset_m = 0.02, 0.1 (pooled over jump_m): coupled 7/7, 8/8 (1 refused); clocked 0/8, 2/8."
+    assert line in text
+    broken = tmp_path / "broken.md"
+    broken.write_text(f"{begin}\nno end marker\n")
+    with pytest.raises(SweepError, match="must hold"):
+        report(tmp_path / "r.parquet", tmp_path / "rep2", caption_file=broken)
+    assert broken.read_text() == f"{begin}\nno end marker\n" and not (tmp_path / "rep2").exists()
+
+
+def test_the_readmes_caption_holds_the_figures_of_the_shipped_report():
+    """The README's caption under the map is what ``cds sweep report --caption`` writes from docs/sweeps-paper."""
+    import re
+    from pathlib import Path
+
+    from cds_service.experiments.sweep_report import CAPTION_MARKERS, read_report
+
+    root = Path(__file__).resolve().parents[1]
+    begin, end = CAPTION_MARKERS
+    block = (root / "README.md").read_text().split(begin)[1].split(end)[0]
+    table = read_report(root / "docs" / "sweeps-paper" / "report.md")
+    lines = [ln for ln in block.splitlines() if ln.startswith("- **")]
+    assert lines, "the README has no caption lines between its markers"
+    for ln in lines:
+        label, axis, values = re.match(r"- \*\*(\S+)\*\*, at (\S+) = ([^(:]+)", ln).groups()
+        for mode, counts in re.findall(r"(coupled|uncoupled|clocked) ((?:[\d/-]+(?:, )?)+)", ln):
+            for value, shown in zip(values.strip().split(", "), counts.split(", "), strict=True):
+                pooled = [
+                    c
+                    for (lb, m, cell), c in table.items()
+                    if lb == label and m == mode and f"{axis}={value}" in cell.split()
+                ]
+                assert shown == f"{sum(s for s, _ in pooled)}/{sum(n for _, n in pooled)}", (ln, mode, value)

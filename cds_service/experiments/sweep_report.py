@@ -16,7 +16,19 @@ from pathlib import Path
 
 from .._numeric import wilson
 
-__all__ = ["wilson", "cells", "report", "format_markdown", "figures", "failures", "read_report", "against"]
+__all__ = [
+    "wilson",
+    "cells",
+    "report",
+    "format_markdown",
+    "figures",
+    "failures",
+    "read_report",
+    "against",
+    "caption",
+    "write_caption",
+    "CAPTION_MARKERS",
+]
 
 _MODES = ("coupled", "uncoupled", "clocked")
 #: Axes first in tables and on a heat map's x: the scenario, then the perturbation's instant.
@@ -330,6 +342,17 @@ def _plot_heat(out: Path, label: str, rows: list[dict], axes: tuple[str, str]) -
     return path
 
 
+def _panels(rows: list[dict]) -> list[tuple[str, list[dict], str, list[str]]]:
+    """The overview's panels: per label with a numeric axis, (label, its rows, its first axis, the axes pooled)."""
+    panels = []
+    for label in dict.fromkeys(r["label"] for r in rows):
+        lrows = [r for r in rows if r["label"] == label]
+        axes = _numeric_axes(lrows)
+        if axes:
+            panels.append((label, lrows, axes[0], axes[1:]))
+    return panels
+
+
 def _plot_overview(out: Path, rows: list[dict]) -> Path | None:
     """One panel per label with a numeric axis: success against its first axis (the others pooled), per mode."""
     import matplotlib
@@ -337,12 +360,7 @@ def _plot_overview(out: Path, rows: list[dict]) -> Path | None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    panels = []
-    for label in dict.fromkeys(r["label"] for r in rows):
-        lrows = [r for r in rows if r["label"] == label]
-        axes = _numeric_axes(lrows)
-        if axes:
-            panels.append((label, lrows, axes[0], axes[1:]))
+    panels = _panels(rows)
     if not panels:
         return None
     fig, axs = plt.subplots(1, len(panels), figsize=(3.7 * len(panels), 3.2), squeeze=False)
@@ -359,6 +377,61 @@ def _plot_overview(out: Path, rows: list[dict]) -> Path | None:
     return path
 
 
+def caption(rows: list[dict]) -> str:
+    """The overview's figures in words: per panel and mode, successes/trials at each value of its axis.
+
+    The lines ``cds sweep report --caption FILE`` puts between the file's :data:`CAPTION_MARKERS`
+    (the README's caption under the overview), so that no figure there is typed in. Refused
+    trials (not trials of the hand) are named apart.
+    """
+    lines = []
+    for label, lrows, axis, pooled in _panels(rows):
+        counts = cells(lrows, (axis,))
+        values = sorted({json.loads(k[2][0]) for k in counts})
+        head = f"- **{label}**, at {axis} = {', '.join(str(v) for v in values)}"
+        head += f" (pooled over {', '.join(pooled)}):" if pooled else ":"
+        parts = []
+        for mode in _MODES:
+            at = {json.loads(k[2][0]): c for k, c in counts.items() if k[1] == mode}
+            if not at:
+                continue
+            text = f"{mode} " + ", ".join(f"{at[v]['successes']}/{at[v]['n']}" if v in at else "-" for v in values)
+            refused = sum(c["refused"] for c in at.values())
+            parts.append(text + (f" ({refused} refused)" if refused else ""))
+        lines.append(head + " " + "; ".join(parts) + ".")
+    return "\n".join(lines) + "\n"
+
+
+#: The lines of a file between these two are the caption ``cds sweep report --caption FILE`` writes.
+CAPTION_MARKERS = ("<!-- cds sweep report: caption -->", "<!-- /cds sweep report: caption -->")
+
+
+def _split_caption(path) -> tuple[str, str]:
+    """The file's text before its first marker (included) and from its second; SweepError if it has not both."""
+    from .sweep import SweepError
+
+    path = Path(path)
+    if not path.is_file():
+        raise SweepError(f"--caption {path}: no such file")
+    old = path.read_text()
+    begin, end = CAPTION_MARKERS
+    if old.count(begin) != 1 or old.count(end) != 1 or old.index(begin) > old.index(end):
+        raise SweepError(f"--caption {path}: the file must hold {begin!r} and then {end!r}, once each")
+    head, rest = old.split(begin)
+    return head + begin, end + rest.split(end)[1]
+
+
+def write_caption(path, text: str) -> Path:
+    """Put ``text`` between the :data:`CAPTION_MARKERS` in the file at ``path``; nothing else in it changes.
+
+    Raises:
+        SweepError: the file is missing, or does not hold each marker once, in order (it is left as it was).
+    """
+    head, tail = _split_caption(path)
+    Path(path).write_text(f"{head}\n{text}{tail}")
+    return Path(path)
+
+
 def _numeric_axes(lrows: list[dict]) -> list[str]:
     return [a for a in _axes(lrows) if all(isinstance(json.loads(r["settings"]).get(a), int | float) for r in lrows)]
 
@@ -367,12 +440,13 @@ def _safe(label: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in label)
 
 
-def report(results, out_dir, model=None, earlier=None) -> list[Path]:
+def report(results, out_dir, model=None, earlier=None, caption_file=None) -> list[Path]:
     """Write ``report.md`` and the plots for the rows in ``results`` (Parquet) to ``out_dir``; return the files.
 
     With ``model`` (the grasp set the sweep ran), the report also gives the relation the
     gains were predicted by; with ``earlier`` (an earlier ``report.md``), the success counts
-    beside that run's (:func:`against`).
+    beside that run's (:func:`against`); with ``caption_file`` (a file holding the
+    :data:`CAPTION_MARKERS`), the overview's figures (:func:`caption`) go between its markers.
     """
     from .demo import gains_report
     from .rows import read_rows
@@ -384,6 +458,8 @@ def report(results, out_dir, model=None, earlier=None) -> list[Path]:
     if not rows:
         raise SweepError(f"no trials in {results}")
     before = read_report(earlier) if earlier is not None else None  # read first: it may be the file written below
+    if caption_file is not None:
+        _split_caption(caption_file)  # refused before anything is written
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -423,4 +499,6 @@ def report(results, out_dir, model=None, earlier=None) -> list[Path]:
     overview = _plot_overview(out, rows)
     if overview is not None:
         written.append(overview)
+    if caption_file is not None:  # the overview's figures; none if no label has a numeric axis
+        written.append(write_caption(caption_file, caption(rows) if overview is not None else "(no overview)\n"))
     return written

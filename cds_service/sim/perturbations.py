@@ -57,6 +57,9 @@ _REAIM_M = 0.005
 APPROACH_M_S = 0.25
 #: How far from the object's new place a jump looks for the robot's nearest link [m] (``jump_clearance_m``).
 JUMP_CLEARANCE_WATCH_M = 0.05
+#: A target jump's default clearance [m]: the object is put only where no link of the robot is within this
+#: (the jump is a perturbation of the target, not a collision with it; docs/decisions.md, "The late jump").
+JUMP_CLEARANCE_M = 0.01
 #: The palm counts as turned up within this angle of facing up [deg].
 _PALM_UP_DEG = 30.0
 #: The catch receives the ball this far behind the power-grasp axis, towards the wrist [m].
@@ -95,8 +98,8 @@ class ScenarioParams:
         clearance_m: A target jump is made only where no link of the robot is within this
             of the object at its new place (the physics' closest points at the instant of the
             jump) [m]; a jump that cannot be made is refused, and the trial says so
-            (:attr:`~cds_service.sim.scenarios.TrialResult.refused`). 0 makes every jump asked for.
-            One number, not a range.
+            (:attr:`~cds_service.sim.scenarios.TrialResult.refused`). Default
+            :data:`JUMP_CLEARANCE_M`; 0 makes every jump asked for. One number, not a range.
         jump_angle_deg: A target jump's direction turned by this in the table's plane (counter-clockwise
             seen from above) from the scene's ``jump_direction`` [deg]; one number, not a range.
     """
@@ -106,7 +109,7 @@ class ScenarioParams:
     flight_s: tuple[float, float] = (1.2, 1.2)
     hold_s: tuple[float, float] = (0.6, 1.0)
     grasp: str = "power_palm_down"
-    clearance_m: float = 0.0
+    clearance_m: float = JUMP_CLEARANCE_M
     jump_angle_deg: float = 0.0
 
     def __post_init__(self) -> None:
