@@ -89,6 +89,9 @@ class ServiceSection:
         0.03, "the lift acts while the hand is less than this above the target [m]", range=(0.0, 0.5)
     )
     rise_beyond_m: float = _opt(0.02, "and farther than this from the target sideways [m]", range=(0.0, 0.5))
+    rise_skip_grasps: list = _opt(
+        [], "grasps the lift leaves out: a grasp whose hand comes from below (the iCub's palm-up catch)"
+    )
     gains: list = _opt(
         [],
         "[alpha, beta] used at every perturbation instead of the ones predicted from the hand's speed"

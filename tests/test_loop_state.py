@@ -232,3 +232,16 @@ def test_the_loop_keeps_its_state_in_few_fields(small_grasp_set):
     loop = _loop(small_grasp_set)
     assert len(vars(loop)) <= 15, sorted(vars(loop))
     assert isinstance(loop.state, LoopState)
+
+
+def test_the_lift_acts_on_every_grasp_but_those_the_config_skips(small_grasp_set):
+    """The iCub's profile lifts the master of its palm-down and pinch reaches, not of the palm-up catch."""
+    from cds_service.errors import ConfigError
+
+    loop = _loop(small_grasp_set)  # the iCub profile's own [config]
+    assert loop.config.service.rise_gain > 0.0 and loop.config.service.rise_skip_grasps == ["power_palm_up"]
+    assert loop.setup.new_controller("power_palm_up").rise.gain == 0.0
+    for grasp in ("power_palm_down", "pinch"):
+        assert loop.setup.new_controller(grasp).rise.gain == loop.config.service.rise_gain
+    with pytest.raises(ConfigError, match=r"rise_skip_grasps = \['palm_upp'\]: no grasp 'palm_upp' in the grasp set"):
+        _loop(small_grasp_set, **{"service.rise_skip_grasps": ["palm_upp"]})

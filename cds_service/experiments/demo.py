@@ -276,26 +276,37 @@ def _plots(out: Path, logs: dict) -> list[Path]:
     written.append(path)
 
     jumps = {m: e for m in ("coupled", "uncoupled") if (e := logs.get(("target_jump", m))) and e["log"].get("t")}
-    if not jumps:  # a run without the target jump (e.g. `--scenarios reach`) has no path to draw
-        return written
-    fig, ax = plt.subplots(figsize=(5, 4.5))
-    for mode, style in (("coupled", "-"), ("uncoupled", "--")):
+    if jumps:  # a run without the target jump (e.g. `--scenarios reach`) has no path to draw
+        written.append(_plot_hand_path(out, jumps))
+    return written
+
+
+def _plot_hand_path(out: Path, jumps: dict) -> Path:
+    """The target jump seen from above: per mode the hand's path, the object before and after the jump, where it ended."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for mode, style, colour in (("coupled", "-", "tab:blue"), ("uncoupled", "--", "tab:red")):
         if (entry := jumps.get(mode)) is None:
             continue
-        hand, obj = np.array(entry["log"]["hand"]), np.array(entry["log"]["object"])
-        ax.plot(hand[:, 1], hand[:, 0], style, label=f"hand, {mode}")
-        ax.plot(obj[[0, -1], 1], obj[[0, -1], 0], "o", ms=6, label=f"object before / after the jump ({mode})")
+        log = entry["log"]
+        hand, obj = np.array(log["hand"]), np.array(log["object"])
+        ax.plot(hand[:, 1], hand[:, 0], style, color=colour, label=f"hand, {mode}")
+        ax.plot(obj[0, 1], obj[0, 0], "o", mfc="none", color=colour, ms=7, label=f"object before the jump ({mode})")
+        if entry["onset_s"] is not None:
+            moved = obj[min(int(np.searchsorted(log["t"], entry["onset_s"])) + 1, len(obj) - 1)]
+            ax.plot(moved[1], moved[0], "o", color=colour, ms=6, label=f"object after the jump ({mode})")
+        ax.plot(obj[-1, 1], obj[-1, 0], "x", color=colour, ms=7, label=f"object at the trial's end ({mode})")
     ax.set_xlabel("y [m] (robot's right)")
     ax.set_ylabel("x [m] (backward)")
     ax.set_title("Target jump: the hand's path, seen from above", fontsize=9)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
     ax.set_aspect("equal")
     fig.tight_layout()
     path = out / "hand_path_target_jump.png"
     fig.savefig(path, dpi=110)
     plt.close(fig)
-    written.append(path)
-    return written
+    return path
 
 
 def _model_index_joint(grasp_set, grasp: str, distance: np.ndarray, profile=None) -> np.ndarray:

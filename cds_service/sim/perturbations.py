@@ -89,7 +89,7 @@ class ScenarioParams:
     Attributes:
         onset_m: The hand's distance from the object at the perturbation [m] (the
             instant: the reach starts about 0.24 m out).
-        jump_m: The target's sideways jump (``target_jump``), the ball's landing point
+        jump_m: The target's jump (``target_jump``, along the scene's ``jump_direction``), the ball's landing point
             aside of where it rested (``falling_object``) [m].
         flight_s: The tossed ball's flight, from its release to the catch height [s].
         hold_s: How long the held hand is held (``held_hand``) [s].
@@ -249,7 +249,7 @@ class Reach(Scenario):
 
 
 class TargetJump(Scenario):
-    """Figs. 10-11: the target jumps sideways late in the reach, away from the side the hand comes from."""
+    """Figs. 10-11: the target jumps late in the reach, along the scene's ``jump_direction``, if the robot is clear there."""
 
     name = "target_jump"
     defaults = {"onset_m": (0.02, 0.035), "jump_m": (0.07, 0.09)}

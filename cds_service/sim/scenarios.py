@@ -12,9 +12,11 @@ Scenarios (Shukla & Billard 2011, Sec. V), each with the sentence of the paper i
 - ``target_jump`` (Figs. 10-11): "a fixed target which is suddenly shifted to the
   right just before the completion of the task". The jump comes in the closing
   phase, with the hand 2-3.5 cm from the object (after the demonstrations'
-  aperture peak, about 5 cm out), and moves the object 7-9 cm sideways, away from
-  the side the hand comes from (as the demonstrations' targets jump), so that the
-  hand's new distance lies beyond the peak: the coupled fingers must re-open.
+  aperture peak, about 5 cm out), and moves the object 7-9 cm in the table's plane
+  along the robot profile's ``scene.jump_direction`` (the iCub's: across the cylinder's
+  axis, towards the robot), so that the hand's new distance lies beyond the peak: the
+  coupled fingers must re-open. The object goes only where no link of the robot is
+  within ``clearance_m`` (10 mm) of it; a jump that cannot be made so is refused.
 - ``falling_object`` (Fig. 12): "the object is made to reappear at another
   location, however not supported against gravity so that it starts falling.
   This requires a fast adaptation from palm-down to palm-up grasp". Just before

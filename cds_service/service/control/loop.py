@@ -208,10 +208,21 @@ class ControlLoop:
 
 
 def _robot(config: Config, grasp_set: GraspSet) -> tuple[RobotProfile, ArmProfile]:
-    """The configured robot profile and arm; ConfigError for a grasp set learned for another hand (both motor counts)."""
+    """The configured robot profile and arm.
+
+    Raises:
+        ConfigError: a grasp set learned for another hand (both motor counts), or a grasp the
+            lift is to skip (``rise_skip_grasps``) that neither the grasp set nor the profile has.
+    """
     profile = load_profile(config.robot.profile)
     arm = profile.arm(config.service.side)
     robot = profile.name
+    for name in config.service.rise_skip_grasps:
+        if name not in grasp_set.names and name not in profile.grasps:
+            raise ConfigError(
+                f"[service] rise_skip_grasps = {config.service.rise_skip_grasps}: no grasp {name!r} in the grasp set"
+                f" ({', '.join(grasp_set.names)}) or in robot {robot!r}'s profile ({', '.join(profile.grasps)})"
+            )
     for name in grasp_set.names:
         n = len(grasp_set[name].final_fingers)
         if n != arm.hand.n_motors:

@@ -100,7 +100,7 @@ class LoopSetup:
             clocked=svc.clocked,
             speed_scale=svc.speed_scale,
             gains=tuple(svc.gains) if svc.gains else None,
-            rise=Rise(svc.rise_gain, svc.rise_below_m, svc.rise_beyond_m),
+            rise=Rise(0.0 if grasp in svc.rise_skip_grasps else svc.rise_gain, svc.rise_below_m, svc.rise_beyond_m),
         )
 
 
