@@ -440,34 +440,15 @@ def _safe(label: str) -> str:
     return "".join(c if c.isalnum() or c in "-_" else "_" for c in label)
 
 
-def report(results, out_dir, model=None, earlier=None, caption_file=None) -> list[Path]:
-    """Write ``report.md`` and the plots for the rows in ``results`` (Parquet) to ``out_dir``; return the files.
-
-    With ``model`` (the grasp set the sweep ran), the report also gives the relation the
-    gains were predicted by; with ``earlier`` (an earlier ``report.md``), the success counts
-    beside that run's (:func:`against`); with ``caption_file`` (a file holding the
-    :data:`CAPTION_MARKERS`), the overview's figures (:func:`caption`) go between its markers.
-    """
+def _report_text(rows: list[dict], name: str, model, before: dict | None, earlier) -> str:
+    """``report.md``: the tables, the figures, the failures; the gains' relation with ``model``; ``before`` beside."""
     from .demo import gains_report
-    from .rows import read_rows
-    from .sweep import SweepError
 
-    if not Path(results).is_file():
-        raise SweepError(f"no results file at {results}")
-    rows = read_rows(results)
-    if not rows:
-        raise SweepError(f"no trials in {results}")
-    before = read_report(earlier) if earlier is not None else None  # read first: it may be the file written below
-    if caption_file is not None:
-        _split_caption(caption_file)  # refused before anything is written
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    written = []
     commits = sorted({str(r.get("commit")) for r in rows})
     nodes = sorted({str(r.get("node_id"))[:8] for r in rows if r.get("node_id")})
     text = (
         f"# Sweep report: {', '.join(sorted({r['sweep'] for r in rows}))}\n\n"
-        f"Written by `cds sweep report` from {len(rows)} trial(s) in `{Path(results).name}` "
+        f"Written by `cds sweep report` from {len(rows)} trial(s) in `{name}` "
         f"(code {', '.join(commits)}; {len(nodes)} Ray node(s)). Each cell: successes/trials "
         "[Wilson 95 % interval]. The learned models are the same on every OpenBLAS kernel (`cds bench "
         "kernels`); a trial's contacts can still tip on the rounding of the run, so another CPU's counts "
@@ -486,6 +467,32 @@ def report(results, out_dir, model=None, earlier=None, caption_file=None) -> lis
         )
     if before is not None:
         text += "\n## Against an earlier run\n\n" + against(rows, before, f"`{earlier}`")
+    return text
+
+
+def report(results, out_dir, model=None, earlier=None, caption_file=None) -> list[Path]:
+    """Write ``report.md`` and the plots for the rows in ``results`` (Parquet) to ``out_dir``; return the files.
+
+    With ``model`` (the grasp set the sweep ran), the report also gives the relation the
+    gains were predicted by; with ``earlier`` (an earlier ``report.md``), the success counts
+    beside that run's (:func:`against`); with ``caption_file`` (a file holding the
+    :data:`CAPTION_MARKERS`), the overview's figures (:func:`caption`) go between its markers.
+    """
+    from .rows import read_rows
+    from .sweep import SweepError
+
+    if not Path(results).is_file():
+        raise SweepError(f"no results file at {results}")
+    rows = read_rows(results)
+    if not rows:
+        raise SweepError(f"no trials in {results}")
+    before = read_report(earlier) if earlier is not None else None  # read first: it may be the file written below
+    if caption_file is not None:
+        _split_caption(caption_file)  # refused before anything is written
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    written = []
+    text = _report_text(rows, Path(results).name, model, before, earlier)
     path = out / "report.md"
     path.write_text(text)
     written.append(path)
