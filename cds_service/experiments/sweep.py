@@ -44,11 +44,12 @@ import subprocess
 import sys
 import time
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 
+from ..config import ServiceSection
 from ..errors import CDSError
 from ..sim.scenarios import MODES, PARAMETERS, SCENARIOS
 from .rows import read_rows, write_rows
@@ -70,8 +71,10 @@ __all__ = [
 
 #: Sweepable keys that set the service rather than the scenario.
 SERVICE_KEYS = ("speed_scale", "alpha", "beta", "rise_gain")
-#: The hand speed's scale may lie in this range (the service's ``speed_scale``).
-_SPEED_SCALE = (0.2, 5.0)
+#: The ranges the service's options allow the sweepable numbers (read from the options themselves).
+_SERVICE_RANGES = {
+    f.name: f.metadata["range"] for f in fields(ServiceSection) if f.name in ("speed_scale", "rise_gain")
+}
 _BLOCK_KEYS = ("scenario", "label", "modes", "draws")
 #: Every key a block may sweep: the scenarios' parameters and the service's.
 SWEEP_KEYS = (*PARAMETERS, *SERVICE_KEYS)
@@ -222,14 +225,10 @@ def _check_settings(scenario: str, settings: dict, where: str) -> None:
         scenario_params(scenario, **{k: tuple(v) if isinstance(v, list) else v for k, v in params.items()})
     except CDSError as exc:
         raise SweepError(f"{where}: {exc}") from None
-    if "speed_scale" in settings:
-        s = settings["speed_scale"]
-        if isinstance(s, bool) or not isinstance(s, int | float) or not (_SPEED_SCALE[0] <= s <= _SPEED_SCALE[1]):
-            raise SweepError(f"{where} speed_scale = {s!r}: must lie in [{_SPEED_SCALE[0]:g}, {_SPEED_SCALE[1]:g}]")
-    if "rise_gain" in settings:
-        g = settings["rise_gain"]
-        if isinstance(g, bool) or not isinstance(g, int | float) or not (0.0 <= g <= 10.0):
-            raise SweepError(f"{where} rise_gain = {g!r}: must lie in [0, 10]")
+    for key, (lo, hi) in _SERVICE_RANGES.items():  # in the range the service's option allows
+        v = settings.get(key, lo)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not (lo <= v <= hi):
+            raise SweepError(f"{where} {key} = {v!r}: must lie in [{lo:g}, {hi:g}]")
     if ("alpha" in settings) != ("beta" in settings):
         raise SweepError(f"{where}: the gain override sets alpha and beta together")
     for k in ("alpha", "beta"):

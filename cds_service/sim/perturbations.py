@@ -113,8 +113,8 @@ class ScenarioParams:
     jump_angle_deg: float = 0.0
 
     def __post_init__(self) -> None:
-        for name, hi in (("clearance_m", JUMP_CLEARANCE_WATCH_M), ("jump_angle_deg", 180.0)):
-            c, lo = getattr(self, name), (0.0 if name == "clearance_m" else -180.0)
+        for name, lo, hi in (("clearance_m", 0.0, JUMP_CLEARANCE_WATCH_M), ("jump_angle_deg", -180.0, 180.0)):
+            c = getattr(self, name)
             if isinstance(c, bool) or not isinstance(c, int | float) or not lo <= c <= hi:
                 raise CDSError(f"{name} must be one number in [{lo:g}, {hi:g}], got {c!r}")
             object.__setattr__(self, name, float(c))
