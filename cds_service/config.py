@@ -116,6 +116,18 @@ class ServiceSection:
     )
     workspace_min: list = _opt([-0.65, -0.15, -0.40], "workspace box, lower corner in the world frame [m]", length=3)
     workspace_max: list = _opt([0.05, 0.55, 0.35], "workspace box, upper corner in the world frame [m]", length=3)
+    body_margin_m: float = _opt(
+        0.02,
+        "a target closer than this to a part of the robot's body (the profile's [body], but the reaching arm's own)"
+        " is refused [m]",
+        range=(0.0, 0.2),
+    )
+    table_margin_m: float = _opt(
+        0.02,
+        "a target over the profile's scene table less than this above its top is refused [m]",
+        range=(0.0, 0.2),
+    )
+    scene_table: bool = _opt(True, "the profile's scene table is there: targets below its top are refused")
     pinch_grasps: list = _opt(["pinch"], "grasps controlled at the pinch frame (others: the power-grasp frame)")
     status_rate_hz: float = _opt(
         100.0, "telemetry rate [Hz]: status every max(1, rate_hz / status_rate_hz) ticks", range=(0.1, 2000.0)

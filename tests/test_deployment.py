@@ -534,7 +534,7 @@ def test_the_router_acl_covers_the_ros2_topics_as_it_covers_the_native_keys(tmp_
 def test_only_the_service_answers_queries_and_speaks_on_its_keys_through_the_router(tmp_path, small_grasp_set):
     pytest.importorskip("zenoh")
     pytest.importorskip("placo")
-    from cds_service.service.protocol import decode_json, encode_json
+    from cds_service.service.protocol import decode_json, decode_reply, encode_json
     from cds_service.service.session import open_session
 
     router, node, port = _routed_service(
@@ -561,7 +561,7 @@ def test_only_the_service_answers_queries_and_speaks_on_its_keys_through_the_rou
             sim.put("cds/icub/status", encode_json({"phase": "SPOOFED-BY-SIM"}))  # only the service may
         replies = [decode_json(r.ok.payload.to_bytes()) for r in operator.get("cds/icub/query/health", timeout=3.0)]
         assert len(replies) == 1 and replies[0]["phase"] != "SPOOFED-BY-SIM" and replies[0]["clock"] == "lockstep"
-        models = [decode_json(r.ok.payload.to_bytes()) for r in operator.get("cds/icub/query/models", timeout=3.0)]
+        models = [decode_reply(r.ok.payload.to_bytes()) for r in operator.get("cds/icub/query/models", timeout=3.0)]
         assert len(models) == 1 and "joints" in models[0]
         tokens = [str(r.ok.key_expr) for r in operator.liveliness().get("cds/icub/alive/**", timeout=2.0) if r.ok]
         assert tokens == ["cds/icub/alive/service"]  # the service's own, once: the sim's copy never got through

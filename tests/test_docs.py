@@ -10,7 +10,7 @@ pytest.importorskip("placo")
 DOCS = Path(__file__).resolve().parents[1] / "docs"
 
 
-@pytest.mark.parametrize("page", ["robot.md", "robots.md"])
+@pytest.mark.parametrize("page", ["robot.md", "robots.md", "safety.md"])
 def test_the_python_blocks_of_the_page_run(page):
     blocks = re.findall(r"```python\n(.*?)```", (DOCS / page).read_text(), re.S)
     assert blocks, f"docs/{page} has no Python block"

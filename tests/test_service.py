@@ -19,7 +19,13 @@ from rigs import Rig, check_command  # noqa: E402
 
 from cds_service.config import load_config  # noqa: E402
 from cds_service.service.control.loop import ControlLoop  # noqa: E402
-from cds_service.service.protocol import decode_joint_command, decode_json, encode_joint_state, encode_json  # noqa: E402
+from cds_service.service.protocol import (
+    decode_joint_command,
+    decode_json,
+    decode_reply,
+    encode_joint_state,
+    encode_json,
+)  # noqa: E402
 from cds_service.service.session import open_session, peer_of  # noqa: E402
 from cds_service.service.transport.node import ServiceNode  # noqa: E402
 
@@ -82,6 +88,8 @@ def test_target_jump_applies_on_the_next_tick(rig):
         ("target", encode_json({"position": "here"}), "list of 3 numbers"),
         ("target", b'{"v": 1, "position": [NaN, 0, 0]}', "not valid JSON"),
         ("target", encode_json({"position": [5.0, 0.0, 0.0]}), "outside the workspace"),
+        ("target", encode_json({"position": [-0.02, 0.0, -0.05]}), "is inside the robot's body (torso)"),
+        ("target", encode_json({"position": [-0.42, 0.18, -0.15]}), "is below the table top"),
         ("target", encode_json({"position": [-0.3, 0.1, 0.0], "stamp": -100.0}), "stale"),
         ("target", b'{"v": 2, "position": [0, 0, 0]}', "field 'v' must be 1"),
         ("grasp", encode_json({"grasp": "tripod"}), "unknown grasp 'tripod'"),
@@ -121,8 +129,11 @@ def test_queries_answer_health_config_and_models(rig):
     assert health and health[0]["alive"] and health[0]["clock"] == "lockstep"
     config = [decode_json(r.ok.payload.to_bytes()) for r in session.get("cds/icub/query/config", timeout=5.0)]
     assert config[0]["service"]["rate_hz"] == 100.0
-    models = [decode_json(r.ok.payload.to_bytes()) for r in session.get("cds/icub/query/models", timeout=5.0)]
+    models = [decode_reply(r.ok.payload.to_bytes()) for r in session.get("cds/icub/query/models", timeout=5.0)]
     assert set(models[0]["grasps"]) == {"power_palm_down", "pinch", "power_palm_up"} and len(models[0]["joints"]) == 60
+    keep_out = models[0]["keep_out"]
+    assert [p["name"] for p in keep_out["body"]["parts"]] == ["torso", "head", "l_upper_arm", "l_forearm", "l_hand"]
+    assert keep_out["table"]["top_z"] == -0.1 and keep_out["body"]["margin_m"] == 0.02
 
 
 def test_liveliness_token_and_clean_shutdown(small_grasp_set):

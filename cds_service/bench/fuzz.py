@@ -47,6 +47,7 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ZenohSection
+from ..kinematics.body import clear_of
 from ..kinematics.ik import IKSettings, WholeBodyIK
 from ..service.protocol import MAX_JSON_BYTES, decode_joint_command, decode_reply, encode_joint_state, encode_json
 from ..service.session import free_loopback_port
@@ -111,9 +112,18 @@ class _Commands:
 class _Messages:
     """Draws labelled messages (key, payload, valid) for one robot, from a seeded generator."""
 
-    def __init__(self, rng: random.Random, robot: KinematicRobot, workspace: tuple, grasps: list[str], unix: bool):
+    def __init__(
+        self,
+        rng: random.Random,
+        robot: KinematicRobot,
+        workspace: tuple,
+        grasps: list[str],
+        unix: bool,
+        keep_out: dict | None = None,
+    ):
         self.rng, self.robot, self.grasps, self.unix = rng, robot, grasps, unix
         self.ws_min, self.ws_max = (np.asarray(w, float) for w in workspace)
+        self.keep_out = keep_out
         self.sender_seq = 0
         self.ordered: set[str] = set()  # keys on which the service remembers our sender's last seq
 
@@ -122,8 +132,12 @@ class _Messages:
         return time.time() if self.unix else self.robot.t
 
     def _inside(self) -> list[float]:
+        """A point inside the workspace and clear of what the service keeps targets out of (its body, the table)."""
         lo, hi = self.ws_min + _WORKSPACE_MARGIN, self.ws_max - _WORKSPACE_MARGIN
-        return [self.rng.uniform(a, b) for a, b in zip(lo, hi, strict=True)]
+        while True:
+            p = [self.rng.uniform(a, b) for a, b in zip(lo, hi, strict=True)]
+            if self.keep_out is None or clear_of(self.keep_out, p, _WORKSPACE_MARGIN):
+                return p
 
     def _valid_target(self) -> bytes:
         msg = {"position": self._inside(), "seq": self.sender_seq, "sender": "fuzz"}
@@ -281,7 +295,9 @@ class _Session:
             np.array(lim["lower"]), np.array(lim["upper"]), np.array(models["velocity_limits"]), 0.01
         )
         ws = models["workspace"]
-        self.messages = _Messages(rng, robot, (ws["min"], ws["max"]), models["grasps"], unix=not lockstep)
+        self.messages = _Messages(
+            rng, robot, (ws["min"], ws["max"]), models["grasps"], unix=not lockstep, keep_out=models.get("keep_out")
+        )
         self.publishers = {"target": robot.pub_target, "grasp": robot.pub_grasp, "reset": robot.pub_reset}
 
     def finish(self) -> None:

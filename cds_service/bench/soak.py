@@ -28,10 +28,15 @@ from pathlib import Path
 import numpy as np
 
 from ..config import ZenohSection
-from ..service.protocol import decode_json, encode_json
+from ..kinematics.body import clear_of
+from ..service.protocol import decode_json, decode_reply, encode_json
 from ..service.session import free_loopback_port, open_session
 
 __all__ = ["markdown", "rss_kb", "run", "slope_kb_per_min"]
+
+#: Targets are drawn this much farther [m] from the body and the table than the service's margins
+#: (the body moves a little from the home posture the models query describes it at).
+_KEEP_CLEAR_M = 0.05
 
 
 def rss_kb(pid: int) -> float | None:
@@ -55,9 +60,18 @@ def slope_kb_per_min(t_s: np.ndarray, kb: np.ndarray) -> float:
 class _Sender:
     """The outside sender: targets and grasp switches on a period, each target's reaction timed."""
 
-    def __init__(self, session, robot_id: str, workspace: tuple[list, list], grasps: list[str], seed: int = 0):
+    def __init__(
+        self,
+        session,
+        robot_id: str,
+        workspace: tuple[list, list],
+        grasps: list[str],
+        seed: int = 0,
+        keep_out: dict | None = None,
+    ):
         self.session, self.rng = session, np.random.default_rng(seed)
         self.lo, self.hi = np.array(workspace[0]), np.array(workspace[1])
+        self.keep_out = keep_out  # the models query's: targets are drawn clear of it (a refused one never shows)
         self.grasps = grasps
         self.pub_target = session.declare_publisher(f"cds/{robot_id}/target")
         self.pub_grasp = session.declare_publisher(f"cds/{robot_id}/grasp")
@@ -87,6 +101,8 @@ class _Sender:
         self.seq += 1
         if self.seq % 2:
             target = self.rng.uniform(self.lo, self.hi)
+            while self.keep_out is not None and not clear_of(self.keep_out, target, _KEEP_CLEAR_M):
+                target = self.rng.uniform(self.lo, self.hi)
             with self._lock:
                 self.pending.append((time.monotonic(), target))
             self.pub_target.put(encode_json({"position": target.tolist(), "seq": self.seq, "sender": "soak"}))
@@ -103,7 +119,7 @@ class _Sender:
 def _query(session, key: str) -> dict | None:
     for reply in session.get(key, timeout=2.0):
         if reply.ok is not None:
-            return decode_json(reply.ok.payload.to_bytes())
+            return decode_reply(reply.ok.payload.to_bytes())
     return None
 
 
@@ -241,7 +257,9 @@ def run(
         if models is None:
             raise RuntimeError(f"the service did not answer within 20 s (logs in {folder})")
         ws = models["workspace"]
-        sender = _Sender(session, "icub", (ws["min"], ws["max"]), list(models["grasps"]))
+        sender = _Sender(
+            session, "icub", (ws["min"], ws["max"]), list(models["grasps"]), keep_out=models.get("keep_out")
+        )
         t0 = time.monotonic()
         _drive(session, procs, sender, (samples, health), 60.0 * minutes, period_s, sample_s, out)
         t_end = time.monotonic() - t0

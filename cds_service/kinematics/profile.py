@@ -4,7 +4,8 @@ A profile names the robot's URDF and says what the rest of the package needs to 
 about it and cannot read from the URDF: which joints the IK drives for each arm, the
 hand's frames per grasp kind, the finger motors and how they drive the URDF's finger
 joints, how the hand's opening (the aperture) is measured, the grasp postures per
-grasp label, extra IK constraints, the home posture, and where the scene (table,
+grasp label, extra IK constraints, the home posture, the body's shapes (capsules
+along its links, which targets must keep out of), and where the scene (table,
 stand, objects, the hand's start) sits in the robot's frame. Nothing else in the
 package holds a joint name, a link name or a motor count. ``docs/robots.md`` describes
 every key; the shipped profiles are package data (``kinematics/profiles/*.toml``,
@@ -38,6 +39,7 @@ __all__ = [
     "JointHalfSpaces",
     "ArmProfile",
     "GraspPosture",
+    "BodyShape",
     "Scene",
     "RobotProfile",
     "load_profile",
@@ -240,6 +242,27 @@ class GraspPosture:
     object_size_m: float
 
 
+@dataclass(frozen=True)
+class BodyShape:
+    """A part of the robot's body as a capsule: the points within ``radius`` of a segment (a sphere when its ends meet).
+
+    Each end is a point fixed in a link frame, so the shape moves with the robot. Fitted to the links
+    (their joints' positions), not taken from the URDF's collision meshes (docs/safety.md).
+
+    Attributes:
+        name: The part's name (``[body.<name>]``), as refusals name it.
+        ends: The segment's two ends: (link frame, offset in that frame [m]) each.
+        radius: The capsule's radius [m].
+        arm: The arm the part belongs to (None: the trunk, the head): a target of that arm is not
+            refused for being inside its own arm.
+    """
+
+    name: str
+    ends: tuple[tuple[str, tuple[float, float, float]], tuple[str, tuple[float, float, float]]]
+    radius: float
+    arm: str | None = None
+
+
 @dataclass(frozen=True, eq=False)
 class Scene:
     """Where the experiments' scene sits in the robot's root frame (all [m]).
@@ -307,6 +330,8 @@ class RobotProfile:
             the profile says why in a comment).
         finger_stability_margin: ``[learning]``: the finger slave's contraction floor, relative to
             its demonstrations' rate, when it is not the master's (``cds learn``; None: the same).
+        body: ``[body]``: the body's parts as capsules, name -> :class:`BodyShape` (empty: none
+            described, no target is refused for being inside the body).
     """
 
     name: str
@@ -323,6 +348,7 @@ class RobotProfile:
     scene: Scene
     scenarios: tuple[str, ...] = ()
     finger_stability_margin: float | None = None
+    body: dict[str, BodyShape] = field(default_factory=dict)
 
     def arm(self, side: str | None = None) -> ArmProfile:
         """The arm named ``side`` (None or "": the profile's first); ProfileError naming the arms."""
@@ -680,7 +706,45 @@ def _parse(r: _Reader) -> RobotProfile:
         scene=_scene(r),
         scenarios=r.names("scenarios", r.get("scenarios", list(_SCENARIOS))),
         finger_stability_margin=_margin(r),
+        body=_body(r, arms),
     )
+
+
+def _xyz(v: np.ndarray) -> tuple[float, float, float]:
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+def _body(r: _Reader, arms: dict) -> dict[str, BodyShape]:
+    table = r.get("body", {})
+    if not isinstance(table, dict):
+        raise r.fail("body", "must be a table of parts ([body.<name>] with from, to, radius)")
+    shapes = {}
+    for name, t in table.items():
+        key = f"body.{name}"
+        if not isinstance(t, dict):
+            raise r.fail(key, "must be a table (from, to, radius; from_xyz, to_xyz, arm optional)")
+        unknown = sorted(set(t) - {"from", "to", "from_xyz", "to_xyz", "radius", "arm"})
+        if unknown:
+            raise r.fail(f"{key}.{unknown[0]}", "unknown key; a part holds from, to, from_xyz, to_xyz, radius, arm")
+        if "to_xyz" in t and "to" not in t:
+            raise r.fail(f"{key}.to_xyz", "needs to (the link frame it is in); a sphere has neither")
+        ends = [
+            (
+                r.text(f"{key}.{k}", r.get(k, table=t, prefix=f"{key}.")),
+                r.numbers(f"{key}.{k}_xyz", r.get(f"{k}_xyz", [0.0, 0.0, 0.0], table=t), 3),
+            )
+            for k in ("from", "to")
+            if k == "from" or "to" in t
+        ]
+        if len(ends) == 1:  # a sphere: both ends at the one point
+            ends.append(ends[0])
+        (fa, oa), (fb, ob) = ends
+        arm = r.get("arm", None, table=t)
+        if arm is not None and arm not in arms:
+            raise r.fail(f"{key}.arm", f"names no arm of the profile ({list(arms)}), got {arm!r}")
+        radius = _positive(r, f"{key}.radius", r.get("radius", table=t, prefix=f"{key}."))
+        shapes[name] = BodyShape(name, ((fa, _xyz(oa)), (fb, _xyz(ob))), radius, arm)
+    return shapes
 
 
 def _positive(r: _Reader, key: str, value: Any) -> float:

@@ -12,7 +12,11 @@ and not in the middle of a trial:
 6. from the home posture the IK takes the hand, palm down, to the scene's start and to
    the objects' region (its corners and centre), within :data:`REACH_TOLERANCE_M`;
 7. the aperture grows as the hand opens: for every grasp, open against closed, across
-   both the pinch and the power measures.
+   both the pinch and the power measures;
+8. the body's parts (``[body]``): their frames exist, no two that do not meet at a joint
+   overlap at the home posture, and the scene's objects and the hand's starts are clear of
+   the body (but the default arm's own parts: the scene is that arm's) and the table by the
+   service's default margins (a target there would be refused).
 """
 
 from __future__ import annotations
@@ -58,7 +62,7 @@ def check_profile(profile: str | Path | RobotProfile) -> list[Check]:
         except Exception as exc:  # noqa: BLE001 - a library's failure on a user's robot is the check's finding
             out.append(Check(name, False, f"{type(exc).__name__}: {exc}"))
             return out
-    for name, checks in (("reach", _reaches), ("aperture", _apertures)):
+    for name, checks in (("reach", _reaches), ("aperture", _apertures), ("body", _body)):
         try:
             out += checks(prof)
         except Exception as exc:  # noqa: BLE001 - as above
@@ -124,6 +128,41 @@ def _reaches(prof: RobotProfile) -> list[Check]:
         if not ok and where is not None:
             detail += f" at {np.round(where, 3).tolist()} (tolerance {1000 * REACH_TOLERANCE_M:g} mm)"
         out.append(Check("reach", ok, detail))
+    return out
+
+
+def _body(prof: RobotProfile) -> list[Check]:
+    """The body's parts apart at home, and the scene's targets clear of them and of the table."""
+    from ..config import ServiceSection
+    from ..kinematics.body import Body, below_table
+
+    if not prof.body:
+        return [Check("body", True, "no [body]: no target is refused for being inside the robot")]
+    body, scene, svc = Body(prof), prof.scene, ServiceSection()
+    overlaps = [f"{a} and {b} by {-1e3 * gap:.1f} mm" for a, b, gap in body.nearest_pairs() if gap <= 0.0]
+    out = [
+        Check(
+            "body",
+            not overlaps,
+            f"{len(body.names)} parts; "
+            + ("overlap at home: " + "; ".join(overlaps) if overlaps else "none overlaps another at home"),
+        )
+    ]
+    z = scene.table_top_z + scene.stand_height + 0.02
+    points = [np.array([x, y, z]) for x in scene.object_x for y in scene.object_y]
+    points += [p + scene.start_offset for p in points]
+    for arm in (prof.arm(),):  # the scene is the default arm's (the iCub's is in front of its right arm)
+        inside = [
+            (np.round(p, 3).tolist(), part[0])
+            for p in points
+            if (part := body.part_at(p, margin=svc.body_margin_m, arm=arm.name)) is not None
+        ]
+        low = [np.round(p, 3).tolist() for p in points if below_table(scene, p, svc.table_margin_m)]
+        ok = not inside and not low
+        detail = f"arm {arm.name!r}: the scene's {len(points)} targets clear of the body and the table"
+        if not ok:
+            detail = f"arm {arm.name!r}: scene targets refused: inside {inside}, below the table top {low}"
+        out.append(Check("body", ok, detail))
     return out
 
 

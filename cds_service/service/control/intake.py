@@ -143,7 +143,7 @@ def _is_restart(setup: LoopSetup, s: LoopState, robot: JointState, now: float) -
 def target(
     setup: LoopSetup, s: LoopState, message: TargetMsg | bytes, now: float, unix_now: float
 ) -> tuple[LoopState, Intake]:
-    """Take a target (decoded, or its wire bytes): inside the workspace, in order, not stale."""
+    """Take a target (decoded, or its wire bytes): inside the workspace, out of the body and the table, in order, not stale."""
     key = setup.keys.target
     try:
         msg = message if isinstance(message, TargetMsg) else decode_target(message, key)
@@ -155,6 +155,11 @@ def target(
                 key,
                 msg.seq,
             )
+        why = (
+            None if setup.keep_out is None else setup.keep_out.reason(p, None if s.robot is None else s.robot.positions)
+        )
+        if why is not None:
+            raise ProtocolError(why, key, msg.seq)
         _check_stamp(setup, s, key, msg, unix_now)
         _check_order(s, key, msg.seq, msg.sender)
     except ProtocolError as exc:

@@ -26,10 +26,11 @@ from ...cds.coupling import norm_with_tolerance
 from ...cds.grasp_set import GraspSet
 from ...config import Config
 from ...errors import ConfigError
+from ...kinematics.body import Body
 from ...kinematics.profile import ArmProfile, RobotProfile, load_profile
 from ..protocol import Keys, excerpt
 from . import intake
-from .state import MAX_SENDERS, PHASES, Input, Intake, LoopSetup, LoopState, TickOutput
+from .state import MAX_SENDERS, PHASES, Input, Intake, KeepOut, LoopSetup, LoopState, TickOutput
 from .tick import HandIK, is_fresh
 from .tick import step as tick_step
 
@@ -79,7 +80,7 @@ class ControlLoop:
         if svc.arrival_tolerance_m > 0:
             grasp_set = _with_arrival_tolerance(grasp_set, svc.arrival_tolerance_m)
         self.grasp_set = grasp_set
-        self.setup = _setup(self.config, grasp_set, self.keys, self.ik, dt, self.arm)
+        self.setup = _setup(self.config, grasp_set, self.keys, self.ik, dt, self.profile, self.arm)
         grasp = svc.initial_grasp or grasp_set.names[0]
         grasp_set[grasp]  # raises on an unknown grasp
         self.state = LoopState.fresh(self.setup.new_controller(grasp))
@@ -233,7 +234,9 @@ def _robot(config: Config, grasp_set: GraspSet) -> tuple[RobotProfile, ArmProfil
     return profile, arm
 
 
-def _setup(config: Config, grasp_set: GraspSet, keys: Keys, ik: HandIK, dt: float, arm: ArmProfile) -> LoopSetup:
+def _setup(
+    config: Config, grasp_set: GraspSet, keys: Keys, ik: HandIK, dt: float, profile: RobotProfile, arm: ArmProfile
+) -> LoopSetup:
     svc = config.service
     desc = ik.description
     return LoopSetup(
@@ -249,6 +252,13 @@ def _setup(config: Config, grasp_set: GraspSet, keys: Keys, ik: HandIK, dt: floa
         hand_frames={kind: ik.frame_name(kind) for kind in ("power", "pinch")},
         ws_min=np.array(svc.workspace_min),
         ws_max=np.array(svc.workspace_max),
+        keep_out=KeepOut(
+            Body(profile, desc) if profile.body else None,
+            arm.name,
+            svc.body_margin_m,
+            profile.scene if svc.scene_table else None,
+            svc.table_margin_m,
+        ),
     )
 
 

@@ -17,13 +17,15 @@ import numpy as np
 from ...cds.grasp_set import CDSController, GraspSet
 from ...cds.model import Rise
 from ...config import Config
-from ...kinematics.profile import HandMap
+from ...kinematics.body import Body, below_table
+from ...kinematics.profile import HandMap, Scene
 from ...kinematics.robot_model import RobotDescription
 from ..protocol import JointState, Keys
 
 __all__ = [
     "PHASES",
     "MAX_SENDERS",
+    "KeepOut",
     "LoopSetup",
     "LoopState",
     "TargetIn",
@@ -52,6 +54,72 @@ class IKReport(Protocol):
     message: str
 
 
+def _mm(v: np.ndarray) -> list[float]:
+    """A point [m] to a tenth of a millimetre, as the models query publishes it."""
+    return [round(float(x), 4) for x in v]
+
+
+@dataclass(frozen=True, eq=False)
+class KeepOut:
+    """The places a target is refused in: inside the robot's body, or over the table below its top.
+
+    Attributes:
+        body: The profile's body parts (None: the profile describes none).
+        arm: The reaching arm, whose own parts are left out.
+        body_margin: How far outside a part a target must be [m].
+        scene: The scene whose table is kept out of (None: no table).
+        table_margin: How far above the table's top a target must be [m].
+    """
+
+    body: Body | None
+    arm: str
+    body_margin: float
+    scene: Scene | None
+    table_margin: float
+
+    def describe(self) -> dict:
+        """What the models query says of it: the parts at the home posture (but the arm's own), the table.
+
+        :func:`~cds_service.kinematics.body.clear_of` reads it back.
+        """
+        parts = [] if self.body is None else [c for c in self.body.capsules() if c.arm != self.arm]
+        table = None
+        if self.scene is not None:
+            table = {
+                "centre": list(self.scene.table_centre),
+                "half": list(self.scene.table_half[:2]),
+                "top_z": self.scene.table_top_z,
+                "margin_m": self.table_margin,
+            }
+        return {
+            "body": {
+                "margin_m": self.body_margin,
+                "parts": [{"name": c.name, "a": _mm(c.a), "b": _mm(c.b), "radius": c.radius} for c in parts],
+            },
+            "table": table,
+        }
+
+    def reason(self, p: np.ndarray, q: np.ndarray | None) -> str | None:
+        """Why target ``p`` [m] cannot be taken with the robot at ``q`` (None: home), or None: it can."""
+        where = f"target {np.round(p, 4).tolist()}"
+        if self.body is not None:
+            part = self.body.part_at(p, q, self.body_margin, self.arm)
+            if part is not None:
+                inside = part[1] - self.body_margin  # below the part's surface [m]; <= 0: in the margin only
+                how = (
+                    f"{1e3 * inside:.0f} mm inside it"
+                    if inside > 0.0
+                    else f"{-1e3 * inside:.0f} mm from it, within the {1e3 * self.body_margin:.0f} mm margin"
+                )
+                return f"{where} is inside the robot's body ({part[0]}): {how}"
+        if self.scene is not None and below_table(self.scene, p, self.table_margin):
+            return (
+                f"{where} is below the table top (z {self.scene.table_top_z:g} m, margin"
+                f" {1e3 * self.table_margin:.0f} mm)"
+            )
+        return None
+
+
 @dataclass(frozen=True, eq=False)
 class LoopSetup:
     """What the configuration, the grasp set and the robot fix once: models, indices, limits, frames.
@@ -68,6 +136,8 @@ class LoopSetup:
         R_world_task: The task frame's axes in the world.
         hand_frames: The IK frame of each hand kind ("power", "pinch").
         ws_min, ws_max: The workspace's corners (world) [m].
+        keep_out: What a target must keep out of, besides the workspace's outside: the robot's body
+            and the scene's table (:class:`KeepOut`).
     """
 
     config: Config
@@ -82,6 +152,7 @@ class LoopSetup:
     hand_frames: dict[str, str]
     ws_min: np.ndarray
     ws_max: np.ndarray
+    keep_out: KeepOut | None = None
 
     def frame_kind(self, grasp: str) -> str:
         """The hand kind a grasp is controlled by."""

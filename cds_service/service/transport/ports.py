@@ -265,6 +265,7 @@ class Ports:
                 "position_limits": {"lower": loop.desc.lower.tolist(), "upper": loop.desc.upper.tolist()},
                 "velocity_limits": loop.desc.velocity.tolist(),
                 "workspace": {"min": loop.ws_min.tolist(), "max": loop.ws_max.tolist()},
+                "keep_out": None if loop.setup.keep_out is None else loop.setup.keep_out.describe(),
             }
         try:
             query.reply(self.keys.query(name), encode_json(body))
