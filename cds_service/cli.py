@@ -20,6 +20,7 @@ Sub-commands:
     cds bench alphabeta [--trials N] [--seeds K] [--json F]   recovery study of the alpha/beta fit (Fig. 9)
     cds bench turn [--placements N] [--json F]  the palm's fastest half turn at the joint velocity limits
     cds bench catch [--flights F,..] [--trials N]   the catch at real gravity against the ball's flight time
+    cds bench keepout [--robot R] [--markdown F]     targets into the body and the table, against the service
     cds sweep SPEC.toml [--out DIR] [--resume] [--address A]   perturbation sweeps on Ray (Parquet rows, report)
     cds sweep report RESULTS.parquet [--out DIR] [--against REPORT_MD]   success rates with Wilson intervals, plots, heat maps
     cds serve --model M.json [--config F] [--lockstep]   the control service (Zenoh)
@@ -294,6 +295,18 @@ def _cmd_bench_catch(args) -> int:
     summary = run(args.model, args.out, flights, args.trials, [m for m in args.modes.split(",") if m], args.seed_base)
     print(format_table(summary))
     print(f"wrote {args.out}/catch.json and catch.md")
+    return 0
+
+
+def _cmd_bench_keepout(args) -> int:
+    from .experiments.keepout import markdown, run
+
+    print(f"cds bench keepout ({args.robot}): targets into the body and the table, {args.seconds:g} s each", flush=True)
+    result = run(args.model, robot=args.robot, seconds=args.seconds)
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(markdown(result))
+        print(f"wrote {args.markdown}")
     return 0
 
 
@@ -878,6 +891,12 @@ def _add_bench_studies(bsub) -> None:
     catch.add_argument("--modes", default="coupled,uncoupled,clocked", help="comma-separated modes")
     catch.add_argument("--seed-base", type=int, default=50000, help="trial k has seed BASE + k (default: held out)")
     catch.set_defaults(func=_cmd_bench_catch)
+    keepout = bsub.add_parser("keepout", help="targets into the body and the table, sent to the running service")
+    keepout.add_argument("--robot", default="icub", metavar="PROFILE", help="the robot profile (default: icub)")
+    keepout.add_argument("--model", default="out/demo/grasp_set.json", help="grasp set (default: the demo's)")
+    keepout.add_argument("--seconds", type=float, default=5.0, help="simulated time per target (default 5)")
+    keepout.add_argument("--markdown", default=None, metavar="FILE", help="write the table (docs/bench-keepout.md)")
+    keepout.set_defaults(func=_cmd_bench_keepout)
     kern = bsub.add_parser("kernels", help="the same demonstrations learned under each OpenBLAS kernel, compared")
     kern.add_argument(
         "--kernels", default="Haswell,Prescott,SkylakeX", help="OPENBLAS_CORETYPE names, the first the reference"

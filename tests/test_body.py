@@ -211,3 +211,20 @@ def test_what_the_models_query_describes_refuses_what_the_loop_refuses(loop_of):
         if clear_of(described, p) != taken:
             disagree.append(p)
     assert not disagree and 200 < refused < 1800, (len(disagree), refused)
+
+
+# -- the bench's instrument -------------------------------------------------------------------------------
+def test_the_keepout_bench_names_refusals_and_measures_a_taken_target(small_grasp_set):
+    """A target in the chest is refused with its reason; one at an object's place is followed and measured."""
+    pytest.importorskip("pybullet")
+    from cds_service.experiments.keepout import markdown, run
+
+    result = run(small_grasp_set, seconds=0.3, names={"in torso", "an object's place"}, progress=lambda _: None)
+    rows = {r["target"]: r for r in result["rows"]}
+    assert set(rows) == {"in torso", "an object's place"}
+    assert "is inside the robot's body (torso)" in rows["in torso"]["refused"]
+    taken = rows["an object's place"]
+    assert taken["refused"] is None and taken["body_gap_m"] > 0.0 and taken["table_gap_m"] > 0.0
+    assert 0.0 < taken["hand_error_m"] < 0.5 and taken["table_force_max_n"] == 0.0 and not taken["pressing_at_end"]
+    page = markdown(result)
+    assert "- refused: 1 of 2, each with its reason;" in page and "| in torso |" in page
