@@ -68,10 +68,14 @@ def segment_distance(a, b, c, d) -> float:
 
 def below_table(scene: Scene, point, margin: float = 0.0) -> bool:
     """True when ``point`` [m] lies over the scene's table (its footprint grown by ``margin``) and less than ``margin`` above its top."""
+    return _below_box(point, scene.table_centre, scene.table_half[:2], scene.table_top_z, margin)
+
+
+def _below_box(point, centre, half, top_z: float, margin: float) -> bool:
+    """True when ``point`` is over the footprint ``centre`` +- ``half`` grown by ``margin``, and less than ``margin`` above ``top_z``."""
     p = np.asarray(point, dtype=float)
-    (cx, cy), (hx, hy, _) = scene.table_centre, scene.table_half
-    over = abs(p[0] - cx) <= hx + margin and abs(p[1] - cy) <= hy + margin
-    return bool(over and p[2] < scene.table_top_z + margin)
+    over = abs(p[0] - centre[0]) <= half[0] + margin and abs(p[1] - centre[1]) <= half[1] + margin
+    return bool(over and p[2] < top_z + margin)
 
 
 def clear_of(keep_out: dict, point, extra_m: float = 0.0) -> bool:
@@ -88,12 +92,7 @@ def clear_of(keep_out: dict, point, extra_m: float = 0.0) -> bool:
         if point_segment_distance(p, part["a"], part["b"]) < part["radius"] + margin:
             return False
     table = keep_out.get("table")
-    if table:
-        (cx, cy), (hx, hy) = table["centre"], table["half"]
-        m = float(table["margin_m"]) + extra_m
-        if abs(p[0] - cx) <= hx + m and abs(p[1] - cy) <= hy + m and p[2] < table["top_z"] + m:
-            return False
-    return True
+    return not (table and _below_box(p, table["centre"], table["half"], table["top_z"], table["margin_m"] + extra_m))
 
 
 class Body:
