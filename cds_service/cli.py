@@ -20,7 +20,7 @@ Sub-commands:
     cds bench alphabeta [--trials N] [--seeds K] [--json F]   recovery study of the alpha/beta fit (Fig. 9)
     cds bench turn [--placements N] [--json F]  the palm's fastest half turn at the joint velocity limits
     cds bench catch [--flights F,..] [--trials N]   the catch at real gravity against the ball's flight time
-    cds bench keepout [--robot R] [--markdown F]     targets into the body and the table, against the service
+    cds bench keepout [--robot R] [--no-avoid] [--markdown F]  targets into the body and the table, against the service
     cds sweep SPEC.toml [--out DIR] [--resume] [--address A]   perturbation sweeps on Ray (Parquet rows, report)
     cds sweep report RESULTS.parquet [--out DIR] [--against REPORT_MD]   success rates with Wilson intervals, plots, heat maps
     cds serve --model M.json [--config F] [--lockstep]   the control service (Zenoh)
@@ -101,9 +101,13 @@ def _cmd_bench_cds(args) -> int:
 
 
 def _cmd_bench_ik(args) -> int:
-    from .bench.ik import run
+    from .bench.ik import markdown, run
 
-    run(n_targets=args.targets, ticks=args.ticks, profile=args.robot)
+    res = run(n_targets=args.targets, ticks=args.ticks, profile=args.robot)
+    if args.markdown:
+        Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.markdown).write_text(markdown(res, args.robot))
+        print(f"wrote {args.markdown}")
     return 0
 
 
@@ -302,7 +306,7 @@ def _cmd_bench_keepout(args) -> int:
     from .experiments.keepout import markdown, run
 
     print(f"cds bench keepout ({args.robot}): targets into the body and the table, {args.seconds:g} s each", flush=True)
-    result = run(args.model, robot=args.robot, seconds=args.seconds)
+    result = run(args.model, robot=args.robot, seconds=args.seconds, avoid=not args.no_avoid)
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
         Path(args.markdown).write_text(markdown(result))
@@ -830,6 +834,7 @@ def _add_bench_speed(bsub) -> None:
     ik.add_argument("--targets", type=int, default=30, help="reachable palm poses to track (default: 30)")
     ik.add_argument("--ticks", type=int, default=600, help="ticks per target (default: 600, 3 s at 200 Hz)")
     ik.add_argument("--robot", default="icub", metavar="PROFILE", help="the robot profile (default: icub)")
+    ik.add_argument("--markdown", default=None, metavar="FILE", help="also write the table (docs/bench-ik.md)")
     ik.set_defaults(func=_cmd_bench_ik)
     bloop = bsub.add_parser("loop", help="service tick time at 200 Hz and 1 kHz, reaction latency over Zenoh")
     bloop.add_argument("--seconds", type=float, default=6.0, help="duration of each rate (default: 6 s)")
@@ -866,6 +871,18 @@ def _add_bench_speed(bsub) -> None:
     fuzz.set_defaults(func=_cmd_bench_fuzz)
 
 
+def _add_bench_keepout(bsub) -> None:
+    """``cds bench keepout``: the census of targets into the body and the table."""
+    keepout = bsub.add_parser("keepout", help="targets into the body and the table, sent to the running service")
+    keepout.add_argument("--robot", default="icub", metavar="PROFILE", help="the robot profile (default: icub)")
+    keepout.add_argument("--model", default="out/demo/grasp_set.json", help="grasp set (default: the demo's)")
+    keepout.add_argument("--seconds", type=float, default=5.0, help="simulated time per target (default 5)")
+    keepout.add_argument("--markdown", default=None, metavar="FILE", help="write the table (docs/bench-keepout.md)")
+    no_avoid = "the IK without its avoidance ([ik] avoid = false): the census before it"
+    keepout.add_argument("--no-avoid", action="store_true", help=no_avoid)
+    keepout.set_defaults(func=_cmd_bench_keepout)
+
+
 def _add_bench_studies(bsub) -> None:
     """The studies: alpha/beta recovery, the palm's turn, the catch, a cluster's throughput."""
     ab = bsub.add_parser("alphabeta", help="recovery study: the alpha/beta fit on trials made at known gains")
@@ -891,12 +908,7 @@ def _add_bench_studies(bsub) -> None:
     catch.add_argument("--modes", default="coupled,uncoupled,clocked", help="comma-separated modes")
     catch.add_argument("--seed-base", type=int, default=50000, help="trial k has seed BASE + k (default: held out)")
     catch.set_defaults(func=_cmd_bench_catch)
-    keepout = bsub.add_parser("keepout", help="targets into the body and the table, sent to the running service")
-    keepout.add_argument("--robot", default="icub", metavar="PROFILE", help="the robot profile (default: icub)")
-    keepout.add_argument("--model", default="out/demo/grasp_set.json", help="grasp set (default: the demo's)")
-    keepout.add_argument("--seconds", type=float, default=5.0, help="simulated time per target (default 5)")
-    keepout.add_argument("--markdown", default=None, metavar="FILE", help="write the table (docs/bench-keepout.md)")
-    keepout.set_defaults(func=_cmd_bench_keepout)
+    _add_bench_keepout(bsub)
     kern = bsub.add_parser("kernels", help="the same demonstrations learned under each OpenBLAS kernel, compared")
     kern.add_argument(
         "--kernels", default="Haswell,Prescott,SkylakeX", help="OPENBLAS_CORETYPE names, the first the reference"

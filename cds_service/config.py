@@ -128,6 +128,21 @@ class ServiceSection:
         range=(0.0, 0.2),
     )
     scene_table: bool = _opt(True, "the profile's scene table is there: targets below its top are refused")
+    blocked_after_s: float = _opt(
+        0.5,
+        "a reach the IK has held back this long [s] (kept out of the body or the table, or short of the master's"
+        " step by more than blocked_ik_error_m), the hand coming less than blocked_progress_m nearer the target,"
+        " ends in phase blocked: the posture is held",
+        range=(0.01, 60.0),
+    )
+    blocked_progress_m: float = _opt(
+        0.005, "how much nearer the target [m] a held-back hand must come to go on reaching", range=(0.0, 0.1)
+    )
+    blocked_ik_error_m: float = _opt(
+        0.001,
+        "the IK is short of the master's step by more than this [m]: the joints' limits hold the hand back",
+        range=(1e-5, 0.1),
+    )
     pinch_grasps: list = _opt(["pinch"], "grasps controlled at the pinch frame (others: the power-grasp frame)")
     status_rate_hz: float = _opt(
         100.0, "telemetry rate [Hz]: status every max(1, rate_hz / status_rate_hz) ticks", range=(0.1, 2000.0)
@@ -287,6 +302,11 @@ class SimSection:
         0.10, "robot-object distance below which a tick takes the full substeps [m]", range=(0.0, 1.0)
     )
     solver_iterations: int = _opt(50, "PyBullet constraint-solver iterations per physics step", range=(1, 1000))
+    self_collision: bool = _opt(
+        True,
+        "the driven arm's links collide with the rest of the robot (the trunk, the head, the other arm); pairs"
+        " that touch at the home posture, and pairs within the arm and its hand, are left out (docs/safety.md)",
+    )
     weld_idle_joints: bool = _opt(
         True,
         "weld the joints the service never moves (the other arm and hand, the neck) at the nominal posture"
@@ -324,6 +344,19 @@ class IKSection:
     position_weight: float = _opt(1000.0, "hand position task weight", range=(0.0, 1e6))
     orientation_weight: float = _opt(0.1, "hand orientation task weight (soft)", range=(0.0, 1e6))
     posture_weight: float = _opt(1e-5, "posture regularisation weight", range=(0.0, 1e6))
+    avoid: bool = _opt(
+        True,
+        "keep the reaching arm out of the rest of the body and the table (the profile's [body] capsules and"
+        " scene table, as hard constraints of the QP; docs/safety.md); the dls solver does not",
+    )
+    body_margin_m: float = _opt(
+        0.01, "gap kept between the reaching arm's parts and the rest of the body [m]", range=(0.0, 0.1)
+    )
+    table_margin_m: float = _opt(
+        0.01,
+        "gap kept between the reaching arm's parts and the table top (with service.scene_table) [m]",
+        range=(0.0, 0.1),
+    )
 
 
 @dataclass

@@ -116,6 +116,15 @@ def _profile(tmp_path, body: str):
         ('[body.torso]\nfrom = "chest"\nradius = 0.1\narm = "x"\n', "body.torso.arm: names no arm"),
         ('[body.torso]\nfrom = "chest"\nto_xyz = [0, 0, 1]\nradius = 0.1\n', "body.torso.to_xyz: needs to"),
         ('[body.torso]\nfrom = "chest"\nfrom_xyz = [0, 1]\nradius = 0.1\n', "body.torso.from_xyz: must have 3"),
+        ("[collision.r_forearm]\nfrom_xyz = [0, 0, 0]\nradius = 0.03\n", "collision.r_forearm.to_xyz: missing"),
+        (
+            "[collision.r_forearm]\nfrom_xyz = [0, 0, 0]\nto_xyz = [0, 0, 1]\nradius = 0\n",
+            "collision.r_forearm.radius: must be > 0",
+        ),
+        (
+            "[collision.r_forearm]\nfrom_xyz = [0, 0, 0]\nto_xyz = [0, 0, 1]\nradius = 0.1\nmesh = 1\n",
+            "collision.r_forearm.mesh: unknown key",
+        ),
     ],
 )
 def test_a_bad_body_part_is_refused_naming_its_key(tmp_path, body, problem):
@@ -127,6 +136,14 @@ def test_a_part_on_a_frame_the_urdf_has_not_is_refused_naming_it(tmp_path):
     profile = load_profile(_profile(tmp_path, '[body.torso]\nfrom = "no_such_link"\nradius = 0.1\n'))
     with pytest.raises(Exception, match="no link frames \\['no_such_link'\\]"):
         Body(profile)
+
+
+def test_a_collision_capsule_on_a_link_the_urdf_has_not_is_refused_naming_it(tmp_path):
+    from cds_service.kinematics.robot_model import urdf_text
+
+    text = "[collision.no_such_link]\nfrom_xyz = [0, 0, 0]\nto_xyz = [0, 0, 0.1]\nradius = 0.03\n"
+    with pytest.raises(Exception, match="collision.no_such_link: .* has no link 'no_such_link'"):
+        urdf_text(load_profile(_profile(tmp_path, text)))
 
 
 def test_a_sphere_has_both_ends_at_its_point(tmp_path):
@@ -201,7 +218,14 @@ def test_what_the_models_query_describes_refuses_what_the_loop_refuses(loop_of):
     loop = loop_of()
     keep_out = loop.setup.keep_out
     described = keep_out.describe()
-    assert {p["name"] for p in described["body"]["parts"]} == {"torso", "head", "l_upper_arm", "l_forearm", "l_hand"}
+    fingers = {f"l_{f}" for f in ("thumb", "index", "middle", "little")}
+    assert {p["name"] for p in described["body"]["parts"]} == {
+        "torso",
+        "head",
+        "l_upper_arm",
+        "l_forearm",
+        "l_hand",
+    } | fingers
     rng = np.random.default_rng(0)
     lo, hi = loop.ws_min, loop.ws_max
     disagree, refused = [], 0

@@ -132,7 +132,15 @@ def test_queries_answer_health_config_and_models(rig):
     models = [decode_reply(r.ok.payload.to_bytes()) for r in session.get("cds/icub/query/models", timeout=5.0)]
     assert set(models[0]["grasps"]) == {"power_palm_down", "pinch", "power_palm_up"} and len(models[0]["joints"]) == 60
     keep_out = models[0]["keep_out"]
-    assert [p["name"] for p in keep_out["body"]["parts"]] == ["torso", "head", "l_upper_arm", "l_forearm", "l_hand"]
+    fingers = [f"l_{f}" for f in ("thumb", "index", "middle", "little")]
+    assert [p["name"] for p in keep_out["body"]["parts"]] == [
+        "torso",
+        "head",
+        "l_upper_arm",
+        "l_forearm",
+        "l_hand",
+        *fingers,
+    ]
     assert keep_out["table"]["top_z"] == -0.1 and keep_out["body"]["margin_m"] == 0.02
 
 

@@ -12,7 +12,11 @@ Pinocchio forward kinematics and the frame Jacobian (torso and arm columns), a d
 least-squares step on the 6D error (same orientation weighting), and clipping to
 the velocity and position limits. Same robot, same targets, same period. It
 knows nothing of the profile's extra constraints; the table counts the ticks
-at which each controller's command breaks them.
+at which each controller's command breaks them. The QP runs twice: with the arm kept out of the
+body and the table (the default, :mod:`~cds_service.kinematics.avoidance`) and without; the
+table counts the ticks at which a command comes closer than the margins (1 mm given for the
+rows' linearisation). The targets' configurations keep the margins themselves, so every
+target is reachable with avoidance on.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ import numpy as np
 from ..kinematics.dls import DLSIK
 from ..kinematics.ik import IKSettings, WholeBodyIK
 
-__all__ = ["reachable_targets", "run"]
+__all__ = ["reachable_targets", "run", "markdown"]
 
 
 def reachable_targets(ik: WholeBodyIK, n: int, random_state=0) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -39,7 +43,7 @@ def reachable_targets(ik: WholeBodyIK, n: int, random_state=0) -> list[tuple[np.
         q = ik.nominal.copy()
         # Sample within the inner 80 % of each range, so targets are not at the limits.
         q[idx] = lo + (hi - lo) * rng.uniform(0.1, 0.9, idx.size)
-        if _violations(ik, q, margin=0.05):
+        if _violations(ik, q, margin=0.05) or _too_close(ik, q):
             continue
         probe.reset(q)
         out.append(probe.frame_pose(probe.frame_name("palm")))
@@ -50,6 +54,15 @@ def _violations(ik: WholeBodyIK, q: np.ndarray, margin: float = -1e-9) -> int:
     """How many of the arm's extra constraints ``G q <= h`` the canonical posture ``q`` breaks (within ``margin`` [rad])."""
     d = ik.description
     return sum(bool(np.any(c.G @ q[d.index(c.joints)] - c.h >= -margin)) for c in ik.arm.constraints)
+
+
+def _too_close(ik: WholeBodyIK, q: np.ndarray, slack: float = 0.0) -> bool:
+    """True when posture ``q`` brings the arm closer than the IK's margins (less ``slack`` [m]) to the body or the table."""
+    if ik.avoidance is None:
+        return False
+    gaps = ik.avoidance.gaps(q)
+    s = ik.settings
+    return gaps.body < s.body_margin - slack or gaps.table < s.table_margin - slack
 
 
 def _figures(key: str, ms: np.ndarray, mm: np.ndarray) -> dict:
@@ -64,46 +77,84 @@ def _figures(key: str, ms: np.ndarray, mm: np.ndarray) -> dict:
 
 
 def run(n_targets: int = 30, ticks: int = 600, dt: float = 0.005, print_fn=print, profile=None) -> dict:
-    """Track ``n_targets`` reachable palm poses of ``profile``'s robot with both controllers; print and return the figures."""
+    """Track ``n_targets`` reachable palm poses of ``profile``'s robot with each controller; print and return the figures."""
     ik = WholeBodyIK(IKSettings(dt=dt), profile=profile)
     targets = reachable_targets(ik, n_targets)
-    dls = DLSIK(ik.settings, profile=ik.profile)
-    ours_t, base_t, ours_e, base_e = [], [], [], []
-    violations = {"ours": 0, "baseline": 0}
-
+    controllers: dict[str, WholeBodyIK | DLSIK] = {
+        "ours": ik,
+        "no_avoid": WholeBodyIK(IKSettings(dt=dt, avoid=False), profile=ik.profile),
+        "baseline": DLSIK(ik.settings, profile=ik.profile),
+    }
+    times: dict[str, list] = {k: [] for k in controllers}
+    errors: dict[str, list] = {k: [] for k in controllers}
+    broken = dict.fromkeys(controllers, 0)
+    close = dict.fromkeys(controllers, 0)
     palm = ik.frame_name("palm")
     for p, R in targets:
-        ik.reset(ik.nominal)
-        dls.reset(ik.nominal)
+        for c in controllers.values():
+            c.reset(ik.nominal)
         for _ in range(ticks):
-            t0 = time.perf_counter()
-            q, status = ik.tick(p, R, frame=palm)
-            ours_t.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            qb, base_status = dls.tick(p, R, frame=palm)
-            base_t.append(time.perf_counter() - t0)
-            violations["ours"] += _violations(ik, q) > 0
-            violations["baseline"] += _violations(ik, qb) > 0
-        ours_e.append(status.position_error)
-        base_e.append(base_status.position_error)
+            for key, c in controllers.items():  # interleaved: the same machine load for each
+                t0 = time.perf_counter()
+                q, status = c.tick(p, R, frame=palm)
+                times[key].append(time.perf_counter() - t0)
+                broken[key] += _violations(ik, q) > 0
+                close[key] += _too_close(ik, q, slack=0.001)
+        for key, c in controllers.items():
+            errors[key].append(c.tick(p, R, frame=palm)[1].position_error)
     res = {"targets": n_targets, "ticks_per_target": ticks, "dt_s": dt}
-    for key, times, errors in (("ours", ours_t, ours_e), ("baseline", base_t, base_e)):
-        res |= _figures(key, np.array(times) * 1e3, np.array(errors) * 1e3)
-    res |= {"ours_tendon_violations": violations["ours"], "baseline_tendon_violations": violations["baseline"]}
+    for key in controllers:
+        res |= _figures(key, np.array(times[key]) * 1e3, np.array(errors[key]) * 1e3)
+        res |= {f"{key}_tendon_violations": broken[key], f"{key}_too_close": close[key]}
+    _print(res, print_fn)
+    return res
+
+
+_ROWS = (
+    ("placo QP, torso + arm, avoidance (ours)", "ours"),
+    ("placo QP, torso + arm, no avoidance", "no_avoid"),
+    ("damped least squares on Pinocchio", "baseline"),
+)
+
+
+def markdown(res: dict, robot: str = "icub") -> str:
+    """The figures of :func:`run` as a markdown table."""
+    n, ticks, dt = res["targets"], res["ticks_per_target"], res["dt_s"]
+    lines = [
+        f"`cds bench ik --robot {robot} --targets {n} --ticks {ticks}`: {n} reachable palm poses (their configurations"
+        f" keep the avoidance's margins), {ticks} ticks of {dt * 1e3:.0f} ms each from the home posture, the three"
+        " controllers interleaved tick by tick.",
+        "",
+        "| controller | tick median | tick p99 | final error median | max | within 1 mm | ticks breaking the"
+        " profile's constraints | ticks closer than the margins (less 1 mm) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for label, key in _ROWS:
+        lines.append(
+            f"| {label} | {res[key + '_median_ms']:.3f} ms | {res[key + '_p99_ms']:.3f} ms"
+            f" | {res[key + '_error_median_mm']:.3f} mm | {res[key + '_error_max_mm']:.2f} mm"
+            f" | {res[key + '_within_1mm']}/{n} | {res[key + '_tendon_violations']}/{n * ticks}"
+            f" | {res[key + '_too_close']}/{n * ticks} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _print(res: dict, print_fn) -> None:
+    n, ticks, dt = res["targets"], res["ticks_per_target"], res["dt_s"]
     print_fn(
-        f"IK tick (solve + kinematics update): {n_targets} reachable palm poses, {ticks} ticks of {dt * 1e3:.0f} ms each,"
+        f"IK tick (solve + kinematics update): {n} reachable palm poses, {ticks} ticks of {dt * 1e3:.0f} ms each,"
         " from the nominal posture"
     )
     header = (
-        f"  {'':34s} {'median':>9s} {'p99':>9s} {'final error median':>19s} {'max':>9s} {'<= 1 mm':>8s}"
-        f" {'ticks breaking constraints':>29s}"
+        f"  {'':42s} {'median':>9s} {'p99':>9s} {'final error median':>19s} {'max':>9s} {'<= 1 mm':>8s}"
+        f" {'ticks breaking constraints':>27s} {'closer than the margins':>24s}"
     )
     print_fn(header)
-    for label, key in (("placo QP, torso + arm (ours)", "ours"), ("damped least squares on Pinocchio", "baseline")):
+    for label, key in _ROWS:
         print_fn(
-            f"  {label:34s} {res[key + '_median_ms']:7.3f}ms {res[key + '_p99_ms']:7.3f}ms"
+            f"  {label:42s} {res[key + '_median_ms']:7.3f}ms {res[key + '_p99_ms']:7.3f}ms"
             f" {res[key + '_error_median_mm']:16.3f}mm {res[key + '_error_max_mm']:7.2f}mm"
-            f" {res[key + '_within_1mm']:4d}/{n_targets} {res[key + '_tendon_violations']:24d}/{n_targets * ticks}"
+            f" {res[key + '_within_1mm']:4d}/{n} {res[key + '_tendon_violations']:22d}/{n * ticks}"
+            f" {res[key + '_too_close']:19d}/{n * ticks}"
         )
     print_fn("  targets: median <= 0.3 ms, p99 <= 1 ms, error <= 1 mm after convergence")
-    return res

@@ -190,11 +190,14 @@ def pinning() -> tuple[list[int], list[int]] | None:
     return ([cpus[-1]], cpus[:-1]) if len(cpus) >= 2 else None
 
 
-def one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False, answering: bool = True) -> dict:
+def one_rate(
+    gs: GraspSet, rate: float, seconds: float, pinned: bool = False, answering: bool = True, avoid: bool = True
+) -> dict:
     """One run at ``rate``: the service on a thread here, the kinematic robot in a process; its figures.
 
     ``answering=False`` turns off answering a target between ticks (``service.recompute_on_message``:
-    no recomputed or advanced tick), the baseline the answers are measured against.
+    no recomputed or advanced tick), the baseline the answers are measured against; ``avoid=False``
+    the IK's avoidance of the body and the table (``ik.avoid``), the baseline of its cost.
     """
     import dataclasses
     import multiprocessing as mp
@@ -207,6 +210,7 @@ def one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False, an
             "service.clock": "realtime",
             "service.cpu_affinity": service_cpus,
             "service.recompute_on_message": answering,
+            "ik.avoid": avoid,
             "zenoh.listen": [f"tcp/127.0.0.1:{free_loopback_port()}"],
         },
         environ={},
@@ -226,7 +230,8 @@ def one_rate(gs: GraspSet, rate: float, seconds: float, pinned: bool = False, an
     node.shutdown()
     figures = _tick_figures(np.array(node.timing), rate) | _reaction_figures(latencies, kinds, missed, rate)
     pinned_on = {"service": service_cpus, "robot": robot_cpus} if pinned else None
-    return {"rate_hz": rate, "pinned": pinned_on, "answering": answering, "overruns": node.overruns} | figures
+    run = {"rate_hz": rate, "pinned": pinned_on, "answering": answering, "avoid": avoid, "overruns": node.overruns}
+    return run | figures
 
 
 def _p(values, q: float) -> float:
@@ -281,15 +286,8 @@ def _reaction_figures(latencies: list, kinds: list, missed: int, rate: float) ->
     }
 
 
-def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
-    """Measure both rates and the Zenoh round trip; print and return the figures."""
-    gs = bench_grasp_set(model)
-    rtt = zenoh_round_trip()
-    results = [one_rate(gs, rate, seconds) for rate in (200.0, 1000.0)]
-    if pinning() is not None:
-        results.append(one_rate(gs, 1000.0, seconds, pinned=True))
-    # The baseline of the answers between ticks: 200 Hz with every target answered by the next tick.
-    results.append(one_rate(gs, 200.0, seconds, answering=False))
+def _print_runs(results: list[dict], rtt: np.ndarray, seconds: float, print_fn) -> None:
+    """Each run's figures, as :func:`run` prints them."""
     print_fn(f"Service loop over Zenoh loopback (real-time clock, kinematic robot, {seconds:g} s per run)")
     print_fn(
         f"  baseline: Zenoh round trip  p50 {np.median(rtt) * 1e3:.3f} ms   p99 {np.percentile(rtt, 99) * 1e3:.3f} ms"
@@ -299,6 +297,8 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
             print_fn(
                 "  no answer between ticks (service.recompute_on_message = false): every target waits for the next tick"
             )
+        if not r["avoid"]:
+            print_fn("  the IK without its avoidance of the body and the table (ik.avoid = false)")
         if r["pinned"]:
             print_fn(
                 f"  pinned: control thread on CPU {r['pinned']['service']} (service.cpu_affinity),"
@@ -327,13 +327,35 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
                 for kind, b in r["by_answer"].items()
             )
         )
-    with_, without = results[0], results[-1]
+
+
+def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
+    """Measure both rates and the Zenoh round trip; print and return the figures."""
+    gs = bench_grasp_set(model)
+    rtt = zenoh_round_trip()
+    results = [one_rate(gs, rate, seconds) for rate in (200.0, 1000.0)]
+    if pinning() is not None:
+        results.append(one_rate(gs, 1000.0, seconds, pinned=True))
+    # The baseline of the answers between ticks: 200 Hz with every target answered by the next tick.
+    results.append(one_rate(gs, 200.0, seconds, answering=False))
+    # The baseline of the avoidance's cost: 200 Hz answering, the IK without it.
+    results.append(one_rate(gs, 200.0, seconds, avoid=False))
+    _print_runs(results, rtt, seconds, print_fn)
+    with_, without = results[0], next(r for r in results if not r["answering"])
     gain = 1.0 - with_["latency_p99_ms"] / without["latency_p99_ms"]
     print_fn(
         f"  at 200 Hz, reaction p99 {with_['latency_p99_ms']:.2f} ms answering between ticks,"
         f" {without['latency_p99_ms']:.2f} ms without: {gain:.0%} better (the answers stay if >= 20 %)"
     )
+    bare = next(r for r in results if not r["avoid"])
+    cost = with_["latency_p99_ms"] / bare["latency_p99_ms"] - 1.0
+    print_fn(
+        f"  at 200 Hz, tick p99 {with_['compute_p99_ms']:.3f} ms with the avoidance, {bare['compute_p99_ms']:.3f} ms"
+        f" without; reaction p99 {with_['latency_p99_ms']:.2f} ms against {bare['latency_p99_ms']:.2f} ms:"
+        f" {cost:+.0%} (the bar: not worse by more than 20 %)"
+    )
     return {
+        "avoidance_reaction_cost_p99": cost,
         "answering_gain_p99": gain,
         "zenoh_rtt_p50_ms": float(np.median(rtt) * 1e3),
         "zenoh_rtt_p99_ms": float(np.percentile(rtt, 99) * 1e3),
@@ -346,7 +368,7 @@ def markdown(figures: dict, seconds: float) -> str:
 
     def name(r: dict) -> str:
         how = "pinned" if r["pinned"] else "answering" if r["answering"] else "next tick only"
-        return f"{r['rate_hz']:.0f} Hz, {how}"
+        return f"{r['rate_hz']:.0f} Hz, {how}" + ("" if r.get("avoid", True) else ", no avoidance")
 
     lines = [
         f"`cds bench loop --seconds {seconds:g}`; Zenoh round trip p50 {figures['zenoh_rtt_p50_ms']:.3f} ms,"
@@ -368,4 +390,10 @@ def markdown(figures: dict, seconds: float) -> str:
         f"Answering a target between ticks (a recomputed or an advanced tick) against the next tick only, at"
         f" 200 Hz: reaction p99 {gain:.0%} better; the bar is 20 %: {verdict}.",
     ]
+    if "avoidance_reaction_cost_p99" in figures:
+        cost = figures["avoidance_reaction_cost_p99"]
+        lines.append(
+            f"The IK's avoidance of the body and the table against the IK without it, at 200 Hz answering: reaction"
+            f" p99 {cost:+.0%}; the bar is +20 %: {'within it' if cost <= 0.2 else 'beyond it'}."
+        )
     return "\n".join(lines) + "\n"

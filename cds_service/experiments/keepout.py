@@ -4,8 +4,8 @@ Each target is sent from the home posture to the real service (lockstep, over Ze
 PyBullet client, in a fresh world with the objects parked, and followed for ``seconds`` of simulated
 time. Per target it records whether the service refused it and why, how close every commanded
 posture came to the rest of the body and to the table (the profile's ``[body]`` capsules of the
-reaching arm against the other parts, and their lowest points against the table's top over its
-footprint; :mod:`~cds_service.kinematics.body`), the largest contact force between the robot and
+reaching arm against the other parts and against the table's box, as
+:class:`~cds_service.kinematics.avoidance.Avoidance` measures them), the largest contact force between the robot and
 the table in the physics (and the link pressing hardest then), whether the robot still pressed on
 it at the end, and how far the hand (the frame the IK drives for the service's grasp) ended from
 the target.
@@ -14,7 +14,8 @@ The targets (:func:`targets`) come from the profile and the service's configurat
 gets its own: a 3 x 3 x 3 grid over the workspace box, its corners, two points outside it, each body
 part's centre and a point a centimetre outside it, points behind the trunk and above its head, the
 scene's objects mirrored across the robot's midline, and points on, just above and below the table's
-top. The figures say what the service does today, with no avoidance in its IK (docs/safety.md).
+top. Each taken target ends reached, or in phase ``blocked`` with the service's reason (kept out of
+the body and the table, or out of reach), or neither (still reaching at the end); docs/safety.md.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from ..cds.grasp_set import GraspSet
-from ..kinematics.body import Body
+from ..kinematics.avoidance import LINEARISATION_TOL_M, Avoidance
 from .rig import SimRig
 
 __all__ = ["targets", "run", "markdown"]
@@ -77,26 +78,14 @@ def targets(rig: SimRig) -> list[tuple[str, np.ndarray]]:
     return out
 
 
-def _gaps(body: Body, q: np.ndarray, arm: str, scene) -> tuple[float, str, float]:
-    """The reaching arm's nearest other part (gap [m], its name) and its nearest approach to the table top [m]."""
-    placed = body.capsules(q)
-    mine = [c for c in placed if c.arm == arm]
-    ours = {c.name for c in mine}
-    best, name = np.inf, ""
-    for a, b, gap in body.nearest_pairs(q):  # nearest first; parts that meet at a joint left out
-        if (a in ours) != (b in ours):
-            best, name = gap, b if a in ours else a
-            break
-    (cx, cy), (hx, hy, _) = scene.table_centre, scene.table_half
-    table = np.inf
-    for c in mine:
-        for p in (c.a, c.b):  # a segment's lowest point is one of its ends
-            if abs(p[0] - cx) <= hx + c.radius and abs(p[1] - cy) <= hy + c.radius:
-                table = min(table, float(p[2]) - c.radius - scene.table_top_z)
-    return float(best), name, float(table)
+def _gaps(keep: Avoidance, q: np.ndarray) -> tuple[float, str, float]:
+    """The reaching arm's nearest part of the body (gap [m], its name) and its nearest approach to the table's box [m]."""
+    g = keep.gaps(q)
+    other = "" if g.body_pair is None else g.body_pair[1]
+    return g.body, other, g.table
 
 
-def _one(rig: SimRig, body: Body | None, name: str, target: np.ndarray, seconds: float) -> dict:
+def _one(rig: SimRig, keep: Avoidance | None, name: str, target: np.ndarray, seconds: float) -> dict:
     client, loop = rig.client, rig.loop
     world = client.fresh_world()
     world.park_all()
@@ -107,13 +96,12 @@ def _one(rig: SimRig, body: Body | None, name: str, target: np.ndarray, seconds:
         errors = [e for e in client.drain(client.errors) if e.get("key", "").endswith("/target")]
         row["refused"] = errors[-1]["reason"] if errors else "not acknowledged"
         return row
-    arm, scene = loop.arm.name, loop.profile.scene
     body_gap, body_part, table_gap, force = np.inf, "", np.inf, 0.0
     last_force, link = 0.0, None
     for _ in range(int(round(seconds / client.dt))):
         client.exchange()
-        if body is not None:
-            g, part, t = _gaps(body, world.command, arm, scene)
+        if keep is not None:
+            g, part, t = _gaps(keep, world.command)
             if g < body_gap:
                 body_gap, body_part = g, part
             table_gap = min(table_gap, t)
@@ -132,24 +120,34 @@ def _one(rig: SimRig, body: Body | None, name: str, target: np.ndarray, seconds:
         table_link=link,
         pressing_at_end=last_force > PRESSING_N,
         hand_error_m=float(np.linalg.norm(hand - target)),
+        phase=loop.phase,
+        blocked=loop.state.blocked if loop.phase == "blocked" else None,
     )
     return row
 
 
-def run(model, robot: str = "icub", seconds: float = 5.0, names=None, progress=print) -> dict:
+def _measure(rig: SimRig) -> Avoidance | None:
+    """The yardstick: the reaching arm's capsules against the rest of the body and the table's box, as the IK keeps them."""
+    setup = rig.loop.setup.keep_out
+    if setup is None or setup.body is None:
+        return None
+    ik, scene = rig.config.ik, rig.loop.profile.scene if rig.config.service.scene_table else None
+    return Avoidance(setup.body, rig.loop.arm.name, [], ik.body_margin_m, scene, ik.table_margin_m)
+
+
+def run(model, robot: str = "icub", seconds: float = 5.0, names=None, progress=print, avoid: bool = True) -> dict:
     """Every target of :func:`targets` (or those named in ``names``) against a fresh service; the rows and the margins.
 
-    ``model`` is a grasp set or its file.
+    ``model`` is a grasp set or its file; ``avoid`` false runs the IK without its avoidance.
     """
     grasp_set = model if isinstance(model, GraspSet) else GraspSet.load(Path(model))
-    rig = SimRig(grasp_set, "coupled", overrides={"robot.profile": robot})
+    rig = SimRig(grasp_set, "coupled", overrides={"robot.profile": robot, "ik.avoid": avoid})
     try:
         chosen = [(n, p) for n, p in targets(rig) if names is None or n in names]
-        keep = rig.loop.setup.keep_out
-        body = keep.body if keep is not None else None
+        keep = _measure(rig)
         rows = []
         for n, p in chosen:
-            rows.append(_one(rig, body, n, p, seconds))
+            rows.append(_one(rig, keep, n, p, seconds))
             progress(_line(rows[-1]))
         svc = rig.config.service
         return {
@@ -157,6 +155,9 @@ def run(model, robot: str = "icub", seconds: float = 5.0, names=None, progress=p
             "seconds": seconds,
             "body_margin_m": svc.body_margin_m,
             "table_margin_m": svc.table_margin_m,
+            "avoid": rig.config.ik.avoid,
+            "ik_body_margin_m": rig.config.ik.body_margin_m,
+            "ik_table_margin_m": rig.config.ik.table_margin_m,
             "rows": rows,
         }
     finally:
@@ -171,7 +172,7 @@ def _line(r: dict) -> str:
     if r.get("refused"):
         return f"{r['target']:<24} refused: {r['refused']}"
     return (
-        f"{r['target']:<24} hand {_mm(r['hand_error_m'])} mm off; body gap {_mm(r['body_gap_m'])} mm"
+        f"{r['target']:<24} {r.get('blocked') or r.get('phase')}; hand {_mm(r['hand_error_m'])} mm off; body gap {_mm(r['body_gap_m'])} mm"
         f" ({r['body_part']}); table gap {_mm(r['table_gap_m'])} mm; table force max {r['table_force_max_n']:.0f} N"
         f" ({r['table_link'] or '-'})" + ("; pressing at the end" if r["pressing_at_end"] else "")
     )
@@ -181,10 +182,13 @@ def markdown(result: dict) -> str:
     """The rows as a markdown page, with the counts that issue 43's targets are about first."""
     rows = result["rows"]
     taken = [r for r in rows if not r.get("refused")]
-    bm, tm = result["body_margin_m"], result["table_margin_m"]
-    near_body = [r for r in taken if r["body_gap_m"] is not None and r["body_gap_m"] < bm]
-    near_table = [r for r in taken if r["table_gap_m"] is not None and r["table_gap_m"] < tm]
+    bm, tm = result["ik_body_margin_m"], result["ik_table_margin_m"]
+    tol = LINEARISATION_TOL_M
+    near_body = [r for r in taken if r["body_gap_m"] is not None and r["body_gap_m"] < bm - tol]
+    near_table = [r for r in taken if r["table_gap_m"] is not None and r["table_gap_m"] < tm - tol]
     reached = [r for r in taken if r["hand_error_m"] <= REACHED_M]
+    blocked = [r for r in taken if r["hand_error_m"] > REACHED_M and r.get("phase") == "blocked"]
+    neither = [r for r in taken if r["hand_error_m"] > REACHED_M and r.get("phase") != "blocked"]
     pressing = [r for r in taken if r["pressing_at_end"]]
     touching = [r for r in taken if r["table_force_max_n"] > PRESSING_N]
     by_link: dict[str, int] = {}
@@ -193,29 +197,35 @@ def markdown(result: dict) -> str:
     lines = [
         f"# Targets into the body and the table: {result['robot']}",
         "",
-        f"Written by `cds bench keepout --robot {result['robot']}` ({len(rows)} targets, each from the home"
+        f"Written by `cds bench keepout --robot {result['robot']}{'' if result['avoid'] else ' --no-avoid'}`"
+        f" ({len(rows)} targets, each from the home"
         f" posture for {result['seconds']:g} s of simulated time, the service in lockstep with the PyBullet client;"
-        " the body as the profile's capsules, docs/safety.md).",
+        " the body as the profile's capsules, docs/safety.md). The IK's avoidance is"
+        f" {'on' if result['avoid'] else 'off'}; its margins {1e3 * bm:.0f} mm to the body and {1e3 * tm:.0f} mm to"
+        f" the table, kept to {1e3 * tol:.1f} mm (its rows are linearised); a target is refused within"
+        f" {1e3 * result['body_margin_m']:.0f} mm of the body or {1e3 * result['table_margin_m']:.0f} mm of the table top.",
         "",
         f"- refused: {len(rows) - len(taken)} of {len(rows)}, each with its reason;",
-        f"- taken: {len(taken)}; reached within {1e3 * REACHED_M:.0f} mm: {len(reached)};",
-        f"- taken with a commanded posture closer than {1e3 * bm:.0f} mm to the rest of the body: {len(near_body)};",
-        f"- taken with a commanded posture closer than {1e3 * tm:.0f} mm to the table top (below 0: into it):"
+        f"- taken: {len(taken)}; reached within {1e3 * REACHED_M:.0f} mm: {len(reached)}; ended blocked, with the"
+        f" service's reason: {len(blocked)}; neither (still on the way at the end): {len(neither)};",
+        f"- taken with a commanded posture closer than {1e3 * (bm - tol):.1f} mm to the rest of the body: {len(near_body)};",
+        f"- taken with a commanded posture closer than {1e3 * (tm - tol):.1f} mm to the table top (below 0: into it):"
         f" {len(near_table)};",
         f"- the robot touching the table (over {PRESSING_N:g} N) at some tick: {len(touching)}"
         + (f" (pressing hardest: {', '.join(f'{k} {v}' for k, v in sorted(by_link.items()))})" if by_link else "")
         + ";",
         f"- the robot still pressing on the table (over {PRESSING_N:g} N) at the end: {len(pressing)}.",
         "",
-        "| target | position [m] | refused | hand off [mm] | body gap [mm] (part) | table gap [mm] | table force max [N] (link) | pressing at the end |",
-        "|---|---|---|---|---|---|---|---|",
+        "| target | position [m] | refused | end | hand off [mm] | body gap [mm] (part) | table gap [mm] | table force max [N] (link) | pressing at the end |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if r.get("refused"):
-            lines.append(f"| {r['target']} | {r['position']} | {r['refused']} | | | | | |")
+            lines.append(f"| {r['target']} | {r['position']} | {r['refused']} | | | | | | |")
             continue
         lines.append(
-            f"| {r['target']} | {r['position']} | no | {_mm(r['hand_error_m'])} | {_mm(r['body_gap_m'])}"
+            f"| {r['target']} | {r['position']} | no | {r.get('blocked') or r.get('phase')} | {_mm(r['hand_error_m'])}"
+            f" | {_mm(r['body_gap_m'])}"
             f" ({r['body_part'] or '-'}) | {_mm(r['table_gap_m'])} | {r['table_force_max_n']:.0f}"
             f" ({r['table_link'] or '-'}) |"
             f" {'yes' if r['pressing_at_end'] else 'no'} |"

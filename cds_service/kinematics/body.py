@@ -13,6 +13,7 @@ Everything here is numpy once the model is loaded; nothing of the service, the n
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -22,7 +23,16 @@ from ..errors import CDSError
 from .profile import BodyShape, RobotProfile, Scene, load_profile
 from .robot_model import RobotDescription, load_description, urdf_text
 
-__all__ = ["Capsule", "Body", "point_segment_distance", "segment_distance", "below_table", "clear_of"]
+__all__ = [
+    "Capsule",
+    "Body",
+    "point_segment_distance",
+    "closest_points",
+    "nearest_candidates",
+    "segment_distance",
+    "below_table",
+    "clear_of",
+]
 
 
 @dataclass(frozen=True)
@@ -45,25 +55,62 @@ def point_segment_distance(p, a, b) -> float:
     return float(np.linalg.norm(p - (a + t * ab)))
 
 
+def closest_points(a, b, c, d) -> tuple[float, float, float]:
+    """The nearest points of the segments ``a``-``b`` and ``c``-``d``: ``(s, t, distance)``.
+
+    They are ``a + s (b - a)`` and ``c + t (d - c)``, ``s`` and ``t`` in [0, 1]; either segment may
+    be a point. Plain floats: a few microseconds a pair, which numpy's small arrays are not.
+    """
+    return min(nearest_candidates(a, b, c, d), key=lambda c: c[2])
+
+
+def nearest_candidates(a, b, c, d) -> list[tuple[float, float, float]]:
+    """The five pairs of points :func:`closest_points` chooses from, ``(s, t, distance)`` each.
+
+    The nearest points of the two lines clamped to the segments, then each end of one segment and
+    its nearest point on the other. Each is a smooth function of the segments where the nearest of
+    them may jump (nearly parallel segments): keeping every one apart keeps the segments apart.
+    """
+    ax, ay, az = (float(x) for x in a)
+    bx, by, bz = (float(x) for x in b)
+    cx, cy, cz = (float(x) for x in c)
+    dx, dy, dz = (float(x) for x in d)
+    ux, uy, uz = bx - ax, by - ay, bz - az
+    vx, vy, vz = dx - cx, dy - cy, dz - cz
+    wx, wy, wz = ax - cx, ay - cy, az - cz
+    uu, vv, uv = ux * ux + uy * uy + uz * uz, vx * vx + vy * vy + vz * vz, ux * vx + uy * vy + uz * vz
+    uw, vw = ux * wx + uy * wy + uz * wz, vx * wx + vy * wy + vz * wz
+    den = uu * vv - uv * uv
+    # The nearest pair on the two infinite lines, clamped to the segments; the ends tried too, so that
+    # parallel and degenerate segments (a sphere is one) need no case of their own.
+    s = _ratio(uv * vw - vv * uw, den) if den > 1e-12 * max(uu * vv, 1e-30) else 0.0
+    t = _ratio(vw + s * uv, vv)
+    s = _ratio(t * uv - uw, uu)
+    return _candidates(wx, wy, wz, ux, uy, uz, vx, vy, vz, (s, t), uu, vv, uv, uw, vw)
+
+
+def _candidates(wx, wy, wz, ux, uy, uz, vx, vy, vz, lines, uu, vv, uv, uw, vw) -> list[tuple[float, float, float]]:
+    out = []
+    for s, t in (
+        lines,
+        (0.0, _ratio(vw, vv)),
+        (1.0, _ratio(vw + uv, vv)),
+        (_ratio(-uw, uu), 0.0),
+        (_ratio(uv - uw, uu), 1.0),
+    ):
+        gx, gy, gz = wx + s * ux - t * vx, wy + s * uy - t * vy, wz + s * uz - t * vz
+        out.append((s, t, math.sqrt(gx * gx + gy * gy + gz * gz)))
+    return out
+
+
+def _ratio(num: float, den: float) -> float:
+    """``num / den`` clamped to [0, 1]; 0 when ``den`` is 0 (a segment that is a point)."""
+    return 0.0 if den <= 0.0 else min(1.0, max(0.0, num / den))
+
+
 def segment_distance(a, b, c, d) -> float:
     """Shortest distance [m] between the segments ``a``-``b`` and ``c``-``d`` (either may be a point)."""
-    a, b, c, d = (np.asarray(v, dtype=float) for v in (a, b, c, d))
-    u, v, w = b - a, d - c, a - c
-    uu, vv, uv, uw, vw = u @ u, v @ v, u @ v, u @ w, v @ w
-    den = uu * vv - uv * uv
-    # The nearest pair on the two infinite lines, clamped to the segments; the ends checked too, so that
-    # parallel and degenerate segments (a sphere is one) need no case of their own.
-    s = 0.0 if den <= 1e-12 * max(uu * vv, 1e-30) else min(1.0, max(0.0, (uv * vw - vv * uw) / den))
-    t = 0.0 if vv == 0.0 else min(1.0, max(0.0, (vw + s * uv) / vv))
-    s = 0.0 if uu == 0.0 else min(1.0, max(0.0, (t * uv - uw) / uu))
-    best = float(np.linalg.norm(a + s * u - (c + t * v)))
-    return min(
-        best,
-        point_segment_distance(a, c, d),
-        point_segment_distance(b, c, d),
-        point_segment_distance(c, a, b),
-        point_segment_distance(d, a, b),
-    )
+    return closest_points(a, b, c, d)[2]
 
 
 def below_table(scene: Scene, point, margin: float = 0.0) -> bool:
@@ -119,12 +166,22 @@ class Body:
         if missing:
             raise CDSError(f"{self.profile.path}: body: the URDF has no link frames {missing}")
         self._frames = {f: self._model.getFrameId(f) for s in self.shapes for f, _ in s.ends}
-        self._slots: list[tuple[int, int]] = []  # (index in the description, index in Pinocchio's q)
+        # (index in the description, index in Pinocchio's q, in its velocity)
+        self._slots: list[tuple[int, int, int]] = []
         for i, name in enumerate(self.description.joint_names):
             if self._model.existJointName(name):
                 joint = self._model.joints[self._model.getJointId(name)]
                 if joint.nq == 1:
-                    self._slots.append((i, joint.idx_q))
+                    self._slots.append((i, joint.idx_q, joint.idx_v))
+        self._columns = {i: v for i, _, v in self._slots}
+        self._neutral = pin.neutral(self._model)
+        self._from_desc = np.array([i for i, _, _ in self._slots], dtype=int)
+        self._to_pin = np.array([k for _, k, _ in self._slots], dtype=int)
+        self._placed: tuple[np.ndarray, np.ndarray] | None = None  # the last ends(): Pinocchio's q, the offsets
+        self._frame_ids = list(self._frames.values())
+        slot = {f: k for k, f in enumerate(self._frames)}
+        self._end_frames = np.array([slot[f] for s in self.shapes for f, _ in s.ends], dtype=int)
+        self._end_offsets = np.array([o for s in self.shapes for _, o in s.ends], dtype=float).reshape(-1, 3)
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -133,18 +190,46 @@ class Body:
 
     def capsules(self, q=None) -> list[Capsule]:
         """Every part placed at posture ``q`` [rad] (description order; default the home posture)."""
+        ends = self.ends(q)
+        return [Capsule(s.name, e[0], e[1], s.radius, s.arm) for s, e in zip(self.shapes, ends, strict=True)]
+
+    def ends(self, q=None) -> np.ndarray:
+        """The parts' segment ends at posture ``q`` [m], shape (parts, 2, 3), in the profile's order."""
+        pin = self._pin
         q = self.description.home() if q is None else self.description.checked(q)
-        pin_q = self._pin.neutral(self._model)
-        for i, k in self._slots:
-            pin_q[k] = q[i]
-        self._pin.framesForwardKinematics(self._model, self._data, pin_q)
-        out = []
-        for s in self.shapes:
-            ends = []
-            for frame, offset in s.ends:
-                pose = self._data.oMf[self._frames[frame]]
-                ends.append(pose.rotation @ np.asarray(offset) + pose.translation)
-            out.append(Capsule(s.name, ends[0], ends[1], s.radius, s.arm))
+        pin_q = self._neutral.copy()
+        pin_q[self._to_pin] = q[self._from_desc]
+        pin.forwardKinematics(self._model, self._data, pin_q)
+        R = np.empty((len(self._frame_ids), 3, 3))
+        p = np.empty((len(self._frame_ids), 3))
+        for k, fid in enumerate(self._frame_ids):
+            pose = pin.updateFramePlacement(self._model, self._data, fid)
+            R[k], p[k] = pose.rotation, pose.translation
+        offsets = np.einsum("eij,ej->ei", R[self._end_frames], self._end_offsets)  # (2 parts, 3), in the world
+        self._placed = (pin_q, offsets)
+        return (offsets + p[self._end_frames]).reshape(-1, 2, 3)
+
+    def end_jacobians(self, joints: Sequence[int], ends: Sequence[tuple[int, int]]) -> np.ndarray:
+        """How the ``ends`` (part, 0 or 1) move with ``joints`` (indices into the description) [m/rad], at the last :meth:`ends`' posture.
+
+        Shape (len(ends), 3, len(joints)).
+        """
+        if self._placed is None:
+            raise CDSError("Body.end_jacobians: place the parts with Body.ends(q) first")
+        pin, (pin_q, offsets) = self._pin, self._placed
+        pin.computeJointJacobians(self._model, self._data, pin_q)
+        columns = [self._columns[i] for i in joints]
+        frame_jacobians: dict[int, np.ndarray] = {}
+        out = np.empty((len(ends), 3, len(columns)))
+        for k, (part, e) in enumerate(ends):
+            slot = int(self._end_frames[2 * part + e])
+            if slot not in frame_jacobians:
+                J = pin.getFrameJacobian(self._model, self._data, self._frame_ids[slot], pin.LOCAL_WORLD_ALIGNED)
+                frame_jacobians[slot] = J[:, columns]
+            J = frame_jacobians[slot]
+            x, y, z = offsets[2 * part + e]  # the end's offset r from its frame, in the world
+            skew = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+            out[k] = J[:3] - skew @ J[3:]  # the point's velocity: the frame's v + w x r = v - [r]x w
         return out
 
     def part_at(self, point, q=None, margin: float = 0.0, arm: str | None = None) -> tuple[str, float] | None:

@@ -20,6 +20,9 @@ class HandGoal:
         frame: The hand's frame kind (``palm``, ``power``, ``pinch``) or a frame name.
         position: Where the frame should be [m], shape (3,).
         rotation: Its orientation (3x3), or None to leave it free.
+        limit_from: A posture (canonical order) the step's answer must stay within ``v_max dt`` of,
+            besides the start (the loop's last command, which its safety filter limits the next
+            one to); None: the start only. An IK that cannot take it leaves it to the filter.
 
     The fingers are not the IK's: the control tick maps the finger slave's motors to
     the finger joints through the robot profile's hand map.
@@ -28,6 +31,7 @@ class HandGoal:
     frame: str
     position: np.ndarray
     rotation: np.ndarray | None = None
+    limit_from: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -40,6 +44,11 @@ class IKSettings:
         orientation_weight: Weight of the hand orientation task [1/rad^2]; soft against position.
         posture_weight: Weight pulling torso and arm towards the nominal posture.
         side: The arm the CDS drives, by its name in the robot profile ("": the profile's first).
+        avoid: Keep the arm's parts out of the rest of the body and the table (the profile's
+            ``[body]`` and scene; :mod:`~cds_service.kinematics.avoidance`): hard constraints of the QP.
+        body_margin: Gap [m] kept between the arm's parts and the rest of the body.
+        table_margin: Gap [m] kept between the arm's parts and the table's top.
+        table: The profile's scene table is there (False: only the body is kept out of).
     """
 
     dt: float = 0.005
@@ -47,11 +56,15 @@ class IKSettings:
     orientation_weight: float = 0.1
     posture_weight: float = 1e-5
     side: str = ""
+    avoid: bool = True
+    body_margin: float = 0.01
+    table_margin: float = 0.01
+    table: bool = True
 
     def __post_init__(self):
         if not (math.isfinite(self.dt) and self.dt > 0):
             raise ParameterError(f"dt must be a positive number of seconds, got {self.dt!r}")
-        for name in ("position_weight", "orientation_weight", "posture_weight"):
+        for name in ("position_weight", "orientation_weight", "posture_weight", "body_margin", "table_margin"):
             value = getattr(self, name)
             if not (math.isfinite(value) and value >= 0):
                 raise ParameterError(f"{name} must be finite and >= 0, got {value!r}")
@@ -69,6 +82,8 @@ class IKStatus:
         message: Empty, or why the command was held or adjusted.
         position_error: Distance [m] from the controlled frame to its target after the step.
         orientation_error: Angle [rad] between the frame's orientation and its target (0 if none).
+        keeping_out: The pairs the step was held back by to keep its margins (``"r_forearm/torso"``,
+            ``"r_hand/table"``): empty when nothing of the body or the table was in the way.
     """
 
     ok: bool
@@ -76,3 +91,4 @@ class IKStatus:
     message: str = ""
     position_error: float = 0.0
     orientation_error: float = 0.0
+    keeping_out: tuple[str, ...] = ()

@@ -9,8 +9,11 @@ every movable joint of the robot:
   (:attr:`~cds_service.kinematics.profile.ArmProfile.joints`: for the iCub, torso (3)
   and that arm (7)). Tasks: hand position (weight ``position_weight``, the high one),
   hand orientation (soft), posture regularisation towards the home posture (tiny).
-  Hard constraints: joint position limits, joint velocity limits over ``dt``, and the
-  profile's extra constraints as joint-space half-spaces (the iCub's shoulder tendons).
+  Hard constraints: joint position limits, joint velocity limits over ``dt``, the
+  profile's extra constraints as joint-space half-spaces (the iCub's shoulder tendons),
+  and (``avoid``) the arm kept out of the rest of the body and the table: each tick's
+  linearised gaps between the profile's ``[body]`` capsules, as joint-space half-spaces
+  too (:mod:`~cds_service.kinematics.avoidance`).
 - Joints that cannot move that hand (the other arm, the neck, every finger) are left
   out of the QP and driven straight to the home posture, rate-limited and clipped; the
   fingers are the caller's (the control tick maps the finger slave's motors to them
@@ -37,6 +40,8 @@ import numpy as np
 
 from .._numeric import all_finite
 from ..errors import ParameterError
+from .avoidance import Avoidance, Rows
+from .body import Body
 from .goal import HandGoal, IKSettings, IKStatus
 from .profile import JointHalfSpaces, RobotProfile, load_profile
 from .robot_model import RobotDescription, chain_urdf_text, load_description, resolved_urdf_file
@@ -116,6 +121,7 @@ class WholeBodyIK:
         self._qp_offsets = np.array([self._robot.get_joint_offset(self._names[i]) for i in self._qp_idx])
         self._step = self.description.velocity * self.settings.dt
         self._frame_names = set(self._robot.frame_names())
+        self.avoidance = self._make_avoidance()
         self._last_target: tuple[np.ndarray, np.ndarray | None] | None = None
         self._solver = self._make_solver()
         self._tasks: _Tasks | None = None
@@ -134,11 +140,36 @@ class WholeBodyIK:
         solver.enable_velocity_limits(True)
         solver.dt = self.settings.dt
         self._constraints = [self._half_spaces(solver, c) for c in self.arm.constraints]
+        self._keep_out = None
+        if self.avoidance is not None:
+            n = self.avoidance.n_rows
+            self._keep_out = solver.add_joint_space_half_spaces_constraint(
+                np.zeros((n, self._robot.model.nq)), np.ones(n)
+            )
+            self._keep_out.configure("keep_out", "hard")
+        self._keep_out_on = False  # rows written at the last tick
+        # The step within v_max dt of a second posture (HandGoal.limit_from): x <= ref + step, -x <= step - ref.
+        n = len(self._qp_idx)
+        G = np.zeros((2 * n, self._robot.model.nq))
+        G[np.arange(n), self._qp_offsets] = 1.0
+        G[n + np.arange(n), self._qp_offsets] = -1.0
+        self._near = solver.add_joint_space_half_spaces_constraint(G, np.full(2 * n, 1e9))
+        self._near.configure("limit_from", "hard")
+        self._limit_from: np.ndarray | None = None
         posture = solver.add_joints_task()
         posture.set_joints({self._names[i]: float(self.nominal[i]) for i in self._qp_idx})
         posture.configure("posture", "soft", self.settings.posture_weight)
         solver.add_regularization_task(1e-6)
         return solver
+
+    def _make_avoidance(self) -> Avoidance | None:
+        """The rows that keep the arm out of the body and the table (None: avoidance off, or no ``[body]``)."""
+        s = self.settings
+        if not (s.avoid and self.profile.body):
+            return None
+        body = Body(self.profile, self.description)
+        scene = self.profile.scene if s.table else None
+        return Avoidance(body, self.arm.name, self._qp_idx.tolist(), s.body_margin, scene, s.table_margin)
 
     def _half_spaces(self, solver, c: JointHalfSpaces) -> _HalfSpaces:
         """The profile's constraint ``G q <= h`` as a hard constraint of the QP."""
@@ -243,7 +274,11 @@ class WholeBodyIK:
         tasks it keeps between steps; a new :class:`WholeBodyIK` has none).
         """
         self._start_at(q_start)
-        return self.tick(goal.position, goal.rotation, goal.frame)
+        self._limit_from = goal.limit_from
+        try:
+            return self.tick(goal.position, goal.rotation, goal.frame)
+        finally:
+            self._limit_from = None
 
     def _start_at(self, q) -> None:
         """:meth:`reset` to ``q``, unless the robot stands there already since the last reset."""
@@ -293,34 +328,103 @@ class WholeBodyIK:
         message = ""
         for c in self._constraints:
             c.task.b = np.maximum(c.spec.h, c.spec.G @ q_prev[c.idx] - c.recovery)
+        near = self._limit_near(q_prev)
+        # Near a second posture, the rows are taken there: its gaps are the ones the filter holds the answer to.
+        rows = self._keep_out_rows(q_prev if near is None else near)
         self._fresh()  # the QP linearises at the robot's current kinematics
         q_new = self._free_target.copy()  # the joints outside the QP go straight to their targets
-        try:
-            self._solver.solve(True)
-            solved = self._robot.state.q[self._qp_offsets]
-            ok = all_finite(solved)
-            if not ok:
-                message = "QP returned NaN: holding"
-        except RuntimeError as exc:
-            ok, message = False, f"QP failed ({exc}): holding"
+        ok, solved, message = self._solve()
+        if not ok and rows is not None:  # inside the margins, the velocity limits may not allow the recovery
+            rows = self._keep_out_rows(q_prev, recovery=0.0)
+            self._write(q_prev)
+            ok, solved, message = self._solve()
         q_new[self._qp_idx] = solved if ok else q_prev[self._qp_idx]
         q_cmd = self._guard(q_prev, q_new)
+        if ok and rows is not None:
+            q_cmd, rows = self._closer(q_prev, q_cmd, rows)
         self._q = q_cmd
         self._reset_to = None
         # Written to the robot when something asks for it: the next tick usually starts from a measured state.
         self._unwritten = self._stale = True
-        return q_cmd.copy(), self._status(ok, name, message)
+        held = () if rows is None or self.avoidance is None else self.avoidance.binding(rows, q_cmd[self._qp_idx])
+        return q_cmd.copy(), self._status(ok, name, message, held)
+
+    def _solve(self) -> tuple[bool, np.ndarray | None, str]:
+        """One QP solve: (solved, the QP joints' answer, why not)."""
+        try:
+            self._solver.solve(True)
+        except RuntimeError as exc:
+            return False, None, f"QP failed ({exc}): holding"
+        solved = self._robot.state.q[self._qp_offsets]
+        if not all_finite(solved):
+            return False, None, "QP returned NaN: holding"
+        return True, solved, ""
+
+    def _limit_near(self, q_prev: np.ndarray) -> np.ndarray | None:
+        """Bound the step to ``v_max dt`` of :attr:`_limit_from` too, where that and the start's bound meet.
+
+        Returns the start with the QP's joints at that posture (None: no bound this step).
+        """
+        idx, step = self._qp_idx, self._step[self._qp_idx]
+        ref = self._limit_from
+        if ref is None or np.any(np.abs(np.asarray(ref)[idx] - q_prev[idx]) > 2.0 * step):
+            self._near.b = np.full(2 * idx.size, 1e9)  # none, or no step meets both: the loop's filter decides
+            return None
+        x = np.asarray(ref, dtype=float)[idx]
+        self._near.b = np.concatenate([x + step, step - x])
+        near = q_prev.copy()
+        near[idx] = x
+        return near
+
+    def _keep_out_rows(
+        self, q_lin: np.ndarray, wanted: np.ndarray | None = None, recovery: float | None = None
+    ) -> Rows | None:
+        """Write this tick's avoidance rows, linearised at ``q_lin``; returns them (None: none near)."""
+        if self.avoidance is None or self._keep_out is None:
+            return None
+        rows = self.avoidance.rows(q_lin, wanted, recovery)
+        active = rows.active
+        if not active and not self._keep_out_on:
+            return None  # the rows are 0 <= 1 already
+        A = np.zeros((rows.G.shape[0], self._robot.model.nq))
+        A[:, self._qp_offsets] = rows.G
+        self._keep_out.A = A
+        self._keep_out.b = rows.h
+        self._keep_out_on = active > 0
+        return rows if active else None
+
+    def _closer(self, q_prev: np.ndarray, q_cmd: np.ndarray, rows: Rows) -> tuple[np.ndarray, Rows]:
+        """The step again, its rows linearised at its answer, while that answer is short of a gap they asked for.
+
+        A fast joint swings a part far enough in one tick for the first-order rows to be off by
+        millimetres; each pass (at most two) takes the rows from nearer the answer, asking the same gaps.
+        """
+        av = self.avoidance
+        for _ in range(2):
+            if av is None or not av.short(rows, q_cmd):
+                break
+            again = self._keep_out_rows(q_cmd, rows.wanted)
+            if again is None:
+                break
+            self._write(q_prev)  # the QP steps from the start again
+            ok, solved, _ = self._solve()
+            if not ok:
+                break
+            q_new = q_cmd.copy()
+            q_new[self._qp_idx] = solved
+            q_cmd, rows = self._guard(q_prev, q_new), again
+        return q_cmd, rows
 
     def _guard(self, q_prev: np.ndarray, q_new: np.ndarray) -> np.ndarray:
         """Rate-limit to v_max * dt from the previous command, then clip into the position limits."""
         return self.description.limited(q_new, (q_prev, self._step))
 
-    def _status(self, ok: bool, frame: str, message: str) -> IKStatus:
+    def _status(self, ok: bool, frame: str, message: str, keeping_out: tuple[str, ...] = ()) -> IKStatus:
         """The step's errors against the last accepted target (0 before the first one)."""
         if self._last_target is None:
-            return IKStatus(ok, frame, message)
+            return IKStatus(ok, frame, message, keeping_out=keeping_out)
         self._fresh()  # the forward kinematics of the command just made
-        return IKStatus(ok, frame, message, *self._errors(frame, *self._last_target))
+        return IKStatus(ok, frame, message, *self._errors(frame, *self._last_target), keeping_out=keeping_out)
 
     def _errors(self, frame: str, p: np.ndarray, R: np.ndarray | None) -> tuple[float, float]:
         T = self._robot.get_T_world_frame(frame)

@@ -40,6 +40,7 @@ __all__ = [
     "ArmProfile",
     "GraspPosture",
     "BodyShape",
+    "LinkCapsule",
     "Scene",
     "RobotProfile",
     "load_profile",
@@ -263,6 +264,22 @@ class BodyShape:
     arm: str | None = None
 
 
+@dataclass(frozen=True)
+class LinkCapsule:
+    """A link's collision shape replacing its URDF's (``[collision.<link>]``): a capsule fixed in the link's frame.
+
+    Attributes:
+        link: The URDF link whose ``<collision>`` elements it replaces.
+        a, b: The segment's ends in the link's frame [m].
+        radius: The capsule's radius [m].
+    """
+
+    link: str
+    a: tuple[float, float, float]
+    b: tuple[float, float, float]
+    radius: float
+
+
 @dataclass(frozen=True, eq=False)
 class Scene:
     """Where the experiments' scene sits in the robot's root frame (all [m]).
@@ -332,6 +349,8 @@ class RobotProfile:
             its demonstrations' rate, when it is not the master's (``cds learn``; None: the same).
         body: ``[body]``: the body's parts as capsules, name -> :class:`BodyShape` (empty: none
             described, no target is refused for being inside the body).
+        collision: ``[collision]``: links whose URDF collision meshes do not fit them, link ->
+            :class:`LinkCapsule` (the URDF the simulation loads has the capsule instead).
     """
 
     name: str
@@ -349,6 +368,7 @@ class RobotProfile:
     scenarios: tuple[str, ...] = ()
     finger_stability_margin: float | None = None
     body: dict[str, BodyShape] = field(default_factory=dict)
+    collision: dict[str, LinkCapsule] = field(default_factory=dict)
 
     def arm(self, side: str | None = None) -> ArmProfile:
         """The arm named ``side`` (None or "": the profile's first); ProfileError naming the arms."""
@@ -707,6 +727,7 @@ def _parse(r: _Reader) -> RobotProfile:
         scenarios=r.names("scenarios", r.get("scenarios", list(_SCENARIOS))),
         finger_stability_margin=_margin(r),
         body=_body(r, arms),
+        collision=_collision(r),
     )
 
 
@@ -745,6 +766,25 @@ def _body(r: _Reader, arms: dict) -> dict[str, BodyShape]:
         radius = _positive(r, f"{key}.radius", r.get("radius", table=t, prefix=f"{key}."))
         shapes[name] = BodyShape(name, ((fa, _xyz(oa)), (fb, _xyz(ob))), radius, arm)
     return shapes
+
+
+def _collision(r: _Reader) -> dict[str, LinkCapsule]:
+    table = r.get("collision", {})
+    if not isinstance(table, dict):
+        raise r.fail("collision", "must be a table of links ([collision.<link>] with from_xyz, to_xyz, radius)")
+    out = {}
+    for link, t in table.items():
+        key = f"collision.{link}"
+        if not isinstance(t, dict):
+            raise r.fail(key, "must be a table (from_xyz, to_xyz, radius)")
+        unknown = sorted(set(t) - {"from_xyz", "to_xyz", "radius"})
+        if unknown:
+            raise r.fail(f"{key}.{unknown[0]}", "unknown key; a link's capsule holds from_xyz, to_xyz, radius")
+        a = r.numbers(f"{key}.from_xyz", r.get("from_xyz", table=t, prefix=f"{key}."), 3)
+        b = r.numbers(f"{key}.to_xyz", r.get("to_xyz", table=t, prefix=f"{key}."), 3)
+        radius = _positive(r, f"{key}.radius", r.get("radius", table=t, prefix=f"{key}."))
+        out[link] = LinkCapsule(link, _xyz(a), _xyz(b), radius)
+    return out
 
 
 def _positive(r: _Reader, key: str, value: Any) -> float:

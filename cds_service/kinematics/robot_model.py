@@ -11,6 +11,7 @@ loaders that need files (PyBullet).
 from __future__ import annotations
 
 import hashlib
+import math
 import tempfile
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass
@@ -47,13 +48,14 @@ def robot_urdf_path(profile: ProfileLike = None) -> Path:
 
 
 def urdf_text(profile: ProfileLike = None) -> str:
-    """The URDF text of the profile's robot, with the profile's extra frames added as fixed links."""
+    """The URDF text of the profile's robot: its extra frames added as fixed links, its ``[collision]`` shapes in."""
     prof = load_profile(profile)
     text = prof.urdf.read_text()
-    if not prof.extra_frames:
+    if not prof.extra_frames and not prof.collision:
         return text
     root = ET.fromstring(text)
     links = {link.get("name") for link in root.findall("link")}
+    _fit_collisions(root, prof)
     for name, (parent, xyz, rpy) in prof.extra_frames.items():
         if parent not in links:
             raise CDSError(f"{prof.path}: frames.{name}.parent: {prof.urdf} has no link {parent!r}")
@@ -68,6 +70,45 @@ def urdf_text(profile: ProfileLike = None) -> str:
         ET.SubElement(joint, "child", {"link": name})
         ET.SubElement(joint, "origin", {"xyz": _floats(xyz), "rpy": _floats(rpy)})
     return ET.tostring(root, encoding="unicode")
+
+
+def _fit_collisions(root, prof) -> None:
+    """Replace the ``<collision>`` of each link of the profile's ``[collision]`` by its capsule.
+
+    A capsule is written as a cylinder and a sphere at each end (every URDF reader takes those;
+    urdfdom drops ``<capsule>``).
+    """
+    by_name = {link.get("name"): link for link in root.findall("link")}
+    for name, cap in prof.collision.items():
+        link = by_name.get(name)
+        if link is None:
+            raise CDSError(f"{prof.path}: collision.{name}: {prof.urdf} has no link {name!r}")
+        for old in link.findall("collision"):
+            link.remove(old)
+        a, b = np.array(cap.a), np.array(cap.b)
+        axis = b - a
+        length = float(np.linalg.norm(axis))
+        if length > 0.0:
+            roll_pitch_yaw = _rpy_z_to(axis / length)
+            _collision(
+                link, f"{name}_capsule", (a + b) / 2.0, roll_pitch_yaw, "cylinder", radius=cap.radius, length=length
+            )
+        for end, point in (("a", a), ("b", b)):
+            _collision(link, f"{name}_capsule_{end}", point, (0.0, 0.0, 0.0), "sphere", radius=cap.radius)
+
+
+def _collision(link, name: str, xyz, rpy, shape: str, **size: float) -> None:
+    element = ET.SubElement(link, "collision", {"name": name})
+    ET.SubElement(element, "origin", {"xyz": _floats(xyz), "rpy": _floats(rpy)})
+    geometry = ET.SubElement(element, "geometry")
+    ET.SubElement(geometry, shape, {k: repr(float(v)) for k, v in size.items()})
+
+
+def _rpy_z_to(d: np.ndarray) -> tuple[float, float, float]:
+    """Roll, pitch, yaw [rad] of a rotation taking the z axis to the unit vector ``d`` (a cylinder's axis)."""
+    pitch = math.atan2(math.hypot(d[0], d[1]), d[2])
+    yaw = math.atan2(d[1], d[0])
+    return (0.0, pitch, yaw)  # R = Rz(yaw) Ry(pitch): z -> (sin p cos y, sin p sin y, cos p)
 
 
 def _floats(values) -> str:

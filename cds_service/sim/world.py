@@ -107,7 +107,7 @@ class SimWorld:
             welded = {n: float(nominal[i]) for i, n in enumerate(names) if n not in moved}
         text = welded_urdf_text(welded, self.profile) if welded else None
         file = resolved_urdf_file(self.profile, text=text)
-        self.robot, self._frames = _load_merged(file, c)
+        self.robot, self._frames = _load_merged(file, c, _SELF_COLLISION if self.settings.self_collision else 0)
         by_name, self.links = {}, {}
         for j in range(pb.getNumJoints(self.robot, physicsClientId=c)):
             info = pb.getJointInfo(self.robot, j, physicsClientId=c)
@@ -132,10 +132,43 @@ class SimWorld:
             self.objects[spec.name] = self._object(spec)
         self.command = nominal.copy()
         self.reset_robot(self.command)
+        #: The robot's link pairs that collide with each other (link names; empty: self-collision off).
+        self.self_pairs: list[tuple[str, str]] = self._self_collision() if self.settings.self_collision else []
         #: Whether the physics has been stepped since the world was built.
         self.stepped = False
 
     # -- building ------------------------------------------------------------------------------------
+    def _self_collision(self, touching_m: float = 0.005) -> list[tuple[str, str]]:
+        """Leave only the driven arm's links against the rest of the robot to collide; returns those pairs.
+
+        The arm's links are those its joints and its hand's move, but the joints it shares with
+        another arm (a torso). A pair closer than ``touching_m``
+        at the home posture (where the robot stands, so they meet by construction: a shoulder in
+        the chest) is left out, as are pairs within the arm and its hand (a grasp closes fingers on
+        each other) and every pair of the rest. MoveIt leaves out its 'Default' and 'Adjacent' pairs
+        the same way.
+        """
+        c, r = self.client, self.robot
+        shared = {n for a in self.profile.arms.values() if a is not self.arm for n in a.joints}
+        moved = (set(self.arm.joints) | set(self.arm.hand.joints)) - shared
+        arm_links: set[int] = set()
+        rest = {-1}
+        for j in range(pb.getNumJoints(r, physicsClientId=c)):
+            name = pb.getJointInfo(r, j, physicsClientId=c)[1].decode()
+            (arm_links if name in moved else rest).add(j)
+        links = sorted(arm_links | rest)
+        kept = []
+        for k, i in enumerate(links):
+            for j in links[k + 1 :]:
+                keep = (i in arm_links) != (j in arm_links) and not self._touching(i, j, touching_m)
+                pb.setCollisionFilterPair(r, r, i, j, int(keep), physicsClientId=c)
+                if keep:
+                    kept.append((self._link_names[i], self._link_names[j]))
+        return kept
+
+    def _touching(self, i: int, j: int, within: float) -> bool:
+        return bool(pb.getClosestPoints(self.robot, self.robot, within, i, j, physicsClientId=self.client))
+
     def _dress_links(self) -> None:
         """The links' colours, and the hands' friction and finger armature."""
         c = self.client
@@ -487,7 +520,11 @@ def _quiet_stdout():
         os.close(saved)
 
 
-def _load_merged(file, client: int):
+#: Loading flags of a robot whose links collide with each other (the pairs are then chosen: SimWorld._self_collision).
+_SELF_COLLISION = pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT
+
+
+def _load_merged(file, client: int, flags: int = 0):
     """Load the robot with its fixed links merged into their parents (PyBullet's URDF_MERGE_FIXED_LINKS).
 
     The bodies, masses and collision shapes are the same; the multibody has only the links
@@ -520,7 +557,9 @@ def _load_merged(file, client: int):
     kept_names = {-1: base} | {j: infos[j][12].decode() for j in range(n) if kept(j) == j}
     pb.removeBody(full, physicsClientId=client)
     with _quiet_stdout():
-        robot = pb.loadURDF(str(file), useFixedBase=True, flags=pb.URDF_MERGE_FIXED_LINKS, physicsClientId=client)
+        robot = pb.loadURDF(
+            str(file), useFixedBase=True, flags=pb.URDF_MERGE_FIXED_LINKS | flags, physicsClientId=client
+        )
     index = {
         pb.getJointInfo(robot, j, physicsClientId=client)[12].decode(): j
         for j in range(pb.getNumJoints(robot, physicsClientId=client))

@@ -300,6 +300,10 @@ def _default_ik(config: Config, dt: float) -> HandIK:
         orientation_weight=ik.orientation_weight,
         posture_weight=ik.posture_weight,
         side=config.service.side,
+        avoid=ik.avoid,
+        body_margin=ik.body_margin_m,
+        table_margin=ik.table_margin_m,
+        table=config.service.scene_table,
     )
     if ik.solver == "dls":
         from ...kinematics.dls import DLSIK  # pinocchio: only when it is chosen

@@ -42,7 +42,7 @@ MAX_SENDERS = 64
 
 #: idle (no target yet), reaching (CDS running), converged (CDS at rest on the target),
 #: carrying (moving with the grasp held), holding (watchdog: joint state too old), waiting (no joint state yet).
-PHASES = ("waiting", "idle", "reaching", "converged", "carrying", "holding")
+PHASES = ("waiting", "idle", "reaching", "converged", "carrying", "holding", "blocked")
 
 
 class IKReport(Protocol):
@@ -218,6 +218,9 @@ class LoopState:
         target_world: The last applied target position (world); ``applied_seqs`` the seqs
             of the last applied target and grasp.
         last_ik: The last IK status; ``alpha_beta`` the last tick's gains.
+        blocked_watch: While the IK holds a reach back (the body, the table, the joints' limits):
+            (the robot's time it began [s], the hand's distance to the target then [m]);
+            ``blocked`` why the reach ended in phase ``blocked`` (None: it did not).
         faults, restarts, rejected: Ticks that failed, joint-state senders seen to restart,
             messages rejected.
         seqs: The last ``seq`` of each (key, sender), least recently heard first (at most
@@ -239,6 +242,8 @@ class LoopState:
     target_world: np.ndarray | None = None
     applied_seqs: tuple[int | None, int | None] = (None, None)
     last_ik: IKReport | None = None
+    blocked_watch: tuple[float, float] | None = None
+    blocked: str | None = None
     alpha_beta: tuple[float, float] = (1.0, 1.0)
     faults: int = 0
     restarts: int = 0

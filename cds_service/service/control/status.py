@@ -36,6 +36,7 @@ def status_record(s: LoopState, compute_ms: float, recomputed: bool = False, adv
         "state_epoch": robot.epoch if robot else None,
         "restarts": s.restarts,
         "faults": s.faults,
+        "blocked": s.blocked if s.phase == "blocked" else None,
     }
     if ctrl.started:
         cds = ctrl.state
@@ -52,5 +53,6 @@ def status_record(s: LoopState, compute_ms: float, recomputed: bool = False, adv
             "position_error_m": ik.position_error,
             "orientation_error_rad": ik.orientation_error,
             "message": ik.message,
+            "keeping_out": list(getattr(ik, "keeping_out", ())),
         }
     return status

@@ -34,6 +34,7 @@ the velocity limits.
 from __future__ import annotations
 
 import copy
+import dataclasses
 from collections.abc import Sequence
 from typing import Any, Protocol
 
@@ -178,7 +179,7 @@ def _apply(setup, ik, s: LoopState, target: TargetIn | None, grasp: GraspIn | No
     if started:
         p_task_hand, R_task_hand = _hand_task(setup, ik, q_start, setup.frame_kind(ctrl.grasp))
         ctrl.reset(p_task_hand, R_task_hand, _fingers_motors(setup, q_start), *goal)
-        s = s.replace(phase="reaching")
+        s = s.replace(phase="reaching", blocked_watch=None, blocked=None)
     moved = ctrl.set_target(*goal, object_pos=p_task_object)  # after a reset: the same target, only the object
     return s, started or moved or grasp is not None
 
@@ -208,13 +209,23 @@ def _command(setup: LoopSetup, ik: HandIK, s: LoopState, q_start: np.ndarray) ->
     R_world_task = setup.R_world_task
     if s.phase in ("reaching", "converged"):
         ctrl = copy.copy(s.controller)
-        cmd = ctrl.tick(_hand_task(setup, ik, q_start, kind)[0])  # the CDS runs in the task frame
+        p_task_hand = _hand_task(setup, ik, q_start, kind)[0]
+        cmd = ctrl.tick(p_task_hand)  # the CDS runs in the task frame
         goal = HandGoal(kind, R_world_task @ cmd.hand_pos, R_world_task @ cmd.hand_rotation)
-        q, report = ik.solve(q_start, goal)
+        fingers = setup.hand.to_joints(cmd.fingers)  # the finger slave, through the hand map
+        start = q_start.copy()
+        start[setup.fingers_idx] = fingers  # the IK keeps the fingers clear where they are going
+        q, report = ik.solve(start, goal)
+        if getattr(report, "keeping_out", ()) and s.last_command is not None:
+            # Held back by the body or the table: solve again within the safety filter's reach of the
+            # last command, so that the filter does not move the answer back inside the margins.
+            q, report = ik.solve(start, dataclasses.replace(goal, limit_from=s.last_command))
         q = q.copy()
-        q[setup.fingers_idx] = setup.hand.to_joints(cmd.fingers)  # the finger slave, through the hand map
+        q[setup.fingers_idx] = fingers
         phase = "converged" if cmd.converged else "reaching"
-        return q, s.replace(controller=ctrl, phase=phase, last_ik=report, alpha_beta=(cmd.alpha, cmd.beta))
+        s = s.replace(controller=ctrl, phase=phase, last_ik=report, alpha_beta=(cmd.alpha, cmd.beta))
+        s = _watch_blocked(setup, s, report, R_world_task @ p_task_hand)
+        return (_held(setup, s), s) if s.phase == "blocked" else (q, s)
     if s.phase == "carrying":
         # Carrying is not a CDS reach: a straight move at a gentle capped speed, so that
         # the grasp is not shaken loose (the learned reach peaks near 0.5 m/s).
@@ -230,6 +241,34 @@ def _command(setup: LoopSetup, ik: HandIK, s: LoopState, q_start: np.ndarray) ->
         q[setup.fingers_idx] = fingers_q
         return q, s.replace(last_ik=report)
     return _held(setup, s), s  # idle: hold the posture
+
+
+def _watch_blocked(setup: LoopSetup, s: LoopState, report, p_world_hand: np.ndarray) -> LoopState:
+    """``s`` in phase ``blocked`` once a reach held back for ``blocked_after_s`` got less than ``blocked_progress_m`` nearer.
+
+    Held back: the IK kept the arm out of the body or the table (its status names the pairs),
+    or could not follow the master's step by more than ``blocked_ik_error_m`` (the joints' limits:
+    the target is out of reach). Either way the target cannot be reached from here: the loop
+    holds the posture instead of pressing on, and says why (``blocked`` in the status); a new
+    target starts again. A hand held by something outside the robot's model (a person's hand)
+    is not held back in this sense: the IK follows the step, the physics does not.
+    """
+    svc = setup.config.service
+    keeping_out = tuple(getattr(report, "keeping_out", ()))
+    short = report.position_error > svc.blocked_ik_error_m
+    if s.phase != "reaching" or s.target_world is None or not (keeping_out or short):
+        return s if s.blocked_watch is None else s.replace(blocked_watch=None)
+    distance = float(np.linalg.norm(p_world_hand - s.target_world))
+    if s.blocked_watch is None:
+        return s.replace(blocked_watch=(s.time, distance))
+    since, then = s.blocked_watch
+    if s.time - since < svc.blocked_after_s:
+        return s
+    if then - distance >= svc.blocked_progress_m:  # still getting there: watch afresh
+        return s.replace(blocked_watch=(s.time, distance))
+    mm = f"{1e3 * distance:.0f} mm"
+    why = f"kept out of the body and the table ({', '.join(keeping_out)})" if keeping_out else "out of reach"
+    return s.replace(phase="blocked", blocked_watch=None, blocked=f"{why}: the hand stops {mm} short of the target")
 
 
 def _held(setup: LoopSetup, s: LoopState) -> np.ndarray:

@@ -1,0 +1,263 @@
+"""The IK keeps the reaching arm out of the rest of the body and the table (kinematics/avoidance.py, ik.py)."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("placo")
+
+from cds_service.config import load_config  # noqa: E402
+from cds_service.kinematics.avoidance import Avoidance  # noqa: E402
+from cds_service.kinematics.body import Body, nearest_candidates  # noqa: E402
+from cds_service.kinematics.ik import IKSettings, WholeBodyIK  # noqa: E402
+from cds_service.kinematics.profile import load_profile  # noqa: E402
+from cds_service.service.control.loop import ControlLoop  # noqa: E402
+from cds_service.service.protocol import encode_joint_state, encode_json  # noqa: E402
+
+# Targets the iCub's right palm cannot take without the arm going into the body or the table (issue 43).
+INTO = {
+    "torso": [0.05, -0.10, 0.10],
+    "chest, low": [-0.02, 0.0, -0.05],
+    "table": [-0.42, 0.18, -0.1],
+    "left arm": [0.05, -0.15, 0.35],
+}
+
+
+@pytest.fixture(scope="module")
+def icub_avoidance():
+    prof = load_profile("icub")
+    body = Body(prof)
+    qp = body.description.groups(prof.arm("r"))["qp"]
+    return Avoidance(body, "r", qp, 0.01, prof.scene, 0.01, trigger=10.0)  # every row active
+
+
+def _all_gaps(av: Avoidance, q) -> np.ndarray:
+    """Every row's gap at ``q``, from the capsules: each pair's five candidates, then five points along each arm part to the table."""
+    ends = av.body.ends(q)
+    out = []
+    for i, j in av.pairs:
+        radii = av.body.shapes[i].radius + av.body.shapes[j].radius
+        out += [dist - radii for _, _, dist in nearest_candidates(*ends[i], *ends[j])]
+    table = {(i, k): g for i, k, g, _ in av._table_gaps(ends)}
+    out += [table[(i, k)] for i in av.mine for k in range(5)]
+    return np.array(out)
+
+
+def test_the_rows_are_the_gaps_first_order_change_with_the_joints(icub_avoidance):
+    """Each row's gradient against finite differences of the capsules' gaps, at a posture with the hand over the table."""
+    av = icub_avoidance
+    desc = av.body.description
+    ik = WholeBodyIK(IKSettings(dt=0.01, side="r", avoid=False))
+    for _ in range(300):
+        q, _ = ik.tick(np.array([-0.40, 0.16, -0.03]), None, "palm")
+    q[av.joints] += np.random.default_rng(3).normal(0.0, 0.05, len(av.joints))
+    q = desc.clip(q)
+    rows = av.rows(q)
+    G, h = rows.G, rows.h
+    gaps = _all_gaps(av, q)
+    assert rows.active == int(np.sum(np.isfinite(gaps))) > 5 * len(av.pairs)
+    np.testing.assert_allclose(av.row_gaps(q)[np.isfinite(gaps)], gaps[np.isfinite(gaps)])
+    numeric = np.zeros_like(G)
+    for k, idx in enumerate(av.joints):
+        q2 = q.copy()
+        q2[idx] += 1e-6
+        numeric[:, k] = (_all_gaps(av, q2) - gaps) / 1e-6
+    rows = np.isfinite(gaps)
+    assert np.all(G[~rows] == 0.0) and np.all(h[~rows] == 1.0)  # inactive: 0 <= 1
+    np.testing.assert_allclose(-G[rows], numeric[rows], atol=1e-5)
+    # At the posture itself a row's slack is the gap less what it asks for: the margin, or 2 mm more than a gap inside it.
+    x = q[av.joints]
+    wanted = np.minimum(0.01, gaps[rows] + av.recovery)
+    np.testing.assert_allclose(h[rows] - G[rows] @ x, gaps[rows] - wanted, atol=1e-12)
+
+
+def test_the_pairs_leave_out_parts_that_meet_at_a_joint_and_the_other_arms_own_pairs(icub_avoidance):
+    pairs = {tuple(sorted(n.split("/"))) for n in icub_avoidance.row_names if not n.endswith("/table")}
+    assert ("r_forearm", "torso") in pairs and ("r_hand", "r_upper_arm") in pairs and ("head", "r_hand") in pairs
+    assert ("r_upper_arm", "torso") not in pairs  # they meet at the shoulder (the chest frame)
+    assert ("r_forearm", "r_hand") not in pairs and ("l_forearm", "l_hand") not in pairs
+
+
+@pytest.mark.parametrize("name", list(INTO))
+def test_no_command_comes_closer_than_the_margins_and_the_status_names_what_held_it(name):
+    target = np.array(INTO[name])
+    free = WholeBodyIK(IKSettings(dt=0.005, side="r", avoid=False))
+    ik = WholeBodyIK(IKSettings(dt=0.005, side="r"))
+    assert free.avoidance is None and ik.avoidance is not None
+    check = ik.avoidance
+    closest_free = closest = np.inf
+    held: set[str] = set()
+    for _ in range(500):
+        q_free, _ = free.tick(target, None, "palm")
+        q, status = ik.tick(target, None, "palm")
+        assert status.ok, status.message
+        g = check.gaps(q_free)
+        closest_free = min(closest_free, g.body, g.table)
+        g = check.gaps(q)
+        closest = min(closest, g.body, g.table)
+        held |= set(status.keeping_out)
+    assert closest_free < 0.005  # without avoidance this target takes the arm within 5 mm or into them
+    assert closest >= 0.01 - 5e-4, closest  # the rows' linearisation: within half a millimetre
+    assert held and all("/" in n for n in held)
+
+
+def test_away_from_the_body_and_the_table_the_commands_are_those_without_avoidance():
+    free = WholeBodyIK(IKSettings(dt=0.005, side="r", avoid=False))
+    ik = WholeBodyIK(IKSettings(dt=0.005, side="r"))
+    target = np.array([-0.3, 0.2, 0.05])
+    for _ in range(300):
+        q_free, _ = free.tick(target, None, "palm")
+        q, status = ik.tick(target, None, "palm")
+        np.testing.assert_array_equal(q, q_free)
+        assert status.keeping_out == ()
+    assert status.position_error < 1e-3
+
+
+def test_from_a_posture_inside_the_margins_each_tick_widens_the_gap_without_a_failed_qp():
+    free = WholeBodyIK(IKSettings(dt=0.005, side="r", avoid=False))
+    target = np.array(INTO["torso"])
+    for _ in range(500):
+        q_in, _ = free.tick(target, None, "palm")
+    ik = WholeBodyIK(IKSettings(dt=0.005, side="r"), q0=q_in)
+    gap = ik.avoidance.gaps(q_in).body
+    assert gap < -0.02  # the forearm deep in the torso
+    for _ in range(100):
+        q, status = ik.tick(target, None, "palm")
+        assert status.ok, status.message
+        new = ik.avoidance.gaps(q).body
+        assert new >= min(gap + 0.0015, 0.01 - 5e-4), (gap, new)
+        gap = new
+    assert gap >= 0.01 - 5e-4
+
+
+def test_the_panda_keeps_out_of_its_own_base():
+    ik = WholeBodyIK(IKSettings(dt=0.005), profile="panda")
+    free = WholeBodyIK(IKSettings(dt=0.005, avoid=False), profile="panda")
+    base = ik.avoidance.body.capsules()[0]
+    assert base.name == "base"
+    target = (base.a + base.b) / 2.0 + [0.12, 0.0, 0.0]
+    closest, closest_free = np.inf, np.inf
+    for _ in range(500):
+        q, status = ik.tick(target, None, "palm")
+        q_free, _ = free.tick(target, None, "palm")
+        assert status.ok, status.message
+        closest = min(closest, ik.avoidance.gaps(q).body)
+        closest_free = min(closest_free, ik.avoidance.gaps(q_free).body)
+    assert closest_free < 0.005 and closest >= 0.01 - 5e-4, (closest_free, closest)
+
+
+# -- the loop: a reach held back ends in phase blocked ---------------------------------------------------
+def _loop(grasp_set, **overrides):
+    config = load_config(overrides={"service.rate_hz": 100.0, "service.clock": "lockstep", **overrides}, environ={})
+    loop = ControlLoop(grasp_set, config)
+    return loop
+
+
+def _run(loop, q, t, seq, seconds):
+    """Tick ``seconds`` with the robot at each command (a kinematic robot); the last (q, t, seq) and the phases seen."""
+    phases = []
+    for _ in range(int(round(seconds / 0.01))):
+        seq += 1
+        t += 0.01
+        loop.on_joint_state(encode_joint_state(seq, t, q), t)
+        out = loop.tick(t)
+        if out.command is not None:
+            q = out.command
+        phases.append(loop.phase)
+    return q, t, seq, phases
+
+
+def test_a_reach_the_body_holds_back_ends_blocked_holding_the_posture_and_a_new_target_goes_on(small_grasp_set):
+    loop = _loop(small_grasp_set, **{"ik.body_margin_m": 0.08})  # the arm kept 8 cm from the body
+    q, t, seq = loop.ik.nominal, 0.0, 0
+    q, t, seq, _ = _run(loop, q, t, seq, 0.02)
+    # Taken (3 cm in front of the torso, outside the 2 cm target margin), but the hand cannot get there.
+    assert loop.on_target(encode_json({"position": [-0.105, 0.0, 0.1]}), t) is None
+    q, t, seq, phases = _run(loop, q, t, seq, 6.0)
+    assert "blocked" in phases, phases[-5:]
+    first = phases.index("blocked")
+    assert all(p == "reaching" for p in phases[:first])
+    assert all(p == "blocked" for p in phases[first:])
+    held = q.copy()
+    q2, t, seq, phases = _run(loop, q, t, seq, 0.2)
+    np.testing.assert_array_equal(q2, held)  # nothing pushes on
+    held_by = loop.state.last_ik.keeping_out
+    assert held_by and all("/" in n for n in held_by)
+    assert loop.state.blocked.startswith(f"kept out of the body and the table ({held_by[0]}"), loop.state.blocked
+    assert loop.on_target(encode_json({"position": [-0.37, 0.1, -0.03]}), t) is None
+    q, t, seq, phases = _run(loop, q2, t, seq, 0.3)
+    assert phases[-1] == "reaching" and not np.array_equal(q, held)
+
+
+def test_a_reach_that_only_passes_near_the_table_is_not_blocked(small_grasp_set):
+    loop = _loop(small_grasp_set, **{"service.blocked_after_s": 0.05})
+    q, t, seq, _ = _run(loop, loop.ik.nominal, 0.0, 0, 0.02)
+    assert loop.on_target(encode_json({"position": [-0.37, 0.1, -0.03]}), t) is None
+    q, t, seq, phases = _run(loop, q, t, seq, 4.0)
+    assert "blocked" not in phases and phases[-1] in ("reaching", "converged")
+
+
+def test_a_target_out_of_the_arms_reach_ends_blocked_saying_how_far_short_the_hand_stops(small_grasp_set):
+    loop = _loop(small_grasp_set)
+    q, t, seq, _ = _run(loop, loop.ik.nominal, 0.0, 0, 0.02)
+    target = np.array([-0.65, -0.15, 0.35])  # a corner of the workspace box, beyond the right arm
+    assert loop.on_target(encode_json({"position": target.tolist()}), t) is None
+    q, t, seq, phases = _run(loop, q, t, seq, 4.0)
+    assert phases[-1] == "blocked", phases[-5:]
+    reason = loop.state.blocked
+    assert reason.startswith("out of reach: the hand stops ") and reason.endswith(" mm short of the target"), reason
+    hand = loop.ik.pose(q, loop.setup.hand_frames[loop.setup.frame_kind(loop.controller.grasp)])[0]
+    stated = float(reason.split("stops ")[1].split(" mm")[0])
+    assert abs(stated - 1e3 * np.linalg.norm(hand - target)) < 10.0  # the figure is the hand's distance (at the block)
+    status = loop.tick(t + 0.01).status
+    assert status["phase"] == "blocked" and status["blocked"] == reason
+
+
+# -- the physics: fitted shapes, self-collision ----------------------------------------------------------
+def test_a_links_collision_capsule_replaces_its_urdf_meshes_in_the_urdf_every_reader_gets():
+    import xml.etree.ElementTree as ET
+
+    from cds_service.kinematics.robot_model import urdf_text
+
+    root = ET.fromstring(urdf_text("icub"))
+    links = {link.get("name"): link for link in root.findall("link")}
+    shapes = [c.find("geometry")[0] for c in links["r_forearm"].findall("collision")]
+    assert [s.tag for s in shapes] == ["cylinder", "sphere", "sphere"]
+    assert float(shapes[0].get("length")) == pytest.approx(0.1073) and float(shapes[1].get("radius")) == 0.03
+    assert links["r_hand"].findall("collision"), "a link the profile does not name keeps its own"
+    assert not any(
+        c.find("geometry/mesh") is not None for n in ("r_upper_arm", "chest") for c in links[n].findall("collision")
+    )
+
+
+def test_the_physics_collides_the_arm_with_the_trunk_and_leaves_out_what_touches_at_home():
+    pb = pytest.importorskip("pybullet")
+    from cds_service.sim.world import SimWorld
+
+    config = load_config(environ={})
+    world = SimWorld(config.sim, dt=0.01, profile="icub", side="r")
+    try:
+        pairs = set(world.self_pairs)
+        assert ("chest", "r_forearm") in pairs and ("chest", "r_hand") in pairs
+        assert ("chest", "r_shoulder_1") not in pairs  # it sits in the chest at home
+        assert not any(a.startswith("r_") and b.startswith("r_") for a, b in pairs)  # nothing within the arm
+        c, r = world.client, world.robot
+        pb.performCollisionDetection(physicsClientId=c)
+        assert not [p for p in pb.getContactPoints(r, r, physicsClientId=c)], "no contact at home"
+        free = WholeBodyIK(IKSettings(dt=0.005, side="r", avoid=False))
+        for _ in range(500):
+            q_in, _ = free.tick(np.array(INTO["torso"]), None, "palm")
+        world.reset_robot(q_in)
+        pb.performCollisionDetection(physicsClientId=c)
+        touching = {
+            (world._link_names[p[3]], world._link_names[p[4]]) for p in pb.getContactPoints(r, r, physicsClientId=c)
+        }
+        assert ("chest", "r_forearm") in touching, touching
+    finally:
+        world.close()
+    off = SimWorld(
+        load_config(overrides={"sim.self_collision": False}, environ={}).sim, dt=0.01, profile="icub", side="r"
+    )
+    try:
+        assert off.self_pairs == []
+    finally:
+        off.close()
