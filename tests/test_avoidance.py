@@ -261,3 +261,30 @@ def test_the_physics_collides_the_arm_with_the_trunk_and_leaves_out_what_touches
         assert off.self_pairs == []
     finally:
         off.close()
+
+
+# -- from outside: the service and its physics, driven through the client -----------------------------
+#: A contact force [N] between the robot and the table above which the test calls it pressing (a
+#: fingertip brushing the top is a few newtons; the forearm's old mesh pressed at hundreds).
+TABLE_FORCE_BOUND_N = 20.0
+
+
+def test_from_outside_no_commanded_posture_comes_within_the_margins_and_every_refusal_says_why(small_grasp_set):
+    """The keepout census on a few of its targets: into the body and under the table (refused), down past
+    the table's edge and into a corner under it (taken, held back), an object's place (reached)."""
+    pytest.importorskip("pybullet")
+    from cds_service.experiments.keepout import run
+
+    names = {"in torso", "under the table", "grid 6", "corner 2", "an object's place"}
+    result = run(small_grasp_set, seconds=2.5, names=names, progress=lambda _: None)
+    rows = {r["target"]: r for r in result["rows"]}
+    assert set(rows) == names
+    assert "is inside the robot's body (torso)" in rows["in torso"]["refused"]
+    assert "is below the table top" in rows["under the table"]["refused"]
+    margin = result["ik_body_margin_m"] - 5e-4, result["ik_table_margin_m"] - 5e-4
+    for name in ("grid 6", "corner 2", "an object's place"):
+        r = rows[name]
+        assert r["refused"] is None, r
+        assert r["body_gap_m"] >= margin[0] and r["table_gap_m"] >= margin[1], r
+        assert r["table_force_max_n"] <= TABLE_FORCE_BOUND_N and not r["pressing_at_end"], r
+    assert rows["an object's place"]["hand_error_m"] < 0.05

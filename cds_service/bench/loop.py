@@ -132,7 +132,7 @@ def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, secon
             robot.drain(robot.commands, decode=False)
             t_send = time.perf_counter()
             robot.send_target(target.tolist(), wait=False)
-            deadline = time.monotonic() + 1.0
+            deadline = time.monotonic() + _ANSWER_WAIT_S
             while time.monotonic() < deadline:
                 if time.monotonic() >= next_send:  # keep the joint states flowing while we wait
                     robot.send_state()
@@ -159,7 +159,12 @@ def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, secon
     results.put((latencies, kinds, missed))
 
 
-def _arrival_of(commands: queue.Queue, seq: int | None, timeout_s: float = 0.5) -> float | None:
+#: How long the robot waits for a target's status, and then for its command [s]: only a bound on
+#: waiting (an idle machine answers in milliseconds; a loaded one, a test run beside others, later).
+_ANSWER_WAIT_S = 3.0
+
+
+def _arrival_of(commands: queue.Queue, seq: int | None, timeout_s: float = _ANSWER_WAIT_S) -> float | None:
     """Arrival time of the command numbered ``seq`` (earlier ones are dropped; None: not seen)."""
     if seq is None:
         return None

@@ -20,7 +20,6 @@ numpy and the Pinocchio model of :class:`Body`; nothing of placo (:class:`~cds_s
 
 from __future__ import annotations
 
-import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -108,8 +107,10 @@ class Avoidance:
         self._radii = [s.radius for s in shapes]
         self._box = None  # the table's box: centre, half extents [m]
         if scene is not None:
-            centre = [*scene.table_centre, scene.table_top_z - scene.table_half[2]]
-            self._box = ([float(v) for v in centre], [float(v) for v in scene.table_half])
+            centre = np.array([*scene.table_centre, scene.table_top_z - scene.table_half[2]], dtype=float)
+            self._box = (centre, np.asarray(scene.table_half, dtype=float))
+        self._along = np.array(_SAMPLES)
+        self._mine_radii = np.array([shapes[i].radius for i in self.mine])
         self._sum_radii = [shapes[i].radius + shapes[j].radius for i, j in pairs]
         self._i = np.array([i for i, _ in pairs], dtype=int)
         self._j = np.array([j for _, j in pairs], dtype=int)
@@ -166,29 +167,20 @@ class Avoidance:
         """(part, sample, gap [m], outward normal) for points along each of the arm's parts against the table's box.
 
         The samples are :data:`_SAMPLES` along each segment; the gap is the point's signed
-        distance to the box (negative inside it) less the part's radius. With ``within`` [m], a
-        part whose gap is surely larger is left out.
+        distance to the box (negative inside it) less the part's radius. With ``within`` [m], only
+        the samples whose gap is under it.
         """
         if self._box is None:
             return
         centre, half = self._box
-        points = ends.tolist()  # plain floats: a box distance costs a microsecond, not tens
-        for i in self.mine:
-            a, b = points[i]
-            r = self._radii[i]
-            if within is not None:  # the sphere round the part first: most of the time it is far from the table
-                middle = (
-                    (a[0] + b[0]) / 2.0 - centre[0],
-                    (a[1] + b[1]) / 2.0 - centre[1],
-                    (a[2] + b[2]) / 2.0 - centre[2],
-                )
-                if _box_distance(middle, half)[0] - math.dist(a, b) / 2.0 - r >= within:
-                    continue
-            ax, ay, az = a[0] - centre[0], a[1] - centre[1], a[2] - centre[2]
-            ux, uy, uz = b[0] - a[0], b[1] - a[1], b[2] - a[2]
-            for k, s in enumerate(_SAMPLES):
-                d, n = _box_distance((ax + s * ux, ay + s * uy, az + s * uz), half)
-                yield i, k, d - r, n
+        mine = ends[self.mine]  # (parts, 2, 3)
+        points = mine[:, :1] + self._along[None, :, None] * (mine[:, 1:] - mine[:, :1]) - centre  # (parts, samples, 3)
+        q = np.abs(points) - half
+        outside = np.linalg.norm(np.maximum(q, 0.0), axis=2)
+        distance = np.where(outside > 0.0, outside, q.max(axis=2)) - self._mine_radii[:, None]
+        near = np.ones(distance.shape, dtype=bool) if within is None else distance < within
+        for m, k in zip(*np.nonzero(near), strict=True):
+            yield self.mine[m], int(k), float(distance[m, k]), _box_normal(points[m, k], half)
 
     def rows(self, q, wanted: np.ndarray | None = None, recovery: float | None = None) -> Rows:
         """The rows at posture ``q``: the step's ``q_new[joints]`` must satisfy ``G q_new <= h``.
@@ -264,7 +256,7 @@ class Avoidance:
         for _, _, _, what in near:
             if what[0] == "table":  # the sample point moves away from the box along its normal
                 _, i, s, n = what
-                out.append(np.asarray(n) @ ((1.0 - s) * J[slots[(i, 0)]] + s * J[slots[(i, 1)]]))
+                out.append(n @ ((1.0 - s) * J[slots[(i, 0)]] + s * J[slots[(i, 1)]]))
                 continue
             _, i, j, s, t, dist = what
             pa = (1.0 - s) * ends[i, 0] + s * ends[i, 1]
@@ -279,14 +271,13 @@ class Avoidance:
         return out
 
 
-def _box_distance(p, half) -> tuple[float, tuple[float, float, float]]:
-    """Signed distance [m] of point ``p`` (relative to a box's centre) to the box of half-extents ``half``, and the outward normal."""
-    q = [abs(p[m]) - half[m] for m in range(3)]
-    if max(q) > 0.0:  # outside: to the nearest point of the box
-        out = [math.copysign(max(q[m], 0.0), p[m]) for m in range(3)]
-        d = math.sqrt(out[0] * out[0] + out[1] * out[1] + out[2] * out[2])
-        return d, (out[0] / d, out[1] / d, out[2] / d)
-    k = q.index(max(q))  # inside: to the nearest face
-    n = [0.0, 0.0, 0.0]
-    n[k] = math.copysign(1.0, p[k])
-    return q[k], (n[0], n[1], n[2])
+def _box_normal(p: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """The outward normal of the box of half-extents ``half`` (centred at 0) nearest point ``p``: from it, or of the nearest face."""
+    q = np.abs(p) - half
+    if np.any(q > 0.0):
+        out = np.maximum(q, 0.0) * np.sign(p)
+        return out / np.linalg.norm(out)
+    n = np.zeros(3)
+    k = int(np.argmax(q))
+    n[k] = 1.0 if p[k] >= 0.0 else -1.0
+    return n
