@@ -78,13 +78,6 @@ def targets(rig: SimRig) -> list[tuple[str, np.ndarray]]:
     return out
 
 
-def _gaps(keep: Avoidance, q: np.ndarray) -> tuple[float, str, float]:
-    """The reaching arm's nearest part of the body (gap [m], its name) and its nearest approach to the table's box [m]."""
-    g = keep.gaps(q)
-    other = "" if g.body_pair is None else g.body_pair[1]
-    return g.body, other, g.table
-
-
 def _one(rig: SimRig, keep: Avoidance | None, name: str, target: np.ndarray, seconds: float) -> dict:
     client, loop = rig.client, rig.loop
     world = client.fresh_world()
@@ -101,10 +94,10 @@ def _one(rig: SimRig, keep: Avoidance | None, name: str, target: np.ndarray, sec
     for _ in range(int(round(seconds / client.dt))):
         client.exchange()
         if keep is not None:
-            g, part, t = _gaps(keep, world.command)
-            if g < body_gap:
-                body_gap, body_part = g, part
-            table_gap = min(table_gap, t)
+            g = keep.gaps(world.command)
+            if g.body < body_gap:
+                body_gap, body_part = g.body, "" if g.body_pair is None else g.body_pair[1]
+            table_gap = min(table_gap, g.table)
         touching = world.contacts(world.table, world.robot)
         last_force = sum(touching.values())
         if last_force > force:

@@ -82,8 +82,8 @@ class IKStatus:
         message: Empty, or why the command was held or adjusted.
         position_error: Distance [m] from the controlled frame to its target after the step.
         orientation_error: Angle [rad] between the frame's orientation and its target (0 if none).
-        keeping_out: The pairs the step was held back by to keep its margins (``"r_forearm/torso"``,
-            ``"r_hand/table"``): empty when nothing of the body or the table was in the way.
+        keeping_out: The pairs of the profile's body parts the step was held back by to keep its
+            margins (``"<part>/<part>"``, ``"<part>/table"``): empty when nothing was in the way.
     """
 
     ok: bool

@@ -735,18 +735,25 @@ def _xyz(v: np.ndarray) -> tuple[float, float, float]:
     return (float(v[0]), float(v[1]), float(v[2]))
 
 
-def _body(r: _Reader, arms: dict) -> dict[str, BodyShape]:
-    table = r.get("body", {})
+def _entries(r: _Reader, section: str, what: str, keys: tuple[str, ...]):
+    """``(name, key, table)`` for each ``[section.<name>]`` table, its keys among ``keys``; ProfileError naming what is wrong."""
+    table = r.get(section, {})
+    holds = ", ".join(keys)
     if not isinstance(table, dict):
-        raise r.fail("body", "must be a table of parts ([body.<name>] with from, to, radius)")
-    shapes = {}
+        raise r.fail(section, f"must be a table of {what}s ([{section}.<name>] with {holds})")
     for name, t in table.items():
-        key = f"body.{name}"
+        key = f"{section}.{name}"
         if not isinstance(t, dict):
-            raise r.fail(key, "must be a table (from, to, radius; from_xyz, to_xyz, arm optional)")
-        unknown = sorted(set(t) - {"from", "to", "from_xyz", "to_xyz", "radius", "arm"})
+            raise r.fail(key, f"must be a table ({holds})")
+        unknown = sorted(set(t) - set(keys))
         if unknown:
-            raise r.fail(f"{key}.{unknown[0]}", "unknown key; a part holds from, to, from_xyz, to_xyz, radius, arm")
+            raise r.fail(f"{key}.{unknown[0]}", f"unknown key; a {what} holds {holds}")
+        yield name, key, t
+
+
+def _body(r: _Reader, arms: dict) -> dict[str, BodyShape]:
+    shapes = {}
+    for name, key, t in _entries(r, "body", "part", ("from", "to", "from_xyz", "to_xyz", "radius", "arm")):
         if "to_xyz" in t and "to" not in t:
             raise r.fail(f"{key}.to_xyz", "needs to (the link frame it is in); a sphere has neither")
         ends = [
@@ -769,17 +776,8 @@ def _body(r: _Reader, arms: dict) -> dict[str, BodyShape]:
 
 
 def _collision(r: _Reader) -> dict[str, LinkCapsule]:
-    table = r.get("collision", {})
-    if not isinstance(table, dict):
-        raise r.fail("collision", "must be a table of links ([collision.<link>] with from_xyz, to_xyz, radius)")
     out = {}
-    for link, t in table.items():
-        key = f"collision.{link}"
-        if not isinstance(t, dict):
-            raise r.fail(key, "must be a table (from_xyz, to_xyz, radius)")
-        unknown = sorted(set(t) - {"from_xyz", "to_xyz", "radius"})
-        if unknown:
-            raise r.fail(f"{key}.{unknown[0]}", "unknown key; a link's capsule holds from_xyz, to_xyz, radius")
+    for link, key, t in _entries(r, "collision", "link's capsule", ("from_xyz", "to_xyz", "radius")):
         a = r.numbers(f"{key}.from_xyz", r.get("from_xyz", table=t, prefix=f"{key}."), 3)
         b = r.numbers(f"{key}.to_xyz", r.get("to_xyz", table=t, prefix=f"{key}."), 3)
         radius = _positive(r, f"{key}.radius", r.get("radius", table=t, prefix=f"{key}."))
