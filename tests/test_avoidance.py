@@ -112,6 +112,33 @@ def test_away_from_the_body_and_the_table_the_commands_are_those_without_avoidan
     assert status.position_error < 1e-3
 
 
+@pytest.mark.parametrize("name", ["table", "torso"])
+def test_from_a_measured_posture_lagging_the_last_command_the_answer_needs_no_clipping_to_keep_the_margins(name):
+    """The loop's case: the IK steps from the measured posture, the safety filter from the last command."""
+    from cds_service.kinematics.goal import HandGoal
+
+    target = np.array(INTO[name])
+    ik = WholeBodyIK(IKSettings(dt=0.005, side="r"))
+    desc, idx, step = ik.description, ik._qp_idx, ik._step
+    sent = [ik.q]
+    rng = np.random.default_rng(7)
+    lagging = 0
+    for k in range(400):
+        last = sent[-1]
+        measured = sent[-1 - min(len(sent) - 1, int(rng.integers(0, 4)))]  # the arm 0 to 3 ticks behind its commands
+        start = ik.avoidance.gaps(measured)
+        q, status = ik.solve(measured, HandGoal("palm", target, None, last))
+        assert status.ok, status.message
+        if min(start.body, start.table) < 0.04:  # the rows in play (within their 3 cm trigger of a 1 cm margin)
+            lagging += 1
+            # what the loop's filter lets through from the last command as it is, and out of the margins
+            assert np.all(np.abs(q[idx] - last[idx]) <= step[idx] + 1e-9), k
+            g = ik.avoidance.gaps(q)
+            assert min(g.body, g.table) >= 0.01 - 5e-4, (k, g)
+        sent.append(desc.limited(q, (last, step)))  # the loop's safety filter
+    assert lagging > 50  # the arm spent most of the run near what it keeps out of
+
+
 def test_from_a_posture_inside_the_margins_each_tick_widens_the_gap_without_a_failed_qp():
     free = WholeBodyIK(IKSettings(dt=0.005, side="r", avoid=False))
     target = np.array(INTO["torso"])

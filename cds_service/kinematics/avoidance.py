@@ -112,9 +112,10 @@ class Avoidance:
         self._along = np.array(_SAMPLES)
         self._mine_radii = np.array([shapes[i].radius for i in self.mine])
         self._sum_radii = [shapes[i].radius + shapes[j].radius for i, j in pairs]
-        self._i = np.array([i for i, _ in pairs], dtype=int)
-        self._j = np.array([j for _, j in pairs], dtype=int)
+        # The pairs as cells of a (mine, every part) table: the prefilter of _pair_gaps measures the whole table at once.
+        self._cells = np.array([self.mine.index(i) * len(shapes) + j for i, j in pairs], dtype=int)
         self._reach = np.array(self._sum_radii)
+        self._lowest = float(self._mine_radii.max()) if self.mine else 0.0  # the arm's widest part [m]
         self.n_rows = _CANDIDATES * len(pairs) + (len(_SAMPLES) * len(self.mine) if scene is not None else 0)
         names = body.names
         self.row_names = [f"{names[i]}/{names[j]}" for i, j in pairs for _ in range(_CANDIDATES)]
@@ -148,9 +149,12 @@ class Avoidance:
         """
         points = ends.tolist()  # plain floats: quicker than numpy's small arrays for the few pairs near
         if np.isfinite(within):
-            middles, halves = ends.mean(axis=1), 0.5 * np.linalg.norm(ends[:, 1] - ends[:, 0], axis=1)
-            bound = np.linalg.norm(middles[self._i] - middles[self._j], axis=1) - self._reach
-            near = np.flatnonzero(bound - halves[self._i] - halves[self._j] < within).tolist()
+            span = ends[:, 1] - ends[:, 0]
+            middles, halves = ends[:, 0] + 0.5 * span, 0.5 * np.sqrt(np.einsum("ij,ij->i", span, span))
+            apart = middles[self.mine][:, None, :] - middles[None, :, :]  # (mine, parts, 3)
+            bound = np.sqrt(np.einsum("ijk,ijk->ij", apart, apart)) - halves[self.mine][:, None] - halves[None, :]
+            # 1e-9 m: the bound's own rounding, so that it never leaves out a pair at the edge
+            near = np.flatnonzero(bound.ravel()[self._cells] - self._reach < within + 1e-9).tolist()
         else:
             near = range(len(self.pairs))
         out = []
@@ -174,6 +178,10 @@ class Avoidance:
             return
         centre, half = self._box
         mine = ends[self.mine]  # (parts, 2, 3)
+        # Every point above the top is at least its height over the top from the box, and a part's
+        # lowest point is one of its ends: high enough, no sample is near.
+        if within is not None and float(mine[:, :, 2].min()) - self._lowest - (centre[2] + half[2]) >= within:
+            return
         points = mine[:, :1] + self._along[None, :, None] * (mine[:, 1:] - mine[:, :1]) - centre  # (parts, samples, 3)
         q = np.abs(points) - half
         outside = np.linalg.norm(np.maximum(q, 0.0), axis=2)
@@ -229,19 +237,20 @@ class Avoidance:
     def short(self, rows: Rows, q, tol: float = LINEARISATION_TOL_M) -> bool:
         """True when posture ``q`` leaves a gap of ``rows`` more than ``tol`` [m] under what that row asked (the linearisation's error)."""
         asked = rows.wanted
-        if not np.isfinite(asked).any():
+        finite = np.isfinite(asked)
+        if not finite.any():
             return False
-        gaps = self.row_gaps(q)
-        return bool(np.any(np.isfinite(asked) & (gaps < asked - tol)))
+        gaps = self.row_gaps(q, within=float(asked[finite].max()))
+        return bool(np.any(finite & (gaps < asked - tol)))
 
-    def row_gaps(self, q) -> np.ndarray:
-        """Every row's gap at posture ``q`` [m] (inf: a table row whose end is not over the table)."""
+    def row_gaps(self, q, within: float = np.inf) -> np.ndarray:
+        """Every row's gap at posture ``q`` [m]; with ``within`` [m], inf for the rows whose gap is surely not under it."""
         ends = self.body.ends(q)
         out = np.full(self.n_rows, np.inf)
-        for row, _, _, _, _, gap in self._pair_gaps(ends):
+        for row, _, _, _, _, gap in self._pair_gaps(ends, within):
             out[row] = gap
         base = _CANDIDATES * len(self.pairs)
-        for i, k, gap, _ in self._table_gaps(ends):
+        for i, k, gap, _ in self._table_gaps(ends, None if np.isinf(within) else within):
             out[base + len(_SAMPLES) * self.mine.index(i) + k] = gap
         return out
 

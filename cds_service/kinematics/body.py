@@ -199,12 +199,10 @@ class Body:
         q = self.description.home() if q is None else self.description.checked(q)
         pin_q = self._neutral.copy()
         pin_q[self._to_pin] = q[self._from_desc]
-        pin.forwardKinematics(self._model, self._data, pin_q)
-        R = np.empty((len(self._frame_ids), 3, 3))
-        p = np.empty((len(self._frame_ids), 3))
-        for k, fid in enumerate(self._frame_ids):
-            pose = pin.updateFramePlacement(self._model, self._data, fid)
-            R[k], p[k] = pose.rotation, pose.translation
+        model, data = self._model, self._data
+        pin.forwardKinematics(model, data, pin_q)
+        placed = np.array([pin.updateFramePlacement(model, data, fid).homogeneous for fid in self._frame_ids])
+        R, p = placed[:, :3, :3], placed[:, :3, 3]
         offsets = np.einsum("eij,ej->ei", R[self._end_frames], self._end_offsets)  # (2 parts, 3), in the world
         self._placed = (pin_q, offsets)
         return (offsets + p[self._end_frames]).reshape(-1, 2, 3)
@@ -263,3 +261,4 @@ class Body:
                     continue
                 out.append((c.name, d.name, segment_distance(c.a, c.b, d.a, d.b) - c.radius - d.radius))
         return sorted(out, key=lambda t: t[2])
+

@@ -20,9 +20,11 @@ class HandGoal:
         frame: The hand's frame kind (``palm``, ``power``, ``pinch``) or a frame name.
         position: Where the frame should be [m], shape (3,).
         rotation: Its orientation (3x3), or None to leave it free.
-        limit_from: A posture (canonical order) the step's answer must stay within ``v_max dt`` of,
-            besides the start (the loop's last command, which its safety filter limits the next
-            one to); None: the start only. An IK that cannot take it leaves it to the filter.
+        limit_from: The loop's last command (canonical order), which its safety filter limits the
+            next one to. Where the IK's avoidance holds the step (the arm near the body or the
+            table), the answer stays within ``v_max dt`` of it too, or, from a start more than two
+            steps from it, steps from it instead (:class:`~.ik.WholeBodyIK`; the DLS baseline has no
+            avoidance). None: the start only.
 
     The fingers are not the IK's: the control tick maps the finger slave's motors to
     the finger joints through the robot profile's hand map.

@@ -156,6 +156,7 @@ class WholeBodyIK:
         self._near = solver.add_joint_space_half_spaces_constraint(G, np.full(2 * n, 1e9))
         self._near.configure("limit_from", "hard")
         self._limit_from: np.ndarray | None = None
+        self._near_on = False  # the limit_from bound is set (the QP keeps it until it is lifted)
         posture = solver.add_joints_task()
         posture.set_joints({self._names[i]: float(self.nominal[i]) for i in self._qp_idx})
         posture.configure("posture", "soft", self.settings.posture_weight)
@@ -328,9 +329,10 @@ class WholeBodyIK:
         message = ""
         for c in self._constraints:
             c.task.b = np.maximum(c.spec.h, c.spec.G @ q_prev[c.idx] - c.recovery)
-        near = self._limit_near(q_prev)
-        # Near a second posture, the rows are taken there: its gaps are the ones the filter holds the answer to.
-        rows = self._keep_out_rows(q_prev if near is None else near)
+        rows = self._keep_out_rows(q_prev)
+        if rows is not None or self._near_on:
+            # Near the body or the table: an answer the loop's filter lets through as it is keeps the rows.
+            q_prev, rows = self._limit_near(q_prev, rows)
         self._fresh()  # the QP linearises at the robot's current kinematics
         q_new = self._free_target.copy()  # the joints outside the QP go straight to their targets
         ok, solved, message = self._solve()
@@ -360,21 +362,30 @@ class WholeBodyIK:
             return False, None, "QP returned NaN: holding"
         return True, solved, ""
 
-    def _limit_near(self, q_prev: np.ndarray) -> np.ndarray | None:
-        """Bound the step to ``v_max dt`` of :attr:`_limit_from` too, where that and the start's bound meet.
+    def _limit_near(self, q_prev: np.ndarray, rows: Rows | None) -> tuple[np.ndarray, Rows | None]:
+        """Bound a step held by avoidance rows to ``v_max dt`` of :attr:`_limit_from` too: (the start, its rows).
 
-        Returns the start with the QP's joints at that posture (None: no bound this step).
+        Where the start's bound and that one meet, both bound the step and the rows are taken
+        at :attr:`_limit_from`'s posture (its gaps are the ones the loop's filter holds the
+        answer to); where they do not (a measured posture lagging the last command by more
+        than two steps), the step starts from there instead. No rows, or no
+        :attr:`_limit_from`: no second bound.
         """
         idx, step = self._qp_idx, self._step[self._qp_idx]
         ref = self._limit_from
-        if ref is None or np.any(np.abs(np.asarray(ref)[idx] - q_prev[idx]) > 2.0 * step):
-            self._near.b = np.full(2 * idx.size, 1e9)  # none, or no step meets both: the loop's filter decides
-            return None
+        self._near_on = rows is not None and ref is not None
+        if not self._near_on:
+            self._near.b = np.full(2 * idx.size, 1e9)
+            return q_prev, rows
         x = np.asarray(ref, dtype=float)[idx]
-        self._near.b = np.concatenate([x + step, step - x])
         near = q_prev.copy()
         near[idx] = x
-        return near
+        if np.any(np.abs(x - q_prev[idx]) > 2.0 * step):  # no step meets both: step from the last command
+            self._near.b = np.full(2 * idx.size, 1e9)
+            self.reset(near)
+            return self._q, self._keep_out_rows(self._q)
+        self._near.b = np.concatenate([x + step, step - x])
+        return q_prev, self._keep_out_rows(near)
 
     def _keep_out_rows(
         self, q_lin: np.ndarray, wanted: np.ndarray | None = None, recovery: float | None = None
@@ -401,9 +412,11 @@ class WholeBodyIK:
         """
         av = self.avoidance
         for _ in range(2):
-            if av is None or not av.short(rows, q_cmd):
+            reached = q_prev.copy()  # the answer as the rows see it: the joints outside the QP where they start
+            reached[self._qp_idx] = q_cmd[self._qp_idx]
+            if av is None or not av.short(rows, reached):
                 break
-            again = self._keep_out_rows(q_cmd, rows.wanted)
+            again = self._keep_out_rows(reached, rows.wanted)
             if again is None:
                 break
             self._write(q_prev)  # the QP steps from the start again

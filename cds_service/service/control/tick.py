@@ -34,7 +34,6 @@ the velocity limits.
 from __future__ import annotations
 
 import copy
-import dataclasses
 from collections.abc import Sequence
 from typing import Any, Protocol
 
@@ -211,15 +210,13 @@ def _command(setup: LoopSetup, ik: HandIK, s: LoopState, q_start: np.ndarray) ->
         ctrl = copy.copy(s.controller)
         p_task_hand = _hand_task(setup, ik, q_start, kind)[0]
         cmd = ctrl.tick(p_task_hand)  # the CDS runs in the task frame
-        goal = HandGoal(kind, R_world_task @ cmd.hand_pos, R_world_task @ cmd.hand_rotation)
+        # Near the body or the table the IK keeps within the safety filter's reach of the last command,
+        # so that the filter does not move its answer back inside the margins.
+        goal = HandGoal(kind, R_world_task @ cmd.hand_pos, R_world_task @ cmd.hand_rotation, s.last_command)
         fingers = setup.hand.to_joints(cmd.fingers)  # the finger slave, through the hand map
         start = q_start.copy()
         start[setup.fingers_idx] = fingers  # the IK keeps the fingers clear where they are going
         q, report = ik.solve(start, goal)
-        if getattr(report, "keeping_out", ()) and s.last_command is not None:
-            # Held back by the body or the table: solve again within the safety filter's reach of the
-            # last command, so that the filter does not move the answer back inside the margins.
-            q, report = ik.solve(start, dataclasses.replace(goal, limit_from=s.last_command))
         q = q.copy()
         q[setup.fingers_idx] = fingers
         phase = "converged" if cmd.converged else "reaching"
@@ -237,7 +234,7 @@ def _command(setup: LoopSetup, ik: HandIK, s: LoopState, q_start: np.ndarray) ->
         dist = float(np.linalg.norm(to_goal))
         v = to_goal * min(4.0, setup.config.service.carry_speed_m_s / max(dist, 1e-9))
         p_world_next = R_world_task @ (p_task_hand + v * setup.dt)
-        q, report = ik.solve(q_start, HandGoal(kind, p_world_next, R_world_task @ R_task_hold))
+        q, report = ik.solve(q_start, HandGoal(kind, p_world_next, R_world_task @ R_task_hold, s.last_command))
         q[setup.fingers_idx] = fingers_q
         return q, s.replace(last_ik=report)
     return _held(setup, s), s  # idle: hold the posture
