@@ -128,6 +128,12 @@ class ServiceSection:
         range=(0.0, 0.2),
     )
     scene_table: bool = _opt(True, "the profile's scene table is there: targets below its top are refused")
+    reach_tolerance_m: float = _opt(
+        0.02,
+        "a target the hand surely stops more than this short of (farther from the arm's base than its chain of links"
+        " is long) is refused [m]",
+        range=(0.0, 1.0),
+    )
     blocked_after_s: float = _opt(
         0.5,
         "a reach the IK has held back this long [s] (kept out of the body or the table, or short of the master's"

@@ -213,6 +213,44 @@ def test_a_target_clear_of_them_is_taken_and_the_margins_and_the_table_are_optio
     assert "(torso): 56 mm inside it" in error["reason"], error
 
 
+def test_the_reach_never_refuses_a_place_the_hand_can_take_and_refuses_what_is_beyond_it():
+    """Reach.short is a lower bound: at every posture the frame's own place is within it; far points are not."""
+    from cds_service.kinematics.body import Reach
+    from cds_service.kinematics.ik import IKSettings, WholeBodyIK
+
+    prof = load_profile("icub")
+    body = Body(prof)
+    desc = body.description
+    qp = desc.groups(prof.arm("r"))["qp"]
+    reach = Reach(body, "r_power_grasp", qp)
+    assert 0.4 < reach.radius < 0.7
+    ik = WholeBodyIK(IKSettings(side="r"))  # its own kinematics (placo's) places the hand
+    rng = np.random.default_rng(5)
+    slack = []
+    for _ in range(300):
+        q = desc.home()
+        q[qp] = rng.uniform(desc.lower[qp], desc.upper[qp])
+        place, _ = ik.pose(q, "r_power_grasp")
+        slack.append(reach.short(place, q))
+    assert max(slack) <= 1e-9, max(slack)  # never out of reach where the hand stands
+    centre = reach.centre()
+    far = centre + np.array([0.0, 0.0, -1.0]) * (reach.radius + 0.1)
+    assert reach.short(far) == pytest.approx(0.1)
+
+
+def test_a_target_beyond_the_arms_reach_is_refused_saying_how_far_short_the_hand_stops(loop_of):
+    loop = loop_of()
+    before = loop.state
+    corner = [-0.65, 0.55, 0.35]  # the workspace box's far corner: 0.95 m from the torso's base
+    error = loop.on_target(encode_json({"position": corner}), 0.01)
+    assert error is not None, "taken"
+    assert "is out of reach: the hand stops at least" in error["reason"] and "mm short of it" in error["reason"], error
+    assert loop.state.target_world is None and loop.state.rejected == before.rejected + 1
+    assert loop_of(**{"service.reach_tolerance_m": 1.0}).on_target(encode_json({"position": corner}), 0.01) is None
+    reach = loop.setup.keep_out.describe()["reach"]
+    assert reach["tolerance_m"] == 0.02 and {f["frame"] for f in reach["frames"]} == {"r_power_grasp", "r_pinch"}
+
+
 def test_what_the_models_query_describes_refuses_what_the_loop_refuses(loop_of):
     """clear_of on the published description agrees with the loop's own check at home, point by point."""
     loop = loop_of()

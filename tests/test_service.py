@@ -18,6 +18,7 @@ from hypothesis import strategies as st  # noqa: E402
 from rigs import Rig, check_command  # noqa: E402
 
 from cds_service.config import load_config  # noqa: E402
+from cds_service.kinematics.body import clear_of  # noqa: E402
 from cds_service.service.control.loop import ControlLoop  # noqa: E402
 from cds_service.service.protocol import (
     decode_joint_command,
@@ -142,6 +143,8 @@ def test_queries_answer_health_config_and_models(rig):
         *fingers,
     ]
     assert keep_out["table"]["top_z"] == -0.1 and keep_out["body"]["margin_m"] == 0.02
+    assert [f["frame"] for f in keep_out["reach"]["frames"]] == ["r_power_grasp", "r_pinch"]
+    assert not clear_of(keep_out, [-0.65, 0.55, 0.35]) and clear_of(keep_out, [-0.37, 0.1, -0.03])
 
 
 def test_liveliness_token_and_clean_shutdown(small_grasp_set):

@@ -26,6 +26,7 @@ from .robot_model import RobotDescription, load_description, urdf_text
 __all__ = [
     "Capsule",
     "Body",
+    "Reach",
     "point_segment_distance",
     "closest_points",
     "nearest_candidates",
@@ -129,14 +130,20 @@ def clear_of(keep_out: dict, point, extra_m: float = 0.0) -> bool:
     """True when ``point`` [m] keeps out of what a service's models query describes as ``keep_out``.
 
     ``keep_out`` is that reply's ``keep_out`` entry (the body's parts at the home posture, the
-    table); ``extra_m`` [m] is added to each margin (the body moves a little from home while it
-    reaches: a client drawing targets it wants taken keeps a few centimetres more).
+    table, the hand's reach from the arm's base); ``extra_m`` [m] is added to each margin (the
+    body moves a little from home while it reaches: a client drawing targets it wants taken
+    keeps a few centimetres more).
     """
     p = np.asarray(point, dtype=float)
     body = keep_out.get("body") or {}
     margin = float(body.get("margin_m", 0.0)) + extra_m
     for part in body.get("parts", []):
         if point_segment_distance(p, part["a"], part["b"]) < part["radius"] + margin:
+            return False
+    reach = keep_out.get("reach")
+    if reach and reach["frames"]:
+        allowed = float(reach["tolerance_m"]) - extra_m
+        if min(float(np.linalg.norm(p - np.asarray(f["centre"]))) - f["radius"] for f in reach["frames"]) > allowed:
             return False
     table = keep_out.get("table")
     return not (table and _below_box(p, table["centre"], table["half"], table["top_z"], table["margin_m"] + extra_m))
@@ -262,3 +269,59 @@ class Body:
                 out.append((c.name, d.name, segment_distance(c.a, c.b, d.a, d.b) - c.radius - d.radius))
         return sorted(out, key=lambda t: t[2])
 
+
+class Reach:
+    """How far a hand frame surely stays from a point: the length of its chain from the arm's base.
+
+    However the arm's joints (``joints``, description indices) move, frame ``frame`` stays
+    within the sum of the chain's link lengths of the origin of the chain's first of them
+    (its *base*: the torso's first joint, or the arm's own), plus the travel of the chain's
+    sliding joints. A point farther than that from the base is out of reach by at least the
+    difference, whatever the limits, the orientation or the avoidance; a nearer one may still
+    be (the runtime phase ``blocked`` says so). The base is placed at the current posture (the
+    joints before it are not the arm's).
+
+    Raises:
+        CDSError: the URDF has no frame ``frame``, or none of ``joints`` moves it.
+    """
+
+    def __init__(self, body: Body, frame: str, joints: Sequence[int]):
+        model = body._model
+        if not model.existFrame(frame):
+            raise CDSError(f"{body.profile.path}: the URDF has no frame {frame!r}")
+        self.body, self.frame = body, frame
+        ours = {model.getJointId(body.description.joint_names[i]) for i in joints}
+        ranges = {
+            model.getJointId(n): max(abs(lo), abs(hi))
+            for n, lo, hi in zip(
+                body.description.joint_names, body.description.lower, body.description.upper, strict=True
+            )
+            if model.existJointName(n)
+        }
+        fid = model.getFrameId(frame)
+        length = float(np.linalg.norm(model.frames[fid].placement.translation))
+        base, radius = None, 0.0
+        j = model.frames[fid].parentJoint
+        while j > 0:  # from the frame towards the root: each joint's origin, and the chain's length from it
+            if model.joints[j].shortname().startswith("JointModelP"):
+                length += ranges.get(j, 0.0)  # a sliding joint reaches as far as its travel
+            if j in ours:
+                base, radius = j, length
+            length += float(np.linalg.norm(model.jointPlacements[j].translation))
+            j = model.parents[j]
+        if base is None:
+            raise CDSError(f"{body.profile.path}: none of the arm's joints moves frame {frame!r}")
+        self._base, self.radius = base, radius
+
+    def centre(self, q=None) -> np.ndarray:
+        """The base's origin [m] at posture ``q`` (description order; default home)."""
+        body, pin = self.body, self.body._pin
+        x = body.description.home() if q is None else body.description.checked(q)
+        pin_q = body._neutral.copy()
+        pin_q[body._to_pin] = x[body._from_desc]
+        pin.forwardKinematics(body._model, body._data, pin_q)
+        return body._data.oMi[self._base].translation.copy()
+
+    def short(self, point, q=None) -> float:
+        """How far [m] the frame stays from ``point`` at least (0 or less: it may reach it)."""
+        return float(np.linalg.norm(np.asarray(point, dtype=float) - self.centre(q))) - self.radius

@@ -26,7 +26,7 @@ from ...cds.coupling import norm_with_tolerance
 from ...cds.grasp_set import GraspSet
 from ...config import Config
 from ...errors import ConfigError
-from ...kinematics.body import Body
+from ...kinematics.body import Body, Reach
 from ...kinematics.profile import ArmProfile, RobotProfile, load_profile
 from ..protocol import Keys, excerpt
 from . import intake
@@ -239,6 +239,8 @@ def _setup(
 ) -> LoopSetup:
     svc = config.service
     desc = ik.description
+    body = Body(profile, desc)  # the body's parts (when the profile has them) and the arm's reach
+    qp = desc.groups(arm)["qp"]
     return LoopSetup(
         config=config,
         grasp_set=grasp_set,
@@ -253,11 +255,13 @@ def _setup(
         ws_min=np.array(svc.workspace_min),
         ws_max=np.array(svc.workspace_max),
         keep_out=KeepOut(
-            Body(profile, desc) if profile.body else None,
+            body if profile.body else None,
             arm.name,
             svc.body_margin_m,
             profile.scene if svc.scene_table else None,
             svc.table_margin_m,
+            tuple(Reach(body, ik.frame_name(kind), qp) for kind in ("power", "pinch")),
+            svc.reach_tolerance_m,
         ),
     )
 

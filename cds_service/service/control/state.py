@@ -17,7 +17,7 @@ import numpy as np
 from ...cds.grasp_set import CDSController, GraspSet
 from ...cds.model import Rise
 from ...config import Config
-from ...kinematics.body import Body, below_table
+from ...kinematics.body import Body, Reach, below_table
 from ...kinematics.profile import HandMap, Scene
 from ...kinematics.robot_model import RobotDescription
 from ..protocol import JointState, Keys
@@ -69,6 +69,8 @@ class KeepOut:
         body_margin: How far outside a part a target must be [m].
         scene: The scene whose table is kept out of (None: no table).
         table_margin: How far above the table's top a target must be [m].
+        reach: The hand frames' reach from the arm's base (none: not checked); a target every
+            one of them surely stops more than ``reach_tolerance`` [m] short of is refused.
     """
 
     body: Body | None
@@ -76,6 +78,8 @@ class KeepOut:
     body_margin: float
     scene: Scene | None
     table_margin: float
+    reach: tuple[Reach, ...] = ()
+    reach_tolerance: float = 0.02
 
     def describe(self) -> dict:
         """What the models query says of it: the parts at the home posture (but the arm's own), the table.
@@ -91,12 +95,21 @@ class KeepOut:
                 "top_z": self.scene.table_top_z,
                 "margin_m": self.table_margin,
             }
+        reach = None
+        if self.reach:
+            reach = {
+                "tolerance_m": self.reach_tolerance,
+                "frames": [
+                    {"frame": r.frame, "centre": _mm(r.centre()), "radius": round(r.radius, 4)} for r in self.reach
+                ],
+            }
         return {
             "body": {
                 "margin_m": self.body_margin,
                 "parts": [{"name": c.name, "a": _mm(c.a), "b": _mm(c.b), "radius": c.radius} for c in parts],
             },
             "table": table,
+            "reach": reach,
         }
 
     def reason(self, p: np.ndarray, q: np.ndarray | None) -> str | None:
@@ -117,6 +130,13 @@ class KeepOut:
                 f"{where} is below the table top (z {self.scene.table_top_z:g} m, margin"
                 f" {1e3 * self.table_margin:.0f} mm)"
             )
+        if self.reach:
+            short, nearest = min(((r.short(p, q), r) for r in self.reach), key=lambda t: t[0])
+            if short > self.reach_tolerance:
+                return (
+                    f"{where} is out of reach: the hand stops at least {1e3 * short:.0f} mm short of it (the arm"
+                    f" reaches {nearest.radius:.3f} m from its base at {_mm(nearest.centre(q))})"
+                )
         return None
 
 
