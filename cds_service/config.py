@@ -310,8 +310,8 @@ class SimSection:
     solver_iterations: int = _opt(50, "PyBullet constraint-solver iterations per physics step", range=(1, 1000))
     self_collision: bool = _opt(
         True,
-        "the driven arm's links collide with the rest of the robot (the trunk, the head, the other arm); pairs"
-        " that touch at the home posture, and pairs within the arm and its hand, are left out (docs/safety.md)",
+        "the driven arm's links collide with the rest of the robot (the trunk, the head, the other arm), and its hand"
+        " with its upper arm; pairs that touch at the home posture are left out (docs/safety.md)",
     )
     weld_idle_joints: bool = _opt(
         True,

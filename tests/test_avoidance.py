@@ -113,7 +113,7 @@ def test_away_from_the_body_and_the_table_the_commands_are_those_without_avoidan
 
 
 @pytest.mark.parametrize("name", ["table", "torso"])
-def test_from_a_measured_posture_lagging_the_last_command_the_answer_needs_no_clipping_to_keep_the_margins(name):
+def test_from_a_measured_posture_lagging_the_last_command_what_the_filter_sends_keeps_the_margins(name):
     """The loop's case: the IK steps from the measured posture, the safety filter from the last command."""
     from cds_service.kinematics.goal import HandGoal
 
@@ -122,21 +122,20 @@ def test_from_a_measured_posture_lagging_the_last_command_the_answer_needs_no_cl
     desc, idx, step = ik.description, ik._qp_idx, ik._step
     sent = [ik.q]
     rng = np.random.default_rng(7)
-    lagging = 0
+    lagging = clipped = 0
     for k in range(400):
         last = sent[-1]
         measured = sent[-1 - min(len(sent) - 1, int(rng.integers(0, 4)))]  # the arm 0 to 3 ticks behind its commands
         start = ik.avoidance.gaps(measured)
         q, status = ik.solve(measured, HandGoal("palm", target, None, last))
         assert status.ok, status.message
+        sent.append(desc.limited(q, (last, step)))  # the loop's safety filter clips it joint by joint
         if min(start.body, start.table) < 0.04:  # the rows in play (within their 3 cm trigger of a 1 cm margin)
             lagging += 1
-            # what the loop's filter lets through from the last command as it is, and out of the margins
-            assert np.all(np.abs(q[idx] - last[idx]) <= step[idx] + 1e-9), k
-            g = ik.avoidance.gaps(q)
+            clipped += bool(np.any(np.abs(q[idx] - last[idx]) > step[idx] + 1e-9))
+            g = ik.avoidance.gaps(sent[-1])  # what is sent keeps out of the margins, clipped or not
             assert min(g.body, g.table) >= 0.01 - 5e-4, (k, g)
-        sent.append(desc.limited(q, (last, step)))  # the loop's safety filter
-    assert lagging > 50  # the arm spent most of the run near what it keeps out of
+    assert lagging > 50 and clipped > 0  # the arm spent most of the run near what it keeps out of, clipped at times
 
 
 def test_from_a_posture_inside_the_margins_each_tick_widens_the_gap_without_a_failed_qp():
@@ -226,7 +225,9 @@ def test_a_reach_that_only_passes_near_the_table_is_not_blocked(small_grasp_set)
 def test_a_target_out_of_the_arms_reach_ends_blocked_saying_how_far_short_the_hand_stops(small_grasp_set):
     loop = _loop(small_grasp_set)
     q, t, seq, _ = _run(loop, loop.ik.nominal, 0.0, 0, 0.02)
-    target = np.array([-0.65, -0.15, 0.35])  # a corner of the workspace box, beyond the right arm
+    # High above the table, within the arm's length of the torso (so taken) but not within its joints' limits.
+    target = np.array([-0.545, -0.045, 0.2375])
+    assert loop.setup.keep_out.reach and min(r.short(target) for r in loop.setup.keep_out.reach) < 0.0
     assert loop.on_target(encode_json({"position": target.tolist()}), t) is None
     q, t, seq, phases = _run(loop, q, t, seq, 4.0)
     assert phases[-1] == "blocked", phases[-5:]
@@ -266,7 +267,15 @@ def test_the_physics_collides_the_arm_with_the_trunk_and_leaves_out_what_touches
         pairs = set(world.self_pairs)
         assert ("chest", "r_forearm") in pairs and ("chest", "r_hand") in pairs
         assert ("chest", "r_shoulder_1") not in pairs  # it sits in the chest at home
-        assert not any(a.startswith("r_") and b.startswith("r_") for a, b in pairs)  # nothing within the arm
+        within = {(a, b) for a, b in pairs if a.startswith("r_") and b.startswith("r_")}
+        hand = {"r_hand"} | {
+            f"r_{f}_{k}_link" for f in ("thumb", "index", "middle", "ring", "little") for k in range(4)
+        }
+        # within the arm only the hand against the links above its wrist and elbow: the shoulder's, the upper arm's
+        assert ("r_shoulder_3", "r_hand") in within and ("r_shoulder_3", "r_thumb_3_link") in within
+        assert all(
+            (a in hand) != (b in hand) and {a, b} - hand <= {f"r_shoulder_{k}" for k in (1, 2, 3)} for a, b in within
+        )
         c, r = world.client, world.robot
         pb.performCollisionDetection(physicsClientId=c)
         assert not [p for p in pb.getContactPoints(r, r, physicsClientId=c)], "no contact at home"
@@ -297,19 +306,21 @@ TABLE_FORCE_BOUND_N = 20.0
 
 
 def test_from_outside_no_commanded_posture_comes_within_the_margins_and_every_refusal_says_why(small_grasp_set):
-    """The keepout census on a few of its targets: into the body and under the table (refused), down past
-    the table's edge and into a corner under it (taken, held back), an object's place (reached)."""
+    """The keepout census on a few of its targets: into the body, under the table and beyond the arm's
+    reach (refused), down past the table's edge and into a corner under it (taken, held back), an
+    object's place (reached)."""
     pytest.importorskip("pybullet")
     from cds_service.experiments.keepout import run
 
-    names = {"in torso", "under the table", "grid 6", "corner 2", "an object's place"}
+    names = {"in torso", "under the table", "corner 3", "grid 15", "corner 4", "an object's place"}
     result = run(small_grasp_set, seconds=2.5, names=names, progress=lambda _: None)
     rows = {r["target"]: r for r in result["rows"]}
     assert set(rows) == names
     assert "is inside the robot's body (torso)" in rows["in torso"]["refused"]
     assert "is below the table top" in rows["under the table"]["refused"]
+    assert "is out of reach: the hand stops at least" in rows["corner 3"]["refused"]
     margin = result["ik_body_margin_m"] - 5e-4, result["ik_table_margin_m"] - 5e-4
-    for name in ("grid 6", "corner 2", "an object's place"):
+    for name in ("grid 15", "corner 4", "an object's place"):
         r = rows[name]
         assert r["refused"] is None, r
         assert r["body_gap_m"] >= margin[0] and r["table_gap_m"] >= margin[1], r

@@ -21,10 +21,10 @@ class HandGoal:
         position: Where the frame should be [m], shape (3,).
         rotation: Its orientation (3x3), or None to leave it free.
         limit_from: The loop's last command (canonical order), which its safety filter limits the
-            next one to. Where the IK's avoidance holds the step (the arm near the body or the
-            table), the answer stays within ``v_max dt`` of it too, or, from a start more than two
-            steps from it, steps from it instead (:class:`~.ik.WholeBodyIK`; the DLS baseline has no
-            avoidance). None: the start only.
+            next one to. Where the IK's avoidance rows are in play (the arm near the body or the
+            table) and hold the step back, or the filter would clip the answer, the step is solved
+            again within ``v_max dt`` of it too, or, from a start more than two steps from it, from
+            it (:class:`~.ik.WholeBodyIK`; the DLS baseline has no avoidance). None: the start only.
 
     The fingers are not the IK's: the control tick maps the finger slave's motors to
     the finger joints through the robot profile's hand map.

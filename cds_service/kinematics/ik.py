@@ -156,7 +156,6 @@ class WholeBodyIK:
         self._near = solver.add_joint_space_half_spaces_constraint(G, np.full(2 * n, 1e9))
         self._near.configure("limit_from", "hard")
         self._limit_from: np.ndarray | None = None
-        self._near_on = False  # the limit_from bound is set (the QP keeps it until it is lifted)
         posture = solver.add_joints_task()
         posture.set_joints({self._names[i]: float(self.nominal[i]) for i in self._qp_idx})
         posture.configure("posture", "soft", self.settings.posture_weight)
@@ -330,10 +329,30 @@ class WholeBodyIK:
         for c in self._constraints:
             c.task.b = np.maximum(c.spec.h, c.spec.G @ q_prev[c.idx] - c.recovery)
         rows = self._keep_out_rows(q_prev)
-        if rows is not None or self._near_on:
-            # Near the body or the table: an answer the loop's filter lets through as it is keeps the rows.
-            q_prev, rows = self._limit_near(q_prev, rows)
         self._fresh()  # the QP linearises at the robot's current kinematics
+        ok, q_cmd, rows, message = self._solve_from(q_prev, rows)
+        held = () if rows is None or self.avoidance is None else self.avoidance.binding(rows, q_cmd[self._qp_idx])
+        if ok and rows is not None and self._limit_from is not None and self._again(q_prev, q_cmd, rows, held):
+            # Held back, or the loop's filter would clip the answer joint by joint into a posture inside a
+            # margin: the step again within the filter's reach of the last command too.
+            start, near = self._limit_near(q_prev)
+            rows_near = self._keep_out_rows(near)
+            self._write(start)
+            again = self._solve_from(start, rows_near)
+            self._near.b = np.full(2 * self._qp_idx.size, 1e9)
+            if again[0]:
+                ok, q_cmd, rows, message = again
+                held = (
+                    () if rows is None or self.avoidance is None else self.avoidance.binding(rows, q_cmd[self._qp_idx])
+                )
+        self._q = q_cmd
+        self._reset_to = None
+        # Written to the robot when something asks for it: the next tick usually starts from a measured state.
+        self._unwritten = self._stale = True
+        return q_cmd.copy(), self._status(ok, name, message, held)
+
+    def _solve_from(self, q_prev: np.ndarray, rows: Rows | None) -> tuple[bool, np.ndarray, Rows | None, str]:
+        """One step from ``q_prev`` (written to the robot) with ``rows``: (solved, the command, its rows, why not)."""
         q_new = self._free_target.copy()  # the joints outside the QP go straight to their targets
         ok, solved, message = self._solve()
         if not ok and rows is not None:  # inside the margins, the velocity limits may not allow the recovery
@@ -344,12 +363,24 @@ class WholeBodyIK:
         q_cmd = self._guard(q_prev, q_new)
         if ok and rows is not None:
             q_cmd, rows = self._closer(q_prev, q_cmd, rows)
-        self._q = q_cmd
-        self._reset_to = None
-        # Written to the robot when something asks for it: the next tick usually starts from a measured state.
-        self._unwritten = self._stale = True
-        held = () if rows is None or self.avoidance is None else self.avoidance.binding(rows, q_cmd[self._qp_idx])
-        return q_cmd.copy(), self._status(ok, name, message, held)
+        return ok, q_cmd, rows, message
+
+    def _again(self, q_prev: np.ndarray, q_cmd: np.ndarray, rows: Rows, held: tuple[str, ...]) -> bool:
+        """Whether the step is solved again within ``v_max dt`` of :attr:`_limit_from` (the loop's last command) too.
+
+        When the rows held it back (and a step meets both postures), or when the loop's safety
+        filter, clipping ``q_cmd`` joint by joint to that reach, would leave a gap the rows ask
+        for short of it. Otherwise the filter's clipping, if any, keeps the margins: nothing changes.
+        """
+        idx, step = self._qp_idx, self._step
+        ref = np.asarray(self._limit_from, dtype=float)
+        if held and not np.any(np.abs(ref[idx] - q_prev[idx]) > 2.0 * step[idx]):
+            return True
+        if not np.any(np.abs(q_cmd[idx] - ref[idx]) > step[idx]) or self.avoidance is None:
+            return False  # the filter lets it through as it is
+        clipped = q_prev.copy()
+        clipped[idx] = self.description.limited(q_cmd, (ref, step))[idx]
+        return self.avoidance.short(rows, clipped)
 
     def _solve(self) -> tuple[bool, np.ndarray | None, str]:
         """One QP solve: (solved, the QP joints' answer, why not)."""
@@ -362,30 +393,22 @@ class WholeBodyIK:
             return False, None, "QP returned NaN: holding"
         return True, solved, ""
 
-    def _limit_near(self, q_prev: np.ndarray, rows: Rows | None) -> tuple[np.ndarray, Rows | None]:
-        """Bound a step held by avoidance rows to ``v_max dt`` of :attr:`_limit_from` too: (the start, its rows).
+    def _limit_near(self, q_prev: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Bound the step to ``v_max dt`` of :attr:`_limit_from` too: (where the step starts, where its rows are taken).
 
         Where the start's bound and that one meet, both bound the step and the rows are taken
         at :attr:`_limit_from`'s posture (its gaps are the ones the loop's filter holds the
         answer to); where they do not (a measured posture lagging the last command by more
-        than two steps), the step starts from there instead. No rows, or no
-        :attr:`_limit_from`: no second bound.
+        than two steps), the step starts from there instead.
         """
         idx, step = self._qp_idx, self._step[self._qp_idx]
-        ref = self._limit_from
-        self._near_on = rows is not None and ref is not None
-        if not self._near_on:
-            self._near.b = np.full(2 * idx.size, 1e9)
-            return q_prev, rows
-        x = np.asarray(ref, dtype=float)[idx]
+        x = np.asarray(self._limit_from, dtype=float)[idx]
         near = q_prev.copy()
         near[idx] = x
         if np.any(np.abs(x - q_prev[idx]) > 2.0 * step):  # no step meets both: step from the last command
-            self._near.b = np.full(2 * idx.size, 1e9)
-            self.reset(near)
-            return self._q, self._keep_out_rows(self._q)
+            return near, near
         self._near.b = np.concatenate([x + step, step - x])
-        return q_prev, self._keep_out_rows(near)
+        return q_prev, near
 
     def _keep_out_rows(
         self, q_lin: np.ndarray, wanted: np.ndarray | None = None, recovery: float | None = None

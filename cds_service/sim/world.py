@@ -144,23 +144,38 @@ class SimWorld:
         The arm's links are those its joints and its hand's move, but the joints it shares with
         another arm (a torso). A pair closer than ``touching_m``
         at the home posture (where the robot stands, so they meet by construction: a shoulder in
-        the chest) is left out, as are pairs within the arm and its hand (a grasp closes fingers on
-        each other) and every pair of the rest. MoveIt leaves out its 'Default' and 'Adjacent' pairs
-        the same way.
+        the chest) is left out, as is every pair of the rest. Within the arm only the hand (its
+        palm, the held link, and its fingers) collides, and only with the links more than
+        :data:`_WRIST_LINKS` up its chain from the palm (the upper arm, the shoulder): a grasp
+        closes fingers on each other, and the wrist's and the forearm's links meet the palm at
+        its joints. MoveIt leaves out its 'Default' and 'Adjacent' pairs the same way.
         """
         c, r = self.client, self.robot
         shared = {n for a in self.profile.arms.values() if a is not self.arm for n in a.joints}
         moved = (set(self.arm.joints) | set(self.arm.hand.joints)) - shared
         arm_links: set[int] = set()
         rest = {-1}
-        for j in range(pb.getNumJoints(r, physicsClientId=c)):
-            name = pb.getJointInfo(r, j, physicsClientId=c)[1].decode()
-            (arm_links if name in moved else rest).add(j)
+        infos = [pb.getJointInfo(r, j, physicsClientId=c) for j in range(pb.getNumJoints(r, physicsClientId=c))]
+        for j, info in enumerate(infos):
+            (arm_links if info[1].decode() in moved else rest).add(j)
+        palm = self._frames[self.arm.held_link][0] if self.arm.held_link in self._frames else None
+        hand = {j for j, info in enumerate(infos) if info[1].decode() in self.arm.hand.joints}
+        far = set()  # the arm's links the hand may meet: more than _WRIST_LINKS above the palm
+        if palm is not None and palm in arm_links:
+            hand.add(palm)
+            up, steps = infos[palm][16], 0
+            while up >= 0:
+                steps += 1
+                if steps > _WRIST_LINKS and up in arm_links:
+                    far.add(up)
+                up = infos[up][16]
         links = sorted(arm_links | rest)
         kept = []
         for k, i in enumerate(links):
             for j in links[k + 1 :]:
-                keep = (i in arm_links) != (j in arm_links) and not self._touching(i, j, touching_m)
+                across = (i in arm_links) != (j in arm_links)
+                within = (i in hand and j in far) or (j in hand and i in far)
+                keep = (across or within) and not self._touching(i, j, touching_m)
                 pb.setCollisionFilterPair(r, r, i, j, int(keep), physicsClientId=c)
                 if keep:
                     kept.append((self._link_names[i], self._link_names[j]))
@@ -519,6 +534,9 @@ def _quiet_stdout():
         os.dup2(saved, 1)
         os.close(saved)
 
+
+#: How many links up the arm's chain from the palm its hand does not collide with (the wrist's and the forearm's).
+_WRIST_LINKS = 3
 
 #: Loading flags of a robot whose links collide with each other (the pairs are then chosen: SimWorld._self_collision).
 _SELF_COLLISION = pb.URDF_USE_SELF_COLLISION | pb.URDF_USE_SELF_COLLISION_EXCLUDE_PARENT

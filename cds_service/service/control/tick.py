@@ -210,8 +210,8 @@ def _command(setup: LoopSetup, ik: HandIK, s: LoopState, q_start: np.ndarray) ->
         ctrl = copy.copy(s.controller)
         p_task_hand = _hand_task(setup, ik, q_start, kind)[0]
         cmd = ctrl.tick(p_task_hand)  # the CDS runs in the task frame
-        # Near the body or the table the IK keeps within the safety filter's reach of the last command,
-        # so that the filter does not move its answer back inside the margins.
+        # Where the IK's avoidance holds the arm, its answer keeps within the safety filter's reach of the
+        # last command, so that the filter does not move it back inside the margins.
         goal = HandGoal(kind, R_world_task @ cmd.hand_pos, R_world_task @ cmd.hand_rotation, s.last_command)
         fingers = setup.hand.to_joints(cmd.fingers)  # the finger slave, through the hand map
         start = q_start.copy()
