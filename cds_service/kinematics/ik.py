@@ -281,11 +281,20 @@ class WholeBodyIK:
             self._limit_from = None
 
     def _start_at(self, q) -> None:
-        """:meth:`reset` to ``q``, unless the robot stands there already since the last reset."""
+        """:meth:`reset` to ``q``, unless the robot stands there already since the last reset.
+
+        Only the QP's joints are written to the solver's robot: a start that differs from the
+        last reset in the other joints only (the fingers the tick sets) keeps its kinematics.
+        """
         q = np.asarray(q, dtype=float)
-        if self._reset_to is None or not np.array_equal(q, self._reset_to):
+        last = self._reset_to
+        if last is not None and np.array_equal(q, last):
+            return
+        if last is not None and np.array_equal(q[self._qp_idx], last[self._qp_idx]):
+            self._q = self.description.checked(q)
+        else:
             self.reset(q)
-            self._reset_to = q.copy()
+        self._reset_to = q.copy()
 
     # -- one tick ----------------------------------------------------------------------------------
     def tick(self, position, rotation=None, frame: str = "palm") -> tuple[np.ndarray, IKStatus]:
