@@ -190,6 +190,10 @@ class Body:
         self._end_frames = np.array([slot[f] for s in self.shapes for f, _ in s.ends], dtype=int)
         self._end_offsets = np.array([o for s in self.shapes for _, o in s.ends], dtype=float).reshape(-1, 3)
 
+    def has_frame(self, name: str) -> bool:
+        """True when the profile's URDF has a frame (a link, a joint or an added frame) ``name``."""
+        return bool(self._model.existFrame(name))
+
     @property
     def names(self) -> tuple[str, ...]:
         """The parts' names, in the profile's order."""

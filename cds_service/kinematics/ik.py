@@ -340,7 +340,7 @@ class WholeBodyIK:
         rows = self._keep_out_rows(q_prev)
         self._fresh()  # the QP linearises at the robot's current kinematics
         ok, q_cmd, rows, message = self._solve_from(q_prev, rows)
-        held = () if rows is None or self.avoidance is None else self.avoidance.binding(rows, q_cmd[self._qp_idx])
+        held = self._held(rows, q_cmd)
         if ok and rows is not None and self._limit_from is not None and self._again(q_prev, q_cmd, rows, held):
             # Held back, or the loop's filter would clip the answer joint by joint into a posture inside a
             # margin: the step again within the filter's reach of the last command too.
@@ -351,9 +351,7 @@ class WholeBodyIK:
             self._near.b = np.full(2 * self._qp_idx.size, 1e9)
             if again[0]:
                 ok, q_cmd, rows, message = again
-                held = (
-                    () if rows is None or self.avoidance is None else self.avoidance.binding(rows, q_cmd[self._qp_idx])
-                )
+                held = self._held(rows, q_cmd)
         self._q = q_cmd
         self._reset_to = None
         # Written to the robot when something asks for it: the next tick usually starts from a measured state.
@@ -373,6 +371,10 @@ class WholeBodyIK:
         if ok and rows is not None:
             q_cmd, rows = self._closer(q_prev, q_cmd, rows)
         return ok, q_cmd, rows, message
+
+    def _held(self, rows: Rows | None, q_cmd: np.ndarray) -> tuple[str, ...]:
+        """The names of the rows ``q_cmd`` meets (the pairs that held the step back)."""
+        return () if rows is None or self.avoidance is None else self.avoidance.binding(rows, q_cmd[self._qp_idx])
 
     def _again(self, q_prev: np.ndarray, q_cmd: np.ndarray, rows: Rows, held: tuple[str, ...]) -> bool:
         """Whether the step is solved again within ``v_max dt`` of :attr:`_limit_from` (the loop's last command) too.

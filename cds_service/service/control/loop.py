@@ -241,6 +241,7 @@ def _setup(
     desc = ik.description
     body = Body(profile, desc)  # the body's parts (when the profile has them) and the arm's reach
     qp = desc.groups(arm)["qp"]
+    hand_frames = {kind: ik.frame_name(kind) for kind in ("power", "pinch")}
     return LoopSetup(
         config=config,
         grasp_set=grasp_set,
@@ -251,7 +252,7 @@ def _setup(
         fingers_idx=desc.index(arm.hand.joints),
         step=desc.velocity * dt,
         R_world_task=_rot_z(svc.task_frame_yaw_deg),
-        hand_frames={kind: ik.frame_name(kind) for kind in ("power", "pinch")},
+        hand_frames=hand_frames,
         ws_min=np.array(svc.workspace_min),
         ws_max=np.array(svc.workspace_max),
         keep_out=KeepOut(
@@ -260,7 +261,7 @@ def _setup(
             svc.body_margin_m,
             profile.scene if svc.scene_table else None,
             svc.table_margin_m,
-            tuple(Reach(body, ik.frame_name(kind), qp) for kind in ("power", "pinch")),
+            tuple(Reach(body, f, qp) for f in hand_frames.values() if body.has_frame(f)),  # a test IK's frames: none
             svc.reach_tolerance_m,
         ),
     )
