@@ -240,7 +240,7 @@ def _setup(
     svc = config.service
     desc = ik.description
     body = Body(profile, desc)  # the body's parts (when the profile has them) and the arm's reach
-    qp = desc.groups(arm)["qp"]
+    qp = desc.groups(arm)["qp"].tolist()
     hand_frames = {kind: ik.frame_name(kind) for kind in ("power", "pinch")}
     return LoopSetup(
         config=config,
