@@ -385,13 +385,24 @@ class WholeBodyIK:
         """
         idx, step = self._qp_idx, self._step
         ref = np.asarray(self._limit_from, dtype=float)
-        if held and not np.any(np.abs(ref[idx] - q_prev[idx]) > 2.0 * step[idx]):
+        if held and not self._lagging(q_prev):
             return True
         if not np.any(np.abs(q_cmd[idx] - ref[idx]) > step[idx]) or self.avoidance is None:
             return False  # the filter lets it through as it is
-        clipped = q_prev.copy()
-        clipped[idx] = self.description.limited(q_cmd, (ref, step))[idx]
-        return self.avoidance.short(rows, clipped)
+        return self.avoidance.short(rows, self._arm_at(q_prev, self.description.limited(q_cmd, (ref, step))))
+
+    def _lagging(self, q_prev: np.ndarray) -> bool:
+        """True when ``q_prev`` is more than two steps from :attr:`_limit_from` in a joint of the QP: no step meets both."""
+        idx = self._qp_idx
+        return bool(
+            np.any(np.abs(np.asarray(self._limit_from, dtype=float)[idx] - q_prev[idx]) > 2.0 * self._step[idx])
+        )
+
+    def _arm_at(self, q_prev: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """``q_prev`` with the QP's joints of ``q``: a step's answer as its rows see it (the other joints where it starts)."""
+        out = q_prev.copy()
+        out[self._qp_idx] = q[self._qp_idx]
+        return out
 
     def _solve(self) -> tuple[bool, np.ndarray | None, str]:
         """One QP solve: (solved, the QP joints' answer, why not)."""
@@ -412,12 +423,11 @@ class WholeBodyIK:
         answer to); where they do not (a measured posture lagging the last command by more
         than two steps), the step starts from there instead.
         """
-        idx, step = self._qp_idx, self._step[self._qp_idx]
-        x = np.asarray(self._limit_from, dtype=float)[idx]
-        near = q_prev.copy()
-        near[idx] = x
-        if np.any(np.abs(x - q_prev[idx]) > 2.0 * step):  # no step meets both: step from the last command
+        step = self._step[self._qp_idx]
+        near = self._arm_at(q_prev, np.asarray(self._limit_from, dtype=float))
+        if self._lagging(q_prev):  # no step meets both: step from the last command
             return near, near
+        x = near[self._qp_idx]
         self._near.b = np.concatenate([x + step, step - x])
         return q_prev, near
 
@@ -446,8 +456,7 @@ class WholeBodyIK:
         """
         av = self.avoidance
         for _ in range(2):
-            reached = q_prev.copy()  # the answer as the rows see it: the joints outside the QP where they start
-            reached[self._qp_idx] = q_cmd[self._qp_idx]
+            reached = self._arm_at(q_prev, q_cmd)
             if av is None or not av.short(rows, reached):
                 break
             again = self._keep_out_rows(reached, rows.wanted)
