@@ -137,7 +137,8 @@ class ServiceSection:
     blocked_after_s: float = _opt(
         0.5,
         "a reach the IK has held back this long [s] (kept out of the body or the table, or short of the master's"
-        " step by more than blocked_ik_error_m), the hand coming less than blocked_progress_m nearer the target,"
+        " step by more than blocked_ik_error_m or of its orientation by more than blocked_ik_orientation_rad), the"
+        " hand coming less than blocked_progress_m nearer the target,"
         " ends in phase blocked: the posture is held",
         range=(0.01, 60.0),
     )
@@ -148,6 +149,11 @@ class ServiceSection:
         0.001,
         "the IK is short of the master's step by more than this [m]: the joints' limits hold the hand back",
         range=(1e-5, 0.1),
+    )
+    blocked_ik_orientation_rad: float = _opt(
+        0.1,
+        "the IK is short of the slave's orientation by more than this [rad]: the joints' limits hold the hand back",
+        range=(1e-4, 3.2),
     )
     pinch_grasps: list = _opt(["pinch"], "grasps controlled at the pinch frame (others: the power-grasp frame)")
     status_rate_hz: float = _opt(

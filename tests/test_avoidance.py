@@ -232,12 +232,28 @@ def test_a_target_out_of_the_arms_reach_ends_blocked_saying_how_far_short_the_ha
     q, t, seq, phases = _run(loop, q, t, seq, 4.0)
     assert phases[-1] == "blocked", phases[-5:]
     reason = loop.state.blocked
-    assert reason.startswith("out of reach: the hand stops ") and reason.endswith(" mm short of the target"), reason
+    assert reason.startswith("out of reach: the hand stops ") and " mm short of the target" in reason, reason
     hand = loop.ik.pose(q, loop.setup.hand_frames[loop.setup.frame_kind(loop.controller.grasp)])[0]
     stated = float(reason.split("stops ")[1].split(" mm")[0])
     assert abs(stated - 1e3 * np.linalg.norm(hand - target)) < 10.0  # the figure is the hand's distance (at the block)
     status = loop.tick(t + 0.01).status
     assert status["phase"] == "blocked" and status["blocked"] == reason
+
+
+def test_a_target_the_hand_reaches_only_turned_away_from_the_grasp_ends_blocked_saying_how_far_it_turned(small_grasp_set):
+    """Far out in front, low: the IK cannot hold the grasp's orientation there; the reach ends saying by how much."""
+    loop = _loop(small_grasp_set)
+    q, t, seq, _ = _run(loop, loop.ik.nominal, 0.0, 0, 0.02)
+    target = np.array([-0.545, -0.045, -0.025])
+    assert loop.on_target(encode_json({"position": target.tolist()}), t) is None
+    q, t, seq, phases = _run(loop, q, t, seq, 4.0)
+    assert phases[-1] == "blocked", phases[-5:]
+    report = loop.state.last_ik
+    assert report.orientation_error > loop.setup.config.service.blocked_ik_orientation_rad
+    reason = loop.state.blocked
+    assert reason.startswith("out of reach: the hand stops ") and reason.endswith(" deg off the grasp's orientation")
+    stated = float(reason.split(", ")[-1].split(" deg")[0])
+    assert abs(stated - np.degrees(report.orientation_error)) <= 0.5  # the figure is the IK's, at the block
 
 
 # -- the physics: fitted shapes, self-collision ----------------------------------------------------------

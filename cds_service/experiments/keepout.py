@@ -91,6 +91,7 @@ def _one(rig: SimRig, keep: Avoidance | None, name: str, target: np.ndarray, sec
         return row
     body_gap, body_part, table_gap, force = np.inf, "", np.inf, 0.0
     last_force, link = 0.0, None
+    own_force, own_link = 0.0, None  # the robot against itself: the pairs the physics collides (docs/robot.md)
     for _ in range(int(round(seconds / client.dt))):
         client.exchange()
         if keep is not None:
@@ -102,6 +103,9 @@ def _one(rig: SimRig, keep: Avoidance | None, name: str, target: np.ndarray, sec
         last_force = sum(touching.values())
         if last_force > force:
             force, link = last_force, max(touching.items(), key=lambda kv: kv[1])[0]
+        own = world.contacts(world.robot, world.robot)
+        if sum(own.values()) > own_force:
+            own_force, own_link = sum(own.values()), max(own.items(), key=lambda kv: kv[1])[0]
     setup = loop.setup
     hand = world.link_position(setup.hand_frames[setup.frame_kind(loop.controller.grasp)])  # the frame the IK drives
     row.update(
@@ -111,6 +115,8 @@ def _one(rig: SimRig, keep: Avoidance | None, name: str, target: np.ndarray, sec
         table_gap_m=None if not np.isfinite(table_gap) else table_gap,
         table_force_max_n=force,
         table_link=link,
+        body_force_max_n=own_force,
+        body_link=own_link,
         pressing_at_end=last_force > PRESSING_N,
         hand_error_m=float(np.linalg.norm(hand - target)),
         phase=loop.phase,
@@ -167,7 +173,8 @@ def _line(r: dict) -> str:
     return (
         f"{r['target']:<24} {r.get('blocked') or r.get('phase')}; hand {_mm(r['hand_error_m'])} mm off; body gap {_mm(r['body_gap_m'])} mm"
         f" ({r['body_part']}); table gap {_mm(r['table_gap_m'])} mm; table force max {r['table_force_max_n']:.0f} N"
-        f" ({r['table_link'] or '-'})" + ("; pressing at the end" if r["pressing_at_end"] else "")
+        f" ({r['table_link'] or '-'}); body force max {r['body_force_max_n']:.0f} N ({r['body_link'] or '-'})"
+        + ("; pressing at the end" if r["pressing_at_end"] else "")
     )
 
 
@@ -184,6 +191,7 @@ def markdown(result: dict) -> str:
     neither = [r for r in taken if r["hand_error_m"] > REACHED_M and r.get("phase") != "blocked"]
     pressing = [r for r in taken if r["pressing_at_end"]]
     touching = [r for r in taken if r["table_force_max_n"] > PRESSING_N]
+    on_itself = [r for r in taken if r["body_force_max_n"] > PRESSING_N]
     by_link: dict[str, int] = {}
     for r in touching:
         by_link[r["table_link"]] = by_link.get(r["table_link"], 0) + 1
@@ -207,20 +215,22 @@ def markdown(result: dict) -> str:
         f"- the robot touching the table (over {PRESSING_N:g} N) at some tick: {len(touching)}"
         + (f" (pressing hardest: {', '.join(f'{k} {v}' for k, v in sorted(by_link.items()))})" if by_link else "")
         + ";",
-        f"- the robot still pressing on the table (over {PRESSING_N:g} N) at the end: {len(pressing)}.",
+        f"- the robot still pressing on the table (over {PRESSING_N:g} N) at the end: {len(pressing)};",
+        f"- the robot touching its own body in the physics (over {PRESSING_N:g} N) at some tick: {len(on_itself)}.",
         "",
-        "| target | position [m] | refused | end | hand off [mm] | body gap [mm] (part) | table gap [mm] | table force max [N] (link) | pressing at the end |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| target | position [m] | refused | end | hand off [mm] | body gap [mm] (part) | table gap [mm]"
+        " | table force max [N] (link) | pressing at the end | body force max [N] (link) |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in rows:
         if r.get("refused"):
-            lines.append(f"| {r['target']} | {r['position']} | {r['refused']} | | | | | | |")
+            lines.append(f"| {r['target']} | {r['position']} | {r['refused']} | | | | | | | |")
             continue
         lines.append(
             f"| {r['target']} | {r['position']} | no | {r.get('blocked') or r.get('phase')} | {_mm(r['hand_error_m'])}"
             f" | {_mm(r['body_gap_m'])}"
             f" ({r['body_part'] or '-'}) | {_mm(r['table_gap_m'])} | {r['table_force_max_n']:.0f}"
             f" ({r['table_link'] or '-'}) |"
-            f" {'yes' if r['pressing_at_end'] else 'no'} |"
+            f" {'yes' if r['pressing_at_end'] else 'no'} | {r['body_force_max_n']:.0f} ({r['body_link'] or '-'}) |"
         )
     return "\n".join(lines) + "\n"

@@ -34,6 +34,7 @@ the velocity limits.
 from __future__ import annotations
 
 import copy
+import math
 from collections.abc import Sequence
 from typing import Any, Protocol
 
@@ -244,15 +245,18 @@ def _watch_blocked(setup: LoopSetup, s: LoopState, report, p_world_hand: np.ndar
     """``s`` in phase ``blocked`` once a reach held back for ``blocked_after_s`` got less than ``blocked_progress_m`` nearer.
 
     Held back: the IK kept the arm out of the body or the table (its status names the pairs),
-    or could not follow the master's step by more than ``blocked_ik_error_m`` (the joints' limits:
-    the target is out of reach). Either way the target cannot be reached from here: the loop
+    or could not follow the master's step by more than ``blocked_ik_error_m`` or the orientation
+    slave's by more than ``blocked_ik_orientation_rad`` (the joints' limits: the target is out of
+    reach, or out of reach with the grasp's orientation). Either way the target cannot be reached from here: the loop
     holds the posture instead of pressing on, and says why (``blocked`` in the status); a new
     target starts again. A hand held by something outside the robot's model (a person's hand)
     is not held back in this sense: the IK follows the step, the physics does not.
     """
     svc = setup.config.service
     keeping_out = tuple(getattr(report, "keeping_out", ()))
-    short = report.position_error > svc.blocked_ik_error_m
+    short = (
+        report.position_error > svc.blocked_ik_error_m or report.orientation_error > svc.blocked_ik_orientation_rad
+    )
     if s.phase != "reaching" or s.target_world is None or not (keeping_out or short):
         return s if s.blocked_watch is None else s.replace(blocked_watch=None)
     distance = float(np.linalg.norm(p_world_hand - s.target_world))
@@ -265,7 +269,11 @@ def _watch_blocked(setup: LoopSetup, s: LoopState, report, p_world_hand: np.ndar
         return s.replace(blocked_watch=(s.time, distance))
     mm = f"{1e3 * distance:.0f} mm"
     why = f"kept out of the body and the table ({', '.join(keeping_out)})" if keeping_out else "out of reach"
-    return s.replace(phase="blocked", blocked_watch=None, blocked=f"{why}: the hand stops {mm} short of the target")
+    turned = ""
+    if report.orientation_error > svc.blocked_ik_orientation_rad:
+        turned = f", {math.degrees(report.orientation_error):.0f} deg off the grasp's orientation"
+    blocked = f"{why}: the hand stops {mm} short of the target{turned}"
+    return s.replace(phase="blocked", blocked_watch=None, blocked=blocked)
 
 
 def _held(setup: LoopSetup, s: LoopState) -> np.ndarray:
