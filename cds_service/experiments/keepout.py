@@ -104,8 +104,8 @@ def _one(rig: SimRig, keep: Avoidance | None, name: str, target: np.ndarray, sec
         if last_force > force:
             force, link = last_force, max(touching.items(), key=lambda kv: kv[1])[0]
         own = world.contacts(world.robot, world.robot)
-        if sum(own.values()) > own_force:
-            own_force, own_link = sum(own.values()), max(own.items(), key=lambda kv: kv[1])[0]
+        if (own_now := sum(own.values())) > own_force:
+            own_force, own_link = own_now, max(own.items(), key=lambda kv: kv[1])[0]
     setup = loop.setup
     hand = world.link_position(setup.hand_frames[setup.frame_kind(loop.controller.grasp)])  # the frame the IK drives
     row.update(

@@ -247,16 +247,15 @@ def _watch_blocked(setup: LoopSetup, s: LoopState, report, p_world_hand: np.ndar
     Held back: the IK kept the arm out of the body or the table (its status names the pairs),
     or could not follow the master's step by more than ``blocked_ik_error_m`` or the orientation
     slave's by more than ``blocked_ik_orientation_rad`` (the joints' limits: the target is out of
-    reach, or out of reach with the grasp's orientation). Either way the target cannot be reached from here: the loop
-    holds the posture instead of pressing on, and says why (``blocked`` in the status); a new
-    target starts again. A hand held by something outside the robot's model (a person's hand)
+    reach, or out of reach with the grasp's orientation). Either way the target cannot be reached
+    from here: the loop holds the posture instead of pressing on, and says why (``blocked`` in the
+    status); a new target starts again. A hand held by something outside the robot's model (a person's hand)
     is not held back in this sense: the IK follows the step, the physics does not.
     """
     svc = setup.config.service
     keeping_out = tuple(getattr(report, "keeping_out", ()))
-    short = (
-        report.position_error > svc.blocked_ik_error_m or report.orientation_error > svc.blocked_ik_orientation_rad
-    )
+    turned = report.orientation_error > svc.blocked_ik_orientation_rad
+    short = report.position_error > svc.blocked_ik_error_m or turned
     if s.phase != "reaching" or s.target_world is None or not (keeping_out or short):
         return s if s.blocked_watch is None else s.replace(blocked_watch=None)
     distance = float(np.linalg.norm(p_world_hand - s.target_world))
@@ -269,10 +268,8 @@ def _watch_blocked(setup: LoopSetup, s: LoopState, report, p_world_hand: np.ndar
         return s.replace(blocked_watch=(s.time, distance))
     mm = f"{1e3 * distance:.0f} mm"
     why = f"kept out of the body and the table ({', '.join(keeping_out)})" if keeping_out else "out of reach"
-    turned = ""
-    if report.orientation_error > svc.blocked_ik_orientation_rad:
-        turned = f", {math.degrees(report.orientation_error):.0f} deg off the grasp's orientation"
-    blocked = f"{why}: the hand stops {mm} short of the target{turned}"
+    off = f", {math.degrees(report.orientation_error):.0f} deg off the grasp's orientation" if turned else ""
+    blocked = f"{why}: the hand stops {mm} short of the target{off}"
     return s.replace(phase="blocked", blocked_watch=None, blocked=blocked)
 
 
