@@ -155,6 +155,29 @@ def test_from_a_posture_inside_the_margins_each_tick_widens_the_gap_without_a_fa
     assert gap >= 0.01 - 5e-4
 
 
+def test_a_gap_inside_its_margin_is_asked_to_widen_only_by_what_the_joints_steps_allow():
+    prof = load_profile("icub")
+    body = Body(prof)
+    qp = body.description.groups(prof.arm("r"))["qp"]
+    free = WholeBodyIK(IKSettings(dt=0.005, side="r", avoid=False))
+    for _ in range(300):
+        q, _ = free.tick(np.array(INTO["torso"]), None, "palm")
+    unbounded = Avoidance(body, "r", qp, 0.01)
+    step = np.full(len(qp), 2e-3)  # [rad] a step
+    bounded = Avoidance(body, "r", qp, 0.01, step=step)
+    gaps = unbounded.row_gaps(q)
+    before, after = unbounded.rows(q), bounded.rows(q)
+    inside = np.flatnonzero(np.isfinite(before.wanted) & (before.wanted > gaps))  # the rows asked to widen
+    assert inside.size
+    g = gaps[inside]
+    np.testing.assert_allclose(before.wanted[inside], np.minimum(0.01, g + unbounded.recovery))  # 2 mm, to the margin
+    allowed = 0.5 * np.abs(after.G[inside]) @ step  # half of what the steps can do, each row alone
+    np.testing.assert_allclose(after.wanted[inside], np.minimum(0.01, g + np.minimum(allowed, bounded.recovery)))
+    assert np.any(allowed < bounded.recovery)  # a row these steps cannot widen by 2 mm is asked less
+    with pytest.raises(ValueError, match="step: one bound per joint"):
+        Avoidance(body, "r", qp, 0.01, step=[0.1])
+
+
 def test_the_panda_keeps_out_of_its_own_base():
     ik = WholeBodyIK(IKSettings(dt=0.005), profile="panda")
     free = WholeBodyIK(IKSettings(dt=0.005, avoid=False), profile="panda")

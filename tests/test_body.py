@@ -116,6 +116,9 @@ def _profile(tmp_path, body: str):
         ('[body.torso]\nfrom = "chest"\nradius = 0.1\narm = "x"\n', "body.torso.arm: names no arm"),
         ('[body.torso]\nfrom = "chest"\nto_xyz = [0, 0, 1]\nradius = 0.1\n', "body.torso.to_xyz: needs to"),
         ('[body.torso]\nfrom = "chest"\nfrom_xyz = [0, 1]\nradius = 0.1\n', "body.torso.from_xyz: must have 3"),
+        ('[body.torso]\nfrom = "chest"\nradius = 0.1\nmeets = ["torso"]\n', "body.torso.meets: names itself"),
+        ('[body.torso]\nfrom = "chest"\nradius = 0.1\nmeets = ["belly"]\n', "body.torso.meets: names no part"),
+        ('[body.torso]\nfrom = "chest"\nradius = 0.1\nmeets = "head"\n', "body.torso.meets: must be a list of names"),
         ("[collision.r_forearm]\nfrom_xyz = [0, 0, 0]\nradius = 0.03\n", "collision.r_forearm.to_xyz: missing"),
         (
             "[collision.r_forearm]\nfrom_xyz = [0, 0, 0]\nto_xyz = [0, 0, 1]\nradius = 0\n",
@@ -144,6 +147,18 @@ def test_a_collision_capsule_on_a_link_the_urdf_has_not_is_refused_naming_it(tmp
     text = "[collision.no_such_link]\nfrom_xyz = [0, 0, 0]\nto_xyz = [0, 0, 0.1]\nradius = 0.03\n"
     with pytest.raises(Exception, match="collision.no_such_link: .* has no link 'no_such_link'"):
         urdf_text(load_profile(_profile(tmp_path, text)))
+
+
+def test_parts_that_meet_at_a_joint_are_not_measured_against_each_other_and_meets_says_which(tmp_path):
+    def pairs(meets: str):
+        belly = f'[body.belly]\nfrom = "torso_1"\nfrom_xyz = [-0.045, 0.0, 0.0]\nradius = 0.08\n{meets}\n'
+        path = tmp_path / "robot.toml"
+        path.write_text(shipped_profiles()["icub"].read_text().replace("[body.head]", belly + "[body.head]", 1))
+        return {frozenset((a, b)): gap for a, b, gap in Body(load_profile(path)).nearest_pairs()}
+
+    assert pairs("")[frozenset(("torso", "belly"))] < 0.0  # in torso_1's frame, below the chest's: they overlap
+    met = pairs('meets = ["torso"]')
+    assert frozenset(("torso", "belly")) not in met and frozenset(("belly", "r_forearm")) in met
 
 
 def test_a_sphere_has_both_ends_at_its_point(tmp_path):

@@ -77,6 +77,9 @@ class Avoidance:
         table_margin: Gap [m] kept between the arm's parts and the table's top.
         trigger: A gap above its margin plus this [m] adds no row (it cannot close in one step).
         recovery: How much [m] a step must widen a gap that starts inside its margin.
+        step: How far each of the QP's joints may move in a step [rad] (None: unbounded). A gap is
+            asked to widen by at most half of what those steps can widen it: near a joint (an upper
+            arm by its shoulder) the velocity limits allow less than ``recovery``.
     """
 
     def __init__(
@@ -89,18 +92,21 @@ class Avoidance:
         table_margin: float = 0.0,
         trigger: float = 0.03,
         recovery: float = 0.002,
+        step: Sequence[float] | None = None,
     ):
         self.body, self.arm = body, arm
         self.joints = list(joints)
+        self._step = None if step is None else np.abs(np.asarray(step, dtype=float))
+        if self._step is not None and self._step.shape != (len(self.joints),):
+            raise ValueError(f"step: one bound per joint ({len(self.joints)}), got shape {self._step.shape}")
         self.body_margin, self.scene, self.table_margin = float(body_margin), scene, float(table_margin)
         self.trigger, self.recovery = float(trigger), float(recovery)
         shapes = body.shapes
-        frames = [{f for f, _ in s.ends} for s in shapes]
         self.mine = [i for i, s in enumerate(shapes) if s.arm == arm]
         pairs = []
         for i in self.mine:
             for j, s in enumerate(shapes):
-                if j == i or frames[i] & frames[j] or (s.arm == arm and j < i):
+                if j == i or shapes[i].adjacent(s) or (s.arm == arm and j < i):
                     continue
                 pairs.append((i, j))
         self.pairs = pairs
@@ -225,6 +231,8 @@ class Avoidance:
                 deepest[what[1:3]] = min(gap, deepest.get(what[1:3], np.inf))
         for (row, gap, margin, what), g in zip(near, self._gradients(ends, near), strict=True):
             widen = recovery if what[0] == "table" or gap <= deepest[what[1:3]] else 0.0
+            if widen > 0.0 and self._step is not None:
+                widen = min(widen, 0.5 * float(np.abs(g) @ self._step))
             want = min(margin, gap + widen)
             if wanted is not None and np.isfinite(wanted[row]):
                 want = float(wanted[row])

@@ -258,17 +258,16 @@ class Body:
         return best
 
     def nearest_pairs(self, q=None, skip: Sequence[tuple[str, str]] = ()) -> list[tuple[str, str, float]]:
-        """Every pair of parts that do not share a link frame, and the gap between their surfaces [m], nearest first.
+        """Every pair of parts that do not meet (:meth:`BodyShape.adjacent`), and the gap between their surfaces [m], nearest first.
 
         A negative gap is an overlap. ``skip`` leaves out pairs named either way round.
         """
         placed = self.capsules(q)
-        frames = {s.name: {f for f, _ in s.ends} for s in self.shapes}
         skipped = {frozenset(p) for p in skip}
         out = []
         for i, c in enumerate(placed):
-            for d in placed[i + 1 :]:
-                if frames[c.name] & frames[d.name] or frozenset((c.name, d.name)) in skipped:
+            for k, d in enumerate(placed[i + 1 :], start=i + 1):
+                if self.shapes[i].adjacent(self.shapes[k]) or frozenset((c.name, d.name)) in skipped:
                     continue
                 out.append((c.name, d.name, segment_distance(c.a, c.b, d.a, d.b) - c.radius - d.radius))
         return sorted(out, key=lambda t: t[2])

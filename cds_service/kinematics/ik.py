@@ -169,7 +169,8 @@ class WholeBodyIK:
             return None
         body = Body(self.profile, self.description)
         scene = self.profile.scene if s.table else None
-        return Avoidance(body, self.arm.name, self._qp_idx.tolist(), s.body_margin, scene, s.table_margin)
+        idx = self._qp_idx
+        return Avoidance(body, self.arm.name, idx.tolist(), s.body_margin, scene, s.table_margin, step=self._step[idx])
 
     def _half_spaces(self, solver, c: JointHalfSpaces) -> _HalfSpaces:
         """The profile's constraint ``G q <= h`` as a hard constraint of the QP."""

@@ -256,12 +256,20 @@ class BodyShape:
         radius: The capsule's radius [m].
         arm: The arm the part belongs to (None: the trunk, the head): a target of that arm is not
             refused for being inside its own arm.
+        meets: The parts it meets at a joint (``meets = [...]``): they overlap there by design, and
+            the pair is never checked (as for two parts that share a link frame).
     """
 
     name: str
     ends: tuple[tuple[str, tuple[float, float, float]], tuple[str, tuple[float, float, float]]]
     radius: float
     arm: str | None = None
+    meets: tuple[str, ...] = ()
+
+    def adjacent(self, other: BodyShape) -> bool:
+        """True when the pair is never checked: the two share a link frame, or one names the other in ``meets``."""
+        frames = {f for f, _ in self.ends}
+        return bool(frames & {f for f, _ in other.ends}) or other.name in self.meets or self.name in other.meets
 
 
 @dataclass(frozen=True)
@@ -447,8 +455,9 @@ class _Reader:
     def names(self, key: str, value: Any) -> tuple[str, ...]:
         if not isinstance(value, list) or not all(isinstance(v, str) and v for v in value):
             raise self.fail(key, f"must be a list of names, got {value!r}")
-        if len(set(value)) != len(value):
-            raise self.fail(key, f"names a joint twice: {value}")
+        twice = sorted({v for v in value if value.count(v) > 1})
+        if twice:
+            raise self.fail(key, f"names {twice[0]!r} twice: {value}")
         return tuple(value)
 
     def text(self, key: str, value: Any) -> str:
@@ -753,7 +762,8 @@ def _entries(r: _Reader, section: str, what: str, keys: tuple[str, ...]):
 
 def _body(r: _Reader, arms: dict) -> dict[str, BodyShape]:
     shapes = {}
-    for name, key, t in _entries(r, "body", "part", ("from", "to", "from_xyz", "to_xyz", "radius", "arm")):
+    keys = ("from", "to", "from_xyz", "to_xyz", "radius", "arm", "meets")
+    for name, key, t in _entries(r, "body", "part", keys):
         if "to_xyz" in t and "to" not in t:
             raise r.fail(f"{key}.to_xyz", "needs to (the link frame it is in); a sphere has neither")
         ends = [
@@ -771,7 +781,14 @@ def _body(r: _Reader, arms: dict) -> dict[str, BodyShape]:
         if arm is not None and arm not in arms:
             raise r.fail(f"{key}.arm", f"names no arm of the profile ({list(arms)}), got {arm!r}")
         radius = _positive(r, f"{key}.radius", r.get("radius", table=t, prefix=f"{key}."))
-        shapes[name] = BodyShape(name, ((fa, _xyz(oa)), (fb, _xyz(ob))), radius, arm)
+        meets = r.names(f"{key}.meets", t.get("meets", []))
+        shapes[name] = BodyShape(name, ((fa, _xyz(oa)), (fb, _xyz(ob))), radius, arm, meets)
+    parts = set(shapes)
+    for name, shape in shapes.items():
+        for other in shape.meets:
+            if other == name or other not in parts:
+                what = "itself" if other == name else f"no part of [body] ({sorted(parts)})"
+                raise r.fail(f"body.{name}.meets", f"names {what}, got {other!r}")
     return shapes
 
 
