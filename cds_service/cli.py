@@ -609,30 +609,44 @@ def _cmd_sim(args) -> int:
     for key, value in overrides.items():
         if value is not None:
             config.set(key, value)
-    client = SimClient(config)
-    restore = _sigterm_as_interrupt()
+    client = None
+    asked = threading.Event()
+
+    def on_signal(*_):  # only flags: the client stops at its next tick, where no lock is held
+        asked.set()
+        if client is not None:
+            client.stop()
+
+    restore = _on_stop_signals(on_signal)  # before the client starts up: a signal meanwhile is not lost
     try:
-        return _run_sim(client, config, args)
-    except KeyboardInterrupt:  # Ctrl-C or SIGTERM: a clean stop, the session closed below
-        print("cds sim: stopped", flush=True)
-        return 0
+        client = SimClient(config)
+        if asked.is_set():
+            client.stop()
+        rc = _run_sim(client, config, args)
+    except KeyboardInterrupt:  # raised by the client at its next tick after a stop: a clean one
+        rc = 0
     finally:
-        client.close()
+        if client is not None:
+            client.close()
         restore()
+    if asked.is_set():
+        print("cds sim: stopped", flush=True)
+    return rc
 
 
-def _sigterm_as_interrupt():
-    """SIGTERM raises KeyboardInterrupt in the main thread (as Ctrl-C does); returns what restores it."""
+def _on_stop_signals(handler):
+    """SIGINT and SIGTERM call ``handler`` (in the main thread only); returns what restores them."""
     import signal
 
     if threading.current_thread() is not threading.main_thread():
         return lambda: None
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
 
-    def interrupt(*_):
-        raise KeyboardInterrupt
+    def restore():
+        for sig, old in previous.items():
+            signal.signal(sig, old)
 
-    previous = signal.signal(signal.SIGTERM, interrupt)
-    return lambda: signal.signal(signal.SIGTERM, previous)
+    return restore
 
 
 def _run_sim(client, config, args) -> int:

@@ -162,6 +162,31 @@ def test_the_sim_reports_a_command_it_refuses(rig):
         sub.undeclare()
 
 
+def test_a_stop_ends_a_real_time_run_at_its_next_tick_and_makes_the_next_exchange_raise(small_grasp_set):
+    """What cds sim does on SIGINT or SIGTERM: a flag, read at a tick, never an exception inside a lock."""
+    rig = SimRig(small_grasp_set)  # its own: a stopped client stays stopped
+    c = rig.client
+    try:
+        t, ticks = [0.0], []
+
+        def sleep(s):  # the run's clock; the stop comes during the fourth tick's sleep
+            t[0] += s
+            ticks.append(t[0])
+            if len(ticks) == 4:
+                c.stop()
+
+        t_before = c.t
+        c.run_realtime(100 * c.dt, clock=lambda: t[0], sleep=sleep)
+        assert c.stopping and len(ticks) == 4 and c.t == pytest.approx(t_before + 4 * c.dt)
+        with pytest.raises(KeyboardInterrupt, match="asked to stop"):
+            c.exchange()
+        with pytest.raises(KeyboardInterrupt, match="asked to stop"):  # not a timeout: it does not wait for 30 s
+            c.wait_for_service(timeout_s=30.0)
+        assert c.t == pytest.approx(t_before + 4 * c.dt)  # no period was run after the stop
+    finally:
+        rig.close()
+
+
 def _rest_and_held(runner, scenario):
     """Where the scenario's object rested (its centre height [m]), and whether it is now off table and stand."""
     name = {"falling_object": "ball"}.get(scenario, "cylinder")  # pinch_to_power ends on the cylinder

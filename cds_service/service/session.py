@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import threading
 import time
 from pathlib import Path
 
@@ -154,11 +155,16 @@ def peer_of(section: ZenohSection) -> ZenohSection:
     return dataclasses.replace(section, mode=mode, listen=[], connect=list(connect))
 
 
-def wait_for_subscriber(publisher, timeout_s: float) -> bool:
-    """Wait until ``publisher`` has a matching subscriber (so a first message is not lost)."""
+def wait_for_subscriber(publisher, timeout_s: float, stop: threading.Event | None = None) -> bool:
+    """Wait until ``publisher`` has a matching subscriber (so a first message is not lost).
+
+    Returns False after ``timeout_s`` s, or as soon as ``stop`` is set.
+    """
+    stop = stop or threading.Event()
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if publisher.matching_status.matching:
             return True
-        time.sleep(0.005)
+        if stop.wait(0.005):
+            return False
     return False

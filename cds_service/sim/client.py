@@ -43,7 +43,11 @@ class SimClient(KinematicRobot):
         self.rejected = 0
 
     def exchange(self):
-        """One lockstep period; returns the applied command, or None when it was refused (the robot holds)."""
+        """One lockstep period; returns the applied command, or None when it was refused (the robot holds).
+
+        Raises KeyboardInterrupt, before the period starts, once :meth:`stop` was called.
+        """
+        self._raise_if_stopping()
         q, v = self.world.joint_state()
         self.q = q
         seq = self.send_state(v)
@@ -94,11 +98,12 @@ class SimClient(KinematicRobot):
     def run_realtime(self, duration_s: float, *, clock=time.monotonic, sleep=time.sleep) -> None:
         """Stream states and apply the latest command at the control rate, on the wall clock.
 
+        Returns after ``duration_s`` s, or at the first tick after :meth:`stop`.
         ``clock`` and ``sleep`` are the clock it keeps the rate on (a test gives a fake one).
         """
         deadline = clock() + duration_s
         next_tick = clock()
-        while clock() < deadline:
+        while clock() < deadline and not self.stopping:
             q, v = self.world.joint_state()
             self.q = q
             self.send_state(v)

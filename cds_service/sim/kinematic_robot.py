@@ -6,6 +6,10 @@ state ``seq``, waits for the command answering it, applies it and advances time
 by ``dt``; :meth:`step` does one such exchange. Like the service, it never
 publishes from a zenoh callback: callbacks only fill queues.
 
+:meth:`KinematicRobot.stop` (what ``cds sim`` does on SIGINT and SIGTERM) only sets a
+flag, read at the next exchange or tick: a stop never lands inside a queue's lock that a
+zenoh callback thread then waits on, so the session always closes.
+
 Each queue is a :class:`Mailbox` that keeps the latest ``MAILBOX_SIZE`` messages and
 drops the oldest beyond: a client that never reads its statuses (a real-time
 simulation, say) stays the same size however long it runs.
@@ -15,6 +19,7 @@ from __future__ import annotations
 
 import queue
 import secrets
+import threading
 import time
 
 import numpy as np
@@ -89,6 +94,7 @@ class KinematicRobot:
         self.statuses = Mailbox()
         self.accepted = Mailbox()
         self.event_seq = 0
+        self._stopping = threading.Event()
         self._subs = [
             self.session.declare_subscriber(
                 self.keys.joint_command, lambda s: self.commands.put((time.perf_counter(), s.payload.to_bytes()))
@@ -102,12 +108,32 @@ class KinematicRobot:
         self.pub_grasp = self.session.declare_publisher(self.keys.grasp)
         self.pub_reset = self.session.declare_publisher(self.keys.reset)
 
+    def stop(self) -> None:
+        """Ask the robot to stop (thread-safe; a signal handler may call it).
+
+        The wait for the service and each lockstep exchange then raise KeyboardInterrupt,
+        and a real-time run returns, at its next tick, where no lock is held.
+        """
+        self._stopping.set()
+
+    @property
+    def stopping(self) -> bool:
+        """True once :meth:`stop` was called."""
+        return self._stopping.is_set()
+
+    def _raise_if_stopping(self) -> None:
+        if self._stopping.is_set():
+            raise KeyboardInterrupt(f"the robot {self.keys.robot_id!r} was asked to stop")
+
     def wait_for_service(self, timeout_s: float = 10.0) -> None:
         """Block until the service subscribes to our joint states."""
-        if not wait_for_subscriber(self.pub_state, timeout_s):
+        found = wait_for_subscriber(self.pub_state, timeout_s, stop=self._stopping)
+        self._raise_if_stopping()
+        if not found:
             raise CDSError(f"no service subscribed to {self.keys.joint_state} within {timeout_s} s")
         for pub in (self.pub_target, self.pub_grasp, self.pub_reset):
-            wait_for_subscriber(pub, timeout_s)
+            wait_for_subscriber(pub, timeout_s, stop=self._stopping)
+        self._raise_if_stopping()
 
     def send_state(self, velocities=None) -> int:
         """Publish the current joint state (``self.q``, ``self.t``); returns its seq."""
