@@ -19,6 +19,7 @@ INTO = {
     "chest, low": [-0.02, 0.0, -0.05],
     "table": [-0.42, 0.18, -0.1],
     "left arm": [0.05, -0.15, 0.35],
+    "hips": [-0.055, -0.045, -0.2875],  # the keepout census's grid 18: the forearm onto the lap belt
 }
 
 
@@ -73,8 +74,13 @@ def test_the_rows_are_the_gaps_first_order_change_with_the_joints(icub_avoidance
 def test_the_pairs_leave_out_parts_that_meet_at_a_joint_and_the_other_arms_own_pairs(icub_avoidance):
     pairs = {tuple(sorted(n.split("/"))) for n in icub_avoidance.row_names if not n.endswith("/table")}
     assert ("r_forearm", "torso") in pairs and ("r_hand", "r_upper_arm") in pairs and ("head", "r_hand") in pairs
-    assert ("r_upper_arm", "torso") not in pairs  # they meet at the shoulder (the chest frame)
+    assert ("r_upper_arm", "torso") in pairs  # from 3 cm down its shoulder's centre: it swings in front of the chest
+    assert ("r_forearm", "waist") in pairs and ("torso", "waist") not in pairs  # the waist meets the torso
     assert ("r_forearm", "r_hand") not in pairs and ("l_forearm", "l_hand") not in pairs
+    # One hand's parts close on each other: the palm, the phalanges and the forearm that carries them.
+    hand = [("r_hand", "r_thumb_3"), ("r_index_3", "r_thumb_3"), ("r_forearm", "r_little_1"), ("r_index_1", "r_index_3")]
+    assert not [p for p in hand if tuple(sorted(p)) in pairs]
+    assert ("r_index_3", "r_upper_arm") in pairs and ("l_hand", "r_thumb_3") in pairs
 
 
 @pytest.mark.parametrize("name", list(INTO))
@@ -145,14 +151,18 @@ def test_from_a_posture_inside_the_margins_each_tick_widens_the_gap_without_a_fa
         q_in, _ = free.tick(target, None, "palm")
     ik = WholeBodyIK(IKSettings(dt=0.005, side="r"), q0=q_in)
     gap = ik.avoidance.gaps(q_in).body
-    assert gap < -0.02  # the forearm deep in the torso
+    assert gap < -0.02  # the hand deep in the other arm, the forearm in the torso
+    widened = []
     for _ in range(100):
         q, status = ik.tick(target, None, "palm")
         assert status.ok, status.message
         new = ik.avoidance.gaps(q).body
-        assert new >= min(gap + 0.0015, 0.01 - 5e-4), (gap, new)
+        assert new > gap or new >= 0.01 - 5e-4, (gap, new)
+        widened.append(new - gap)
         gap = new
     assert gap >= 0.01 - 5e-4
+    # 2 mm a tick where the joints allow it (the hand, far from the shoulder), less by the upper arm's start.
+    assert max(widened) >= 0.0015
 
 
 def test_a_gap_inside_its_margin_is_asked_to_widen_only_by_what_the_joints_steps_allow():

@@ -63,9 +63,10 @@ def test_the_scenes_objects_and_the_hands_starts_are_clear_of_the_body_and_the_t
                 assert not below_table(scene, p, 0.02), (robot, p)
 
 
-def test_the_icub_knows_a_point_in_its_chest_its_head_and_its_other_arm_and_not_its_own_hand():
+def test_the_icub_knows_a_point_in_its_chest_its_hips_its_head_and_its_other_arm_and_not_its_own_hand():
     body = Body("icub")
-    assert body.part_at([-0.02, 0.0, -0.05], margin=0.02, arm="r")[0] == "torso"
+    assert body.part_at([-0.02, 0.0, 0.1], margin=0.02, arm="r")[0] == "torso"
+    assert body.part_at([-0.1, 0.03, -0.08], margin=0.02, arm="r")[0] == "waist"  # the lap belt's front
     assert body.part_at([0.0, 0.0, 0.3], margin=0.02, arm="r")[0] == "head"
     left_hand = next(c for c in body.capsules() if c.name == "l_hand")
     assert body.part_at(left_hand.a, arm="r")[0] == "l_hand"
@@ -189,7 +190,7 @@ def loop_of(small_grasp_set):
 @pytest.mark.parametrize(
     ("position", "reason"),
     [
-        ([-0.02, 0.0, -0.05], "is inside the robot's body (torso)"),
+        ([-0.02, 0.0, -0.05], "is inside the robot's body (waist)"),  # the lap belt, under the chest
         ([-0.02, 0.0, 0.1], "is inside the robot's body (torso)"),
         ([-0.06, -0.13, 0.12], "is inside the robot's body (l_upper_arm)"),
         ([-0.42, 0.18, -0.12], "is below the table top (z -0.1 m, margin 20 mm)"),
@@ -225,7 +226,7 @@ def test_a_target_clear_of_them_is_taken_and_the_margins_and_the_table_are_optio
     error = loop_of(**{"service.body_margin_m": 0.05}).on_target(encode_json({"position": before_chest}), 0.01)
     assert "(torso): 30 mm from it, within the 50 mm margin" in error["reason"], error
     error = loop_of().on_target(encode_json({"position": [-0.02, 0.0, -0.05]}), 0.01)
-    assert "(torso): 56 mm inside it" in error["reason"], error
+    assert "(waist): 71 mm inside it" in error["reason"], error  # deeper in the waist than in the torso
 
 
 def test_the_reach_never_refuses_a_place_the_hand_can_take_and_refuses_what_is_beyond_it():
@@ -274,6 +275,7 @@ def test_what_the_models_query_describes_refuses_what_the_loop_refuses(loop_of):
     fingers = {f"l_{f}" for f in ("thumb", "index", "middle", "little")}
     assert {p["name"] for p in described["body"]["parts"]} == {
         "torso",
+        "waist",
         "head",
         "l_upper_arm",
         "l_forearm",

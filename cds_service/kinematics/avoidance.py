@@ -106,7 +106,7 @@ class Avoidance:
         pairs = []
         for i in self.mine:
             for j, s in enumerate(shapes):
-                if j == i or shapes[i].adjacent(s) or (s.arm == arm and j < i):
+                if j == i or body.adjacent(i, j) or (s.arm == arm and j < i):
                     continue
                 pairs.append((i, j))
         self.pairs = pairs

@@ -188,7 +188,27 @@ class Body:
         self._frame_ids = list(self._frames.values())
         slot = {f: k for k, f in enumerate(self._frames)}
         self._end_frames = np.array([slot[f] for s in self.shapes for f, _ in s.ends], dtype=int)
+        hands = {name: self._hand_links(arm.hand.joints) for name, arm in self.profile.arms.items()}
+        #: The arm whose hand each part is on (a frame of it on the hand's links), or None.
+        self._hand_of = [next((a for a, links in hands.items() if {f for f, _ in s.ends} & links), None) for s in self.shapes]
         self._end_offsets = np.array([o for s in self.shapes for _, o in s.ends], dtype=float).reshape(-1, 3)
+
+    def _hand_links(self, joints) -> set[str]:
+        """The link frames a hand's ``joints`` move, and the one they are mounted on (the hand's own)."""
+        model, pin = self._model, self._pin
+        ids = {model.getJointId(j) for j in joints if model.existJointName(j)}
+        ids |= {model.parents[j] for j in ids}
+        return {f.name for f in model.frames if f.type == pin.FrameType.BODY and f.parentJoint in ids}
+
+    def adjacent(self, i: int, j: int) -> bool:
+        """True when parts ``i`` and ``j`` are never measured against each other.
+
+        They meet at a joint (:meth:`~cds_service.kinematics.profile.BodyShape.adjacent`: a shared link
+        frame, or ``meets``), or both are on one arm's hand (a frame on the links its finger joints move
+        or are mounted on: the palm, the phalanges, the forearm that carries it), which closes on itself.
+        """
+        a, b = self.shapes[i], self.shapes[j]
+        return a.adjacent(b) or (self._hand_of[i] is not None and self._hand_of[i] == self._hand_of[j])
 
     def has_frame(self, name: str) -> bool:
         """True when the profile's URDF has a frame (a link, a joint or an added frame) ``name``."""
@@ -258,7 +278,7 @@ class Body:
         return best
 
     def nearest_pairs(self, q=None, skip: Sequence[tuple[str, str]] = ()) -> list[tuple[str, str, float]]:
-        """Every pair of parts that do not meet (:meth:`BodyShape.adjacent`), and the gap between their surfaces [m], nearest first.
+        """Every pair of parts that are measured (:meth:`adjacent`), and the gap between their surfaces [m], nearest first.
 
         A negative gap is an overlap. ``skip`` leaves out pairs named either way round.
         """
@@ -267,7 +287,7 @@ class Body:
         out = []
         for i, c in enumerate(placed):
             for k, d in enumerate(placed[i + 1 :], start=i + 1):
-                if self.shapes[i].adjacent(self.shapes[k]) or frozenset((c.name, d.name)) in skipped:
+                if self.adjacent(i, k) or frozenset((c.name, d.name)) in skipped:
                     continue
                 out.append((c.name, d.name, segment_distance(c.a, c.b, d.a, d.b) - c.radius - d.radius))
         return sorted(out, key=lambda t: t[2])

@@ -442,10 +442,15 @@ class WholeBodyIK:
         active = rows.active
         if not active and not self._keep_out_on:
             return None  # the rows are 0 <= 1 already
-        A = np.zeros((rows.G.shape[0], self._robot.model.nq))
-        A[:, self._qp_offsets] = rows.G
+        # Only the rows that ask for something go to the QP (the others are 0 <= 1): one such row at least.
+        asking = np.flatnonzero(np.isfinite(rows.wanted))[: max(active, 1)]
+        A = np.zeros((max(active, 1), self._robot.model.nq))
+        b = np.ones(A.shape[0])
+        if active:
+            A[:, self._qp_offsets] = rows.G[asking]
+            b = rows.h[asking].copy()
         self._keep_out.A = A
-        self._keep_out.b = rows.h
+        self._keep_out.b = b
         self._keep_out_on = active > 0
         return rows if active else None
 
