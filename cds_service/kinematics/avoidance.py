@@ -90,7 +90,7 @@ class Avoidance:
         body_margin: float,
         scene: Scene | None = None,
         table_margin: float = 0.0,
-        trigger: float = 0.03,
+        trigger: float = 0.015,
         recovery: float = 0.002,
         step: Sequence[float] | None = None,
     ):
