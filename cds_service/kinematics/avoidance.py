@@ -118,8 +118,9 @@ class Avoidance:
         self._along = np.array(_SAMPLES)
         self._mine_radii = np.array([shapes[i].radius for i in self.mine])
         self._sum_radii = [shapes[i].radius + shapes[j].radius for i, j in pairs]
-        # The pairs as cells of a (mine, every part) table: the prefilter of _pair_gaps measures the whole table at once.
-        self._cells = np.array([self.mine.index(i) * len(shapes) + j for i, j in pairs], dtype=int)
+        # The pairs' two parts as index arrays, and their radii summed: the prefilter of _pair_gaps, every pair at once.
+        self._first = np.array([i for i, _ in pairs], dtype=int)
+        self._second = np.array([j for _, j in pairs], dtype=int)
         self._reach = np.array(self._sum_radii)
         self._lowest = float(self._mine_radii.max()) if self.mine else 0.0  # the arm's widest part [m]
         self.n_rows = _CANDIDATES * len(pairs) + (len(_SAMPLES) * len(self.mine) if scene is not None else 0)
@@ -154,13 +155,14 @@ class Avoidance:
         farther apart than that: its gap is larger.
         """
         points = ends.tolist()  # plain floats: quicker than numpy's small arrays for the few pairs near
-        if np.isfinite(within):
+        if np.isfinite(within) and self.pairs:
             span = ends[:, 1] - ends[:, 0]
-            middles, halves = ends[:, 0] + 0.5 * span, 0.5 * np.sqrt(np.einsum("ij,ij->i", span, span))
-            apart = middles[self.mine][:, None, :] - middles[None, :, :]  # (mine, parts, 3)
-            bound = np.sqrt(np.einsum("ijk,ijk->ij", apart, apart)) - halves[self.mine][:, None] - halves[None, :]
+            middles, halves = 0.5 * (ends[:, 0] + ends[:, 1]), 0.5 * np.sqrt((span * span).sum(axis=1))
+            i, j = self._first, self._second
+            apart = middles[i] - middles[j]  # (pairs, 3)
+            bound = np.sqrt((apart * apart).sum(axis=1)) - halves[i] - halves[j] - self._reach
             # 1e-9 m: the bound's own rounding, so that it never leaves out a pair at the edge
-            near = np.flatnonzero(bound.ravel()[self._cells] - self._reach < within + 1e-9).tolist()
+            near = np.flatnonzero(bound < within + 1e-9).tolist()
         else:
             near = range(len(self.pairs))
         out = []
