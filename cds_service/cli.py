@@ -337,7 +337,7 @@ def _cmd_bench_cluster(args) -> int:
 def _cmd_bench_loop(args) -> int:
     from .bench.loop import markdown, run
 
-    figures = run(seconds=args.seconds)
+    figures = run(seconds=args.seconds, rounds=args.rounds)
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
         Path(args.markdown).write_text(markdown(figures, args.seconds))
@@ -851,7 +851,13 @@ def _add_bench_speed(bsub) -> None:
     ik.add_argument("--markdown", default=None, metavar="FILE", help="also write the table (docs/bench-ik.md)")
     ik.set_defaults(func=_cmd_bench_ik)
     bloop = bsub.add_parser("loop", help="service tick time at 200 Hz and 1 kHz, reaction latency over Zenoh")
-    bloop.add_argument("--seconds", type=float, default=6.0, help="duration of each rate (default: 6 s)")
+    bloop.add_argument("--seconds", type=float, default=6.0, help="duration of each run (default: 6 s)")
+    bloop.add_argument(
+        "--rounds",
+        type=int,
+        default=3,
+        help="times each 200 Hz run is made, in turn with the others, its targets pooled (default: 3)",
+    )
     bloop.add_argument("--markdown", default=None, metavar="FILE", help="also write the runs as a markdown table")
     bloop.set_defaults(func=_cmd_bench_loop)
     bros = bsub.add_parser("ros2", help="ticks to a fresh service's first target, over ROS 2 beside native")

@@ -2,6 +2,8 @@
 
 import math
 
+import numpy as np
+
 import pytest
 
 pytest.importorskip("zenoh")
@@ -24,3 +26,39 @@ def test_one_rate_times_real_ticks_and_matches_every_target_to_its_command(small
     assert 0.0 <= r["within_bound"] <= 1.0 and not math.isnan(r["within_bound"])
     assert r["latency_bound_ms"] == pytest.approx(5.5)
     assert sum(b["targets"] for b in r["by_answer"].values()) == r["targets"]  # every answer has its kind
+
+
+def test_runs_of_one_configuration_are_pooled_target_by_target_and_tick_by_tick():
+    from cds_service.bench.loop import _figures
+
+    def raw(latencies, starts):
+        # timing records: (start, compute, kind, slot), kind 0 an on-time tick
+        timing = np.array([[t, 0.001, 0, t] for t in starts])
+        return {
+            "rate_hz": 200.0,
+            "pinned": None,
+            "answering": True,
+            "avoid": True,
+            "timing": timing,
+            "latencies": latencies,
+            "kinds": ["next"] * len(latencies),
+            "missed": 1,
+            "overruns": 2,
+        }
+
+    a = raw([0.001, 0.002], [0.0, 0.005, 0.010])
+    b = raw([0.003, 0.009], [100.0, 100.005])  # a later run: the gap between the two is no jitter of either
+    r = _figures([a, b])
+    assert r["rounds"] == 2 and r["targets"] == 4 and r["targets_unanswered"] == 2 and r["overruns"] == 4
+    assert r["ticks"] == 5 and r["jitter_p99_ms"] == pytest.approx(0.0, abs=1e-9)
+    assert r["sustained_hz"] == pytest.approx(3 / 0.015)  # 3 tick intervals over 15 ms of running
+    assert r["latency_p50_ms"] == pytest.approx(2.5)  # the median of all four targets
+    assert r["by_answer"]["next"]["targets"] == 4
+
+
+def test_the_loop_bench_needs_one_round_at_least():
+    from cds_service.bench.loop import run
+    from cds_service.errors import ParameterError
+
+    with pytest.raises(ParameterError, match="rounds: at least 1, not 0"):
+        run(seconds=0.1, rounds=0)

@@ -28,7 +28,14 @@ The baseline printed beside them is the Zenoh round trip measured in the same
 run: a ping from one session, answered by another (outside the callback). A last
 200 Hz run with ``service.recompute_on_message`` off (every target waits for the next
 tick) is the baseline of the answers between ticks: they are kept only while they make
-the reaction's p99 at least 20 % better than it (issue 31's bar).
+the reaction's p99 at least 20 % better than it (issue 31's bar). Another, with ``ik.avoid``
+off, is the baseline of the IK's avoidance of the body and the table: the reaction's p99
+with it must stay within 20 % of this one's (issue 43's bar).
+
+A p99 of a hundred-odd targets in one run moves by a quarter between two runs of the same
+code on a shared machine, so the three 200 Hz runs are made ``rounds`` times (default 3),
+in turn (answering, next tick only, no avoidance, answering, ...), and each compares the
+targets of all its rounds pooled.
 """
 
 from __future__ import annotations
@@ -42,6 +49,7 @@ import numpy as np
 from ..cds.grasp_set import GraspSet, learn_grasp_set
 from ..config import load_config
 from ..demos.generator import generate_trial
+from ..errors import ParameterError
 from ..kinematics.ik import nominal_posture
 from ..service.control.loop import ControlLoop
 from ..service.protocol import decode_joint_command, decode_reply
@@ -204,6 +212,11 @@ def one_rate(
     no recomputed or advanced tick), the baseline the answers are measured against; ``avoid=False``
     the IK's avoidance of the body and the table (``ik.avoid``), the baseline of its cost.
     """
+    return _figures([_one_run(gs, rate, seconds, pinned, answering, avoid)])
+
+
+def _one_run(gs: GraspSet, rate: float, seconds: float, pinned: bool, answering: bool, avoid: bool) -> dict:
+    """One run's raw records: the node's timing, each target's reaction and answering tick, the overruns."""
     import dataclasses
     import multiprocessing as mp
 
@@ -233,10 +246,34 @@ def one_rate(
     latencies, kinds, missed = results.get(timeout=seconds + 60.0)
     proc.join(10)
     node.shutdown()
-    figures = _tick_figures(np.array(node.timing), rate) | _reaction_figures(latencies, kinds, missed, rate)
     pinned_on = {"service": service_cpus, "robot": robot_cpus} if pinned else None
-    run = {"rate_hz": rate, "pinned": pinned_on, "answering": answering, "avoid": avoid, "overruns": node.overruns}
-    return run | figures
+    run = {"rate_hz": rate, "pinned": pinned_on, "answering": answering, "avoid": avoid}
+    return run | {
+        "timing": np.array(node.timing),
+        "latencies": latencies,
+        "kinds": kinds,
+        "missed": missed,
+        "overruns": node.overruns,
+    }
+
+
+def _figures(runs: list[dict]) -> dict:
+    """The figures of one or more runs of one configuration, their records pooled (``rounds``: how many)."""
+    rate = runs[0]["rate_hz"]
+    timing = (
+        np.vstack([r["timing"] for r in runs if len(r["timing"])])
+        if any(len(r["timing"]) for r in runs)
+        else np.zeros((0, 4))
+    )
+    latencies = [x for r in runs for x in r["latencies"]]
+    kinds = [x for r in runs for x in r["kinds"]]
+    head = {k: runs[0][k] for k in ("rate_hz", "pinned", "answering", "avoid")}
+    head |= {"rounds": len(runs), "overruns": sum(r["overruns"] for r in runs)}
+    return (
+        head
+        | _tick_figures(timing, rate, runs)
+        | _reaction_figures(latencies, kinds, sum(r["missed"] for r in runs), rate)
+    )
 
 
 def _p(values, q: float) -> float:
@@ -244,17 +281,26 @@ def _p(values, q: float) -> float:
     return float(np.percentile(values, q) * 1e3) if len(values) else float("nan")
 
 
-def _tick_figures(timing: np.ndarray, rate: float) -> dict:
-    """Tick compute and jitter, and the recomputed and advanced ticks, from the runner's timing records."""
+def _tick_figures(timing: np.ndarray, rate: float, runs: list[dict] | None = None) -> dict:
+    """Tick compute and jitter, and the recomputed and advanced ticks, from the runner's timing records.
+
+    With ``runs`` (the runs ``timing`` pools), the jitter and the sustained rate are each run's, pooled.
+    """
     again = timing[timing[:, 2] == 1]  # recomputations: not on the tick grid
     early = timing[timing[:, 2] == 2]  # advanced ticks: before their slot
     busy = timing[(timing[:, 1] > 0) & (timing[:, 2] == 0)]
-    starts, compute, slots = busy[:, 0], busy[:, 1], busy[:, 3]
-    jitter = np.abs(np.diff(starts) - np.diff(slots))  # against the grid (an advanced tick skips a slot)
+    compute = busy[:, 1]
+    jitter, ticks, span = [], 0, 0.0
+    for one in [r["timing"] for r in runs] if runs is not None else [timing]:
+        own = one[(one[:, 1] > 0) & (one[:, 2] == 0)] if len(one) else np.zeros((0, 4))
+        starts, slots = own[:, 0], own[:, 3]
+        jitter += np.abs(np.diff(starts) - np.diff(slots)).tolist()  # against the grid (an advanced tick skips a slot)
+        if len(starts) > 1:
+            ticks, span = ticks + len(starts) - 1, span + float(starts[-1] - starts[0])
     return {
         "ticks": int(len(busy)),
-        # Ticks run per second between the first and the last (the rate the robot gets, sustained).
-        "sustained_hz": float((len(starts) - 1) / (starts[-1] - starts[0])) if len(starts) > 1 else float("nan"),
+        # Ticks run per second between the first and the last of each run (the rate the robot gets, sustained).
+        "sustained_hz": ticks / span if span > 0 else float("nan"),
         "compute_p50_ms": _p(compute, 50),
         "compute_p99_ms": _p(compute, 99),
         "jitter_p50_ms": _p(jitter, 50),
@@ -293,7 +339,10 @@ def _reaction_figures(latencies: list, kinds: list, missed: int, rate: float) ->
 
 def _print_runs(results: list[dict], rtt: np.ndarray, seconds: float, print_fn) -> None:
     """Each run's figures, as :func:`run` prints them."""
-    print_fn(f"Service loop over Zenoh loopback (real-time clock, kinematic robot, {seconds:g} s per run)")
+    print_fn(
+        f"Service loop over Zenoh loopback (real-time clock, kinematic robot, {seconds:g} s per run; the 200 Hz"
+        f" runs {results[0]['rounds']} times each, in turn, pooled)"
+    )
     print_fn(
         f"  baseline: Zenoh round trip  p50 {np.median(rtt) * 1e3:.3f} ms   p99 {np.percentile(rtt, 99) * 1e3:.3f} ms"
     )
@@ -334,17 +383,27 @@ def _print_runs(results: list[dict], rtt: np.ndarray, seconds: float, print_fn) 
         )
 
 
-def run(seconds: float = 6.0, model: str | None = None, print_fn=print) -> dict:
-    """Measure both rates and the Zenoh round trip; print and return the figures."""
+def run(seconds: float = 6.0, model: str | None = None, print_fn=print, rounds: int = 3) -> dict:
+    """Measure both rates and the Zenoh round trip; print and return the figures.
+
+    The three 200 Hz runs compared with each other (answering, next tick only, no avoidance) are
+    made ``rounds`` times, in turn, and each one's records pooled: a slow spell of the machine
+    falls on all three alike, and each p99 is taken over ``rounds`` times the targets.
+    """
+    if rounds < 1:
+        raise ParameterError(f"rounds: at least 1, not {rounds}")
     gs = bench_grasp_set(model)
     rtt = zenoh_round_trip()
-    results = [one_rate(gs, rate, seconds) for rate in (200.0, 1000.0)]
+    # The answering run, its baseline (every target answered by the next tick) and the avoidance's (the IK without it).
+    compared = ({}, {"answering": False}, {"avoid": False})
+    pooled: list[list[dict]] = [[] for _ in compared]
+    for _ in range(rounds):
+        for runs, how in zip(pooled, compared, strict=True):
+            runs.append(_one_run(gs, 200.0, seconds, **({"pinned": False, "answering": True, "avoid": True} | how)))
+    results = [_figures(pooled[0]), one_rate(gs, 1000.0, seconds)]
     if pinning() is not None:
         results.append(one_rate(gs, 1000.0, seconds, pinned=True))
-    # The baseline of the answers between ticks: 200 Hz with every target answered by the next tick.
-    results.append(one_rate(gs, 200.0, seconds, answering=False))
-    # The baseline of the avoidance's cost: 200 Hz answering, the IK without it.
-    results.append(one_rate(gs, 200.0, seconds, avoid=False))
+    results += [_figures(runs) for runs in pooled[1:]]
     _print_runs(results, rtt, seconds, print_fn)
     with_, without = results[0], next(r for r in results if not r["answering"])
     gain = 1.0 - with_["latency_p99_ms"] / without["latency_p99_ms"]
@@ -376,7 +435,8 @@ def markdown(figures: dict, seconds: float) -> str:
         return f"{r['rate_hz']:.0f} Hz, {how}" + ("" if r.get("avoid", True) else ", no avoidance")
 
     lines = [
-        f"`cds bench loop --seconds {seconds:g}`; Zenoh round trip p50 {figures['zenoh_rtt_p50_ms']:.3f} ms,"
+        f"`cds bench loop --seconds {seconds:g} --rounds {figures['rates'][0].get('rounds', 1)}`"
+        f" (the 200 Hz runs made that many times each, in turn, their targets pooled); Zenoh round trip p50 {figures['zenoh_rtt_p50_ms']:.3f} ms,"
         f" p99 {figures['zenoh_rtt_p99_ms']:.3f} ms in the same run.",
         "",
         "| run | tick p50 | tick p99 | overruns | recomputed / advanced | reaction p50 | reaction p99 | within one tick + 0.5 ms |",
