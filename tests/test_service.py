@@ -89,7 +89,7 @@ def test_target_jump_applies_on_the_next_tick(rig):
         ("target", encode_json({"position": "here"}), "list of 3 numbers"),
         ("target", b'{"v": 1, "position": [NaN, 0, 0]}', "not valid JSON"),
         ("target", encode_json({"position": [5.0, 0.0, 0.0]}), "outside the workspace"),
-        ("target", encode_json({"position": [-0.02, 0.0, -0.05]}), "is inside the robot's body (torso)"),
+        ("target", encode_json({"position": [-0.02, 0.0, -0.05]}), "is inside the robot's body (waist)"),
         ("target", encode_json({"position": [-0.42, 0.18, -0.15]}), "is below the table top"),
         ("target", encode_json({"position": [-0.3, 0.1, 0.0], "stamp": -100.0}), "stale"),
         ("target", b'{"v": 2, "position": [0, 0, 0]}', "field 'v' must be 1"),
@@ -136,6 +136,7 @@ def test_queries_answer_health_config_and_models(rig):
     fingers = [f"l_{f}" for f in ("thumb", "index", "middle", "little")]
     assert [p["name"] for p in keep_out["body"]["parts"]] == [
         "torso",
+        "waist",
         "head",
         "l_upper_arm",
         "l_forearm",
