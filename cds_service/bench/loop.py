@@ -395,7 +395,7 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print, rounds: 
     gs = bench_grasp_set(model)
     rtt = zenoh_round_trip()
     # The answering run, its baseline (every target answered by the next tick) and the avoidance's (the IK without it).
-    compared = ({}, {"answering": False}, {"avoid": False})
+    compared: tuple[dict[str, bool], ...] = ({}, {"answering": False}, {"avoid": False})
     pooled: list[list[dict]] = [[] for _ in compared]
     for _ in range(rounds):
         for runs, how in zip(pooled, compared, strict=True):
