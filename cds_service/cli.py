@@ -602,6 +602,7 @@ def _grasp_set_for(model: Path) -> dict:
 
 
 def _cmd_sim(args) -> int:
+    from .service.transport.runners import on_stop_signals
     from .sim.client import SimClient
 
     overrides = {"sim.gui": True if args.gui else None}
@@ -617,7 +618,7 @@ def _cmd_sim(args) -> int:
         if client is not None:
             client.stop()
 
-    restore = _on_stop_signals(on_signal)  # before the client starts up: a signal meanwhile is not lost
+    restore = on_stop_signals(on_signal)  # before the client starts up: a signal meanwhile is not lost
     try:
         client = SimClient(config)
         if asked.is_set():
@@ -632,21 +633,6 @@ def _cmd_sim(args) -> int:
     if asked.is_set():
         print("cds sim: stopped", flush=True)
     return rc
-
-
-def _on_stop_signals(handler):
-    """SIGINT and SIGTERM call ``handler`` (in the main thread only); returns what restores them."""
-    import signal
-
-    if threading.current_thread() is not threading.main_thread():
-        return lambda: None
-    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
-
-    def restore():
-        for sig, old in previous.items():
-            signal.signal(sig, old)
-
-    return restore
 
 
 def _run_sim(client, config, args) -> int:

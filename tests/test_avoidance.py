@@ -74,7 +74,7 @@ def test_the_rows_are_the_gaps_first_order_change_with_the_joints(icub_avoidance
 def test_the_pairs_leave_out_parts_that_meet_at_a_joint_and_the_other_arms_own_pairs(icub_avoidance):
     pairs = {tuple(sorted(n.split("/"))) for n in icub_avoidance.row_names if not n.endswith("/table")}
     assert ("r_forearm", "torso") in pairs and ("r_hand", "r_upper_arm") in pairs and ("head", "r_hand") in pairs
-    assert ("r_upper_arm", "torso") in pairs  # from 3 cm down its shoulder's centre: it swings in front of the chest
+    assert ("r_upper_arm", "torso") in pairs  # from 5 cm down its shoulder's centre: it swings in front of the chest
     assert ("r_forearm", "waist") in pairs and ("torso", "waist") not in pairs  # the waist meets the torso
     assert ("r_forearm", "r_hand") not in pairs and ("l_forearm", "l_hand") not in pairs
     # One hand's parts close on each other: the palm, the phalanges and the forearm that carries them.

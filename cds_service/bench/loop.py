@@ -32,8 +32,8 @@ the reaction's p99 at least 20 % better than it (issue 31's bar). Another, with 
 off, is the baseline of the IK's avoidance of the body and the table: the reaction's p99
 with it must stay within 20 % of this one's (issue 43's bar).
 
-A p99 of a hundred-odd targets in one run moves by a quarter between two runs of the same
-code on a shared machine, so the three 200 Hz runs are made ``rounds`` times (default 3),
+A p99 of a hundred-odd targets in one run moves by as much as that bar between runs minutes
+apart on a shared machine, so the three 200 Hz runs are made ``rounds`` times (default 3),
 in turn (answering, next tick only, no avoidance, answering, ...), and each compares the
 targets of all its rounds pooled.
 """
@@ -215,7 +215,9 @@ def one_rate(
     return _figures([_one_run(gs, rate, seconds, pinned, answering, avoid)])
 
 
-def _one_run(gs: GraspSet, rate: float, seconds: float, pinned: bool, answering: bool, avoid: bool) -> dict:
+def _one_run(
+    gs: GraspSet, rate: float, seconds: float, pinned: bool = False, answering: bool = True, avoid: bool = True
+) -> dict:
     """One run's raw records: the node's timing, each target's reaction and answering tick, the overruns."""
     import dataclasses
     import multiprocessing as mp
@@ -260,18 +262,13 @@ def _one_run(gs: GraspSet, rate: float, seconds: float, pinned: bool, answering:
 def _figures(runs: list[dict]) -> dict:
     """The figures of one or more runs of one configuration, their records pooled (``rounds``: how many)."""
     rate = runs[0]["rate_hz"]
-    timing = (
-        np.vstack([r["timing"] for r in runs if len(r["timing"])])
-        if any(len(r["timing"]) for r in runs)
-        else np.zeros((0, 4))
-    )
     latencies = [x for r in runs for x in r["latencies"]]
     kinds = [x for r in runs for x in r["kinds"]]
     head = {k: runs[0][k] for k in ("rate_hz", "pinned", "answering", "avoid")}
     head |= {"rounds": len(runs), "overruns": sum(r["overruns"] for r in runs)}
     return (
         head
-        | _tick_figures(timing, rate, runs)
+        | _tick_figures([r["timing"] for r in runs], rate)
         | _reaction_figures(latencies, kinds, sum(r["missed"] for r in runs), rate)
     )
 
@@ -281,18 +278,20 @@ def _p(values, q: float) -> float:
     return float(np.percentile(values, q) * 1e3) if len(values) else float("nan")
 
 
-def _tick_figures(timing: np.ndarray, rate: float, runs: list[dict] | None = None) -> dict:
+def _tick_figures(timings: list[np.ndarray], rate: float) -> dict:
     """Tick compute and jitter, and the recomputed and advanced ticks, from the runner's timing records.
 
-    With ``runs`` (the runs ``timing`` pools), the jitter and the sustained rate are each run's, pooled.
+    One array of records per run, pooled; the jitter and the sustained rate are within each run.
     """
+    timing = np.vstack([np.reshape(t, (-1, 4)) for t in timings])
     again = timing[timing[:, 2] == 1]  # recomputations: not on the tick grid
     early = timing[timing[:, 2] == 2]  # advanced ticks: before their slot
     busy = timing[(timing[:, 1] > 0) & (timing[:, 2] == 0)]
     compute = busy[:, 1]
     jitter, ticks, span = [], 0, 0.0
-    for one in [r["timing"] for r in runs] if runs is not None else [timing]:
-        own = one[(one[:, 1] > 0) & (one[:, 2] == 0)] if len(one) else np.zeros((0, 4))
+    for one in timings:
+        own = np.reshape(one, (-1, 4))
+        own = own[(own[:, 1] > 0) & (own[:, 2] == 0)]
         starts, slots = own[:, 0], own[:, 3]
         jitter += np.abs(np.diff(starts) - np.diff(slots)).tolist()  # against the grid (an advanced tick skips a slot)
         if len(starts) > 1:
@@ -399,7 +398,7 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print, rounds: 
     pooled: list[list[dict]] = [[] for _ in compared]
     for _ in range(rounds):
         for runs, how in zip(pooled, compared, strict=True):
-            runs.append(_one_run(gs, 200.0, seconds, **({"pinned": False, "answering": True, "avoid": True} | how)))
+            runs.append(_one_run(gs, 200.0, seconds, **how))
     results = [_figures(pooled[0]), one_rate(gs, 1000.0, seconds)]
     if pinning() is not None:
         results.append(one_rate(gs, 1000.0, seconds, pinned=True))

@@ -35,9 +35,25 @@ from ..control.scheduling import Answer, AnswerPolicy, RateWatch
 from .clock import Clock
 from .ports import EVENTS, Ports, RunStats
 
-__all__ = ["LockstepRunner", "RealtimeRunner", "runner_for"]
+__all__ = ["LockstepRunner", "RealtimeRunner", "on_stop_signals", "runner_for"]
 
 log = logging.getLogger("cds_service.service")
+
+
+def on_stop_signals(handler):
+    """SIGINT and SIGTERM call ``handler(signum, frame)``; returns what restores the handlers before.
+
+    Only from the main thread (elsewhere nothing is installed). The handler should only set a flag.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        return lambda: None
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+
+    def restore():
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+    return restore
 
 
 def runner_for(ports: Ports, config: Config, stats: RunStats, clock: Clock) -> LockstepRunner | RealtimeRunner:
@@ -72,7 +88,7 @@ class _Runner:
 
     def run(self, max_ticks: int | None = None, duration_s: float | None = None) -> None:
         """Run until :meth:`stop`, SIGINT/SIGTERM, ``max_ticks`` ticks or ``duration_s`` s of its clock."""
-        restore = self._install_signals()
+        restore = on_stop_signals(lambda *_: self.stop())
         # Everything built so far (models, IK, session) lives as long as the service: move it out of
         # the cyclic collector's sight, so that a full collection (about 15 ms here) never lands in a tick.
         gc.collect()
@@ -82,20 +98,10 @@ class _Runner:
             self._run(max_ticks, deadline)
         finally:
             gc.unfreeze()
-            for sig, handler in restore:
-                signal.signal(sig, handler)
+            restore()
 
     def _run(self, max_ticks, deadline) -> None:
         raise NotImplementedError
-
-    def _install_signals(self):
-        if threading.current_thread() is not threading.main_thread():
-            return []
-        restore = []
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            restore.append((sig, signal.getsignal(sig)))
-            signal.signal(sig, lambda *_: self.stop())
-        return restore
 
     def _done(self, max_ticks, deadline) -> bool:
         ticked_out = max_ticks is not None and self.stats.ticks >= max_ticks
