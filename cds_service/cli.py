@@ -337,7 +337,7 @@ def _cmd_bench_cluster(args) -> int:
 def _cmd_bench_loop(args) -> int:
     from .bench.loop import markdown, run
 
-    figures = run(seconds=args.seconds, rounds=args.rounds)
+    figures = run(seconds=args.seconds, rounds=args.rounds, robot=args.robot)
     if args.markdown:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
         Path(args.markdown).write_text(markdown(figures, args.seconds))
@@ -844,6 +844,9 @@ def _add_bench_speed(bsub) -> None:
         default=3,
         help="times each 200 Hz run is made, in turn with the others, its targets pooled (default: 3)",
     )
+    bloop.add_argument(
+        "--robot", default="icub", metavar="PROFILE", help="the robot profile the service drives (default: icub)"
+    )
     bloop.add_argument("--markdown", default=None, metavar="FILE", help="also write the runs as a markdown table")
     bloop.set_defaults(func=_cmd_bench_loop)
     bros = bsub.add_parser("ros2", help="ticks to a fresh service's first target, over ROS 2 beside native")
@@ -851,6 +854,11 @@ def _add_bench_speed(bsub) -> None:
     bros.add_argument("--model", default=None, help="grasp set file (default: a small one learned first)")
     bros.add_argument("--markdown", default=None, metavar="FILE", help="also write the table to this file")
     bros.set_defaults(func=_cmd_bench_ros2)
+    _add_bench_soak_fuzz(bsub)
+
+
+def _add_bench_soak_fuzz(bsub) -> None:
+    """The benchmarks that run the service for long or against hostile input."""
     soak = bsub.add_parser(
         "soak", help="the service and its clients at 200 Hz for minutes: memory slope, rate, reaction"
     )

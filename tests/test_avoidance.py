@@ -78,7 +78,12 @@ def test_the_pairs_leave_out_parts_that_meet_at_a_joint_and_the_other_arms_own_p
     assert ("r_forearm", "waist") in pairs and ("torso", "waist") not in pairs  # the waist meets the torso
     assert ("r_forearm", "r_hand") not in pairs and ("l_forearm", "l_hand") not in pairs
     # One hand's parts close on each other: the palm, the phalanges and the forearm that carries them.
-    hand = [("r_hand", "r_thumb_3"), ("r_index_3", "r_thumb_3"), ("r_forearm", "r_little_1"), ("r_index_1", "r_index_3")]
+    hand = [
+        ("r_hand", "r_thumb_3"),
+        ("r_index_3", "r_thumb_3"),
+        ("r_forearm", "r_little_1"),
+        ("r_index_1", "r_index_3"),
+    ]
     assert not [p for p in hand if tuple(sorted(p)) in pairs]
     assert ("r_index_3", "r_upper_arm") in pairs and ("l_hand", "r_thumb_3") in pairs
 
@@ -273,7 +278,9 @@ def test_a_target_out_of_the_arms_reach_ends_blocked_saying_how_far_short_the_ha
     assert status["phase"] == "blocked" and status["blocked"] == reason
 
 
-def test_a_target_the_hand_reaches_only_turned_away_from_the_grasp_ends_blocked_saying_how_far_it_turned(small_grasp_set):
+def test_a_target_the_hand_reaches_only_turned_away_from_the_grasp_ends_blocked_saying_how_far_it_turned(
+    small_grasp_set,
+):
     """Far out in front, low: the IK cannot hold the grasp's orientation there; the reach ends saying by how much."""
     loop = _loop(small_grasp_set)
     q, t, seq, _ = _run(loop, loop.ik.nominal, 0.0, 0, 0.02)

@@ -27,6 +27,17 @@ def test_one_rate_times_real_ticks_and_matches_every_target_to_its_command(small
     assert sum(b["targets"] for b in r["by_answer"].values()) == r["targets"]  # every answer has its kind
 
 
+def test_one_rate_drives_the_robot_it_is_given_with_targets_in_its_own_scene():
+    from cds_service.bench.loop import bench_grasp_set
+
+    gs = bench_grasp_set(None, "so101")  # learned for the SO-101's one-motor gripper
+    assert gs["power_palm_down"].final_fingers.shape == (1,)
+    r = one_rate(gs, 200.0, seconds=1.5, robot="so101")
+    assert r["robot"] == "so101" and r["ticks"] >= 200
+    # every target (in the SO-101's objects region, 30 cm from its base) was taken and answered: none refused
+    assert r["targets"] >= 10 and r["targets_unanswered"] == 0
+
+
 def test_runs_of_one_configuration_are_pooled_target_by_target_and_tick_by_tick():
     from cds_service.bench.loop import _figures
 

@@ -21,6 +21,16 @@ def test_generator_is_seeded():
     np.testing.assert_array_equal(a.fingers, b.fingers)
 
 
+def test_a_profiles_demo_scale_scales_the_reach_and_the_jump_not_the_timing():
+    a = generate_trial("power_palm_down", perturbed=True, random_state=5)  # the iCub's: a person's reach
+    b = generate_trial("power_palm_down", perturbed=True, random_state=5, profile="so101")  # scaled by 0.6
+    np.testing.assert_array_equal(a.t, b.t)  # a person's timing
+    np.testing.assert_allclose(b.hand_pos[0] - b.target_pos[0], 0.6 * (a.hand_pos[0] - a.target_pos[0]), atol=3e-3)
+    jump_a, jump_b = (np.linalg.norm(tr.target_pos[-1] - tr.target_pos[0]) for tr in (a, b))
+    assert jump_b == pytest.approx(0.6 * jump_a)
+    assert 0.08 <= jump_a <= 0.14
+
+
 def test_reach_has_a_bell_shaped_speed_profile_and_ends_on_target():
     tr = generate_trial("power_palm_down", random_state=1)
     speed = np.linalg.norm(np.diff(tr.hand_pos, axis=0), axis=1) / np.diff(tr.t)

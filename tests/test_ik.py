@@ -208,3 +208,34 @@ def test_the_dls_ik_tracks_reachable_targets_within_the_limits(ik):
     assert np.allclose(dls.pose(q, "power")[0], dls.frame_pose(dls.frame_name("power"))[0])
     _, bad = dls.tick([np.nan, 0, 0])
     assert not bad.ok and "NaN" in bad.message
+
+
+def test_an_arm_that_cannot_take_every_orientation_is_turned_only_about_the_axes_its_profile_names():
+    """The SO-101 (5 joints) cannot turn its gripper about the closing direction (its frame's x): the IK leaves it."""
+    import dataclasses
+
+    from cds_service.cds.rotations import exp_so3
+
+    so101 = load_profile("so101")
+    every = dataclasses.replace(so101, arms={"arm": dataclasses.replace(so101.arm(), orientation_axes="xyz")})
+    results = {}
+    for name, prof in (("yz", so101), ("xyz", every)):
+        ik = WholeBodyIK(IKSettings(dt=0.01, side="arm"), profile=prof)
+        p0, R0 = ik.pose(ik.nominal, ik.frame_name("power"))
+        for axis in range(3):
+            ik.reset(ik.nominal)
+            R = R0 @ exp_so3(0.3 * np.eye(3)[axis])
+            for _ in range(200):
+                q, status = ik.tick(p0, R, "power")
+            results[name, axis] = (q.copy(), status)
+    # Asked to turn about x: with every axis the arm leaves most of the turn undone (it cannot make it) and
+    # moves to get a little of it; with the profile's axes the turn is not asked for, the posture stays home.
+    assert results["xyz", 0][1].orientation_error > 0.25
+    assert results["yz", 0][1].orientation_error < 1e-6 and results["yz", 0][1].position_error < 1e-4
+    ik = WholeBodyIK(IKSettings(dt=0.01, side="arm"), profile=so101)
+    np.testing.assert_allclose(results["yz", 0][0], ik.nominal, atol=1e-3)
+    # Turns about y and z, which it can make, are made either way.
+    for axis in (1, 2):
+        for name in ("yz", "xyz"):
+            assert results[name, axis][1].orientation_error < 0.02, (name, axis)
+            assert results[name, axis][1].position_error < 1e-3

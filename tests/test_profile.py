@@ -57,6 +57,34 @@ def test_a_hand_map_round_trips_and_refuses_bad_input(rng):
         hand.to_motors(np.full(20, np.nan))
 
 
+def test_the_so101_is_a_five_joint_arm_with_a_jaw_gripper_and_its_own_scenario_scale():
+    prof = load_profile("so101")
+    arm = prof.arm()
+    assert len(arm.joints) == 5 and arm.hand.motors == ("gripper",)
+    # It cannot turn its gripper about the closing direction (its frame's x): the IK leaves that turn free.
+    assert arm.orientation_axes == "yz"
+    # A fixed jaw and a moving one: the power measure is their distance, as the pinch's.
+    assert arm.aperture.power == ("fixed", "moving") == arm.aperture.pinch
+    assert prof.scene.demo_scale == 0.6 and prof.scene.scenarios["target_jump"]["jump_m"] == (0.06, 0.07)
+    assert ICUB.scene.demo_scale == 1.0 and ICUB.scene.scenarios == {} and ICUB.arm().orientation_axes == "xyz"
+
+
+def test_a_two_tip_power_measure_is_their_distance_and_a_one_tip_one_twice_its_distance_from_the_axis():
+    aperture = load_profile("so101").arm().aperture
+    poses = {
+        "gripper_frame_link": ([0.0, 0.0, 0.0], np.eye(3)),
+        "moving_jaw_so101_v1_link": ([0.0, 0.0, 0.0], np.eye(3)),
+    }
+    a = aperture.measure("power", poses.__getitem__)
+    tips = [np.asarray(off) for _, off in (aperture.tips["fixed"], aperture.tips["moving"])]
+    assert a == pytest.approx(np.linalg.norm(tips[0] - tips[1])) == aperture.measure("pinch", poses.__getitem__)
+    panda = load_profile("panda").arm().aperture  # one tip: twice its distance from the power frame's y axis
+    link = panda.tips[panda.power][0]
+    at = {link: ([0.0, 0.0, 0.0], np.eye(3))}
+    frame = (np.asarray(panda.tips[panda.power][1]) + [0.01, 0.0, 0.0], np.eye(3))
+    assert panda.measure("power", at.__getitem__, frame) == pytest.approx(0.02)
+
+
 def test_the_panda_gripper_is_one_motor_on_two_fingers():
     arm = load_profile("panda").arm()
     np.testing.assert_allclose(arm.hand.to_joints([0.06]), [0.03, 0.03])
@@ -93,6 +121,17 @@ def _icub_text() -> str:
         ),
         (("[urdf]\n", "[learning]\nfinger_margin = 3.0\n\n[urdf]\n"), r"learning.finger_margin: unknown key"),
         (("[urdf]\n", "[learning]\nfinger_stability_margin = 0\n\n[urdf]\n"), r"finger_stability_margin: must lie in"),
+        (('power = "index"', 'power = ["index"]'), r"arms.r.aperture.power: must name one fingertip, or two"),
+        (('held_link = "r_hand"', 'held_link = "r_hand"\norientation_axes = "xw"'), r"orientation_axes: must name"),
+        (("jump_sign = -1", "jump_sign = -1\ndemo_scale = 0"), r"scene.demo_scale: must be > 0"),
+        (
+            ("jump_sign = -1", "jump_sign = -1\nscenarios.catch = { onset_m = 0.1 }"),
+            r"scene.scenarios.catch: unknown scenario 'catch'",
+        ),
+        (
+            ("jump_sign = -1", "jump_sign = -1\nscenarios.reach = { onset_m = [0.1, 0.2, 0.3] }"),
+            r"scene.scenarios.reach.onset_m: ",
+        ),
     ],
 )
 def test_a_bad_profile_is_refused_naming_the_file_and_the_key(tmp_path, edit, message):

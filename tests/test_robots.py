@@ -104,3 +104,55 @@ def test_a_ros_node_drives_the_panda_and_its_joint_states_name_the_pandas_joints
     finally:
         session.close()
         rig.close()
+
+
+def test_the_so101_profile_passes_its_check():
+    checks = check_profile("so101")
+    assert [c.name for c in checks if not c.ok] == [], [c.detail for c in checks if not c.ok]
+    assert {c.name for c in checks} >= {"profile", "reach", "aperture", "body"}
+
+
+def test_the_so101_grasps_through_the_service_and_its_five_joints_are_named_on_the_wire():
+    profile = load_profile("so101")
+    res, models, _ = _reach(_grasp_set(profile), "so101")
+    arm = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll"]
+    assert (
+        models["robot"] == "so101" and models["joints"] == [*arm, "gripper"] and models["finger_motors"] == ["gripper"]
+    )
+    assert res.success, res.note
+    log = res.log
+    # The jaws opened on the way and closed on the 3 cm cylinder, holding it: narrower than they opened, not shut.
+    assert log["aperture"].max() - log["aperture"][-1] > 0.004
+    assert OBJECTS["cylinder"].size * 0.5 < log["aperture"][-1] < OBJECTS["cylinder"].size + 0.015
+
+
+def test_a_ros_node_drives_the_so101_and_its_joint_states_name_its_joints():
+    pytest.importorskip("rosbags")
+    from rigs import Rig, RosPeer
+
+    from cds_service.service.bridges.ros2 import JOINT_STATE, Ros2Codec
+    from cds_service.service.session import open_session, peer_of
+
+    rig = Rig(_grasp_set(load_profile("so101")), **{"robot.profile": "so101", "ros2.enabled": True})
+    session = open_session(peer_of(rig.config.zenoh))
+    try:
+        peer = RosPeer(session, Ros2Codec(), namespace="/so101")
+        for _ in range(3):
+            rig.robot.step()
+        peer.pose(rig.target_near_hand((0.04, 0.03, -0.05)).tolist())
+        for _ in range(30):
+            rig.robot.step()
+        assert rig.status()["phase"] == "reaching"
+        cmds = [peer.codec.decode(peer.commands.get(timeout=3.0), JOINT_STATE) for _ in range(5)]
+        assert list(cmds[-1].name) == list(load_description("so101").joint_names)
+        assert list(cmds[-1].name) == [
+            "shoulder_pan",
+            "shoulder_lift",
+            "elbow_flex",
+            "wrist_flex",
+            "wrist_roll",
+            "gripper",
+        ]
+    finally:
+        session.close()
+        rig.close()

@@ -42,6 +42,31 @@ def test_bad_parameters_are_refused_by_name(kwargs, message):
         ScenarioParams(**kwargs)
 
 
+def test_a_robot_profile_scales_a_scenario_and_a_caller_still_sets_each_parameter():
+    from cds_service.kinematics.profile import load_profile
+
+    so101, icub = load_profile("so101").scene, load_profile("icub").scene
+    p = scenario_params("target_jump", so101)
+    assert p.onset_m == (0.015, 0.025) and p.jump_m == (0.06, 0.07)  # the profile's, over the scenario's
+    assert scenario_params("target_jump", icub) == scenario_params("target_jump")  # the iCub's: the scenario's own
+    assert scenario_params("target_jump", so101, jump_m=0.05).jump_m == (0.05, 0.05)  # a sweep's cell wins
+    assert scenario_params("reach", so101) == scenario_params("reach")  # scenarios it does not scale
+
+
+def test_a_profiles_bad_scenario_default_is_refused_naming_the_profiles_key():
+    import dataclasses
+
+    from cds_service.kinematics.profile import load_profile
+
+    scene = load_profile("so101").scene
+    bad = dataclasses.replace(scene, scenarios={"target_jump": {"onset_m": (0.1, 0.05)}})
+    with pytest.raises(CDSError, match=r"profile's scene.scenarios.target_jump: onset_m must lie in"):
+        scenario_params("target_jump", bad)
+    bad = dataclasses.replace(scene, scenarios={"target_jump": {"speed": 2.0}})
+    with pytest.raises(CDSError, match=r"scene.scenarios.target_jump: unknown parameter\(s\) \['speed'\]"):
+        scenario_params("target_jump", bad)
+
+
 def test_unknown_scenarios_and_parameters_are_refused_by_name():
     with pytest.raises(CDSError, match="unknown scenario 'juggle'"):
         scenario_params("juggle")

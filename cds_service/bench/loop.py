@@ -2,8 +2,10 @@
 
 Set-up, on loopback: the service node in real-time mode on a thread of this
 process, a kinematic robot (joint state = last command) in a second process
-streaming joint states at the control rate, and a learned grasp set (a small one is learned
-first if none is given). For each rate:
+streaming joint states at the control rate and sending targets (about 20 a second, within 3 cm
+of the centre of the robot profile's objects region, 2 cm above the stands), and a learned grasp
+set (a small one is learned first for the robot's hand if none is given). ``--robot`` names the
+robot profile the service drives (default: the iCub). For each rate:
 
 - tick compute time (CDS step + IK + checks + publishing the command; on status
   ticks, building the record for the telemetry thread, which encodes and publishes it) p50 and p99, and the
@@ -51,6 +53,7 @@ from ..config import load_config
 from ..demos.generator import generate_trial
 from ..errors import ParameterError
 from ..kinematics.ik import nominal_posture
+from ..kinematics.profile import load_profile
 from ..service.control.loop import ControlLoop
 from ..service.protocol import decode_joint_command, decode_reply
 from ..service.session import free_loopback_port, open_session, peer_of, wait_for_subscriber
@@ -99,15 +102,26 @@ def zenoh_round_trip(n: int = 300) -> np.ndarray:
     return np.array(out)
 
 
-def bench_grasp_set(path: str | None) -> GraspSet:
-    """The grasp set at ``path``, or a small one (power_palm_down, 6 trials) learned now."""
+def bench_grasp_set(path: str | None, robot: str = "icub") -> GraspSet:
+    """The grasp set at ``path``, or a small one (power_palm_down, 6 trials) learned now for ``robot``'s hand."""
     if path:
         return GraspSet.load(path)
-    trials = [generate_trial("power_palm_down", random_state=300 + i) for i in range(6)]
-    return learn_grasp_set(trials, fit_alpha_beta=False, stability_margin=1.0)
+    prof = load_profile(robot)
+    trials = [generate_trial("power_palm_down", random_state=300 + i, profile=prof) for i in range(6)]
+    return learn_grasp_set(
+        trials, fit_alpha_beta=False, stability_margin=1.0, finger_stability_margin=prof.finger_stability_margin
+    )
 
 
-def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, seconds: float, results, cpus=None) -> None:
+def _targets_centre(scene) -> np.ndarray:
+    """Where the robot process sends its targets about: the scene's objects region, 2 cm above the stands."""
+    x, y = np.mean(scene.object_x), np.mean(scene.object_y)
+    return np.array([x, y, scene.table_top_z + scene.stand_height + 0.02])
+
+
+def _robot_process(
+    zenoh_fields: dict, robot_id: str, q0, centre, rate: float, seconds: float, results, cpus=None
+) -> None:
     """The kinematic robot, in its own process: streams states, follows commands, times target reactions."""
     import os
 
@@ -135,7 +149,7 @@ def _robot_process(zenoh_fields: dict, robot_id: str, q0, p0, rate: float, secon
                 break
             robot.q = decode_joint_command(payload).positions
         if now >= next_target:
-            target = np.asarray(p0) + np.array([-0.12, -0.06, -0.04]) + rng.uniform(-0.03, 0.03, 3)
+            target = np.asarray(centre) + rng.uniform(-0.03, 0.03, 3)
             robot.drain(robot.statuses, decode=False)
             robot.drain(robot.commands, decode=False)
             t_send = time.perf_counter()
@@ -204,19 +218,32 @@ def pinning() -> tuple[list[int], list[int]] | None:
 
 
 def one_rate(
-    gs: GraspSet, rate: float, seconds: float, pinned: bool = False, answering: bool = True, avoid: bool = True
+    gs: GraspSet,
+    rate: float,
+    seconds: float,
+    pinned: bool = False,
+    answering: bool = True,
+    avoid: bool = True,
+    robot: str = "icub",
 ) -> dict:
     """One run at ``rate``: the service on a thread here, the kinematic robot in a process; its figures.
 
     ``answering=False`` turns off answering a target between ticks (``service.recompute_on_message``:
     no recomputed or advanced tick), the baseline the answers are measured against; ``avoid=False``
-    the IK's avoidance of the body and the table (``ik.avoid``), the baseline of its cost.
+    the IK's avoidance of the body and the table (``ik.avoid``), the baseline of its cost; ``robot`` the
+    robot profile the service drives (``gs`` learned for its hand).
     """
-    return _figures([_one_run(gs, rate, seconds, pinned, answering, avoid)])
+    return _figures([_one_run(gs, rate, seconds, pinned, answering, avoid, robot)])
 
 
 def _one_run(
-    gs: GraspSet, rate: float, seconds: float, pinned: bool = False, answering: bool = True, avoid: bool = True
+    gs: GraspSet,
+    rate: float,
+    seconds: float,
+    pinned: bool = False,
+    answering: bool = True,
+    avoid: bool = True,
+    robot: str = "icub",
 ) -> dict:
     """One run's raw records: the node's timing, each target's reaction and answering tick, the overruns."""
     import dataclasses
@@ -231,6 +258,7 @@ def _one_run(
             "service.cpu_affinity": service_cpus,
             "service.recompute_on_message": answering,
             "ik.avoid": avoid,
+            "robot.profile": robot,
             "zenoh.listen": [f"tcp/127.0.0.1:{free_loopback_port()}"],
         },
         environ={},
@@ -238,18 +266,18 @@ def _one_run(
     loop = ControlLoop(gs, config)
     node = ServiceNode(loop, config)
     node.timing = []
-    p0, _ = loop.ik.pose(nominal_posture(loop.desc), loop.ik.frame_name("power"))
+    centre = _targets_centre(load_profile(robot).scene)
     ctx = mp.get_context("spawn")
     results = ctx.Queue()
-    robot = (dataclasses.asdict(peer_of(config.zenoh)), config.service.robot_id, nominal_posture(loop.desc), p0)
-    proc = ctx.Process(target=_robot_process, args=(*robot, rate, seconds, results, robot_cpus))
+    peer = (dataclasses.asdict(peer_of(config.zenoh)), config.service.robot_id, nominal_posture(loop.desc), centre)
+    proc = ctx.Process(target=_robot_process, args=(*peer, rate, seconds, results, robot_cpus))
     proc.start()
     node.start(duration_s=seconds + 4.0)
     latencies, kinds, missed = results.get(timeout=seconds + 60.0)
     proc.join(10)
     node.shutdown()
     pinned_on = {"service": service_cpus, "robot": robot_cpus} if pinned else None
-    run = {"rate_hz": rate, "pinned": pinned_on, "answering": answering, "avoid": avoid}
+    run = {"rate_hz": rate, "pinned": pinned_on, "answering": answering, "avoid": avoid, "robot": robot}
     return run | {
         "timing": np.array(node.timing),
         "latencies": latencies,
@@ -265,6 +293,7 @@ def _figures(runs: list[dict]) -> dict:
     latencies = [x for r in runs for x in r["latencies"]]
     kinds = [x for r in runs for x in r["kinds"]]
     head = {k: runs[0][k] for k in ("rate_hz", "pinned", "answering", "avoid")}
+    head["robot"] = runs[0].get("robot", "icub")
     head |= {"rounds": len(runs), "overruns": sum(r["overruns"] for r in runs)}
     return (
         head
@@ -382,7 +411,7 @@ def _print_runs(results: list[dict], rtt: np.ndarray, seconds: float, print_fn) 
         )
 
 
-def run(seconds: float = 6.0, model: str | None = None, print_fn=print, rounds: int = 3) -> dict:
+def run(seconds: float = 6.0, model: str | None = None, print_fn=print, rounds: int = 3, robot: str = "icub") -> dict:
     """Measure both rates and the Zenoh round trip; print and return the figures.
 
     The three 200 Hz runs compared with each other (answering, next tick only, no avoidance) are
@@ -391,17 +420,17 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print, rounds: 
     """
     if rounds < 1:
         raise ParameterError(f"rounds: at least 1, not {rounds}")
-    gs = bench_grasp_set(model)
+    gs = bench_grasp_set(model, robot)
     rtt = zenoh_round_trip()
     # The answering run, its baseline (every target answered by the next tick) and the avoidance's (the IK without it).
     compared: tuple[dict[str, bool], ...] = ({}, {"answering": False}, {"avoid": False})
     pooled: list[list[dict]] = [[] for _ in compared]
     for _ in range(rounds):
         for runs, how in zip(pooled, compared, strict=True):
-            runs.append(_one_run(gs, 200.0, seconds, **how))
-    results = [_figures(pooled[0]), one_rate(gs, 1000.0, seconds)]
+            runs.append(_one_run(gs, 200.0, seconds, robot=robot, **how))
+    results = [_figures(pooled[0]), one_rate(gs, 1000.0, seconds, robot=robot)]
     if pinning() is not None:
-        results.append(one_rate(gs, 1000.0, seconds, pinned=True))
+        results.append(one_rate(gs, 1000.0, seconds, pinned=True, robot=robot))
     results += [_figures(runs) for runs in pooled[1:]]
     _print_runs(results, rtt, seconds, print_fn)
     with_, without = results[0], next(r for r in results if not r["answering"])
@@ -418,6 +447,7 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print, rounds: 
         f" {cost:+.0%} (the bar: not worse by more than 20 %)"
     )
     return {
+        "robot": robot,
         "avoidance_reaction_cost_p99": cost,
         "answering_gain_p99": gain,
         "zenoh_rtt_p50_ms": float(np.median(rtt) * 1e3),
@@ -433,8 +463,11 @@ def markdown(figures: dict, seconds: float) -> str:
         how = "pinned" if r["pinned"] else "answering" if r["answering"] else "next tick only"
         return f"{r['rate_hz']:.0f} Hz, {how}" + ("" if r.get("avoid", True) else ", no avoidance")
 
+    robot = figures.get("robot", "icub")
     lines = [
-        f"`cds bench loop --seconds {seconds:g} --rounds {figures['rates'][0].get('rounds', 1)}`"
+        f"`cds bench loop --seconds {seconds:g} --rounds {figures['rates'][0].get('rounds', 1)}"
+        + ("" if robot == "icub" else f" --robot {robot}")
+        + "`"
         f" (the 200 Hz runs made that many times each, in turn, their targets pooled); Zenoh round trip p50 {figures['zenoh_rtt_p50_ms']:.3f} ms,"
         f" p99 {figures['zenoh_rtt_p99_ms']:.3f} ms in the same run.",
         "",

@@ -10,7 +10,9 @@ Models followed:
   bell-shaped speed profile, s(tau) = 10 tau^3 - 15 tau^4 + 6 tau^5; the grasps
   here are from above, so the vertical component lags the horizontal one and the
   hand ends with a descent onto the object, perpendicular to the grasped surface
-  (Smeets & Brenner, Motor Control 1999).
+  (Smeets & Brenner, Motor Control 1999). A person's reach, about 25 cm in 0.9-1.2 s;
+  a robot profile's ``scene.demo_scale`` scales its path and its target jumps to a
+  smaller robot's workspace (the SO-101's: 0.6), its timing left a person's.
 - Grip aperture: opens to a peak at 60-75 % of movement time, the peak scaled with
   object size, then closes on the object (Jeannerod, J. Mot. Behav. 1984;
   Marteniuk et al., Can. J. Psychol. 1990; Smeets & Brenner, Motor Control 1999).
@@ -96,6 +98,9 @@ def generate_trial(
     size = spec.object_size_m * rng.uniform(0.85, 1.15)
     start = np.array([0.08, -0.18, 0.09]) + rng.uniform(-0.03, 0.03, 3)
     target = np.array([0.30, -0.10, 0.00]) + rng.uniform([-0.04, -0.06, -0.02], [0.04, 0.06, 0.02])
+    scale = prof.scene.demo_scale  # a person's reach, scaled to the robot's workspace (1: as a person's)
+    if scale != 1.0:
+        start = target + scale * (start - target)
     mt = rng.uniform(0.9, 1.2)  # movement time [s]
     t_peak = mt * rng.uniform(0.60, 0.75)
     t_close = mt * rng.uniform(1.05, 1.15)
@@ -105,7 +110,7 @@ def generate_trial(
     onset, new_target, mt2 = math.nan, target, math.nan
     t_end = t_close + 0.3
     if perturbed:
-        onset, new_target, mt2 = _jump(rng, start, target, mt, t_peak)
+        onset, new_target, mt2 = _jump(rng, start, target, mt, t_peak, scale)
         t_end = onset + _REACTION_S + mt2 * 1.15 + 0.3
     t = np.arange(0.0, t_end, 1.0 / rate_hz)
     hand = _reach(t, start, target, mt)
@@ -135,8 +140,11 @@ def generate_trial(
     )
 
 
-def _jump(rng, start, target, mt: float, t_peak: float) -> tuple[float, np.ndarray, float]:
-    """A perturbed trial's target jump: (onset [s], the new target, the second movement's time [s])."""
+def _jump(rng, start, target, mt: float, t_peak: float, scale: float = 1.0) -> tuple[float, np.ndarray, float]:
+    """A perturbed trial's target jump: (onset [s], the new target, the second movement's time [s]).
+
+    ``scale``: the jump's size, as the reach's, scaled to the robot's workspace (the profile's ``scene.demo_scale``).
+    """
     # The closing phase: after the aperture peak, before the hand arrives.
     onset = rng.uniform(t_peak + 0.03 * mt, 0.85 * mt)
     # The target jumps sideways, perpendicular to the hand-target line in the
@@ -146,7 +154,8 @@ def _jump(rng, start, target, mt: float, t_peak: float) -> tuple[float, np.ndarr
     to_target = target - hand_at_onset
     side = np.array([-to_target[1], to_target[0], 0.0])
     side /= np.linalg.norm(side)
-    new_target = target + rng.choice([-1.0, 1.0]) * rng.uniform(0.08, 0.14) * side
+    jump = rng.choice([-1.0, 1.0]) * rng.uniform(0.08, 0.14)
+    new_target = target + (jump if scale == 1.0 else scale * jump) * side
     return onset, new_target, rng.uniform(0.75, 0.95)
 
 

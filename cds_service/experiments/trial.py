@@ -36,7 +36,7 @@ def run_trial(rig, runner, task: dict) -> tuple[dict, dict]:
     """
     from ..sim.scenarios import scenario_params
 
-    params = scenario_params(task["scenario"], **dict(task.get("params") or {}))
+    params = scenario_params(task["scenario"], runner.scene, **dict(task.get("params") or {}))
     artifacts: dict = {}
     with tempfile.TemporaryDirectory(prefix="cds-trial-") as tmp:
         snap = Path(tmp) / "snapshot.png" if task.get("snapshot") else None

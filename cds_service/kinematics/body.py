@@ -190,7 +190,9 @@ class Body:
         self._end_frames = np.array([slot[f] for s in self.shapes for f, _ in s.ends], dtype=int)
         hands = {name: self._hand_links(arm.hand.joints) for name, arm in self.profile.arms.items()}
         #: The arm whose hand each part is on (a frame of it on the hand's links), or None.
-        self._hand_of = [next((a for a, links in hands.items() if {f for f, _ in s.ends} & links), None) for s in self.shapes]
+        self._hand_of = [
+            next((a for a, links in hands.items() if {f for f, _ in s.ends} & links), None) for s in self.shapes
+        ]
         self._end_offsets = np.array([o for s in self.shapes for _, o in s.ends], dtype=float).reshape(-1, 3)
 
     def _hand_links(self, joints) -> set[str]:

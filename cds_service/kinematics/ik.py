@@ -39,6 +39,7 @@ from typing import Any
 import numpy as np
 
 from .._numeric import all_finite
+from ..cds.rotations import log_so3
 from ..errors import ParameterError
 from .avoidance import Avoidance, Rows
 from .body import Body
@@ -114,6 +115,9 @@ class WholeBodyIK:
         self.description = load_description(self.profile)
         self.nominal = nominal_posture(self.description)
         self._frames = dict(self.arm.frames)
+        axes = self.arm.orientation_axes
+        #: The hand frame's axes the orientation error is measured about (None: all, the whole rotation).
+        self._kept_axes = None if axes == "xyz" else ["xyz".index(a) for a in axes]
         # The chain root -> torso -> this arm -> hand frames: all the QP moves or looks at.
         self._robot = load_placo_robot(self.profile, self.description, frames=self._frames.values())
         self._names = self.description.joint_names
@@ -199,6 +203,8 @@ class WholeBodyIK:
         position.configure(f"{frame}_position", "soft", self.settings.position_weight)
         orientation = self._solver.add_orientation_task(frame, T[:3, :3].copy())
         orientation.configure(f"{frame}_orientation", "soft", self.settings.orientation_weight)
+        if self.arm.orientation_axes != "xyz":  # an arm that cannot take every orientation: the turns it can make
+            orientation.mask.set_axises(self.arm.orientation_axes, "local")
         self._tasks = _Tasks(frame, position, orientation)
         self._orientation_on = True
         return self._tasks
@@ -492,7 +498,9 @@ class WholeBodyIK:
         T = self._robot.get_T_world_frame(frame)
         d = T[:3, 3] - p
         ori_err = 0.0
-        if R is not None:
+        if R is not None and self._kept_axes is not None:  # the turns the arm can make, in the hand's own frame
+            ori_err = float(np.linalg.norm(log_so3(T[:3, :3].T @ R)[self._kept_axes]))
+        elif R is not None:
             cos = (float((T[:3, :3] * R).sum()) - 1.0) / 2.0
             ori_err = math.acos(max(-1.0, min(1.0, cos)))
         return math.sqrt(float(d @ d)), ori_err

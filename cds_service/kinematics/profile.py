@@ -121,18 +121,21 @@ class Aperture:
 
     ``pinch``: the distance between two fingertips, less ``less_m``. ``power``: twice the
     distance of one fingertip from the power frame's grasp axis (its y axis), less
-    ``less_m``. Both are fixed in the hand, so they change only when the fingers move.
+    ``less_m`` (a hand closing symmetrically about that axis); or, where ``power`` names
+    two fingertips (a gripper with a fixed jaw and a moving one, which closes about no
+    axis of the hand), their distance, as the pinch's. Both are fixed in the hand, so
+    they change only when the fingers move.
 
     Attributes:
         tips: Fingertip name -> (link, the tip's offset in the link [m], shape (3,)).
         pinch: The two fingertips of the pinch measure.
-        power: The fingertip of the power measure.
+        power: The fingertip of the power measure, or its two fingertips.
         less_m: Subtracted from both (a phalanx's thickness) [m].
     """
 
     tips: dict[str, tuple[str, np.ndarray]]
     pinch: tuple[str, str]
-    power: str
+    power: str | tuple[str, str]
     less_m: float
 
     def tip_links(self) -> tuple[str, ...]:
@@ -153,9 +156,13 @@ class Aperture:
             p, R = link_pose(link)
             return np.asarray(p, dtype=float) + np.asarray(R, dtype=float) @ offset
 
-        if kind == "pinch":
-            a, b = self.pinch
+        def apart(a: str, b: str) -> float:
             return float(np.linalg.norm(tip(a) - tip(b))) - self.less_m
+
+        if kind == "pinch":
+            return apart(*self.pinch)
+        if not isinstance(self.power, str):  # two jaws: their distance
+            return apart(*self.power)
         if frame_pose is None:
             raise ValueError("the power aperture needs the power frame's pose")
         pos, R = frame_pose
@@ -199,6 +206,10 @@ class ArmProfile:
         held_force_n: The most force [N] the hold exerts on it (``held_force_n``, default 5000):
             more than the arm can push with, so that the hand stays where it is held.
         constraints: Extra IK constraints (half-spaces on joints).
+        orientation_axes: The axes of the hand's frame (its own ``x``, ``y``, ``z``) the IK turns the
+            hand about to follow the orientation slave (``orientation_axes``, default ``"xyz"``: every
+            orientation). An arm of fewer than six joints cannot take every orientation: its profile
+            names the turns it can make, and the IK and its orientation error leave the others free.
     """
 
     name: str
@@ -212,6 +223,7 @@ class ArmProfile:
     held_link: str
     held_force_n: float = 5000.0
     constraints: tuple[JointHalfSpaces, ...] = ()
+    orientation_axes: str = "xyz"
 
     @property
     def reopen_motor(self) -> int:
@@ -308,6 +320,13 @@ class Scene:
         camera: The offscreen camera's ``target`` (3,), ``distance``, ``yaw``, ``pitch`` [deg].
         floor_z: Height of the floor, where an object that leaves the table comes to rest
             (``floor_z``; default: a 0.75 m table's foot, ``table_top_z - 0.75``).
+        demo_scale: The synthetic demonstrations' reach and target jumps (a person's: about 25 cm,
+            jumps of 8-14 cm) scaled by this to the robot's workspace (``demo_scale``, default 1);
+            their timing stays a person's (``cds_service.demos.generator``).
+        scenarios: The robot's own defaults of the experiments' scenario parameters
+            (``[scene.scenarios.NAME]``: scenario -> {parameter: a number, a [low, high] range or a
+            grasp label}), over each scenario's defaults; what a sweep's cell or a caller gives still
+            sets each (``cds_service.sim.scenarios.scenario_params``, which checks them).
     """
 
     table_top_z: float
@@ -323,6 +342,8 @@ class Scene:
     camera: dict[str, Any]
     floor_z: float = -0.75
     jump_direction: tuple[float, float] = (0.0, 1.0)
+    scenarios: dict[str, dict[str, Any]] = field(default_factory=dict)
+    demo_scale: float = 1.0
 
     def on_table(self, position) -> bool:
         """False once ``position`` [m] (an object's centre) is below the table's top: the object fell off it.
@@ -564,8 +585,17 @@ def _aperture(r: _Reader, key: str, table: dict) -> Aperture:
         link = r.text(f"{k}.link", r.get("link", table=t, prefix=f"{k}."))
         tips[name] = (link, r.numbers(f"{k}.offset", r.get("offset", [0.0, 0.0, 0.0], table=t), 3))
     pinch = r.names(f"{key}.pinch", r.get("pinch", table=table, prefix=f"{key}."))
-    power = r.text(f"{key}.power", r.get("power", table=table, prefix=f"{key}."))
-    for k, name in [(f"{key}.pinch", n) for n in pinch] + [(f"{key}.power", power)]:
+    power_v = r.get("power", table=table, prefix=f"{key}.")
+    power: str | tuple[str, str]
+    if isinstance(power_v, str):
+        power = r.text(f"{key}.power", power_v)
+        power_tips: tuple[str, ...] = (power,)
+    else:
+        power_tips = r.names(f"{key}.power", power_v)
+        if len(power_tips) != 2:
+            raise r.fail(f"{key}.power", "must name one fingertip, or two (their distance)")
+        power = (power_tips[0], power_tips[1])
+    for k, name in [(f"{key}.pinch", n) for n in pinch] + [(f"{key}.power", n) for n in power_tips]:
         if name not in tips:
             raise r.fail(k, f"unknown fingertip {name!r}; tips: {list(tips)}")
     if len(pinch) != 2:
@@ -622,7 +652,16 @@ def _arm(r: _Reader, name: str) -> ArmProfile:
         held_link=r.text(f"{key}.held_link", r.get("held_link", table=t, prefix=f"{key}.")),
         held_force_n=_positive(r, f"{key}.held_force_n", r.get("held_force_n", 5000.0, table=t)),
         constraints=constraints,
+        orientation_axes=_axes(r, f"{key}.orientation_axes", r.get("orientation_axes", "xyz", table=t)),
     )
+
+
+def _axes(r: _Reader, key: str, value: Any) -> str:
+    """Some of a frame's axes, in order (``"xyz"``, ``"yz"``, ...)."""
+    text = r.text(key, value)
+    if not set(text) <= set("xyz") or len(set(text)) != len(text):
+        raise r.fail(key, f"must name some of the axes x, y and z once each (like 'yz'), got {text!r}")
+    return "".join(a for a in "xyz" if a in text)
 
 
 def _grasps(r: _Reader, n_motors: int) -> dict[str, GraspPosture]:
@@ -673,7 +712,33 @@ def _scene(r: _Reader) -> Scene:
         camera=camera,
         floor_z=_floor(r),
         jump_direction=_jump_direction(r, sign),
+        scenarios=_scenario_defaults(r),
+        demo_scale=_positive(r, "scene.demo_scale", r.get("scene.demo_scale", 1.0)),
     )
+
+
+def _scenario_defaults(r: _Reader) -> dict[str, dict[str, Any]]:
+    """``[scene.scenarios.NAME]``: parameter -> a number, a [low, high] pair or a name (checked by their user)."""
+    given = r.get("scene.scenarios", {})
+    if not isinstance(given, dict):
+        raise r.fail("scene.scenarios", "must be a table of scenario tables (scene.scenarios.NAME)")
+    out: dict[str, dict[str, Any]] = {}
+    for name, table in given.items():
+        key = f"scene.scenarios.{name}"
+        if name not in _SCENARIOS:
+            raise r.fail(key, f"unknown scenario {name!r}; choose from {list(_SCENARIOS)}")
+        if not isinstance(table, dict):
+            raise r.fail(key, "must be a table of parameter = value")
+        values: dict[str, Any] = {}
+        for k, v in table.items():
+            if isinstance(v, str):
+                values[k] = v
+            elif isinstance(v, list):
+                values[k] = tuple(r.numbers(f"{key}.{k}", v, 2))
+            else:
+                values[k] = r.number(f"{key}.{k}", v)
+        out[name] = values
+    return out
 
 
 def _jump_direction(r: _Reader, sign: float) -> tuple[float, float]:

@@ -48,9 +48,13 @@ class Check:
 
 def check_profile(profile: str | Path | RobotProfile) -> list[Check]:
     """Run the checks of the module docstring on ``profile``; stops at the first that fails to load."""
+    from .scenarios import scenario_params
+
     out: list[Check] = []
     try:
         prof = load_profile(profile)
+        for scenario in prof.scene.scenarios:  # the robot's own scenario defaults, as a trial takes them
+            scenario_params(scenario, prof.scene)
         out.append(Check("profile", True, f"{prof.path}: robot {prof.name!r}, arms {list(prof.arms)}"))
         desc = load_description(prof)
         out.append(Check("urdf", True, f"{prof.urdf.name}: {desc.n_joints} movable joints, frames and joints present"))

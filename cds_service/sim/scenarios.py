@@ -87,6 +87,7 @@ import numpy as np
 
 from ..errors import CDSError
 from ..kinematics.ik import IKSettings, WholeBodyIK
+from ..kinematics.profile import Scene
 from ..service.protocol import decode_reply
 from .client import SimClient
 from .perturbations import (
@@ -132,14 +133,28 @@ def as_mode(mode: str | bool) -> str:
 SCENARIOS = tuple(SCENARIO_TYPES)
 
 
-def scenario_params(scenario: str, **overrides) -> ScenarioParams:
-    """``scenario``'s parameters: its defaults with ``overrides`` (names of :class:`ScenarioParams`' fields)."""
+def scenario_params(scenario: str, scene: Scene | None = None, /, **overrides) -> ScenarioParams:
+    """``scenario``'s parameters: its defaults, the robot's own, then ``overrides``.
+
+    The robot's own are ``scene``'s (its profile's ``[scene.scenarios.NAME]``); ``overrides`` are
+    names of :class:`ScenarioParams`' fields.
+    """
     if scenario not in SCENARIO_TYPES:
         raise CDSError(f"unknown scenario {scenario!r}; choose one of {list(SCENARIO_TYPES)}")
     unknown = sorted(set(overrides) - set(PARAMETERS))
     if unknown:
         raise CDSError(f"unknown scenario parameter(s) {unknown}; choose from {list(PARAMETERS)}")
     params = replace(ScenarioParams(), **SCENARIO_TYPES[scenario].defaults)
+    own = scene.scenarios.get(scenario, {}) if scene is not None else {}
+    if own:
+        where = f"the robot profile's scene.scenarios.{scenario}"
+        bad = sorted(set(own) - set(PARAMETERS))
+        if bad:
+            raise CDSError(f"{where}: unknown parameter(s) {bad}; choose from {list(PARAMETERS)}")
+        try:
+            params = replace(params, **own)
+        except CDSError as exc:
+            raise CDSError(f"{where}: {exc}") from None
     return replace(params, **overrides)
 
 
@@ -362,12 +377,12 @@ class ScenarioRunner:
         ``seed`` and ``params`` alone, not on the trials run before it.
 
         ``params`` sets the perturbation's instant and size (default:
-        ``scenario_params(scenario)``). With ``record``, the result carries its time series;
+        ``scenario_params(scenario, scene)``: the scenario's and the robot profile's defaults). With ``record``, the result carries its time series;
         with ``snapshot`` (a path), an offscreen image is taken 0.35 s after the perturbation
         onset; with ``frames`` (a list), an offscreen image (:data:`FRAME_SIZE`) is appended
         every :data:`FRAME_EVERY_S`, to the end of the hold, for an animation.
         """
-        params = scenario_params(scenario) if params is None else params
+        params = scenario_params(scenario, self.scene) if params is None else params
         tr = self._start(scenario, seed, record, snapshot, frames, params)
         self._reach(tr)
         tr.scenario.release(self)
