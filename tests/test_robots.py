@@ -21,6 +21,7 @@ from cds_service.sim.scenarios import ScenarioRunner  # noqa: E402
 from cds_service.sim.world import OBJECTS  # noqa: E402
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "robots.md"
+_SO101_JOINTS = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper"]
 
 
 def _z1_profile(folder: Path) -> Path:
@@ -81,31 +82,6 @@ def test_the_panda_grasps_through_the_service_and_its_gripper_is_driven_by_the_h
     assert OBJECTS["cylinder"].size * 0.5 < log["aperture"][-1] < OBJECTS["cylinder"].size + 0.01
 
 
-def test_a_ros_node_drives_the_panda_and_its_joint_states_name_the_pandas_joints():
-    pytest.importorskip("rosbags")
-    from rigs import Rig, RosPeer
-
-    from cds_service.service.bridges.ros2 import JOINT_STATE, Ros2Codec
-    from cds_service.service.session import open_session, peer_of
-
-    rig = Rig(_grasp_set(load_profile("panda")), **{"robot.profile": "panda", "ros2.enabled": True})
-    session = open_session(peer_of(rig.config.zenoh))
-    try:
-        peer = RosPeer(session, Ros2Codec(), namespace="/panda")  # the namespace is the robot's id
-        for _ in range(3):
-            rig.robot.step()
-        peer.pose(rig.target_near_hand((0.1, 0.05, -0.1)).tolist())
-        for _ in range(30):
-            rig.robot.step()
-        assert rig.status()["phase"] == "reaching"
-        cmds = [peer.codec.decode(peer.commands.get(timeout=3.0), JOINT_STATE) for _ in range(5)]
-        assert list(cmds[-1].name) == list(load_description("panda").joint_names)
-        assert list(cmds[-1].name[:7]) == [f"panda_joint{i}" for i in range(1, 8)]
-    finally:
-        session.close()
-        rig.close()
-
-
 def test_the_so101_profile_passes_its_check():
     checks = check_profile("so101")
     assert [c.name for c in checks if not c.ok] == [], [c.detail for c in checks if not c.ok]
@@ -115,10 +91,7 @@ def test_the_so101_profile_passes_its_check():
 def test_the_so101_closes_on_the_cylinder_through_the_service_and_its_five_joints_are_named_on_the_wire():
     profile = load_profile("so101")
     res, models, _ = _reach(_grasp_set(profile), "so101")
-    arm = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll"]
-    assert (
-        models["robot"] == "so101" and models["joints"] == [*arm, "gripper"] and models["finger_motors"] == ["gripper"]
-    )
+    assert models["robot"] == "so101" and models["joints"] == _SO101_JOINTS and models["finger_motors"] == ["gripper"]
     log = res.log
     distance = np.linalg.norm(log["hand"] - log["object"], axis=1)
     assert distance[0] > 0.1 and distance.min() < 0.015  # the hand came from its start to the cylinder
@@ -128,33 +101,33 @@ def test_the_so101_closes_on_the_cylinder_through_the_service_and_its_five_joint
     assert OBJECTS["cylinder"].size * 0.5 < log["aperture"][-1] < OBJECTS["cylinder"].size + 0.015
 
 
-def test_a_ros_node_drives_the_so101_and_its_joint_states_name_its_joints():
+@pytest.mark.parametrize(
+    ("robot", "step", "first_joints"),
+    [
+        ("panda", (0.1, 0.05, -0.1), [f"panda_joint{i}" for i in range(1, 8)]),
+        ("so101", (0.04, 0.03, -0.05), _SO101_JOINTS),
+    ],
+)
+def test_a_ros_node_drives_the_robot_and_its_joint_states_name_the_robots_joints(robot, step, first_joints):
     pytest.importorskip("rosbags")
     from rigs import Rig, RosPeer
 
     from cds_service.service.bridges.ros2 import JOINT_STATE, Ros2Codec
     from cds_service.service.session import open_session, peer_of
 
-    rig = Rig(_grasp_set(load_profile("so101")), **{"robot.profile": "so101", "ros2.enabled": True})
+    rig = Rig(_grasp_set(load_profile(robot)), **{"robot.profile": robot, "ros2.enabled": True})
     session = open_session(peer_of(rig.config.zenoh))
     try:
-        peer = RosPeer(session, Ros2Codec(), namespace="/so101")
+        peer = RosPeer(session, Ros2Codec(), namespace=f"/{robot}")  # the namespace is the robot's id
         for _ in range(3):
             rig.robot.step()
-        peer.pose(rig.target_near_hand((0.04, 0.03, -0.05)).tolist())
+        peer.pose(rig.target_near_hand(step).tolist())  # a step towards the robot's own objects
         for _ in range(30):
             rig.robot.step()
         assert rig.status()["phase"] == "reaching"
         cmds = [peer.codec.decode(peer.commands.get(timeout=3.0), JOINT_STATE) for _ in range(5)]
-        assert list(cmds[-1].name) == list(load_description("so101").joint_names)
-        assert list(cmds[-1].name) == [
-            "shoulder_pan",
-            "shoulder_lift",
-            "elbow_flex",
-            "wrist_flex",
-            "wrist_roll",
-            "gripper",
-        ]
+        assert list(cmds[-1].name) == list(load_description(robot).joint_names)
+        assert list(cmds[-1].name[: len(first_joints)]) == first_joints
     finally:
         session.close()
         rig.close()
