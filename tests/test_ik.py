@@ -239,3 +239,16 @@ def test_an_arm_that_cannot_take_every_orientation_is_turned_only_about_the_axes
         for name in ("yz", "xyz"):
             assert results[name, axis][1].orientation_error < 0.02, (name, axis)
             assert results[name, axis][1].position_error < 1e-3
+
+
+def test_the_qp_plans_within_the_profiles_velocity_limits_not_the_urdfs_placeholders():
+    """The SO-101's URDF says 10 rad/s; its profile 4. A QP planning at 10 had its step cut by the rate limit
+    after it, and the cut step broke the rows that keep the arm out of the table (its gripper 12 mm in)."""
+    ik = WholeBodyIK(IKSettings(dt=0.005), profile="so101")
+    robot, d = ik._robot, ik.description
+    for name in ik.arm.joints:
+        assert robot.model.velocityLimit[robot.get_joint_v_offset(name)] == d.velocity[d.index([name])[0]] == 4.0
+    icub = WholeBodyIK(IKSettings(dt=0.005))  # the iCub's URDF carries its own: the same figures
+    for name in icub.arm.joints:
+        i = icub.description.index([name])[0]
+        assert icub._robot.model.velocityLimit[icub._robot.get_joint_v_offset(name)] == icub.description.velocity[i]

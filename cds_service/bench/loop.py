@@ -9,7 +9,8 @@ robot profile the service drives (default: the iCub). For each rate:
 
 - tick compute time (CDS step + IK + checks + publishing the command; on status
   ticks, building the record for the telemetry thread, which encodes and publishes it) p50 and p99, and the
-  jitter of the tick start times against the nominal period;
+  jitter of the tick start times against the nominal period, over the ticks while the robot
+  process runs (not those before it starts or after it ends, when no joint state comes);
 - how many ticks were recomputed for a target that arrived between ticks, or
   advanced (run before their slot when a recomputation would not end before the
   next tick), and how long they took (off the tick grid: not in the figures above);
@@ -134,7 +135,8 @@ def _robot_process(
     robot.wait_for_service()
     period = 1.0 / rate
     latencies, kinds, missed = [], [], 0
-    t_end = time.monotonic() + seconds
+    t_begin = time.monotonic()
+    t_end = t_begin + seconds
     next_send = time.monotonic()
     next_target = time.monotonic() + 0.2
     while time.monotonic() < t_end:
@@ -178,8 +180,11 @@ def _robot_process(
             next_target = time.monotonic() + rng.uniform(0.03, 0.06)  # about 20 targets a second
         time.sleep(max(0.0, min(next_send, next_target) - time.monotonic()))
     robot.close()
-    results.put((latencies, kinds, missed))
+    results.put((latencies, kinds, missed, (t_begin, time.monotonic())))
 
+
+#: How much longer than the robot's run [s] the service may run, waiting for it to start and end: a bound only.
+_BOUND_S = 60.0
 
 #: How long the robot waits for a target's status, and then for its command [s]: only a bound on
 #: waiting (an idle machine answers in milliseconds; a loaded one, a test run beside others, later).
@@ -272,14 +277,17 @@ def _one_run(
     peer = (dataclasses.asdict(peer_of(config.zenoh)), config.service.robot_id, nominal_posture(loop.desc), centre)
     proc = ctx.Process(target=_robot_process, args=(*peer, rate, seconds, results, robot_cpus))
     proc.start()
-    node.start(duration_s=seconds + 4.0)
-    latencies, kinds, missed = results.get(timeout=seconds + 60.0)
+    # The node runs until the robot has sent its last target and had its answer (a robot process slow to
+    # start, on a loaded machine, must not find the service gone); its ticks are counted while the robot
+    # ran (the monotonic clock is the machine's, in both processes).
+    node.start(duration_s=seconds + _BOUND_S)
+    latencies, kinds, missed, (t_begin, t_end) = results.get(timeout=seconds + _BOUND_S)
     proc.join(10)
     node.shutdown()
     pinned_on = {"service": service_cpus, "robot": robot_cpus} if pinned else None
     run = {"rate_hz": rate, "pinned": pinned_on, "answering": answering, "avoid": avoid, "robot": robot}
     return run | {
-        "timing": np.array(node.timing),
+        "timing": np.array([row for row in node.timing if t_begin <= row[0] <= t_end]),
         "latencies": latencies,
         "kinds": kinds,
         "missed": missed,

@@ -62,6 +62,8 @@ def load_placo_robot(profile=None, description: RobotDescription | None = None, 
     (:func:`~cds_service.kinematics.robot_model.chain_urdf_text`): what the IK of one
     hand needs. placo reads a joint whose lower and upper limits are equal (the iCub's
     ``middle_0``: the middle finger has no spread) as unbounded; its limits are set back here.
+    The velocity limits are the description's (a profile's ``[velocity_limits]`` replace the
+    URDF's placeholders): the QP plans no step that the rate limit after it would cut.
     """
     prof = load_profile(profile)
     description = load_description(prof) if description is None else description
@@ -70,9 +72,13 @@ def load_placo_robot(profile=None, description: RobotDescription | None = None, 
     else:
         robot = placo.RobotWrapper(str(prof.urdf.parent), placo.Flags.ignore_collisions, chain_urdf_text(frames, prof))
     present = set(robot.joint_names())
-    for name, lo, hi in zip(description.joint_names, description.lower, description.upper, strict=True):
-        if lo == hi and name in present:
+    limits = zip(description.joint_names, description.lower, description.upper, description.velocity, strict=True)
+    for name, lo, hi, velocity in limits:
+        if name not in present:
+            continue
+        if lo == hi:
             robot.set_joint_limits(name, float(lo), float(hi))
+        robot.set_velocity_limit(name, float(velocity))
     return robot
 
 
