@@ -284,15 +284,23 @@ def _one_run(
     latencies, kinds, missed, (t_begin, t_end) = results.get(timeout=seconds + _BOUND_S)
     proc.join(10)
     node.shutdown()
+    timing = np.array([row for row in node.timing if t_begin <= row[0] <= t_end]).reshape(-1, 4)
     pinned_on = {"service": service_cpus, "robot": robot_cpus} if pinned else None
     run = {"rate_hz": rate, "pinned": pinned_on, "answering": answering, "avoid": avoid, "robot": robot}
     return run | {
-        "timing": np.array([row for row in node.timing if t_begin <= row[0] <= t_end]),
+        "timing": timing,
         "latencies": latencies,
         "kinds": kinds,
         "missed": missed,
-        "overruns": node.overruns,
+        "overruns": _overruns(timing, rate),
     }
+
+
+def _overruns(timing: np.ndarray, rate: float) -> int:
+    """The ticks on time that ended more than a period after their own (the runner's overrun), from its records."""
+    period = 1.0 / rate
+    on_time = timing[timing[:, 2] == 0]
+    return int(np.sum(on_time[:, 0] + on_time[:, 1] > on_time[:, 3] + 2.0 * period))
 
 
 def _figures(runs: list[dict]) -> dict:
