@@ -133,8 +133,7 @@ def _robot_process(
     if cpus:  # this thread only: the session's threads, started already, keep every CPU (as the service's do)
         os.sched_setaffinity(0, cpus)
     robot.wait_for_service()
-    period = 1.0 / rate
-    latencies, kinds, missed = [], [], 0
+    period, latencies, kinds, missed = 1.0 / rate, [], [], 0
     t_begin = time.monotonic()
     t_end = t_begin + seconds
     next_send = time.monotonic()
