@@ -49,6 +49,7 @@ def test_runs_of_one_configuration_are_pooled_target_by_target_and_tick_by_tick(
             "pinned": None,
             "answering": True,
             "avoid": True,
+            "robot": "icub",
             "timing": timing,
             "latencies": latencies,
             "kinds": ["next"] * len(latencies),

@@ -240,15 +240,7 @@ def one_rate(
     return _figures([_one_run(gs, rate, seconds, pinned, answering, avoid, robot)])
 
 
-def _one_run(
-    gs: GraspSet,
-    rate: float,
-    seconds: float,
-    pinned: bool = False,
-    answering: bool = True,
-    avoid: bool = True,
-    robot: str = "icub",
-) -> dict:
+def _one_run(gs: GraspSet, rate: float, seconds: float, pinned: bool, answering: bool, avoid: bool, robot: str) -> dict:
     """One run's raw records: the node's timing, each target's reaction and answering tick, the overruns."""
     import dataclasses
     import multiprocessing as mp
@@ -307,8 +299,7 @@ def _figures(runs: list[dict]) -> dict:
     rate = runs[0]["rate_hz"]
     latencies = [x for r in runs for x in r["latencies"]]
     kinds = [x for r in runs for x in r["kinds"]]
-    head = {k: runs[0][k] for k in ("rate_hz", "pinned", "answering", "avoid")}
-    head["robot"] = runs[0].get("robot", "icub")
+    head = {k: runs[0][k] for k in ("rate_hz", "pinned", "answering", "avoid", "robot")}
     head |= {"rounds": len(runs), "overruns": sum(r["overruns"] for r in runs)}
     return (
         head
@@ -442,7 +433,9 @@ def run(seconds: float = 6.0, model: str | None = None, print_fn=print, rounds: 
     pooled: list[list[dict]] = [[] for _ in compared]
     for _ in range(rounds):
         for runs, how in zip(pooled, compared, strict=True):
-            runs.append(_one_run(gs, 200.0, seconds, robot=robot, **how))
+            runs.append(
+                _one_run(gs, 200.0, seconds, **({"pinned": False, "answering": True, "avoid": True} | how), robot=robot)
+            )
     results = [_figures(pooled[0]), one_rate(gs, 1000.0, seconds, robot=robot)]
     if pinning() is not None:
         results.append(one_rate(gs, 1000.0, seconds, pinned=True, robot=robot))
@@ -478,7 +471,7 @@ def markdown(figures: dict, seconds: float) -> str:
         how = "pinned" if r["pinned"] else "answering" if r["answering"] else "next tick only"
         return f"{r['rate_hz']:.0f} Hz, {how}" + ("" if r.get("avoid", True) else ", no avoidance")
 
-    robot = figures.get("robot", "icub")
+    robot = figures["robot"]
     lines = [
         f"`cds bench loop --seconds {seconds:g} --rounds {figures['rates'][0].get('rounds', 1)}"
         + ("" if robot == "icub" else f" --robot {robot}")

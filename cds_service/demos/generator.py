@@ -154,8 +154,8 @@ def _jump(rng, start, target, mt: float, t_peak: float, scale: float = 1.0) -> t
     to_target = target - hand_at_onset
     side = np.array([-to_target[1], to_target[0], 0.0])
     side /= np.linalg.norm(side)
-    jump = rng.choice([-1.0, 1.0]) * rng.uniform(0.08, 0.14)
-    new_target = target + (jump if scale == 1.0 else scale * jump) * side
+    jump = scale * (rng.choice([-1.0, 1.0]) * rng.uniform(0.08, 0.14))  # 1.0 * x is x: a person's jump unchanged
+    new_target = target + jump * side
     return onset, new_target, rng.uniform(0.75, 0.95)
 
 

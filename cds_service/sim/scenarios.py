@@ -376,9 +376,9 @@ class ScenarioRunner:
         restarted (its clock from 0) and fresh IKs: its outcome depends on ``scenario``,
         ``seed`` and ``params`` alone, not on the trials run before it.
 
-        ``params`` sets the perturbation's instant and size (default:
-        ``scenario_params(scenario, scene)``: the scenario's and the robot profile's defaults). With ``record``, the result carries its time series;
-        with ``snapshot`` (a path), an offscreen image is taken 0.35 s after the perturbation
+        ``params`` sets the perturbation's instant and size (default: ``scenario_params(scenario,
+        scene)``: the scenario's and the robot profile's defaults). With ``record``, the result carries
+        its time series; with ``snapshot`` (a path), an offscreen image is taken 0.35 s after the perturbation
         onset; with ``frames`` (a list), an offscreen image (:data:`FRAME_SIZE`) is appended
         every :data:`FRAME_EVERY_S`, to the end of the hold, for an animation.
         """
