@@ -48,7 +48,7 @@ def test_cds_robot_lists_the_shipped_profiles_and_checks_one(capsys, tmp_path):
     pytest.importorskip("placo")
     assert main(["robot", "--list"]) == 0
     listed = capsys.readouterr().out
-    assert listed.startswith("icub") and "\npanda " in listed
+    assert [line.split()[0] for line in listed.splitlines()] == ["g1", "icub", "panda", "so101"]
     assert main(["robot", "--check", "panda"]) == 0
     printed = capsys.readouterr().out
     assert "panda: every check passed" in printed and "FAIL" not in printed

@@ -149,7 +149,7 @@ def test_a_profile_naming_what_its_urdf_lacks_is_refused(tmp_path):
     path = _write(tmp_path, text.replace('pinch = "r_pinch"', 'pinch = "r_nose"', 1))
     with pytest.raises(Exception, match=r"arms.r.frames.pinch: .* has no link 'r_nose'"):
         load_description(path)
-    with pytest.raises(ProfileError, match=r"no robot profile 'nao': not a file, nor a shipped profile \['icub'"):
+    with pytest.raises(ProfileError, match=r"no robot profile 'nao': not a file, nor a shipped profile \[.*'icub'"):
         load_profile("nao")
     with pytest.raises(ProfileError, match="not valid TOML"):
         load_profile(_write(tmp_path, "name = "))

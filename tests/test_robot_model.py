@@ -82,6 +82,26 @@ def test_mesh_paths_resolve_without_environment_variables():
     assert meshes and all(Path(m).is_file() for m in meshes)
 
 
+def test_a_link_without_inertia_is_massless_in_every_reader_not_the_1_kg_pybullet_would_give_it():
+    """The G1's sensor links have no <inertial>: each is given a massless one, the URDF's meaning."""
+    pybullet = pytest.importorskip("pybullet")
+    raw = load_profile("g1").urdf.read_text()
+    bare = {"imu_in_torso", "imu_in_pelvis", "d435_link", "mid360_link"}
+    assert all(re.search(rf'<link name="{n}">\s*</link>|<link name="{n}"\s*/>', raw) for n in bare)
+    client = pybullet.connect(pybullet.DIRECT)
+    try:
+        body = pybullet.loadURDF(str(resolved_urdf_file("g1")), useFixedBase=True, physicsClientId=client)
+        links = {
+            pybullet.getJointInfo(body, j, physicsClientId=client)[12].decode(): j
+            for j in range(pybullet.getNumJoints(body, physicsClientId=client))
+        }
+        assert {n: pybullet.getDynamicsInfo(body, links[n], physicsClientId=client)[0] for n in bare} == dict.fromkeys(
+            bare, 0.0
+        )
+    finally:
+        pybullet.disconnect(client)
+
+
 def _pybullet_robot(client, pybullet):
     body = pybullet.loadURDF(str(resolved_urdf_file()), useFixedBase=True, physicsClientId=client)
     joints, links = {}, {}

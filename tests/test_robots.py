@@ -1,4 +1,4 @@
-"""Robots other than the iCub, end to end through the service: the Panda, and a Z1 written from docs/robots.md alone."""
+"""Robots other than the iCub, end to end through the service: the Panda, the SO-101, the G1, and a Z1 written from docs/robots.md alone."""
 
 import re
 from pathlib import Path
@@ -22,6 +22,7 @@ from cds_service.sim.world import OBJECTS  # noqa: E402
 
 DOCS = Path(__file__).resolve().parents[1] / "docs" / "robots.md"
 _SO101_JOINTS = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper"]
+_G1_WAIST = ["waist_yaw_joint", "waist_roll_joint", "waist_pitch_joint"]
 
 
 def _z1_profile(folder: Path) -> Path:
@@ -82,8 +83,9 @@ def test_the_panda_grasps_through_the_service_and_its_gripper_is_driven_by_the_h
     assert OBJECTS["cylinder"].size * 0.5 < log["aperture"][-1] < OBJECTS["cylinder"].size + 0.01
 
 
-def test_the_so101_profile_passes_its_check():
-    checks = check_profile("so101")
+@pytest.mark.parametrize("robot", ["so101", "g1"])
+def test_the_profile_passes_its_check(robot):
+    checks = check_profile(robot)
     assert [c.name for c in checks if not c.ok] == [], [c.detail for c in checks if not c.ok]
     assert {c.name for c in checks} >= {"profile", "reach", "aperture", "body"}
 
@@ -101,11 +103,41 @@ def test_the_so101_closes_on_the_cylinder_through_the_service_and_its_five_joint
     assert OBJECTS["cylinder"].size * 0.5 < log["aperture"][-1] < OBJECTS["cylinder"].size + 0.015
 
 
+def test_the_g1_grasps_the_cylinder_with_its_dex3_hand_through_the_service():
+    profile = load_profile("g1")
+    res, models, _ = _reach(_grasp_set(profile), "g1")
+    motors = ["thumb_0", "thumb_1", "thumb_2", "index_0", "index_1", "middle_0", "middle_1"]
+    assert models["robot"] == "g1" and models["finger_motors"] == motors
+    assert models["joints"][:3] == _G1_WAIST and len(models["joints"]) == 43  # the legs ride along, not driven
+    assert res.success, res.note
+    log = res.log
+    # The index's root closed (up) from straight (the hand's start) as the hand came: the re-opening joint.
+    assert log["closure"][0] < 0.15 and log["closure"][-1] > 0.5
+
+
+def test_the_g1_is_tossed_the_ball_from_in_front_and_turns_its_palm_up_for_it():
+    """The catch's toss and aim follow the profile's palm-down fingers (the G1 faces +x; the iCub -x)."""
+    profile = load_profile("g1")
+    trials = [
+        generate_trial(g, random_state=100 + i, name=f"{g}{i}", profile=profile)
+        for g in ("power_palm_down", "power_palm_up")
+        for i in range(4)
+    ]
+    grasps = learn_grasp_set(trials, fit_alpha_beta=False, finger_stability_margin=profile.finger_stability_margin)
+    res, _, _ = _reach(grasps, "g1", scenarios=("falling_object",))
+    log = res.log
+    after = np.flatnonzero(log["t"] > res.onset_s)
+    released = log["object"][after[0]]
+    assert released[0] - log["hand"][after[0]][0] > 0.15  # in front of the hand, where its fingers point
+    assert log["palm_deg"][0] > 150.0 and min(log["palm_deg"][after]) < 60.0
+
+
 @pytest.mark.parametrize(
     ("robot", "step", "first_joints"),
     [
         ("panda", (0.1, 0.05, -0.1), [f"panda_joint{i}" for i in range(1, 8)]),
         ("so101", (0.04, 0.03, -0.05), _SO101_JOINTS),
+        ("g1", (0.1, 0.03, -0.05), _G1_WAIST),
     ],
 )
 def test_a_ros_node_drives_the_robot_and_its_joint_states_name_the_robots_joints(robot, step, first_joints):

@@ -48,28 +48,41 @@ def robot_urdf_path(profile: ProfileLike = None) -> Path:
 
 
 def urdf_text(profile: ProfileLike = None) -> str:
-    """The URDF text of the profile's robot: its extra frames added as fixed links, its ``[collision]`` shapes in."""
+    """The URDF text of the profile's robot: its extra frames added as fixed links, its ``[collision]`` shapes in.
+
+    A link the URDF gives no ``<inertial>`` is massless, as the URDF specification and Pinocchio
+    read it; it gets an explicit massless one, since PyBullet would give it 1 kg (the G1's sensor
+    links: four kilograms on its torso and pelvis).
+    """
     prof = load_profile(profile)
     text = prof.urdf.read_text()
-    if not prof.extra_frames and not prof.collision:
-        return text
     root = ET.fromstring(text)
+    massless = [link for link in root.findall("link") if link.find("inertial") is None]
+    if not prof.extra_frames and not prof.collision and not massless:
+        return text
     links = {link.get("name") for link in root.findall("link")}
+    for link in massless:
+        _massless(link)
     _fit_collisions(root, prof)
     for name, (parent, xyz, rpy) in prof.extra_frames.items():
         if parent not in links:
             raise CDSError(f"{prof.path}: frames.{name}.parent: {prof.urdf} has no link {parent!r}")
         if name in links:
             raise CDSError(f"{prof.path}: frames.{name}: {prof.urdf} has a link {name!r} already")
-        link = ET.SubElement(root, "link", {"name": name})
-        inertial = ET.SubElement(link, "inertial")  # massless: PyBullet gives a link without one 1 kg
-        ET.SubElement(inertial, "mass", {"value": "0"})
-        ET.SubElement(inertial, "inertia", {k: "0" for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")})
+        _massless(ET.SubElement(root, "link", {"name": name}))
         joint = ET.SubElement(root, "joint", {"name": f"{name}_joint", "type": "fixed"})
         ET.SubElement(joint, "parent", {"link": parent})
         ET.SubElement(joint, "child", {"link": name})
         ET.SubElement(joint, "origin", {"xyz": _floats(xyz), "rpy": _floats(rpy)})
     return ET.tostring(root, encoding="unicode")
+
+
+def _massless(link) -> None:
+    """Give ``link`` a massless ``<inertial>`` (PyBullet gives a link without one 1 kg)."""
+    inertial = ET.Element("inertial")
+    ET.SubElement(inertial, "mass", {"value": "0"})
+    ET.SubElement(inertial, "inertia", {k: "0" for k in ("ixx", "ixy", "ixz", "iyy", "iyz", "izz")})
+    link.insert(0, inertial)
 
 
 def _fit_collisions(root, prof) -> None:

@@ -40,7 +40,8 @@ __all__ = [
     "JUMP_CLEARANCE_WATCH_M",
 ]
 
-#: The ball is tossed from this far in front of where it lands (world -x) [m], released this far above the catch height [m].
+#: The ball is tossed from this far in front of where it lands (along the fingers of the hand palm down: the
+#: profile's ``scene.palm_down``; the iCub's -x, the G1's +x) [m], released this far above the catch height [m].
 _TOSS_FROM_M = 0.30
 _TOSS_ABOVE_M = 0.05
 #: The ball lands within this of where it rested along x [m].
@@ -64,7 +65,11 @@ JUMP_CLEARANCE_M = 0.01
 _PALM_UP_DEG = 30.0
 #: The catch receives the ball this far behind the power-grasp axis, towards the wrist [m].
 CATCH_BEHIND_AXIS_M = 0.015
-_FINGERS_AXIS = np.array([-1.0, 0.0, 0.0])  # the palm frame's x axis (along the fingers), palm down or up
+
+
+def _fingers_axis(scene) -> np.ndarray:
+    """The direction the fingers point in the world, palm down or up (half a turn about it): the grasp frame's x."""
+    return np.asarray(scene.palm_down, dtype=float)[:, 0]
 
 
 def _span(name: str, value, lo: float, hi: float) -> tuple[float, float]:
@@ -329,7 +334,7 @@ class FallingObject(Scenario):
         # Tossed from in front of the robot to come down aside of where it rested, at full gravity.
         self.catch_z = float(tr.rest[2]) + _CATCH_ABOVE_M
         land = np.array([tr.rest[0] + self.land_dx, tr.rest[1] + self.jump, self.catch_z])
-        release = land + np.array([-_TOSS_FROM_M, 0.0, _TOSS_ABOVE_M])
+        release = land + _TOSS_FROM_M * _fingers_axis(run.scene) + np.array([0.0, 0.0, _TOSS_ABOVE_M])
         w.place(tr.name, release)
         w.throw(tr.name, toss_velocity(release, land, self.flight_s, GRAVITY_M_S2))
         self.tracker = BallisticPredictor(GRAVITY_M_S2)
@@ -347,7 +352,8 @@ class FallingObject(Scenario):
         crossing = self.tracker.crossing(self.catch_z)
         if crossing is None:
             return
-        aim = crossing[1] + CATCH_BEHIND_AXIS_M * _FINGERS_AXIS  # the grasp axis beyond the ball's line of fall
+        # The grasp axis beyond the ball's line of fall, along the fingers.
+        aim = crossing[1] + CATCH_BEHIND_AXIS_M * _fingers_axis(run.scene)
         if not self.aimed or float(np.linalg.norm(aim - tr.target)) > _REAIM_M:
             tr.target, self.aimed = aim, True  # a new interception point: the target moves
         ahead = tr.target + np.array([0.0, 0.0, APPROACH_M_S * max(0.0, crossing[0] - self.tracker.elapsed)])
