@@ -25,7 +25,8 @@ Sub-commands:
     cds sweep report RESULTS.parquet [--out DIR] [--against REPORT_MD]   success rates with Wilson intervals, plots, heat maps
     cds serve --model M.json [--config F] [--lockstep]   the control service (Zenoh)
     cds send target X Y Z [--quat X Y Z W] [--hold] [--object X Y Z]   move the target (world frame)
-    cds send grasp NAME                                  switch the grasp
+    cds send grasp [NAME]                                switch the grasp (no name: list them)
+    cds send reset                                       start a new episode
     cds monitor [--count N]                              live status of the service
     cds record -o FILE.mcap [--duration S]               record the robot's traffic (MCAP, ROS 2 schemas)
     cds replay FILE.mcap [--speed X]                     send a recording's targets and grasps again
@@ -137,12 +138,14 @@ def _cmd_serve(args) -> int:
 
 
 def _cmd_send(args) -> int:
-    from .service.tools import send_grasp, send_target
+    from .service.tools import send_grasp, send_reset, send_target
 
     config = _config_from(args)
     if args.what == "target":
         position = (args.x, args.y, args.z)
         return send_target(config, position, args.quat, args.hold, timeout_s=args.timeout, object_position=args.object)
+    if args.what == "reset":
+        return send_reset(config, timeout_s=args.timeout)
     return send_grasp(config, args.name, timeout_s=args.timeout)
 
 
@@ -637,10 +640,14 @@ def _cmd_sim(args) -> int:
 
 def _run_sim(client, config, args) -> int:
     """``cds sim``'s run: real-time streaming, or lockstep scenario trials."""
+    print(f"cds sim: waiting for the service on {client.keys.joint_state} (up to {args.timeout:g} s)", flush=True)
     client.wait_for_service(timeout_s=args.timeout)
     if args.realtime or config.sim.clock == "realtime":
-        print(f"cds sim: streaming at {config.service.rate_hz:g} Hz for {args.duration:g} s (real time)", flush=True)
+        how_long = "until stopped (Ctrl-C)" if args.duration is None else f"for {args.duration:g} s (--duration)"
+        print(f"cds sim: streaming at {config.service.rate_hz:g} Hz {how_long}, in real time", flush=True)
         client.run_realtime(args.duration)
+        if not client.stopping:
+            print(f"cds sim: stopped after {args.duration:g} s (--duration)", flush=True)
         return 0
     from .sim.scenarios import ScenarioRunner
 
@@ -756,7 +763,9 @@ def _add_offline(sub) -> None:
     sim = sub.add_parser("sim", help="the PyBullet simulation client (connects to a running `cds serve`)")
     sim.add_argument("--gui", action="store_true", help="PyBullet GUI instead of headless")
     sim.add_argument("--realtime", action="store_true", help="stream in real time (serve without --lockstep)")
-    sim.add_argument("--duration", type=float, default=60.0, help="real-time mode: seconds to run")
+    sim.add_argument(
+        "--duration", type=float, default=None, help="real-time mode: stop after this many seconds (default: Ctrl-C)"
+    )
     sim.add_argument("--scenario", default="target_jump", help="lockstep mode: the scenario to run")
     sim.add_argument("--trials", type=int, default=3, help="lockstep mode: trials to run")
     sim.add_argument("--seed", type=int, default=0)
@@ -801,8 +810,9 @@ def _add_offline(sub) -> None:
 
     _add_robot(sub)
 
-    figs = sub.add_parser("figures", help="the paper's figures as PNG: the 2D example (Figs. 3-7), the robot's")
-    figs.add_argument("--out", default="out/figures")
+    about = "the paper's figures as PNG: the 2D example (Figs. 3-7) and, with --model, the robot's (Figs. 5, 8, 9)"
+    figs = sub.add_parser("figures", help=about, description=about[0].upper() + about[1:] + ".")
+    figs.add_argument("--out", default="out/figures", help="output folder (default: out/figures)")
     figs.add_argument("--model", default=None, help="grasp set: also Figs. 5, 8, 9 on the robot and the fit's profile")
     figs.add_argument("--demos", default=None, help="the demonstrations the grasp set was learned from (with --model)")
     figs.set_defaults(func=_cmd_figures)
@@ -1001,7 +1011,7 @@ def _add_service(sub) -> None:
     _zenoh_flags(serve)
     serve.set_defaults(func=_cmd_serve)
 
-    send = sub.add_parser("send", help="send a target or a grasp to the service")
+    send = sub.add_parser("send", help="send a target, a grasp or a reset to the service")
     ssub = send.add_subparsers(dest="what", required=True)
     st = ssub.add_parser("target", help="move the target (object pose, world frame)")
     for axis in "xyz":  # three positionals: argparse cannot print help for one with a tuple metavar
@@ -1016,9 +1026,10 @@ def _add_service(sub) -> None:
         default=None,
         help="where the object is, when not yet at the target (the fingers follow the hand's distance from it)",
     )
-    sg = ssub.add_parser("grasp", help="switch the grasp type")
-    sg.add_argument("name")
-    for sp in (st, sg):
+    sg = ssub.add_parser("grasp", help="switch the grasp type (no name: list the service's grasps)")
+    sg.add_argument("name", nargs="?", default=None)
+    sr = ssub.add_parser("reset", help="start a new episode (the hand's state taken again from the robot)")
+    for sp in (st, sg, sr):
         sp.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the service")
         _zenoh_flags(sp)
     send.set_defaults(func=_cmd_send)

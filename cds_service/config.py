@@ -11,6 +11,7 @@ offending key and the valid range (:class:`~cds_service.errors.ConfigError`).
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import json
 import math
 import os
@@ -440,12 +441,18 @@ class Config:
         """Set ``section.key`` with validation (values from TOML, environment or flags)."""
         section, _, key = dotted.partition(".")
         if section not in _SECTIONS:
-            raise ConfigError(f"unknown section [{section}]; sections: {list(_SECTIONS)}")
+            raise ConfigError(f"unknown section [{section}]{_did_you_mean(section, _SECTIONS, 'sections')}")
         sec = getattr(self, section)
         fields = {f.name: f for f in dataclasses.fields(sec)}
         if key not in fields:
-            raise ConfigError(f"unknown key {key!r} in [{section}]; keys: {list(fields)}")
+            raise ConfigError(f"unknown key {key!r} in [{section}]{_did_you_mean(key, fields, 'keys')}")
         setattr(sec, key, _validate(f"[{section}] {key}", fields[key], value))
+
+
+def _did_you_mean(name: str, known, what: str) -> str:
+    """``: did you mean 'x'?`` for the nearest of ``known``, else the list of them."""
+    close = difflib.get_close_matches(name, list(known), n=1, cutoff=0.75)
+    return f": did you mean {close[0]!r}?" if close else f"; {what}: {list(known)}"
 
 
 def _default_of(f: dataclasses.Field) -> Any:
@@ -562,6 +569,24 @@ def _chosen_profile(data: dict, env, overrides: dict) -> str:
     return value if isinstance(value, str) and value else profile
 
 
+def _set_all(config: Config, path, data: dict) -> None:
+    """Set every key of the file's ``data``; every problem found, in one error (one problem: its own message)."""
+    problems = []
+    for section, values in data.items():
+        if not isinstance(values, dict):
+            problems.append(f"{path}: top-level {section!r} must be a [section]; sections: {list(_SECTIONS)}")
+            continue
+        for key, value in values.items():
+            try:
+                config.set(f"{section}.{key}", value)
+            except ConfigError as exc:
+                problems.append(str(exc))
+    if len(problems) == 1:
+        raise ConfigError(problems[0])
+    if problems:
+        raise ConfigError(f"{path}: {len(problems)} problems:\n  " + "\n  ".join(problems))
+
+
 def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None = None, environ=None) -> Config:
     """Defaults, the robot profile's ``[config]``, the TOML file, ``CDS_<SECTION>_<KEY>`` variables, then ``overrides``.
 
@@ -576,11 +601,7 @@ def load_config(path: str | Path | None = None, overrides: dict[str, Any] | None
     for dotted, value in profile_config(_chosen_profile(data, env, overrides or {})).items():
         config.set(dotted, value)
     if path is not None:
-        for section, values in data.items():
-            if not isinstance(values, dict):
-                raise ConfigError(f"{path}: top-level {section!r} must be a [section]; sections: {list(_SECTIONS)}")
-            for key, value in values.items():
-                config.set(f"{section}.{key}", value)
+        _set_all(config, path, data)
     for section, cls in _SECTIONS.items():
         for f in dataclasses.fields(cls):
             var = f"CDS_{section.upper()}_{f.name.upper()}"

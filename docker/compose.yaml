@@ -41,7 +41,7 @@ services:
     build:
       context: ..
       dockerfile: docker/Dockerfile
-    command: ["sim", "--realtime", "--duration", "86400"]
+    command: ["sim", "--realtime"]
     environment:
       CDS_CONFIG: /etc/cds/cds.toml
     volumes:

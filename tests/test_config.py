@@ -104,3 +104,18 @@ def test_a_profile_config_key_that_is_not_an_option_is_refused_naming_it(tmp_pat
         load_config(overrides={"robot.profile": str(bad)}, environ={})
     with pytest.raises(ConfigError, match=r"\[robot\] profile = 'nao': cannot read"):
         load_config(overrides={"robot.profile": "nao"}, environ={})
+
+
+def test_a_file_with_several_mistakes_names_every_one_in_one_error_with_the_nearest_key(tmp_path):
+    path = tmp_path / "cds.toml"
+    path.write_text('[service]\nintial_grasp = "pinch"\nrate_hz = -5\n[sim]\npositon_gain = 1\n[servce]\nx = 1\n')
+    with pytest.raises(ConfigError) as err:
+        load_config(path, environ={})
+    lines = str(err.value).splitlines()
+    assert lines[0] == f"{path}: 4 problems:"
+    assert lines[1:] == [
+        "  unknown key 'intial_grasp' in [service]: did you mean 'initial_grasp'?",
+        "  [service] rate_hz = -5.0: must be in [1, 2000]",
+        "  unknown key 'positon_gain' in [sim]: did you mean 'position_gain'?",
+        "  unknown section [servce]: did you mean 'service'?",
+    ]

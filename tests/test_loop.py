@@ -365,3 +365,21 @@ def test_the_ik_is_chosen_by_the_configuration_and_an_ik_made_by_a_function_is_m
     given = DLSIK(loop.ik.settings)
     kept_loop = ControlLoop(small_grasp_set, config, ik=given)
     assert kept_loop.on_reset(encode_json({}), 0.0) is None and kept_loop.ik is given
+
+
+def test_the_watchdogs_hold_is_logged_once_with_its_reason_and_its_end_once(loops, caplog):
+    loop = loops(**{"service.watchdog_timeout_s": 0.1})
+    robot = Robot(loop)
+    for _ in range(3):
+        robot.step()
+    with caplog.at_level("INFO", logger="cds_service.service"):
+        for k in range(1, 30):  # the robot falls silent for 0.29 s: 29 ticks, 19 of them past the timeout
+            loop.tick(robot.now + k * DT)
+        robot.now += 29 * DT
+        held = [r for r in caplog.records if "watchdog" in r.getMessage()]
+        assert loop.phase == "holding" and len(held) == 1 and held[0].levelname == "WARNING"
+        assert "no joint state for 0.1" in held[0].getMessage() and "timeout 0.1 s" in held[0].getMessage()
+        robot.step()
+        robot.step()
+    back = [r.getMessage() for r in caplog.records if "watchdog" in r.getMessage()][1:]
+    assert loop.phase != "holding" and back == ["watchdog: joint states again; idle"]

@@ -176,7 +176,7 @@ def test_a_stop_ends_a_real_time_run_at_its_next_tick_and_makes_the_next_exchang
                 c.stop()
 
         t_before = c.t
-        c.run_realtime(100 * c.dt, clock=lambda: t[0], sleep=sleep)
+        c.run_realtime(clock=lambda: t[0], sleep=sleep)  # no duration: it runs until stopped
         assert c.stopping and len(ticks) == 4 and c.t == pytest.approx(t_before + 4 * c.dt)
         with pytest.raises(KeyboardInterrupt, match="asked to stop"):
             c.exchange()

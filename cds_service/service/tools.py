@@ -53,7 +53,7 @@ def _publish_once(config: Config, key_of, message: dict, timeout_s: float) -> in
     """Publish one message; report its acceptance (or rejection) and the first command that reflects it."""
     keys = Keys(config.service.robot_id)
     session = open_session(peer_of(config.zenoh))
-    kind = "target" if key_of(keys) == keys.target else "grasp"
+    kind = {keys.target: "target", keys.grasp: "grasp"}.get(key_of(keys))  # a reset has no command of its own
     try:
         errors, accepted, statuses = [], [], []
         subs = [
@@ -72,7 +72,8 @@ def _publish_once(config: Config, key_of, message: dict, timeout_s: float) -> in
         while time.monotonic() < deadline:
             if any(decode_reply(raw).get("seq") == message["seq"] for raw in accepted):
                 print(f"accepted by the service: {key_of(keys)} {message}")
-                _report_first_command(statuses, f"{kind}_seq", message["seq"], min(timeout_s, 2.0))
+                if kind is not None:
+                    _report_first_command(statuses, f"{kind}_seq", message["seq"], min(timeout_s, 2.0))
                 return 0
             for raw in errors:
                 err = decode_reply(raw)
@@ -113,9 +114,40 @@ def send_target(
     return _publish_once(config, lambda k: k.target, msg, timeout_s)
 
 
-def send_grasp(config: Config, name: str, timeout_s: float = 5.0) -> int:
-    """Publish one grasp selection and report whether the service accepted it."""
+def send_grasp(config: Config, name: str | None, timeout_s: float = 5.0, out=print) -> int:
+    """Publish one grasp selection and report whether the service accepted it; with no name, list the grasps."""
+    if name is None:
+        return list_grasps(config, timeout_s, out=out)
     return _publish_once(config, lambda k: k.grasp, {"grasp": name}, timeout_s)
+
+
+def send_reset(config: Config, timeout_s: float = 5.0) -> int:
+    """Start a new episode on the service (the hand's state taken again from the robot) and report its acceptance."""
+    return _publish_once(config, lambda k: k.reset, {}, timeout_s)
+
+
+def list_grasps(config: Config, timeout_s: float = 3.0, out=print) -> int:
+    """Print the grasps the service's grasp set holds, the active one marked (its models query)."""
+    body = _ask(config, "models", timeout_s, out)
+    if body is None:
+        return 1
+    for name in body["grasps"]:
+        out(f"{name}{'  (active)' if name == body['active'] else ''}")
+    return 0
+
+
+def _ask(config: Config, name: str, timeout_s: float, out) -> dict | None:
+    """The service's answer to its queryable ``name``; None, said through ``out``, when none answers."""
+    keys = Keys(config.service.robot_id)
+    session = open_session(peer_of(config.zenoh))
+    try:
+        for reply in session.get(keys.query(name), timeout=timeout_s):
+            if reply.ok is not None:
+                return decode_reply(reply.ok.payload.to_bytes())
+        out(f"no answer from {keys.query(name)}: is `cds serve` running, with robot id {config.service.robot_id!r}?")
+        return None
+    finally:
+        session.close()
 
 
 def _fmt(v, digits=3) -> str:
@@ -127,7 +159,11 @@ def _fmt(v, digits=3) -> str:
 
 
 def monitor(config: Config, count: int | None = None, timeout_s: float | None = None, out=print) -> int:
-    """Print the service's status (one line per status message) and its errors, until Ctrl-C."""
+    """Print the service's status (one line per status message) and its errors, until Ctrl-C.
+
+    With ``count``, it stops after that many status lines (the statuses queued beyond it are not
+    printed); a rejection's line does not count.
+    """
     keys = Keys(config.service.robot_id)
     session = open_session(peer_of(config.zenoh))
     lines = {"n": 0}
@@ -139,7 +175,7 @@ def monitor(config: Config, count: int | None = None, timeout_s: float | None = 
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
     try:
         while (count is None or lines["n"] < count) and (deadline is None or time.monotonic() < deadline):
-            while events:
+            while events and (count is None or lines["n"] < count):
                 kind, raw = events.pop(0)
                 msg = decode_reply(raw)
                 if kind == "error":
@@ -167,20 +203,13 @@ def monitor(config: Config, count: int | None = None, timeout_s: float | None = 
 
 def health(config: Config, timeout_s: float = 3.0, out=print) -> int:
     """Ask the service's health queryable; 0 when it answers alive (the container HEALTHCHECK)."""
-    keys = Keys(config.service.robot_id)
-    session = open_session(peer_of(config.zenoh))
-    try:
-        for reply in session.get(keys.query("health"), timeout=timeout_s):
-            if reply.ok is not None:
-                body = decode_reply(reply.ok.payload.to_bytes())
-                out(
-                    f"alive: phase {body['phase']}, {body['ticks']} tick(s), {body['rejected']} rejected, watchdog {body['watchdog']}"
-                )
-                return 0 if body.get("alive") else 1
-        out(f"no answer from {keys.query('health')} within {timeout_s:g} s")
+    body = _ask(config, "health", timeout_s, out)
+    if body is None:
         return 1
-    finally:
-        session.close()
+    out(
+        f"alive: phase {body['phase']}, {body['ticks']} tick(s), {body['rejected']} rejected, watchdog {body['watchdog']}"
+    )
+    return 0 if body.get("alive") else 1
 
 
 def record(config: Config, path, duration_s: float | None = None, out=print) -> int:

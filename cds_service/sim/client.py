@@ -9,6 +9,7 @@ and the robot holds its last accepted command. Object poses go out on
 
 from __future__ import annotations
 
+import math
 import time
 
 from ..config import Config
@@ -95,13 +96,13 @@ class SimClient(KinematicRobot):
             encode_json({"time": self.t, "objects": {n: self.world.object_position(n) for n in self.world.objects}})
         )
 
-    def run_realtime(self, duration_s: float, *, clock=time.monotonic, sleep=time.sleep) -> None:
+    def run_realtime(self, duration_s: float | None = None, *, clock=time.monotonic, sleep=time.sleep) -> None:
         """Stream states and apply the latest command at the control rate, on the wall clock.
 
-        Returns after ``duration_s`` s, or at the first tick after :meth:`stop`.
+        Returns after ``duration_s`` s (None: never), or at the first tick after :meth:`stop`.
         ``clock`` and ``sleep`` are the clock it keeps the rate on (a test gives a fake one).
         """
-        deadline = clock() + duration_s
+        deadline = math.inf if duration_s is None else clock() + duration_s
         next_tick = clock()
         while clock() < deadline and not self.stopping:
             q, v = self.world.joint_state()

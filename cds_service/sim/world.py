@@ -14,6 +14,7 @@ and the robot holds its last accepted command.
 
 from __future__ import annotations
 
+import ctypes
 import math
 import os
 import sys
@@ -30,8 +31,33 @@ from ..kinematics.profile import ArmProfile, RobotProfile, load_profile
 from ..kinematics.robot_model import RobotDescription, load_description, resolved_urdf_file, welded_urdf_text
 from .interception import GRAVITY_M_S2
 
+
+@contextmanager
+def _silenced(fd: int = 1):
+    """Silence the C library's stream ``fd`` (stdout: PyBullet prints every link it merges there)."""
+    (sys.stdout if fd == 1 else sys.stderr).flush()
+    saved = os.dup(fd)
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), fd)
+        yield
+    finally:
+        _libc_flush()  # what the C library buffered goes to /dev/null, not to the restored stream later
+        os.dup2(saved, fd)
+        os.close(saved)
+
+
+def _libc_flush() -> None:
+    """Flush the C library's stdio buffers (its stdout is block-buffered when not a terminal)."""
+    try:
+        ctypes.CDLL(None).fflush(None)
+    except (OSError, AttributeError):  # pragma: no cover - a platform without a C library to flush
+        pass
+
+
 try:
-    import pybullet as pb
+    with _silenced(2):  # its build time, printed to stderr when it is imported
+        import pybullet as pb
 except ImportError as exc:  # pragma: no cover - depends on the installed extras
     raise ImportError("the simulation needs pybullet: pip install 'cds_service[robot]'") from exc
 
@@ -521,20 +547,6 @@ class SimWorld:
             self.client = None
 
 
-@contextmanager
-def _quiet_stdout():
-    """Silence the C library's stdout (PyBullet prints every link it merges)."""
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        with open(os.devnull, "wb") as null:
-            os.dup2(null.fileno(), 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
 #: How many links up the arm's chain from the palm its hand does not collide with (the wrist's and the forearm's).
 _WRIST_LINKS = 3
 
@@ -574,7 +586,7 @@ def _load_merged(file, client: int, flags: int = 0):
             anchors[infos[j][12].decode()] = (a, pb.multiplyTransforms(*inv, *pose(j)))
     kept_names = {-1: base} | {j: infos[j][12].decode() for j in range(n) if kept(j) == j}
     pb.removeBody(full, physicsClientId=client)
-    with _quiet_stdout():
+    with _silenced():
         robot = pb.loadURDF(
             str(file), useFixedBase=True, flags=pb.URDF_MERGE_FIXED_LINKS | flags, physicsClientId=client
         )

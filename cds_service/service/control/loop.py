@@ -16,6 +16,7 @@ errors key) and changes nothing but the rejection count; the loop never raises o
 from __future__ import annotations
 
 import dataclasses
+import logging
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -33,6 +34,8 @@ from . import intake
 from .state import MAX_SENDERS, PHASES, Input, Intake, KeepOut, LoopSetup, LoopState, TickOutput
 from .tick import HandIK, is_fresh
 from .tick import step as tick_step
+
+log = logging.getLogger("cds_service.service")
 
 __all__ = ["ControlLoop", "LoopState", "TickOutput", "HandIK", "PHASES", "MAX_SENDERS"]
 
@@ -201,10 +204,10 @@ class ControlLoop:
         self._inbox = []
         self._last = (s, inputs) if self.recomputable and is_fresh(self.setup, s, now) else None
         self.state, out = self.step(s, inputs, now, **flags)
+        _log_watchdog(s, self.state, now, self.config.service.watchdog_timeout_s)
         if out.error is not None:
             self.last_error = out.error
-            if out.error.get("fault"):
-                self._last = None
+            self._last = None if out.error.get("fault") else self._last
         return out
 
 
@@ -317,3 +320,16 @@ def _default_ik(config: Config, dt: float) -> HandIK:
     from ...kinematics.ik import WholeBodyIK  # placo: only when it is chosen
 
     return WholeBodyIK(settings, profile=config.robot.profile)
+
+
+def _log_watchdog(before: LoopState, after: LoopState, now: float, timeout_s: float) -> None:
+    """Log the watchdog's hold once as it starts, with its reason, and once as it ends."""
+    if after.phase == "holding" and before.phase != "holding":
+        age = now - after.robot_arrival
+        log.warning(
+            "watchdog: no joint state for %.2f s (timeout %g s): holding the last command until the robot streams again",
+            age,
+            timeout_s,
+        )
+    elif before.phase == "holding" and after.phase != "holding":
+        log.info("watchdog: joint states again; %s", after.phase)

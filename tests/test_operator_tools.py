@@ -1,0 +1,70 @@
+"""The operator's commands against a live service: `cds monitor`, `cds send grasp` with no name, `cds send reset`."""
+
+import threading
+import time
+
+import pytest
+
+pytest.importorskip("placo")
+
+from rigs import Rig  # noqa: E402
+
+from cds_service.service.tools import list_grasps, monitor, send_reset  # noqa: E402
+
+
+def test_monitor_count_prints_that_many_status_lines_even_when_more_are_queued(small_grasp_set):
+    rig = Rig(small_grasp_set)
+    lines: list = []
+
+    def slow_terminal(line):  # a line takes 50 ms to print: the statuses queue up behind it
+        lines.append(line)
+        time.sleep(0.05)
+
+    try:
+        t = threading.Thread(
+            target=monitor, args=(rig.config,), kwargs={"count": 3, "timeout_s": 10.0, "out": slow_terminal}
+        )
+        t.start()
+        time.sleep(0.5)  # its subscriptions are declared
+        for _ in range(40):
+            rig.robot.step()
+        t.join(timeout=15.0)
+    finally:
+        rig.close()
+    assert not t.is_alive()
+    assert len(lines) == 3 and all(line.startswith("t=") for line in lines), lines
+
+
+def test_send_grasp_with_no_name_lists_the_services_grasps_and_send_reset_is_acknowledged(small_grasp_set, capsys):
+    rig = Rig(small_grasp_set)
+    lines: list = []
+    try:
+        assert list_grasps(rig.config, out=lines.append) == 0
+        assert sorted(line.split()[0] for line in lines) == sorted(small_grasp_set.names)
+        assert [line for line in lines if line.endswith("(active)")] == [f"{rig.loop.controller.grasp}  (active)"]
+        for _ in range(3):
+            rig.robot.step()
+        rig.robot.send_target(rig.target_near_hand().tolist())
+        for _ in range(5):
+            rig.robot.step()
+        assert rig.loop.phase == "reaching"
+        rc: list = []
+        t = threading.Thread(target=lambda: rc.append(send_reset(rig.config, timeout_s=5.0)))
+        t.start()
+        while t.is_alive():  # the service takes it between ticks; the robot keeps stepping
+            rig.robot.step()
+        assert rc == [0] and "accepted by the service: cds/icub/reset" in capsys.readouterr().out
+        rig.robot.step()
+        assert rig.loop.phase == "idle"  # the reach was forgotten: a new episode waits for its target
+    finally:
+        rig.close()
+
+
+def test_the_simulation_prints_no_library_banner_and_stderr_still_works():
+    import subprocess
+    import sys
+
+    code = "import cds_service.sim.world; import sys; print('after', file=sys.stderr)"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert "pybullet build time" not in out.stdout + out.stderr
+    assert out.stderr.strip() == "after"
