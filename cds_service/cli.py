@@ -642,6 +642,14 @@ def _run_sim(client, config, args) -> int:
     """``cds sim``'s run: real-time streaming, or lockstep scenario trials."""
     print(f"cds sim: waiting for the service on {client.keys.joint_state} (up to {args.timeout:g} s)", flush=True)
     client.wait_for_service(timeout_s=args.timeout)
+    theirs = client.service_rate_hz()
+    if theirs is not None and abs(theirs - config.service.rate_hz) > 1e-6 * theirs:
+        print(
+            f"cds sim: warning: the service ticks at {theirs:g} Hz and this client runs at"
+            f" {config.service.rate_hz:g} Hz (--rate): run both at one rate",
+            file=sys.stderr,
+            flush=True,
+        )
     if args.realtime or config.sim.clock == "realtime":
         how_long = "until stopped (Ctrl-C)" if args.duration is None else f"for {args.duration:g} s (--duration)"
         print(f"cds sim: streaming at {config.service.rate_hz:g} Hz {how_long}, in real time", flush=True)

@@ -383,3 +383,25 @@ def test_the_watchdogs_hold_is_logged_once_with_its_reason_and_its_end_once(loop
         robot.step()
     back = [r.getMessage() for r in caplog.records if "watchdog" in r.getMessage()][1:]
     assert loop.phase != "holding" and back == ["watchdog: joint states again; idle"]
+
+
+def test_the_target_it_converged_on_sent_again_leaves_it_converged_and_a_new_one_starts_a_reach(loops):
+    loop = loops()
+    robot = Robot(loop)
+    p, _ = loop.ik.frame_pose(loop.ik.frame_name("power"))
+    target = (p + [-0.05, -0.03, -0.02]).tolist()
+    robot.step()
+    assert loop.on_target(encode_json({"position": target}), robot.now) is None
+    for _ in range(1500):
+        robot.step()
+        if loop.phase == "converged":
+            break
+    assert loop.phase == "converged"
+    for _ in range(3):  # a replay or a client sending its target again
+        assert loop.on_target(encode_json({"position": target}), robot.now) is None
+        robot.step()
+        assert loop.phase == "converged"
+    moved = (np.array(target) + [0.02, 0.0, 0.0]).tolist()
+    assert loop.on_target(encode_json({"position": moved}), robot.now) is None
+    robot.step()
+    assert loop.phase == "reaching"

@@ -68,3 +68,23 @@ def test_the_simulation_prints_no_library_banner_and_stderr_still_works():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert "pybullet build time" not in out.stdout + out.stderr
     assert out.stderr.strip() == "after"
+
+
+def test_a_robot_streaming_at_another_rate_is_said_once_per_session():
+    from cds_service.service.transport.ports import StreamRate
+
+    watch = StreamRate(200.0)
+    said = [watch.observe(k * 0.01, epoch=1) for k in range(200)]  # 100 Hz against 200 Hz
+    lines = [line for line in said if line]
+    assert len(lines) == 1 and "every 10.0 ms (100 Hz)" in lines[0] and "every 5.0 ms (200 Hz" in lines[0]
+    assert [line for line in (watch.observe(k * 0.01, epoch=2) for k in range(200)) if line] == lines  # a new session
+    same = StreamRate(200.0)
+    assert not any(same.observe(k * 0.005, epoch=1) for k in range(200))
+
+
+def test_the_sim_client_reads_the_services_rate(small_grasp_set):
+    rig = Rig(small_grasp_set)
+    try:
+        assert rig.robot.service_rate_hz() == rig.config.service.rate_hz
+    finally:
+        rig.close()

@@ -510,6 +510,13 @@ class CDSController:
         p = self.params
         return is_explicit(p.alpha, p.beta, p.dt, self.model.cds._lipschitz)
 
+    def aims_at(self, target_pos, target_rotation=None) -> bool:
+        """True when the reach's target is this one (the same position and rotation, to the bit)."""
+        if self._state is None:
+            return False
+        pos, rot = _vector(target_pos, 3, "target_pos"), _rotation(target_rotation, "target_rotation")
+        return bool(np.array_equal(pos, self._target[0]) and np.array_equal(rot, self._target[1]))
+
     @property
     def mean_hand_speed(self) -> float:
         """Mean hand speed since the start of the reach [m/s]."""
@@ -573,7 +580,7 @@ class CDSController:
         target = (_vector(target_pos, 3, "target_pos"), _rotation(target_rotation, "target_rotation"))
         offset = None if object_pos is None else _vector(object_pos, 3, "object_pos") - target[0]
         self.state  # noqa: B018 - raises before reset()
-        same = np.array_equal(target[0], self._target[0]) and np.array_equal(target[1], self._target[1])
+        same = self.aims_at(*target)
         self._object_offset = offset
         if not same:
             self._perturbed(self.grasp, target)

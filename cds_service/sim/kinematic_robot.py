@@ -135,6 +135,13 @@ class KinematicRobot:
             wait_for_subscriber(pub, timeout_s, stop=self._stopping)
         self._raise_if_stopping()
 
+    def service_rate_hz(self, timeout_s: float = 2.0) -> float | None:
+        """The service's control rate [Hz], from its configuration query; None when it does not answer."""
+        for reply in self.session.get(self.keys.query("config"), timeout=timeout_s):
+            if reply.ok is not None:
+                return float(decode_reply(reply.ok.payload.to_bytes())["service"]["rate_hz"])
+        return None
+
     def send_state(self, velocities=None) -> int:
         """Publish the current joint state (``self.q``, ``self.t``); returns its seq."""
         self.seq += 1

@@ -175,6 +175,8 @@ def _apply(setup, ik, s: LoopState, target: TargetIn | None, grasp: GraspIn | No
     # The object's orientation relative to its canonical pose (identity in the world), in the task frame.
     goal = (R_task_world @ target.position, R_task_world @ target.rotation @ R_world_task)
     p_task_object = None if target.object is None else R_task_world @ target.object
+    if s.phase == "converged" and grasp is None and target.object is None and ctrl.aims_at(*goal):
+        return s, False  # the target it converged on, again (a replay, a client re-sending): it stays converged
     started = s.phase != "reaching"
     if started:
         p_task_hand, R_task_hand = _hand_task(setup, ik, q_start, setup.frame_kind(ctrl.grasp))

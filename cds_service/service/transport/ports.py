@@ -25,6 +25,7 @@ from __future__ import annotations
 import contextlib
 import logging
 import queue
+import statistics
 import threading
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -109,6 +110,39 @@ class Telemetry:
                 log.exception("status publication failed")
 
 
+class StreamRate:
+    """Whether the robot streams joint states at the service's rate, from the states' own clock.
+
+    After ``window`` states of one session (epoch), the median step of their ``time`` is
+    compared with the service's period: a mismatch beyond ``tolerance`` is said once (a
+    client run at another rate, ``cds sim --rate``); a new epoch watches again.
+    """
+
+    def __init__(self, rate_hz: float, window: int = 50, tolerance: float = 0.25):
+        self.period, self.window, self.tolerance = 1.0 / rate_hz, window, tolerance
+        self._epoch: int | None = None
+        self._times: list[float] = []
+        self._said = False
+
+    def observe(self, time_s: float, epoch: int) -> str | None:
+        """Take one state's time [s]; the warning's text the first time the rates are found to differ."""
+        if epoch != self._epoch:
+            self._epoch, self._times, self._said = epoch, [], False
+        if self._said or len(self._times) > self.window:
+            return None
+        self._times.append(time_s)
+        if len(self._times) <= self.window:
+            return None
+        step = statistics.median(b - a for a, b in zip(self._times, self._times[1:], strict=False))
+        if step <= 0 or abs(step - self.period) <= self.tolerance * self.period:
+            return None
+        self._said = True
+        return (
+            f"the robot streams joint states every {step * 1e3:.1f} ms ({1.0 / step:g} Hz) and this service ticks"
+            f" every {self.period * 1e3:.1f} ms ({1.0 / self.period:g} Hz, service.rate_hz): run both at one rate"
+        )
+
+
 class Ports:
     """The service's subscriptions, queue and publications on a Zenoh session.
 
@@ -127,6 +161,7 @@ class Ports:
         self._command_seq = 0
         self._restarts_seen = 0
         svc = config.service
+        self._rate = StreamRate(svc.rate_hz)
         self._status_every = max(1, round(svc.rate_hz / svc.status_rate_hz))
         self._lockstep = svc.clock == "lockstep"
         self._telemetry: Telemetry | None = None  # real time: statuses go through it
@@ -314,6 +349,10 @@ class Ports:
         error = self.loop.on_joint_state(payload, extra)  # decoded and checked by the loop's intake
         self.publish_error(error)
         self._log_restarts()
+        robot = self.loop.state.robot
+        if error is None and robot is not None and (line := self._rate.observe(robot.time, robot.epoch)):
+            log.warning("%s", line)
+            self._rosout(30, line, "rate")
         return error is None
 
     def drain(self) -> None:
