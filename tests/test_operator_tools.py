@@ -88,3 +88,19 @@ def test_the_sim_client_reads_the_services_rate(small_grasp_set):
         assert rig.robot.service_rate_hz() == rig.config.service.rate_hz
     finally:
         rig.close()
+
+
+def test_a_taken_port_is_said_without_rust_source_paths_and_with_what_to_do():
+    from cds_service.config import ZenohSection
+    from cds_service.errors import ConfigError
+    from cds_service.service.session import free_loopback_port, open_session
+
+    endpoint = f"tcp/127.0.0.1:{free_loopback_port()}"
+    first = open_session(ZenohSection(mode="peer", listen=[endpoint], connect=[]))
+    try:
+        with pytest.raises(ConfigError) as err:
+            open_session(ZenohSection(mode="peer", listen=[endpoint], connect=[]))
+    finally:
+        first.close()
+    said = str(err.value)
+    assert "Address already in use" in said and ".rs:" not in said and "a second `cds serve`?" in said

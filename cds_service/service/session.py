@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import re
 import threading
 import time
 from pathlib import Path
@@ -76,11 +77,26 @@ def open_session(section: ZenohSection):
     except ConfigError:
         raise
     except Exception as exc:
-        hint = refusal_hint(section)
+        said = _without_sources(str(exc).splitlines()[0])
+        hint = _taken_hint(said) or refusal_hint(section)
         raise ConfigError(
-            f"cannot open a zenoh session ({endpoints_text(section)}): "
-            f"{str(exc).splitlines()[0].rstrip('.')}.{' ' + hint if hint else ''}"
+            f"cannot open a zenoh session ({endpoints_text(section)}): {said.rstrip('.')}.{' ' + hint if hint else ''}"
         ) from None
+
+
+def _without_sources(text: str) -> str:
+    """zenoh's message without the Rust source locations it appends (`` at /.../tcp.rs:61.``)."""
+    return re.sub(r"\s+at \S+\.rs:\d+\.?", "", text)
+
+
+def _taken_hint(said: str) -> str:
+    """What to do when a listen endpoint's port is taken; empty otherwise."""
+    if "Address already in use" not in said:
+        return ""
+    return (
+        "Another process listens there (a second `cds serve`?): stop it, or listen on another port"
+        " (--listen tcp/127.0.0.1:PORT, the others connecting to it)."
+    )
 
 
 def _answers(endpoint: str, timeout_s: float = 1.0, *, tls: bool = False) -> bool:
