@@ -514,7 +514,10 @@ class CDSController:
         """True when the reach's target is this one (the same position and rotation, to the bit)."""
         if self._state is None:
             return False
-        pos, rot = _vector(target_pos, 3, "target_pos"), _rotation(target_rotation, "target_rotation")
+        return self._is_target(_vector(target_pos, 3, "target_pos"), _rotation(target_rotation, "target_rotation"))
+
+    def _is_target(self, pos: np.ndarray, rot: np.ndarray) -> bool:
+        """:meth:`aims_at` for a position and rotation already checked."""
         return bool(np.array_equal(pos, self._target[0]) and np.array_equal(rot, self._target[1]))
 
     @property
@@ -580,7 +583,7 @@ class CDSController:
         target = (_vector(target_pos, 3, "target_pos"), _rotation(target_rotation, "target_rotation"))
         offset = None if object_pos is None else _vector(object_pos, 3, "object_pos") - target[0]
         self.state  # noqa: B018 - raises before reset()
-        same = self.aims_at(*target)
+        same = self._is_target(*target)
         self._object_offset = offset
         if not same:
             self._perturbed(self.grasp, target)
