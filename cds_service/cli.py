@@ -32,7 +32,7 @@ Sub-commands:
     cds replay FILE.mcap [--speed X]                     send a recording's targets and grasps again
     cds view [--port P]                                  a live view of the robot in the browser
     cds health                                           ask the service's health queryable
-    cds config [--defaults | --check F]                  every option, or check a file
+    cds config [--defaults | --check F [--model M]]      every option, or check a file (against a grasp set)
 """
 
 from __future__ import annotations
@@ -184,7 +184,15 @@ def _cmd_config(args) -> int:
 
     if args.check:
         config = load_config(args.check)
-        print(f"{args.check}: valid ({sum(len(v) for v in config.to_dict().values())} options)")
+        said = f"{args.check}: valid ({sum(len(v) for v in config.to_dict().values())} options)"
+        if args.model:
+            from .cds import GraspSet
+            from .service.control.loop import check_model
+
+            grasp_set = GraspSet.load(args.model)
+            check_model(config, grasp_set)  # every problem in one ConfigError
+            said += f"; with {args.model} ({', '.join(grasp_set.names)}) on robot {config.robot.profile!r}: runnable"
+        print(said)
         return 0
     print(defaults_toml())
     return 0
@@ -638,8 +646,29 @@ def _cmd_sim(args) -> int:
     return rc
 
 
+def _place_object(client, args) -> None:
+    """Real time: put ``--object`` on its stand (``--object-at``, or the scene's middle) and say where."""
+    from .sim.world import OBJECTS
+
+    if args.object == "none":
+        return
+    w = client.world
+    x, y = args.object_at if args.object_at else (sum(w.scene.object_x) / 2, sum(w.scene.object_y) / 2)
+    at = [round(x, 4), round(y, 4), round(w.resting_height(OBJECTS[args.object].size), 4)]
+    client.place_object(args.object, at)
+    print(
+        f"cds sim: the {args.object} stands at {at} (its events on {client.keys.sim_events}):"
+        f" `cds send target {at[0]:g} {at[1]:g} {at[2]:g}` reaches for it",
+        flush=True,
+    )
+
+
 def _run_sim(client, config, args) -> int:
     """``cds sim``'s run: real-time streaming, or lockstep scenario trials."""
+    from .sim.world import OBJECTS
+
+    if args.object != "none" and args.object not in OBJECTS:
+        raise ParameterError(f"--object {args.object!r}: not an object; choose one of {[*OBJECTS, 'none']}")
     print(f"cds sim: waiting for the service on {client.keys.joint_state} (up to {args.timeout:g} s)", flush=True)
     client.wait_for_service(timeout_s=args.timeout)
     theirs = client.service_rate_hz()
@@ -652,6 +681,7 @@ def _run_sim(client, config, args) -> int:
         )
     if args.realtime or config.sim.clock == "realtime":
         how_long = "until stopped (Ctrl-C)" if args.duration is None else f"for {args.duration:g} s (--duration)"
+        _place_object(client, args)
         print(f"cds sim: streaming at {config.service.rate_hz:g} Hz {how_long}, in real time", flush=True)
         client.run_realtime(args.duration)
         if not client.stopping:
@@ -674,11 +704,42 @@ def _run_sim(client, config, args) -> int:
     return 0
 
 
+def _add_sim(sub) -> None:
+    """``cds sim``."""
+    sim = sub.add_parser("sim", help="the PyBullet simulation client (connects to a running `cds serve`)")
+    sim.add_argument("--gui", action="store_true", help="PyBullet GUI instead of headless")
+    sim.add_argument("--realtime", action="store_true", help="stream in real time (serve without --lockstep)")
+    sim.add_argument(
+        "--duration", type=float, default=None, help="real-time mode: stop after this many seconds (default: Ctrl-C)"
+    )
+    sim.add_argument(
+        "--object",
+        default="cylinder",
+        metavar="NAME",
+        help="real-time mode: the object put on its stand at the start (cylinder, cube, ball; none: an empty table)",
+    )
+    sim.add_argument(
+        "--object-at",
+        type=float,
+        nargs=2,
+        default=None,
+        metavar=("X", "Y"),
+        help="real-time mode: where on the table [m] (default: the middle of the robot's scene)",
+    )
+    sim.add_argument("--scenario", default="target_jump", help="lockstep mode: the scenario to run")
+    sim.add_argument("--trials", type=int, default=3, help="lockstep mode: trials to run")
+    sim.add_argument("--seed", type=int, default=0)
+    sim.add_argument("--rate", type=float, default=None, help="control rate [Hz]; must match the service's")
+    sim.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the service")
+    _zenoh_flags(sim)
+    sim.set_defaults(func=_cmd_sim)
+
+
 def build_parser() -> argparse.ArgumentParser:
     """The argument parser of ``cds``."""
     p = argparse.ArgumentParser(prog="cds", description="Coupled Dynamical Systems for reach-and-grasp.")
     sub = p.add_subparsers(dest="command", required=True)
-    for add in (_add_demo, _add_offline, _add_bench, _add_sweep, _add_service, _add_tools):
+    for add in (_add_demo, _add_offline, _add_sim, _add_bench, _add_sweep, _add_service, _add_tools):
         add(sub)
     return p
 
@@ -765,22 +826,8 @@ def _add_robot(sub) -> None:
 
 
 def _add_offline(sub) -> None:
-    """``sim``, ``generate-demos``, ``learn``, ``robot`` and ``figures``."""
+    """``generate-demos``, ``learn``, ``robot`` and ``figures``."""
     from .demos.format import DEFAULT_PERTURBED, DEFAULT_UNPERTURBED
-
-    sim = sub.add_parser("sim", help="the PyBullet simulation client (connects to a running `cds serve`)")
-    sim.add_argument("--gui", action="store_true", help="PyBullet GUI instead of headless")
-    sim.add_argument("--realtime", action="store_true", help="stream in real time (serve without --lockstep)")
-    sim.add_argument(
-        "--duration", type=float, default=None, help="real-time mode: stop after this many seconds (default: Ctrl-C)"
-    )
-    sim.add_argument("--scenario", default="target_jump", help="lockstep mode: the scenario to run")
-    sim.add_argument("--trials", type=int, default=3, help="lockstep mode: trials to run")
-    sim.add_argument("--seed", type=int, default=0)
-    sim.add_argument("--rate", type=float, default=None, help="control rate [Hz]; must match the service's")
-    sim.add_argument("--timeout", type=float, default=30.0, help="seconds to wait for the service")
-    _zenoh_flags(sim)
-    sim.set_defaults(func=_cmd_sim)
 
     gen = sub.add_parser("generate-demos", help="write SYNTHETIC human-like reach-and-grasp demonstrations")
     gen.add_argument("-o", "--out", required=True, help="output folder")
@@ -1078,6 +1125,12 @@ def _add_tools(sub) -> None:
     conf = sub.add_parser("config", help="print every option with its default, or check a file")
     conf.add_argument("--defaults", action="store_true", help="print the defaults as TOML (the default action)")
     conf.add_argument("--check", default=None, metavar="FILE", help="validate a configuration file")
+    conf.add_argument(
+        "--model",
+        default=None,
+        metavar="M.json",
+        help="with --check: also check the file against this grasp set and its robot (grasp names, the hand's motors)",
+    )
     conf.set_defaults(func=_cmd_config)
 
 

@@ -156,6 +156,13 @@ class ServiceSection:
         "the IK is short of the slave's orientation by more than this [rad]: the joints' limits hold the hand back",
         range=(1e-4, 3.2),
     )
+    stalled_after_s: float = _opt(
+        1.0,
+        "a reach whose hand came less than 1 mm nearer the target over this long [s], the master asking it to"
+        " move (the robot does not follow: the physics, an obstacle, a hand holding it), is said to be stalled"
+        " in the status, with its distance; the reach goes on",
+        range=(0.05, 60.0),
+    )
     pinch_grasps: list = _opt(["pinch"], "grasps controlled at the pinch frame (others: the power-grasp frame)")
     status_rate_hz: float = _opt(
         100.0, "telemetry rate [Hz]: status every max(1, rate_hz / status_rate_hz) ticks", range=(0.1, 2000.0)

@@ -264,6 +264,10 @@ def test_the_status_names_the_applied_target_and_grasp(loops):
     assert loop.on_grasp(json.dumps({"v": 1, "grasp": "pinch", "seq": 42}).encode(), robot.now) is None
     _, out = robot.step()
     assert (out.status["target_seq"], out.status["grasp_seq"]) == (41, 42)
+    # The record is what a subscriber decodes: plain lists where the JSON has lists.
+    assert json.loads(json.dumps(out.status)) == out.status
+    assert type(out.status["xi_m"]) is list and type(out.status["xi_s"]["fingers"]) is list
+    assert out.status["target"] == pytest.approx((p + [-0.15, -0.08, -0.05]).tolist())
 
 
 # -- fuzzing the loop with the hostile classes ------------------------------------------------------------------
@@ -401,7 +405,38 @@ def test_the_target_it_converged_on_sent_again_leaves_it_converged_and_a_new_one
         assert loop.on_target(encode_json({"position": target}), robot.now) is None
         robot.step()
         assert loop.phase == "converged"
+    # The hand pushed 1 cm off (an object, the fingers closing on it): the master speeds up again, the phase stays.
+    robot.q = robot.q.copy()
+    robot.q[loop.desc.index([loop.arm.joints[-4]])[0]] += 0.05  # the elbow
+    robot.step()
+    assert loop.phase == "converged" and not loop.controller.state.converged
     moved = (np.array(target) + [0.02, 0.0, 0.0]).tolist()
     assert loop.on_target(encode_json({"position": moved}), robot.now) is None
     robot.step()
     assert loop.phase == "reaching"
+
+
+def test_a_robot_that_does_not_follow_is_said_to_have_stalled_with_its_distance_and_one_that_does_is_not(loops):
+    loop = loops(**{"service.stalled_after_s": 0.2})
+    robot = Robot(loop)
+    robot.reach(ticks=20)  # a robot that follows its commands: not stalled over two windows
+    following = [robot.step()[1].status for _ in range(40)]
+    assert [s["stalled"] for s in following] == [None] * 40 and following[-1]["phase"] == "reaching"
+    stuck = robot.q.copy()
+    statuses = []
+    for _ in range(45):  # the robot stops following: its joints stay where they are
+        robot.state()
+        robot.q = stuck
+        statuses.append(loop.tick(robot.now).status)
+    said = [s["stalled"] for s in statuses if s["stalled"]]
+    assert said and all(s["phase"] == "reaching" for s in statuses)  # said, and the reach goes on
+    hand, _ = loop.ik.pose(stuck, loop.setup.hand_frames["power"])
+    distance_mm = 1e3 * np.linalg.norm(hand - np.asarray(statuses[-1]["target"]))
+    assert said[-1].startswith(f"stalled {distance_mm:.1f} mm short of the target: the hand came 0.0 mm nearer")
+    # Not before one window (0.2 s = 20 ticks) of not following.
+    assert statuses.index(next(s for s in statuses if s["stalled"])) >= 19
+    # A new target starts a new watch: nothing is said until a window of it has passed.
+    p = np.asarray(statuses[-1]["target"]) + [0.0, 0.02, 0.0]
+    assert loop.on_target(encode_json({"position": p.tolist()}), robot.now) is None
+    _, out = robot.step()
+    assert out.status["stalled"] is None

@@ -104,3 +104,41 @@ def test_a_taken_port_is_said_without_rust_source_paths_and_with_what_to_do():
         first.close()
     said = str(err.value)
     assert "Address already in use" in said and ".rs:" not in said and "a second `cds serve`?" in said
+
+
+def test_config_check_with_a_model_names_every_grasp_and_hand_problem_in_one_run(tmp_path, small_grasp_set_path):
+    import subprocess
+    import sys
+
+    def check(text):
+        (tmp_path / "cds.toml").write_text(text)
+        return subprocess.run(
+            [sys.executable, "-m", "cds_service", "config", "--check", str(tmp_path / "cds.toml"), "--model"]
+            + [str(small_grasp_set_path)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+
+    r = check('[service]\ninitial_grasp = "powr"\nrise_skip_grasps = ["palm_upp"]\n')
+    assert r.returncode == 2, r.stdout
+    assert r.stderr.splitlines() == [
+        "cds: error: 2 problems with the configuration and the grasp set:",
+        "  [service] initial_grasp = 'powr': no such grasp in the grasp set:"
+        " did you mean one of 'power_palm_down', 'power_palm_up'?",
+        "  [service] rise_skip_grasps = ['palm_upp']: no grasp 'palm_upp' in the grasp set"
+        " (power_palm_down, pinch, power_palm_up) or in the profile of robot 'icub'"
+        " (power_palm_down, power_palm_up, pinch); its grasps: power_palm_down, pinch, power_palm_up",
+    ]
+    r = check('[robot]\nprofile = "so101"\n')  # the iCub's grasp set on another hand
+    assert r.returncode == 2 and "have 9 finger motors; robot 'so101'" in r.stderr, r.stderr
+    r = check('[service]\ninitial_grasp = "pinch"\n')
+    assert r.returncode == 0 and r.stdout.strip().endswith("on robot 'icub': runnable"), r.stdout
+    # Without --model the file alone is checked, as before.
+    r = subprocess.run(
+        [sys.executable, "-m", "cds_service", "config", "--check", str(tmp_path / "cds.toml")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 0 and "valid (" in r.stdout and "runnable" not in r.stdout

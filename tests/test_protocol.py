@@ -181,3 +181,29 @@ def test_the_service_replies_are_read_past_the_input_cap():
     assert len(decode_reply(big)["joints"]) == 1024  # a query reply of a 1024-joint robot
     with pytest.raises(ProtocolError, match="over the 4096-byte limit"):
         decode_json(big)  # an input message of that size is refused
+
+
+def test_typed_messages_take_what_a_user_has_and_check_it_as_the_decoder_does():
+    from cds_service.service.protocol import GraspMsg, ResetMsg, TargetMsg
+
+    t = TargetMsg([-0.37, 0.1, -0.035])
+    assert isinstance(t.position, np.ndarray) and t.position.tolist() == [-0.37, 0.1, -0.035]
+    assert (t.quat, t.hold, t.seq, t.stamp, t.object, t.sender) == (None, False, None, None, None, None)
+    np.testing.assert_allclose(TargetMsg((0, 0, 0), quat=(0, 0, 0, 1.0005)).quat, [0, 0, 0, 1])  # normalised
+    assert GraspMsg("pinch").seq is None and ResetMsg().seq is None
+    for bad, field in [
+        (lambda: TargetMsg([1.0, 2.0]), "'position' must be a list of 3 numbers"),
+        (lambda: TargetMsg("abc"), "'position' must be a list of 3 numbers"),
+        (lambda: TargetMsg([0.0, float("nan"), 0.0]), "'position' holds NaN or inf"),
+        (lambda: TargetMsg([0, 0, 0], quat=[0, 0, 0, 2]), "'quat' must lie within"),
+        (lambda: TargetMsg([0, 0, 0], quat=[0, 0, 0.5, 0.5]), "'quat' must be a unit quaternion"),
+        (lambda: TargetMsg([0, 0, 0], hold=1), "'hold' must be true or false"),
+        (lambda: TargetMsg([0, 0, 0], object=[0, 0]), "'object' must be a list of 3 numbers"),
+        (lambda: GraspMsg(""), "'grasp' must be a non-empty string"),
+    ]:
+        with pytest.raises(ProtocolError, match=field):
+            bad()
+    # The decoder's errors still name the key and the message's seq.
+    with pytest.raises(ProtocolError, match="'grasp' must be a non-empty string") as got:
+        decode_grasp(encode_json({"grasp": 3, "seq": 7}), "cds/icub/grasp")
+    assert (got.value.key, got.value.seq) == ("cds/icub/grasp", 7)

@@ -1,5 +1,6 @@
 """The service and a scripted kinematic robot in one process over loopback Zenoh."""
 
+import dataclasses
 import json
 import os
 import queue
@@ -155,7 +156,7 @@ def test_liveliness_token_and_clean_shutdown(small_grasp_set):
         assert tokens == ["cds/icub/alive/service"]
     finally:
         assert r.close() is False  # the loop thread ended
-    observer = open_session(peer_of(r.config.zenoh))
+    observer = open_session(dataclasses.replace(peer_of(r.config.zenoh), mode="peer"))  # a peer opens alone
     try:
         assert list(observer.liveliness().get("cds/icub/alive/**", timeout=0.5)) == []
     finally:

@@ -448,3 +448,79 @@ def test_a_held_link_stays_where_it_was_held_merged_into_its_parent_or_not():
             assert np.linalg.norm(w.link_position(link) - before) < 1e-3, profile
         finally:
             w.close()
+
+
+def test_the_sim_publishes_what_happens_to_a_placed_object_as_the_physics_has_it(small_grasp_set):
+    """Placed, touched, lifted, dropped: each said once on cds/<id>/sim/events, beside the object's positions."""
+    from cds_service.service.protocol import decode_reply
+    from cds_service.service.session import open_session, peer_of
+
+    rig = SimRig(small_grasp_set, overrides={"service.initial_grasp": "power_palm_down"})
+    c = rig.client
+    watcher = open_session(peer_of(rig.config.zenoh))
+    events, poses = [], []
+    subs = [
+        watcher.declare_subscriber(c.keys.sim_events, lambda s: events.append(decode_reply(s.payload.to_bytes()))),
+        watcher.declare_subscriber(c.keys.objects, lambda s: poses.append(decode_reply(s.payload.to_bytes()))),
+    ]
+    try:
+        time.sleep(0.3)  # the subscriptions reach the sim's session
+        w = c.fresh_world()
+        w.park_all()
+        w.reset_robot(w.description.home())
+        at = [-0.37, 0.10, w.resting_height(OBJECTS["cylinder"].size)]
+        assert c.place_object("cylinder", at)["event"] == "placed"
+        c.send_reset()
+        c.send_target(at)
+        for _ in range(800):
+            c.exchange()
+            if rig.loop.phase == "converged":
+                break
+        c.send_target([at[0], at[1], at[2] + 0.10], hold=True)  # the lift
+        for _ in range(300):
+            c.exchange()
+        lifted_z = w.object_position("cylinder")[2]
+        c.send_target([at[0] + 0.05, at[1] - 0.12, at[2] + 0.15])  # a new reach: the hand opens, away
+        for _ in range(300):
+            c.exchange()
+        end_z = w.object_position("cylinder")[2]
+        deadline = time.monotonic() + 3.0
+        while [e["event"] for e in events][-1:] != ["dropped"] and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        for s in subs:
+            s.undeclare()
+        watcher.close()
+        rig.close()
+    assert lifted_z > at[2] + 0.05 and end_z < at[2] - 0.05  # what the physics did: up in the hand, then down
+    assert [e["event"] for e in events] == ["placed", "contact", "lifted", "dropped"], events
+    contact, lifted, dropped = events[1:]
+    assert contact["links"] and lifted["height_m"] >= 0.01 and lifted["position"][2] >= at[2] + 0.01
+    assert contact["time"] < lifted["time"] < dropped["time"]
+    assert poses and set(poses[-1]["objects"]) == {"cylinder"}  # the placed object only, not the parked ones
+    assert poses[-1]["objects"]["cylinder"][2] == pytest.approx(end_z, abs=0.05)
+
+
+def test_an_object_knocked_off_its_stand_is_said_to_have_fallen_once():
+    from cds_service.sim.outcome import ObjectWatch
+
+    w = SimWorld(dt=0.01)
+    try:
+        watch = ObjectWatch(w)
+        rest = [-0.37, 0.10, w.resting_height(OBJECTS["cube"].size)]
+        watch.place("cube", rest, 0.0)
+
+        def run(ticks, t0):
+            said = []
+            for k in range(ticks):
+                w.step()
+                said += watch.update(t0 + 0.01 * (k + 1))
+            return said
+
+        assert run(20, 0.0) == []  # resting on its stand: nothing happens
+        w.place("cube", [rest[0] + 0.1, rest[1], rest[2]])  # beside the stand: it drops onto the table
+        said = run(100, 0.2)
+        assert [e["event"] for e in said] == ["fell"]
+        assert said[0]["position"][2] < rest[2] - 0.02 and w.object_position("cube")[2] < rest[2] - 0.02
+    finally:
+        w.close()

@@ -160,8 +160,13 @@ class Keys:
 
     @property
     def objects(self) -> str:
-        """Out (simulation client), JSON: object poses."""
+        """Out (simulation client), JSON: the placed objects' positions, 10 times a second in real time."""
         return self._k("sim/objects")
+
+    @property
+    def sim_events(self) -> str:
+        """Out (simulation client), JSON: what happened to an object (placed, contact, lifted, dropped, fell)."""
+        return self._k("sim/events")
 
     def query(self, name: str) -> str:
         """Queryable keys: ``health``, ``config``, ``models``."""
@@ -486,24 +491,53 @@ class TargetMsg:
     """
 
     position: np.ndarray
-    quat: np.ndarray | None
-    hold: bool
-    seq: int | None
-    stamp: float | None
+    quat: np.ndarray | None = None
+    hold: bool = False
+    seq: int | None = None
+    stamp: float | None = None
     object: np.ndarray | None = None
     sender: str | None = None
+
+    def __post_init__(self):
+        """Arrays of the right shapes from whatever sequences were given; the quaternion normalised.
+
+        Raises:
+            ProtocolError: a wrong length, NaN or inf, a coordinate beyond +-MAX_POSITION_M,
+                a quaternion that is not of unit norm (within 1e-3), a ``hold`` that is not a bool.
+        """
+        set_ = object.__setattr__  # a frozen dataclass
+        set_(self, "position", _vector(self.position, "position", 3, MAX_POSITION_M))
+        if self.object is not None:
+            set_(self, "object", _vector(self.object, "object", 3, MAX_POSITION_M))
+        if self.quat is not None:
+            quat = _vector(self.quat, "quat", 4, 1.0 + 1e-3)
+            norm = float(np.linalg.norm(quat))
+            if not abs(norm - 1.0) <= 1e-3:
+                raise ProtocolError(f"field 'quat' must be a unit quaternion (x, y, z, w), its norm is {norm:.6g}")
+            set_(self, "quat", quat / norm)
+        if not isinstance(self.hold, bool):
+            raise ProtocolError(f"field 'hold' must be true or false, got {_shown(self.hold)}")
+
+
+def _vector(value, field: str, n: int, bound: float) -> np.ndarray:
+    """``value`` as a float array of shape (n,), finite and within +-``bound``; ProtocolError naming ``field`` if not."""
+    try:
+        arr = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        arr = None
+    if arr is None or arr.shape != (n,):
+        raise ProtocolError(f"field {field!r} must be a list of {n} numbers, got {_shown(value)}")
+    if not all_finite(arr):
+        raise ProtocolError(f"field {field!r} holds NaN or inf")
+    if not all(-bound <= x <= bound for x in arr.tolist()):
+        raise ProtocolError(f"field {field!r} must lie within +-{bound:g} in every coordinate, got {_shown(value)}")
+    return arr
 
 
 def _target(data: dict, key: str) -> TargetMsg:
     position = _number_list(data, "position", 3, key, MAX_POSITION_M)
     obj = _number_list(data, "object", 3, key, MAX_POSITION_M) if data.get("object") is not None else None
-    quat = None
-    if data.get("quat") is not None:
-        quat = _number_list(data, "quat", 4, key, 1.0 + 1e-3)
-        norm = float(np.linalg.norm(quat))
-        if not abs(norm - 1.0) <= 1e-3:
-            raise ProtocolError(f"field 'quat' must be a unit quaternion (x, y, z, w), its norm is {norm:.6g}", key)
-        quat = quat / norm
+    quat = _number_list(data, "quat", 4, key, 1.0 + 1e-3) if data.get("quat") is not None else None  # unit: TargetMsg
     hold = data.get("hold", False)
     if not isinstance(hold, bool):
         raise ProtocolError(f"field 'hold' must be true or false, got {_shown(hold)}", key)
@@ -529,23 +563,25 @@ class GraspMsg:
     """A grasp selection (the name is checked against the loaded grasp set by the service)."""
 
     grasp: str
-    seq: int | None
-    stamp: float | None
+    seq: int | None = None
+    stamp: float | None = None
     sender: str | None = None
+
+    def __post_init__(self):
+        """Raises ProtocolError: ``grasp`` is not a non-empty string of at most 64 characters."""
+        if not isinstance(self.grasp, str) or not 0 < len(self.grasp) <= 64:
+            raise ProtocolError(
+                f"field 'grasp' must be a non-empty string of at most 64 characters, got {_shown(self.grasp)}"
+            )
 
 
 def _grasp(data: dict, key: str) -> GraspMsg:
-    grasp = data.get("grasp")
-    if not isinstance(grasp, str) or not 0 < len(grasp) <= 64:
-        raise ProtocolError(
-            f"field 'grasp' must be a non-empty string of at most 64 characters, got {_shown(grasp)}", key
-        )
     seq, stamp, sender = (
         _optional_int(data, "seq", key),
         _optional_float(data, "stamp", key),
         _optional_sender(data, key),
     )
-    return GraspMsg(grasp, seq, stamp, sender)
+    return GraspMsg(data.get("grasp"), seq, stamp, sender)  # type: ignore[arg-type]  # GraspMsg checks it
 
 
 def decode_grasp(payload, key: str = "") -> GraspMsg:
@@ -557,7 +593,7 @@ def decode_grasp(payload, key: str = "") -> GraspMsg:
 class ResetMsg:
     """Start a new episode."""
 
-    seq: int | None
+    seq: int | None = None
     sender: str | None = None
 
 

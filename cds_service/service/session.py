@@ -80,7 +80,7 @@ def open_session(section: ZenohSection):
         said = _without_sources(str(exc).splitlines()[0])
         hint = _taken_hint(said) or refusal_hint(section)
         raise ConfigError(
-            f"cannot open a zenoh session ({endpoints_text(section)}): {said.rstrip('.')}.{' ' + hint if hint else ''}"
+            f"cannot open a zenoh session ({endpoints_text(section)}): {said.rstrip('.!')}.{' ' + hint if hint else ''}"
         ) from None
 
 
@@ -161,14 +161,16 @@ def refusal_hint(section: ZenohSection) -> str:
 
 
 def peer_of(section: ZenohSection) -> ZenohSection:
-    """Settings for a tool that joins the service: no listening, connect to its endpoints.
+    """Settings for a tool that joins the service: a Zenoh client of it, listening nowhere.
 
     With explicit ``connect`` endpoints (a router), those are used; otherwise the
-    service's ``listen`` endpoints. A router deployment uses client mode.
+    service's ``listen`` endpoints. Always client mode: the service (a peer or a
+    router) forwards between its clients, so a recorder, a monitor or a viewer
+    connected to it sees the robot's joint states and the operators' targets, which
+    two Zenoh peers would not forward for one another.
     """
     connect = section.connect or section.listen
-    mode = "client" if section.mode in ("client", "router") or section.connect else "peer"
-    return dataclasses.replace(section, mode=mode, listen=[], connect=list(connect))
+    return dataclasses.replace(section, mode="client", listen=[], connect=list(connect))
 
 
 def wait_for_subscriber(publisher, timeout_s: float, stop: threading.Event | None = None) -> bool:

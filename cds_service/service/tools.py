@@ -158,19 +158,29 @@ def _fmt(v, digits=3) -> str:
     return f"{v:.{digits}f}"
 
 
+def _event_line(msg: dict) -> str:
+    """``sim: lifted cylinder at t=5.210 (2.1 cm up) at [x y z]``: one sim event, as the monitor prints it."""
+    extra = ""
+    if msg.get("height_m") is not None:
+        extra = f" ({100 * msg['height_m']:.1f} cm up)"
+    elif msg.get("links"):
+        extra = f" (touching {', '.join(msg['links'])})"
+    return f"sim: {msg.get('event')} {msg.get('object')} at t={_fmt(msg.get('time'))}{extra} at {_fmt(msg.get('position'))}"
+
+
 def monitor(config: Config, count: int | None = None, timeout_s: float | None = None, out=print) -> int:
-    """Print the service's status (one line per status message) and its errors, until Ctrl-C.
+    """Print the service's status (one line per status message), its errors and the sim's events, until Ctrl-C.
 
     With ``count``, it stops after that many status lines (the statuses queued beyond it are not
-    printed); a rejection's line does not count.
+    printed); a rejection's line and an event's (``sim: lifted cylinder ...``) do not count.
     """
     keys = Keys(config.service.robot_id)
     session = open_session(peer_of(config.zenoh))
     lines = {"n": 0}
     events = []
     subs = [
-        session.declare_subscriber(keys.status, lambda s: events.append(("status", s.payload.to_bytes()))),
-        session.declare_subscriber(keys.errors, lambda s: events.append(("error", s.payload.to_bytes()))),
+        session.declare_subscriber(key, lambda s, kind=kind: events.append((kind, s.payload.to_bytes())))
+        for kind, key in (("status", keys.status), ("error", keys.errors), ("event", keys.sim_events))
     ]
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
     try:
@@ -181,12 +191,17 @@ def monitor(config: Config, count: int | None = None, timeout_s: float | None = 
                 if kind == "error":
                     out(f"REJECTED {msg['key']}: {msg['reason']}")
                     continue
+                if kind == "event":
+                    out(_event_line(msg))
+                    continue
                 xi_f = (msg.get("xi_s") or {}).get("fingers")
                 out(
                     f"t={_fmt(msg.get('time'))} {msg['phase']:<9} grasp={msg['grasp']:<16} "
                     f"xi_m={_fmt(msg.get('xi_m'))} |xi_f|max={_fmt(max(map(abs, xi_f)) if xi_f else None, 2)} "
                     f"alpha={msg['alpha']:.2f} beta={msg['beta']:.2f} tick={msg['compute_ms']:.2f}ms"
                     + (" WATCHDOG" if msg.get("watchdog") else "")
+                    + (f" ({msg['blocked']})" if msg.get("blocked") else "")
+                    + (f" ({msg['stalled']})" if msg.get("stalled") else "")
                     + (" (recomputed for a message)" if msg.get("recomputed") else "")
                     + (" (advanced for a message)" if msg.get("advanced") else "")
                 )
@@ -214,14 +229,15 @@ def health(config: Config, timeout_s: float = 3.0, out=print) -> int:
 
 def record(config: Config, path, duration_s: float | None = None, out=print) -> int:
     """Record the robot's traffic to ``path`` (MCAP) for ``duration_s`` seconds, or until Ctrl-C."""
-    from .bridges.recording import Recorder
+    from .bridges.recording import Recorder, check_extras
 
+    try:
+        check_extras()  # before any session opens: a missing package is said first
+    except ImportError as exc:
+        raise CDSError(f"cds record needs the ros2 extra: pip install 'cds_service[ros2]' ({exc})") from None
     session = open_session(peer_of(config.zenoh))
     try:
-        try:
-            rec = Recorder(session, config.service.robot_id, path, ros2=config.ros2 if config.ros2.enabled else None)
-        except ImportError as exc:
-            raise CDSError(f"cds record needs the ros2 extra: pip install 'cds_service[ros2]' ({exc})") from None
+        rec = Recorder(session, config.service.robot_id, path, ros2=config.ros2 if config.ros2.enabled else None)
         with rec:
             out(f"recording cds/{config.service.robot_id}/** to {path} (Ctrl-C to stop)")
             try:
@@ -234,20 +250,40 @@ def record(config: Config, path, duration_s: float | None = None, out=print) -> 
         out(f"wrote {path}: {counts or 'nothing received'}")
         if rec.undecodable:
             out(f"  ({rec.undecodable} message(s) could not be decoded and were left out)")
-        if rec.counts.get("joint_command") and not rec.counts.get("joint_state"):
-            out(
-                "  no joint states, only the service's output: Zenoh peers do not forward for one another;"
-                " record through a router, or run the service as one (cds serve --mode router)"
-            )
+        for line in _unseen(rec.counts, rec.keys):
+            out("  " + line)
     finally:
         session.close()
     return 0 if rec.counts else 1
 
 
+def _unseen(counts: dict[str, int], keys) -> list[str]:
+    """What a recording lacks, one line a stream: the key it listened on and what would bring it."""
+    said = []
+    if counts and not counts.get("joint_state"):
+        said.append(
+            f"no joint states on {keys.joint_state}: no robot streamed to this recorder's router or service"
+            " (connect the robot, as the recorder, to the service or router: cds sim --connect ENDPOINT)"
+        )
+    if counts and not counts.get("joint_command"):
+        said.append(f"no joint commands on {keys.joint_command}: the service did not tick (is a robot streaming?)")
+    if not counts.get("events"):
+        said.append(
+            f"no target, grasp or reset on {keys.target}, {keys.grasp} or {keys.reset}: none was sent while"
+            " recording, so there is nothing to replay"
+        )
+    return said
+
+
 def replay(config: Config, path, speed: float = 1.0, out=print) -> int:
     """Send a recording's targets, grasps and resets to the service, spaced as recorded."""
     from .bridges.recording import replay as replay_events
+    from .bridges.recording import replayable
 
+    try:
+        replayable(path)  # a file with nothing to send is refused before any session opens
+    except ImportError as exc:
+        raise CDSError(f"cds replay needs the ros2 extra: pip install 'cds_service[ros2]' ({exc})") from None
     session = open_session(peer_of(config.zenoh))
     try:
         n = replay_events(session, config.service.robot_id, path, speed=speed, out=out)

@@ -3,8 +3,10 @@
 Lockstep (default): publish the joint state, wait for the command answering it,
 apply it, step the physics one control period. Commands the simulator refuses
 (wrong length, NaN/inf, outside the limits) are reported on ``cds/<id>/sim/errors``
-and the robot holds its last accepted command. Object poses go out on
-``cds/<id>/sim/objects``. Like the service, nothing is published from a callback.
+and the robot holds its last accepted command. In real time the placed objects'
+positions go out on ``cds/<id>/sim/objects`` ten times a second and what happens to
+them (placed, contact, lifted, dropped, fell: :mod:`~cds_service.sim.outcome`) on
+``cds/<id>/sim/events``. Like the service, nothing is published from a callback.
 """
 
 from __future__ import annotations
@@ -17,9 +19,13 @@ from ..errors import CDSError, ProtocolError
 from ..service.protocol import decode_joint_command, encode_json
 from ..service.session import peer_of
 from .kinematic_robot import KinematicRobot
+from .outcome import ObjectWatch
 from .world import SimWorld
 
-__all__ = ["SimClient"]
+__all__ = ["SimClient", "OBJECTS_EVERY_S"]
+
+#: How often the placed objects' positions are published in real time [s].
+OBJECTS_EVERY_S = 0.1
 
 
 class SimClient(KinematicRobot):
@@ -40,6 +46,9 @@ class SimClient(KinematicRobot):
         self.config = config
         self.pub_sim_errors = self.session.declare_publisher(self.keys.sim_errors)
         self.pub_objects = self.session.declare_publisher(self.keys.objects)
+        self.pub_events = self.session.declare_publisher(self.keys.sim_events)
+        #: The objects placed with :meth:`place_object` and what happens to them (real time).
+        self.watch = ObjectWatch(self.world)
         self._token = self.session.liveliness().declare_token(self.keys.sim_alive)
         self.rejected = 0
 
@@ -61,6 +70,7 @@ class SimClient(KinematicRobot):
         applied = self.apply(cmd)
         self.world.step()
         self.t += self.dt
+        self._report_objects()
         return applied
 
     def fresh_world(self) -> SimWorld:
@@ -78,6 +88,7 @@ class SimClient(KinematicRobot):
                 self.config.sim, dt=old.dt, profile=self.config.robot.profile, side=self.config.service.side
             )
             old.close()
+            self.watch = ObjectWatch(self.world)
         return self.world
 
     def apply(self, cmd):
@@ -91,10 +102,15 @@ class SimClient(KinematicRobot):
         return cmd
 
     def publish_objects(self) -> None:
-        """Object positions in the world frame [m]."""
-        self.pub_objects.put(
-            encode_json({"time": self.t, "objects": {n: self.world.object_position(n) for n in self.world.objects}})
-        )
+        """The placed objects' positions in the world frame [m] (:meth:`place_object`)."""
+        self.pub_objects.put(encode_json({"v": 1, "time": self.t, "objects": self.watch.poses()}))
+
+    def place_object(self, name: str, position) -> dict:
+        """Put object ``name`` on its stand at ``position`` [m], watch it, and publish its ``placed`` event."""
+        event = self.watch.place(name, position, self.t)
+        self.pub_events.put(encode_json(event))
+        self.publish_objects()
+        return event
 
     def run_realtime(self, duration_s: float | None = None, *, clock=time.monotonic, sleep=time.sleep) -> None:
         """Stream states and apply the latest command at the control rate, on the wall clock.
@@ -119,8 +135,19 @@ class SimClient(KinematicRobot):
                     self.pub_sim_errors.put(encode_json({"key": self.keys.joint_command, "reason": str(exc)}))
             self.world.step()
             self.t += self.dt
+            self._report_objects()
             next_tick += self.dt
             sleep(max(0.0, next_tick - clock()))
+
+    def _report_objects(self) -> None:
+        """Publish the watched objects' events, and their positions every tenth of a second."""
+        if not self.watch.placed:
+            return
+        for event in self.watch.update(self.t):
+            self.pub_events.put(encode_json(event))
+        every = max(1, round(OBJECTS_EVERY_S / self.dt))
+        if round(self.t / self.dt) % every == 0:
+            self.publish_objects()
 
     def close(self) -> None:
         """Undeclare, close the session and the physics client."""

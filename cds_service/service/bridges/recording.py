@@ -57,7 +57,7 @@ from .ros2 import (
     topic_key,
 )
 
-__all__ = ["Recorder", "replay", "read_events"]
+__all__ = ["Recorder", "check_extras", "replay", "replayable", "read_events"]
 
 _CHANNELS = {  # native key suffix -> (channel suffix under the namespace, ROS type)
     "joint_state": ("joint_states", JOINT_STATE),
@@ -79,6 +79,12 @@ def _writer_cls():
     except ImportError as exc:  # pragma: no cover - depends on the installed extras
         raise ImportError("recording needs mcap: pip install 'cds_service[ros2]'") from exc
     return Writer
+
+
+def check_extras() -> None:
+    """Raise ImportError (naming the package) unless the recorder's extras are installed."""
+    _writer_cls()
+    Ros2Codec()
 
 
 class Recorder:
@@ -245,6 +251,33 @@ def read_events(path: str | Path) -> list[tuple[int, str, dict]]:
     return events
 
 
+def _topics(path: str | Path) -> list[str]:
+    """The channels of a recording that carry at least one message, in order."""
+    from mcap.reader import make_reader
+
+    with Path(path).open("rb") as f:
+        summary = make_reader(f).get_summary()
+    if summary is None:
+        return []
+    counts = summary.statistics.channel_message_counts if summary.statistics else {}
+    return sorted(c.topic for i, c in summary.channels.items() if counts.get(i, 0))
+
+
+def replayable(path: str | Path) -> list[tuple[int, str, dict]]:
+    """A recording's events (:func:`read_events`), refused by name when there is none to send.
+
+    Raises:
+        CDSError: the file holds no target, grasp or reset.
+    """
+    events = read_events(path)
+    if not events:
+        raise CDSError(
+            f"{path}: no target, grasp or reset recorded (the channels with messages:"
+            f" {', '.join(_topics(path)) or 'none'}; none ends in /{EVENTS_CHANNEL}), so there is nothing to replay"
+        )
+    return events
+
+
 def replay(session, robot_id: str, path: str | Path, speed: float = 1.0, out=print) -> int:
     """Send a recording's targets, grasps and resets to a service, spaced as recorded (÷ ``speed``).
 
@@ -259,9 +292,7 @@ def replay(session, robot_id: str, path: str | Path, speed: float = 1.0, out=pri
     """
     if not speed > 0:
         raise CDSError(f"speed must be > 0, got {speed}")
-    events = read_events(path)
-    if not events:
-        raise CDSError(f"{path}: no target, grasp or reset recorded (channel <ns>/{EVENTS_CHANNEL})")
+    events = replayable(path)
     keys = Keys(robot_id)
     pubs = {name: session.declare_publisher(getattr(keys, name)) for name in _EVENTS}
     for name, pub in pubs.items():

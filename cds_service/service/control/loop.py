@@ -16,6 +16,7 @@ errors key) and changes nothing but the rejection count; the loop never raises o
 from __future__ import annotations
 
 import dataclasses
+import difflib
 import logging
 import math
 import time
@@ -26,7 +27,7 @@ import numpy as np
 from ...cds.coupling import norm_with_tolerance
 from ...cds.grasp_set import GraspSet
 from ...config import Config
-from ...errors import ConfigError
+from ...errors import CDSError, ConfigError
 from ...kinematics.body import Body, Reach
 from ...kinematics.profile import ArmProfile, RobotProfile, load_profile
 from ..protocol import Keys, excerpt
@@ -84,8 +85,7 @@ class ControlLoop:
             grasp_set = _with_arrival_tolerance(grasp_set, svc.arrival_tolerance_m)
         self.grasp_set = grasp_set
         self.setup = _setup(self.config, grasp_set, self.keys, self.ik, dt, self.profile, self.arm)
-        grasp = svc.initial_grasp or grasp_set.names[0]
-        grasp_set[grasp]  # raises on an unknown grasp
+        grasp = svc.initial_grasp or grasp_set.names[0]  # known: _robot checked it
         self.state = LoopState.fresh(self.setup.new_controller(grasp))
         self.unix_clock: Callable[[], float] = time.time
         self.last_error: dict | None = None
@@ -212,29 +212,78 @@ class ControlLoop:
 
 
 def _robot(config: Config, grasp_set: GraspSet) -> tuple[RobotProfile, ArmProfile]:
-    """The configured robot profile and arm.
-
-    Raises:
-        ConfigError: a grasp set learned for another hand (both motor counts), or a grasp the
-            lift is to skip (``rise_skip_grasps``) that neither the grasp set nor the profile has.
-    """
+    """The configured robot profile and arm (:func:`check_model` first)."""
+    check_model(config, grasp_set)
     profile = load_profile(config.robot.profile)
-    arm = profile.arm(config.service.side)
-    robot = profile.name
-    for name in config.service.rise_skip_grasps:
-        if name not in grasp_set.names and name not in profile.grasps:
-            raise ConfigError(
-                f"[service] rise_skip_grasps = {config.service.rise_skip_grasps}: no grasp {name!r} in the grasp set"
-                f" ({', '.join(grasp_set.names)}) or in robot {robot!r}'s profile ({', '.join(profile.grasps)})"
-            )
-    for name in grasp_set.names:
-        n = len(grasp_set[name].final_fingers)
-        if n != arm.hand.n_motors:
-            raise ConfigError(
-                f"grasp {name!r} of the grasp set has {n} finger motors; robot {robot!r} (arm {arm.name!r})"
-                f" has {arm.hand.n_motors} ({', '.join(arm.hand.motors)}): learn the grasp set from its demonstrations"
-            )
-    return profile, arm
+    return profile, profile.arm(config.service.side)
+
+
+def check_model(config: Config, grasp_set: GraspSet) -> None:
+    """Raise ConfigError with every problem :func:`model_problems` finds, in one message."""
+    problems = model_problems(config, grasp_set)
+    if len(problems) == 1:
+        raise ConfigError(problems[0])
+    if problems:
+        head = f"{len(problems)} problems with the configuration and the grasp set:"
+        raise ConfigError("\n  ".join([head, *problems]))
+
+
+def model_problems(config: Config, grasp_set: GraspSet) -> list[str]:
+    """What keeps ``config`` from running ``grasp_set`` on its robot, one line a problem (empty: nothing).
+
+    The robot's profile and arm (``[service] side``), the grasp set's hand against the
+    arm's (its finger motors), and every grasp the configuration names
+    (``initial_grasp``, ``rise_skip_grasps``, ``pinch_grasps``) against the grasp set
+    (and, for the lift's and the frame's lists, the profile's grasps: a list may name a
+    grasp of the robot that this grasp set lacks). ``cds config --check F --model M`` and
+    the service's start report the same lines.
+    """
+    try:
+        profile = load_profile(config.robot.profile)
+        arm = profile.arm(config.service.side)
+    except CDSError as exc:
+        return [f"[robot] profile = {config.robot.profile!r}, [service] side = {config.service.side!r}: {exc}"]
+    robot, names, problems = profile.name, grasp_set.names, []
+    defaults = type(config.service)()
+    wrong = [n for n in names if len(grasp_set[n].final_fingers) != arm.hand.n_motors]
+    if wrong:
+        n = len(grasp_set[wrong[0]].final_fingers)
+        problems.append(
+            f"the grasp set's grasps {wrong} have {n} finger motors; robot {robot!r} (arm {arm.name!r}) has"
+            f" {arm.hand.n_motors} ({', '.join(arm.hand.motors)}): learn the grasp set from its demonstrations"
+        )
+    if config.service.initial_grasp and config.service.initial_grasp not in names:
+        problems.append(
+            f"[service] initial_grasp = {config.service.initial_grasp!r}: no such grasp in the grasp set"
+            + _nearest(config.service.initial_grasp, names)
+        )
+    for key in ("rise_skip_grasps", "pinch_grasps"):
+        listed = getattr(config.service, key)
+        if listed == getattr(defaults, key):
+            continue  # the default names a grasp a robot may not have: it is no one's mistake
+        for name in listed:
+            if name not in names and name not in profile.grasps:
+                problems.append(
+                    f"[service] {key} = {listed}: no grasp {name!r} in the grasp set ({', '.join(names)})"
+                    f" or in the profile of robot {robot!r} ({', '.join(profile.grasps)})"
+                    + _nearest(name, [*names, *profile.grasps])
+                )
+    return problems
+
+
+def _nearest(name: str, known) -> str:
+    """``: did you mean ...?`` for the grasps nearest ``name`` (whole, or its start: "powr" is "power_..."), else the list."""
+    known = list(dict.fromkeys(known))
+
+    def score(k: str) -> float:
+        whole = difflib.SequenceMatcher(None, name, k).ratio()
+        return max(whole, difflib.SequenceMatcher(None, name, k[: len(name) + 1]).ratio())
+
+    best = max(map(score, known), default=0.0)
+    near = [k for k in known if score(k) == best]
+    if best < 0.75:
+        return f"; its grasps: {', '.join(known)}"
+    return f": did you mean {near[0]!r}?" if len(near) == 1 else f": did you mean one of {', '.join(map(repr, near))}?"
 
 
 def _setup(

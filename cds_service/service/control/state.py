@@ -241,6 +241,9 @@ class LoopState:
         blocked_watch: While the IK holds a reach back (the body, the table, the joints' limits):
             (the robot's time it began [s], the hand's distance to the target then [m]);
             ``blocked`` why the reach ended in phase ``blocked`` (None: it did not).
+        stall_watch: While reaching: (the robot's time the window began [s], the hand's distance
+            to the target then [m], how far the master asked the hand to move since [m]);
+            ``stalled`` what the last full window found when the hand did not follow (None: it did).
         faults, restarts, rejected: Ticks that failed, joint-state senders seen to restart,
             messages rejected.
         seqs: The last ``seq`` of each (key, sender), least recently heard first (at most
@@ -264,6 +267,8 @@ class LoopState:
     last_ik: IKReport | None = None
     blocked_watch: tuple[float, float] | None = None
     blocked: str | None = None
+    stall_watch: tuple[float, float, float] | None = None
+    stalled: str | None = None
     alpha_beta: tuple[float, float] = (1.0, 1.0)
     faults: int = 0
     restarts: int = 0

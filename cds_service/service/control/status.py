@@ -10,7 +10,11 @@ __all__ = ["status_record"]
 
 
 def status_record(s: LoopState, compute_ms: float, recomputed: bool = False, advanced: bool = False) -> dict:
-    """The status record of state ``s``; ``compute_ms`` is the previous tick's compute time, as documented."""
+    """The status record of state ``s``; ``compute_ms`` is the previous tick's compute time, as documented.
+
+    Plain Python values, as the published JSON has them (vectors are lists), so a caller of
+    :meth:`~.loop.ControlLoop.tick` reads the same record a subscriber decodes.
+    """
     ctrl = s.controller
     robot = s.robot
     status: dict[str, Any] = {
@@ -29,7 +33,7 @@ def status_record(s: LoopState, compute_ms: float, recomputed: bool = False, adv
         "compute_ms": compute_ms,
         "recomputed": recomputed,
         "advanced": advanced,
-        "target": s.target_world,
+        "target": None if s.target_world is None else s.target_world.tolist(),
         "target_seq": s.applied_seqs[0],
         "grasp_seq": s.applied_seqs[1],
         "state_seq": robot.seq if robot else None,
@@ -37,12 +41,13 @@ def status_record(s: LoopState, compute_ms: float, recomputed: bool = False, adv
         "restarts": s.restarts,
         "faults": s.faults,
         "blocked": s.blocked if s.phase == "blocked" else None,
+        "stalled": s.stalled if s.phase == "reaching" else None,
     }
     if ctrl.started:
         cds = ctrl.state
         status.update(
-            xi_m=cds.xi_m,
-            xi_s={"fingers": cds.xi_s[0], "orientation": cds.xi_s[1]},
+            xi_m=cds.xi_m.tolist(),
+            xi_s={"fingers": cds.xi_s[0].tolist(), "orientation": cds.xi_s[1].tolist()},
             converged=cds.converged,
             hand_speed=ctrl.mean_hand_speed,
         )

@@ -162,6 +162,8 @@ def _apply(setup, ik, s: LoopState, target: TargetIn | None, grasp: GraspIn | No
             ctrl.set_grasp(grasp.grasp)
         else:
             ctrl.grasp = grasp.grasp
+        if s.phase == "converged":  # the next tick judges convergence afresh, on the new grasp
+            s = s.replace(phase="reaching")
     if target is None:
         return s.replace(controller=ctrl, applied_seqs=(target_seq, grasp_seq)), True
     s = s.replace(controller=ctrl, applied_seqs=(target.seq, grasp_seq), target_world=target.position)
@@ -183,6 +185,8 @@ def _apply(setup, ik, s: LoopState, target: TargetIn | None, grasp: GraspIn | No
         ctrl.reset(p_task_hand, R_task_hand, _fingers_motors(setup, q_start), *goal)
         s = s.replace(phase="reaching", blocked_watch=None, blocked=None)
     moved = ctrl.set_target(*goal, object_pos=p_task_object)  # after a reset: the same target, only the object
+    if started or moved:  # the stall watch measures progress towards one target
+        s = s.replace(stall_watch=None, stalled=None)
     return s, started or moved or grasp is not None
 
 
@@ -222,9 +226,13 @@ def _command(setup: LoopSetup, ik: HandIK, s: LoopState, q_start: np.ndarray) ->
         q, report = ik.solve(start, goal)
         q = q.copy()
         q[setup.fingers_idx] = fingers
-        phase = "converged" if cmd.converged else "reaching"
+        # Converged stays converged until a new target or grasp: the master, closed on the measured
+        # hand, speeds up again whenever the hand is pushed (the object, the fingers closing on it).
+        phase = "converged" if cmd.converged or s.phase == "converged" else "reaching"
         s = s.replace(controller=ctrl, phase=phase, last_ik=report, alpha_beta=(cmd.alpha, cmd.beta))
-        s = _watch_blocked(setup, s, report, R_world_task @ p_task_hand)
+        p_world_hand = R_world_task @ p_task_hand
+        s = _watch_blocked(setup, s, report, p_world_hand)
+        s = _watch_stall(setup, s, cmd.state.xi_m_dot, p_world_hand)
         return (_held(setup, s), s) if s.phase == "blocked" else (q, s)
     if s.phase == "carrying":
         # Carrying is not a CDS reach: a straight move at a gentle capped speed, so that
@@ -273,6 +281,42 @@ def _watch_blocked(setup: LoopSetup, s: LoopState, report, p_world_hand: np.ndar
     off = f", {math.degrees(report.orientation_error):.0f} deg off the grasp's orientation" if turned else ""
     blocked = f"{why}: the hand stops {mm} short of the target{off}"
     return s.replace(phase="blocked", blocked_watch=None, blocked=blocked)
+
+
+#: A window asking the hand to move less than this [m] says nothing of a stall (a reach's last millimetres).
+STALL_ASKED_M = 0.002
+#: A hand that came less than this [m] nearer the target over a window, asked to move, has stalled.
+STALL_CAME_M = 0.001
+
+
+def _watch_stall(setup: LoopSetup, s: LoopState, xi_m_dot, p_world_hand: np.ndarray) -> LoopState:
+    """``s`` with ``stalled`` said (or cleared) at the end of each ``stalled_after_s`` window of a reach.
+
+    Stalled: over the window the master asked the hand to move at least :data:`STALL_ASKED_M`
+    (its speed, integrated), and the measured hand came less than :data:`STALL_CAME_M` nearer
+    the target (a robot that lags its commands still comes nearer: a real one's reach asks
+    twice what it covers in its fastest second). The robot is not following, for a reason outside the IK (which ``blocked`` covers):
+    the physics (gravity against the joints' gains, an object pressed on), something holding the
+    hand. The reach goes on (a grasp pressing on its object keeps closing); the status says how
+    far short the hand stands.
+    """
+    if s.phase != "reaching" or s.target_world is None:
+        return s if s.stall_watch is None and s.stalled is None else s.replace(stall_watch=None, stalled=None)
+    distance = float(np.linalg.norm(p_world_hand - s.target_world))
+    asked_now = 0.0 if xi_m_dot is None else float(np.linalg.norm(xi_m_dot)) * setup.dt
+    since, then, asked = s.stall_watch if s.stall_watch is not None else (s.time, distance, 0.0)
+    asked += asked_now
+    window = setup.config.service.stalled_after_s
+    if s.time - since < window - 1e-9:
+        return s.replace(stall_watch=(since, then, asked))
+    came = then - distance
+    stalled = None
+    if asked >= STALL_ASKED_M and came < STALL_CAME_M:
+        stalled = (
+            f"stalled {1e3 * distance:.1f} mm short of the target: the hand came {1e3 * max(came, 0.0):.1f} mm"
+            f" nearer in {window:g} s where the reach asked {1e3 * asked:.1f} mm (the robot does not follow the commands)"
+        )
+    return s.replace(stall_watch=(s.time, distance, 0.0), stalled=stalled)
 
 
 def _held(setup: LoopSetup, s: LoopState) -> np.ndarray:
