@@ -24,6 +24,7 @@ The physics client is made inside each worker and never leaves it.
 from __future__ import annotations
 
 import contextlib
+import logging
 import os
 import signal
 import socket
@@ -48,6 +49,9 @@ TRIAL_RETRIES = 3
 
 
 def _ray():
+    # Token authentication, said (Ray reads it at import): a node of ours asks every other for the
+    # token, and Ray does not warn on each start that it chose it by default.
+    os.environ.setdefault("RAY_AUTH_MODE", "token")
     try:
         import ray
     except ImportError as exc:  # the sweep extra
@@ -69,12 +73,34 @@ def init(address: str | None = None, num_cpus: int | None = None) -> None:
     # worker would only fight the next worker for its core.
     env = {"env_vars": {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}}
     if address:
-        ray.init(address=address, runtime_env=env, log_to_driver=False)
+        # A cluster of ours on this machine (LocalCluster: its nodes at LOOPBACK): the driver joins on it too.
+        loopback = {"_node_ip_address": LOOPBACK} if _host(address) == LOOPBACK else {}
+        ray.init(address=address, runtime_env=env, log_to_driver=False, logging_level=logging.WARNING, **loopback)
     else:
         if num_cpus is None:
             num_cpus = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1
-        # "local": a new instance of our own, never one a past `ray start` left on this machine.
-        ray.init(address="local", num_cpus=num_cpus, include_dashboard=False, runtime_env=env, log_to_driver=False)
+        # "local": a new instance of our own, never one a past `ray start` left on this machine; its
+        # node address on loopback, so that its GCS, raylet and workers talk on loopback only.
+        ray.init(
+            address="local",
+            num_cpus=num_cpus,
+            include_dashboard=False,
+            runtime_env=env,
+            log_to_driver=False,
+            logging_level=logging.WARNING,  # not "Started a local Ray instance." on every run
+            _node_ip_address=LOOPBACK,
+        )
+
+
+#: The node address of every Ray this project starts on one machine (local runs, tests, benchmarks).
+#: A loopback address, but not 127.0.0.1: Ray 2.60 turns 127.0.0.1 (and "localhost") given as a node
+#: address into the machine's own address (``resolve_ip_for_localhost``), any other it keeps.
+LOOPBACK = "127.0.0.2"
+
+
+def _host(address: str) -> str:
+    """The host of a Ray address (``host:port``, ``ray://host:port``)."""
+    return address.split("://", 1)[-1].rsplit(":", 1)[0].strip("[]")
 
 
 def cluster_cpus() -> int:
@@ -135,8 +161,10 @@ def run_actors(
     One actor per ``cpus`` CPUs of the cluster (or ``workers``), each given its next task
     when it returns one: the next in order, preferring one of the same ``group`` as its
     last (an actor that keeps state per group, a simulation rig per mode, say, rebuilds it
-    less). An actor whose process dies is restarted with the same ``args`` and its task run
-    again, up to :data:`TRIAL_RETRIES` times; after that ``lost(exc)`` is its result (the
+    less). An actor whose process dies is restarted, built again from ``args`` (they go
+    with every task: Ray keeps a task's arguments for its retry, not an actor's creation
+    arguments, ray-project/ray#53727), and its task run again, up to
+    :data:`TRIAL_RETRIES` times; after that ``lost(exc)`` is its result (the
     exception is raised without ``lost``). The actors are closed (their ``close`` method,
     when they have one) and stopped at the end, also when the caller stops early.
     """
@@ -145,16 +173,19 @@ def run_actors(
     init(address)
     ray = _ray()
     n = min(workers or max(1, int(cluster_cpus() // cpus)), len(tasks))
-    cls = ray.remote(num_cpus=cpus, max_restarts=-1, max_task_retries=TRIAL_RETRIES)(actor)
-    refs = [ray.put(a) for a in args]  # held here for the whole run: a restarted actor gets them again
-    actors = [cls.remote(*refs) for _ in range(n)]
+    host = ray.remote(num_cpus=cpus, max_restarts=-1, max_task_retries=TRIAL_RETRIES)(_Host)
+    # The arguments travel with every task, not with the actor's creation: an actor's creation
+    # arguments in the object store are not kept for its restart (ray-project/ray#53727), a task's
+    # are. A restarted actor builds ``actor(*args)`` again from the next task it is given.
+    shared = ray.put(tuple(args))
+    actors = [host.remote(actor, method) for _ in range(n)]
     todo = _Queue(tasks, group or (lambda _t: None))
     running: dict = {}
     try:
         for a in actors:
             if todo:
                 i = todo.take(None)
-                running[getattr(a, method).remote(tasks[i])] = (i, a)
+                running[a.run.remote(shared, tasks[i])] = (i, a)
         while running:
             ready, _ = ray.wait(list(running), num_returns=1)
             i, a = running.pop(ready[0])
@@ -166,10 +197,27 @@ def run_actors(
                 out = lost(exc)
             if todo:
                 j = todo.take(i)
-                running[getattr(a, method).remote(tasks[j])] = (j, a)
+                running[a.run.remote(shared, tasks[j])] = (j, a)
             yield i, out
     finally:
         _stop(actors, closing=hasattr(actor, "close"))
+
+
+class _Host:
+    """One pool actor: ``actor(*args)``, built from the first task's ``args``, runs every task's ``method``."""
+
+    def __init__(self, actor: type, method: str):
+        self._actor, self._method, self._obj = actor, method, None
+
+    def run(self, args: tuple, task):
+        if self._obj is None:
+            self._obj = self._actor(*args)
+        return getattr(self._obj, self._method)(task)
+
+    def close(self) -> None:
+        close = getattr(self._obj, "close", None)
+        if close is not None:
+            close()
 
 
 class _Queue:
@@ -220,7 +268,7 @@ class LocalCluster:
 
     def __init__(self, port: int | None = None, cpus: int = 1):
         self.port = port or _free_port()
-        self.address = f"127.0.0.1:{self.port}"
+        self.address = f"{LOOPBACK}:{self.port}"
         self.env = dict(os.environ, RAY_AUTH_MODE="token")
         self.env.pop("RAY_ADDRESS", None)
         self._nodes: list[subprocess.Popen] = []
@@ -234,7 +282,7 @@ class LocalCluster:
 
     def _start(self, args: list[str], cpus: int) -> None:
         ray_bin = str(Path(sys.executable).with_name("ray"))
-        cmd = [ray_bin, "start", *args, "--num-cpus", str(cpus), "--block"]
+        cmd = [ray_bin, "start", *args, "--node-ip-address", LOOPBACK, "--num-cpus", str(cpus), "--block"]
         self._nodes.append(
             subprocess.Popen(cmd, env=self.env, start_new_session=True, stdout=subprocess.DEVNULL,
                              stderr=subprocess.DEVNULL)
@@ -248,12 +296,12 @@ class LocalCluster:
         """Wait until ``nodes`` nodes are alive (asked by a driver of its own, so any process may wait)."""
         probe = (
             "import sys, time, ray\n"
-            "ray.init(address=sys.argv[1], log_to_driver=False)\n"
+            "ray.init(address=sys.argv[1], log_to_driver=False, _node_ip_address=sys.argv[3])\n"
             "while sum(1 for n in ray.nodes() if n.get('Alive')) < int(sys.argv[2]):\n"
             "    time.sleep(0.2)\n"
         )
         try:
-            subprocess.run([sys.executable, "-c", probe, self.address, str(nodes)], env=self.env, check=True,
+            subprocess.run([sys.executable, "-c", probe, self.address, str(nodes), LOOPBACK], env=self.env, check=True,
                            timeout=timeout_s, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
         except (subprocess.SubprocessError, OSError) as exc:
             raise RuntimeError(f"the local Ray cluster at {self.address} did not reach {nodes} live nodes") from exc
@@ -293,4 +341,4 @@ def _free_port() -> int:
 def _listening(port: int) -> bool:
     with socket.socket() as s:
         s.settimeout(0.5)
-        return s.connect_ex(("127.0.0.1", port)) == 0
+        return s.connect_ex((LOOPBACK, port)) == 0

@@ -6,6 +6,7 @@ sees the robot's joint states and the operator's targets). The only departure fr
 a free port (``--listen tcp/127.0.0.1:PORT`` on every command) instead of 7447.
 """
 
+import importlib.util
 import signal
 import subprocess
 import sys
@@ -83,7 +84,7 @@ def test_record_and_replay_work_in_the_default_topology_and_replay_sends_the_sam
     stack = _Stack(small_grasp_set_path)
     try:
         ep = stack.endpoint
-        rec = _start("record", "-o", str(tmp_path / "run.mcap"), "--duration", "8", "--listen", ep)
+        rec = _start("record", "-o", str(tmp_path / "run.mcap"), "--duration", "120", "--listen", ep)
         time.sleep(3)  # the recorder's session is up (it asks the service for the joint names first)
         sends = [
             ("target", "-0.37", "0.10", "-0.035"),
@@ -96,8 +97,16 @@ def test_record_and_replay_work_in_the_default_topology_and_replay_sends_the_sam
             time.sleep(0.5)
         r = _cds("health", "--listen", ep)
         assert r.returncode == 0 and r.stdout.startswith("alive: phase"), r.stdout
+        if importlib.util.find_spec("viser") is not None:  # the view extra
+            r = _cds("view", "--listen", ep, "--port", str(free_port()), "--duration", "1")
+            assert r.returncode == 0 and r.stdout.count("\n") == 1 and r.stdout.startswith("cds view: open http")
+            assert r.stderr == "", r.stderr
         r = _cds("monitor", "--listen", ep, "--count", "3")
-        assert r.returncode == 0 and len(r.stdout.splitlines()) == 3, r.stdout
+        lines = r.stdout.splitlines()  # three status lines, and the sim's events that came meanwhile
+        assert r.returncode == 0 and len([x for x in lines if x.startswith("t=")]) == 3, r.stdout
+        assert all(x.startswith(("t=", "sim: ")) for x in lines), r.stdout
+        time.sleep(0.5)
+        rec.send_signal(signal.SIGINT)  # Ctrl-C: the recorder finishes its file and says what it wrote
         out, err = rec.communicate(timeout=60)
         assert rec.returncode == 0, err
     finally:
@@ -109,8 +118,14 @@ def test_record_and_replay_work_in_the_default_topology_and_replay_sends_the_sam
     recorded = _events(tmp_path / "run.mcap")
     assert [key for key, _ in recorded] == ["target", "grasp", "target"], recorded
     assert recorded[1][1]["grasp"] == "pinch" and recorded[2][1]["hold"] is True
-    for name, (stdout, stderr) in logs.items():
+    for name, (stdout, stderr) in logs.items():  # no traceback, Rust path or library banner
         assert "Traceback" not in stderr and ".rs:" not in stderr + stdout, (name, stderr)
+        assert "build time" not in stdout + stderr, name  # PyBullet's
+    assert logs["sim"][0].splitlines()[:2] == [
+        "cds sim: waiting for the service on cds/icub/joint_state (up to 30 s)",
+        "cds sim: the cylinder stands at [-0.37, 0.1, -0.0345] (its events on cds/icub/sim/events):"
+        " `cds send target -0.37 0.1 -0.0345` reaches for it",
+    ], logs["sim"][0]
 
     # Into a fresh service: the same commands reach it (a second recorder there sees them).
     fresh = _Stack(small_grasp_set_path)

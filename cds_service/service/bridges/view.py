@@ -15,6 +15,8 @@ thread) decodes them and updates the scene, at ``rate_hz``.
 from __future__ import annotations
 
 import collections
+import contextlib
+import io
 import tempfile
 import threading
 import time
@@ -73,7 +75,8 @@ class LiveView:
         self.profile = load_profile(profile)
         self.arm = self.profile.arm(side)
         self.desc = load_description(self.profile)
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        with contextlib.redirect_stdout(io.StringIO()):  # viser's banner, whatever verbose says: we say the URL
+            self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.url = f"http://{host}:{self.server.get_port()}"
         cam = self.server.initial_camera
         cam.position, cam.look_at, cam.up = CAMERA_POSITION, CAMERA_LOOK_AT, (0.0, 0.0, 1.0)
@@ -187,7 +190,8 @@ class LiveView:
         """Stop serving and undeclare the subscriptions."""
         for s in self._subs:
             s.undeclare()
-        self.server.stop()
+        with contextlib.redirect_stdout(io.StringIO()):  # "(viser) Server stopped"
+            self.server.stop()
 
 
 def check_view_extras() -> None:
