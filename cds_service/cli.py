@@ -16,6 +16,7 @@ Sub-commands:
     cds bench loop                             the service's tick and reaction latency over Zenoh
     cds bench ros2 [--starts N]                ticks to a fresh service's first target, over ROS 2 and native
     cds bench soak [--minutes N]               the service and its clients left running: memory, rate, reaction
+    cds bench sessions [--sessions N]          the service's memory against short-lived client sessions
     cds bench fuzz [--messages N] [--json F]   hostile messages on every input key of a `cds serve` process
     cds bench alphabeta [--trials N] [--seeds K] [--json F]   recovery study of the alpha/beta fit (Fig. 9)
     cds bench turn [--placements N] [--json F]  the palm's fastest half turn at the joint velocity limits
@@ -364,6 +365,22 @@ def _cmd_bench_ros2(args) -> int:
         Path(args.markdown).parent.mkdir(parents=True, exist_ok=True)
         Path(args.markdown).write_text(markdown(rows))
     return 0 if all(r["missed"] == 0 for r in rows.values()) else 1
+
+
+def _cmd_bench_sessions(args) -> int:
+    from .bench.sessions import markdown, run
+
+    if args.sessions < 200:
+        raise ParameterError(f"--sessions must be >= 200 (100 to warm up, then the measure), got {args.sessions}")
+    results = run(args.model, sessions=args.sessions)
+    command = f"cds bench sessions --sessions {args.sessions}" + (
+        f" --markdown {args.markdown}" if args.markdown else ""
+    )
+    text = markdown(results, command)
+    print(text)
+    if args.markdown:
+        Path(args.markdown).write_text(text)
+    return 0
 
 
 def _cmd_bench_soak(args) -> int:
@@ -941,6 +958,11 @@ def _add_bench_soak_fuzz(bsub) -> None:
     soak.add_argument("--markdown", default=None, metavar="FILE", help="also write the report as markdown")
     soak.add_argument("--json", default=None, metavar="FILE", help="also write the report as JSON")
     soak.set_defaults(func=_cmd_bench_soak)
+    ses = bsub.add_parser("sessions", help="the service's memory against the number of short-lived client sessions")
+    ses.add_argument("--sessions", type=int, default=10_000, help="client sessions (default: 10000)")
+    ses.add_argument("--model", default=None, help="grasp set file with power_palm_down (default: a small one)")
+    ses.add_argument("--markdown", default=None, metavar="FILE", help="also write the report to this file")
+    ses.set_defaults(func=_cmd_bench_sessions)
     fuzz = bsub.add_parser("fuzz", help="hostile messages on every input key of a `cds serve` process")
     fuzz.add_argument("--messages", type=int, default=12_000, help="messages in all (default: 12000)")
     fuzz.add_argument("--realtime-share", type=float, default=0.3, help="share sent in real time (default: 0.3)")

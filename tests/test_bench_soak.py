@@ -41,3 +41,25 @@ def test_the_report_table_names_every_process_and_both_minutes():
     text = markdown(rep, "cds bench soak --minutes 1")
     assert "| service | 170.0 | 171.0 | 3.5 |" in text and "| | 200.00 | 2 | 0 | 0 | - | 0 |" in text
     assert "| first minute after the warm-up | 15 | 4.00 | 9.00 |" in text and "| last minute | 15 | 4.50 | - |" in text
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="/proc is Linux's")
+def test_cds_bench_sessions_runs_real_sessions_against_the_service_and_a_bare_peer(tmp_path, small_grasp_set_path):
+    pytest.importorskip("zenoh")
+    import subprocess
+
+    out = tmp_path / "sessions.md"
+    r = subprocess.run(
+        [sys.executable, "-m", "cds_service", "bench", "sessions", "--sessions", "200", "--model"]
+        + [str(small_grasp_set_path), "--markdown", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert r.returncode == 0, r.stderr[-2000:]
+    text = out.read_text()
+    # Every session of the service's run was acknowledged by it: the sessions were real, each one answered.
+    assert "| service | 100..200 |" in text and text.split("| service | 100..200 |")[1].split("\n")[0].endswith(
+        " 200 |"
+    )
+    assert "| bare zenoh peer | 100..200 |" in text and "Target: the service within 2 MB" in text

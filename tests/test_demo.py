@@ -77,6 +77,16 @@ def test_demo_runs_end_to_end_and_writes_its_outputs(tmp_path, small_grasp_set_p
         "held_hand.gif",
     ):
         assert (out / name).stat().st_size > 1000
+    # The animation: a 480 x 360 panel a mode, camera on the hand, the aperture's strip under each.
+    from PIL import Image
+
+    from cds_service.experiments.demo import STRIP_PX
+
+    with Image.open(out / "target_jump.gif") as gif:
+        assert gif.size == (3 * 480, 360 + STRIP_PX) and gif.n_frames > 20
+    # The time to grasp is the physics' in every mode: a trial that held its object has one, one that did not none.
+    for t in trials:
+        assert (t["time_to_grasp_s"] is not None) == bool(t["success"]), t
 
 
 def test_the_catch_bench_reports_every_flight_it_ran(tmp_path, small_grasp_set_path, ray_cluster):

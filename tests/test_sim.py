@@ -275,7 +275,12 @@ def test_short_lockstep_run_of_each_scenario(rig, scenario):
     # The aperture is one formula all trial: no tick moves it further than the fingers can (a
     # switch of grasp that changed the formula made it jump by 9-12 cm in one tick).
     assert np.abs(np.diff(log["aperture"])).max() < 0.02
-    assert res.converged == (res.time_to_grasp_s is not None)
+    assert res.converged == (res.converged_s is not None)
+    # The time to grasp is the physics': a held object, gripped on both sides of the hand from then on.
+    assert (res.time_to_grasp_s is not None) == res.success
+    if res.success:
+        gripped = log["t"] >= res.time_to_grasp_s
+        assert log["gripped"][gripped].mean() > 0.9 and not (res.onset_s and res.time_to_grasp_s < res.onset_s)
     # The first touch after the onset names a link of the robot, with the force of that step's contacts.
     links = set(rig.client.world.links) | {rig.client.world._link_names[-1]}
     touched = res.first_contact_s is not None
@@ -288,7 +293,7 @@ def test_short_lockstep_run_of_each_scenario(rig, scenario):
         assert (res.jump_clearance_m is None) == (res.jump_clearance_link is None)
         assert res.jump_clearance_link is None or res.jump_clearance_link in links
     if res.onset_s is not None:
-        assert not res.converged or res.time_to_grasp_s > res.onset_s
+        assert not res.converged or res.converged_s > res.onset_s
         assert res.explicit_ticks == res.ticks_after_onset > 0  # Algorithm 1's explicit slave step throughout
     if scenario == "target_jump":  # the jump comes in the closing phase: the coupled fingers re-open
         assert res.reopen_mm >= 5.0 and res.reopen_rad > 0.02 and res.reopen_delay_s < 0.2

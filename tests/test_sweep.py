@@ -166,7 +166,7 @@ def test_a_trial_gives_the_same_row_whatever_its_worker_ran_before(grasp_set_dat
     # The end of the reach is read from the service's status, which can arrive over Zenoh a tick
     # earlier or later on a loaded machine (docs/decisions.md): the grasp's time within that tick,
     # and the lift that starts from it within a millimetre (CI: 4.76 against 4.77 s, 0.06 mm).
-    assert again["time_to_grasp_s"] == pytest.approx(first["time_to_grasp_s"], abs=0.01 + 1e-9)
+    assert again["converged_s"] == pytest.approx(first["converged_s"], abs=0.01 + 1e-9)
     assert again["lifted_m"] == pytest.approx(first["lifted_m"], abs=1e-3)
 
 

@@ -527,14 +527,44 @@ def run_demo(
     tuning = [TUNING_SEEDS.start, TUNING_SEEDS.stop - 1]
     run = {"seed_base": seed_base, "seeds": [seed_base, seed_base + trials - 1], "tuning_seeds": tuning}
     (out / "run.json").write_text(json.dumps(run | {"seconds": seconds}, indent=1) + "\n")
+    run["demonstrations_reach_s"] = demonstrations_reach_s(out / "demos", (overrides or {}).get("robot.profile"))
     (out / "results.md").write_text(results_markdown(summary, run, gains_report(model)))
     _plots(out, logs)
     _plot_reopening(out, all_trials)
     _plot_fig13(out, logs, Path(model), (overrides or {}).get("robot.profile"))
     for cell in cells:
         if cell.label == cell.scenario:
-            _animation(out, cell.label, modes)
+            _animation(out, cell.label, modes, logs)
     return summary
+
+
+#: How near the target [m] a demonstration's hand must come for its reach to be over (its time to grasp).
+DEMO_REACH_M = 0.01
+
+
+def demonstrations_reach_s(directory: Path, profile=None) -> dict | None:
+    """The unperturbed demonstrations' own reach time: when the hand first came within DEMO_REACH_M of the target.
+
+    ``{"mean", "min", "max", "trials"}`` [s], over the trials in ``directory`` that come that
+    near; None when there is no such directory or trial.
+    """
+    if not Path(directory).is_dir() or not any(Path(directory).glob("*.npz")):
+        return None
+    from ..demos import scan_demonstrations
+    from ..kinematics.profile import load_profile
+
+    prof = load_profile(profile)
+    trials, _ = scan_demonstrations(directory, grasps=tuple(prof.grasps), hand=prof.arm().hand)
+    times = []
+    for tr in trials:
+        if tr.perturbed:
+            continue
+        near = np.flatnonzero(np.linalg.norm(tr.hand_pos - tr.target_pos, axis=1) < DEMO_REACH_M)
+        if near.size:
+            times.append(float(tr.t[near[0]] - tr.t[0]))
+    if not times:
+        return None
+    return {"mean": float(np.mean(times)), "min": min(times), "max": max(times), "trials": len(times)}
 
 
 def gains_report(model) -> str:
@@ -562,12 +592,22 @@ def results_markdown(summary: dict, run: dict, gains: str = "") -> str:
         "on every OpenBLAS kernel (`cds bench kernels`); a trial's contacts can still tip on the rounding of the run,\n"
         "so another CPU's counts agree within their Wilson intervals, not trial for trial.\n\n"
     )
+    reach = run.get("demonstrations_reach_s")
+    if reach:
+        head += (
+            f"The demonstrations' own reach, to within {100 * DEMO_REACH_M:g} cm of the target:"
+            f" {reach['mean']:.2f} s on average ({reach['min']:.2f}-{reach['max']:.2f} s, {reach['trials']}"
+            " unperturbed trials), beside the time to grasp below.\n\n"
+        )
     return head + figures_markdown(summary, gains)
 
 
 #: What each column of :func:`format_table` counts.
 COLUMNS = (
-    "Columns: success; premature closures; mean time to grasp; trials whose recorded finger joint\n"
+    "Columns: success; premature closures; mean time to grasp (from the trial's start to the first tick from\n"
+    "which the hand held the object to the end of the hold: touched by both sides of the hand, the thumb's and\n"
+    "the rest's, or carried by it alone, a caught ball; over the trials that lifted and held it: one physical\n"
+    "event in every mode); trials whose recorded finger joint\n"
     "(the robot profile's: the iCub's index proximal) re-opened after the onset by at least the\n"
     f"profile's threshold (the iCub's: {REOPENED_RAD} rad) and by twice it; the median re-opening of that\n"
     "joint [rad, or m for a prismatic one]; the aperture's mean rise [mm]; trials whose aperture rose\n"
@@ -620,8 +660,17 @@ def figures_markdown(summary: dict, gains: str = "") -> str:
     )
 
 
-def _animation(out: Path, scenario: str, modes) -> Path | None:
-    """An animated GIF of the first trial of ``scenario`` in every mode, side by side (from the saved frames)."""
+#: The strip under each panel of an animation: the aperture over time [pixels high].
+STRIP_PX = 110
+
+
+def _animation(out: Path, scenario: str, modes, logs: dict | None = None) -> Path | None:
+    """An animated GIF of the first trial of ``scenario`` in every mode, side by side (from the saved frames).
+
+    Each panel is the camera on the hand and its object (:data:`~cds_service.sim.scenarios.FRAME_SIZE`),
+    and under it the hand's aperture over the reach (``logs``: the recorded trials), a cursor at
+    the frame's time and the perturbation's onset marked: the fingers opening and closing.
+    """
     from PIL import Image, ImageDraw
 
     clips = {}
@@ -633,15 +682,42 @@ def _animation(out: Path, scenario: str, modes) -> Path | None:
     if not clips:
         return None
     n = max(len(c) for c in clips.values())
+    height, width = next(iter(clips.values())).shape[1:3]
+    traces = {mode: (logs or {}).get((scenario, mode)) for mode in clips}
+    span = n * 0.1
+    top = max([1e-3, *(1e3 * float(np.max(r["log"]["aperture"])) for r in traces.values() if r)])
     panels = []
     for i in range(n):
-        row = np.concatenate([c[min(i, len(c) - 1)] for c in clips.values()], axis=1)
-        image = Image.fromarray(row)
+        image = Image.new("RGB", (width * len(clips), height + STRIP_PX), (255, 255, 255))
         draw = ImageDraw.Draw(image)
-        width = row.shape[1] // len(clips)
-        for k, mode in enumerate(clips):
-            draw.text((k * width + 6, 4), f"{mode}  t = {0.1 * i:.1f} s", fill=(20, 20, 20))
-        panels.append(image.convert("P", palette=Image.Palette.ADAPTIVE, colors=128))
+        for k, (mode, clip) in enumerate(clips.items()):
+            image.paste(Image.fromarray(clip[min(i, len(clip) - 1)]), (k * width, 0))
+            draw.text((k * width + 8, 6), f"{mode}  t = {0.1 * i:.1f} s", fill=(20, 20, 20))
+            _strip(draw, (k * width, height, width, STRIP_PX), traces[mode], 0.1 * i, span, top)
+        panels.append(image.convert("P", palette=Image.Palette.ADAPTIVE, colors=96))
     path = out / f"{scenario}.gif"
     panels[0].save(path, save_all=True, append_images=panels[1:], duration=100, loop=0, optimize=True)
     return path
+
+
+def _strip(draw, box, trace: dict | None, now: float, span: float, top_mm: float) -> None:
+    """The aperture [mm] against time under one panel: its trace to ``now``, the onset, the axis."""
+    x0, y0, w, h = box
+    pad, bottom = 8, y0 + h - 18
+    draw.text((x0 + pad, y0 + 2), f"aperture (0-{top_mm:.0f} mm)", fill=(60, 60, 60))
+    draw.line([(x0 + pad, bottom), (x0 + w - pad, bottom)], fill=(150, 150, 150))
+    if not trace:
+        return
+
+    def xy(t: float, mm: float) -> tuple[float, float]:
+        return x0 + pad + (w - 2 * pad) * min(t / span, 1.0), bottom - (h - 36) * mm / top_mm
+
+    t, ap = np.asarray(trace["log"]["t"]), 1e3 * np.asarray(trace["log"]["aperture"])
+    shown = t <= now
+    if shown.sum() > 1:
+        draw.line([xy(a, b) for a, b in zip(t[shown][::2], ap[shown][::2], strict=True)], fill=(30, 90, 200), width=2)
+    if trace.get("onset_s") is not None:
+        x = xy(trace["onset_s"], 0.0)[0]
+        draw.line([(x, y0 + 16), (x, bottom)], fill=(200, 40, 40))
+        draw.text((x + 3, bottom + 2), "onset", fill=(200, 40, 40))
+    draw.line([(xy(now, 0.0)[0], bottom - 4), (xy(now, 0.0)[0], bottom + 4)], fill=(20, 20, 20), width=2)

@@ -161,8 +161,11 @@ def scenario_params(scenario: str, scene: Scene | None = None, /, **overrides) -
 _REOPEN_WINDOW_S = 0.5
 _REOPEN_START_M = 0.001
 #: Animation frames: their size [px] and the time between them [s] (``ScenarioRunner.run(frames=...)``).
-FRAME_SIZE = (240, 180)
+FRAME_SIZE = (480, 360)
 FRAME_EVERY_S = 0.1
+#: The animation's camera: its distance from the hand and object [m], and how far it follows them a frame.
+FRAME_DISTANCE_M = 0.3
+FRAME_FOLLOW = 0.4
 #: The aperture is kept from this long before the onset to this long after it [s] (the Fig. 11 plot).
 APERTURE_WINDOW_S = (0.3, 0.8)
 _REACH_TIMEOUT_S = 5.0
@@ -186,7 +189,13 @@ class TrialResult:
     success: bool = False
     premature_closure: bool = False
     converged: bool = False
+    #: When the hand took the object for good [s from the start]: the first tick from which the hand
+    #: held it (:meth:`~cds_service.sim.world.SimWorld.gripped`: touched by both sides of the hand, or
+    #: carried by the hand alone) to the end of the hold, gaps under :data:`GRIP_GAP_S` bridged; only
+    #: for a trial that lifted and held its object (None otherwise). The same physical event in every mode.
     time_to_grasp_s: float | None = None
+    #: When the service said the judged reach converged [s from the start] (None: it did not).
+    converged_s: float | None = None
     onset_s: float | None = None
     #: The drawn perturbation: the hand's distance at the onset [m], the jump [m], the ball's flight [s],
     #: how long the held hand was held [s].
@@ -263,6 +272,19 @@ def reopening(t, aperture, closure, onset_s: float, window_s: float = _REOPEN_WI
     return float(1000.0 * max(0.0, rise.max())), float(max(0.0, closure[i0] - closure[window].min())), delay
 
 
+#: A break in the hand's contact shorter than this [s] does not end a grip (contacts flicker between steps).
+GRIP_GAP_S = 0.1
+
+
+def grip_start(t: np.ndarray, gripped: np.ndarray) -> float | None:
+    """The first time [s] of the run of ``gripped`` ticks that lasts to the end (gaps < GRIP_GAP_S bridged)."""
+    on = np.flatnonzero(gripped)
+    if on.size == 0 or t[-1] - t[on[-1]] >= GRIP_GAP_S:
+        return None  # not gripped at the end
+    gaps = np.flatnonzero(np.diff(t[on]) >= GRIP_GAP_S)
+    return float(t[on[gaps[-1] + 1]] if gaps.size else t[on[0]])
+
+
 def _stalled(log: dict, t: float, free_since: float) -> bool:
     """True when the logged hand moved less than _STALL_M over the last _STALL_S, all of it free to move."""
     if t - free_since < _STALL_S or len(log["t"]) < 2:
@@ -308,11 +330,25 @@ class _Trial:
     frames: list | None
     log: dict = field(
         default_factory=lambda: {
-            k: [] for k in ("t", "aperture", "closure", "hand", "object", "phase", "palm_deg", "explicit", "ik_ori")
+            k: []
+            for k in (
+                "t",
+                "aperture",
+                "closure",
+                "hand",
+                "object",
+                "phase",
+                "palm_deg",
+                "explicit",
+                "ik_ori",
+                "gripped",
+            )
         }
     )
     onset: float | None = None
     arrived: bool = False  # the hand has reached the object since the onset: closing later is not premature
+    camera: np.ndarray | None = None  # where the animation's camera looks (see ScenarioRunner._frame_if_due)
+    grips: list = field(default_factory=list)  # (t, the hand holds the object) every tick, reach, lift and hold
 
 
 class ScenarioRunner:
@@ -397,6 +433,9 @@ class ScenarioRunner:
         if res.onset_s is not None:
             tr.scenario.measure(res, tr.log)
         self._lift_and_hold(tr)
+        if res.success:  # the grasp that held: from when the hand closed on the object for good
+            t, held = zip(*tr.grips, strict=True)
+            res.time_to_grasp_s = grip_start(np.array(t), np.array(held, dtype=bool))
         if not self.scene.on_table(self.world.object_position(tr.name)):  # knocked off, or dropped
             res.note = f"{res.note}; it left the table" if res.note else "the object left the table"
         if record:
@@ -468,6 +507,7 @@ class ScenarioRunner:
             ("palm_deg", self._palm_from_up_deg() if tr.scenario.watches_palm or tr.record else None),
             ("explicit", status.get("explicit_step")),
             ("ik_ori", (status.get("ik") or {}).get("orientation_error_rad")),
+            ("gripped", self._grip(tr, t)),
         ):
             tr.log[k].append(v)
 
@@ -518,7 +558,7 @@ class ScenarioRunner:
         """The snapshot 0.35 s after the onset, and the animation's frames."""
         if tr.snapshot is not None and tr.onset is not None and abs(t - tr.onset - 0.35) < self.client.dt / 2:
             self.world.snapshot(tr.snapshot, target=tuple(obj_now))
-        self._frame_if_due(tr.frames, t, tr.rest)
+        self._frame_if_due(tr, t)
 
     def _ended(self, tr: _Trial, t: float, status: dict, short: bool, obj_now) -> bool:
         """True when the reach is over: the object fell, the hand stalled, or the judged reach converged."""
@@ -537,7 +577,7 @@ class ScenarioRunner:
             return True
         if judged and converged:
             res.converged = True
-            res.time_to_grasp_s = t
+            res.converged_s = t
             return True
         return False
 
@@ -555,19 +595,36 @@ class ScenarioRunner:
         t_lift = c.t - tr.t0
         for tick in range(int(_LIFT_S / c.dt)):
             c.exchange()
-            self._frame_if_due(tr.frames, t_lift + (tick + 1) * c.dt, tr.rest)
+            self._grip(tr, t_lift + (tick + 1) * c.dt)
+            self._frame_if_due(tr, t_lift + (tick + 1) * c.dt)
         held, low = True, np.inf
         for tick in range(int(_HOLD_S / c.dt)):
             c.exchange()
-            self._frame_if_due(tr.frames, t_lift + _LIFT_S + (tick + 1) * c.dt, tr.rest)
+            self._grip(tr, t_lift + _LIFT_S + (tick + 1) * c.dt)
+            self._frame_if_due(tr, t_lift + _LIFT_S + (tick + 1) * c.dt)
             low = min(low, w.object_position(tr.name)[2] - tr.rest[2])
             held = held and self._held(tr.name)
         res.lifted_m = float(low)
         res.success = bool(held and low >= 0.05)
 
-    def _frame_if_due(self, frames: list | None, t: float, around) -> None:
-        if frames is not None and round(t / self.client.dt) % round(FRAME_EVERY_S / self.client.dt) == 0:
-            frames.append(self.world.render(FRAME_SIZE, target=tuple(around), distance=0.45))
+    def _grip(self, tr: _Trial, t: float) -> bool:
+        """Whether the hand holds the trial's object now (:meth:`SimWorld.gripped`), kept in ``tr.grips``."""
+        held = self.world.gripped(tr.name)
+        tr.grips.append((t, held))
+        return held
+
+    def _frame_if_due(self, tr: _Trial, t: float) -> None:
+        """The animation's next frame, when one is due: the camera on the hand and its object.
+
+        It looks at the midpoint of the grasp frame and the object from :data:`FRAME_DISTANCE_M`,
+        smoothed from frame to frame (a jumping object moves the view over a few frames, not at once).
+        """
+        if tr.frames is None or round(t / self.client.dt) % round(FRAME_EVERY_S / self.client.dt) != 0:
+            return
+        w = self.world
+        middle = 0.5 * (w.link_position(self._frame(tr.grasp)) + w.object_position(tr.name))
+        tr.camera = middle if tr.camera is None else tr.camera + FRAME_FOLLOW * (middle - tr.camera)
+        tr.frames.append(w.render(FRAME_SIZE, target=tuple(tr.camera), distance=FRAME_DISTANCE_M))
 
     def _palm_from_up_deg(self) -> float:
         """Angle [deg] between the direction the palm faces (the power-grasp frame's -z) and straight up."""

@@ -162,6 +162,7 @@ class SimWorld:
         self.self_pairs: list[tuple[str, str]] = self._self_collision() if self.settings.self_collision else []
         #: Whether the physics has been stepped since the world was built.
         self.stepped = False
+        self._sides: tuple[frozenset[str], frozenset[str]] | None = None
 
     # -- building ------------------------------------------------------------------------------------
     def _self_collision(self, touching_m: float = 0.005) -> list[tuple[str, str]]:
@@ -435,6 +436,55 @@ class SimWorld:
             return math.inf, None
         nearest = min(points, key=lambda point: point[8])
         return float(nearest[8]), self._link_names.get(nearest[4], str(nearest[4]))
+
+    def hand_sides(self) -> tuple[frozenset[str], frozenset[str]]:
+        """The driven hand's two sides, by the physics' link names: an object held is touched by both.
+
+        One side is the finger of the aperture's first pinch fingertip (the thumb; a gripper's
+        first jaw), every link from that tip up its chain of hand joints; the other is the rest
+        of the hand (the palm the finger hangs from, the other fingers). A fingertip on the
+        hand's own body (a fixed jaw) is that body, and the other side the moving fingers.
+        """
+        if self._sides is None:
+            c, robot = self.client, self.robot
+            infos = [
+                pb.getJointInfo(robot, j, physicsClientId=c) for j in range(pb.getNumJoints(robot, physicsClientId=c))
+            ]
+            parent = {j: info[16] for j, info in enumerate(infos)}
+            hand_joints = set(self.arm.hand.joints)
+            tip = self._frames[self.arm.aperture.tips[self.arm.aperture.pinch[0]][0]][0]
+            chain, j = set(), tip
+            while j != -1 and infos[j][1].decode() in hand_joints:
+                chain.add(j)
+                j = parent[j]
+            base = j if chain else tip  # the palm the finger hangs from, or the fixed jaw's body itself
+
+            def under(k: int) -> bool:
+                while k != base and k != -1:
+                    k = parent[k]
+                return k == base
+
+            hand = {k for k in [-1, *parent] if under(k)}
+            finger = chain or {tip}
+            names = self._link_names
+            self._sides = frozenset(names[k] for k in finger), frozenset(names[k] for k in hand - finger)
+        return self._sides
+
+    def gripped(self, name: str) -> bool:
+        """Whether the hand holds object ``name`` now.
+
+        Held: touched by both sides of the hand (:meth:`hand_sides`), or off the table and its
+        stands with the hand alone touching it (a ball caught in the palm).
+        """
+        body = self.objects[name]
+        touching = self.contacts(body, self.robot).keys()
+        finger, rest = self.hand_sides()
+        if touching & finger and touching & rest:
+            return True
+        on_hand = bool(touching) and touching <= finger | rest
+        return (
+            on_hand and not self.in_contact(body, self.table) and not any(self.in_contact(body, s) for s in self.stands)
+        )
 
     def in_contact(self, a: int, b: int, link_a: int | None = None) -> bool:
         """True when bodies ``a`` and ``b`` touch (optionally only link ``link_a`` of ``a``)."""
