@@ -28,6 +28,7 @@ Sub-commands:
     cds send target X Y Z [--quat X Y Z W] [--hold] [--object X Y Z]   move the target (world frame)
     cds send grasp [NAME]                                switch the grasp (no name: list them)
     cds send reset                                       start a new episode
+    cds send teleop X Y Z [--closure C] [--seconds S] | --stop   teleoperate the hand (no CDS)
     cds monitor [--count N]                              live status of the service
     cds record -o FILE.mcap [--duration S]               record the robot's traffic (MCAP, ROS 2 schemas)
     cds replay FILE.mcap [--speed X]                     send a recording's targets and grasps again
@@ -139,7 +140,7 @@ def _cmd_serve(args) -> int:
 
 
 def _cmd_send(args) -> int:
-    from .service.tools import send_grasp, send_reset, send_target
+    from .service.tools import send_grasp, send_reset, send_target, send_teleop
 
     config = _config_from(args)
     if args.what == "target":
@@ -147,6 +148,11 @@ def _cmd_send(args) -> int:
         return send_target(config, position, args.quat, args.hold, timeout_s=args.timeout, object_position=args.object)
     if args.what == "reset":
         return send_reset(config, timeout_s=args.timeout)
+    if args.what == "teleop":
+        if args.stop == bool(args.position) or (args.position and len(args.position) != 3):
+            raise ParameterError(f"cds send teleop: give X Y Z (and --closure), or --stop; got {args.position or []}")
+        pose = args.position or None
+        return send_teleop(config, pose, args.quat, args.closure, args.grasp, args.seconds, timeout_s=args.timeout)
     return send_grasp(config, args.name, timeout_s=args.timeout)
 
 
@@ -1106,7 +1112,14 @@ def _add_service(sub) -> None:
     sg = ssub.add_parser("grasp", help="switch the grasp type (no name: list the service's grasps)")
     sg.add_argument("name", nargs="?", default=None)
     sr = ssub.add_parser("reset", help="start a new episode (the hand's state taken again from the robot)")
-    for sp in (st, sg, sr):
+    stp = ssub.add_parser("teleop", help="teleoperate: the hand to a pose, the fingers to a closure (no CDS)")
+    stp.add_argument("position", type=float, nargs="*", metavar="X Y Z", help="the grasp frame's position [m]")
+    stp.add_argument("--quat", type=float, nargs=4, metavar=("X", "Y", "Z", "W"), default=None, help="orientation")
+    stp.add_argument("--closure", type=float, default=0.0, help="0 (open) to 1 (the grasp's closed posture)")
+    stp.add_argument("--grasp", default=None, help="whose postures and frame (default: the service's grasp)")
+    stp.add_argument("--seconds", type=float, default=1.0, help="how long to stream it (the dead-man holds after)")
+    stp.add_argument("--stop", action="store_true", help="leave teleoperation: the hand holds (phase idle)")
+    for sp in (st, sg, sr, stp):
         sp.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the service")
         _zenoh_flags(sp)
     send.set_defaults(func=_cmd_send)

@@ -163,6 +163,12 @@ class ServiceSection:
         " in the status, with its distance; the reach goes on",
         range=(0.05, 60.0),
     )
+    teleop_timeout_s: float = _opt(
+        0.25,
+        "teleoperation's dead-man: no teleop message for this long [s] (the robot's clock), the hand holds where"
+        " it is until the next",
+        range=(0.01, 10.0),
+    )
     pinch_grasps: list = _opt(["pinch"], "grasps controlled at the pinch frame (others: the power-grasp frame)")
     status_rate_hz: float = _opt(
         100.0, "telemetry rate [Hz]: status every max(1, rate_hz / status_rate_hz) ticks", range=(0.1, 2000.0)

@@ -223,6 +223,21 @@ def test_only_the_operator_may_move_the_target_through_the_router(tmp_path, smal
         time.sleep(0.5)
         assert len(accepted) == 1 and loop.rejected == rejected  # dropped by the router, never seen by the service
 
+        # Teleoperation likewise: the operator's reaches the service, the sim's is dropped by the router.
+        teleop = {"position": [-0.3, 0.1, 0.0], "closure": 0.5}
+        sim_teleop = sim.declare_publisher(keys.teleop)
+        for seq in range(2, 6):
+            sim_teleop.put(encode_json(teleop | {"seq": seq}))
+        op_teleop = operator.declare_publisher(keys.teleop)
+        assert wait_for_subscriber(op_teleop, 10.0)
+        op_teleop.put(encode_json(teleop | {"seq": 1}))
+        deadline = time.monotonic() + 5.0
+        while len(accepted) < 2 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.3)
+        keys_acked = [json.loads(a)["key"] for a in accepted]
+        assert keys_acked == [keys.target, keys.teleop] and loop.rejected == rejected, keys_acked
+
         # Without credentials, or with a wrong password, the router refuses the session; the hints tell which.
         with pytest.raises(ConfigError, match="cannot open a zenoh session.*may require credentials"):
             open_session(_client_config(port, None))

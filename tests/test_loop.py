@@ -1,6 +1,7 @@
 """The control loop on hostile input, without transport: no message stops it, restarts and wraps are understood."""
 
 import json
+import re
 
 import numpy as np
 import pytest
@@ -440,3 +441,61 @@ def test_a_robot_that_does_not_follow_is_said_to_have_stalled_with_its_distance_
     assert loop.on_target(encode_json({"position": p.tolist()}), robot.now) is None
     _, out = robot.step()
     assert out.status["stalled"] is None
+
+
+def test_teleoperation_follows_the_pose_and_the_closure_and_holds_when_the_stream_stops(loops):
+    from cds_service.service.protocol import TeleopMsg
+
+    loop = loops(**{"service.teleop_timeout_s": 0.1})
+    robot = Robot(loop)
+    robot.step()
+    p, R = loop.ik.frame_pose(loop.ik.frame_name("power"))
+    goal = p + [0.0, 0.03, 0.02]
+    closed = loop.setup.postures["power_palm_down"].closed
+    previous = None
+    for _ in range(60):  # the operator streams the same pose, closed fingers, every tick
+        assert loop.take("teleop", TeleopMsg(goal, closure=1.0, grasp="power_palm_down"), robot.now).error is None
+        _, out = robot.step()
+        check_command(loop, previous, out.command)  # within the velocity and position limits
+        previous = out.command
+    assert out.status["phase"] == "teleop" and out.status["teleop"]["stale"] is False
+    hand, R_now = loop.ik.pose(out.command, loop.setup.hand_frames["power"])
+    assert np.linalg.norm(hand - goal) < 0.003  # the hand is where the operator put it
+    assert np.allclose(R_now, R, atol=0.05)  # no orientation asked: the one it had
+    motors = loop.setup.hand.to_motors(out.command[loop.setup.fingers_idx])
+    np.testing.assert_allclose(motors, loop.setup.hand.clip(closed), atol=1e-9)  # closure 1: the grasp's closed posture
+    # The stream stops: after teleop_timeout_s (10 ticks) the hand holds; a new message resumes.
+    outs = [robot.step()[1] for _ in range(20)]
+    stale = [o.status["teleop"]["stale"] for o in outs]
+    assert not any(stale[:9]) and all(stale[11:])
+    np.testing.assert_array_equal(outs[-1].command, outs[-2].command)
+    assert loop.take("teleop", TeleopMsg(goal + [0.0, 0.0, 0.02], closure=0.0), robot.now).error is None
+    _, out = robot.step()
+    assert out.status["teleop"]["stale"] is False and out.status["teleop"]["closure"] == 0.0
+    # Leaving teleoperation: idle, the posture held.
+    assert loop.take("teleop", TeleopMsg(active=False), robot.now).error is None
+    _, out = robot.step()
+    assert out.status["phase"] == "idle" and out.status["teleop"] is None
+    # A target after teleoperation is a CDS reach from where the hand is.
+    assert loop.take("teleop", TeleopMsg(goal, closure=0.5), robot.now).error is None
+    robot.step()
+    assert loop.on_target(encode_json({"position": (p + [-0.15, -0.08, -0.05]).tolist()}), robot.now) is None
+    _, out = robot.step()
+    assert out.status["phase"] == "reaching" and out.status["teleop"] is None
+
+
+def test_a_bad_teleoperation_message_is_refused_by_name_and_the_hand_goes_on(loops):
+    loop = loops()
+    robot = Robot(loop)
+    robot.step()
+    p, _ = loop.ik.frame_pose(loop.ik.frame_name("power"))
+    for payload, reason in [
+        ({"position": p.tolist(), "closure": 1.5, "seq": 3}, "field 'closure' must be a number in \\[0, 1\\]"),
+        ({"closure": 0.5}, "field 'position' is needed while active"),
+        ({"position": [5.0, 0.0, 0.0]}, "teleop pose \\[5.0, 0.0, 0.0\\] is outside the workspace"),
+        ({"position": p.tolist(), "grasp": "tripod"}, "no grasp 'tripod' in the robot profile"),
+    ]:
+        error = loop.take("teleop", encode_json(payload), robot.now).error
+        assert error is not None and error["key"] == "cds/icub/teleop", payload
+        assert re.search(reason, error["reason"]), error
+    assert loop.rejected == 4 and robot.step()[1].status["phase"] == "idle"

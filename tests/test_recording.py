@@ -174,3 +174,30 @@ def test_a_session_driven_over_ros_is_recorded_and_replays_to_the_same_commands(
         again.close()
     assert np.abs(recorded[-1] - recorded[0]).max() > 0.01  # the reach moved the robot
     np.testing.assert_array_equal(np.array(replayed), np.array(recorded))
+
+
+def test_teleoperation_is_recorded_as_an_event(tmp_path):
+    from conftest import free_port
+
+    from cds_service.config import ZenohSection
+    from cds_service.service.protocol import Keys, encode_json
+    from cds_service.service.session import wait_for_subscriber
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    hub = open_session(ZenohSection(mode="peer", listen=[endpoint], connect=[]))
+    teacher = open_session(ZenohSection(mode="client", listen=[], connect=[endpoint]))
+    keys = Keys("icub")
+    try:
+        with Recorder(hub, "icub", tmp_path / "teach.mcap", joint_names=["a"]):
+            pub = teacher.declare_publisher(keys.teleop)
+            assert wait_for_subscriber(pub, 5.0)
+            for k in range(3):
+                pub.put(encode_json({"position": [-0.3, 0.1, 0.02 * k], "closure": 0.3 * k, "seq": k + 1}))
+                time.sleep(0.05)
+            time.sleep(0.2)
+    finally:
+        teacher.close()
+        hub.close()
+    events = read_events(tmp_path / "teach.mcap")
+    assert [key for _, key, _ in events] == ["teleop"] * 3
+    assert [m["closure"] for _, _, m in events] == pytest.approx([0.0, 0.3, 0.6])

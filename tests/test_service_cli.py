@@ -183,6 +183,38 @@ def test_send_names_the_first_command_that_reflects_the_message(driven_service):
     assert "accepted by the service" in r.stdout and "first command reflecting it: seq " in r.stdout
 
 
+def test_send_teleop_streams_the_pose_and_the_service_follows_it_then_stop_leaves(driven_service):
+    import json
+    import threading
+
+    proc, endpoint, robot = driven_service
+    stop = threading.Event()
+    statuses = []
+
+    def drive():
+        while not stop.is_set():
+            robot.step()
+            statuses.extend(json.loads(raw) for raw in robot.drain(robot.statuses, decode=False))
+
+    driver = threading.Thread(target=drive, daemon=True)
+    driver.start()
+    try:
+        x, y, z = (robot.reach_target + [0.1, 0.05, 0.03]).tolist()
+        r = _cds("send", "teleop", str(x), str(y), str(z), "--closure", "0.5", "--seconds", "1", "--connect", endpoint)
+        assert r.returncode == 0 and "accepted by the service: cds/icub/teleop" in r.stdout, (r.stdout, r.stderr)
+        assert "teleoperated for 1 s at 20 Hz" in r.stdout
+        teleop = [st for st in statuses if st.get("phase") == "teleop"]
+        assert teleop and teleop[-1]["teleop"]["closure"] == 0.5
+        assert teleop[-1]["teleop"]["position"] == pytest.approx([x, y, z])
+        r = _cds("send", "teleop", "--stop", "--connect", endpoint)
+        assert r.returncode == 0 and "accepted by the service: cds/icub/teleop" in r.stdout, r.stderr
+    finally:
+        stop.set()
+        driver.join(10)
+    r = _cds("send", "teleop", "--connect", endpoint)
+    assert r.returncode == 2 and "give X Y Z (and --closure), or --stop" in r.stderr
+
+
 def test_send_target_help():
     r = _cds("send", "target", "--help")
     assert r.returncode == 0 and "X Y Z" in r.stdout and "position z [m]" in r.stdout

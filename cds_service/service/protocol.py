@@ -44,6 +44,8 @@ __all__ = [
     "decode_grasp",
     "ResetMsg",
     "decode_reset",
+    "TeleopMsg",
+    "decode_teleop",
     "encode_json",
     "decode_json",
     "decode_reply",
@@ -147,6 +149,11 @@ class Keys:
     def reset(self) -> str:
         """In, JSON: start a new episode (``{"v": 1, "seq": n}``)."""
         return self._k("reset")
+
+    @property
+    def teleop(self) -> str:
+        """In, JSON: teleoperation (the hand's pose and the fingers' closure, straight through the IK)."""
+        return self._k("teleop")
 
     @property
     def accepted(self) -> str:
@@ -605,3 +612,64 @@ def decode_reset(payload, key: str = "") -> ResetMsg:
         {"seq", "sender"},
         lambda data: ResetMsg(_optional_int(data, "seq", key), _optional_sender(data, key)),
     )
+
+
+@dataclass(frozen=True)
+class TeleopMsg:
+    """Teleoperation: the hand's pose and the fingers' closure, followed straight through the IK (no CDS).
+
+    Attributes:
+        position: The grasp frame's position [m] in the world, shape (3,) (needed while ``active``).
+        quat: Its orientation (x, y, z, w), unit norm; None keeps the orientation the hand has.
+        closure: 0 (the grasp's open posture) to 1 (its closed posture, the robot profile's).
+        grasp: The grasp whose postures and frame are used (None: the service's active grasp).
+        active: False leaves teleoperation: the hand holds where it is (phase ``idle``).
+        seq, stamp, sender: As a target's.
+    """
+
+    position: np.ndarray | None = None
+    quat: np.ndarray | None = None
+    closure: float = 0.0
+    grasp: str | None = None
+    active: bool = True
+    seq: int | None = None
+    stamp: float | None = None
+    sender: str | None = None
+
+    def __post_init__(self):
+        """Raises ProtocolError: a bad position or quaternion (as a target's), a closure outside [0, 1], no position."""
+        if not isinstance(self.active, bool):
+            raise ProtocolError(f"field 'active' must be true or false, got {_shown(self.active)}")
+        if self.position is None:
+            if self.active:
+                raise ProtocolError("field 'position' is needed while active (send active: false to stop)")
+        else:
+            pose = TargetMsg(self.position, self.quat)  # the same checks as a target's
+            object.__setattr__(self, "position", pose.position)
+            object.__setattr__(self, "quat", pose.quat)
+        if not _is_number(self.closure) or not 0.0 <= float(self.closure) <= 1.0:
+            raise ProtocolError(f"field 'closure' must be a number in [0, 1], got {_shown(self.closure)}")
+        object.__setattr__(self, "closure", float(self.closure))
+        if self.grasp is not None and (not isinstance(self.grasp, str) or not 0 < len(self.grasp) <= 64):
+            raise ProtocolError(f"field 'grasp' must be a grasp's name, got {_shown(self.grasp)}")
+
+
+def _teleop(data: dict, key: str) -> TeleopMsg:
+    position = _number_list(data, "position", 3, key, MAX_POSITION_M) if data.get("position") is not None else None
+    quat = _number_list(data, "quat", 4, key, 1.0 + 1e-3) if data.get("quat") is not None else None
+    return TeleopMsg(
+        position,
+        quat,
+        data.get("closure", 0.0),
+        data.get("grasp"),
+        data.get("active", True),
+        _optional_int(data, "seq", key),
+        _optional_float(data, "stamp", key),
+        _optional_sender(data, key),
+    )
+
+
+def decode_teleop(payload, key: str = "") -> TeleopMsg:
+    """Parse ``{"v": 1, "position": [x, y, z]?, "quat": [x, y, z, w]?, "closure": c?, "grasp": g?, "active": b?, "seq": n?, "stamp": t?, "sender": s?}``."""
+    fields = {"position", "quat", "closure", "grasp", "active", "seq", "stamp", "sender"}
+    return _message(payload, key, fields, lambda data: _teleop(data, key))

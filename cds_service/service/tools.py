@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import os
 import sys
 import time
 
@@ -119,6 +120,48 @@ def send_grasp(config: Config, name: str | None, timeout_s: float = 5.0, out=pri
     if name is None:
         return list_grasps(config, timeout_s, out=out)
     return _publish_once(config, lambda k: k.grasp, {"grasp": name}, timeout_s)
+
+
+def send_teleop(
+    config: Config,
+    position=None,
+    quat=None,
+    closure: float = 0.0,
+    grasp: str | None = None,
+    seconds: float = 1.0,
+    rate_hz: float = 20.0,
+    timeout_s: float = 5.0,
+) -> int:
+    """Teleoperate for ``seconds``: the pose and closure sent ``rate_hz`` times a second (the dead-man needs a stream).
+
+    The first message is acknowledged (or its rejection said) as any ``cds send``; the hand
+    holds ``teleop_timeout_s`` after the last. With no ``position``, leave teleoperation.
+    """
+    msg: dict = {"active": position is not None}
+    if position is not None:
+        msg |= {"position": [float(x) for x in position], "closure": float(closure)}
+        if quat is not None:
+            msg["quat"] = [float(x) for x in quat]
+        if grasp is not None:
+            msg["grasp"] = grasp
+    msg["sender"] = f"cds-send-{os.getpid()}"
+    rc = _publish_once(config, lambda k: k.teleop, dict(msg), timeout_s)
+    if rc or position is None or seconds <= 0:
+        return rc
+    keys = Keys(config.service.robot_id)
+    session = open_session(peer_of(config.zenoh))
+    try:
+        pub = session.declare_publisher(keys.teleop)
+        wait_for_subscriber(pub, timeout_s)
+        end, seq = time.monotonic() + seconds, time.time_ns() // 1000
+        while time.monotonic() < end:
+            seq += 1
+            pub.put(encode_json(msg | {"seq": seq}))
+            time.sleep(1.0 / rate_hz)
+        print(f"teleoperated for {seconds:g} s at {rate_hz:g} Hz; the hand holds once the stream stops")
+    finally:
+        session.close()
+    return 0
 
 
 def send_reset(config: Config, timeout_s: float = 5.0) -> int:

@@ -13,7 +13,7 @@ channel                        type                             from
 ``<ns>/cds/grasp``             ``std_msgs/msg/String``          ``grasp`` (the grasp's name)
 ``<ns>/cds/status``            ``std_msgs/msg/String``          ``status`` (JSON)
 ``<ns>/cds/errors``            ``std_msgs/msg/String``          ``errors`` (JSON)
-``<ns>/cds/events``            ``std_msgs/msg/String``          ``target``, ``grasp``, ``reset``: the message as sent
+``<ns>/cds/events``            ``std_msgs/msg/String``          ``target``, ``grasp``, ``reset``, ``teleop``: as sent
 =============================  ===============================  ==========================
 
 ``<ns>`` is ``/<robot_id>``. Given the ``[ros2]`` section (``cds record`` does so when
@@ -67,7 +67,7 @@ _CHANNELS = {  # native key suffix -> (channel suffix under the namespace, ROS t
     "status": ("cds/status", STRING),
     "errors": ("cds/errors", STRING),
 }
-_EVENTS = ("target", "grasp", "reset")
+_EVENTS = ("target", "grasp", "reset", "teleop")
 EVENTS_CHANNEL = "cds/events"
 #: The MCAP chunk size: a recorder's memory grows by one chunk index per chunk written.
 CHUNK_BYTES = 8 * 1024 * 1024
@@ -127,8 +127,10 @@ class Recorder:
             for name in _CHANNELS
         ] + [
             session.declare_subscriber(
-                self.keys.reset, lambda s: self._queue.put(("reset", time.time_ns(), s.payload.to_bytes()))
+                getattr(self.keys, name),
+                lambda s, name=name: self._queue.put((name, time.time_ns(), s.payload.to_bytes())),
             )
+            for name in ("reset", "teleop")
         ]
         if ros2 is not None:
             self._subs += [self._ros_subscriber(session, ros2, kind) for kind in INCOMING]
@@ -234,7 +236,7 @@ class Recorder:
 
 
 def read_events(path: str | Path) -> list[tuple[int, str, dict]]:
-    """The targets, grasps and resets of a recording, in order: (log time [ns], key, message)."""
+    """The targets, grasps, resets and teleop messages of a recording, in order: (log time [ns], key, message)."""
     try:
         from mcap.reader import make_reader
     except ImportError as exc:  # pragma: no cover - depends on the installed extras
@@ -279,7 +281,7 @@ def replayable(path: str | Path) -> list[tuple[int, str, dict]]:
 
 
 def replay(session, robot_id: str, path: str | Path, speed: float = 1.0, out=print) -> int:
-    """Send a recording's targets, grasps and resets to a service, spaced as recorded (÷ ``speed``).
+    """Send a recording's targets, grasps, resets and teleop messages to a service, spaced as recorded (÷ ``speed``).
 
     They go out as one new sender (``replay-<random>``) numbered from 1, so a service
     that saw the original sender orders them afresh. As with any sender, Zenoh keeps

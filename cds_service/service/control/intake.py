@@ -27,14 +27,16 @@ from ..protocol import (
     JointState,
     ResetMsg,
     TargetMsg,
+    TeleopMsg,
     decode_grasp,
     decode_joint_state,
     decode_reset,
     decode_target,
+    decode_teleop,
     excerpt,
     seq_after,
 )
-from .state import MAX_SENDERS, GraspIn, Intake, LoopSetup, LoopState, TargetIn, without_reach
+from .state import MAX_SENDERS, GraspIn, Intake, LoopSetup, LoopState, TargetIn, TeleopIn, without_reach
 
 __all__ = ["error_record", "rejection", "joint_state", "target", "grasp", "reset"]
 
@@ -148,18 +150,7 @@ def target(
     try:
         msg = message if isinstance(message, TargetMsg) else decode_target(message, key)
         p = msg.position
-        if not bool(np.all((setup.ws_min <= p) & (p <= setup.ws_max))):
-            raise ProtocolError(
-                f"target {p.round(4).tolist()} is outside the workspace"
-                f" {setup.ws_min.tolist()}..{setup.ws_max.tolist()}",
-                key,
-                msg.seq,
-            )
-        why = (
-            None if setup.keep_out is None else setup.keep_out.reason(p, None if s.robot is None else s.robot.positions)
-        )
-        if why is not None:
-            raise ProtocolError(why, key, msg.seq)
+        _check_pose(setup, s, key, p, msg.seq, "target")
         _check_stamp(setup, s, key, msg, unix_now)
         _check_order(s, key, msg.seq, msg.sender)
     except ProtocolError as exc:
@@ -187,6 +178,47 @@ def grasp(
         return _refused(s, exc, key, unix_now)
     s = s.replace(seqs=_remembered(s.seqs, key, msg.seq, msg.sender))
     return s, Intake(input=GraspIn(msg.grasp, msg.seq), accepted=_acknowledgement(s, key, msg.seq, msg.sender))
+
+
+def teleop(
+    setup: LoopSetup, s: LoopState, message: TeleopMsg | bytes, now: float, unix_now: float
+) -> tuple[LoopState, Intake]:
+    """Take a teleoperation message (decoded, or its wire bytes), its closure turned into finger motors.
+
+    Its pose is checked as a target's (workspace, body, table), its grasp against the robot
+    profile's postures; in order, not stale.
+    """
+    key = setup.keys.teleop
+    try:
+        msg = message if isinstance(message, TeleopMsg) else decode_teleop(message, key)
+        grasp = msg.grasp or s.controller.grasp
+        if grasp not in setup.postures:
+            raise ProtocolError(f"no grasp {grasp!r} in the robot profile; it has {list(setup.postures)}", key, msg.seq)
+        if msg.position is not None:
+            _check_pose(setup, s, key, msg.position, msg.seq, "teleop pose")
+        _check_stamp(setup, s, key, msg, unix_now)
+        _check_order(s, key, msg.seq, msg.sender)
+    except ProtocolError as exc:
+        return _refused(s, exc, key, unix_now)
+    posture = setup.postures[grasp]
+    motors = posture.open + msg.closure * (posture.closed - posture.open)
+    R = None if msg.quat is None else quat_to_matrix(msg.quat)
+    taken = TeleopIn(msg.position, R, motors, grasp, msg.closure, msg.active, msg.seq)
+    s = s.replace(seqs=_remembered(s.seqs, key, msg.seq, msg.sender))
+    return s, Intake(input=taken, accepted=_acknowledgement(s, key, msg.seq, msg.sender))
+
+
+def _check_pose(setup: LoopSetup, s: LoopState, key: str, p: np.ndarray, seq: int | None, what: str) -> None:
+    """ProtocolError unless ``p`` is inside the workspace and out of the body and the table."""
+    if not bool(np.all((setup.ws_min <= p) & (p <= setup.ws_max))):
+        raise ProtocolError(
+            f"{what} {p.round(4).tolist()} is outside the workspace {setup.ws_min.tolist()}..{setup.ws_max.tolist()}",
+            key,
+            seq,
+        )
+    why = None if setup.keep_out is None else setup.keep_out.reason(p, None if s.robot is None else s.robot.positions)
+    if why is not None:
+        raise ProtocolError(why, key, seq)
 
 
 def reset(

@@ -45,6 +45,7 @@ _TAKE: dict[str, Callable[..., tuple[LoopState, Intake]]] = {
     "target": intake.target,
     "grasp": intake.grasp,
     "reset": intake.reset,
+    "teleop": intake.teleop,
 }
 
 
@@ -117,7 +118,7 @@ class ControlLoop:
 
     # -- inputs --------------------------------------------------------------------------------------
     def take(self, kind: str, message, now: float) -> Intake:
-        """Take a message of ``kind`` ("joint_state", "target", "grasp" or "reset"), decoded or as wire bytes.
+        """Take a message of ``kind`` ("joint_state", "target", "grasp", "reset", "teleop"), decoded or as wire bytes.
 
         ``now`` is its arrival [s, monotonic]. A target or grasp waits for the next tick;
         the returned :class:`~.state.Intake` holds its acknowledgement or its error record.
@@ -316,6 +317,7 @@ def _setup(
             tuple(Reach(body, f, qp) for f in hand_frames.values() if body.has_frame(f)),  # a test IK's frames: none
             svc.reach_tolerance_m,
         ),
+        postures=dict(profile.grasps),
     )
 
 

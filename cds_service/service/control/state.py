@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Protocol
 
 import numpy as np
@@ -30,6 +30,8 @@ __all__ = [
     "LoopState",
     "TargetIn",
     "GraspIn",
+    "TeleopIn",
+    "Teleop",
     "Input",
     "Intake",
     "TickOutput",
@@ -41,8 +43,9 @@ __all__ = [
 MAX_SENDERS = 64
 
 #: idle (no target yet), reaching (CDS running), converged (CDS at rest on the target),
-#: carrying (moving with the grasp held), holding (watchdog: joint state too old), waiting (no joint state yet).
-PHASES = ("waiting", "idle", "reaching", "converged", "carrying", "holding", "blocked")
+#: carrying (moving with the grasp held), holding (watchdog: joint state too old), waiting (no joint state yet),
+#: blocked (a reach held back), teleop (the hand on the operator's pose and closure, no CDS).
+PHASES = ("waiting", "idle", "reaching", "converged", "carrying", "holding", "blocked", "teleop")
 
 
 class IKReport(Protocol):
@@ -158,6 +161,7 @@ class LoopSetup:
         ws_min, ws_max: The workspace's corners (world) [m].
         keep_out: What a target must keep out of, besides the workspace's outside: the robot's body
             and the scene's table (:class:`KeepOut`).
+        postures: The robot profile's grasp postures by name (teleoperation's closure runs along them).
     """
 
     config: Config
@@ -173,6 +177,7 @@ class LoopSetup:
     ws_min: np.ndarray
     ws_max: np.ndarray
     keep_out: KeepOut | None = None
+    postures: dict = field(default_factory=dict)
 
     def frame_kind(self, grasp: str) -> str:
         """The hand kind a grasp is controlled by."""
@@ -214,8 +219,38 @@ class GraspIn:
     seq: int | None = None
 
 
-#: What a tick applies: the targets and grasps accepted since the tick before.
-Input = TargetIn | GraspIn
+@dataclass(frozen=True)
+class TeleopIn:
+    """An accepted teleoperation message.
+
+    The grasp frame's pose (world; rotation None: keep the hand's), the finger motors its
+    closure gives, the grasp; ``active`` False leaves teleoperation.
+    """
+
+    position: np.ndarray | None
+    rotation: np.ndarray | None
+    motors: np.ndarray | None
+    grasp: str
+    closure: float = 0.0
+    active: bool = True
+    seq: int | None = None
+
+
+@dataclass(frozen=True)
+class Teleop:
+    """Teleoperation in progress: the goal the IK follows, since when [s, the robot's clock], and whether it went stale."""
+
+    position: np.ndarray
+    rotation: np.ndarray
+    motors: np.ndarray
+    kind: str
+    closure: float
+    since: float
+    stale: bool = False
+
+
+#: What a tick applies: the targets, grasps and teleoperation messages accepted since the tick before.
+Input = TargetIn | GraspIn | TeleopIn
 
 
 @dataclass(frozen=True, eq=False)
@@ -244,6 +279,7 @@ class LoopState:
         stall_watch: While reaching: (the robot's time the window began [s], the hand's distance
             to the target then [m], how far the master asked the hand to move since [m]);
             ``stalled`` what the last full window found when the hand did not follow (None: it did).
+        teleop: In phase ``teleop``, the operator's goal (:class:`Teleop`; None otherwise).
         faults, restarts, rejected: Ticks that failed, joint-state senders seen to restart,
             messages rejected.
         seqs: The last ``seq`` of each (key, sender), least recently heard first (at most
@@ -269,6 +305,7 @@ class LoopState:
     blocked: str | None = None
     stall_watch: tuple[float, float, float] | None = None
     stalled: str | None = None
+    teleop: Teleop | None = None
     alpha_beta: tuple[float, float] = (1.0, 1.0)
     faults: int = 0
     restarts: int = 0

@@ -42,6 +42,9 @@ def status_record(s: LoopState, compute_ms: float, recomputed: bool = False, adv
         "faults": s.faults,
         "blocked": s.blocked if s.phase == "blocked" else None,
         "stalled": s.stalled if s.phase == "reaching" else None,
+        "teleop": None
+        if s.teleop is None
+        else {"closure": s.teleop.closure, "stale": s.teleop.stale, "position": s.teleop.position.tolist()},
     }
     if ctrl.started:
         cds = ctrl.state

@@ -34,6 +34,7 @@ the velocity limits.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from collections.abc import Sequence
 from typing import Any, Protocol
@@ -46,7 +47,7 @@ from ...kinematics.goal import HandGoal
 from ...kinematics.robot_model import RobotDescription
 from ..protocol import JointState, excerpt
 from .intake import error_record
-from .state import GraspIn, Input, LoopSetup, LoopState, TargetIn, TickOutput, without_reach
+from .state import GraspIn, Input, LoopSetup, LoopState, TargetIn, Teleop, TeleopIn, TickOutput, without_reach
 from .status import status_record
 
 __all__ = ["HandIK", "step"]
@@ -138,10 +139,16 @@ def _apply_inputs(setup, ik, s: LoopState, inputs: Sequence[Input], q_start, uni
     """``s`` with the latest target and grasp of ``inputs`` applied: (state, applied, error record or None)."""
     target = next((i for i in reversed(inputs) if isinstance(i, TargetIn)), None)
     grasp = next((i for i in reversed(inputs) if isinstance(i, GraspIn)), None)
+    last = [i for i in inputs if isinstance(i, TargetIn | TeleopIn)]
+    if last and isinstance(last[-1], TeleopIn):  # teleoperation after any target: the operator's hand
+        s, _, error = _apply_inputs(setup, ik, s, [i for i in inputs if isinstance(i, GraspIn)], q_start, unix_now)
+        return _apply_teleop(setup, ik, s, last[-1], q_start), True, error
     if target is None and grasp is None:
         return s, False, None
     try:
         s, changed = _apply(setup, ik, s, target, grasp, q_start)
+        if target is not None and s.teleop is not None:  # a target ends teleoperation: the CDS takes over
+            s = s.replace(teleop=None)
     except CDSError as exc:  # a perturbation the controller refused (should not happen after validation)
         key = setup.keys.target if target is not None else setup.keys.grasp
         record = error_record(key, f"could not apply: {exc}", None, s.time, unix_now)
@@ -190,6 +197,42 @@ def _apply(setup, ik, s: LoopState, target: TargetIn | None, grasp: GraspIn | No
     return s, started or moved or grasp is not None
 
 
+def _apply_teleop(setup: LoopSetup, ik: HandIK, s: LoopState, tele: TeleopIn, q_start: np.ndarray) -> LoopState:
+    """``s`` in phase ``teleop`` with the message's goal (or ``idle``, holding, when it leaves teleoperation)."""
+    if not tele.active:
+        return s.replace(phase="idle", teleop=None, blocked=None, stall_watch=None, stalled=None)
+    kind = setup.frame_kind(tele.grasp)
+    if tele.rotation is not None:
+        R = tele.rotation
+    elif s.teleop is not None and s.teleop.kind == kind:
+        R = s.teleop.rotation
+    else:  # no orientation asked: the one the hand has
+        R = ik.pose(q_start, setup.hand_frames[kind])[1]
+    assert tele.position is not None and tele.motors is not None  # an active message has them (TeleopMsg)
+    ctrl = copy.copy(s.controller)
+    ctrl.grasp = tele.grasp
+    goal = Teleop(tele.position, R, tele.motors, kind, tele.closure, s.time)
+    return s.replace(controller=ctrl, phase="teleop", teleop=goal, blocked=None, stall_watch=None, stalled=None)
+
+
+def _teleop_command(setup: LoopSetup, ik: HandIK, s: LoopState, q_start: np.ndarray) -> tuple[np.ndarray, LoopState]:
+    """The operator's pose through the IK and the closure's finger motors; the posture held once the stream went stale."""
+    tele = s.teleop
+    assert tele is not None
+    stale = s.time - tele.since > setup.config.service.teleop_timeout_s
+    if stale != tele.stale:
+        s = s.replace(teleop=dataclasses.replace(tele, stale=stale))
+    if stale:  # the dead-man: no teleop message for teleop_timeout_s
+        return _held(setup, s), s
+    fingers = setup.hand.to_joints(setup.hand.clip(tele.motors))
+    start = q_start.copy()
+    start[setup.fingers_idx] = fingers
+    q, report = ik.solve(start, HandGoal(tele.kind, tele.position, tele.rotation, s.last_command))
+    q = q.copy()
+    q[setup.fingers_idx] = fingers
+    return q, s.replace(last_ik=report)
+
+
 def _measured_start(setup: LoopSetup, s: LoopState) -> np.ndarray:
     """Measured joints, with the fingers taken from the last command (so a grip keeps squeezing)."""
     q = _joints(s).positions.copy()
@@ -234,6 +277,8 @@ def _command(setup: LoopSetup, ik: HandIK, s: LoopState, q_start: np.ndarray) ->
         s = _watch_blocked(setup, s, report, p_world_hand)
         s = _watch_stall(setup, s, cmd.state.xi_m_dot, p_world_hand)
         return (_held(setup, s), s) if s.phase == "blocked" else (q, s)
+    if s.phase == "teleop":
+        return _teleop_command(setup, ik, s, q_start)
     if s.phase == "carrying":
         # Carrying is not a CDS reach: a straight move at a gentle capped speed, so that
         # the grasp is not shaken loose (the learned reach peaks near 0.5 m/s).

@@ -44,8 +44,8 @@ log = logging.getLogger("cds_service.service")
 
 #: A queued message: (kind, payload, arrival [s, the clock's] or, for a query, the query).
 Item = tuple[str, Any, Any]
-#: The kinds of queued targets and grasps, native or translated from ROS 2 (``ros2_<kind>``).
-EVENTS = ("target", "grasp", "ros2_target", "ros2_grasp")
+#: The kinds of queued targets, grasps and teleoperation messages, native or translated from ROS 2 (``ros2_<kind>``).
+EVENTS = ("target", "grasp", "teleop", "ros2_target", "ros2_grasp")
 
 
 @dataclass
@@ -199,7 +199,8 @@ class Ports:
             now = self.clock.now
             return s.declare_subscriber(key, lambda sample: q.put((kind, sample.payload.to_bytes(), now())))
 
-        self._subs = [subscribe(kind, getattr(k, kind)) for kind in ("joint_state", "target", "grasp", "reset")]
+        kinds = ("joint_state", "target", "grasp", "reset", "teleop")
+        self._subs = [subscribe(kind, getattr(k, kind)) for kind in kinds]
         self._queryables = [
             s.declare_queryable(k.query(name), lambda query, name=name: q.put(("query", name, query)))
             for name in ("health", "config", "models")
