@@ -499,3 +499,17 @@ def test_a_bad_teleoperation_message_is_refused_by_name_and_the_hand_goes_on(loo
         assert error is not None and error["key"] == "cds/icub/teleop", payload
         assert re.search(reason, error["reason"]), error
     assert loop.rejected == 4 and robot.step()[1].status["phase"] == "idle"
+
+
+def test_what_waits_for_a_joint_state_is_the_last_of_each_kind_not_every_message(loops):
+    """A service with no robot (or one the watchdog holds) keeps one target and one grasp waiting, not thousands."""
+    loop = loops()
+    p = [-0.37, 0.10, 0.0]
+    for k in range(300):
+        assert loop.on_target(encode_json({"position": [p[0], p[1], 0.001 * k]}), 0.0) is None
+        assert loop.on_grasp(encode_json({"grasp": "pinch" if k % 2 else "power_palm_down"}), 0.0) is None
+        loop.tick(0.01 * k)
+    assert loop.phase == "waiting" and len(loop.state.pending) == 2
+    robot = Robot(loop)
+    _, out = robot.step()  # the first joint state: the last target and the last grasp are applied
+    assert out.status["target"] == pytest.approx([p[0], p[1], 0.299]) and out.status["grasp"] == "pinch"

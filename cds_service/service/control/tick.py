@@ -116,12 +116,14 @@ def is_fresh(setup: LoopSetup, s: LoopState, now: float) -> bool:
 def _tick(setup, ik, s, inputs, now, unix_now, compute_ms, recomputed, advanced) -> tuple[LoopState, TickOutput]:
     inputs = (*s.pending, *inputs)
     if s.robot is None:  # the inputs wait for a joint state
-        s = s.replace(tick_count=s.tick_count + 1, phase="waiting", pending=inputs)
+        s = s.replace(tick_count=s.tick_count + 1, phase="waiting", pending=_latest_of_each(inputs))
         return s, TickOutput(None, -1, status_record(s, compute_ms))
     if not is_fresh(setup, s, now):  # the watchdog: hold; the inputs wait for a fresh joint state
         resume = s.phase if s.phase != "holding" else s.resume_phase
         hold = _held(setup, s)
-        s = s.replace(tick_count=s.tick_count + 1, resume_phase=resume, phase="holding", pending=inputs)
+        s = s.replace(
+            tick_count=s.tick_count + 1, resume_phase=resume, phase="holding", pending=_latest_of_each(inputs)
+        )
         s = s.with_command(hold, now)
         return s, TickOutput(np.array(hold), _joints(s).seq, status_record(s, compute_ms))
     phase = s.resume_phase if s.phase == "holding" else s.phase
@@ -133,6 +135,16 @@ def _tick(setup, ik, s, inputs, now, unix_now, compute_ms, recomputed, advanced)
     s = s.with_command(q, now)
     status = status_record(s, compute_ms, recomputed, advanced)
     return s, TickOutput(np.array(q), _joints(s).seq, status, applied, recomputed, advanced, error)
+
+
+def _latest_of_each(inputs: Sequence[Input]) -> tuple[Input, ...]:
+    """The last input of each kind, in their order: all that a tick applies of them (see :func:`_apply_inputs`).
+
+    What waits for a joint state is kept so, not whole: a service with no robot for hours,
+    sent a target every second, keeps one target, not thousands (measured: 0.2 KB a message).
+    """
+    last = {type(i): n for n, i in enumerate(inputs)}
+    return tuple(i for n, i in enumerate(inputs) if last[type(i)] == n)
 
 
 def _apply_inputs(setup, ik, s: LoopState, inputs: Sequence[Input], q_start, unix_now: float):
